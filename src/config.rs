@@ -1,0 +1,773 @@
+//! The job file: `[job]` plus one table per stage, with the paper's defaults.
+//!
+//! Two levels, as ripgrep does it: [`JobConfig`] is what serde reads (unknown keys and wrong
+//! types are errors, every missing key takes its default), and [`JobConfig::validate`] checks
+//! ranges and cross-field rules, naming the key. The field docs below are the job-file
+//! reference; `config/example.toml` shows every key with its default and a test keeps the two
+//! in step.
+//!
+//! Command-line overrides (`--set section.key=value`) are merged into the parsed TOML table
+//! before deserialisation, so they obey exactly the same rules as the file.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// A whole job, as written in `job.toml`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct JobConfig {
+    /// `[job]`: input, run directory, budget, threads, seed.
+    pub job: JobSection,
+    /// `[ingest]`: reading and validating the input.
+    pub ingest: IngestConfig,
+    /// `[normals]`: normal estimation and orientation.
+    pub normals: NormalsConfig,
+    /// `[sample]`: the working set.
+    pub sample: SampleConfig,
+    /// `[kernel]`: the medial (or heat) kernel.
+    pub kernel: KernelConfig,
+    /// `[eigen]`: the eigensolver.
+    pub eigen: EigenConfig,
+    /// `[diffusion]`: diffusion map and distances.
+    pub diffusion: DiffusionConfig,
+    /// `[segment]`: k-means segmentation.
+    pub segment: SegmentConfig,
+    /// `[dub]`: diffusion of the union of balls.
+    pub dub: DubConfig,
+    /// `[reconstruct]`: reconstruction by parts.
+    pub reconstruct: ReconstructConfig,
+}
+
+/// `[job]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct JobSection {
+    /// The input cloud: a path (`.ply`, `.xyz`/`.pts`/`.txt`, `.las`/`.laz`, `.e57`) or a
+    /// built-in demo shape, `builtin:hand`, `builtin:hand-missing`, `builtin:plates`,
+    /// `builtin:capsule`, `builtin:torus`. Relative paths are relative to the job file.
+    pub input: String,
+    /// Where the run's outputs go. Relative paths are relative to the current directory.
+    pub run_dir: PathBuf,
+    /// Peak resident memory the run may use, e.g. `"2GiB"`, `"512MiB"` or a byte count.
+    pub memory_budget: ByteSize,
+    /// Worker threads for the compute pool; 0 means one per core.
+    pub threads: usize,
+    /// Seed of every random choice (FPS start, Lanczos start block, k-means).
+    pub seed: u64,
+}
+
+impl Default for JobSection {
+    fn default() -> Self {
+        JobSection {
+            input: String::new(),
+            run_dir: PathBuf::from("run"),
+            memory_budget: ByteSize(2 << 30),
+            threads: 0,
+            seed: 1,
+        }
+    }
+}
+
+/// What to do with points that occur twice.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum DuplicatePolicy {
+    /// Refuse the input, naming the two indices.
+    Error,
+    /// Keep the first occurrence, drop the others, and report how many.
+    Drop,
+}
+
+/// `[ingest]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// Exactly coincident points: `"error"` or `"drop"`. Two coincident points have no
+    /// bisecting plane, so the kernel cannot relate them.
+    pub duplicates: DuplicatePolicy,
+    /// Number of points of a `builtin:` demo shape.
+    pub builtin_points: usize,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        IngestConfig { duplicates: DuplicatePolicy::Error, builtin_points: 6000 }
+    }
+}
+
+/// How normals are oriented.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Orientation {
+    /// Toward the scanner positions when known, else by MST propagation.
+    Auto,
+    /// Toward the scanner positions (E57 poses or `normals.viewpoints`); error if none.
+    Viewpoints,
+    /// Minimum-spanning-tree propagation (Hoppe et al. 1992).
+    Mst,
+}
+
+/// `[normals]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct NormalsConfig {
+    /// Estimate normals even when the input has them.
+    pub recompute: bool,
+    /// Neighbours for PCA and for the orientation graph.
+    pub knn: usize,
+    /// How estimated normals are oriented.
+    pub orient: Orientation,
+    /// Scanner positions in the input's coordinates, `[[x, y, z], ...]`; each point is
+    /// oriented toward the nearest one.
+    pub viewpoints: Vec<[f64; 3]>,
+}
+
+impl Default for NormalsConfig {
+    fn default() -> Self {
+        NormalsConfig { recompute: false, knn: 16, orient: Orientation::Auto, viewpoints: vec![] }
+    }
+}
+
+/// `[sample]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SampleConfig {
+    /// Working-set size (farthest point sampling); every point when the cloud is smaller.
+    pub size: usize,
+    /// Above this many input points, FPS runs on voxel representatives first
+    /// (one per occupied voxel, ~8 per working point), then exactly on those.
+    pub prebin_above: usize,
+}
+
+impl Default for SampleConfig {
+    fn default() -> Self {
+        SampleConfig { size: 10_000, prebin_above: 2_000_000 }
+    }
+}
+
+/// Which kernel to build.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum KernelKind {
+    /// The medial kernel (paper §4).
+    Medial,
+    /// The heat kernel of Öztireli et al. 2010 (paper eq. 10), for comparison.
+    Heat,
+}
+
+/// Which pairs the kernel evaluates.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PairMode {
+    /// Every unordered pair: the exact kernel.
+    All,
+    /// Only pairs within a per-point partner radius (soft shrinking ball): scale mode.
+    Local,
+}
+
+/// `[kernel]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct KernelConfig {
+    /// `"medial"` or `"heat"`.
+    pub kind: KernelKind,
+    /// Emptiness bandwidth σ_e (paper: 2).
+    pub sigma_e: f64,
+    /// Tangency bandwidth σ_t (paper: 0.7).
+    pub sigma_t: f64,
+    /// Entries below this are zero (paper: 1e-7).
+    pub threshold: f64,
+    /// Drop balls with radius above this fraction of the bbox diagonal from the kernel
+    /// itself; absent means the literal kernel.
+    pub max_radius: Option<f64>,
+    /// Leave balls above this fraction of the diagonal out of the DUB averages (DESIGN §2a).
+    pub dub_max_radius: f64,
+    /// `"all"` (exact) or `"local"` (scale mode).
+    pub pairs: PairMode,
+    /// Scale mode keeps a pair when `|p_i − p_j| ≤ 2·local_factor·min(R_i, R_j)`.
+    pub local_factor: f64,
+    /// Rows per chunk; 0 derives it from the memory budget.
+    pub block_rows: usize,
+    /// Heat kernel σ_p as a fraction of the bbox diagonal.
+    pub heat_sigma_p: f64,
+    /// Heat kernel σ_n.
+    pub heat_sigma_n: f64,
+}
+
+impl Default for KernelConfig {
+    fn default() -> Self {
+        KernelConfig {
+            kind: KernelKind::Medial,
+            sigma_e: 2.0,
+            sigma_t: 0.7,
+            threshold: 1e-7,
+            max_radius: None,
+            dub_max_radius: 0.5,
+            pairs: PairMode::All,
+            local_factor: 1.25,
+            block_rows: 0,
+            heat_sigma_p: 0.02,
+            heat_sigma_n: 0.5,
+        }
+    }
+}
+
+/// How many eigenpairs to compute.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EigenCount {
+    /// Exactly this many.
+    Fixed(usize),
+    /// Until `λ_k^t` is negligible against `λ_2^t`.
+    Auto,
+}
+
+impl Serialize for EigenCount {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            EigenCount::Fixed(n) => s.serialize_u64(*n as u64),
+            EigenCount::Auto => s.serialize_str("auto"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for EigenCount {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = EigenCount;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a positive integer or \"auto\"")
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<EigenCount, E> {
+                usize::try_from(v)
+                    .map(EigenCount::Fixed)
+                    .map_err(|_| E::custom(format!("{v} is negative; expected a positive integer or \"auto\"")))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<EigenCount, E> {
+                Ok(EigenCount::Fixed(v as usize))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<EigenCount, E> {
+                if v == "auto" {
+                    Ok(EigenCount::Auto)
+                } else {
+                    Err(E::custom(format!("\"{v}\" is not \"auto\" or a positive integer")))
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// `[eigen]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EigenConfig {
+    /// Number of largest-algebraic eigenpairs, or `"auto"` (paper: 300).
+    pub count: EigenCount,
+    /// Residual `‖S v − λ v‖` every returned pair must reach.
+    pub tolerance: f64,
+    /// Vectors per block in block Lanczos (several vectors per pass over the disk).
+    pub block_size: usize,
+    /// Give up after this many thick restarts.
+    pub max_restarts: usize,
+    /// `"auto"` count: stop once `(λ_k/λ_2)^t` falls below this.
+    pub auto_cut: f64,
+}
+
+impl Default for EigenConfig {
+    fn default() -> Self {
+        EigenConfig {
+            count: EigenCount::Fixed(300),
+            tolerance: 1e-8,
+            block_size: 8,
+            max_restarts: 200,
+            auto_cut: 1e-6,
+        }
+    }
+}
+
+/// `[diffusion]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiffusionConfig {
+    /// Diffusion time t (paper: 160).
+    pub t: f64,
+    /// Source points (indices into the input cloud) whose distance fields the run writes.
+    pub sources: Vec<usize>,
+    /// Source points given by position (input coordinates): the nearest input point is used.
+    pub sources_near: Vec<[f64; 3]>,
+}
+
+impl Default for DiffusionConfig {
+    fn default() -> Self {
+        DiffusionConfig { t: 160.0, sources: vec![], sources_near: vec![] }
+    }
+}
+
+/// How diffusion coordinates are normalised before k-means.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Normalize {
+    /// Raw diffusion coordinates.
+    None,
+    /// Each row scaled to unit length.
+    Unit,
+    /// Each coordinate scaled to zero mean and unit variance.
+    Standardize,
+}
+
+/// `[segment]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegmentConfig {
+    /// Number of parts.
+    pub parts: usize,
+    /// k-means restarts (k-means++ seeding each time); the lowest objective wins.
+    pub restarts: usize,
+    /// `"none"`, `"unit"` or `"standardize"` (DESIGN §2a; raw coordinates measured best).
+    pub normalize: Normalize,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        SegmentConfig { parts: 6, restarts: 10, normalize: Normalize::None }
+    }
+}
+
+/// `[dub]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DubConfig {
+    /// Diffusion time of the union of balls (paper: 4).
+    pub t: usize,
+    /// Per-point input properties to medialize as `scalar_<name>_medial`.
+    pub medialize: Vec<String>,
+}
+
+impl Default for DubConfig {
+    fn default() -> Self {
+        DubConfig { t: 4, medialize: vec![] }
+    }
+}
+
+/// `[reconstruct]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReconstructConfig {
+    /// Build the mesh at all.
+    pub enabled: bool,
+    /// Parts for reconstruction by parts (paper: 20–30).
+    pub parts: usize,
+    /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
+    pub padding: usize,
+    /// Grid spacing as a fraction of the bbox diagonal.
+    pub voxel: f64,
+    /// APSS projection + least-squares mesh rounds.
+    pub refine_iterations: usize,
+    /// Weight w of the positional term in the least-squares mesh step.
+    pub refine_weight: f64,
+}
+
+impl Default for ReconstructConfig {
+    fn default() -> Self {
+        ReconstructConfig {
+            enabled: true,
+            parts: 24,
+            padding: 25,
+            voxel: 0.005,
+            refine_iterations: 3,
+            refine_weight: 1.0,
+        }
+    }
+}
+
+/// A byte count written as an integer or as `"2GiB"`, `"512MiB"`, `"1.5GB"`, `"800k"`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct ByteSize(pub u64);
+
+impl ByteSize {
+    /// Parse `"2GiB"` and friends.
+    pub fn parse(s: &str) -> std::result::Result<ByteSize, String> {
+        let t = s.trim();
+        let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+        let (num, unit) = t.split_at(split);
+        let value: f64 = num.parse().map_err(|_| format!("\"{s}\" is not a size like \"2GiB\""))?;
+        let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+            "" | "b" => 1.0,
+            "k" | "kb" => 1e3,
+            "kib" => 1024.0,
+            "m" | "mb" => 1e6,
+            "mib" => 1024.0 * 1024.0,
+            "g" | "gb" => 1e9,
+            "gib" => 1024.0 * 1024.0 * 1024.0,
+            "t" | "tb" => 1e12,
+            "tib" => 1024f64.powi(4),
+            other => return Err(format!("unknown unit \"{other}\" in \"{s}\" (use B, KiB, MiB, GiB, KB, MB, GB)")),
+        };
+        Ok(ByteSize((value * mult).round() as u64))
+    }
+}
+
+impl std::fmt::Display for ByteSize {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        let b = self.0 as f64;
+        if b >= 1024f64.powi(3) {
+            write!(f, "{:.2} GiB", b / 1024f64.powi(3))
+        } else if b >= 1024f64.powi(2) {
+            write!(f, "{:.1} MiB", b / 1024f64.powi(2))
+        } else {
+            write!(f, "{} B", self.0)
+        }
+    }
+}
+
+impl Serialize for ByteSize {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.serialize_u64(self.0)
+    }
+}
+
+impl<'de> Deserialize<'de> for ByteSize {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = ByteSize;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a byte count or a size such as \"2GiB\"")
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<ByteSize, E> {
+                u64::try_from(v).map(ByteSize).map_err(|_| E::custom("a size cannot be negative"))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<ByteSize, E> {
+                Ok(ByteSize(v))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> std::result::Result<ByteSize, E> {
+                ByteSize::parse(v).map_err(E::custom)
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// Where a job came from, to resolve relative paths and to point errors at lines.
+#[derive(Debug, Clone, Default)]
+pub struct Source {
+    /// The job file, when there is one.
+    pub path: Option<PathBuf>,
+    /// Its text.
+    pub text: String,
+}
+
+impl JobConfig {
+    /// Load `path` (if any), apply `--set` overrides, deserialise and validate.
+    ///
+    /// # Errors
+    /// [`Error::Io`] when the file cannot be read; [`Error::Config`] naming the key for syntax
+    /// errors, unknown keys, wrong types and out-of-range values.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<(JobConfig, Source)> {
+        let source = match path {
+            Some(p) => Source {
+                path: Some(p.to_path_buf()),
+                text: std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
+            },
+            None => Source::default(),
+        };
+        let mut table: toml::Table = source.text.parse().map_err(|e: toml::de::Error| {
+            let line = e.span().map(|s| line_of(&source.text, s.start));
+            Error::config(
+                "(syntax)",
+                format!("{}{}", e.message().trim(), where_(&source, line)),
+            )
+        })?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let cfg: JobConfig = serde_path_to_error::deserialize(toml::Value::Table(table))
+            .map_err(|e| {
+                let key = e.path().to_string();
+                let line = locate_key(&source.text, &key);
+                Error::config(key, format!("{}{}", e.inner().message().trim(), where_(&source, line)))
+            })?;
+        cfg.validate()?;
+        Ok((cfg, source))
+    }
+
+    /// Check ranges and cross-field rules.
+    ///
+    /// # Errors
+    /// [`Error::Config`] naming the first offending key.
+    pub fn validate(&self) -> Result<()> {
+        fn pos(key: &str, v: f64) -> Result<()> {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(Error::config(key, format!("must be a positive number, got {v}")))
+            }
+        }
+        fn at_least(key: &str, v: usize, min: usize) -> Result<()> {
+            if v >= min {
+                Ok(())
+            } else {
+                Err(Error::config(key, format!("must be at least {min}, got {v}")))
+            }
+        }
+        if self.job.input.trim().is_empty() {
+            return Err(Error::config(
+                "job.input",
+                "missing: give a cloud file or builtin:hand (in the job file or with --set job.input=...)",
+            ));
+        }
+        if self.job.memory_budget.0 < 64 << 20 {
+            return Err(Error::config(
+                "job.memory_budget",
+                format!("{} is below the 64 MiB minimum", self.job.memory_budget),
+            ));
+        }
+        at_least("ingest.builtin_points", self.ingest.builtin_points, 16)?;
+        at_least("normals.knn", self.normals.knn, 3)?;
+        for (i, v) in self.normals.viewpoints.iter().enumerate() {
+            if v.iter().any(|c| !c.is_finite()) {
+                return Err(Error::config(format!("normals.viewpoints[{i}]"), "is not finite"));
+            }
+        }
+        at_least("sample.size", self.sample.size, 2)?;
+        pos("kernel.sigma_e", self.kernel.sigma_e)?;
+        pos("kernel.sigma_t", self.kernel.sigma_t)?;
+        pos("kernel.threshold", self.kernel.threshold)?;
+        if self.kernel.threshold >= 1.0 {
+            return Err(Error::config("kernel.threshold", "must be below 1"));
+        }
+        if let Some(r) = self.kernel.max_radius {
+            pos("kernel.max_radius", r)?;
+        }
+        pos("kernel.dub_max_radius", self.kernel.dub_max_radius)?;
+        pos("kernel.local_factor", self.kernel.local_factor)?;
+        pos("kernel.heat_sigma_p", self.kernel.heat_sigma_p)?;
+        pos("kernel.heat_sigma_n", self.kernel.heat_sigma_n)?;
+        if let EigenCount::Fixed(k) = self.eigen.count {
+            at_least("eigen.count", k, 1)?;
+        }
+        pos("eigen.tolerance", self.eigen.tolerance)?;
+        at_least("eigen.block_size", self.eigen.block_size, 1)?;
+        pos("eigen.auto_cut", self.eigen.auto_cut)?;
+        pos("diffusion.t", self.diffusion.t)?;
+        at_least("segment.parts", self.segment.parts, 1)?;
+        at_least("segment.restarts", self.segment.restarts, 1)?;
+        at_least("reconstruct.parts", self.reconstruct.parts, 1)?;
+        pos("reconstruct.voxel", self.reconstruct.voxel)?;
+        if self.reconstruct.voxel > 0.25 {
+            return Err(Error::config("reconstruct.voxel", "must be at most 0.25 of the diagonal"));
+        }
+        pos("reconstruct.refine_weight", self.reconstruct.refine_weight)?;
+        Ok(())
+    }
+
+    /// `job.input` as a path resolved against the job file's folder, or `None` for `builtin:`.
+    pub fn input_path(&self, source: &Source) -> Option<PathBuf> {
+        if self.job.input.starts_with("builtin:") {
+            return None;
+        }
+        let p = PathBuf::from(&self.job.input);
+        Some(match (&source.path, p.is_relative()) {
+            (Some(job), true) => job.parent().map(|d| d.join(&p)).unwrap_or(p),
+            _ => p,
+        })
+    }
+}
+
+fn where_(source: &Source, line: Option<usize>) -> String {
+    match (&source.path, line) {
+        (Some(p), Some(l)) => format!(" ({} line {l})", p.display()),
+        (Some(p), None) => format!(" ({})", p.display()),
+        (None, _) => " (from --set)".to_string(),
+    }
+}
+
+fn line_of(text: &str, byte: usize) -> usize {
+    text[..byte.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
+/// The 1-based line of `section.key` in `text`, found by a plain scan for the table header and
+/// the key: serde errors from a `toml::Value` carry no span, and this is enough for job files.
+fn locate_key(text: &str, path: &str) -> Option<usize> {
+    let mut parts = path.split('.');
+    let section = parts.next()?;
+    let key = parts.next();
+    let mut in_section = false;
+    let mut section_line = None;
+    for (i, raw) in text.lines().enumerate() {
+        let line = raw.trim();
+        if line.starts_with('[') {
+            in_section = line.trim_matches(|c| c == '[' || c == ']').trim() == section;
+            if in_section && section_line.is_none() {
+                section_line = Some(i + 1);
+            }
+            continue;
+        }
+        if let (true, Some(k)) = (in_section, key) {
+            let name = line.split('=').next().unwrap_or("").trim();
+            if line.contains('=') && name == k {
+                return Some(i + 1);
+            }
+        }
+    }
+    section_line
+}
+
+/// Merge `section.key=value` into `table`. The value is read as TOML; a bare word that is not
+/// valid TOML is taken as a string, so `--set job.input=scan.ply` works without quotes.
+fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
+    let (key, value) = spec
+        .split_once('=')
+        .ok_or_else(|| Error::config(spec, "--set needs section.key=value"))?;
+    let key = key.trim();
+    let path: Vec<&str> = key.split('.').collect();
+    if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
+        return Err(Error::config(key, "--set needs a dotted key such as kernel.sigma_e"));
+    }
+    let parsed = format!("v = {}", value.trim())
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.trim().to_string()));
+    let mut node = table;
+    for part in &path[..path.len() - 1] {
+        let entry = node
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = entry
+            .as_table_mut()
+            .ok_or_else(|| Error::config(key, format!("`{part}` is not a table")))?;
+    }
+    node.insert(path[path.len() - 1].to_string(), parsed);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load_str(text: &str, sets: &[&str]) -> Result<JobConfig> {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("job.toml");
+        std::fs::write(&p, text).unwrap();
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        JobConfig::load(Some(&p), &sets).map(|(c, _)| c)
+    }
+
+    #[test]
+    fn defaults_follow_the_paper() {
+        let c = load_str("[job]\ninput = \"builtin:hand\"\n", &[]).unwrap();
+        assert_eq!(c.kernel.sigma_e, 2.0);
+        assert_eq!(c.kernel.sigma_t, 0.7);
+        assert_eq!(c.kernel.threshold, 1e-7);
+        assert_eq!(c.eigen.count, EigenCount::Fixed(300));
+        assert_eq!(c.diffusion.t, 160.0);
+        assert_eq!(c.dub.t, 4);
+        assert_eq!(c.reconstruct.parts, 24);
+        assert_eq!(c.reconstruct.padding, 25);
+    }
+
+    #[test]
+    fn unknown_key_names_key_and_line() {
+        let e = load_str("[job]\ninput = \"x.ply\"\n[kernel]\nsigma_e = 2.0\nsigma_x = 1\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sigma_x"), "{e}");
+        assert!(e.contains("line 5"), "{e}");
+    }
+
+    #[test]
+    fn unknown_section_is_an_error() {
+        let e = load_str("[job]\ninput = \"x.ply\"\n[kernal]\n", &[]).unwrap_err().to_string();
+        assert!(e.contains("kernal"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_key_and_line() {
+        let e = load_str("[job]\ninput = \"x.ply\"\n\n[kernel]\nsigma_e = \"big\"\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("kernel.sigma_e"), "{e}");
+        assert!(e.contains("line 5"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_names_key() {
+        let e = load_str("[job]\ninput = \"x.ply\"\n[kernel]\nsigma_e = -1.0\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("kernel.sigma_e") && e.contains("positive"), "{e}");
+    }
+
+    #[test]
+    fn set_overrides_file_and_reads_toml_or_bare_words() {
+        let c = load_str(
+            "[job]\ninput = \"x.ply\"\n",
+            &["eigen.count=50", "job.input=scan.ply", "eigen.tolerance=1e-6", "eigen.count=auto"],
+        )
+        .unwrap();
+        assert_eq!(c.job.input, "scan.ply");
+        assert_eq!(c.eigen.tolerance, 1e-6);
+        assert_eq!(c.eigen.count, EigenCount::Auto);
+        let c = JobConfig::load(None, &["job.input=\"a b.ply\"".into(), "eigen.count=50".into()])
+            .unwrap()
+            .0;
+        assert_eq!(c.job.input, "a b.ply");
+        assert_eq!(c.eigen.count, EigenCount::Fixed(50));
+    }
+
+    #[test]
+    fn set_of_unknown_key_is_an_error() {
+        let e = JobConfig::load(None, &["job.input=x.ply".into(), "eigen.cuont=5".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cuont") && e.contains("--set"), "{e}");
+    }
+
+    #[test]
+    fn missing_input_is_an_error() {
+        let e = JobConfig::load(None, &[]).unwrap_err().to_string();
+        assert!(e.contains("job.input"), "{e}");
+    }
+
+    #[test]
+    fn byte_sizes() {
+        assert_eq!(ByteSize::parse("2GiB").unwrap().0, 2 << 30);
+        assert_eq!(ByteSize::parse("512 MiB").unwrap().0, 512 << 20);
+        assert_eq!(ByteSize::parse("1.5GB").unwrap().0, 1_500_000_000);
+        assert!(ByteSize::parse("lots").is_err());
+        let c = load_str("[job]\ninput=\"x\"\nmemory_budget = 1073741824\n", &[]).unwrap();
+        assert_eq!(c.job.memory_budget.0, 1 << 30);
+    }
+
+    #[test]
+    fn example_config_shows_every_key_with_its_default() {
+        let text = include_str!("../config/example.toml");
+        let parsed: toml::Table = text.parse().unwrap();
+        let mut cfg = JobConfig::default();
+        cfg.job.input = parsed["job"]["input"].as_str().unwrap().to_string();
+        let defaults = toml::Table::try_from(&cfg).unwrap();
+        // Every default key appears in the example, with the same value (job.input aside).
+        for (section, table) in &defaults {
+            let ex = parsed.get(section).and_then(|v| v.as_table()).unwrap_or_else(|| {
+                panic!("config/example.toml lacks [{section}]")
+            });
+            for (key, value) in table.as_table().unwrap() {
+                let shown = ex.get(key).unwrap_or_else(|| panic!("example lacks {section}.{key}"));
+                let shown_value = JobConfig::load(None, &[
+                    "job.input=x".to_string(),
+                    format!("{section}.{key}={shown}"),
+                ])
+                .map(|(c, _)| toml::Table::try_from(&c).unwrap()[section][key].clone())
+                .unwrap();
+                assert_eq!(&shown_value, value, "{section}.{key} in example differs from default");
+            }
+        }
+        // And the example itself loads.
+        JobConfig::load(Some(Path::new("config/example.toml")), &[]).unwrap();
+    }
+}

@@ -1,0 +1,1 @@
+//! Kernel row-block chunk files (format to be specified here).

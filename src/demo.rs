@@ -1,0 +1,1 @@
+//! Built-in demo shapes with ground-truth part labels.

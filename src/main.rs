@@ -1,0 +1,4 @@
+//! The `medial-stream` command line.
+fn main() {
+    println!("medial-stream");
+}

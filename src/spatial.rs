@@ -1,0 +1,1 @@
+//! k-nearest-neighbour queries over point sets (kiddo).

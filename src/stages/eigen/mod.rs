@@ -1,0 +1,1 @@
+//! Stage `eigen`: block Lanczos over the on-disk kernel.

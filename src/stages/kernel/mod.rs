@@ -1,0 +1,1 @@
+//! Stage `kernel`: the medial kernel (paper §4).

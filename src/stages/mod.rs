@@ -1,0 +1,7 @@
+//! One module per pipeline stage, in DAG order.
+
+pub mod eigen;
+pub mod ingest;
+pub mod kernel;
+pub mod normals;
+pub mod sample;
