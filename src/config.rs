@@ -94,7 +94,10 @@ pub struct IngestConfig {
 
 impl Default for IngestConfig {
     fn default() -> Self {
-        IngestConfig { duplicates: DuplicatePolicy::Error, builtin_points: 6000 }
+        IngestConfig {
+            duplicates: DuplicatePolicy::Error,
+            builtin_points: 6000,
+        }
     }
 }
 
@@ -127,7 +130,12 @@ pub struct NormalsConfig {
 
 impl Default for NormalsConfig {
     fn default() -> Self {
-        NormalsConfig { recompute: false, knn: 16, orient: Orientation::Auto, viewpoints: vec![] }
+        NormalsConfig {
+            recompute: false,
+            knn: 16,
+            orient: Orientation::Auto,
+            viewpoints: vec![],
+        }
     }
 }
 
@@ -144,7 +152,10 @@ pub struct SampleConfig {
 
 impl Default for SampleConfig {
     fn default() -> Self {
-        SampleConfig { size: 10_000, prebin_above: 2_000_000 }
+        SampleConfig {
+            size: 10_000,
+            prebin_above: 2_000_000,
+        }
     }
 }
 
@@ -242,9 +253,11 @@ impl<'de> Deserialize<'de> for EigenCount {
                 f.write_str("a positive integer or \"auto\"")
             }
             fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<EigenCount, E> {
-                usize::try_from(v)
-                    .map(EigenCount::Fixed)
-                    .map_err(|_| E::custom(format!("{v} is negative; expected a positive integer or \"auto\"")))
+                usize::try_from(v).map(EigenCount::Fixed).map_err(|_| {
+                    E::custom(format!(
+                        "{v} is negative; expected a positive integer or \"auto\""
+                    ))
+                })
             }
             fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<EigenCount, E> {
                 Ok(EigenCount::Fixed(v as usize))
@@ -253,7 +266,9 @@ impl<'de> Deserialize<'de> for EigenCount {
                 if v == "auto" {
                     Ok(EigenCount::Auto)
                 } else {
-                    Err(E::custom(format!("\"{v}\" is not \"auto\" or a positive integer")))
+                    Err(E::custom(format!(
+                        "\"{v}\" is not \"auto\" or a positive integer"
+                    )))
                 }
             }
         }
@@ -303,7 +318,11 @@ pub struct DiffusionConfig {
 
 impl Default for DiffusionConfig {
     fn default() -> Self {
-        DiffusionConfig { t: 160.0, sources: vec![], sources_near: vec![] }
+        DiffusionConfig {
+            t: 160.0,
+            sources: vec![],
+            sources_near: vec![],
+        }
     }
 }
 
@@ -333,7 +352,11 @@ pub struct SegmentConfig {
 
 impl Default for SegmentConfig {
     fn default() -> Self {
-        SegmentConfig { parts: 6, restarts: 10, normalize: Normalize::None }
+        SegmentConfig {
+            parts: 6,
+            restarts: 10,
+            normalize: Normalize::None,
+        }
     }
 }
 
@@ -349,7 +372,10 @@ pub struct DubConfig {
 
 impl Default for DubConfig {
     fn default() -> Self {
-        DubConfig { t: 4, medialize: vec![] }
+        DubConfig {
+            t: 4,
+            medialize: vec![],
+        }
     }
 }
 
@@ -392,9 +418,13 @@ impl ByteSize {
     /// Parse `"2GiB"` and friends.
     pub fn parse(s: &str) -> std::result::Result<ByteSize, String> {
         let t = s.trim();
-        let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+        let split = t
+            .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+            .unwrap_or(t.len());
         let (num, unit) = t.split_at(split);
-        let value: f64 = num.parse().map_err(|_| format!("\"{s}\" is not a size like \"2GiB\""))?;
+        let value: f64 = num
+            .parse()
+            .map_err(|_| format!("\"{s}\" is not a size like \"2GiB\""))?;
         let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
             "" | "b" => 1.0,
             "k" | "kb" => 1e3,
@@ -405,7 +435,11 @@ impl ByteSize {
             "gib" => 1024.0 * 1024.0 * 1024.0,
             "t" | "tb" => 1e12,
             "tib" => 1024f64.powi(4),
-            other => return Err(format!("unknown unit \"{other}\" in \"{s}\" (use B, KiB, MiB, GiB, KB, MB, GB)")),
+            other => {
+                return Err(format!(
+                    "unknown unit \"{other}\" in \"{s}\" (use B, KiB, MiB, GiB, KB, MB, GB)"
+                ))
+            }
         };
         Ok(ByteSize((value * mult).round() as u64))
     }
@@ -439,7 +473,9 @@ impl<'de> Deserialize<'de> for ByteSize {
                 f.write_str("a byte count or a size such as \"2GiB\"")
             }
             fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<ByteSize, E> {
-                u64::try_from(v).map(ByteSize).map_err(|_| E::custom("a size cannot be negative"))
+                u64::try_from(v)
+                    .map(ByteSize)
+                    .map_err(|_| E::custom("a size cannot be negative"))
             }
             fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<ByteSize, E> {
                 Ok(ByteSize(v))
@@ -485,11 +521,14 @@ impl JobConfig {
         for o in overrides {
             apply_override(&mut table, o)?;
         }
-        let cfg: JobConfig = serde_path_to_error::deserialize(toml::Value::Table(table))
-            .map_err(|e| {
+        let cfg: JobConfig =
+            serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
                 let key = e.path().to_string();
                 let line = locate_key(&source.text, &key);
-                Error::config(key, format!("{}{}", e.inner().message().trim(), where_(&source, line)))
+                Error::config(
+                    key,
+                    format!("{}{}", e.inner().message().trim(), where_(&source, line)),
+                )
             })?;
         cfg.validate()?;
         Ok((cfg, source))
@@ -504,14 +543,20 @@ impl JobConfig {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(Error::config(key, format!("must be a positive number, got {v}")))
+                Err(Error::config(
+                    key,
+                    format!("must be a positive number, got {v}"),
+                ))
             }
         }
         fn at_least(key: &str, v: usize, min: usize) -> Result<()> {
             if v >= min {
                 Ok(())
             } else {
-                Err(Error::config(key, format!("must be at least {min}, got {v}")))
+                Err(Error::config(
+                    key,
+                    format!("must be at least {min}, got {v}"),
+                ))
             }
         }
         if self.job.input.trim().is_empty() {
@@ -530,7 +575,10 @@ impl JobConfig {
         at_least("normals.knn", self.normals.knn, 3)?;
         for (i, v) in self.normals.viewpoints.iter().enumerate() {
             if v.iter().any(|c| !c.is_finite()) {
-                return Err(Error::config(format!("normals.viewpoints[{i}]"), "is not finite"));
+                return Err(Error::config(
+                    format!("normals.viewpoints[{i}]"),
+                    "is not finite",
+                ));
             }
         }
         at_least("sample.size", self.sample.size, 2)?;
@@ -559,7 +607,10 @@ impl JobConfig {
         at_least("reconstruct.parts", self.reconstruct.parts, 1)?;
         pos("reconstruct.voxel", self.reconstruct.voxel)?;
         if self.reconstruct.voxel > 0.25 {
-            return Err(Error::config("reconstruct.voxel", "must be at most 0.25 of the diagonal"));
+            return Err(Error::config(
+                "reconstruct.voxel",
+                "must be at most 0.25 of the diagonal",
+            ));
         }
         pos("reconstruct.refine_weight", self.reconstruct.refine_weight)?;
         Ok(())
@@ -587,7 +638,11 @@ fn where_(source: &Source, line: Option<usize>) -> String {
 }
 
 fn line_of(text: &str, byte: usize) -> usize {
-    text[..byte.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    text[..byte.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// The 1-based line of `section.key` in `text`, found by a plain scan for the table header and
@@ -626,7 +681,10 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
     let key = key.trim();
     let path: Vec<&str> = key.split('.').collect();
     if path.len() < 2 || path.iter().any(|p| p.is_empty()) {
-        return Err(Error::config(key, "--set needs a dotted key such as kernel.sigma_e"));
+        return Err(Error::config(
+            key,
+            "--set needs a dotted key such as kernel.sigma_e",
+        ));
     }
     let parsed = format!("v = {}", value.trim())
         .parse::<toml::Table>()
@@ -673,24 +731,32 @@ mod tests {
 
     #[test]
     fn unknown_key_names_key_and_line() {
-        let e = load_str("[job]\ninput = \"x.ply\"\n[kernel]\nsigma_e = 2.0\nsigma_x = 1\n", &[])
-            .unwrap_err()
-            .to_string();
+        let e = load_str(
+            "[job]\ninput = \"x.ply\"\n[kernel]\nsigma_e = 2.0\nsigma_x = 1\n",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("sigma_x"), "{e}");
         assert!(e.contains("line 5"), "{e}");
     }
 
     #[test]
     fn unknown_section_is_an_error() {
-        let e = load_str("[job]\ninput = \"x.ply\"\n[kernal]\n", &[]).unwrap_err().to_string();
+        let e = load_str("[job]\ninput = \"x.ply\"\n[kernal]\n", &[])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("kernal"), "{e}");
     }
 
     #[test]
     fn wrong_type_names_key_and_line() {
-        let e = load_str("[job]\ninput = \"x.ply\"\n\n[kernel]\nsigma_e = \"big\"\n", &[])
-            .unwrap_err()
-            .to_string();
+        let e = load_str(
+            "[job]\ninput = \"x.ply\"\n\n[kernel]\nsigma_e = \"big\"\n",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("kernel.sigma_e"), "{e}");
         assert!(e.contains("line 5"), "{e}");
     }
@@ -700,22 +766,33 @@ mod tests {
         let e = load_str("[job]\ninput = \"x.ply\"\n[kernel]\nsigma_e = -1.0\n", &[])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("kernel.sigma_e") && e.contains("positive"), "{e}");
+        assert!(
+            e.contains("kernel.sigma_e") && e.contains("positive"),
+            "{e}"
+        );
     }
 
     #[test]
     fn set_overrides_file_and_reads_toml_or_bare_words() {
         let c = load_str(
             "[job]\ninput = \"x.ply\"\n",
-            &["eigen.count=50", "job.input=scan.ply", "eigen.tolerance=1e-6", "eigen.count=auto"],
+            &[
+                "eigen.count=50",
+                "job.input=scan.ply",
+                "eigen.tolerance=1e-6",
+                "eigen.count=auto",
+            ],
         )
         .unwrap();
         assert_eq!(c.job.input, "scan.ply");
         assert_eq!(c.eigen.tolerance, 1e-6);
         assert_eq!(c.eigen.count, EigenCount::Auto);
-        let c = JobConfig::load(None, &["job.input=\"a b.ply\"".into(), "eigen.count=50".into()])
-            .unwrap()
-            .0;
+        let c = JobConfig::load(
+            None,
+            &["job.input=\"a b.ply\"".into(), "eigen.count=50".into()],
+        )
+        .unwrap()
+        .0;
         assert_eq!(c.job.input, "a b.ply");
         assert_eq!(c.eigen.count, EigenCount::Fixed(50));
     }
@@ -753,18 +830,27 @@ mod tests {
         let defaults = toml::Table::try_from(&cfg).unwrap();
         // Every default key appears in the example, with the same value (job.input aside).
         for (section, table) in &defaults {
-            let ex = parsed.get(section).and_then(|v| v.as_table()).unwrap_or_else(|| {
-                panic!("config/example.toml lacks [{section}]")
-            });
+            let ex = parsed
+                .get(section)
+                .and_then(|v| v.as_table())
+                .unwrap_or_else(|| panic!("config/example.toml lacks [{section}]"));
             for (key, value) in table.as_table().unwrap() {
-                let shown = ex.get(key).unwrap_or_else(|| panic!("example lacks {section}.{key}"));
-                let shown_value = JobConfig::load(None, &[
-                    "job.input=x".to_string(),
-                    format!("{section}.{key}={shown}"),
-                ])
+                let shown = ex
+                    .get(key)
+                    .unwrap_or_else(|| panic!("example lacks {section}.{key}"));
+                let shown_value = JobConfig::load(
+                    None,
+                    &[
+                        "job.input=x".to_string(),
+                        format!("{section}.{key}={shown}"),
+                    ],
+                )
                 .map(|(c, _)| toml::Table::try_from(&c).unwrap()[section][key].clone())
                 .unwrap();
-                assert_eq!(&shown_value, value, "{section}.{key} in example differs from default");
+                assert_eq!(
+                    &shown_value, value,
+                    "{section}.{key} in example differs from default"
+                );
             }
         }
         // And the example itself loads.

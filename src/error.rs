@@ -67,7 +67,9 @@ pub enum Error {
     },
 
     /// A stage that cannot run within the job's memory budget.
-    #[error("stage `{stage}` needs at least {requested} bytes but the memory budget leaves {available}")]
+    #[error(
+        "stage `{stage}` needs at least {requested} bytes but the memory budget leaves {available}"
+    )]
     Budget {
         /// The stage name.
         stage: String,
@@ -102,7 +104,10 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 impl Error {
     /// An [`Error::Io`] for `path`.
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
 
     /// An [`Error::Input`] for `path` at `location`.
@@ -111,17 +116,27 @@ impl Error {
         location: impl Into<String>,
         reason: impl Into<String>,
     ) -> Self {
-        Error::Input { path: path.into(), location: location.into(), reason: reason.into() }
+        Error::Input {
+            path: path.into(),
+            location: location.into(),
+            reason: reason.into(),
+        }
     }
 
     /// An [`Error::Config`] for `key`.
     pub fn config(key: impl Into<String>, reason: impl Into<String>) -> Self {
-        Error::Config { key: key.into(), reason: reason.into() }
+        Error::Config {
+            key: key.into(),
+            reason: reason.into(),
+        }
     }
 
     /// An [`Error::Corrupt`] for `path`.
     pub fn corrupt(path: impl Into<PathBuf>, reason: impl Into<String>) -> Self {
-        Error::Corrupt { path: path.into(), reason: reason.into() }
+        Error::Corrupt {
+            path: path.into(),
+            reason: reason.into(),
+        }
     }
 }
 

@@ -32,7 +32,10 @@ impl Aabb {
     /// The box of `points`, or `None` when there are none.
     pub fn of(points: &[Vec3]) -> Option<Aabb> {
         let first = *points.first()?;
-        let mut b = Aabb { min: first, max: first };
+        let mut b = Aabb {
+            min: first,
+            max: first,
+        };
         for p in points {
             for k in 0..3 {
                 b.min[k] = b.min[k].min(p[k]);
@@ -64,7 +67,11 @@ impl PointSet {
         for p in &mut positions {
             *p = sub(*p, origin);
         }
-        PointSet { positions, normals, origin }
+        PointSet {
+            positions,
+            normals,
+            origin,
+        }
     }
 
     /// Number of points.
@@ -90,7 +97,10 @@ impl PointSet {
     /// The subset at `indices`, in that order, sharing the origin.
     pub fn select(&self, indices: &[u32]) -> PointSet {
         PointSet {
-            positions: indices.iter().map(|&i| self.positions[i as usize]).collect(),
+            positions: indices
+                .iter()
+                .map(|&i| self.positions[i as usize])
+                .collect(),
             normals: self
                 .normals
                 .as_ref()
@@ -127,7 +137,11 @@ pub fn dot(a: Vec3, b: Vec3) -> f64 {
 /// `a×b`.
 #[inline]
 pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// `|a|`.

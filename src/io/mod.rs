@@ -1,1 +1,3 @@
 //! Point-cloud input and output.
+
+pub mod atomic;
