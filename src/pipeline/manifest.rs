@@ -1,0 +1,371 @@
+//! The run directory's manifest: the one commit point of a run.
+//!
+//! `manifest.json` lists, per stage, the stage's fingerprint (a hash of its parameters, its
+//! inputs' fingerprints and the format versions), its output files with sizes and checksums,
+//! and its report. A stage counts as done only when the manifest says so *and* its outputs
+//! still verify; the manifest is rewritten atomically after each stage, so a crash at any
+//! moment leaves either the old or the new manifest, never a torn one.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, IoContext, Result};
+use crate::io::atomic::write_bytes_atomic;
+
+/// Version of the manifest layout itself.
+pub const MANIFEST_FORMAT_VERSION: u32 = 1;
+
+/// File name of the manifest inside a run directory.
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// One output file of a stage.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct Artifact {
+    /// Path relative to the run directory, with `/` separators.
+    pub path: String,
+    /// Size in bytes.
+    pub bytes: u64,
+    /// blake3 of the content, hex.
+    pub blake3: String,
+}
+
+/// What the manifest records of a finished stage.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StageEntry {
+    /// Hash of the stage's parameters, upstream fingerprints and format versions.
+    pub fingerprint: String,
+    /// False while a resumable stage (the kernel) is part-way: its outputs so far are
+    /// committed one by one and reused by the next run.
+    pub complete: bool,
+    /// The stage's outputs.
+    pub outputs: Vec<Artifact>,
+    /// The stage's report (statistics, timings), as written into `report.json`.
+    pub report: serde_json::Value,
+}
+
+/// The whole manifest.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Manifest {
+    /// [`MANIFEST_FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// Fingerprint of the job's input (file content hash, or the builtin shape's parameters).
+    pub input_fingerprint: String,
+    /// The input as the job named it, for error messages.
+    pub input: String,
+    /// Finished stages by name.
+    pub stages: BTreeMap<String, StageEntry>,
+}
+
+impl Manifest {
+    /// A fresh manifest for `input`.
+    pub fn new(input: &str, input_fingerprint: &str) -> Manifest {
+        Manifest {
+            format_version: MANIFEST_FORMAT_VERSION,
+            input_fingerprint: input_fingerprint.to_string(),
+            input: input.to_string(),
+            stages: BTreeMap::new(),
+        }
+    }
+
+    /// Read `run_dir/manifest.json`; `Ok(None)` when there is none.
+    ///
+    /// # Errors
+    /// [`Error::Corrupt`] when it does not parse, [`Error::IncompatibleFormat`] when newer.
+    pub fn load(run_dir: &Path) -> Result<Option<Manifest>> {
+        let path = run_dir.join(MANIFEST_FILE);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(Error::io(&path, e)),
+        };
+        let m: Manifest = serde_json::from_str(&text)
+            .map_err(|e| Error::corrupt(&path, format!("manifest does not parse: {e}")))?;
+        if m.format_version > MANIFEST_FORMAT_VERSION {
+            return Err(Error::IncompatibleFormat {
+                path,
+                found: m.format_version,
+                supported: format!("1..={MANIFEST_FORMAT_VERSION}"),
+            });
+        }
+        Ok(Some(m))
+    }
+
+    /// Atomically write `run_dir/manifest.json`.
+    ///
+    /// # Errors
+    /// [`Error::Io`].
+    pub fn save(&self, run_dir: &Path) -> Result<()> {
+        let mut text = serde_json::to_string_pretty(self).expect("manifest serialises");
+        text.push('\n');
+        write_bytes_atomic(&run_dir.join(MANIFEST_FILE), text.as_bytes())
+    }
+
+    /// The entry of `stage` if its fingerprint matches and every output verifies.
+    pub fn valid_entry(
+        &self,
+        run_dir: &Path,
+        stage: &str,
+        fingerprint: &str,
+    ) -> Option<&StageEntry> {
+        let e = self.stages.get(stage)?;
+        if e.fingerprint != fingerprint || !e.complete {
+            return None;
+        }
+        e.outputs
+            .iter()
+            .all(|a| verify_artifact(run_dir, a).is_ok())
+            .then_some(e)
+    }
+
+    /// Every file path the manifest lists, relative to the run directory.
+    pub fn listed_files(&self) -> impl Iterator<Item = &str> {
+        self.stages
+            .values()
+            .flat_map(|e| e.outputs.iter().map(|a| a.path.as_str()))
+    }
+}
+
+/// Describe `path` (inside `run_dir`) as an [`Artifact`], hashing its content.
+///
+/// # Errors
+/// [`Error::Io`].
+pub fn artifact(run_dir: &Path, path: &Path) -> Result<Artifact> {
+    let rel = path.strip_prefix(run_dir).unwrap_or(path);
+    let (bytes, hash) = hash_file(path)?;
+    Ok(Artifact {
+        path: rel.to_string_lossy().replace('\\', "/"),
+        bytes,
+        blake3: hash,
+    })
+}
+
+/// Check that an artifact's file exists with the recorded size and hash.
+///
+/// # Errors
+/// [`Error::Corrupt`] naming the file and what differs.
+pub fn verify_artifact(run_dir: &Path, a: &Artifact) -> Result<()> {
+    let path = run_dir.join(&a.path);
+    let meta = std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
+    if meta.len() != a.bytes {
+        return Err(Error::corrupt(
+            &path,
+            format!(
+                "size {} differs from the manifest's {}",
+                meta.len(),
+                a.bytes
+            ),
+        ));
+    }
+    let (_, hash) = hash_file(&path)?;
+    if hash != a.blake3 {
+        return Err(Error::corrupt(
+            &path,
+            "content differs from the manifest's checksum",
+        ));
+    }
+    Ok(())
+}
+
+/// Size and blake3 (hex) of a file, streamed.
+///
+/// # Errors
+/// [`Error::Io`].
+pub fn hash_file(path: &Path) -> Result<(u64, String)> {
+    let mut f = std::fs::File::open(path).at(path)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut total = 0u64;
+    loop {
+        let n = f.read(&mut buf).at(path)?;
+        if n == 0 {
+            break;
+        }
+        total += n as u64;
+        hasher.update(&buf[..n]);
+    }
+    Ok((total, hasher.finalize().to_hex().to_string()))
+}
+
+/// A stage fingerprint: blake3 over the stage name, its parameters (as JSON), the format
+/// versions it writes and the fingerprints of the stages it reads.
+pub fn fingerprint<P: Serialize>(
+    stage: &str,
+    params: &P,
+    versions: &[u32],
+    upstream: &[&str],
+) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(b"medial-stream stage\0");
+    h.update(stage.as_bytes());
+    h.update(b"\0");
+    h.update(
+        serde_json::to_string(params)
+            .expect("params serialise")
+            .as_bytes(),
+    );
+    for v in versions {
+        h.update(&v.to_le_bytes());
+    }
+    for u in upstream {
+        h.update(b"\0");
+        h.update(u.as_bytes());
+    }
+    h.finalize().to_hex()[..32].to_string()
+}
+
+/// Remove files under `run_dir` that the manifest does not list and that no stage of this
+/// run is about to rewrite: leftovers of a crash (`.*.tmp`) and outputs of stale stages.
+/// Only files inside stage directories (`NN-name/`) are touched, never anything else.
+///
+/// # Errors
+/// [`Error::Io`].
+pub fn remove_unlisted(
+    run_dir: &Path,
+    manifest: &Manifest,
+    keep_dirs: &[&str],
+) -> Result<Vec<PathBuf>> {
+    let listed: std::collections::HashSet<&str> = manifest.listed_files().collect();
+    let mut removed = Vec::new();
+    let entries = match std::fs::read_dir(run_dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) => return Err(Error::io(run_dir, e)),
+    };
+    for entry in entries {
+        let entry = entry.at(run_dir)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let is_stage_dir = entry.file_type().at(entry.path())?.is_dir()
+            && name.len() > 3
+            && name.as_bytes()[..2].iter().all(u8::is_ascii_digit)
+            && name.as_bytes()[2] == b'-';
+        if is_stage_dir && !keep_dirs.contains(&name.as_str()) {
+            remove_unlisted_in(run_dir, &entry.path(), &listed, &mut removed)?;
+        } else if name.starts_with('.') && name.ends_with(".tmp") {
+            std::fs::remove_file(entry.path()).at(entry.path())?;
+            removed.push(entry.path());
+        }
+    }
+    Ok(removed)
+}
+
+fn remove_unlisted_in(
+    run_dir: &Path,
+    dir: &Path,
+    listed: &std::collections::HashSet<&str>,
+    removed: &mut Vec<PathBuf>,
+) -> Result<()> {
+    for entry in std::fs::read_dir(dir).at(dir)? {
+        let entry = entry.at(dir)?;
+        let path = entry.path();
+        if entry.file_type().at(&path)?.is_dir() {
+            remove_unlisted_in(run_dir, &path, listed, removed)?;
+            continue;
+        }
+        let rel = path
+            .strip_prefix(run_dir)
+            .unwrap_or(&path)
+            .to_string_lossy()
+            .replace('\\', "/");
+        if !listed.contains(rel.as_str()) {
+            std::fs::remove_file(&path).at(&path)?;
+            removed.push(path);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_verification() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path();
+        std::fs::create_dir_all(run.join("01-ingest")).unwrap();
+        let f = run.join("01-ingest/points.bin");
+        std::fs::write(&f, b"hello").unwrap();
+        let mut m = Manifest::new("builtin:hand", "abc");
+        m.stages.insert(
+            "ingest".into(),
+            StageEntry {
+                fingerprint: "fp".into(),
+                complete: true,
+                outputs: vec![artifact(run, &f).unwrap()],
+                report: serde_json::json!({"points": 5}),
+            },
+        );
+        m.save(run).unwrap();
+        let back = Manifest::load(run).unwrap().unwrap();
+        assert_eq!(back, m);
+        assert!(back.valid_entry(run, "ingest", "fp").is_some());
+        assert!(back.valid_entry(run, "ingest", "other").is_none());
+        std::fs::write(&f, b"hellp").unwrap(); // same size, flipped byte
+        assert!(back.valid_entry(run, "ingest", "fp").is_none());
+        let e = verify_artifact(run, &back.stages["ingest"].outputs[0])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("points.bin") && e.contains("checksum"), "{e}");
+    }
+
+    #[test]
+    fn unlisted_files_in_stage_dirs_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path();
+        std::fs::create_dir_all(run.join("04-kernel")).unwrap();
+        let kept = run.join("04-kernel/chunk-0000.msch");
+        let stray = run.join("04-kernel/.chunk-0001.msch.tmp");
+        std::fs::write(&kept, b"a").unwrap();
+        std::fs::write(&stray, b"b").unwrap();
+        std::fs::write(run.join("notes.txt"), b"user file").unwrap();
+        let mut m = Manifest::new("x", "y");
+        m.stages.insert(
+            "kernel".into(),
+            StageEntry {
+                fingerprint: "f".into(),
+                complete: true,
+                outputs: vec![artifact(run, &kept).unwrap()],
+                report: serde_json::Value::Null,
+            },
+        );
+        let removed = remove_unlisted(run, &m, &[]).unwrap();
+        assert_eq!(removed, vec![stray.clone()]);
+        assert!(kept.exists() && !stray.exists() && run.join("notes.txt").exists());
+    }
+
+    #[test]
+    fn fingerprint_depends_on_everything() {
+        let a = fingerprint("kernel", &serde_json::json!({"s": 2.0}), &[1], &["up"]);
+        assert_eq!(
+            a,
+            fingerprint("kernel", &serde_json::json!({"s": 2.0}), &[1], &["up"])
+        );
+        assert_ne!(
+            a,
+            fingerprint("kernel", &serde_json::json!({"s": 2.5}), &[1], &["up"])
+        );
+        assert_ne!(
+            a,
+            fingerprint("kernel", &serde_json::json!({"s": 2.0}), &[2], &["up"])
+        );
+        assert_ne!(
+            a,
+            fingerprint("kernel", &serde_json::json!({"s": 2.0}), &[1], &["up2"])
+        );
+        assert_ne!(
+            a,
+            fingerprint("eigen", &serde_json::json!({"s": 2.0}), &[1], &["up"])
+        );
+    }
+
+    #[test]
+    fn garbage_manifest_is_reported_as_corrupt() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(MANIFEST_FILE), b"{ not json").unwrap();
+        let e = Manifest::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("manifest.json") && e.contains("corrupt"), "{e}");
+    }
+}
