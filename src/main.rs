@@ -1,4 +1,154 @@
-//! The `medial-stream` command line.
-fn main() {
-    println!("medial-stream");
+//! The `medial-stream` command line: parse arguments, call the library, map errors to one
+//! line on stderr and an exit code (1: the run failed; 2: bad usage or configuration).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+use medial_stream::config::JobConfig;
+use medial_stream::pipeline::{self, RunOptions};
+use medial_stream::Error;
+
+/// Volume-aware distances, volumetric segmentation and reconstruction by parts of 3D scans
+/// with the medial kernel (Berger & Silva 2012).
+///
+/// `medial-stream --config job.toml` runs a whole job into its run directory; a rerun reuses
+/// every stage that is complete and valid. Try `medial-stream --config config/demo.toml`.
+#[derive(Parser, Debug)]
+#[command(
+    name = "medial-stream",
+    version,
+    about,
+    long_about,
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(flatten)]
+    job: JobArgs,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+/// How to name a job: a job file and/or `--set` overrides.
+#[derive(Args, Debug, Clone)]
+struct JobArgs {
+    /// The job file (TOML). Optional when `--set job.input=...` names the input.
+    #[arg(short, long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Override a job key: `--set section.key=value`, the value read as TOML
+    /// (`--set eigen.count=50`, `--set 'job.input="scan.ply"'`); a bare word is a string.
+    /// Repeatable; later ones win.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Start over in a run directory that was made from another input.
+    #[arg(long)]
+    force: bool,
+    /// Print nothing but errors.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a job (the default when no subcommand is given).
+    Run(JobArgs),
+    /// Print a cloud's header, point count, bounding box and whether it has normals.
+    Info {
+        /// A .ply, .xyz/.pts/.txt, .las/.laz or .e57 file.
+        file: PathBuf,
+    },
+    /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
+    Check(JobArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let quiet = match &cli.command {
+        Some(Command::Run(j)) | Some(Command::Check(j)) => j.quiet,
+        _ => cli.job.quiet,
+    };
+    init_logging(quiet);
+    let result = match cli.command {
+        None => run(&cli.job),
+        Some(Command::Run(j)) => run(&j),
+        Some(Command::Check(j)) => check(&j),
+        Some(Command::Info { file }) => info(&file),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("medial-stream: error: {e:#}");
+            let usage = e
+                .downcast_ref::<Error>()
+                .is_some_and(|e| matches!(e, Error::Config { .. }));
+            ExitCode::from(if usage { 2 } else { 1 })
+        }
+    }
+}
+
+fn init_logging(quiet: bool) {
+    let default = if quiet { "warn" } else { "info" };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("MEDIAL_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn load(j: &JobArgs) -> anyhow::Result<(JobConfig, medial_stream::config::Source)> {
+    Ok(JobConfig::load(j.config.as_deref(), &j.sets)?)
+}
+
+fn run(j: &JobArgs) -> anyhow::Result<()> {
+    if j.config.is_none() && j.sets.is_empty() {
+        anyhow::bail!(Error::config(
+            "job.input",
+            "no job given: use --config job.toml or --set job.input=FILE (see --help)"
+        ));
+    }
+    let (cfg, source) = load(j)?;
+    let opts = RunOptions {
+        force: j.force,
+        quiet: j.quiet,
+    };
+    let summary = pipeline::job::run(&cfg, &source, &opts)?;
+    if !j.quiet {
+        println!("{}", summary.render());
+    }
+    Ok(())
+}
+
+fn check(j: &JobArgs) -> anyhow::Result<()> {
+    let (cfg, _) = load(j)?;
+    print!("{}", toml::to_string(&cfg)?);
+    Ok(())
+}
+
+fn info(file: &std::path::Path) -> anyhow::Result<()> {
+    let info = medial_stream::io::inspect(file)?;
+    println!("file:     {}", file.display());
+    println!("format:   {}", info.format);
+    println!("points:   {}", info.count);
+    println!("normals:  {}", if info.has_normals { "yes" } else { "no" });
+    if let Some(b) = info.bbox {
+        println!(
+            "bbox:     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]  (diagonal {:.6})",
+            b.min[0],
+            b.min[1],
+            b.min[2],
+            b.max[0],
+            b.max[1],
+            b.max[2],
+            b.diagonal()
+        );
+    }
+    if !info.properties.is_empty() {
+        println!("properties: {}", info.properties.join(" "));
+    }
+    if let Some(h) = info.header {
+        println!("header:\n{}", h.trim_end());
+    }
+    Ok(())
 }

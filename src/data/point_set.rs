@@ -9,7 +9,7 @@
 pub type Vec3 = [f64; 3];
 
 /// An oriented point cloud in a local frame.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PointSet {
     /// Positions relative to [`PointSet::origin`].
     pub positions: Vec<Vec3>,
@@ -20,7 +20,7 @@ pub struct PointSet {
 }
 
 /// An axis-aligned bounding box.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Aabb {
     /// Componentwise minimum.
     pub min: Vec3,

@@ -1,4 +1,291 @@
-//! Running the stages in a run directory: fingerprint → skip if the manifest has a matching,
-//! verified entry → run → commit (STYLE §2).
+//! Running the stages in a run directory.
+//!
+//! Every stage goes through [`Runner::stage`], the same way (STYLE §2): compute its
+//! fingerprint → if the manifest holds a complete entry with that fingerprint whose outputs
+//! verify, load the outputs instead of recomputing → otherwise run it in its own directory
+//! `NN-name/` and commit its outputs to the manifest. Fingerprints chain (each includes its
+//! upstream stages' fingerprints), so changing a parameter reruns exactly the affected stage
+//! and its descendants.
+//!
+//! The run directory is guarded: one made from another input refuses to run (unless
+//! `--force`), and a non-empty directory that is not a run directory is never written into.
 
+pub mod job;
 pub mod manifest;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::error::{Error, IoContext, Result};
+use manifest::{artifact, Manifest, StageEntry, MANIFEST_FILE};
+
+/// Options of a run that are not part of the job (they do not change results).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Start over in a run directory made from another input or job.
+    pub force: bool,
+    /// Print nothing but errors.
+    pub quiet: bool,
+}
+
+/// What a stage's computation hands back to the runner besides its value.
+#[derive(Debug, Default)]
+pub struct StageOutput {
+    /// Files written (inside the stage directory); they go into the manifest.
+    pub files: Vec<PathBuf>,
+    /// The stage's report (statistics) for `report.json`.
+    pub report: serde_json::Value,
+}
+
+/// Per-stage context handed to a stage's computation.
+pub struct StageCtx<'a> {
+    /// The stage's own directory, `run_dir/NN-name/`; a stage writes only here.
+    pub dir: PathBuf,
+    run_dir: &'a Path,
+    name: &'a str,
+    fingerprint: &'a str,
+    manifest: &'a mut Manifest,
+    /// Outputs of an interrupted earlier attempt with the same fingerprint, already verified
+    /// (resumable stages reuse them).
+    pub resumable: Vec<PathBuf>,
+}
+
+impl StageCtx<'_> {
+    /// Commit one finished output of a resumable stage now, so that a crash after this point
+    /// does not lose it (the kernel commits chunk by chunk).
+    ///
+    /// # Errors
+    /// [`Error::Io`] while hashing the file or writing the manifest.
+    pub fn commit_partial(&mut self, file: &Path) -> Result<()> {
+        let a = artifact(self.run_dir, file)?;
+        let entry = self
+            .manifest
+            .stages
+            .entry(self.name.to_string())
+            .or_insert_with(|| StageEntry {
+                fingerprint: self.fingerprint.to_string(),
+                complete: false,
+                outputs: vec![],
+                report: serde_json::Value::Null,
+            });
+        entry.outputs.retain(|o| o.path != a.path);
+        entry.outputs.push(a);
+        self.manifest.save(self.run_dir)
+    }
+
+    /// The run directory (to read upstream outputs).
+    pub fn run_dir(&self) -> &Path {
+        self.run_dir
+    }
+}
+
+/// How a stage was satisfied.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageTiming {
+    /// Stage name.
+    pub stage: String,
+    /// True when the stage's outputs were reused from an earlier run.
+    pub reused: bool,
+    /// Wall-clock seconds (loading time when reused).
+    pub wall_seconds: f64,
+}
+
+/// Drives stages in one run directory.
+pub struct Runner {
+    run_dir: PathBuf,
+    manifest: Manifest,
+    /// Per-stage timings, in run order.
+    pub timings: Vec<StageTiming>,
+    quiet: bool,
+}
+
+impl Runner {
+    /// Open (or create) `run_dir` for a job on the input with `input_fingerprint`.
+    ///
+    /// # Errors
+    /// [`Error::RunDir`] when the directory belongs to another input (without `force`) or is
+    /// a non-empty directory that is not a run directory; I/O errors.
+    pub fn open(
+        run_dir: &Path,
+        input: &str,
+        input_fingerprint: &str,
+        opts: &RunOptions,
+    ) -> Result<Runner> {
+        let existing = Manifest::load(run_dir)?;
+        let manifest = match existing {
+            Some(m) if m.input_fingerprint == input_fingerprint => m,
+            Some(m) if opts.force => {
+                tracing::warn!(
+                    "{}: starting over (was made from {})",
+                    run_dir.display(),
+                    m.input
+                );
+                clear_stage_dirs(run_dir)?;
+                Manifest::new(input, input_fingerprint)
+            }
+            Some(m) => {
+                return Err(Error::RunDir {
+                    path: run_dir.to_path_buf(),
+                    reason: format!(
+                        "this run directory was made from input `{}`, not `{input}` \
+                         (use --force to start over, or choose another job.run_dir)",
+                        m.input
+                    ),
+                })
+            }
+            None => {
+                if dir_has_entries(run_dir)? {
+                    return Err(Error::RunDir {
+                        path: run_dir.to_path_buf(),
+                        reason: format!(
+                            "exists, is not empty and has no {MANIFEST_FILE}: not a medial-stream \
+                             run directory (choose another job.run_dir)"
+                        ),
+                    });
+                }
+                Manifest::new(input, input_fingerprint)
+            }
+        };
+        std::fs::create_dir_all(run_dir).at(run_dir)?;
+        let _ = manifest::remove_unlisted(run_dir, &manifest, &[])?;
+        manifest.save(run_dir)?;
+        Ok(Runner {
+            run_dir: run_dir.to_path_buf(),
+            manifest,
+            timings: vec![],
+            quiet: opts.quiet,
+        })
+    }
+
+    /// The run directory.
+    pub fn run_dir(&self) -> &Path {
+        &self.run_dir
+    }
+
+    /// The manifest as it stands.
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Run (or reuse) stage `name` in directory `dir_name` (`NN-name`).
+    ///
+    /// `reuse` loads the stage's value from a verified earlier entry; `compute` produces it
+    /// (writing its files into `ctx.dir`). Either way the value comes back.
+    ///
+    /// # Errors
+    /// Whatever the stage returns; I/O errors committing it.
+    pub fn stage<T>(
+        &mut self,
+        name: &str,
+        dir_name: &str,
+        fingerprint: &str,
+        reuse: impl FnOnce(&Path, &StageEntry) -> Result<T>,
+        compute: impl FnOnce(&mut StageCtx) -> Result<(T, StageOutput)>,
+    ) -> Result<T> {
+        let start = Instant::now();
+        if let Some(entry) = self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
+            let entry = entry.clone();
+            match reuse(&self.run_dir, &entry) {
+                Ok(v) => {
+                    self.log(format_args!("{name}: done earlier, reused"));
+                    self.timings.push(StageTiming {
+                        stage: name.into(),
+                        reused: true,
+                        wall_seconds: start.elapsed().as_secs_f64(),
+                    });
+                    return Ok(v);
+                }
+                Err(e) => tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing"),
+            }
+        }
+        let dir = self.run_dir.join(dir_name);
+        let resumable = self.take_resumable(name, fingerprint);
+        std::fs::create_dir_all(&dir).at(&dir)?;
+        self.log(format_args!("{name}: running"));
+        let mut ctx = StageCtx {
+            dir,
+            run_dir: &self.run_dir,
+            name,
+            fingerprint,
+            manifest: &mut self.manifest,
+            resumable,
+        };
+        let (value, out) = compute(&mut ctx)?;
+        let mut outputs = Vec::with_capacity(out.files.len());
+        for f in &out.files {
+            outputs.push(artifact(&self.run_dir, f)?);
+        }
+        let wall = start.elapsed().as_secs_f64();
+        self.manifest.stages.insert(
+            name.to_string(),
+            StageEntry {
+                fingerprint: fingerprint.to_string(),
+                complete: true,
+                outputs,
+                report: out.report,
+            },
+        );
+        self.manifest.save(&self.run_dir)?;
+        self.log(format_args!("{name}: done in {wall:.2} s"));
+        self.timings.push(StageTiming {
+            stage: name.into(),
+            reused: false,
+            wall_seconds: wall,
+        });
+        Ok(value)
+    }
+
+    /// Verified outputs of an interrupted attempt with this fingerprint; any other entry of
+    /// the stage is dropped (its files become garbage and are removed).
+    fn take_resumable(&mut self, name: &str, fingerprint: &str) -> Vec<PathBuf> {
+        let Some(entry) = self.manifest.stages.get(name) else {
+            return vec![];
+        };
+        if entry.fingerprint != fingerprint || entry.complete {
+            self.manifest.stages.remove(name);
+            return vec![];
+        }
+        let good: Vec<_> = entry
+            .outputs
+            .iter()
+            .filter(|a| manifest::verify_artifact(&self.run_dir, a).is_ok())
+            .cloned()
+            .collect();
+        let paths = good.iter().map(|a| self.run_dir.join(&a.path)).collect();
+        if let Some(e) = self.manifest.stages.get_mut(name) {
+            e.outputs = good;
+        }
+        paths
+    }
+
+    fn log(&self, args: std::fmt::Arguments) {
+        if !self.quiet {
+            tracing::info!("{args}");
+        }
+    }
+}
+
+fn dir_has_entries(dir: &Path) -> Result<bool> {
+    match std::fs::read_dir(dir) {
+        Ok(mut it) => Ok(it.next().is_some()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(e) => Err(Error::io(dir, e)),
+    }
+}
+
+/// Remove the stage directories and the manifest of a run directory (for `--force`).
+fn clear_stage_dirs(run_dir: &Path) -> Result<()> {
+    for entry in std::fs::read_dir(run_dir).at(run_dir)? {
+        let entry = entry.at(run_dir)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let stage_like = name.len() > 3 && name.as_bytes()[..2].iter().all(u8::is_ascii_digit);
+        if stage_like && entry.path().is_dir() {
+            std::fs::remove_dir_all(entry.path()).at(entry.path())?;
+        } else if name == MANIFEST_FILE || name == "report.json" {
+            std::fs::remove_file(entry.path()).at(entry.path())?;
+        }
+    }
+    Ok(())
+}

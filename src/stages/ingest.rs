@@ -1,1 +1,152 @@
-//! Stage `ingest`.
+//! Stage `ingest`: read the input (a file or a `builtin:` demo shape), validate it, apply the
+//! duplicate policy, and recentre it in f64 (see [`crate::data::PointSet`]).
+//!
+//! Output: the full-resolution cloud in the local frame, the scanner positions (in the same
+//! frame) when the input carries them, and the ground-truth part labels of demo shapes.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{DuplicatePolicy, IngestConfig};
+use crate::data::point_set::sub;
+use crate::data::{PointSet, Vec3};
+use crate::error::{Error, Result};
+use crate::{demo, io};
+
+/// Everything later stages need from the input.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Ingested {
+    /// The cloud, recentred; normals unit when given.
+    pub points: PointSet,
+    /// Scanner positions in the local frame.
+    pub viewpoints: Vec<Vec3>,
+    /// Per point, the index of the viewpoint of its scan (E57).
+    pub point_view: Option<Vec<u32>>,
+    /// Ground-truth part per point (demo shapes only).
+    pub truth: Option<Vec<u32>>,
+    /// Extra per-point properties of the input, by name.
+    pub scalars: Vec<(String, Vec<f32>)>,
+}
+
+/// What `ingest` reports.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct IngestReport {
+    /// The input as named in the job.
+    pub input: String,
+    /// Format description.
+    pub format: String,
+    /// Points read.
+    pub points_read: usize,
+    /// Points dropped as exact duplicates (policy `drop`).
+    pub duplicates_dropped: usize,
+    /// Points kept.
+    pub points: usize,
+    /// Whether the input had normals.
+    pub had_normals: bool,
+    /// Scanner positions known.
+    pub viewpoints: usize,
+    /// Bounding-box diagonal.
+    pub bbox_diagonal: f64,
+}
+
+/// Read and validate the input. `path` is `None` for `builtin:` inputs.
+///
+/// # Errors
+/// Reader and validation errors naming the file and the element; duplicate points under the
+/// `error` policy.
+pub fn run(
+    input: &str,
+    path: Option<&Path>,
+    cfg: &IngestConfig,
+    seed: u64,
+) -> Result<(Ingested, IngestReport)> {
+    let (mut ing, format, origin_name) = match path {
+        None => {
+            let name = input.trim_start_matches("builtin:");
+            let shape = demo::builtin(name, cfg.builtin_points, seed)?;
+            let points = PointSet::from_absolute(shape.points, Some(shape.normals));
+            let ing = Ingested {
+                points,
+                viewpoints: vec![],
+                point_view: None,
+                truth: Some(shape.labels),
+                scalars: vec![],
+            };
+            (ing, format!("built-in shape `{name}`"), input.to_string())
+        }
+        Some(p) => {
+            let cloud = io::read_cloud(p)?;
+            let origin = cloud.points.origin;
+            let ing = Ingested {
+                viewpoints: cloud.viewpoints.iter().map(|v| sub(*v, origin)).collect(),
+                points: cloud.points,
+                point_view: cloud.point_view,
+                truth: None,
+                scalars: cloud.scalars,
+            };
+            (ing, cloud.info.format, p.display().to_string())
+        }
+    };
+    let points_read = ing.points.len();
+    let dups = io::validate::find_duplicates(&ing.points.positions);
+    if let Some(&(first, dup)) = dups.first() {
+        match cfg.duplicates {
+            DuplicatePolicy::Error => {
+                return Err(Error::input(
+                    origin_name,
+                    format!("vertex {dup}"),
+                    format!(
+                        "duplicate of vertex {first} ({} duplicate points in all; set \
+                         ingest.duplicates = \"drop\" to keep only the first of each)",
+                        dups.len()
+                    ),
+                ))
+            }
+            DuplicatePolicy::Drop => drop_points(&mut ing, &dups),
+        }
+    }
+    if ing.points.len() < 2 {
+        return Err(Error::input(
+            origin_name,
+            "whole file",
+            "fewer than 2 distinct points",
+        ));
+    }
+    let report = IngestReport {
+        input: input.to_string(),
+        format,
+        points_read,
+        duplicates_dropped: points_read - ing.points.len(),
+        points: ing.points.len(),
+        had_normals: ing.points.normals.is_some(),
+        viewpoints: ing.viewpoints.len(),
+        bbox_diagonal: ing.points.bbox().map(|b| b.diagonal()).unwrap_or(0.0),
+    };
+    Ok((ing, report))
+}
+
+/// Remove the later copy of every duplicate pair from every per-point array.
+fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
+    let mut keep = vec![true; ing.points.len()];
+    for &(_, d) in dups {
+        keep[d as usize] = false;
+    }
+    fn retain<T: Clone>(v: &mut Vec<T>, keep: &[bool]) {
+        let mut k = keep.iter();
+        v.retain(|_| *k.next().unwrap());
+    }
+    retain(&mut ing.points.positions, &keep);
+    if let Some(n) = ing.points.normals.as_mut() {
+        retain(n, &keep);
+    }
+    if let Some(v) = ing.point_view.as_mut() {
+        retain(v, &keep);
+    }
+    if let Some(t) = ing.truth.as_mut() {
+        retain(t, &keep);
+    }
+    for (_, s) in ing.scalars.iter_mut() {
+        retain(s, &keep);
+    }
+}

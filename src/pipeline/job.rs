@@ -1,0 +1,279 @@
+//! The job's stage graph, declared in one place: which stage reads what, in which directory
+//! it writes, and what goes into its fingerprint.
+//!
+//! ```text
+//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► …
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::manifest::{fingerprint, hash_file};
+use super::{RunOptions, Runner, StageOutput, StageTiming};
+use crate::config::{JobConfig, Source};
+use crate::data::blob;
+use crate::data::PointSet;
+use crate::error::{Error, IoContext, Result};
+use crate::io::ply::{write_ply, PlyData};
+use crate::stages::{ingest, kernel, normals, sample};
+
+/// Magic of the stage blobs this module writes.
+const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
+const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
+const WORKING_MAGIC: [u8; 4] = *b"MSWS";
+/// Version of those blobs' content; part of every fingerprint.
+const STAGE_DATA_VERSION: u16 = 1;
+
+/// What a finished run tells the user.
+#[derive(Debug, Serialize)]
+pub struct RunSummary {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Per-stage timings.
+    pub stages: Vec<StageTiming>,
+    /// User-facing output files, relative to the run directory.
+    pub outputs: Vec<(String, String)>,
+}
+
+impl RunSummary {
+    /// A short human-readable summary.
+    pub fn render(&self) -> String {
+        let mut s = format!("run directory: {}\n", self.run_dir.display());
+        for t in &self.stages {
+            let how = if t.reused { "reused" } else { "ran" };
+            s += &format!("  {:<10} {how:<6} {:>8.2} s\n", t.stage, t.wall_seconds);
+        }
+        s += "outputs:\n";
+        for (what, path) in &self.outputs {
+            s += &format!("  {what:<28} {path}\n");
+        }
+        s
+    }
+}
+
+/// Fingerprint of the job's input: the content hash of a file, or the name of a demo shape.
+///
+/// # Errors
+/// [`Error::Io`] when the file cannot be read.
+pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
+    match cfg.input_path(source) {
+        None => Ok(cfg.job.input.clone()),
+        Some(p) => {
+            if !p.exists() {
+                return Err(Error::input(&p, "file", "does not exist"));
+            }
+            Ok(format!("blake3:{}", hash_file(&p)?.1))
+        }
+    }
+}
+
+/// Run the whole job.
+///
+/// # Errors
+/// The first stage error.
+pub fn run(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSummary> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.job.threads)
+        .build()
+        .map_err(|e| Error::config("job.threads", e.to_string()))?;
+    pool.install(|| run_in_pool(cfg, source, opts))
+}
+
+fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSummary> {
+    let input_path = cfg.input_path(source);
+    let input_fp = input_fingerprint(cfg, source)?;
+    let mut runner = Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, opts)?;
+    let mut outputs = vec![];
+
+    // 01-ingest
+    let seed = cfg.job.seed;
+    let fp_ingest = fingerprint(
+        "ingest",
+        &(&cfg.ingest, &input_fp, seed),
+        &[STAGE_DATA_VERSION as u32],
+        &[],
+    );
+    let ing: ingest::Ingested = runner.stage(
+        "ingest",
+        "01-ingest",
+        &fp_ingest,
+        |run, _| {
+            blob::read_bincode(
+                &run.join("01-ingest/cloud.bin"),
+                CLOUD_MAGIC,
+                STAGE_DATA_VERSION,
+            )
+        },
+        |ctx| {
+            let (ing, report) =
+                ingest::run(&cfg.job.input, input_path.as_deref(), &cfg.ingest, seed)?;
+            let f = ctx.dir.join("cloud.bin");
+            blob::write_bincode(&f, CLOUD_MAGIC, STAGE_DATA_VERSION, &ing)?;
+            Ok((
+                ing,
+                StageOutput {
+                    files: vec![f],
+                    report: to_json(&report),
+                },
+            ))
+        },
+    )?;
+
+    // 02-normals
+    let fp_normals = fingerprint(
+        "normals",
+        &cfg.normals,
+        &[STAGE_DATA_VERSION as u32],
+        &[&fp_ingest],
+    );
+    let points: PointSet = runner.stage(
+        "normals",
+        "02-normals",
+        &fp_normals,
+        |run, _| {
+            let n: Vec<crate::data::Vec3> = blob::read_bincode(
+                &run.join("02-normals/normals.bin"),
+                NORMALS_MAGIC,
+                STAGE_DATA_VERSION,
+            )?;
+            Ok(PointSet {
+                normals: Some(n),
+                ..ing.points.clone()
+            })
+        },
+        |ctx| {
+            let mut points = ing.points.clone();
+            let mut viewpoints = ing.viewpoints.clone();
+            let origin = points.origin;
+            for v in &cfg.normals.viewpoints {
+                viewpoints.push(crate::data::point_set::sub(*v, origin));
+            }
+            let report = normals::run(
+                &cfg.normals,
+                &mut points,
+                &viewpoints,
+                ing.point_view.as_deref(),
+            )?;
+            let f = ctx.dir.join("normals.bin");
+            let n = points.normals.as_ref().expect("normals stage sets normals");
+            blob::write_bincode(&f, NORMALS_MAGIC, STAGE_DATA_VERSION, n)?;
+            Ok((
+                points,
+                StageOutput {
+                    files: vec![f],
+                    report: to_json(&report),
+                },
+            ))
+        },
+    )?;
+
+    // 03-sample
+    let fp_sample = fingerprint(
+        "sample",
+        &(&cfg.sample, seed),
+        &[STAGE_DATA_VERSION as u32],
+        &[&fp_normals],
+    );
+    let working: sample::WorkingSet = runner.stage(
+        "sample",
+        "03-sample",
+        &fp_sample,
+        |run, _| {
+            blob::read_bincode(
+                &run.join("03-sample/working.bin"),
+                WORKING_MAGIC,
+                STAGE_DATA_VERSION,
+            )
+        },
+        |ctx| {
+            let ws = sample::run(&cfg.sample, &points.positions, seed);
+            let f = ctx.dir.join("working.bin");
+            blob::write_bincode(&f, WORKING_MAGIC, STAGE_DATA_VERSION, &ws)?;
+            let ply = ctx.dir.join("working.ply");
+            write_working_ply(&ply, &points, &ws, ing.truth.as_deref())?;
+            let report = to_json(&ws.report);
+            Ok((
+                ws,
+                StageOutput {
+                    files: vec![f, ply],
+                    report,
+                },
+            ))
+        },
+    )?;
+    outputs.push((
+        "oriented working cloud".to_string(),
+        "03-sample/working.ply".to_string(),
+    ));
+    let work_points = points.select(&working.indices);
+
+    // 04-kernel
+    let kernel_out = kernel::stage::run_stage(&mut runner, cfg, &work_points, &fp_sample)?;
+    outputs.extend(kernel_out.outputs.iter().cloned());
+
+    let summary = RunSummary {
+        run_dir: runner.run_dir().to_path_buf(),
+        stages: runner.timings.clone(),
+        outputs,
+    };
+    write_report(&runner, &summary)?;
+    Ok(summary)
+}
+
+/// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.
+fn write_working_ply(
+    path: &Path,
+    points: &PointSet,
+    ws: &sample::WorkingSet,
+    truth: Option<&[u32]>,
+) -> Result<()> {
+    let sel = points.select(&ws.indices);
+    let abs: Vec<_> = (0..sel.len()).map(|i| sel.absolute(i)).collect();
+    let labels: Option<Vec<i32>> =
+        truth.map(|t| ws.indices.iter().map(|&i| t[i as usize] as i32).collect());
+    let mut data = PlyData {
+        positions: &abs,
+        double: needs_double(&sel),
+        normals: sel.normals.as_deref(),
+        scalars: vec![],
+        ints: vec![],
+        colors: None,
+        faces: None,
+        comments: vec!["medial-stream working set".to_string()],
+    };
+    if let Some(l) = labels.as_deref() {
+        data.ints.push(("truth_part", l));
+    }
+    write_ply(path, &data)
+}
+
+/// Coordinates far from the origin lose precision in f32: write doubles then.
+pub fn needs_double(p: &PointSet) -> bool {
+    p.origin.iter().any(|c| c.abs() > 1e4)
+}
+
+fn write_report(runner: &Runner, summary: &RunSummary) -> Result<()> {
+    let stages: serde_json::Map<String, serde_json::Value> = runner
+        .manifest()
+        .stages
+        .iter()
+        .map(|(k, v)| (k.clone(), v.report.clone()))
+        .collect();
+    let report = serde_json::json!({
+        "run_dir": summary.run_dir,
+        "timings": summary.stages,
+        "stages": stages,
+        "outputs": summary.outputs.iter().map(|(w, p)| serde_json::json!({"what": w, "path": p})).collect::<Vec<_>>(),
+    });
+    let path = runner.run_dir().join("report.json");
+    let text = serde_json::to_string_pretty(&report).expect("report serialises");
+    crate::io::atomic::write_bytes_atomic(&path, text.as_bytes())?;
+    let _ = std::fs::metadata(&path).at(&path)?;
+    Ok(())
+}
+
+/// Serialise a stage report.
+pub fn to_json<T: Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).expect("reports serialise")
+}

@@ -1,0 +1,5 @@
+//! End-to-end tests of the `medial-stream` binary: one test binary, one module per area
+//! (ripgrep's layout). Each test runs the real binary in its own temporary directory.
+
+#[path = "integration/cli.rs"]
+mod cli;
