@@ -28,8 +28,8 @@
 //! | `capsule` | 0 | segment from (−0.4, 0, 0) to (0.4, 0, 0), radius 0.2 |
 //! | `torus` | 0 | axis z, major radius 0.5, tube radius 0.18 |
 //!
-//! The hand's surface area is ≈ 3.4, so its point spacing `√(area / n)` is ≈ 0.029 at the demo
-//! job's n = 4000 and ≈ 0.024 at the default n = 6000: the finger gap is 2.2–2.7 spacings —
+//! The hand's surface area is ≈ 3.34, so its point spacing `√(area / n)` is ≈ 0.029 at the demo
+//! job's n = 4000 and ≈ 0.024 at the default n = 6000: the finger gap is 2.25–2.75 spacings —
 //! clearly resolved by the samples, yet under 0.4 of a finger's diameter, so points of
 //! neighbouring fingers are much closer to each other than to the far side of their own
 //! finger. That is the configuration that fools Euclidean (and heat-kernel) distances and
@@ -686,7 +686,7 @@ mod tests {
         }
         // Points of neighbouring fingers come within about the gap of each other (never
         // closer), much closer than the opposite side of their own finger.
-        let spacing = (3.4 / N as f64).sqrt();
+        let spacing = (3.34 / N as f64).sqrt();
         let finger = |l: u32| -> Vec<Vec3> {
             s.points
                 .iter()
@@ -836,6 +836,56 @@ mod tests {
         assert_fraction(corner_hits, n, corners / prim.area(), "rounded box corners");
     }
 
+    /// Kolmogorov–Smirnov distance of `values` from the uniform law on [0, 1].
+    fn ks_uniform(mut values: Vec<f64>) -> f64 {
+        values.sort_by(f64::total_cmp);
+        let m = values.len() as f64;
+        values
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (v - i as f64 / m).abs().max(((i + 1) as f64 / m - v).abs()))
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn curved_pieces_are_uniform_in_angle() {
+        use std::f64::consts::{FRAC_PI_2, TAU};
+        // Rounded-box edges: the angle around the edge is uniform on the quarter circle.
+        let prim = Primitive::RoundedBox {
+            centre: [0.0; 3],
+            half: [0.3, 0.2, 0.1],
+            radius: 0.05,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut edge_angles = Vec::new();
+        for _ in 0..200_000 {
+            let (_, n) = prim.sample(&mut rng);
+            let nonzero: Vec<f64> = n
+                .iter()
+                .filter(|v| v.abs() > 0.0)
+                .map(|v| v.abs())
+                .collect();
+            if nonzero.len() == 2 && n[0] == 0.0 {
+                // Edge along x: angle from the y axis toward the z axis.
+                edge_angles.push(nonzero[1].atan2(nonzero[0]) / FRAC_PI_2);
+            }
+        }
+        let m = edge_angles.len() as f64;
+        assert!(m > 10_000.0);
+        let d = ks_uniform(edge_angles);
+        assert!(d < 1.63 / m.sqrt(), "edge angle KS {d}");
+        // Capsule cylinder: the azimuth about the axis is uniform.
+        let (pts, _) = sample_surface("capsule", 50_000, 6);
+        let azimuths: Vec<f64> = pts
+            .iter()
+            .filter(|p| p[0].abs() < 0.4)
+            .map(|p| (p[2].atan2(p[1]) + TAU) % TAU / TAU)
+            .collect();
+        let m = azimuths.len() as f64;
+        let d = ks_uniform(azimuths);
+        assert!(d < 1.63 / m.sqrt(), "capsule azimuth KS {d}");
+    }
+
     #[test]
     fn hand_area_matches_the_documented_spacing() {
         // Acceptance rate of the union sampler times the primitives' total area.
@@ -857,6 +907,6 @@ mod tests {
             }
         }
         let area = total * kept as f64 / trials as f64;
-        assert!((area - 3.4).abs() < 0.15, "hand area {area}");
+        assert!((area - 3.34).abs() < 0.06, "hand area {area}");
     }
 }
