@@ -569,8 +569,8 @@ mod tests {
             Primitive::RoundedBox {
                 centre,
                 half,
-                radius,
-            } if radius == 0.0 => {
+                radius: 0.0,
+            } => {
                 let d = sub(p, centre);
                 let near = (0..3)
                     .filter(|&k| (d[k].abs() - half[k]).abs() < JUNCTION_CLEARANCE)
