@@ -1,3 +1,254 @@
-//! Point-cloud input and output.
+//! Point-cloud input and output: the readers that feed stage `ingest` and the PLY writer every
+//! stage uses for its outputs (DESIGN §4: results as PLY properties that CloudCompare and
+//! MeshLab show).
+//!
+//! [`read_cloud`] picks a reader by file extension (case-insensitive):
+//!
+//! | extension | reader | normals | extra |
+//! |---|---|---|---|
+//! | `.ply` | [`ply`]: ascii, binary little/big endian; memory-mapped, parallel decode | `nx ny nz` | other vertex properties as [`Cloud::scalars`] |
+//! | `.xyz` `.pts` `.txt` `.csv` | [`text`]: `x y z [nx ny nz]` per line | columns 4–6 | `.pts` intensity |
+//! | `.las` `.laz` | [`las`] | none | |
+//! | `.e57` | [`e57`]: every scan, transformed by its pose | none | [`Cloud::viewpoints`], [`Cloud::point_view`] |
+//!
+//! Every reader runs the same checks ([`validate`]): no NaN or infinite coordinates, no NaN or
+//! zero-length normals, at least one point, and a body that holds exactly what the header
+//! declares. Normals are normalised to unit length; positions are recentred with
+//! [`PointSet::from_absolute`] (the medial kernel's moment sums need coordinates near the
+//! origin, see `data::point_set`).
 
 pub mod atomic;
+pub mod e57;
+pub mod las;
+pub mod ply;
+pub mod text;
+pub mod validate;
+
+use std::fs::File;
+use std::io::Read;
+use std::ops::Deref;
+use std::path::Path;
+
+use memmap2::Mmap;
+
+use crate::data::{Aabb, PointSet, Vec3};
+use crate::error::{Error, IoContext, Result};
+
+pub use ply::{write_ply, PlyData};
+pub use validate::find_duplicates;
+
+/// A point cloud as read from a file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cloud {
+    /// The points, recentred via [`PointSet::from_absolute`]; normals normalised to unit length
+    /// when the file has them.
+    pub points: PointSet,
+    /// Scanner positions in absolute coordinates (the pose translations of an E57 file's
+    /// scans); empty for formats without them.
+    pub viewpoints: Vec<Vec3>,
+    /// Per point: the index into [`Cloud::viewpoints`] of the scan it came from (E57 only).
+    pub point_view: Option<Vec<u32>>,
+    /// Extra per-vertex numeric properties (PLY, and `.pts` intensity) by property name, as
+    /// `f32`, in file order.
+    pub scalars: Vec<(String, Vec<f32>)>,
+    /// What the file is and holds.
+    pub info: CloudInfo,
+}
+
+/// A summary of a point-cloud file, for the `info` subcommand and for run reports.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CloudInfo {
+    /// The format and encoding, e.g. `PLY binary_little_endian`, `LAZ 1.4 point format 3`.
+    pub format: String,
+    /// Number of points read.
+    pub count: usize,
+    /// Whether the file carries normals.
+    pub has_normals: bool,
+    /// Bounding box in the file's (absolute) coordinates.
+    pub bbox: Option<Aabb>,
+    /// Per-point property names as the file declares them, in file order.
+    pub properties: Vec<String>,
+    /// The PLY header text, `ply` through `end_header`; `None` for other formats.
+    pub header: Option<String>,
+}
+
+/// What a reader hands back before the common finishing steps: positions in absolute
+/// coordinates, already validated (finite, unit normals, non-empty).
+#[derive(Debug, Default)]
+pub(crate) struct Loaded {
+    pub positions: Vec<Vec3>,
+    pub normals: Option<Vec<Vec3>>,
+    pub viewpoints: Vec<Vec3>,
+    pub point_view: Option<Vec<u32>>,
+    pub scalars: Vec<(String, Vec<f32>)>,
+    pub format: String,
+    pub properties: Vec<String>,
+    pub header: Option<String>,
+}
+
+impl Loaded {
+    fn into_cloud(self) -> Cloud {
+        let bbox = Aabb::of(&self.positions);
+        let info = CloudInfo {
+            format: self.format,
+            count: self.positions.len(),
+            has_normals: self.normals.is_some(),
+            bbox,
+            properties: self.properties,
+            header: self.header,
+        };
+        Cloud {
+            points: PointSet::from_absolute(self.positions, self.normals),
+            viewpoints: self.viewpoints,
+            point_view: self.point_view,
+            scalars: self.scalars,
+            info,
+        }
+    }
+}
+
+/// The bytes of an input file: memory-mapped when possible, read into memory otherwise
+/// (empty files, pipes, file systems that cannot map).
+pub(crate) enum FileBytes {
+    /// A read-only map of the whole file.
+    Mapped(Mmap),
+    /// The file's content, read.
+    Owned(Vec<u8>),
+}
+
+impl Deref for FileBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        match self {
+            FileBytes::Mapped(m) => m,
+            FileBytes::Owned(v) => v,
+        }
+    }
+}
+
+/// Map (or read) the whole of `path`.
+///
+/// **Contract of the map**: the file must not be written to or truncated by anyone while the
+/// returned value lives. Readers never hold it past `read_cloud`, so the window is the read
+/// itself; a file truncated during that window can make the process fault (SIGBUS) instead of
+/// returning an error — the one failure mode this module cannot turn into an [`Error`].
+pub(crate) fn load(path: &Path) -> Result<FileBytes> {
+    let mut file = File::open(path).at(path)?;
+    let meta = file.metadata().at(path)?;
+    if meta.is_file() && meta.len() > 0 {
+        // SAFETY: `Mmap::map` is unsafe because the mapped bytes change (or vanish) if the file
+        // is modified while mapped, which would break the `&[u8]` aliasing guarantees. We map
+        // read-only, never write through the map, and rely on the documented contract above
+        // that input files are not modified while being read.
+        if let Ok(map) = unsafe { Mmap::map(&file) } {
+            #[cfg(unix)]
+            let _ = map.advise(memmap2::Advice::Sequential);
+            return Ok(FileBytes::Mapped(map));
+        }
+    }
+    let mut bytes = Vec::new();
+    file.read_to_end(&mut bytes).at(path)?;
+    Ok(FileBytes::Owned(bytes))
+}
+
+/// The readers [`read_cloud`] dispatches to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Ply,
+    Text,
+    Las,
+    E57,
+}
+
+fn kind_of(path: &Path) -> Result<Kind> {
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    match ext.as_str() {
+        "ply" => Ok(Kind::Ply),
+        "xyz" | "pts" | "txt" | "csv" => Ok(Kind::Text),
+        "las" | "laz" => Ok(Kind::Las),
+        "e57" => Ok(Kind::E57),
+        _ => Err(Error::UnsupportedFormat {
+            path: path.to_path_buf(),
+            reason: format!(
+                "unknown extension `{ext}`; expected .ply, .xyz, .pts, .txt, .csv, .las, .laz or \
+                 .e57"
+            ),
+        }),
+    }
+}
+
+/// Read a point cloud, choosing the reader by extension: `.ply`; `.xyz`, `.pts`, `.txt`,
+/// `.csv`; `.las`, `.laz`; `.e57` (case-insensitive).
+///
+/// # Errors
+/// [`Error::UnsupportedFormat`] for an unknown extension or PLY encoding, [`Error::Io`] when
+/// the file cannot be read, [`Error::Input`] (naming the line, element or byte) when its
+/// content is malformed or fails validation.
+pub fn read_cloud(path: &Path) -> Result<Cloud> {
+    let loaded = match kind_of(path)? {
+        Kind::Ply => ply::read(path)?,
+        Kind::Text => text::read(path)?,
+        Kind::Las => las::read(path)?,
+        Kind::E57 => e57::read(path)?,
+    };
+    Ok(loaded.into_cloud())
+}
+
+/// Describe a point-cloud file (format, count, normals, bounding box, properties, header).
+/// Reads and validates the whole file, so a file `inspect` accepts is one `read_cloud`
+/// accepts.
+///
+/// # Errors
+/// As [`read_cloud`].
+pub fn inspect(path: &Path) -> Result<CloudInfo> {
+    read_cloud(path).map(|c| c.info)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_extension_is_unsupported() {
+        for name in ["cloud.obj", "cloud", "cloud.ply.gz"] {
+            let err = read_cloud(Path::new(name)).unwrap_err();
+            assert!(
+                matches!(err, Error::UnsupportedFormat { .. }),
+                "{name}: {err}"
+            );
+            assert!(err.to_string().contains(name), "{err}");
+        }
+    }
+
+    #[test]
+    fn extension_is_case_insensitive() {
+        assert_eq!(kind_of(Path::new("a.PLY")).unwrap(), Kind::Ply);
+        assert_eq!(kind_of(Path::new("a.Xyz")).unwrap(), Kind::Text);
+        assert_eq!(kind_of(Path::new("a.LAZ")).unwrap(), Kind::Las);
+        assert_eq!(kind_of(Path::new("a.E57")).unwrap(), Kind::E57);
+    }
+
+    #[test]
+    fn missing_file_is_io_error() {
+        let err = read_cloud(Path::new("/nonexistent/dir/x.ply")).unwrap_err();
+        assert!(matches!(err, Error::Io { .. }), "{err}");
+    }
+
+    #[test]
+    fn cloud_is_recentred_with_absolute_bbox() {
+        let loaded = Loaded {
+            positions: vec![[1e6, 0.0, 2.0], [1e6 + 2.0, 4.0, 4.0]],
+            format: "test".into(),
+            ..Default::default()
+        };
+        let c = loaded.into_cloud();
+        assert_eq!(c.points.origin, [1e6 + 1.0, 2.0, 3.0]);
+        let b = c.info.bbox.unwrap();
+        assert_eq!(b.min, [1e6, 0.0, 2.0]);
+        assert_eq!(b.max, [1e6 + 2.0, 4.0, 4.0]);
+        assert_eq!(c.info.count, 2);
+    }
+}

@@ -1,0 +1,1075 @@
+//! PLY: the reader for every encoding and the binary writer all run outputs use.
+//!
+//! **Reader.** Encodings `ascii`, `binary_little_endian`, `binary_big_endian`, version 1.0.
+//! The element `vertex` must have scalar properties `x y z`, and optionally `nx ny nz` (all
+//! three or none); any scalar type is accepted for them (`char uchar short ushort int uint
+//! float double` and the aliases `int8 uint8 int16 uint16 int32 uint32 float32 float64`). The
+//! other scalar vertex properties become [`Cloud::scalars`](super::Cloud::scalars) (as `f32`);
+//! list properties and other elements (faces, edges, materials), before or after the
+//! vertices, are skipped — by arithmetic when their records are fixed-size, by walking their
+//! list counts otherwise, so a face list after the vertices is parsed, not guessed.
+//!
+//! Binary bodies are memory-mapped ([`super::load`]); when the vertex element is fixed-size
+//! its records are decoded in parallel (rayon over blocks of records, each writing its own
+//! slice of the output: the result does not depend on the thread count).
+//!
+//! The body must hold exactly what the header declares: a short body, trailing bytes, or in
+//! ascii too few or too many lines are errors. ascii records are one per line (what every
+//! writer produces); blank lines are tolerated only after the last element.
+//!
+//! **Writer.** [`write_ply`] always writes `binary_little_endian`, atomically, with the
+//! property order `x y z nx ny nz <scalars> <ints> red green blue` and an optional triangle
+//! `face` element: the layout MeshLab and CloudCompare read (their `scalar_*` convention for
+//! per-point fields is the caller's choice of names, DESIGN §4).
+
+use std::io::Write;
+use std::ops::Range;
+use std::path::Path;
+
+use rayon::prelude::*;
+
+use super::{validate, Loaded};
+use crate::data::Vec3;
+use crate::error::{Error, IoContext, Result};
+
+/// A PLY scalar type.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Scalar {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Scalar {
+    fn parse(name: &str) -> Option<Scalar> {
+        Some(match name {
+            "char" | "int8" => Scalar::I8,
+            "uchar" | "uint8" => Scalar::U8,
+            "short" | "int16" => Scalar::I16,
+            "ushort" | "uint16" => Scalar::U16,
+            "int" | "int32" => Scalar::I32,
+            "uint" | "uint32" => Scalar::U32,
+            "float" | "float32" => Scalar::F32,
+            "double" | "float64" => Scalar::F64,
+            _ => return None,
+        })
+    }
+
+    fn size(self) -> usize {
+        match self {
+            Scalar::I8 | Scalar::U8 => 1,
+            Scalar::I16 | Scalar::U16 => 2,
+            Scalar::I32 | Scalar::U32 | Scalar::F32 => 4,
+            Scalar::F64 => 8,
+        }
+    }
+
+    fn is_integer(self) -> bool {
+        !matches!(self, Scalar::F32 | Scalar::F64)
+    }
+
+    /// The value at the start of `b`, which holds at least `self.size()` bytes (the callers
+    /// check record bounds before decoding).
+    #[inline(always)]
+    fn read<const BE: bool>(self, b: &[u8]) -> f64 {
+        macro_rules! get {
+            ($t:ty, $n:expr) => {{
+                let a: [u8; $n] = b[..$n].try_into().expect("slice of exact length");
+                if BE {
+                    <$t>::from_be_bytes(a) as f64
+                } else {
+                    <$t>::from_le_bytes(a) as f64
+                }
+            }};
+        }
+        match self {
+            Scalar::I8 => b[0] as i8 as f64,
+            Scalar::U8 => b[0] as f64,
+            Scalar::I16 => get!(i16, 2),
+            Scalar::U16 => get!(u16, 2),
+            Scalar::I32 => get!(i32, 4),
+            Scalar::U32 => get!(u32, 4),
+            Scalar::F32 => get!(f32, 4),
+            Scalar::F64 => get!(f64, 8),
+        }
+    }
+}
+
+/// The body encoding named by the `format` line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Encoding {
+    Ascii,
+    Le,
+    Be,
+}
+
+impl Encoding {
+    fn name(self) -> &'static str {
+        match self {
+            Encoding::Ascii => "ascii",
+            Encoding::Le => "binary_little_endian",
+            Encoding::Be => "binary_big_endian",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+enum Kind {
+    Scalar(Scalar),
+    /// `list <count type> <item type>`.
+    List(Scalar, Scalar),
+}
+
+#[derive(Clone, Debug)]
+struct Property {
+    name: String,
+    kind: Kind,
+}
+
+#[derive(Clone, Debug)]
+struct Element {
+    name: String,
+    count: u64,
+    props: Vec<Property>,
+    /// Header line of the `element` declaration.
+    line: usize,
+}
+
+impl Element {
+    /// Bytes per record when no property is a list.
+    fn fixed_size(&self) -> Option<usize> {
+        self.props
+            .iter()
+            .map(|p| match p.kind {
+                Kind::Scalar(s) => Some(s.size()),
+                Kind::List(..) => None,
+            })
+            .sum()
+    }
+
+    fn prop(&self, name: &str) -> Option<usize> {
+        self.props.iter().position(|p| p.name == name)
+    }
+}
+
+#[derive(Debug)]
+struct Header {
+    encoding: Encoding,
+    elements: Vec<Element>,
+    /// Index of the `vertex` element.
+    vertex: usize,
+    /// Byte offset of the body.
+    body_start: usize,
+    /// Number of header lines, `ply` through `end_header`.
+    lines: usize,
+    text: String,
+}
+
+fn line_err(path: &Path, line: usize, reason: impl Into<String>) -> Error {
+    Error::input(path, format!("line {line}"), reason)
+}
+
+/// Parse the header: `ply`, `format`, `element`, `property`, `comment`, `obj_info`,
+/// `end_header`.
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header> {
+    if !(bytes.starts_with(b"ply\n") || bytes.starts_with(b"ply\r\n")) {
+        return Err(line_err(
+            path,
+            1,
+            "not a PLY file (the first line must be `ply`)",
+        ));
+    }
+    let mut pos = 0;
+    let mut line = 0;
+    let mut encoding = None;
+    let mut elements: Vec<Element> = Vec::new();
+    loop {
+        if pos >= bytes.len() {
+            return Err(line_err(
+                path,
+                line + 1,
+                "end of file inside the header (no `end_header` line)",
+            ));
+        }
+        let end = bytes[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(bytes.len(), |k| pos + k);
+        let raw = &bytes[pos..end];
+        pos = (end + 1).min(bytes.len());
+        line += 1;
+        let text = std::str::from_utf8(raw).map_err(|_| {
+            line_err(
+                path,
+                line,
+                "header line is not text (is the `end_header` line missing?)",
+            )
+        })?;
+        let tokens: Vec<&str> = text.split_ascii_whitespace().collect();
+        match tokens.as_slice() {
+            ["ply"] if line == 1 => {}
+            [] | ["comment", ..] | ["obj_info", ..] => {}
+            ["format", enc, version] => {
+                if encoding.is_some() {
+                    return Err(line_err(path, line, "second `format` line"));
+                }
+                let e = match *enc {
+                    "ascii" => Encoding::Ascii,
+                    "binary_little_endian" => Encoding::Le,
+                    "binary_big_endian" => Encoding::Be,
+                    _ => {
+                        return Err(Error::UnsupportedFormat {
+                            path: path.to_path_buf(),
+                            reason: format!(
+                                "line {line}: PLY encoding `{enc}` (expected ascii, \
+                                 binary_little_endian or binary_big_endian)"
+                            ),
+                        })
+                    }
+                };
+                if *version != "1.0" {
+                    return Err(Error::UnsupportedFormat {
+                        path: path.to_path_buf(),
+                        reason: format!("line {line}: PLY version `{version}` (expected 1.0)"),
+                    });
+                }
+                encoding = Some(e);
+            }
+            ["element", name, count] => {
+                let count = count.parse::<u64>().map_err(|_| {
+                    line_err(
+                        path,
+                        line,
+                        format!("element count `{count}` is not a number"),
+                    )
+                })?;
+                elements.push(Element {
+                    name: name.to_string(),
+                    count,
+                    props: Vec::new(),
+                    line,
+                });
+            }
+            ["property", rest @ ..] => {
+                let Some(el) = elements.last_mut() else {
+                    return Err(line_err(path, line, "`property` before any `element`"));
+                };
+                let ty = |name: &str| {
+                    Scalar::parse(name).ok_or_else(|| {
+                        line_err(path, line, format!("unknown property type `{name}`"))
+                    })
+                };
+                let (kind, name) = match rest {
+                    ["list", count, item, name] => {
+                        let count = ty(count)?;
+                        if !count.is_integer() {
+                            return Err(line_err(path, line, "list count type must be an integer"));
+                        }
+                        (Kind::List(count, ty(item)?), *name)
+                    }
+                    [t, name] if *t != "list" => (Kind::Scalar(ty(t)?), *name),
+                    _ => {
+                        return Err(line_err(
+                            path,
+                            line,
+                            "malformed `property` line (expected `property TYPE NAME` or \
+                             `property list COUNT_TYPE ITEM_TYPE NAME`)",
+                        ))
+                    }
+                };
+                if el.prop(name).is_some() {
+                    return Err(line_err(
+                        path,
+                        line,
+                        format!("element `{}` declares property `{name}` twice", el.name),
+                    ));
+                }
+                el.props.push(Property {
+                    name: name.to_string(),
+                    kind,
+                });
+            }
+            ["end_header"] => break,
+            [word, ..] => {
+                return Err(line_err(
+                    path,
+                    line,
+                    format!("unexpected header line `{word} ...`"),
+                ))
+            }
+        }
+    }
+    let Some(encoding) = encoding else {
+        return Err(Error::input(path, "header", "no `format` line"));
+    };
+    let mut vertex = None;
+    for (i, el) in elements.iter().enumerate() {
+        if el.props.is_empty() && el.count > 0 {
+            return Err(line_err(
+                path,
+                el.line,
+                format!(
+                    "element `{}` has {} records but no properties",
+                    el.name, el.count
+                ),
+            ));
+        }
+        if el.name == "vertex" {
+            if vertex.is_some() {
+                return Err(line_err(path, el.line, "second `vertex` element"));
+            }
+            vertex = Some(i);
+        }
+    }
+    let Some(vertex) = vertex else {
+        return Err(Error::input(path, "header", "no `vertex` element"));
+    };
+    Ok(Header {
+        encoding,
+        elements,
+        vertex,
+        body_start: pos,
+        lines: line,
+        text: String::from_utf8_lossy(&bytes[..pos]).into_owned(),
+    })
+}
+
+/// Where the fields the reader needs sit among the vertex properties.
+#[derive(Debug)]
+struct Plan {
+    xyz: [usize; 3],
+    normals: Option<[usize; 3]>,
+    /// The other scalar properties, in file order.
+    extras: Vec<usize>,
+}
+
+impl Plan {
+    fn new(path: &Path, el: &Element) -> Result<Plan> {
+        let scalar = |name: &str| -> Result<Option<usize>> {
+            match el.prop(name) {
+                None => Ok(None),
+                Some(k) => match el.props[k].kind {
+                    Kind::Scalar(_) => Ok(Some(k)),
+                    Kind::List(..) => Err(line_err(
+                        path,
+                        el.line,
+                        format!("vertex property `{name}` is a list, expected a scalar"),
+                    )),
+                },
+            }
+        };
+        let mut xyz = [0; 3];
+        for (slot, name) in xyz.iter_mut().zip(["x", "y", "z"]) {
+            *slot = scalar(name)?.ok_or_else(|| {
+                line_err(
+                    path,
+                    el.line,
+                    format!("element `vertex` has no property `{name}`"),
+                )
+            })?;
+        }
+        let n = [scalar("nx")?, scalar("ny")?, scalar("nz")?];
+        let normals = match n {
+            [Some(a), Some(b), Some(c)] => Some([a, b, c]),
+            [None, None, None] => None,
+            _ => {
+                let has: Vec<&str> = ["nx", "ny", "nz"]
+                    .iter()
+                    .zip(n)
+                    .filter_map(|(name, k)| k.map(|_| *name))
+                    .collect();
+                return Err(line_err(
+                    path,
+                    el.line,
+                    format!(
+                        "element `vertex` has normal component(s) {} but not all of nx ny nz",
+                        has.join(" ")
+                    ),
+                ));
+            }
+        };
+        let used: Vec<usize> = xyz
+            .iter()
+            .chain(normals.iter().flatten())
+            .copied()
+            .collect();
+        let extras = (0..el.props.len())
+            .filter(|k| !used.contains(k) && matches!(el.props[*k].kind, Kind::Scalar(_)))
+            .collect();
+        Ok(Plan {
+            xyz,
+            normals,
+            extras,
+        })
+    }
+}
+
+/// The decoded vertex columns.
+#[derive(Debug, Default)]
+struct Columns {
+    positions: Vec<Vec3>,
+    normals: Option<Vec<Vec3>>,
+    extras: Vec<Vec<f32>>,
+}
+
+impl Columns {
+    fn with_capacity(plan: &Plan, cap: usize) -> Columns {
+        Columns {
+            positions: Vec::with_capacity(cap),
+            normals: plan.normals.map(|_| Vec::with_capacity(cap)),
+            extras: plan
+                .extras
+                .iter()
+                .map(|_| Vec::with_capacity(cap))
+                .collect(),
+        }
+    }
+
+    /// Append one vertex given the values of all its scalar properties (by property index).
+    fn push_row(&mut self, plan: &Plan, row: &[f64]) {
+        let [x, y, z] = plan.xyz;
+        self.positions.push([row[x], row[y], row[z]]);
+        if let (Some(n), Some([a, b, c])) = (&mut self.normals, plan.normals) {
+            n.push([row[a], row[b], row[c]]);
+        }
+        for (col, &k) in self.extras.iter_mut().zip(&plan.extras) {
+            col.push(row[k] as f32);
+        }
+    }
+}
+
+/// How to name vertex `i` in validation errors.
+#[derive(Clone, Copy)]
+enum VertexLoc {
+    /// ascii: vertex `i` is on line `first + i`.
+    Line { first: usize },
+    /// fixed-size binary: vertex `i` starts at byte `start + i·stride`.
+    Byte { start: usize, stride: usize },
+    /// variable-size binary records.
+    Index,
+}
+
+impl VertexLoc {
+    fn name(self, i: usize) -> String {
+        match self {
+            VertexLoc::Line { first } => format!("vertex {i} (line {})", first + i),
+            VertexLoc::Byte { start, stride } => {
+                format!("vertex {i} (byte {})", start + i * stride)
+            }
+            VertexLoc::Index => format!("vertex {i}"),
+        }
+    }
+}
+
+/// Read a PLY file.
+pub(crate) fn read(path: &Path) -> Result<Loaded> {
+    let bytes = super::load(path)?;
+    parse(path, &bytes)
+}
+
+/// Decode a PLY file held in `bytes`; `path` names it in errors.
+fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
+    let header = parse_header(path, bytes)?;
+    let vertex = &header.elements[header.vertex];
+    let plan = Plan::new(path, vertex)?;
+    let (mut cols, loc) = match header.encoding {
+        Encoding::Ascii => decode_ascii(path, bytes, &header, &plan)?,
+        Encoding::Le => decode_binary::<false>(path, bytes, &header, &plan)?,
+        Encoding::Be => decode_binary::<true>(path, bytes, &header, &plan)?,
+    };
+    validate::non_empty(path, cols.positions.len(), "header", "element vertex 0")?;
+    validate::check_points(path, &cols.positions, cols.normals.as_deref_mut(), |i| {
+        loc.name(i)
+    })?;
+    let scalars = plan
+        .extras
+        .iter()
+        .map(|&k| vertex.props[k].name.clone())
+        .zip(cols.extras)
+        .collect();
+    Ok(Loaded {
+        positions: cols.positions,
+        normals: cols.normals,
+        scalars,
+        format: format!("PLY {}", header.encoding.name()),
+        properties: vertex.props.iter().map(|p| p.name.clone()).collect(),
+        header: Some(header.text),
+        ..Default::default()
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// binary bodies
+
+/// Records per parallel work item.
+const BLOCK: usize = 1 << 14;
+
+fn decode_binary<const BE: bool>(
+    path: &Path,
+    bytes: &[u8],
+    h: &Header,
+    plan: &Plan,
+) -> Result<(Columns, VertexLoc)> {
+    let mut pos = h.body_start;
+    let mut out = None;
+    for (i, el) in h.elements.iter().enumerate() {
+        if i != h.vertex {
+            pos = skip_binary::<BE>(path, bytes, pos, el)?;
+            continue;
+        }
+        out = Some(match el.fixed_size() {
+            Some(stride) => {
+                let len = fixed_span(path, bytes, pos, el, stride)?;
+                let cols = decode_fixed::<BE>(&bytes[pos..pos + len], stride, el, plan);
+                let loc = VertexLoc::Byte { start: pos, stride };
+                pos += len;
+                (cols, loc)
+            }
+            None => {
+                let (cols, next) = decode_variable::<BE>(path, bytes, pos, el, plan)?;
+                pos = next;
+                (cols, VertexLoc::Index)
+            }
+        });
+    }
+    if pos != bytes.len() {
+        let last = &h
+            .elements
+            .last()
+            .expect("the header has a vertex element")
+            .name;
+        return Err(Error::input(
+            path,
+            format!("byte {pos}"),
+            format!(
+                "{} unexpected bytes after the last element `{last}` (the header declares less \
+                 data than the file holds)",
+                bytes.len() - pos
+            ),
+        ));
+    }
+    Ok(out.expect("the header has a vertex element"))
+}
+
+/// Bytes taken by fixed-size element `el` at `pos`, or the truncation error.
+fn fixed_span(path: &Path, bytes: &[u8], pos: usize, el: &Element, stride: usize) -> Result<usize> {
+    let avail = bytes.len() - pos;
+    let need = el.count as u128 * stride as u128;
+    if need <= avail as u128 {
+        return Ok(need as usize);
+    }
+    let what = if el.name == "vertex" {
+        format!("{} vertices ({need} bytes of body)", el.count)
+    } else {
+        format!("{} `{}` elements ({need} bytes)", el.count, el.name)
+    };
+    Err(Error::input(
+        path,
+        format!("{} {}", el.name, avail / stride),
+        format!("truncated: header declares {what} but the file holds {avail}"),
+    ))
+}
+
+/// Why a variable-size record could not be walked.
+enum Walk {
+    /// The file ends inside the record.
+    Truncated,
+    /// A list count that is negative.
+    BadCount(String, f64),
+}
+
+/// Walk one record of `el` starting at `pos`, storing its scalar values in `row` (by property
+/// index) when given. Returns the offset after the record.
+fn walk_record<const BE: bool>(
+    bytes: &[u8],
+    mut pos: usize,
+    el: &Element,
+    mut row: Option<&mut [f64]>,
+) -> Result<usize, Walk> {
+    for (k, p) in el.props.iter().enumerate() {
+        match p.kind {
+            Kind::Scalar(s) => {
+                if bytes.len() - pos < s.size() {
+                    return Err(Walk::Truncated);
+                }
+                if let Some(row) = row.as_deref_mut() {
+                    row[k] = s.read::<BE>(&bytes[pos..]);
+                }
+                pos += s.size();
+            }
+            Kind::List(c, item) => {
+                if bytes.len() - pos < c.size() {
+                    return Err(Walk::Truncated);
+                }
+                let n = c.read::<BE>(&bytes[pos..]);
+                if n < 0.0 {
+                    return Err(Walk::BadCount(p.name.clone(), n));
+                }
+                pos += c.size();
+                let len = n as u128 * item.size() as u128;
+                if len > (bytes.len() - pos) as u128 {
+                    return Err(Walk::Truncated);
+                }
+                pos += len as usize;
+            }
+        }
+    }
+    Ok(pos)
+}
+
+fn walk_error(path: &Path, el: &Element, r: u64, start: usize, bytes: &[u8], e: Walk) -> Error {
+    let location = format!("{} {r} (byte {start})", el.name);
+    let reason = match e {
+        Walk::Truncated => format!(
+            "truncated: header declares {} `{}` elements but the file ends inside record {r} \
+             at byte {}",
+            el.count,
+            el.name,
+            bytes.len()
+        ),
+        Walk::BadCount(name, n) => format!("list `{name}` has negative length {n}"),
+    };
+    Error::input(path, location, reason)
+}
+
+/// Skip element `el` at `pos`; returns the offset after it.
+fn skip_binary<const BE: bool>(
+    path: &Path,
+    bytes: &[u8],
+    mut pos: usize,
+    el: &Element,
+) -> Result<usize> {
+    if let Some(stride) = el.fixed_size() {
+        return Ok(pos + fixed_span(path, bytes, pos, el, stride)?);
+    }
+    // Every record holds at least one byte (a list count), so this loop ends with the file.
+    for r in 0..el.count {
+        pos = walk_record::<BE>(bytes, pos, el, None)
+            .map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
+    }
+    Ok(pos)
+}
+
+/// Vertex records with list properties: walked one after the other.
+fn decode_variable<const BE: bool>(
+    path: &Path,
+    bytes: &[u8],
+    mut pos: usize,
+    el: &Element,
+    plan: &Plan,
+) -> Result<(Columns, usize)> {
+    let cap = (el.count as usize).min(bytes.len() - pos);
+    let mut cols = Columns::with_capacity(plan, cap);
+    let mut row = vec![0.0; el.props.len()];
+    for r in 0..el.count {
+        pos = walk_record::<BE>(bytes, pos, el, Some(&mut row))
+            .map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
+        cols.push_row(plan, &row);
+    }
+    Ok((cols, pos))
+}
+
+/// Byte offset within the record and type of property `k`.
+fn field(el: &Element, k: usize) -> (usize, Scalar) {
+    let offset = el.props[..k]
+        .iter()
+        .map(|p| match p.kind {
+            Kind::Scalar(s) => s.size(),
+            Kind::List(..) => unreachable!("fixed-size records have no lists"),
+        })
+        .sum();
+    match el.props[k].kind {
+        Kind::Scalar(s) => (offset, s),
+        Kind::List(..) => unreachable!("the plan only holds scalar properties"),
+    }
+}
+
+#[inline(always)]
+fn read3<const BE: bool>(r: &[u8], f: &[(usize, Scalar); 3]) -> Vec3 {
+    [
+        f[0].1.read::<BE>(&r[f[0].0..]),
+        f[1].1.read::<BE>(&r[f[1].0..]),
+        f[2].1.read::<BE>(&r[f[2].0..]),
+    ]
+}
+
+/// Fixed-size vertex records, `body.len() / stride` of them, decoded in parallel blocks.
+fn decode_fixed<const BE: bool>(body: &[u8], stride: usize, el: &Element, plan: &Plan) -> Columns {
+    let n = body.len() / stride;
+    let pf = plan.xyz.map(|k| field(el, k));
+    let mut positions = vec![[0.0; 3]; n];
+    let records = body.par_chunks(BLOCK * stride);
+    let normals = match plan.normals {
+        None => {
+            positions
+                .par_chunks_mut(BLOCK)
+                .zip(records)
+                .for_each(|(out, b)| {
+                    for (p, r) in out.iter_mut().zip(b.chunks_exact(stride)) {
+                        *p = read3::<BE>(r, &pf);
+                    }
+                });
+            None
+        }
+        Some(nk) => {
+            let nf = nk.map(|k| field(el, k));
+            let mut normals = vec![[0.0; 3]; n];
+            positions
+                .par_chunks_mut(BLOCK)
+                .zip(normals.par_chunks_mut(BLOCK))
+                .zip(records)
+                .for_each(|((out, nout), b)| {
+                    for ((p, q), r) in out
+                        .iter_mut()
+                        .zip(nout.iter_mut())
+                        .zip(b.chunks_exact(stride))
+                    {
+                        *p = read3::<BE>(r, &pf);
+                        *q = read3::<BE>(r, &nf);
+                    }
+                });
+            Some(normals)
+        }
+    };
+    let extras = plan
+        .extras
+        .iter()
+        .map(|&k| {
+            let (off, ty) = field(el, k);
+            let mut col = vec![0.0f32; n];
+            col.par_chunks_mut(BLOCK)
+                .zip(body.par_chunks(BLOCK * stride))
+                .for_each(|(out, b)| {
+                    for (v, r) in out.iter_mut().zip(b.chunks_exact(stride)) {
+                        *v = ty.read::<BE>(&r[off..]) as f32;
+                    }
+                });
+            col
+        })
+        .collect();
+    Columns {
+        positions,
+        normals,
+        extras,
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// ascii bodies
+
+/// Lines of `body` (split at `\n`; a final line without `\n` counts, an empty piece after the
+/// last `\n` does not).
+fn body_lines(body: &[u8]) -> impl Iterator<Item = &[u8]> {
+    let mut pos = 0;
+    std::iter::from_fn(move || {
+        if pos >= body.len() {
+            return None;
+        }
+        let end = body[pos..]
+            .iter()
+            .position(|&b| b == b'\n')
+            .map_or(body.len(), |k| pos + k);
+        let line = &body[pos..end];
+        pos = end + 1;
+        Some(line)
+    })
+}
+
+fn tokens(line: &[u8]) -> impl Iterator<Item = &[u8]> {
+    line.split(|b| b.is_ascii_whitespace())
+        .filter(|t| !t.is_empty())
+}
+
+/// A token for an error message: lossy UTF-8, at most 24 characters.
+fn show(t: &[u8]) -> String {
+    let s = String::from_utf8_lossy(t);
+    if s.chars().count() > 24 {
+        format!("{}...", s.chars().take(24).collect::<String>())
+    } else {
+        s.into_owned()
+    }
+}
+
+fn decode_ascii(
+    path: &Path,
+    bytes: &[u8],
+    h: &Header,
+    plan: &Plan,
+) -> Result<(Columns, VertexLoc)> {
+    let body = &bytes[h.body_start..];
+    let mut lines = body_lines(body);
+    let mut line = h.lines;
+    let mut out = None;
+    for (i, el) in h.elements.iter().enumerate() {
+        let is_vertex = i == h.vertex;
+        let first = line + 1;
+        // Each vertex line holds at least "0 0 0": bounds the allocation by the file size.
+        let mut cols = Columns::with_capacity(plan, (el.count as usize).min(body.len() / 6 + 1));
+        let mut row = vec![0.0; el.props.len()];
+        for r in 0..el.count {
+            let Some(text) = lines.next() else {
+                return Err(line_err(
+                    path,
+                    line + 1,
+                    format!(
+                        "unexpected end of file: header declares {} `{}` elements but the file \
+                         ends after {r}",
+                        el.count, el.name
+                    ),
+                ));
+            };
+            line += 1;
+            parse_ascii_record(path, line, text, el, r, &mut row)?;
+            if is_vertex {
+                cols.push_row(plan, &row);
+            }
+        }
+        if is_vertex {
+            out = Some((cols, VertexLoc::Line { first }));
+        }
+    }
+    for text in lines {
+        line += 1;
+        if !text.iter().all(|b| b.is_ascii_whitespace()) {
+            return Err(line_err(
+                path,
+                line,
+                "extra data after the last element (the header declares fewer elements than \
+                 the file holds)",
+            ));
+        }
+    }
+    Ok(out.expect("the header has a vertex element"))
+}
+
+/// Parse record `r` of `el` from one ascii line into `row` (scalar values by property index).
+fn parse_ascii_record(
+    path: &Path,
+    line: usize,
+    text: &[u8],
+    el: &Element,
+    r: u64,
+    row: &mut [f64],
+) -> Result<()> {
+    let err = |reason: String| line_err(path, line, format!("`{}` {r}: {reason}", el.name));
+    let mut toks = tokens(text);
+    let mut next = |prop: &str| {
+        toks.next()
+            .ok_or_else(|| err(format!("too few values (property `{prop}` is missing)")))
+    };
+    let number = |t: &[u8], prop: &str| -> Result<f64> {
+        std::str::from_utf8(t)
+            .ok()
+            .and_then(|s| s.parse::<f64>().ok())
+            .ok_or_else(|| err(format!("`{}` is not a number (property `{prop}`)", show(t))))
+    };
+    for (k, p) in el.props.iter().enumerate() {
+        match p.kind {
+            Kind::Scalar(_) => row[k] = number(next(&p.name)?, &p.name)?,
+            Kind::List(..) => {
+                let t = next(&p.name)?;
+                let n = std::str::from_utf8(t)
+                    .ok()
+                    .and_then(|s| s.parse::<u64>().ok())
+                    .ok_or_else(|| {
+                        err(format!(
+                            "list length `{}` is not a count (property `{}`)",
+                            show(t),
+                            p.name
+                        ))
+                    })?;
+                for _ in 0..n {
+                    number(next(&p.name)?, &p.name)?;
+                }
+            }
+        }
+    }
+    let extra = toks.count();
+    if extra > 0 {
+        return Err(err(format!(
+            "too many values ({extra} more than the {} properties declare)",
+            el.props.len()
+        )));
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// writer
+
+/// What [`write_ply`] writes: per-vertex arrays, all of the same length as `positions`, and
+/// optional triangles.
+#[derive(Debug, Clone, Default)]
+pub struct PlyData<'a> {
+    /// Vertex positions in absolute coordinates.
+    pub positions: &'a [Vec3],
+    /// Write `x y z` as `double` instead of `float`. Georeferenced coordinates need it: an
+    /// `f32` at 10⁶ m resolves only ~6 cm.
+    pub double: bool,
+    /// Normals, written as `float nx ny nz`.
+    pub normals: Option<&'a [Vec3]>,
+    /// Per-vertex fields written as `property float NAME`, names verbatim (callers pass
+    /// `scalar_distance` etc., the prefix CloudCompare shows as a scalar field).
+    pub scalars: Vec<(&'a str, &'a [f32])>,
+    /// Per-vertex fields written as `property int NAME` (e.g. `label`).
+    pub ints: Vec<(&'a str, &'a [i32])>,
+    /// Per-vertex colours, `uchar red green blue`.
+    pub colors: Option<&'a [[u8; 3]]>,
+    /// Triangles as vertex indices: `element face` with `property list uchar int
+    /// vertex_indices`.
+    pub faces: Option<&'a [[u32; 3]]>,
+    /// `comment` lines (newlines in them are replaced by spaces).
+    pub comments: Vec<String>,
+}
+
+impl<'a> PlyData<'a> {
+    /// Just positions, as `float`.
+    pub fn new(positions: &'a [Vec3]) -> PlyData<'a> {
+        PlyData {
+            positions,
+            ..Default::default()
+        }
+    }
+
+    /// Assert the invariants of the arrays (a caller bug otherwise).
+    fn check(&self) {
+        let n = self.positions.len();
+        assert!(
+            n <= i32::MAX as usize,
+            "PLY face indices are `int`: at most 2^31-1 vertices"
+        );
+        if let Some(v) = self.normals {
+            assert_eq!(v.len(), n, "one normal per vertex");
+        }
+        if let Some(v) = self.colors {
+            assert_eq!(v.len(), n, "one colour per vertex");
+        }
+        let names = self.scalars.iter().map(|(s, v)| (*s, v.len()));
+        for (name, len) in names.chain(self.ints.iter().map(|(s, v)| (*s, v.len()))) {
+            assert_eq!(len, n, "property `{name}`: one value per vertex");
+            assert!(
+                !name.is_empty() && !name.chars().any(char::is_whitespace),
+                "property name `{name}` must be one non-empty word"
+            );
+        }
+        if let Some(faces) = self.faces {
+            assert!(faces.len() <= u32::MAX as usize);
+            for f in faces {
+                assert!(
+                    f.iter().all(|&i| (i as usize) < n),
+                    "face {f:?} indexes past {n} vertices"
+                );
+            }
+        }
+    }
+
+    fn header(&self) -> String {
+        let mut h = String::from("ply\nformat binary_little_endian 1.0\n");
+        for c in &self.comments {
+            h += &format!("comment {}\n", c.replace(['\n', '\r'], " "));
+        }
+        h += &format!("element vertex {}\n", self.positions.len());
+        let xyz = if self.double { "double" } else { "float" };
+        for c in ["x", "y", "z"] {
+            h += &format!("property {xyz} {c}\n");
+        }
+        if self.normals.is_some() {
+            h += "property float nx\nproperty float ny\nproperty float nz\n";
+        }
+        for (name, _) in &self.scalars {
+            h += &format!("property float {name}\n");
+        }
+        for (name, _) in &self.ints {
+            h += &format!("property int {name}\n");
+        }
+        if self.colors.is_some() {
+            h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+        }
+        if let Some(f) = self.faces {
+            h += &format!(
+                "element face {}\nproperty list uchar int vertex_indices\n",
+                f.len()
+            );
+        }
+        h += "end_header\n";
+        h
+    }
+
+    /// Append the records of vertices `range` to `out`.
+    fn encode_vertices(&self, range: Range<usize>, out: &mut Vec<u8>) {
+        for i in range {
+            for c in self.positions[i] {
+                if self.double {
+                    out.extend_from_slice(&c.to_le_bytes());
+                } else {
+                    out.extend_from_slice(&(c as f32).to_le_bytes());
+                }
+            }
+            if let Some(n) = self.normals {
+                for c in n[i] {
+                    out.extend_from_slice(&(c as f32).to_le_bytes());
+                }
+            }
+            for (_, v) in &self.scalars {
+                out.extend_from_slice(&v[i].to_le_bytes());
+            }
+            for (_, v) in &self.ints {
+                out.extend_from_slice(&v[i].to_le_bytes());
+            }
+            if let Some(c) = self.colors {
+                out.extend_from_slice(&c[i]);
+            }
+        }
+    }
+}
+
+/// Write `data` as a binary little-endian PLY file, atomically (temporary file, fsync,
+/// rename: see [`super::atomic`]).
+///
+/// # Panics
+/// When an array's length differs from `positions`', a face indexes past the vertices, or a
+/// property name is not one word: caller bugs, not input errors.
+///
+/// # Errors
+/// [`Error::Io`] naming the file.
+pub fn write_ply(path: &Path, data: &PlyData<'_>) -> Result<()> {
+    data.check();
+    let header = data.header();
+    let n = data.positions.len();
+    super::atomic::write_atomic(path, |w| {
+        w.write_all(header.as_bytes()).at(path)?;
+        // Blocks are encoded in parallel and written in order, a wave at a time, so memory
+        // stays bounded and the bytes do not depend on the thread count.
+        let blocks: Vec<usize> = (0..n).step_by(BLOCK).collect();
+        let wave = 4 * rayon::current_num_threads();
+        for starts in blocks.chunks(wave) {
+            let encoded: Vec<Vec<u8>> = starts
+                .par_iter()
+                .map(|&s| {
+                    let mut buf = Vec::new();
+                    data.encode_vertices(s..(s + BLOCK).min(n), &mut buf);
+                    buf
+                })
+                .collect();
+            for b in &encoded {
+                w.write_all(b).at(path)?;
+            }
+        }
+        if let Some(faces) = data.faces {
+            let mut rec = [0u8; 13];
+            rec[0] = 3;
+            for f in faces {
+                for (k, &v) in f.iter().enumerate() {
+                    rec[1 + 4 * k..5 + 4 * k].copy_from_slice(&(v as i32).to_le_bytes());
+                }
+                w.write_all(&rec).at(path)?;
+            }
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,228 @@
+//! The checks every reader applies before a cloud reaches stage `ingest`, and the duplicate
+//! search `ingest` runs on the result.
+//!
+//! The medial kernel (paper §4.1) divides by `|p_j − p_i|` and by `n·u`: one NaN coordinate
+//! or a zero normal poisons every pair it takes part in, and coincident points have no
+//! bisecting plane at all. So bad values are rejected here with the element that holds them,
+//! and coincident points are found once, up front ([`find_duplicates`]).
+//!
+//! Header/body agreement (truncated bodies, trailing bytes, too few or too many ascii lines)
+//! is checked by each reader while it decodes, since only it knows the layout.
+
+use std::path::Path;
+
+use rayon::prelude::*;
+
+use crate::data::Vec3;
+use crate::error::{Error, Result};
+
+/// An error unless the cloud has at least one point. `location` and `detail` say where and why
+/// the reader found none (e.g. `header`, `element vertex 0`).
+pub(crate) fn non_empty(path: &Path, count: usize, location: &str, detail: &str) -> Result<()> {
+    if count == 0 {
+        return Err(Error::input(
+            path,
+            location,
+            format!("the cloud has no points ({detail})"),
+        ));
+    }
+    Ok(())
+}
+
+/// Check that every coordinate is finite, and that every normal is finite and non-zero; then
+/// normalise the normals to unit length. `locate(i)` names element `i` in error messages
+/// (`vertex 17`, `line 12`); it is only called on the first bad element, the lowest index.
+pub(crate) fn check_points<F>(
+    path: &Path,
+    positions: &[Vec3],
+    normals: Option<&mut [Vec3]>,
+    locate: F,
+) -> Result<()>
+where
+    F: Fn(usize) -> String,
+{
+    if let Some(i) = positions.par_iter().position_first(|p| !all_finite(p)) {
+        return Err(Error::input(
+            path,
+            locate(i),
+            describe_bad("coordinate", "", &positions[i]),
+        ));
+    }
+    let Some(normals) = normals else {
+        return Ok(());
+    };
+    assert_eq!(normals.len(), positions.len(), "one normal per position");
+    if let Some(i) = normals.par_iter().position_first(|n| !all_finite(n)) {
+        return Err(Error::input(
+            path,
+            locate(i),
+            describe_bad("normal", "n", &normals[i]),
+        ));
+    }
+    if let Some(i) = normals.par_iter().position_first(|n| *n == [0.0; 3]) {
+        return Err(Error::input(path, locate(i), "zero-length normal"));
+    }
+    normals.par_iter_mut().for_each(|n| *n = unit(*n));
+    Ok(())
+}
+
+fn all_finite(p: &Vec3) -> bool {
+    p.iter().all(|c| c.is_finite())
+}
+
+/// `coordinate y is NaN`, `normal nz is +inf` for the first non-finite component of `v`.
+fn describe_bad(what: &str, prefix: &str, v: &Vec3) -> String {
+    let k = v.iter().position(|c| !c.is_finite()).unwrap_or(0);
+    let value = if v[k].is_nan() {
+        "NaN"
+    } else if v[k] > 0.0 {
+        "+inf"
+    } else {
+        "-inf"
+    };
+    format!("{what} {prefix}{} is {value}", ["x", "y", "z"][k])
+}
+
+/// `n / |n|` for finite non-zero `n`, scaled first by the largest component so that neither
+/// tiny (subnormal) nor huge components overflow or underflow the squared length.
+fn unit(n: Vec3) -> Vec3 {
+    let m = n[0].abs().max(n[1].abs()).max(n[2].abs());
+    let s = [n[0] / m, n[1] / m, n[2] / m];
+    let len = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
+    [s[0] / len, s[1] / len, s[2] / len]
+}
+
+/// Exactly coincident positions: every `(first, dup)` where `dup` repeats the position of the
+/// earlier index `first` (the lowest index holding that position), ordered by `dup`. `-0.0`
+/// and `0.0` count as equal. Positions are expected to be finite (the readers guarantee it).
+///
+/// O(n log n): an index array sorted by the coordinates' bit patterns, then one scan.
+///
+/// # Panics
+/// When there are more than `u32::MAX` positions (point indices are `u32` throughout).
+pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
+    assert!(
+        positions.len() <= u32::MAX as usize,
+        "point indices must fit in u32"
+    );
+    // `+ 0.0` turns -0.0 into +0.0, so that the bit patterns agree exactly when `==` does.
+    let key = |i: u32| {
+        let p = positions[i as usize];
+        (
+            (p[0] + 0.0).to_bits(),
+            (p[1] + 0.0).to_bits(),
+            (p[2] + 0.0).to_bits(),
+        )
+    };
+    let mut order: Vec<u32> = (0..positions.len() as u32).collect();
+    // The index is part of the key: a total order, so the result does not depend on rayon.
+    order.par_sort_unstable_by_key(|&i| (key(i), i));
+    let mut out = Vec::new();
+    let mut group = 0;
+    for j in 1..order.len() {
+        if key(order[j]) == key(order[group]) {
+            out.push((order[group], order[j]));
+        } else {
+            group = j;
+        }
+    }
+    out.par_sort_unstable_by_key(|&(_, dup)| dup);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn brute_duplicates(p: &[Vec3]) -> Vec<(u32, u32)> {
+        let mut out = Vec::new();
+        for j in 0..p.len() {
+            if let Some(i) = (0..j).find(|&i| p[i] == p[j]) {
+                out.push((i as u32, j as u32));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn duplicates_match_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for round in 0..50 {
+            let n = rng.random_range(0..200);
+            // Few distinct values per coordinate so that exact coincidences are common; signed
+            // zeros to check that -0.0 == 0.0 is honoured.
+            let vals = [0.0, -0.0, 1.0, 2.5, -1e300];
+            let p: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    let mut c = [0.0; 3];
+                    for v in &mut c {
+                        *v = vals[rng.random_range(0..if round % 2 == 0 { 2 } else { 5 })];
+                    }
+                    c
+                })
+                .collect();
+            assert_eq!(find_duplicates(&p), brute_duplicates(&p), "round {round}");
+        }
+    }
+
+    #[test]
+    fn no_duplicates_in_distinct_points() {
+        let p: Vec<Vec3> = (0..100).map(|i| [i as f64, 0.0, 0.0]).collect();
+        assert!(find_duplicates(&p).is_empty());
+        assert!(find_duplicates(&[]).is_empty());
+    }
+
+    #[test]
+    fn nan_coordinate_names_element_and_axis() {
+        let mut p = vec![[0.0; 3]; 20];
+        p[17][1] = f64::NAN;
+        p[18][0] = f64::INFINITY;
+        let err =
+            check_points(Path::new("a.ply"), &p, None, |i| format!("vertex {i}")).unwrap_err();
+        assert_eq!(err.to_string(), "a.ply: vertex 17: coordinate y is NaN");
+        p[17][1] = 0.0;
+        let err =
+            check_points(Path::new("a.ply"), &p, None, |i| format!("vertex {i}")).unwrap_err();
+        assert_eq!(err.to_string(), "a.ply: vertex 18: coordinate x is +inf");
+    }
+
+    #[test]
+    fn bad_normals_are_rejected_and_good_ones_normalised() {
+        let p = vec![[0.0; 3]; 5];
+        let mut n = vec![[0.0, 0.0, 2.0]; 5];
+        n[3] = [0.0, 0.0, 0.0];
+        let loc = |i: usize| format!("vertex {i}");
+        let err = check_points(Path::new("a.ply"), &p, Some(&mut n), loc).unwrap_err();
+        assert_eq!(err.to_string(), "a.ply: vertex 3: zero-length normal");
+        n[3] = [0.0, f64::NAN, 0.0];
+        let err = check_points(Path::new("a.ply"), &p, Some(&mut n), loc).unwrap_err();
+        assert_eq!(err.to_string(), "a.ply: vertex 3: normal ny is NaN");
+        n[3] = [1e-310, 0.0, -1e-310];
+        n[4] = [1e300, 1e300, 0.0];
+        check_points(Path::new("a.ply"), &p, Some(&mut n), loc).unwrap();
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        assert_eq!(n[0], [0.0, 0.0, 1.0]);
+        assert!(
+            (n[3][0] - h).abs() < 1e-15 && (n[3][2] + h).abs() < 1e-15,
+            "{:?}",
+            n[3]
+        );
+        assert!(
+            (n[4][0] - h).abs() < 1e-15 && (n[4][1] - h).abs() < 1e-15,
+            "{:?}",
+            n[4]
+        );
+    }
+
+    #[test]
+    fn empty_cloud_is_rejected() {
+        let err = non_empty(Path::new("e.xyz"), 0, "end of file", "only comments").unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "e.xyz: end of file: the cloud has no points (only comments)"
+        );
+        non_empty(Path::new("e.xyz"), 1, "x", "y").unwrap();
+    }
+}
