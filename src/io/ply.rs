@@ -15,7 +15,9 @@
 //!
 //! The body must hold exactly what the header declares: a short body, trailing bytes, or in
 //! ascii too few or too many lines are errors. ascii records are one per line (what every
-//! writer produces); blank lines are tolerated only after the last element.
+//! writer produces); blank lines are tolerated only after the last element. ascii values are
+//! taken at the precision they are written (parsed as `f64`), whatever type the header
+//! declares: a `float` column written with nine digits keeps them.
 //!
 //! **Writer.** [`write_ply`] always writes `binary_little_endian`, atomically, with the
 //! property order `x y z nx ny nz <scalars> <ints> red green blue` and an optional triangle
@@ -148,6 +150,16 @@ impl Element {
             .map(|p| match p.kind {
                 Kind::Scalar(s) => Some(s.size()),
                 Kind::List(..) => None,
+            })
+            .sum()
+    }
+
+    /// The smallest a record can be: lists may be empty but still hold their count.
+    fn min_size(&self) -> usize {
+        self.props
+            .iter()
+            .map(|p| match p.kind {
+                Kind::Scalar(s) | Kind::List(s, _) => s.size(),
             })
             .sum()
     }
@@ -663,7 +675,7 @@ fn decode_variable<const BE: bool>(
     el: &Element,
     plan: &Plan,
 ) -> Result<(Columns, usize)> {
-    let cap = (el.count as usize).min(bytes.len() - pos);
+    let cap = (el.count as usize).min((bytes.len() - pos) / el.min_size().max(1));
     let mut cols = Columns::with_capacity(plan, cap);
     let mut row = vec![0.0; el.props.len()];
     for r in 0..el.count {
@@ -808,8 +820,10 @@ fn decode_ascii(
     for (i, el) in h.elements.iter().enumerate() {
         let is_vertex = i == h.vertex;
         let first = line + 1;
-        // Each vertex line holds at least "0 0 0": bounds the allocation by the file size.
-        let mut cols = Columns::with_capacity(plan, (el.count as usize).min(body.len() / 6 + 1));
+        // Each value takes at least two bytes ("0 "): bounds the allocation by the file size
+        // when the declared count is a lie.
+        let cap = (el.count as usize).min(body.len() / (2 * el.props.len().max(1)) + 1);
+        let mut cols = Columns::with_capacity(plan, if is_vertex { cap } else { 0 });
         let mut row = vec![0.0; el.props.len()];
         for r in 0..el.count {
             let Some(text) = lines.next() else {
@@ -1072,4 +1086,797 @@ pub fn write_ply(path: &Path, data: &PlyData<'_>) -> Result<()> {
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::point_set::sub;
+    use crate::data::Aabb;
+    use crate::io::{read_cloud, Cloud};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use std::path::PathBuf;
+
+    // -- a small independent encoder for test files in every encoding -------------------
+
+    #[derive(Clone, Debug)]
+    enum TProp {
+        S(Scalar, &'static str),
+        L(Scalar, Scalar, &'static str),
+    }
+
+    /// An element with rows of values: one `Vec<f64>` per property (a scalar has one value).
+    #[derive(Clone, Debug)]
+    struct TElem {
+        name: &'static str,
+        props: Vec<TProp>,
+        rows: Vec<Vec<Vec<f64>>>,
+    }
+
+    fn type_name(s: Scalar, alias: bool) -> &'static str {
+        match (s, alias) {
+            (Scalar::I8, false) => "char",
+            (Scalar::U8, false) => "uchar",
+            (Scalar::I16, false) => "short",
+            (Scalar::U16, false) => "ushort",
+            (Scalar::I32, false) => "int",
+            (Scalar::U32, false) => "uint",
+            (Scalar::F32, false) => "float",
+            (Scalar::F64, false) => "double",
+            (Scalar::I8, true) => "int8",
+            (Scalar::U8, true) => "uint8",
+            (Scalar::I16, true) => "int16",
+            (Scalar::U16, true) => "uint16",
+            (Scalar::I32, true) => "int32",
+            (Scalar::U32, true) => "uint32",
+            (Scalar::F32, true) => "float32",
+            (Scalar::F64, true) => "float64",
+        }
+    }
+
+    fn put(out: &mut Vec<u8>, enc: Encoding, s: Scalar, v: f64) {
+        macro_rules! bin {
+            ($x:expr) => {
+                out.extend_from_slice(&if enc == Encoding::Be {
+                    $x.to_be_bytes()
+                } else {
+                    $x.to_le_bytes()
+                })
+            };
+        }
+        match enc {
+            Encoding::Ascii => {
+                let t = match s {
+                    // The f64 text of the (f32-exact) value: ascii values are read as written.
+                    Scalar::F32 | Scalar::F64 => format!("{v}"),
+                    _ => format!("{}", v as i64),
+                };
+                out.extend_from_slice(t.as_bytes());
+                out.push(b' ');
+            }
+            _ => match s {
+                Scalar::I8 => bin!(v as i8),
+                Scalar::U8 => bin!(v as u8),
+                Scalar::I16 => bin!(v as i16),
+                Scalar::U16 => bin!(v as u16),
+                Scalar::I32 => bin!(v as i32),
+                Scalar::U32 => bin!(v as u32),
+                Scalar::F32 => bin!(v as f32),
+                Scalar::F64 => bin!(v),
+            },
+        }
+    }
+
+    fn encode(enc: Encoding, elems: &[TElem], alias: bool) -> Vec<u8> {
+        let mut out = format!("ply\nformat {} 1.0\ncomment test file\n", enc.name()).into_bytes();
+        for e in elems {
+            out.extend_from_slice(format!("element {} {}\n", e.name, e.rows.len()).as_bytes());
+            for p in &e.props {
+                let line = match p {
+                    TProp::S(s, n) => format!("property {} {n}\n", type_name(*s, alias)),
+                    TProp::L(c, i, n) => format!(
+                        "property list {} {} {n}\n",
+                        type_name(*c, alias),
+                        type_name(*i, !alias)
+                    ),
+                };
+                out.extend_from_slice(line.as_bytes());
+            }
+        }
+        out.extend_from_slice(b"end_header\n");
+        for e in elems {
+            for row in &e.rows {
+                for (p, vals) in e.props.iter().zip(row) {
+                    match p {
+                        TProp::S(s, _) => put(&mut out, enc, *s, vals[0]),
+                        TProp::L(c, i, _) => {
+                            put(&mut out, enc, *c, vals.len() as f64);
+                            for &v in vals {
+                                put(&mut out, enc, *i, v);
+                            }
+                        }
+                    }
+                }
+                if enc == Encoding::Ascii {
+                    out.pop();
+                    out.push(b'\n');
+                }
+            }
+        }
+        out
+    }
+
+    /// A random value of type `s`, exactly representable in it.
+    fn value(rng: &mut ChaCha8Rng, s: Scalar) -> f64 {
+        match s {
+            Scalar::I8 => rng.random_range(-128..=127) as f64,
+            Scalar::U8 => rng.random_range(0..=255) as f64,
+            Scalar::I16 => rng.random_range(-32768..=32767) as f64,
+            Scalar::U16 => rng.random_range(0..=65535) as f64,
+            Scalar::I32 => rng.random_range(i32::MIN..=i32::MAX) as f64,
+            Scalar::U32 => rng.random_range(0..=u32::MAX) as f64,
+            Scalar::F32 => rng.random_range(-1e3f32..1e3) as f64,
+            Scalar::F64 => rng.random_range(-1e6..1e6),
+        }
+    }
+
+    fn faces(rng: &mut ChaCha8Rng, n: usize, count: Scalar) -> TElem {
+        TElem {
+            name: "face",
+            props: vec![
+                TProp::L(count, Scalar::I32, "vertex_indices"),
+                TProp::S(Scalar::U8, "flags"),
+            ],
+            rows: (0..n)
+                .map(|_| {
+                    let len = rng.random_range(0..6);
+                    vec![
+                        (0..len).map(|_| rng.random_range(0..100) as f64).collect(),
+                        vec![1.0],
+                    ]
+                })
+                .collect(),
+        }
+    }
+
+    /// What a test vertex element should read back as.
+    struct Expect {
+        positions: Vec<Vec3>,
+        normals: Option<Vec<Vec3>>,
+        scalars: Vec<(String, Vec<f32>)>,
+        properties: Vec<String>,
+    }
+
+    /// A random vertex element: x y z of type `xyz`, optional normals, extra scalar properties
+    /// of every type and (when `list`) a list property, in a random order.
+    fn vertices(
+        rng: &mut ChaCha8Rng,
+        n: usize,
+        xyz: Scalar,
+        normals: bool,
+        list: bool,
+    ) -> (TElem, Expect) {
+        let mut props = vec![TProp::S(xyz, "x"), TProp::S(xyz, "y"), TProp::S(xyz, "z")];
+        if normals {
+            props.extend([
+                TProp::S(Scalar::F32, "nx"),
+                TProp::S(Scalar::F32, "ny"),
+                TProp::S(Scalar::F32, "nz"),
+            ]);
+        }
+        let extras = [
+            (Scalar::I8, "e_char"),
+            (Scalar::U8, "red"),
+            (Scalar::I16, "e_short"),
+            (Scalar::U16, "e_ushort"),
+            (Scalar::I32, "e_int"),
+            (Scalar::U32, "e_uint"),
+            (Scalar::F32, "e_float"),
+            (Scalar::F64, "e_double"),
+        ];
+        props.extend(extras.iter().map(|&(s, n)| TProp::S(s, n)));
+        if list {
+            props.push(TProp::L(Scalar::U16, Scalar::F64, "e_list"));
+        }
+        // Fisher-Yates with our seeded RNG.
+        for i in (1..props.len()).rev() {
+            props.swap(i, rng.random_range(0..=i));
+        }
+        let rows: Vec<Vec<Vec<f64>>> = (0..n)
+            .map(|_| {
+                props
+                    .iter()
+                    .map(|p| match p {
+                        TProp::S(_, name) if name.starts_with('n') => {
+                            // Normal components, never all zero: at least 0.1 in magnitude.
+                            let v: f32 = rng.random_range(0.1..1.0);
+                            vec![if rng.random_bool(0.5) {
+                                v as f64
+                            } else {
+                                -v as f64
+                            }]
+                        }
+                        TProp::S(s, _) => vec![value(rng, *s)],
+                        TProp::L(_, i, _) => (0..rng.random_range(0..4))
+                            .map(|_| value(rng, *i))
+                            .collect(),
+                    })
+                    .collect()
+            })
+            .collect();
+        let idx = |name: &str| {
+            props
+                .iter()
+                .position(|p| matches!(p, TProp::S(_, n) if *n == name))
+                .unwrap()
+        };
+        let (x, y, z) = (idx("x"), idx("y"), idx("z"));
+        let positions = rows.iter().map(|r| [r[x][0], r[y][0], r[z][0]]).collect();
+        let normals = normals.then(|| {
+            let (a, b, c) = (idx("nx"), idx("ny"), idx("nz"));
+            rows.iter()
+                .map(|r| {
+                    let v = [r[a][0], r[b][0], r[c][0]];
+                    let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    [v[0] / l, v[1] / l, v[2] / l]
+                })
+                .collect()
+        });
+        let scalars = props
+            .iter()
+            .enumerate()
+            .filter_map(|(k, p)| match p {
+                TProp::S(_, name) if !["x", "y", "z", "nx", "ny", "nz"].contains(name) => Some((
+                    name.to_string(),
+                    rows.iter().map(|r| r[k][0] as f32).collect(),
+                )),
+                _ => None,
+            })
+            .collect();
+        let properties = props
+            .iter()
+            .map(|p| match p {
+                TProp::S(_, n) | TProp::L(_, _, n) => n.to_string(),
+            })
+            .collect();
+        let el = TElem {
+            name: "vertex",
+            props,
+            rows,
+        };
+        (
+            el,
+            Expect {
+                positions,
+                normals,
+                scalars,
+                properties,
+            },
+        )
+    }
+
+    fn check(c: &Cloud, e: &Expect, what: &str) {
+        assert_eq!(c.info.count, e.positions.len(), "{what}");
+        let origin = Aabb::of(&e.positions).unwrap().centre();
+        assert_eq!(c.points.origin, origin, "{what}");
+        for (i, p) in e.positions.iter().enumerate() {
+            assert_eq!(c.points.positions[i], sub(*p, origin), "{what}: vertex {i}");
+        }
+        match (&c.points.normals, &e.normals) {
+            (None, None) => {}
+            (Some(got), Some(want)) => {
+                for (i, (g, w)) in got.iter().zip(want).enumerate() {
+                    for k in 0..3 {
+                        assert!(
+                            (g[k] - w[k]).abs() < 1e-15,
+                            "{what}: normal {i}: {g:?} vs {w:?}"
+                        );
+                    }
+                }
+            }
+            _ => panic!("{what}: normals presence differs"),
+        }
+        assert_eq!(c.info.has_normals, e.normals.is_some());
+        assert_eq!(c.scalars, e.scalars, "{what}");
+        assert_eq!(c.info.properties, e.properties, "{what}");
+        assert!(c.info.header.as_deref().unwrap().ends_with("end_header\n"));
+    }
+
+    fn write_tmp(dir: &tempfile::TempDir, name: &str, bytes: &[u8]) -> PathBuf {
+        let f = dir.path().join(name);
+        std::fs::write(&f, bytes).unwrap();
+        f
+    }
+
+    #[test]
+    fn every_encoding_round_trips() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut case = 0;
+        for enc in [Encoding::Ascii, Encoding::Le, Encoding::Be] {
+            for xyz in [Scalar::F32, Scalar::F64] {
+                for normals in [false, true] {
+                    // 0: vertices only; 1: faces after; 2: faces and a fixed element before;
+                    // 3: a list property inside the vertex element, faces after.
+                    for layout in 0..4 {
+                        case += 1;
+                        let n = rng.random_range(1..60);
+                        let (v, e) = vertices(&mut rng, n, xyz, normals, layout == 3);
+                        let material = TElem {
+                            name: "material",
+                            props: vec![TProp::S(Scalar::U8, "r"), TProp::S(Scalar::F32, "shine")],
+                            rows: vec![vec![vec![3.0], vec![0.5]]; 2],
+                        };
+                        let elems = match layout {
+                            0 => vec![v],
+                            1 | 3 => vec![v, faces(&mut rng, 7, Scalar::U8)],
+                            _ => vec![material, faces(&mut rng, 5, Scalar::I32), v],
+                        };
+                        let bytes = encode(enc, &elems, case % 2 == 0);
+                        let what =
+                            format!("{} {xyz:?} normals={normals} layout={layout}", enc.name());
+                        let f = write_tmp(&dir, &format!("c{case}.ply"), &bytes);
+                        let c = read_cloud(&f).unwrap_or_else(|err| panic!("{what}: {err}"));
+                        check(&c, &e, &what);
+                        assert_eq!(c.info.format, format!("PLY {}", enc.name()));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn many_blocks_decode_in_parallel_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let n = 3 * BLOCK + 17;
+        for enc in [Encoding::Le, Encoding::Be] {
+            let (v, e) = vertices(&mut rng, n, Scalar::F32, true, false);
+            let f = write_tmp(&dir, "big.ply", &encode(enc, &[v], false));
+            check(&read_cloud(&f).unwrap(), &e, enc.name());
+        }
+    }
+
+    #[test]
+    fn crlf_ascii_fixture_with_faces_before_vertices() {
+        let c = read_cloud(&fixture("good_ascii_crlf.ply")).unwrap();
+        let abs: Vec<Vec3> = (0..c.info.count).map(|i| c.points.absolute(i)).collect();
+        assert_eq!(abs, vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.5]]);
+        assert_eq!(
+            c.scalars,
+            vec![("quality".to_string(), vec![7.0, 8.0, 9.0])]
+        );
+        assert_eq!(c.info.properties, ["x", "y", "z", "quality"]);
+    }
+
+    // -- malformed input --------------------------------------------------------------
+
+    fn fixture(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data")
+            .join(name)
+    }
+
+    /// The error for fixture `name`, checked to name the file and `location`.
+    fn fixture_error(name: &str, location: &str, reason: &str) {
+        let err = read_cloud(&fixture(name)).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains(name), "{msg}");
+        assert!(
+            msg.contains(&format!(": {location}: ")),
+            "{name}: want location `{location}` in: {msg}"
+        );
+        assert!(msg.contains(reason), "{name}: want `{reason}` in: {msg}");
+    }
+
+    #[test]
+    fn malformed_fixtures_are_reported_where_they_are() {
+        fixture_error("bad_magic.ply", "line 1", "not a PLY file");
+        fixture_error(
+            "bad_no_end_header.ply",
+            "line 7",
+            "end of file inside the header",
+        );
+        fixture_error("bad_type.ply", "line 4", "unknown property type `flaot`");
+        fixture_error(
+            "bad_missing_y.ply",
+            "line 4",
+            "element `vertex` has no property `y`",
+        );
+        fixture_error(
+            "bad_partial_normals.ply",
+            "line 3",
+            "normal component(s) nx ny but not all",
+        );
+        fixture_error("bad_nan.ply", "vertex 2 (line 10)", "coordinate y is NaN");
+        fixture_error(
+            "bad_zero_normal.ply",
+            "vertex 1 (line 14)",
+            "zero-length normal",
+        );
+        fixture_error("bad_empty.ply", "header", "the cloud has no points");
+        fixture_error(
+            "bad_ascii_short.ply",
+            "line 11",
+            "unexpected end of file: header declares 4 `vertex` elements but the file ends after 3",
+        );
+        fixture_error(
+            "bad_ascii_long.ply",
+            "line 10",
+            "extra data after the last element",
+        );
+        fixture_error(
+            "bad_ascii_token.ply",
+            "line 9",
+            "`vertex` 1: `abc` is not a number (property `y`)",
+        );
+        fixture_error(
+            "bad_ascii_few_values.ply",
+            "line 9",
+            "too few values (property `z` is missing)",
+        );
+        let err = read_cloud(&fixture("bad_format.ply")).unwrap_err();
+        assert!(matches!(err, Error::UnsupportedFormat { .. }), "{err}");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("bad_format.ply") && msg.contains("line 2: PLY encoding"),
+            "{msg}"
+        );
+    }
+
+    fn xyz_elem(n: usize) -> TElem {
+        TElem {
+            name: "vertex",
+            props: vec![
+                TProp::S(Scalar::F32, "x"),
+                TProp::S(Scalar::F32, "y"),
+                TProp::S(Scalar::F32, "z"),
+            ],
+            rows: (0..n)
+                .map(|i| vec![vec![i as f64], vec![1.0], vec![2.0]])
+                .collect(),
+        }
+    }
+
+    fn err_of(bytes: &[u8]) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let f = write_tmp(&dir, "gen.ply", bytes);
+        let msg = read_cloud(&f).unwrap_err().to_string();
+        assert!(msg.contains("gen.ply"), "{msg}");
+        msg
+    }
+
+    #[test]
+    fn truncated_binary_vertex_body() {
+        for enc in [Encoding::Le, Encoding::Be] {
+            let bytes = encode(enc, &[xyz_elem(1000)], false);
+            let msg = err_of(&bytes[..bytes.len() - 10]);
+            assert!(
+                msg.contains(": vertex 999: truncated: header declares 1000 vertices (12000 bytes of body) but the file holds 11990"),
+                "{msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn truncated_face_list_after_vertices() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let bytes = encode(
+            Encoding::Le,
+            &[xyz_elem(10), faces(&mut rng, 20, Scalar::U8)],
+            false,
+        );
+        let msg = err_of(&bytes[..bytes.len() - 2]);
+        assert!(
+            msg.contains(": face 19 (byte ")
+                && msg.contains("truncated: header declares 20 `face` elements"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn trailing_bytes_are_rejected() {
+        let mut bytes = encode(Encoding::Le, &[xyz_elem(10)], false);
+        let end = bytes.len();
+        bytes.extend_from_slice(&[0; 5]);
+        let msg = err_of(&bytes);
+        assert!(
+            msg.contains(&format!(
+                ": byte {end}: 5 unexpected bytes after the last element `vertex`"
+            )),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn negative_list_count_is_rejected() {
+        let f = TElem {
+            name: "face",
+            props: vec![TProp::L(Scalar::I8, Scalar::I32, "vertex_indices")],
+            rows: vec![vec![vec![]]],
+        };
+        let mut bytes = encode(Encoding::Le, &[xyz_elem(2), f], false);
+        *bytes.last_mut().unwrap() = 0xff; // count -1
+        let msg = err_of(&bytes);
+        assert!(
+            msg.contains(": face 0 (byte ") && msg.contains("negative length -1"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn nan_in_binary_names_vertex_and_byte() {
+        let mut v = xyz_elem(5);
+        v.rows[3][2] = vec![f64::NAN];
+        let bytes = encode(Encoding::Be, &[v], false);
+        let start = bytes.len() - 60;
+        let msg = err_of(&bytes);
+        assert!(
+            msg.contains(&format!(
+                ": vertex 3 (byte {}): coordinate z is NaN",
+                start + 36
+            )),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn huge_declared_counts_fail_cleanly() {
+        for enc in [Encoding::Ascii, Encoding::Le] {
+            let bytes = encode(enc, &[xyz_elem(3)], false);
+            let text =
+                String::from_utf8_lossy(&bytes).replace("vertex 3", "vertex 18446744073709551615");
+            let msg = err_of(text.as_bytes());
+            assert!(
+                msg.contains("truncated") || msg.contains("unexpected end of file"),
+                "{msg}"
+            );
+        }
+    }
+
+    #[test]
+    fn header_errors() {
+        let base = "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n";
+        let cases = [
+            (
+                base.replace("format ascii 1.0\n", ""),
+                "header: no `format` line",
+            ),
+            (base.replace("1.0", "2.0"), "line 2: PLY version `2.0`"),
+            (
+                base.replace("vertex 1", "vertex -1"),
+                "line 3: element count `-1` is not a number",
+            ),
+            (
+                base.replace("property float z", "property float z\nproperty float z"),
+                "line 7: element `vertex` declares property `z` twice",
+            ),
+            (
+                base.replace("element vertex 1\n", "property float w\nelement vertex 1\n"),
+                "line 3: `property` before any `element`",
+            ),
+            (
+                base.replace("property float z", "property list uchar float z"),
+                "line 3: vertex property `z` is a list",
+            ),
+            (
+                base.replace("property float z", "property list float int z"),
+                "line 6: list count type must be an integer",
+            ),
+            (
+                base.replace("property float z", "property list uchar z"),
+                "line 6: malformed `property` line",
+            ),
+            (
+                base.replace("comment", "")
+                    .replace("end_header", "elem x 1\nend_header"),
+                "line 7: unexpected header line `elem ...`",
+            ),
+            (
+                base.replace("element vertex 1", "element point 1"),
+                "header: no `vertex` element",
+            ),
+            (
+                base.replace(
+                    "end_header",
+                    "element vertex 1\nproperty float x\nend_header",
+                ),
+                "line 7: second `vertex` element",
+            ),
+            (
+                base.replace("end_header", "element nothing 4\nend_header"),
+                "line 7: element `nothing` has 4 records but no properties",
+            ),
+        ];
+        for (text, want) in cases {
+            let msg = err_of(text.as_bytes());
+            assert!(msg.contains(want), "want `{want}` in: {msg}");
+        }
+    }
+
+    // -- writer -------------------------------------------------------------------------
+
+    #[test]
+    fn writer_header_is_standard() {
+        let p = [[0.0; 3]; 2];
+        let n = [[0.0, 0.0, 1.0]; 2];
+        let d = [1.5f32, 2.0];
+        let l = [1, 2];
+        let c = [[1, 2, 3], [4, 5, 6]];
+        let f = [[0, 1, 1]];
+        let data = PlyData {
+            positions: &p,
+            double: true,
+            normals: Some(&n),
+            scalars: vec![("scalar_distance", &d)],
+            ints: vec![("label", &l)],
+            colors: Some(&c),
+            faces: Some(&f),
+            comments: vec!["made by\nmedial-stream".into()],
+        };
+        assert_eq!(
+            data.header(),
+            "ply\nformat binary_little_endian 1.0\ncomment made by medial-stream\n\
+             element vertex 2\nproperty double x\nproperty double y\nproperty double z\n\
+             property float nx\nproperty float ny\nproperty float nz\n\
+             property float scalar_distance\nproperty int label\n\
+             property uchar red\nproperty uchar green\nproperty uchar blue\n\
+             element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        );
+    }
+
+    #[test]
+    fn writer_output_reads_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for (n, double) in [(5, false), (2 * BLOCK + 3, true), (300, true)] {
+            let pos: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    [
+                        rng.random_range(-1e6..1e6),
+                        rng.random_range(0.0..1.0),
+                        rng.random_range(4e6..4.1e6),
+                    ]
+                })
+                .collect();
+            let nor: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    let v = [
+                        rng.random_range(-1.0..1.0),
+                        rng.random_range(-1.0..1.0),
+                        0.5f64,
+                    ];
+                    let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                    [v[0] / l, v[1] / l, v[2] / l]
+                })
+                .collect();
+            let dist: Vec<f32> = (0..n).map(|_| rng.random()).collect();
+            let label: Vec<i32> = (0..n).map(|_| rng.random_range(-5..1000)).collect();
+            let col: Vec<[u8; 3]> = (0..n).map(|_| rng.random()).collect();
+            let tri: Vec<[u32; 3]> = (0..n / 2).map(|_| [0, 1, (n - 1) as u32]).collect();
+            let data = PlyData {
+                positions: &pos,
+                double,
+                normals: Some(&nor),
+                scalars: vec![("scalar_distance", &dist)],
+                ints: vec![("label", &label)],
+                colors: Some(&col),
+                faces: Some(&tri),
+                comments: vec!["test".into()],
+            };
+            let f = dir.path().join("out.ply");
+            write_ply(&f, &data).unwrap();
+            assert!(!crate::io::atomic::temp_path(&f).exists());
+            let c = read_cloud(&f).unwrap();
+            assert_eq!(c.info.count, n);
+            for i in 0..n {
+                let want = if double {
+                    pos[i]
+                } else {
+                    pos[i].map(|v| v as f32 as f64)
+                };
+                let got = c.points.absolute(i);
+                for k in 0..3 {
+                    // absolute() re-adds the origin: one rounding of the sum at most.
+                    assert!(
+                        (got[k] - want[k]).abs() <= 1e-9 * want[k].abs().max(1.0),
+                        "vertex {i}"
+                    );
+                }
+                let g = c.points.normals.as_ref().unwrap()[i];
+                for k in 0..3 {
+                    assert!((g[k] - nor[i][k]).abs() < 1e-6, "normal {i}");
+                }
+            }
+            let names: Vec<&str> = c.scalars.iter().map(|(s, _)| s.as_str()).collect();
+            assert_eq!(names, ["scalar_distance", "label", "red", "green", "blue"]);
+            assert_eq!(c.scalars[0].1, dist);
+            assert_eq!(
+                c.scalars[1].1,
+                label.iter().map(|&v| v as f32).collect::<Vec<_>>()
+            );
+            for k in 0..3 {
+                assert_eq!(
+                    c.scalars[2 + k].1,
+                    col.iter().map(|c| c[k] as f32).collect::<Vec<_>>()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn writer_positions_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = [[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]];
+        let f = dir.path().join("p.ply");
+        write_ply(&f, &PlyData::new(&p)).unwrap();
+        let c = read_cloud(&f).unwrap();
+        assert_eq!(c.info.properties, ["x", "y", "z"]);
+        assert_eq!((0..2).map(|i| c.points.absolute(i)).collect::<Vec<_>>(), p);
+        assert_eq!(
+            std::fs::metadata(&f).unwrap().len(),
+            c.info.header.unwrap().len() as u64 + 24
+        );
+    }
+
+    #[test]
+    #[should_panic(expected = "one value per vertex")]
+    fn writer_asserts_lengths() {
+        let p = [[0.0; 3]; 2];
+        let d = [1.0f32];
+        let data = PlyData {
+            scalars: vec![("s", &d)],
+            ..PlyData::new(&p)
+        };
+        let _ = write_ply(Path::new("/nonexistent/never.ply"), &data);
+    }
+
+    // -- robustness ---------------------------------------------------------------------
+
+    #[test]
+    fn never_panics_on_mutated_or_truncated_files() {
+        use proptest::prelude::*;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let bases: Vec<Vec<u8>> = [Encoding::Ascii, Encoding::Le, Encoding::Be]
+            .into_iter()
+            .map(|enc| {
+                let (v, _) = vertices(&mut rng, 6, Scalar::F32, true, enc == Encoding::Be);
+                let before = faces(&mut rng, 2, Scalar::U16);
+                let after = faces(&mut rng, 3, Scalar::U8);
+                encode(enc, &[before, v, after], false)
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("fuzz.ply");
+        let edit = (
+            any::<prop::sample::Index>(),
+            prop_oneof![
+                any::<u8>(),
+                Just(b'\n'),
+                Just(b' '),
+                Just(b'0'),
+                Just(b'9'),
+                Just(0xff),
+                Just(0),
+            ],
+        );
+        proptest!(ProptestConfig::with_cases(300), |(
+            which in 0..3usize,
+            edits in proptest::collection::vec(edit, 0..6),
+            cut in any::<prop::sample::Index>(),
+            truncate in any::<bool>(),
+        )| {
+            let mut bytes = bases[which].clone();
+            for (at, b) in &edits {
+                let i = at.index(bytes.len());
+                bytes[i] = *b;
+            }
+            if truncate {
+                bytes.truncate(cut.index(bytes.len() + 1));
+            }
+            std::fs::write(&f, &bytes).unwrap();
+            let _ = read_cloud(&f);
+        });
+    }
 }
