@@ -1,1 +1,289 @@
-//! k-nearest-neighbour queries over point sets (kiddo).
+//! k-nearest-neighbour and radius queries over point sets: a thin wrapper over kiddo's
+//! [`ImmutableKdTree`], used by the `normals` stage (PCA neighbourhoods, the orientation
+//! graph of Hoppe et al. 1992), by `sample` (farthest point sampling, carry-back to the
+//! nearest working point) and by later stages.
+//!
+//! What the wrapper adds to kiddo is a **deterministic order**: every result is sorted by
+//! squared distance, then by point index, and a k-NN answer is the first `k` of that order
+//! over *all* indexed points, also when several points tie at the k-th distance (kiddo picks
+//! among tied points by tree layout). Distances are recomputed here with
+//! [`dist2`](crate::data::point_set::dist2), so that callers comparing them with their own `dist2` values
+//! (farthest point sampling does) see bit-identical numbers.
+//!
+//! The per-node moments the kernel's emptiness sum needs live in a kd-tree of the kernel stage;
+//! kiddo exposes no per-node data (see CRATES.md).
+
+use std::num::NonZeroUsize;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+use crate::data::point_set::{dist2, Vec3};
+
+/// Relative slack added to the squared radius of kiddo radius queries, so that a point whose
+/// [`dist2`] is exactly on the boundary is never lost to a different rounding inside kiddo.
+/// Results are filtered with our own `dist2` afterwards, so the slack never shows.
+const RADIUS_SLACK: f64 = 1e-12;
+
+/// A static kd-tree over a point set, answering queries in a deterministic order.
+pub struct KnnIndex {
+    /// `None` when there are no points (kiddo does not build empty trees).
+    tree: Option<ImmutableKdTree<f64, 3>>,
+    /// A copy of the indexed points, for exact distances and tie-breaking.
+    points: Vec<Vec3>,
+}
+
+impl std::fmt::Debug for KnnIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("KnnIndex")
+            .field("points", &self.points.len())
+            .finish()
+    }
+}
+
+impl KnnIndex {
+    /// Index `points`; result indices are positions in this slice.
+    ///
+    /// # Panics
+    /// When there are more than `u32::MAX` points, or when kiddo rejects the points
+    /// (non-finite coordinates: ingest rejects those before any stage runs).
+    pub fn build(points: &[Vec3]) -> KnnIndex {
+        assert!(
+            points.len() <= u32::MAX as usize,
+            "KnnIndex holds at most u32::MAX points"
+        );
+        let tree = if points.is_empty() {
+            None
+        } else {
+            Some(
+                ImmutableKdTree::new_from_slice_parallel(points)
+                    .expect("kd-tree construction failed (non-finite coordinates?)"),
+            )
+        };
+        KnnIndex {
+            tree,
+            points: points.to_vec(),
+        }
+    }
+
+    /// Number of indexed points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// True when no point is indexed.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The indexed points.
+    pub fn points(&self) -> &[Vec3] {
+        &self.points
+    }
+
+    /// The `k` nearest indexed points to `q` as `(index, squared distance)`, sorted by
+    /// distance then index (all points when there are fewer than `k`).
+    pub fn knn(&self, q: Vec3, k: usize) -> Vec<(u32, f64)> {
+        let Some(tree) = &self.tree else {
+            return Vec::new();
+        };
+        if k == 0 {
+            return Vec::new();
+        }
+        // One extra neighbour tells whether the k-th distance is tied with a point kiddo
+        // did not return; only then is a radius query needed to break the tie by index.
+        let want = (k + 1).min(self.points.len());
+        let mut out: Vec<(u32, f64)> = tree
+            .query(&q)
+            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(want).expect("want >= 1"))
+            .execute()
+            .into_iter()
+            .map(|r| (r.item, dist2(q, self.points[r.item as usize])))
+            .collect();
+        sort_hits(&mut out);
+        if out.len() > k {
+            if out[k].1 == out[k - 1].1 {
+                out = self.within(q, out[k - 1].1);
+            }
+            out.truncate(k);
+        }
+        out
+    }
+
+    /// The nearest indexed point to `q` and its squared distance (lowest index on ties).
+    ///
+    /// # Panics
+    /// When the index is empty.
+    pub fn nearest(&self, q: Vec3) -> (u32, f64) {
+        *self
+            .knn(q, 1)
+            .first()
+            .expect("nearest() on an empty KnnIndex")
+    }
+
+    /// Every indexed point with squared distance `≤ r2` from `q`, sorted by distance then
+    /// index.
+    pub fn within(&self, q: Vec3, r2: f64) -> Vec<(u32, f64)> {
+        let mut out = Vec::new();
+        self.for_each_within(q, r2, |i, d2| out.push((i, d2)));
+        sort_hits(&mut out);
+        out
+    }
+
+    /// Call `visit(index, squared distance)` for every indexed point with squared distance
+    /// `≤ r2` from `q`, in no particular order (cheaper than [`KnnIndex::within`]).
+    pub fn for_each_within(&self, q: Vec3, r2: f64, mut visit: impl FnMut(u32, f64)) {
+        let Some(tree) = &self.tree else {
+            return;
+        };
+        if r2.is_nan() || r2 < 0.0 {
+            return;
+        }
+        let slack = r2 * (1.0 + RADIUS_SLACK) + f64::MIN_POSITIVE;
+        tree.query(&q)
+            .within::<SquaredEuclidean<f64>>(slack)
+            .unsorted()
+            .visit(|r| {
+                let d2 = dist2(q, self.points[r.item as usize]);
+                if d2 <= r2 {
+                    visit(r.item, d2);
+                }
+            });
+    }
+
+    /// For every indexed point `i`, its `k` nearest *other* indexed points (the order of
+    /// [`KnnIndex::knn`] with `i` itself left out), as a flat row-major `n × k` array.
+    /// Parallel over points; the result does not depend on the thread count.
+    ///
+    /// # Panics
+    /// When `k ≥ n` (there are not `k` other points).
+    pub fn knn_all(&self, k: usize) -> Vec<u32> {
+        let n = self.points.len();
+        assert!(
+            k < n,
+            "knn_all: k = {k} needs at least k + 1 points, have {n}"
+        );
+        let mut out = vec![0u32; n * k];
+        if k == 0 {
+            return out;
+        }
+        out.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
+            let hits = self.knn(self.points[i], k + 1);
+            // `i` is normally among its own k + 1 nearest; it is not when more than k
+            // duplicates of it have lower indices, and then the first k are the answer.
+            let others = hits.iter().filter(|h| h.0 as usize != i).take(k);
+            for (slot, h) in row.iter_mut().zip(others) {
+                *slot = h.0;
+            }
+        });
+        out
+    }
+}
+
+/// `k` nearest other points of every point, flat `n × k` (see [`KnnIndex::knn_all`]).
+///
+/// # Panics
+/// When `k ≥ points.len()`.
+pub fn knn_all(points: &[Vec3], k: usize) -> Vec<u32> {
+    KnnIndex::build(points).knn_all(k)
+}
+
+/// Sort query hits by squared distance, then index.
+fn sort_hits(hits: &mut [(u32, f64)]) {
+    hits.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_cloud(rng: &mut ChaCha8Rng, n: usize, grid: bool) -> Vec<Vec3> {
+        (0..n)
+            .map(|_| {
+                if grid {
+                    // Small integer coordinates: many exact ties and duplicates.
+                    [
+                        rng.random_range(0..5) as f64,
+                        rng.random_range(0..5) as f64,
+                        rng.random_range(0..3) as f64,
+                    ]
+                } else {
+                    [rng.random(), rng.random(), rng.random()]
+                }
+            })
+            .collect()
+    }
+
+    fn scan(points: &[Vec3], q: Vec3) -> Vec<(u32, f64)> {
+        let mut all: Vec<(u32, f64)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (i as u32, dist2(q, *p)))
+            .collect();
+        sort_hits(&mut all);
+        all
+    }
+
+    #[test]
+    fn knn_within_nearest_match_linear_scan() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for round in 0..40 {
+            let grid = round % 2 == 1;
+            let n = rng.random_range(1..300);
+            let points = random_cloud(&mut rng, n, grid);
+            let index = KnnIndex::build(&points);
+            for _ in 0..20 {
+                let q = if rng.random_bool(0.5) {
+                    points[rng.random_range(0..n)]
+                } else {
+                    let c = random_cloud(&mut rng, 1, grid)[0];
+                    [c[0] + 0.5, c[1], c[2] - 0.5]
+                };
+                let truth = scan(&points, q);
+                for k in [1, 2, 5, 16, 40, n + 3] {
+                    let want: Vec<_> = truth.iter().copied().take(k).collect();
+                    assert_eq!(index.knn(q, k), want, "n {n} k {k} grid {grid}");
+                }
+                assert_eq!(index.nearest(q), truth[0]);
+                let r2 = truth[truth.len() / 2].1;
+                let want: Vec<_> = truth.iter().copied().filter(|h| h.1 <= r2).collect();
+                assert_eq!(index.within(q, r2), want);
+            }
+        }
+    }
+
+    #[test]
+    fn knn_all_excludes_self_and_matches_scan() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for round in 0..10 {
+            let points = random_cloud(&mut rng, 200, round % 2 == 0);
+            let k = 7;
+            let got = knn_all(&points, k);
+            for (i, p) in points.iter().enumerate() {
+                let want: Vec<u32> = scan(&points, *p)
+                    .into_iter()
+                    .filter(|h| h.0 as usize != i)
+                    .take(k)
+                    .map(|h| h.0)
+                    .collect();
+                assert_eq!(&got[i * k..(i + 1) * k], &want[..], "point {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn many_duplicates_and_empty_index() {
+        let points = vec![[1.0, 2.0, 3.0]; 100];
+        let index = KnnIndex::build(&points);
+        let want: Vec<(u32, f64)> = (0..10).map(|i| (i, 0.0)).collect();
+        assert_eq!(index.knn([1.0, 2.0, 3.0], 10), want);
+        let rows = index.knn_all(3);
+        assert_eq!(&rows[0..3], &[1, 2, 3]);
+        assert_eq!(&rows[50 * 3..51 * 3], &[0, 1, 2]);
+        let empty = KnnIndex::build(&[]);
+        assert!(empty.knn([0.0; 3], 3).is_empty());
+        assert!(empty.within([0.0; 3], 1.0).is_empty());
+    }
+}
