@@ -1,1 +1,647 @@
-//! Stage `sample`.
+//! Stage `sample`: the working set, by farthest point sampling (FPS).
+//!
+//! The kernel is quadratic in the number of points, so the paper downsamples its scans by
+//! farthest point sampling (paper §6: "downsampled through farthest point sampling"), and a
+//! job names the working-set size (DESIGN §2 "Working set"). Results computed on the working
+//! set are carried back to every input point through its nearest working point: this stage
+//! also computes that map ([`WorkingSet::assign`]).
+//!
+//! **Exact FPS** ([`farthest_point_sample`]) picks, after a start point, always the point
+//! farthest from all picks so far (lowest index on ties), and yields exactly the order of the
+//! plain O(n·m) algorithm ([`brute_force_fps`]; proven equal in the tests). It keeps each
+//! point's squared distance to its nearest pick. After picking `s`, only points closer to `s`
+//! than their current distance change, and those all lie within the current covering radius
+//! of `s` (`s` was the farthest point), so one radius query on a kd-tree finds them. The
+//! maximum is kept in a max-heap whose outdated entries are skipped when they surface and
+//! swept out when the heap doubles. Each step touches about the points of the new pick's
+//! Voronoi cell: O(n log m) updates in all instead of O(n·m).
+//!
+//! **Pre-binning** (clouds above `sample.prebin_above` points) is an *approximation*: the
+//! cloud is cut into cubic voxels of a size chosen so that about `8·m` voxels are occupied,
+//! each voxel is represented by its point nearest the voxel centre (lowest index on ties),
+//! and exact FPS runs on the representatives. The picks are input points; every input point
+//! lies in the voxel of a representative, so the covering radius over the whole cloud is at
+//! most the representatives' FPS covering radius plus a voxel diagonal `√3·h`. In practice it
+//! stays close to exact FPS (the tests hold it within 2× on a medium cloud). When binning
+//! cannot produce more than `m` representatives, exact FPS runs on the whole cloud.
+//!
+//! The start point is drawn from the job seed (ChaCha8), so the working set depends only on
+//! the points, the size and the seed.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::config::SampleConfig;
+use crate::data::point_set::{dist2, Vec3};
+use crate::data::Aabb;
+use crate::spatial::KnnIndex;
+
+/// The result of farthest point sampling.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fps {
+    /// Picked indices, in pick order.
+    pub order: Vec<u32>,
+    /// `radii[k]`: the covering radius after `k + 1` picks, i.e. the largest distance from
+    /// any point to its nearest pick. Non-increasing.
+    pub radii: Vec<f64>,
+}
+
+/// A point's squared distance to its nearest pick, as a heap entry: larger distance first,
+/// then lower index.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Candidate {
+    d2: f64,
+    index: u32,
+}
+
+impl Eq for Candidate {}
+
+impl Ord for Candidate {
+    fn cmp(&self, other: &Self) -> Ordering {
+        self.d2
+            .total_cmp(&other.d2)
+            .then(other.index.cmp(&self.index))
+    }
+}
+
+impl PartialOrd for Candidate {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+/// Exact farthest point sampling of `min(m, n)` points from `start`, ties broken by lowest
+/// index; the same result as [`brute_force_fps`], in O(n log m) distance updates.
+///
+/// # Panics
+/// When `start` is not a point index (and `m > 0`), or there are more than `u32::MAX` points.
+pub fn farthest_point_sample(points: &[Vec3], m: usize, start: u32) -> Fps {
+    fps_with_heap_limit(points, m, start, (2 * points.len()).max(1024))
+}
+
+/// [`farthest_point_sample`], sweeping outdated heap entries whenever the heap grows beyond
+/// `heap_limit`.
+fn fps_with_heap_limit(points: &[Vec3], m: usize, start: u32, heap_limit: usize) -> Fps {
+    let n = points.len();
+    let m = m.min(n);
+    if m == 0 {
+        return Fps {
+            order: Vec::new(),
+            radii: Vec::new(),
+        };
+    }
+    assert!(
+        (start as usize) < n,
+        "FPS start {start} is not one of the {n} points"
+    );
+    assert!(n <= u32::MAX as usize, "FPS takes at most u32::MAX points");
+    let index = KnnIndex::build(points);
+    let p0 = points[start as usize];
+    let mut dist: Vec<f64> = points.par_iter().map(|&p| dist2(p, p0)).collect();
+    dist[start as usize] = 0.0;
+    let entries: Vec<Candidate> = (0..n as u32)
+        .filter(|&i| i != start)
+        .map(|i| Candidate {
+            d2: dist[i as usize],
+            index: i,
+        })
+        .collect();
+    let mut heap = BinaryHeap::from(entries);
+
+    let mut order = Vec::with_capacity(m);
+    let mut radii = Vec::with_capacity(m);
+    order.push(start);
+    loop {
+        let top = top_current(&mut heap, &dist);
+        radii.push(top.map_or(0.0, |c| c.d2.sqrt()));
+        if order.len() == m {
+            break;
+        }
+        let s = top.expect("fewer picks than points leaves a candidate");
+        heap.pop();
+        order.push(s.index);
+        let ps = points[s.index as usize];
+        dist[s.index as usize] = 0.0;
+        // Every point that gets closer lies within the covering radius (s.d2) of s.
+        index.for_each_within(ps, s.d2, |j, d2| {
+            if d2 < dist[j as usize] {
+                dist[j as usize] = d2;
+                heap.push(Candidate { d2, index: j });
+            }
+        });
+        if heap.len() > heap_limit {
+            heap.retain(|c| c.d2 == dist[c.index as usize]);
+        }
+    }
+    Fps { order, radii }
+}
+
+/// The heap's top once outdated entries are discarded: the unpicked point farthest from the
+/// picks (picked points have no current entry; a current entry's distance equals `dist`,
+/// as distances only ever decrease and an entry is pushed at every decrease).
+fn top_current(heap: &mut BinaryHeap<Candidate>, dist: &[f64]) -> Option<Candidate> {
+    while let Some(&c) = heap.peek() {
+        if c.d2 == dist[c.index as usize] {
+            return Some(c);
+        }
+        heap.pop();
+    }
+    None
+}
+
+/// Plain O(n·m) farthest point sampling, the reference for [`farthest_point_sample`]: same
+/// contract, same results.
+///
+/// # Panics
+/// When `start` is not a point index (and `m > 0`).
+pub fn brute_force_fps(points: &[Vec3], m: usize, start: u32) -> Fps {
+    let n = points.len();
+    let m = m.min(n);
+    let mut order = Vec::with_capacity(m);
+    let mut radii = Vec::with_capacity(m);
+    if m == 0 {
+        return Fps { order, radii };
+    }
+    assert!(
+        (start as usize) < n,
+        "FPS start {start} is not one of the {n} points"
+    );
+    let mut picked = vec![false; n];
+    let mut dist = vec![f64::INFINITY; n];
+    let mut s = start as usize;
+    loop {
+        order.push(s as u32);
+        picked[s] = true;
+        for (d, p) in dist.iter_mut().zip(points) {
+            *d = d.min(dist2(*p, points[s]));
+        }
+        radii.push(dist.iter().fold(0.0f64, |a, &b| a.max(b)).sqrt());
+        if order.len() == m {
+            break;
+        }
+        let mut best: Option<usize> = None;
+        for i in 0..n {
+            if !picked[i] && best.is_none_or(|b| dist[i] > dist[b]) {
+                best = Some(i);
+            }
+        }
+        s = best.expect("fewer picks than points leaves a candidate");
+    }
+    Fps { order, radii }
+}
+
+/// For every point, the index of its nearest point of `working` (lowest index on ties).
+/// Parallel; the result does not depend on the thread count.
+///
+/// # Panics
+/// When `working` is empty and `points` is not.
+pub fn assign_nearest(points: &[Vec3], working: &[Vec3]) -> Vec<u32> {
+    let index = KnnIndex::build(working);
+    points.par_iter().map(|&p| index.nearest(p).0).collect()
+}
+
+/// What the `sample` stage did, for the run report.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SampleReport {
+    /// Points in the input.
+    pub input_points: usize,
+    /// Points in the working set.
+    pub working_points: usize,
+    /// Voxel representatives FPS ran on, when the cloud was pre-binned.
+    pub prebinned: Option<usize>,
+    /// Largest distance from an input point to its nearest working point.
+    pub covering_radius: f64,
+}
+
+/// The working set and the carry-back map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WorkingSet {
+    /// Working points as indices into the input, ascending (input order).
+    pub indices: Vec<u32>,
+    /// For every input point, the position in `indices` of its nearest working point
+    /// (lowest position on ties).
+    pub assign: Vec<u32>,
+    /// What was done.
+    pub report: SampleReport,
+}
+
+/// Choose the working set of `cfg.size` points (every point when the cloud is no larger)
+/// by farthest point sampling from a start drawn from `seed`, pre-binning clouds above
+/// `cfg.prebin_above` points, and map every input point to its nearest working point.
+pub fn run(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
+    let n = points.len();
+    let m = cfg.size.max(1).min(n);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut indices, prebinned) = if m == n {
+        ((0..n as u32).collect::<Vec<_>>(), None)
+    } else if n > cfg.prebin_above {
+        let reps = voxel_representatives(points, 8 * m);
+        if reps.len() > m {
+            let rep_points: Vec<Vec3> = reps.iter().map(|&i| points[i as usize]).collect();
+            let start = rng.random_range(0..reps.len() as u64) as u32;
+            let fps = farthest_point_sample(&rep_points, m, start);
+            let picks = fps.order.iter().map(|&r| reps[r as usize]).collect();
+            (picks, Some(reps.len()))
+        } else {
+            tracing::warn!(
+                representatives = reps.len(),
+                m,
+                "voxel pre-binning gave too few representatives; exact FPS on the whole cloud"
+            );
+            (exact_picks(points, m, &mut rng), None)
+        }
+    } else {
+        (exact_picks(points, m, &mut rng), None)
+    };
+    indices.sort_unstable();
+
+    let working: Vec<Vec3> = indices.iter().map(|&i| points[i as usize]).collect();
+    let assign = if m == n {
+        (0..n as u32).collect()
+    } else {
+        assign_nearest(points, &working)
+    };
+    let covering_radius = assign
+        .par_iter()
+        .zip(points)
+        .map(|(&a, &p)| dist2(p, working[a as usize]))
+        .reduce(|| 0.0, f64::max)
+        .sqrt();
+    let report = SampleReport {
+        input_points: n,
+        working_points: indices.len(),
+        prebinned,
+        covering_radius,
+    };
+    tracing::info!(?report, "working set chosen");
+    WorkingSet {
+        indices,
+        assign,
+        report,
+    }
+}
+
+/// Exact FPS of `m` points of the whole cloud from a seeded start.
+fn exact_picks(points: &[Vec3], m: usize, rng: &mut ChaCha8Rng) -> Vec<u32> {
+    let start = rng.random_range(0..points.len() as u64) as u32;
+    farthest_point_sample(points, m, start).order
+}
+
+/// Cells per axis are capped so that a voxel key packs into 21 bits per axis.
+const MAX_CELLS_PER_AXIS: u64 = (1 << 21) - 1;
+
+/// One representative per occupied voxel (the point nearest the voxel centre, lowest index
+/// on ties), ascending, for a voxel size chosen so that about `target` voxels are occupied.
+fn voxel_representatives(points: &[Vec3], target: usize) -> Vec<u32> {
+    let Some(bbox) = Aabb::of(points) else {
+        return Vec::new();
+    };
+    let h = voxel_size(points, &bbox, target);
+    let mut keyed: Vec<(u64, f64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let (key, centre) = voxel_of(p, &bbox, h);
+            (key, dist2(p, centre), i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut reps: Vec<u32> = keyed
+        .chunk_by(|a, b| a.0 == b.0)
+        .map(|voxel| voxel[0].2)
+        .collect();
+    reps.sort_unstable();
+    reps
+}
+
+/// The voxel key of `p` and the voxel's centre, for cubic voxels of side `h` from the box
+/// corner.
+fn voxel_of(p: Vec3, bbox: &Aabb, h: f64) -> (u64, Vec3) {
+    let mut key = 0u64;
+    let mut centre = [0.0; 3];
+    for a in 0..3 {
+        let cell = (((p[a] - bbox.min[a]) / h).floor().max(0.0) as u64).min(MAX_CELLS_PER_AXIS);
+        key = (key << 21) | cell;
+        centre[a] = bbox.min[a] + (cell as f64 + 0.5) * h;
+    }
+    (key, centre)
+}
+
+/// Number of occupied voxels of side `h`.
+fn occupied_voxels(points: &[Vec3], bbox: &Aabb, h: f64) -> usize {
+    let mut keys: Vec<u64> = points.par_iter().map(|&p| voxel_of(p, bbox, h).0).collect();
+    keys.par_sort_unstable();
+    keys.chunk_by(|a, b| a == b).count()
+}
+
+/// A voxel side giving about `target` occupied voxels (within 10% when the cloud allows),
+/// never fewer than `target / 8` when a finer grid reaches them. The count falls off with
+/// the voxel size like `h^−D`, D the cloud's dimension (2 for a surface scan), so the search
+/// steps in log h with a measured slope, starting from the box's surface area.
+fn voxel_size(points: &[Vec3], bbox: &Aabb, target: usize) -> f64 {
+    let e = [
+        bbox.max[0] - bbox.min[0],
+        bbox.max[1] - bbox.min[1],
+        bbox.max[2] - bbox.min[2],
+    ];
+    let extent = e[0].max(e[1]).max(e[2]);
+    if extent <= 0.0 {
+        return 1.0;
+    }
+    let min_h = extent / MAX_CELLS_PER_AXIS as f64;
+    let area = 2.0 * (e[0] * e[1] + e[1] * e[2] + e[2] * e[0]);
+    let target_f = target as f64;
+    let mut h = (area.max(extent * extent) / target_f).sqrt().max(min_h);
+    let mut count = occupied_voxels(points, bbox, h);
+    let mut best = (h, count);
+    let mut slope = 2.0;
+    let is_better = |c: usize, b: usize| {
+        // Prefer counts of at least the target over those below it, then closeness.
+        let (cf, bf) = (c as f64, b as f64);
+        let score = |x: f64| {
+            if x >= target_f {
+                x / target_f
+            } else {
+                4.0 * target_f / x.max(1.0)
+            }
+        };
+        score(cf) < score(bf)
+    };
+    for _ in 0..16 {
+        if (count as f64 - target_f).abs() <= 0.1 * target_f {
+            break;
+        }
+        let next_h = (h * (count as f64 / target_f).powf(1.0 / slope)).max(min_h);
+        if next_h == h {
+            break;
+        }
+        let next = occupied_voxels(points, bbox, next_h);
+        let measured =
+            -((next.max(1) as f64).ln() - (count.max(1) as f64).ln()) / (next_h.ln() - h.ln());
+        if measured.is_finite() {
+            slope = measured.clamp(0.5, 3.0);
+        }
+        h = next_h;
+        count = next;
+        if is_better(count, best.1) {
+            best = (h, count);
+        }
+    }
+    best.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::Rng;
+
+    fn cloud(rng: &mut ChaCha8Rng, n: usize) -> Vec<Vec3> {
+        (0..n)
+            .map(|_| [rng.random(), rng.random(), rng.random::<f64>() * 0.1])
+            .collect()
+    }
+
+    /// A surface-like cloud: points on a torus (R = 1, r = 0.3), unevenly dense.
+    fn torus(rng: &mut ChaCha8Rng, n: usize) -> Vec<Vec3> {
+        (0..n)
+            .map(|_| {
+                let u: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                let v: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+                let w = 1.0 + 0.3 * v.cos();
+                [w * u.cos(), w * u.sin(), 0.3 * v.sin()]
+            })
+            .collect()
+    }
+
+    fn point_strategy() -> impl Strategy<Value = Vec<Vec3>> {
+        prop_oneof![
+            // Small integer grid: many exact ties and duplicates.
+            prop::collection::vec(
+                (0..4i32, 0..4i32, 0..2i32).prop_map(|(x, y, z)| [x as f64, y as f64, z as f64]),
+                1..120
+            ),
+            prop::collection::vec(
+                (-1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64).prop_map(|(x, y, z)| [x, y, z]),
+                1..160
+            ),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(160))]
+        #[test]
+        fn fast_fps_equals_brute_force(
+            points in point_strategy(),
+            m_frac in 0.0..1.2f64,
+            start_frac in 0.0..1.0f64,
+        ) {
+            let n = points.len();
+            let m = ((n as f64 * m_frac) as usize).max(1);
+            let start = ((n as f64 * start_frac) as usize).min(n - 1) as u32;
+            let fast = farthest_point_sample(&points, m, start);
+            let slow = brute_force_fps(&points, m, start);
+            prop_assert_eq!(&fast, &slow);
+            prop_assert_eq!(fast.order.len(), m.min(n));
+            prop_assert!(fast.radii.windows(2).all(|w| w[1] <= w[0]));
+            let mut distinct = fast.order.clone();
+            distinct.sort_unstable();
+            distinct.dedup();
+            prop_assert_eq!(distinct.len(), fast.order.len());
+        }
+    }
+
+    #[test]
+    fn fps_on_a_larger_cloud_equals_brute_force() {
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let points = torus(&mut rng, 5000);
+        let fast = farthest_point_sample(&points, 400, 17);
+        let slow = brute_force_fps(&points, 400, 17);
+        assert_eq!(fast, slow);
+        // Sweeping the heap after every step changes nothing.
+        assert_eq!(fps_with_heap_limit(&points, 400, 17, 0), slow);
+    }
+
+    #[test]
+    fn assign_nearest_matches_a_scan() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let points: Vec<Vec3> = (0..500)
+            .map(|_| {
+                [
+                    rng.random_range(0..6) as f64,
+                    rng.random_range(0..6) as f64,
+                    0.0,
+                ]
+            })
+            .collect();
+        let working: Vec<Vec3> = points.iter().step_by(7).copied().collect();
+        let got = assign_nearest(&points, &working);
+        for (p, &a) in points.iter().zip(&got) {
+            let mut best = 0;
+            for (j, w) in working.iter().enumerate() {
+                if dist2(*p, *w) < dist2(*p, working[best]) {
+                    best = j;
+                }
+            }
+            assert_eq!(a as usize, best);
+        }
+    }
+
+    fn check_working_set(ws: &WorkingSet, points: &[Vec3], m: usize) {
+        assert_eq!(ws.indices.len(), m);
+        assert!(
+            ws.indices.windows(2).all(|w| w[0] < w[1]),
+            "ascending, distinct"
+        );
+        assert_eq!(ws.assign.len(), points.len());
+        let mut worst = 0.0f64;
+        for (p, &a) in points.iter().zip(&ws.assign) {
+            let d = dist2(*p, points[ws.indices[a as usize] as usize]);
+            for &w in &ws.indices {
+                assert!(d <= dist2(*p, points[w as usize]));
+            }
+            worst = worst.max(d);
+        }
+        assert_eq!(ws.report.covering_radius, worst.sqrt());
+        assert_eq!(ws.report.working_points, m);
+        assert_eq!(ws.report.input_points, points.len());
+    }
+
+    #[test]
+    fn run_exact() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let points = cloud(&mut rng, 1500);
+        let cfg = SampleConfig {
+            size: 120,
+            prebin_above: 1_000_000,
+        };
+        let ws = run(&cfg, &points, 42);
+        check_working_set(&ws, &points, 120);
+        assert_eq!(ws.report.prebinned, None);
+        // The covering radius is the FPS one, from the seeded start.
+        let start = ChaCha8Rng::seed_from_u64(42).random_range(0..1500u64) as u32;
+        let fps = brute_force_fps(&points, 120, start);
+        let mut order = fps.order.clone();
+        order.sort_unstable();
+        assert_eq!(ws.indices, order);
+        assert_eq!(ws.report.covering_radius, fps.radii[119]);
+        // Same seed, same set; another seed, another start.
+        assert_eq!(run(&cfg, &points, 42), ws);
+        assert_ne!(run(&cfg, &points, 43).indices, ws.indices);
+    }
+
+    #[test]
+    fn run_takes_everything_when_small() {
+        let points = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let ws = run(&SampleConfig::default(), &points, 1);
+        assert_eq!(ws.indices, vec![0, 1, 2]);
+        assert_eq!(ws.assign, vec![0, 1, 2]);
+        assert_eq!(ws.report.covering_radius, 0.0);
+        let ws = run(&SampleConfig::default(), &[], 1);
+        assert!(ws.indices.is_empty() && ws.assign.is_empty());
+    }
+
+    #[test]
+    fn prebinned_fps_covers_nearly_as_well_as_exact() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let points = torus(&mut rng, 30_000);
+        let m = 300;
+        let binned = run(
+            &SampleConfig {
+                size: m,
+                prebin_above: 10_000,
+            },
+            &points,
+            5,
+        );
+        let exact = run(
+            &SampleConfig {
+                size: m,
+                prebin_above: usize::MAX,
+            },
+            &points,
+            5,
+        );
+        let reps = binned.report.prebinned.expect("pre-binned");
+        assert!(
+            reps > m && (reps as f64) < 8.0 * m as f64 * 1.5,
+            "{reps} representatives"
+        );
+        check_working_set(&binned, &points, m);
+        let (rb, re) = (binned.report.covering_radius, exact.report.covering_radius);
+        assert!(rb <= 2.0 * re, "prebinned {rb} vs exact {re}");
+    }
+
+    #[test]
+    fn voxel_size_hits_the_target() {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let points = torus(&mut rng, 50_000);
+        let bbox = Aabb::of(&points).unwrap();
+        for target in [500, 4000, 20_000] {
+            let h = voxel_size(&points, &bbox, target);
+            let count = occupied_voxels(&points, &bbox, h);
+            let ratio = count as f64 / target as f64;
+            assert!((0.9..=1.1).contains(&ratio), "target {target}: {count}");
+        }
+    }
+
+    #[test]
+    fn independent_of_thread_count() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let points = torus(&mut rng, 20_000);
+        let cfg = SampleConfig {
+            size: 200,
+            prebin_above: 5_000,
+        };
+        let go = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| run(&cfg, &points, 9))
+        };
+        assert_eq!(go(1), go(3));
+    }
+
+    #[test]
+    #[ignore = "timing run, release mode: cargo test --release --lib sample -- --ignored --nocapture"]
+    fn time_two_million_to_100k() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        let points = torus(&mut rng, 2_000_000);
+        let t = std::time::Instant::now();
+        let fps = farthest_point_sample(&points, 100_000, 0);
+        println!(
+            "exact FPS 2M -> 100k, {} threads: {:.2?}, radius {:.5}",
+            rayon::current_num_threads(),
+            t.elapsed(),
+            fps.radii[99_999]
+        );
+        let t = std::time::Instant::now();
+        let cfg = SampleConfig {
+            size: 100_000,
+            prebin_above: 1_000_000,
+        };
+        let ws = run(&cfg, &points, 1);
+        println!(
+            "prebinned run() 2M -> 100k: {:.2?}, {:?}",
+            t.elapsed(),
+            ws.report
+        );
+        let t = std::time::Instant::now();
+        let cfg = SampleConfig {
+            size: 100_000,
+            prebin_above: usize::MAX,
+        };
+        let ws = run(&cfg, &points, 1);
+        println!(
+            "exact run() 2M -> 100k (incl. assign): {:.2?}, {:?}",
+            t.elapsed(),
+            ws.report
+        );
+    }
+}
