@@ -1,7 +1,9 @@
 //! One module per pipeline stage, in DAG order.
 
+pub mod diffusion;
 pub mod eigen;
 pub mod ingest;
 pub mod kernel;
 pub mod normals;
 pub mod sample;
+pub mod segment;

@@ -1,0 +1,237 @@
+//! Stage `diffusion`: the diffusion map and diffusion distances (paper §4.3, eqs. 5–6).
+//!
+//! From the eigenpairs `(λ_k, v_k)` of `S = D^{-1/2} M D^{-1/2}` on the connected working
+//! points, the right eigenvectors of `M̂ = D⁻¹M` are `ψ_k = D^{-1/2} v_k`, and the map is
+//! `Φ_t(i) = (λ_k^t ψ_k(i))_k`. The diffusion distance is `d_t(i, j) = |Φ_t(i) − Φ_t(j)|`.
+//!
+//! Isolated working points (an empty kernel row: no medial evidence, paper §6) are not in the
+//! eigenproblem; they take the map row of their nearest connected working point. Every input
+//! point takes the value of its nearest working point ([`crate::stages::sample::WorkingSet`]).
+//!
+//! The map is stored as one memory-mappable file: a 64-byte little-endian header followed by
+//! the `n × k` row-major `f64` matrix, see [`MAP_MAGIC`].
+
+use std::io::Write;
+use std::path::Path;
+
+use crate::data::Vec3;
+use crate::error::{Error, IoContext, Result};
+use crate::spatial::KnnIndex;
+
+/// Magic of the diffusion-map file. Layout (little-endian): `MSDM` (4 bytes), format version
+/// `u32` (= [`MAP_FORMAT_VERSION`]), rows `u64`, columns `u64`, `t` as `f64`, 32 reserved zero
+/// bytes, then `rows × columns` `f64`, row-major. The manifest holds its checksum.
+pub const MAP_MAGIC: [u8; 4] = *b"MSDM";
+/// Version of the diffusion-map file layout.
+pub const MAP_FORMAT_VERSION: u32 = 1;
+const MAP_HEADER_BYTES: usize = 64;
+
+/// The diffusion map of the working set: one row per working point (isolated ones filled from
+/// their nearest connected neighbour).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DiffusionMap {
+    /// Rows (working points).
+    pub rows: usize,
+    /// Columns (eigenpairs kept).
+    pub cols: usize,
+    /// Diffusion time.
+    pub t: f64,
+    /// Row-major `rows × cols`.
+    pub data: Vec<f64>,
+}
+
+impl DiffusionMap {
+    /// Build `Φ_t` from eigenpairs on the connected points.
+    ///
+    /// `connected[c]` is the working index of eigen-row `c`; `degree[i]` the kernel row sum of
+    /// working point `i`; `vectors(c, k)` the `k`-th eigenvector's entry at eigen-row `c`.
+    /// Isolated points copy the row of their nearest connected working point (`positions`).
+    ///
+    /// # Panics
+    /// When the shapes disagree or no point is connected.
+    pub fn build(
+        positions: &[Vec3],
+        connected: &[u32],
+        degree: &[f64],
+        values: &[f64],
+        vectors: faer::MatRef<'_, f64>,
+        t: f64,
+    ) -> DiffusionMap {
+        let rows = positions.len();
+        let cols = values.len();
+        assert_eq!(vectors.nrows(), connected.len());
+        assert_eq!(vectors.ncols(), cols);
+        assert!(!connected.is_empty(), "a diffusion map needs a connected point");
+        let weights: Vec<f64> = values.iter().map(|&l| signed_pow(l, t)).collect();
+        let mut data = vec![0.0; rows * cols];
+        let mut has_row = vec![false; rows];
+        for (c, &i) in connected.iter().enumerate() {
+            let inv_sqrt_d = 1.0 / degree[i as usize].sqrt();
+            let row = &mut data[i as usize * cols..(i as usize + 1) * cols];
+            for k in 0..cols {
+                row[k] = weights[k] * vectors[(c, k)] * inv_sqrt_d;
+            }
+            has_row[i as usize] = true;
+        }
+        let isolated: Vec<usize> = (0..rows).filter(|&i| !has_row[i]).collect();
+        if !isolated.is_empty() {
+            let conn_pos: Vec<Vec3> = connected.iter().map(|&i| positions[i as usize]).collect();
+            let index = KnnIndex::build(&conn_pos);
+            for i in isolated {
+                let (c, _) = index.nearest(positions[i]);
+                let src = connected[c as usize] as usize;
+                let (a, b) = (i.min(src), i.max(src));
+                let (lo, hi) = data.split_at_mut(b * cols);
+                let (dst, from) = if i < src {
+                    (&mut lo[a * cols..(a + 1) * cols], &hi[..cols])
+                } else {
+                    (&mut hi[..cols], &lo[a * cols..(a + 1) * cols])
+                };
+                dst.copy_from_slice(from);
+            }
+        }
+        DiffusionMap { rows, cols, t, data }
+    }
+
+    /// Row `i`.
+    pub fn row(&self, i: usize) -> &[f64] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+
+    /// Diffusion distance from working point `source` to every working point.
+    pub fn distances_from(&self, source: usize) -> Vec<f64> {
+        let s = self.row(source).to_vec();
+        (0..self.rows)
+            .map(|i| {
+                self.row(i).iter().zip(&s).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()
+            })
+            .collect()
+    }
+
+    /// Write the map file atomically (layout in [`MAP_MAGIC`]).
+    ///
+    /// # Errors
+    /// [`Error::Io`].
+    pub fn write(&self, path: &Path) -> Result<()> {
+        crate::io::atomic::write_atomic(path, |w| {
+            let mut header = [0u8; MAP_HEADER_BYTES];
+            header[..4].copy_from_slice(&MAP_MAGIC);
+            header[4..8].copy_from_slice(&MAP_FORMAT_VERSION.to_le_bytes());
+            header[8..16].copy_from_slice(&(self.rows as u64).to_le_bytes());
+            header[16..24].copy_from_slice(&(self.cols as u64).to_le_bytes());
+            header[24..32].copy_from_slice(&self.t.to_le_bytes());
+            w.write_all(&header).at(path)?;
+            for v in &self.data {
+                w.write_all(&v.to_le_bytes()).at(path)?;
+            }
+            Ok(())
+        })
+    }
+
+    /// Read a map file, validating its header and length.
+    ///
+    /// # Errors
+    /// [`Error::Corrupt`] / [`Error::IncompatibleFormat`] naming the file.
+    pub fn read(path: &Path) -> Result<DiffusionMap> {
+        let bytes = std::fs::read(path).at(path)?;
+        if bytes.len() < MAP_HEADER_BYTES || bytes[..4] != MAP_MAGIC {
+            return Err(Error::corrupt(path, "not a diffusion-map file (bad magic or too short)"));
+        }
+        let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
+        let version = u32::from_le_bytes(bytes[4..8].try_into().unwrap());
+        if version != MAP_FORMAT_VERSION {
+            return Err(Error::IncompatibleFormat {
+                path: path.to_path_buf(),
+                found: version,
+                supported: format!("{MAP_FORMAT_VERSION}"),
+            });
+        }
+        let (rows, cols) = (u64_at(8) as usize, u64_at(16) as usize);
+        let t = f64::from_le_bytes(bytes[24..32].try_into().unwrap());
+        let expected = rows.checked_mul(cols).and_then(|e| e.checked_mul(8));
+        if expected != Some(bytes.len() - MAP_HEADER_BYTES) {
+            return Err(Error::corrupt(
+                path,
+                format!("truncated: header says {rows}×{cols} but the body holds {} bytes", bytes.len() - MAP_HEADER_BYTES),
+            ));
+        }
+        let data = bytes[MAP_HEADER_BYTES..]
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        Ok(DiffusionMap { rows, cols, t, data })
+    }
+}
+
+/// `λ^t` keeping the sign for odd integer `t` and treating negative λ with non-integer `t` as
+/// `|λ|^t` (the map only ever uses the magnitude of what such modes contribute).
+fn signed_pow(l: f64, t: f64) -> f64 {
+    if l >= 0.0 {
+        l.powf(t)
+    } else if t.fract() == 0.0 && (t as i64) % 2 != 0 {
+        -(-l).powf(t)
+    } else {
+        (-l).powf(t)
+    }
+}
+
+/// Carry per-working-point values back to every input point through the assignment map.
+pub fn carry_back<T: Copy>(working_values: &[T], assign: &[u32]) -> Vec<T> {
+    assign.iter().map(|&w| working_values[w as usize]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn toy() -> DiffusionMap {
+        // Three connected points (0, 1, 3) and one isolated (2, nearest to 3).
+        let positions = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [5.0, 0.0, 0.0], [4.0, 0.0, 0.0]];
+        let connected = vec![0u32, 1, 3];
+        let degree = vec![4.0, 1.0, 0.0, 16.0];
+        let values = vec![1.0, 0.5];
+        let v = faer::Mat::from_fn(3, 2, |r, c| (r * 2 + c) as f64 + 1.0);
+        DiffusionMap::build(&positions, &connected, &degree, &values, v.as_ref(), 2.0)
+    }
+
+    #[test]
+    fn map_is_lambda_t_times_d_inverse_sqrt_v() {
+        let m = toy();
+        // point 1: eigen-row 1, degree 1: (1^2·3, 0.25·4)
+        assert_eq!(m.row(1), &[3.0, 1.0]);
+        // point 0: degree 4 → ×0.5: (1·1·0.5, 0.25·2·0.5)
+        assert_eq!(m.row(0), &[0.5, 0.25]);
+        // point 3: eigen-row 2, degree 16 → ×0.25: (5·0.25, 0.25·6·0.25)
+        assert_eq!(m.row(3), &[1.25, 0.375]);
+    }
+
+    #[test]
+    fn isolated_point_copies_its_nearest_connected_neighbour() {
+        let m = toy();
+        assert_eq!(m.row(2), m.row(3));
+        let d = m.distances_from(3);
+        assert_eq!(d[2], 0.0);
+        assert!((d[1] - ((3.0f64 - 1.25).powi(2) + (1.0f64 - 0.375).powi(2)).sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn file_round_trip_and_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("map.f64");
+        let m = toy();
+        m.write(&p).unwrap();
+        assert_eq!(DiffusionMap::read(&p).unwrap(), m);
+        let mut bytes = std::fs::read(&p).unwrap();
+        bytes.truncate(bytes.len() - 3);
+        std::fs::write(&p, &bytes).unwrap();
+        let e = DiffusionMap::read(&p).unwrap_err().to_string();
+        assert!(e.contains("map.f64") && e.contains("truncated"), "{e}");
+    }
+
+    #[test]
+    fn negative_eigenvalues_with_even_t_do_not_flip_sign() {
+        assert_eq!(signed_pow(-0.5, 2.0), 0.25);
+        assert_eq!(signed_pow(-0.5, 3.0), -0.125);
+        assert_eq!(carry_back(&[7, 8], &[1, 0, 1]), vec![8, 7, 8]);
+    }
+}

@@ -1,0 +1,281 @@
+//! Stage `segment`: volumetric segmentation by k-means on the diffusion map (paper §5.1).
+//!
+//! k-means++ seeding, Lloyd iterations to a fixed point, `restarts` independent restarts
+//! from one seeded stream, the lowest objective wins. Written by hand: the crates that offer
+//! k-means clash with `sprs` or need nightly (CRATES.md), and it is a hundred lines.
+//!
+//! Coordinates are optionally normalised first (`segment.normalize`, DESIGN §2a: the paper
+//! says "normalise" without saying how; raw coordinates measured best on the hand).
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Normalize;
+
+/// The result of [`kmeans`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Clustering {
+    /// Cluster of every row.
+    pub labels: Vec<u32>,
+    /// Sum of squared distances of rows to their centre.
+    pub objective: f64,
+    /// Lloyd iterations of the winning restart.
+    pub iterations: usize,
+}
+
+/// Normalise `rows × cols` row-major `data` in place.
+pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
+    if cols == 0 {
+        return;
+    }
+    match how {
+        Normalize::None => {}
+        Normalize::Unit => {
+            for row in data.chunks_exact_mut(cols) {
+                let n = row.iter().map(|v| v * v).sum::<f64>().sqrt();
+                if n > 0.0 {
+                    row.iter_mut().for_each(|v| *v /= n);
+                }
+            }
+        }
+        Normalize::Standardize => {
+            let rows = data.len() / cols;
+            for c in 0..cols {
+                let mean = (0..rows).map(|r| data[r * cols + c]).sum::<f64>() / rows as f64;
+                let var = (0..rows).map(|r| (data[r * cols + c] - mean).powi(2)).sum::<f64>()
+                    / rows as f64;
+                let sd = var.sqrt();
+                for r in 0..rows {
+                    let v = &mut data[r * cols + c];
+                    *v = if sd > 0.0 { (*v - mean) / sd } else { 0.0 };
+                }
+            }
+        }
+    }
+}
+
+fn d2(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// k-means with k-means++ seeding on `rows × cols` row-major `data`; `restarts` runs from
+/// one ChaCha8 stream seeded with `seed`, the lowest objective wins (ties: the earlier run).
+///
+/// # Panics
+/// When `k == 0` or `data` is empty.
+pub fn kmeans(data: &[f64], cols: usize, k: usize, restarts: usize, seed: u64) -> Clustering {
+    assert!(k > 0 && cols > 0 && !data.is_empty());
+    let rows = data.len() / cols;
+    let k = k.min(rows);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut best: Option<Clustering> = None;
+    for _ in 0..restarts.max(1) {
+        let centres = seed_plus_plus(data, cols, k, &mut rng);
+        let c = lloyd(data, cols, centres);
+        if best.as_ref().is_none_or(|b| c.objective < b.objective) {
+            best = Some(c);
+        }
+    }
+    best.expect("at least one restart")
+}
+
+/// k-means++ (Arthur & Vassilvitskii 2007): each next centre drawn with probability
+/// proportional to the squared distance to the nearest centre so far.
+fn seed_plus_plus(data: &[f64], cols: usize, k: usize, rng: &mut ChaCha8Rng) -> Vec<f64> {
+    let rows = data.len() / cols;
+    let row = |i: usize| &data[i * cols..(i + 1) * cols];
+    let first = rng.random_range(0..rows);
+    let mut centres = row(first).to_vec();
+    let mut nearest: Vec<f64> = (0..rows).map(|i| d2(row(i), row(first))).collect();
+    while centres.len() / cols < k {
+        let total: f64 = nearest.iter().sum();
+        let pick = if total > 0.0 {
+            let mut target = rng.random::<f64>() * total;
+            let mut chosen = rows - 1;
+            for (i, &w) in nearest.iter().enumerate() {
+                if target < w {
+                    chosen = i;
+                    break;
+                }
+                target -= w;
+            }
+            chosen
+        } else {
+            rng.random_range(0..rows)
+        };
+        let c = row(pick).to_vec();
+        for (i, n) in nearest.iter_mut().enumerate() {
+            *n = n.min(d2(row(i), &c));
+        }
+        centres.extend_from_slice(&c);
+    }
+    centres
+}
+
+/// Lloyd iterations until the labels stop changing. Empty clusters keep their centre.
+fn lloyd(data: &[f64], cols: usize, mut centres: Vec<f64>) -> Clustering {
+    let rows = data.len() / cols;
+    let k = centres.len() / cols;
+    let mut labels = vec![u32::MAX; rows];
+    let mut iterations = 0;
+    loop {
+        iterations += 1;
+        let new: Vec<(u32, f64)> = (0..rows)
+            .into_par_iter()
+            .map(|i| {
+                let r = &data[i * cols..(i + 1) * cols];
+                let mut best = (0u32, f64::INFINITY);
+                for c in 0..k {
+                    let d = d2(r, &centres[c * cols..(c + 1) * cols]);
+                    if d < best.1 {
+                        best = (c as u32, d);
+                    }
+                }
+                best
+            })
+            .collect();
+        let changed = new.iter().zip(&labels).any(|(n, l)| n.0 != *l);
+        labels.iter_mut().zip(&new).for_each(|(l, n)| *l = n.0);
+        let objective: f64 = new.iter().map(|n| n.1).sum();
+        if !changed || iterations >= 300 {
+            return Clustering { labels, objective, iterations };
+        }
+        let mut sums = vec![0.0; k * cols];
+        let mut counts = vec![0usize; k];
+        for (i, &l) in labels.iter().enumerate() {
+            counts[l as usize] += 1;
+            for c in 0..cols {
+                sums[l as usize * cols + c] += data[i * cols + c];
+            }
+        }
+        for c in 0..k {
+            if counts[c] > 0 {
+                for j in 0..cols {
+                    centres[c * cols + j] = sums[c * cols + j] / counts[c] as f64;
+                }
+            }
+        }
+    }
+}
+
+/// Adjusted Rand index of two labelings (Hubert & Arabie 1985): 1 for identical partitions,
+/// about 0 for independent ones.
+pub fn adjusted_rand_index(a: &[u32], b: &[u32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let n = a.len() as f64;
+    let mut table = std::collections::HashMap::<(u32, u32), u64>::new();
+    let mut ra = std::collections::HashMap::<u32, u64>::new();
+    let mut rb = std::collections::HashMap::<u32, u64>::new();
+    for (&x, &y) in a.iter().zip(b) {
+        *table.entry((x, y)).or_default() += 1;
+        *ra.entry(x).or_default() += 1;
+        *rb.entry(y).or_default() += 1;
+    }
+    let c2 = |m: u64| (m as f64) * (m as f64 - 1.0) / 2.0;
+    let index: f64 = table.values().map(|&m| c2(m)).sum();
+    let sa: f64 = ra.values().map(|&m| c2(m)).sum();
+    let sb: f64 = rb.values().map(|&m| c2(m)).sum();
+    let expected = sa * sb / c2(n as u64);
+    let max = 0.5 * (sa + sb);
+    if (max - expected).abs() < f64::EPSILON {
+        return 1.0;
+    }
+    (index - expected) / (max - expected)
+}
+
+/// A distinct colour per part: evenly spaced hues, alternating lightness.
+pub fn part_colour(part: u32) -> [u8; 3] {
+    let h = (part as f64 * 0.618_033_988_749_895).fract() * 6.0;
+    let (s, v) = (0.75, if part % 2 == 0 { 0.95 } else { 0.75 });
+    let c = v * s;
+    let x = c * (1.0 - ((h % 2.0) - 1.0).abs());
+    let (r, g, b) = match h as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = v - c;
+    [((r + m) * 255.0) as u8, ((g + m) * 255.0) as u8, ((b + m) * 255.0) as u8]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn blobs(seed: u64, per: usize, centres: &[[f64; 2]], spread: f64) -> (Vec<f64>, Vec<u32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut data = vec![];
+        let mut truth = vec![];
+        for (c, ctr) in centres.iter().enumerate() {
+            for _ in 0..per {
+                data.push(ctr[0] + spread * (rng.random::<f64>() - 0.5));
+                data.push(ctr[1] + spread * (rng.random::<f64>() - 0.5));
+                truth.push(c as u32);
+            }
+        }
+        (data, truth)
+    }
+
+    /// Plain reference objective: recompute from labels.
+    fn objective(data: &[f64], cols: usize, labels: &[u32], k: usize) -> f64 {
+        let mut total = 0.0;
+        for c in 0..k as u32 {
+            let members: Vec<usize> = (0..labels.len()).filter(|&i| labels[i] == c).collect();
+            if members.is_empty() {
+                continue;
+            }
+            let mean: Vec<f64> = (0..cols)
+                .map(|j| members.iter().map(|&i| data[i * cols + j]).sum::<f64>() / members.len() as f64)
+                .collect();
+            total += members.iter().map(|&i| d2(&data[i * cols..(i + 1) * cols], &mean)).sum::<f64>();
+        }
+        total
+    }
+
+    #[test]
+    fn separated_blobs_are_recovered_exactly() {
+        let (data, truth) = blobs(3, 50, &[[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]], 1.0);
+        let c = kmeans(&data, 2, 4, 5, 7);
+        assert_eq!(adjusted_rand_index(&c.labels, &truth), 1.0);
+        assert!((c.objective - objective(&data, 2, &c.labels, 4)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn more_restarts_never_worsen_the_objective_and_seed_fixes_result() {
+        let (data, _) = blobs(5, 40, &[[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0], [1.5, 1.5]], 2.5);
+        let one = kmeans(&data, 2, 5, 1, 11);
+        let many = kmeans(&data, 2, 5, 8, 11);
+        assert!(many.objective <= one.objective + 1e-12);
+        assert_eq!(kmeans(&data, 2, 5, 8, 11), many);
+    }
+
+    #[test]
+    fn ari_reference_values() {
+        assert_eq!(adjusted_rand_index(&[0, 0, 1, 1], &[5, 5, 9, 9]), 1.0);
+        // Classic example: ARI of these two partitions is 0.24242424...
+        let a = [0, 0, 0, 1, 1, 1];
+        let b = [0, 0, 1, 1, 2, 2];
+        assert!((adjusted_rand_index(&a, &b) - 0.242_424_242_424_242_4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn normalisations() {
+        let mut d = vec![3.0, 4.0, 0.0, 2.0];
+        normalize(&mut d, 2, Normalize::Unit);
+        assert_eq!(d, vec![0.6, 0.8, 0.0, 1.0]);
+        let mut d = vec![1.0, 5.0, 3.0, 5.0];
+        normalize(&mut d, 2, Normalize::Standardize);
+        assert_eq!(d, vec![-1.0, 0.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn part_colours_are_distinct_for_thirty_parts() {
+        let cs: std::collections::HashSet<_> = (0..30).map(part_colour).collect();
+        assert_eq!(cs.len(), 30);
+    }
+}
