@@ -1,1 +1,23 @@
-//! Stage `eigen`: block Lanczos over the on-disk kernel.
+//! Stage `eigen`: the top-`k` largest-algebraic eigenpairs of the normalised kernel
+//! `S = D^{-1/2} M D^{-1/2}` (DESIGN §2 "Diffusion", paper §4.3), by block Lanczos over an
+//! operator that may stream the kernel from disk.
+//!
+//! | module | owns |
+//! |---|---|
+//! | [`operator`] | [`BlockOperator`] (`y = S x` for a block, fallible), [`CsrOperator`] in memory |
+//! | [`lanczos`] | [`block_lanczos`], its [`LanczosParams`], [`EigenResult`] and [`estimate_bytes`] |
+//!
+//! Cost is counted in operator applications (passes over the kernel): blocks of `b` vectors
+//! per pass, thick restarts and one final true-residual pass keep them few. Largest
+//! *algebraic*: the kernel is nearly bipartite and its bottom eigenvalue is near −1 (DESIGN
+//! §2a), so a largest-magnitude solver would return the wrong end.
+
+pub mod lanczos;
+pub mod operator;
+mod tall;
+
+#[cfg(test)]
+mod tests;
+
+pub use lanczos::{block_lanczos, estimate_bytes, EigenResult, LanczosParams};
+pub use operator::{BlockOperator, CsrOperator};

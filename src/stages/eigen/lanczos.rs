@@ -1,0 +1,587 @@
+//! Block Lanczos with thick restarts for the top-`k` largest-**algebraic** eigenpairs of a
+//! symmetric operator (DESIGN §2 "Diffusion", §2a "Largest algebraic, not largest magnitude";
+//! paper §4.3).
+//!
+//! # Method
+//!
+//! The basis `V` (`n × (m + b)`, `m` = [`LanczosParams::max_basis`], `b` = block size) grows
+//! one block at a time: `W = S V_j` (one operator application, i.e. one pass over the disk),
+//! then `W` is orthogonalised against the whole basis by two passes of block classical
+//! Gram–Schmidt ("twice is enough"), and orthonormalised column by column with two more
+//! passes inside the block. The coefficients of the first step are exactly the entries of the
+//! projected matrix `H = Vᵀ S V`, so `H` is filled column block by column block and its
+//! eigenpairs (Rayleigh–Ritz, faer's dense self-adjoint solver) are the Ritz pairs. A column
+//! that loses rank (its remainder is below `1e-10` of `‖S v‖`: the Krylov space is locally
+//! exhausted) is replaced by a fresh random vector orthogonal to the basis, drawn from the
+//! seeded ChaCha8 stream, so the basis always keeps full rank.
+//!
+//! When `m` vectors have been applied the basis is restarted thickly: the `keep` Ritz vectors
+//! of the largest Ritz values (`keep = k + (m − k)/2`, at most `m − b`) are kept with
+//! `H = diag(θ)`, and the last, not yet applied block (the residual directions) becomes the
+//! next block, so the Krylov–Schur relation `S V = V H + Q R Eᵀ` survives and
+//! `‖R · y_last‖` is the residual estimate of a Ritz vector `V y`. The smallest Ritz values
+//! (near −1 on a nearly bipartite kernel) are dropped at every restart: this is what makes the
+//! solver largest-algebraic, not largest-magnitude.
+//!
+//! # Convergence and multiplicities
+//!
+//! When every estimate of the `k` wanted pairs is ≤ `tolerance`, the Ritz vectors are formed
+//! and `S` is applied to them once: the **true** residuals `‖S v − θ v‖` decide, and they are
+//! what [`EigenResult::residuals`] reports. A Krylov space started from `b` vectors holds at
+//! most `b` directions of any eigenspace, so an eigenvalue of multiplicity above `b` (e.g.
+//! eigenvalue 1 once per connected component) could be missed. Therefore the first time all
+//! `k` pairs pass, the solver runs one verification cycle: it keeps only the `k` converged
+//! vectors, adds a fresh random block orthogonal to them and fills the basis again. It stops
+//! only when the `k` wanted values come out of such a cycle unchanged (within
+//! `2 · tolerance`) with all true residuals passing; a value that changed means a missing
+//! eigenvalue was found, and convergence plus verification repeat. One verification costs
+//! about `(m − k)/b + 1` applications.
+//!
+//! # Determinism
+//!
+//! Everything depends only on the operator, the parameters and the seed: the random blocks
+//! come from `ChaCha8Rng::seed_from_u64(seed)` in a fixed order, tall products are cut into
+//! fixed row chunks and their partial sums added in order, and dense eigenproblems are solved
+//! sequentially, so the result is bit-identical whatever the number of rayon threads.
+//!
+//! # Small problems
+//!
+//! When `k ≥ n`, or when a basis of `k + 2b` vectors does not fit in `ℝⁿ`, the solver builds
+//! `S` densely (applying it to identity blocks of width `max(b, 64)`) and uses the dense
+//! eigendecomposition; [`EigenResult::dense_fallback`] says so. With `k > n` only `n` pairs
+//! exist and `n` are returned.
+
+use faer::linalg::matmul::matmul;
+use faer::reborrow::{Reborrow, ReborrowMut};
+use faer::{Accum, Mat, MatMut, Par};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::operator::BlockOperator;
+use super::tall::{
+    col_norms, eigh_desc, gram, residual_norms, rotate_in_place, scale_col, sub_mul, ROW_CHUNK,
+};
+use crate::error::{Error, Result};
+
+/// A column whose remainder after orthogonalisation is below this fraction of its original
+/// norm is numerically in the span of the basis and is replaced by a random vector.
+const RANK_TOL: f64 = 1e-10;
+
+/// Another Gram–Schmidt pass is made when a pass shrinks a column below this fraction of its
+/// norm (Kahan–Parlett / DGKS criterion).
+const REORTH: f64 = std::f64::consts::FRAC_1_SQRT_2;
+
+/// Width of the identity blocks in the dense fallback.
+const DENSE_WIDTH: usize = 64;
+
+/// Parameters of [`block_lanczos`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct LanczosParams {
+    /// Number `k` of largest-algebraic eigenpairs wanted (paper: 300).
+    pub count: usize,
+    /// Vectors per block `b`: `S` is applied to `b` vectors per pass. Use at least the largest
+    /// expected multiplicity of a wanted eigenvalue (e.g. the number of connected components)
+    /// for speed; smaller blocks still find multiplicities, through the verification cycle.
+    pub block_size: usize,
+    /// Every returned pair satisfies `‖S v − λ v‖ ≤ tolerance` when `converged`. Absolute:
+    /// `S` is normalised, `‖S‖ = 1`. Values much below `1e-13` are not reachable in `f64`.
+    pub tolerance: f64,
+    /// Give up after this many restarts (thick and verification restarts both count).
+    pub max_restarts: usize,
+    /// Basis vectors `m` that the Rayleigh–Ritz step works on. The basis storage is
+    /// `m + block_size` vectors of `n` doubles (see [`estimate_bytes`]). Default
+    /// `max(2k, k + 8b)`; always clamped to `n − b`; must be at least `k + b`. A larger basis
+    /// means fewer applications (and restarts) for more memory.
+    pub max_basis: Option<usize>,
+    /// Seed of the ChaCha8 stream of the start block and of every replacement vector.
+    pub seed: u64,
+}
+
+impl Default for LanczosParams {
+    fn default() -> Self {
+        LanczosParams {
+            count: 300,
+            block_size: 8,
+            tolerance: 1e-8,
+            max_restarts: 200,
+            max_basis: None,
+            seed: 0,
+        }
+    }
+}
+
+impl LanczosParams {
+    /// Parameters from the `[eigen]` table, for an already resolved `count` (the table may
+    /// say `"auto"`, which the caller turns into a number).
+    pub fn from_config(cfg: &crate::config::EigenConfig, count: usize, seed: u64) -> Self {
+        LanczosParams {
+            count,
+            block_size: cfg.block_size,
+            tolerance: cfg.tolerance,
+            max_restarts: cfg.max_restarts,
+            max_basis: None,
+            seed,
+        }
+    }
+}
+
+/// The eigenpairs found by [`block_lanczos`].
+#[derive(Debug, Clone)]
+pub struct EigenResult {
+    /// Eigenvalues, descending (largest algebraic first); `min(k, n)` of them.
+    pub values: Vec<f64>,
+    /// Eigenvectors as columns (`n × values.len()`), orthonormal; column `j` goes with
+    /// `values[j]`. Signs are arbitrary but deterministic.
+    pub vectors: Mat<f64>,
+    /// True residuals `‖S v_j − λ_j v_j‖` of the returned pairs.
+    pub residuals: Vec<f64>,
+    /// Operator applications, i.e. passes over the operator's data.
+    pub applications: usize,
+    /// Restarts made (thick and verification restarts).
+    pub restarts: usize,
+    /// Whether every residual is within the tolerance.
+    pub converged: bool,
+    /// Whether the problem was small enough to be solved densely instead.
+    pub dense_fallback: bool,
+}
+
+/// How a problem of dimension `n` will be solved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Plan {
+    Dense,
+    Lanczos { basis: usize, keep: usize },
+}
+
+/// `max(2k, k + 8b)`: twice the wanted count, and for small `k` room for at least four
+/// blocks per restart cycle besides the kept vectors (with `k + 4b`, e.g. `k = 8, b = 4`
+/// took twice the applications of `k + 8b` on random graphs).
+fn default_basis(k: usize, b: usize) -> usize {
+    (2 * k).max(k + 8 * b)
+}
+
+fn plan(n: usize, p: &LanczosParams) -> Plan {
+    let (k, b) = (p.count, p.block_size);
+    if k >= n {
+        return Plan::Dense;
+    }
+    let wanted = p
+        .max_basis
+        .unwrap_or_else(|| default_basis(k, b));
+    let basis = wanted.min(n.saturating_sub(b));
+    if basis < k + b {
+        return Plan::Dense;
+    }
+    let keep = (k + (basis - k) / 2).min(basis - b);
+    Plan::Lanczos { basis, keep }
+}
+
+fn numerical(reason: String) -> Error {
+    Error::Numerical {
+        stage: "eigen".into(),
+        reason,
+    }
+}
+
+fn validate(n: usize, p: &LanczosParams) -> Result<()> {
+    if n == 0 {
+        return Err(numerical("the operator has dimension 0".into()));
+    }
+    if p.count == 0 {
+        return Err(Error::config("eigen.count", "must be at least 1"));
+    }
+    if p.block_size == 0 {
+        return Err(Error::config("eigen.block_size", "must be at least 1"));
+    }
+    if !(p.tolerance.is_finite() && p.tolerance > 0.0) {
+        return Err(Error::config(
+            "eigen.tolerance",
+            format!("must be a positive number, got {}", p.tolerance),
+        ));
+    }
+    if let Some(m) = p.max_basis {
+        if m < p.count + p.block_size {
+            return Err(Error::config(
+                "eigen.max_basis",
+                format!(
+                    "{m} is smaller than count + block_size = {}",
+                    p.count + p.block_size
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Bytes [`block_lanczos`] allocates for a problem of dimension `n` (the operator's own memory
+/// not included): the basis `n × (m + b)`, one `n × k` block for the true residuals and the
+/// result, the projected problem (`3 m²`), the per-chunk partial inner products and the
+/// rotation temporaries. For the dense fallback, about four `n × n` matrices.
+pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
+    let (n64, k, b) = (n as u64, params.count as u64, params.block_size as u64);
+    let words = match plan(n, params) {
+        Plan::Dense => {
+            let w = (params.block_size.max(DENSE_WIDTH).min(n.max(1))) as u64;
+            4 * n64 * n64 + 2 * n64 * k.min(n64) + n64 * w
+        }
+        Plan::Lanczos { basis, .. } => {
+            let m = basis as u64;
+            let chunks = n64.div_ceil(ROW_CHUNK as u64);
+            let threads = rayon::current_num_threads() as u64;
+            n64 * (m + b) + n64 * k + 3 * m * m + chunks * m * b + threads * ROW_CHUNK as u64 * m
+        }
+    };
+    words.saturating_mul(8)
+}
+
+/// The top-`count` largest-algebraic eigenpairs of the symmetric operator `op`, by block
+/// Lanczos with thick restarts and full reorthogonalisation (see the module docs).
+///
+/// Returns `converged: false` (not an error) when `max_restarts` is reached first; the pairs
+/// are then the best available, with their true residuals. Errors: invalid parameters, an
+/// operator error (I/O), non-finite operator output.
+pub fn block_lanczos(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenResult> {
+    let n = op.dim();
+    validate(n, params)?;
+    match plan(n, params) {
+        Plan::Dense => dense_eigen(op, params),
+        Plan::Lanczos { basis, keep } => Solver::new(op, params, basis, keep).run(),
+    }
+}
+
+/// Fill `v` column by column with uniform values in `[-0.5, 0.5)`.
+fn fill_random(mut v: MatMut<'_, f64>, rng: &mut ChaCha8Rng) {
+    for j in 0..v.ncols() {
+        for i in 0..v.nrows() {
+            v[(i, j)] = rng.random::<f64>() - 0.5;
+        }
+    }
+}
+
+fn col_norm(v: MatMut<'_, f64>, j: usize) -> f64 {
+    col_norms(v.rb().subcols(j, 1))[0]
+}
+
+/// Remove from column `col` of `v` its components along columns `lo..col`; return them.
+fn project_out(v: MatMut<'_, f64>, lo: usize, col: usize) -> Mat<f64> {
+    let (left, right) = v.split_at_col_mut(col);
+    let basis = left.rb().subcols(lo, col - lo);
+    let target = right.subcols_mut(0, 1);
+    let g = gram(basis, target.rb());
+    sub_mul(target, basis, g.as_ref());
+    g
+}
+
+/// Replace column `col` of `v` by a random unit vector orthogonal to columns `0..col`.
+fn replace_col(mut v: MatMut<'_, f64>, col: usize, rng: &mut ChaCha8Rng) -> Result<()> {
+    fill_random(v.rb_mut().subcols_mut(col, 1), rng);
+    let start = col_norm(v.rb_mut(), col);
+    let mut before = start;
+    let mut pass = 0;
+    loop {
+        project_out(v.rb_mut(), 0, col);
+        let after = col_norm(v.rb_mut(), col);
+        if !(after > RANK_TOL * start) {
+            return Err(numerical(format!(
+                "cannot extend a basis of {col} vectors in dimension {}: no room left",
+                v.nrows()
+            )));
+        }
+        if pass >= 1 && after >= REORTH * before {
+            scale_col(v.rb_mut(), col, 1.0 / after);
+            return Ok(());
+        }
+        before = after;
+        pass += 1;
+    }
+}
+
+/// Coefficients of orthonormalising a new block against the basis.
+struct BlockQr {
+    /// `c × b`: components of the raw block along the basis (entries of `Vᵀ S V_j`).
+    coeffs: Mat<f64>,
+    /// `b × b` upper triangular: the raw block is `V coeffs + Q r` (minus dropped remnants).
+    r: Mat<f64>,
+}
+
+/// Orthonormalise columns `c..` of `v` against columns `0..c` (orthonormal) and each other.
+fn orthonormalize_block(
+    mut v: MatMut<'_, f64>,
+    c: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<BlockQr> {
+    let b = v.ncols() - c;
+    let n0 = col_norms(v.rb().subcols(c, b));
+    if let Some(j) = n0.iter().position(|x| !x.is_finite()) {
+        return Err(numerical(format!(
+            "block column {j} is not finite: the operator returned NaN or infinity"
+        )));
+    }
+    let mut coeffs = Mat::<f64>::zeros(c, b);
+    if c > 0 {
+        for _ in 0..2 {
+            let (basis, block) = v.rb_mut().split_at_col_mut(c);
+            let g = gram(basis.rb(), block.rb());
+            sub_mul(block, basis.rb(), g.as_ref());
+            coeffs += &g;
+        }
+    }
+    let mut r = Mat::<f64>::zeros(b, b);
+    for j in 0..b {
+        let col = c + j;
+        let after_block = col_norm(v.rb_mut(), col);
+        let mut norm = after_block;
+        if j > 0 {
+            for _ in 0..2 {
+                let g = project_out(v.rb_mut(), c, col);
+                for i in 0..j {
+                    r[(i, j)] += g[(i, 0)];
+                }
+            }
+            norm = col_norm(v.rb_mut(), col);
+        }
+        if norm > RANK_TOL * n0[j] && norm < REORTH * after_block {
+            // Heavy cancellation inside the block can bring back components along the basis.
+            let g = project_out(v.rb_mut(), 0, col);
+            for i in 0..c {
+                coeffs[(i, j)] += g[(i, 0)];
+            }
+            for i in 0..j {
+                r[(i, j)] += g[(c + i, 0)];
+            }
+            norm = col_norm(v.rb_mut(), col);
+        }
+        if norm > RANK_TOL * n0[j] {
+            scale_col(v.rb_mut(), col, 1.0 / norm);
+            r[(j, j)] = norm;
+        } else {
+            replace_col(v.rb_mut(), col, rng)?;
+        }
+    }
+    Ok(BlockQr { coeffs, r })
+}
+
+/// The state of one block Lanczos run.
+struct Solver<'a> {
+    op: &'a dyn BlockOperator,
+    k: usize,
+    b: usize,
+    tol: f64,
+    max_restarts: usize,
+    /// Rayleigh–Ritz basis size `m`.
+    basis: usize,
+    /// Ritz vectors kept at a thick restart.
+    keep: usize,
+    rng: ChaCha8Rng,
+    /// `n × (m + b)`; columns `0..cur` applied, `cur..cur + b` the next block.
+    v: Mat<f64>,
+    /// `m × m`; the leading `cur × cur` part is `Vᵀ S V`.
+    h: Mat<f64>,
+    cur: usize,
+    /// `R` of the last applied block, for the residual estimates.
+    r_last: Mat<f64>,
+    /// `n × k`: `S X` during the true-residual check, then the result.
+    out: Option<Mat<f64>>,
+    applications: usize,
+    restarts: usize,
+}
+
+impl<'a> Solver<'a> {
+    fn new(op: &'a dyn BlockOperator, p: &LanczosParams, basis: usize, keep: usize) -> Self {
+        let n = op.dim();
+        Solver {
+            op,
+            k: p.count,
+            b: p.block_size,
+            tol: p.tolerance,
+            max_restarts: p.max_restarts,
+            basis,
+            keep,
+            rng: ChaCha8Rng::seed_from_u64(p.seed),
+            v: Mat::zeros(n, basis + p.block_size),
+            h: Mat::zeros(basis, basis),
+            cur: 0,
+            r_last: Mat::zeros(p.block_size, p.block_size),
+            out: None,
+            applications: 0,
+            restarts: 0,
+        }
+    }
+
+    fn run(mut self) -> Result<EigenResult> {
+        let (k, b) = (self.k, self.b);
+        fill_random(self.v.as_mut().subcols_mut(0, b), &mut self.rng);
+        orthonormalize_block(self.v.as_mut().subcols_mut(0, b), 0, &mut self.rng)?;
+        let mut verified: Option<Vec<f64>> = None;
+        loop {
+            self.expand()?;
+            let cur = self.cur;
+            let (theta, y) = eigh_desc(self.h.as_ref().submatrix(0, 0, cur, cur))?;
+            let estimates = self.estimates(&y);
+            let exhausted = self.restarts >= self.max_restarts;
+            let estimated = estimates.iter().all(|&e| e <= self.tol);
+            rotate_in_place(
+                self.v.as_mut().subcols_mut(0, cur),
+                y.as_ref().subcols(0, self.keep),
+            );
+            if estimated || exhausted {
+                let residuals = self.true_residuals(&theta[..k])?;
+                let passed = residuals.iter().all(|&r| r <= self.tol);
+                let unchanged = verified.as_deref().is_some_and(|old| {
+                    old.iter()
+                        .zip(&theta[..k])
+                        .all(|(a, t)| (a - t).abs() <= 2.0 * self.tol)
+                });
+                if (passed && unchanged) || exhausted {
+                    return Ok(self.finish(&theta[..k], residuals, passed));
+                }
+                if passed {
+                    verified = Some(theta[..k].to_vec());
+                    self.restart_verify(&theta[..k])?;
+                    continue;
+                }
+            }
+            self.restart_thick(&theta[..self.keep]);
+        }
+    }
+
+    /// Apply `S` block by block until the Rayleigh–Ritz basis is full.
+    fn expand(&mut self) -> Result<()> {
+        let b = self.b;
+        while self.cur + b <= self.basis {
+            let cur = self.cur;
+            {
+                let (left, right) = self.v.as_mut().split_at_col_mut(cur + b);
+                self.op
+                    .apply(left.rb().subcols(cur, b), right.subcols_mut(0, b))?;
+            }
+            self.applications += 1;
+            let qr = orthonormalize_block(
+                self.v.as_mut().subcols_mut(0, cur + 2 * b),
+                cur + b,
+                &mut self.rng,
+            )?;
+            for j in 0..b {
+                for i in 0..cur {
+                    self.h[(i, cur + j)] = qr.coeffs[(i, j)];
+                    self.h[(cur + j, i)] = qr.coeffs[(i, j)];
+                }
+                for i in 0..b {
+                    self.h[(cur + i, cur + j)] =
+                        0.5 * (qr.coeffs[(cur + i, j)] + qr.coeffs[(cur + j, i)]);
+                }
+            }
+            self.r_last = qr.r;
+            self.cur += b;
+        }
+        Ok(())
+    }
+
+    /// Residual estimates `‖R_last · y[last block]‖` of the top `k` Ritz vectors.
+    fn estimates(&self, y: &Mat<f64>) -> Vec<f64> {
+        let (b, last) = (self.b, self.cur - self.b);
+        (0..self.k)
+            .map(|j| {
+                (0..b)
+                    .map(|i| {
+                        let s: f64 = (0..b).map(|l| self.r_last[(i, l)] * y[(last + l, j)]).sum();
+                        s * s
+                    })
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect()
+    }
+
+    /// Apply `S` to the first `k` (rotated) Ritz vectors and return their true residuals.
+    fn true_residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
+        let (n, k) = (self.v.nrows(), self.k);
+        let out = self.out.get_or_insert_with(|| Mat::zeros(n, k));
+        let x = self.v.as_ref().subcols(0, k);
+        self.op.apply(x, out.as_mut())?;
+        self.applications += 1;
+        Ok(residual_norms(out.as_ref(), x, theta))
+    }
+
+    /// Thick restart: keep the rotated Ritz vectors `0..keep`, move the unapplied residual
+    /// block right after them.
+    fn restart_thick(&mut self, theta: &[f64]) {
+        let (keep, cur) = (self.keep, self.cur);
+        debug_assert!(cur > keep);
+        // Columns move left (keep < cur), so copying in increasing order is safe.
+        for i in 0..self.b {
+            let (left, right) = self.v.as_mut().split_at_col_mut(cur + i);
+            left.col_mut(keep + i).copy_from(right.col(0));
+        }
+        self.reset_h(theta);
+        self.cur = keep;
+        self.restarts += 1;
+    }
+
+    /// Verification restart: keep only the `k` converged Ritz vectors and continue from a fresh
+    /// random block orthogonal to them.
+    fn restart_verify(&mut self, theta: &[f64]) -> Result<()> {
+        let (k, b) = (self.k, self.b);
+        fill_random(self.v.as_mut().subcols_mut(k, b), &mut self.rng);
+        orthonormalize_block(self.v.as_mut().subcols_mut(0, k + b), k, &mut self.rng)?;
+        self.reset_h(theta);
+        self.cur = k;
+        self.restarts += 1;
+        Ok(())
+    }
+
+    /// `H[0..p, 0..p] = diag(θ)`: the kept vectors are Ritz vectors of the old `H`.
+    fn reset_h(&mut self, theta: &[f64]) {
+        let p = theta.len();
+        self.h.as_mut().submatrix_mut(0, 0, p, p).fill(0.0);
+        for (i, &t) in theta.iter().enumerate() {
+            self.h[(i, i)] = t;
+        }
+    }
+
+    fn finish(mut self, theta: &[f64], residuals: Vec<f64>, converged: bool) -> EigenResult {
+        let mut vectors = self.out.take().expect("true residuals were computed");
+        vectors.copy_from(self.v.as_ref().subcols(0, self.k));
+        EigenResult {
+            values: theta.to_vec(),
+            vectors,
+            residuals,
+            applications: self.applications,
+            restarts: self.restarts,
+            converged,
+            dense_fallback: false,
+        }
+    }
+}
+
+/// Build `S` densely from identity blocks and take its dense eigendecomposition.
+fn dense_eigen(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenResult> {
+    let n = op.dim();
+    let width = params.block_size.max(DENSE_WIDTH).min(n);
+    let mut a = Mat::<f64>::zeros(n, n);
+    let mut applications = 0;
+    let mut j0 = 0;
+    while j0 < n {
+        let w = width.min(n - j0);
+        let e = Mat::<f64>::from_fn(n, w, |i, j| if i == j0 + j { 1.0 } else { 0.0 });
+        op.apply(e.as_ref(), a.as_mut().subcols_mut(j0, w))?;
+        applications += 1;
+        j0 += w;
+    }
+    let sym = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (a[(i, j)] + a[(j, i)]));
+    let (values, vecs) = eigh_desc(sym.as_ref())?;
+    let k = params.count.min(n);
+    let vectors = vecs.as_ref().subcols(0, k).to_owned();
+    let mut ax = Mat::<f64>::zeros(n, k);
+    matmul(ax.as_mut(), Accum::Replace, a.as_ref(), vectors.as_ref(), 1.0, Par::Seq);
+    let residuals = residual_norms(ax.as_ref(), vectors.as_ref(), &values[..k]);
+    let converged = residuals.iter().all(|&r| r <= params.tolerance);
+    Ok(EigenResult {
+        values: values[..k].to_vec(),
+        vectors,
+        residuals,
+        applications,
+        restarts: 0,
+        converged,
+        dense_fallback: true,
+    })
+}

@@ -1,0 +1,258 @@
+//! The operator the eigensolver sees: `y = S x` for a block of vectors at once.
+//!
+//! On the real problem `S = D^{-1/2} M D^{-1/2}` (DESIGN §2 "Diffusion", paper §4.3) lives on
+//! disk in row-block chunks, and every application streams it once. Applying `S` to `b`
+//! vectors in one pass is what makes block Lanczos cheap in passes, so the trait takes a block,
+//! and it is fallible because reading the disk is. faer's `LinOp` is infallible and works one
+//! vector at a time, hence a trait of our own.
+//!
+//! [`CsrOperator`] is the in-memory version, for tests and for problems small enough to hold.
+
+use faer::{MatMut, MatRef};
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+
+/// A symmetric linear operator applied to blocks of vectors.
+///
+/// Implementations must be deterministic: the same `x` gives the same `y`, bit for bit,
+/// whatever the number of threads, or the solver loses its own determinism.
+pub trait BlockOperator: Sync {
+    /// The dimension `n` (the operator is `n × n`).
+    fn dim(&self) -> usize;
+
+    /// `y = S x` for an `n × b` block `x`; `y` is `n × b` too and is overwritten.
+    /// Any `b ≥ 1` may be passed; one call is one pass over the operator's data.
+    fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()>;
+}
+
+/// Rows per parallel task in [`CsrOperator::apply`]. Each output entry is summed over its row
+/// in storage order, so the result does not depend on how rows are split among threads.
+const APPLY_ROWS: usize = 256;
+
+/// An in-memory sparse symmetric matrix in CSR form (row pointers, `u32` column indices,
+/// `f64` values). Symmetry is the caller's promise ([`CsrOperator::is_symmetric`] checks it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CsrOperator {
+    n: usize,
+    row_ptr: Vec<usize>,
+    cols: Vec<u32>,
+    vals: Vec<f64>,
+}
+
+fn bad(reason: String) -> Error {
+    Error::Numerical {
+        stage: "eigen".into(),
+        reason,
+    }
+}
+
+impl CsrOperator {
+    /// Wrap CSR arrays after checking them: `row_ptr` has `n + 1` non-decreasing entries from 0
+    /// to `cols.len()`, `cols.len() == vals.len()`, every column is `< n`, every value finite.
+    /// Columns within a row need not be sorted; duplicates are summed by `apply`.
+    pub fn new(n: usize, row_ptr: Vec<usize>, cols: Vec<u32>, vals: Vec<f64>) -> Result<Self> {
+        if row_ptr.len() != n + 1 {
+            return Err(bad(format!(
+                "CSR matrix of dimension {n}: row_ptr has {} entries, expected {}",
+                row_ptr.len(),
+                n + 1
+            )));
+        }
+        if cols.len() != vals.len() {
+            return Err(bad(format!(
+                "CSR matrix: {} column indices but {} values",
+                cols.len(),
+                vals.len()
+            )));
+        }
+        if row_ptr[0] != 0 || row_ptr[n] != cols.len() {
+            return Err(bad(format!(
+                "CSR matrix: row_ptr runs from {} to {}, expected 0 to {}",
+                row_ptr[0],
+                row_ptr[n],
+                cols.len()
+            )));
+        }
+        if let Some(i) = row_ptr.windows(2).position(|w| w[0] > w[1]) {
+            return Err(bad(format!("CSR matrix: row_ptr decreases at row {i}")));
+        }
+        if let Some(e) = cols.iter().position(|&c| c as usize >= n) {
+            return Err(bad(format!(
+                "CSR matrix: entry {e} has column {} >= dimension {n}",
+                cols[e]
+            )));
+        }
+        if let Some(e) = vals.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!("CSR matrix: entry {e} is not finite ({})", vals[e])));
+        }
+        Ok(CsrOperator {
+            n,
+            row_ptr,
+            cols,
+            vals,
+        })
+    }
+
+    /// Build from `(row, col, value)` triplets; duplicates are summed, columns sorted per row.
+    /// Only the given triplets are stored: pass both `(i, j)` and `(j, i)` for a symmetric matrix.
+    pub fn from_triplets(n: usize, triplets: &[(u32, u32, f64)]) -> Result<Self> {
+        if let Some(e) = triplets
+            .iter()
+            .position(|&(i, j, _)| i as usize >= n || j as usize >= n)
+        {
+            return Err(bad(format!(
+                "triplet {e} ({}, {}) is outside a {n} x {n} matrix",
+                triplets[e].0, triplets[e].1
+            )));
+        }
+        let mut sorted = triplets.to_vec();
+        sorted.sort_by_key(|&(i, j, _)| (i, j));
+        let mut row_ptr = vec![0usize; n + 1];
+        let mut cols = Vec::with_capacity(sorted.len());
+        let mut vals: Vec<f64> = Vec::with_capacity(sorted.len());
+        let mut last: Option<(u32, u32)> = None;
+        for &(i, j, v) in &sorted {
+            if last == Some((i, j)) {
+                *vals.last_mut().expect("a previous entry exists") += v;
+            } else {
+                cols.push(j);
+                vals.push(v);
+                row_ptr[i as usize + 1] += 1;
+                last = Some((i, j));
+            }
+        }
+        for i in 0..n {
+            row_ptr[i + 1] += row_ptr[i];
+        }
+        CsrOperator::new(n, row_ptr, cols, vals)
+    }
+
+    /// The symmetric normalisation `D^{-1/2} A D^{-1/2}`, `D = diag(row sums)` (DESIGN §2).
+    /// Fails on a row whose sum is not positive: such a point has no medial evidence and must
+    /// be kept out of the eigenproblem by the caller.
+    pub fn normalized(&self) -> Result<Self> {
+        let mut inv_sqrt = Vec::with_capacity(self.n);
+        for i in 0..self.n {
+            let d: f64 = self.vals[self.row_ptr[i]..self.row_ptr[i + 1]].iter().sum();
+            if !(d > 0.0) {
+                return Err(bad(format!(
+                    "row {i} sums to {d}: cannot normalise (isolated point)"
+                )));
+            }
+            inv_sqrt.push(1.0 / d.sqrt());
+        }
+        let mut vals = self.vals.clone();
+        for i in 0..self.n {
+            for e in self.row_ptr[i]..self.row_ptr[i + 1] {
+                vals[e] *= inv_sqrt[i] * inv_sqrt[self.cols[e] as usize];
+            }
+        }
+        Ok(CsrOperator {
+            vals,
+            ..self.clone()
+        })
+    }
+
+    /// Number of stored entries.
+    pub fn nnz(&self) -> usize {
+        self.vals.len()
+    }
+
+    /// The stored entries of row `i` as `(columns, values)`.
+    pub fn row(&self, i: usize) -> (&[u32], &[f64]) {
+        let r = self.row_ptr[i]..self.row_ptr[i + 1];
+        (&self.cols[r.clone()], &self.vals[r])
+    }
+
+    /// Whether `A[i][j] == A[j][i]` for every stored entry, within `tol` (absolute).
+    pub fn is_symmetric(&self, tol: f64) -> bool {
+        let t = self.transposed();
+        (0..self.n).all(|i| {
+            let (ca, va) = self.row(i);
+            let (cb, vb) = t.row(i);
+            let mut a: Vec<(u32, f64)> = ca.iter().copied().zip(va.iter().copied()).collect();
+            let mut b: Vec<(u32, f64)> = cb.iter().copied().zip(vb.iter().copied()).collect();
+            a.sort_by_key(|e| e.0);
+            b.sort_by_key(|e| e.0);
+            merge_diff(&a, &b) <= tol
+        })
+    }
+
+    fn transposed(&self) -> CsrOperator {
+        let trip: Vec<(u32, u32, f64)> = (0..self.n)
+            .flat_map(|i| {
+                let (c, v) = self.row(i);
+                c.iter()
+                    .zip(v)
+                    .map(move |(&j, &x)| (j, i as u32, x))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        CsrOperator::from_triplets(self.n, &trip).expect("transpose of a valid matrix is valid")
+    }
+}
+
+/// Largest absolute difference between two sparse rows given as sorted `(col, val)` lists
+/// (duplicates summed first).
+fn merge_diff(a: &[(u32, f64)], b: &[(u32, f64)]) -> f64 {
+    let dedup = |r: &[(u32, f64)]| {
+        let mut out: Vec<(u32, f64)> = Vec::new();
+        for &(c, v) in r {
+            match out.last_mut() {
+                Some(l) if l.0 == c => l.1 += v,
+                _ => out.push((c, v)),
+            }
+        }
+        out
+    };
+    let (a, b) = (dedup(a), dedup(b));
+    let (mut i, mut j, mut worst) = (0, 0, 0.0f64);
+    while i < a.len() || j < b.len() {
+        if j >= b.len() || (i < a.len() && a[i].0 < b[j].0) {
+            worst = worst.max(a[i].1.abs());
+            i += 1;
+        } else if i >= a.len() || b[j].0 < a[i].0 {
+            worst = worst.max(b[j].1.abs());
+            j += 1;
+        } else {
+            worst = worst.max((a[i].1 - b[j].1).abs());
+            i += 1;
+            j += 1;
+        }
+    }
+    worst
+}
+
+impl BlockOperator for CsrOperator {
+    fn dim(&self) -> usize {
+        self.n
+    }
+
+    fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()> {
+        assert_eq!(x.nrows(), self.n, "CsrOperator::apply: x has the wrong number of rows");
+        assert_eq!(y.nrows(), self.n, "CsrOperator::apply: y has the wrong number of rows");
+        assert_eq!(x.ncols(), y.ncols(), "CsrOperator::apply: x and y widths differ");
+        let b = x.ncols();
+        y.par_row_chunks_mut(APPLY_ROWS)
+            .enumerate()
+            .for_each(|(chunk, mut yc)| {
+                let mut acc = vec![0.0f64; b];
+                for r in 0..yc.nrows() {
+                    let i = chunk * APPLY_ROWS + r;
+                    acc.iter_mut().for_each(|a| *a = 0.0);
+                    let (cols, vals) = self.row(i);
+                    for (&j, &v) in cols.iter().zip(vals) {
+                        let xr = x.row(j as usize);
+                        for (c, a) in acc.iter_mut().enumerate() {
+                            *a += v * xr[c];
+                        }
+                    }
+                    for (c, &a) in acc.iter().enumerate() {
+                        yc[(r, c)] = a;
+                    }
+                }
+            });
+        Ok(())
+    }
+}

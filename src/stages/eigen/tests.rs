@@ -1,0 +1,565 @@
+//! Tests of the eigen stage against faer's dense self-adjoint eigendecomposition.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use faer::{Mat, MatMut, MatRef, Side};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::error::{Error, Result};
+
+// ---------------------------------------------------------------- test problems
+
+/// A random sparse symmetric matrix, about `2 per_row` entries a row, scaled to norm ≲ 1.
+fn random_symmetric(n: usize, per_row: usize, seed: u64) -> CsrOperator {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let scale = 1.0 / (3.0 * (per_row as f64).sqrt());
+    let mut t = Vec::new();
+    for i in 0..n as u32 {
+        t.push((i, i, scale * (rng.random::<f64>() * 2.0 - 1.0)));
+        for _ in 0..per_row {
+            let j = rng.random_range(0..n as u32);
+            let v = scale * (rng.random::<f64>() * 2.0 - 1.0);
+            t.push((i, j, v));
+            t.push((j, i, v));
+        }
+    }
+    CsrOperator::from_triplets(n, &t).unwrap()
+}
+
+/// `W` of a random graph made of connected components of the given sizes: a ring inside each
+/// component (so it is connected) plus random non-negative edges inside it.
+fn graph_weights(sizes: &[usize], per_row: usize, seed: u64) -> (usize, Vec<(u32, u32, f64)>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut t = Vec::new();
+    let mut base = 0u32;
+    for &s in sizes {
+        let s32 = s as u32;
+        let edge = |i: u32, j: u32, w: f64, t: &mut Vec<_>| {
+            t.push((base + i, base + j, w));
+            t.push((base + j, base + i, w));
+        };
+        for i in 0..s32 {
+            let w = 0.5 + 0.5 * rng.random::<f64>();
+            edge(i, (i + 1) % s32, w, &mut t);
+            for _ in 0..per_row {
+                let j = rng.random_range(0..s32);
+                if j != i {
+                    let w = rng.random::<f64>();
+                    edge(i, j, w, &mut t);
+                }
+            }
+        }
+        base += s32;
+    }
+    (base as usize, t)
+}
+
+/// `S = D^{-1/2} W D^{-1/2}` of a random graph with the given component sizes.
+fn normalized_graph(sizes: &[usize], per_row: usize, seed: u64) -> CsrOperator {
+    let (n, t) = graph_weights(sizes, per_row, seed);
+    CsrOperator::from_triplets(n, &t).unwrap().normalized().unwrap()
+}
+
+/// A nearly bipartite graph: strong edges between the two halves, weak ones inside a half,
+/// so the bottom eigenvalue of `S` is close to −1.
+fn near_bipartite(n: usize, seed: u64) -> CsrOperator {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let h = (n / 2) as u32;
+    let mut t = Vec::new();
+    let mut edge = |i: u32, j: u32, w: f64| {
+        t.push((i, j, w));
+        t.push((j, i, w));
+    };
+    for i in 0..h {
+        edge(i, h + i, 1.0);
+        edge(i, h + (i + 1) % h, 1.0);
+        for _ in 0..4 {
+            edge(i, h + rng.random_range(0..h), rng.random::<f64>());
+        }
+        let j = rng.random_range(0..h);
+        if j != i {
+            edge(i, j, 2e-3 * rng.random::<f64>());
+            edge(h + i, h + j, 2e-3 * rng.random::<f64>());
+        }
+    }
+    CsrOperator::from_triplets(2 * h as usize, &t)
+        .unwrap()
+        .normalized()
+        .unwrap()
+}
+
+/// `A = G diag(spectrum) Gᵀ` with `G` two layers of disjoint random Givens rotations: sparse
+/// (≤ 16 entries a row) with exactly the prescribed eigenvalues.
+fn rotated_diagonal(spectrum: &[f64], seed: u64) -> CsrOperator {
+    let n = spectrum.len();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut g = Mat::<f64>::identity(n, n);
+    for _ in 0..2 {
+        let mut perm: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            perm.swap(i, rng.random_range(0..=i));
+        }
+        let mut layer = Mat::<f64>::identity(n, n);
+        for p in perm.chunks_exact(2) {
+            let a = rng.random::<f64>() * std::f64::consts::PI;
+            let (s, c) = a.sin_cos();
+            layer[(p[0], p[0])] = c;
+            layer[(p[0], p[1])] = -s;
+            layer[(p[1], p[0])] = s;
+            layer[(p[1], p[1])] = c;
+        }
+        g = &layer * &g;
+    }
+    let d = Mat::<f64>::from_fn(n, n, |i, j| if i == j { spectrum[i] } else { 0.0 });
+    let a = &(&g * &d) * g.transpose();
+    let mut t = Vec::new();
+    for i in 0..n {
+        for j in 0..n {
+            let v = 0.5 * (a[(i, j)] + a[(j, i)]);
+            if v != 0.0 {
+                t.push((i as u32, j as u32, v));
+            }
+        }
+    }
+    CsrOperator::from_triplets(n, &t).unwrap()
+}
+
+// ---------------------------------------------------------------- the oracle and the checks
+
+fn dense(op: &CsrOperator) -> Mat<f64> {
+    let n = op.dim();
+    let mut a = Mat::<f64>::zeros(n, n);
+    for i in 0..n {
+        let (c, v) = op.row(i);
+        for (&j, &x) in c.iter().zip(v) {
+            a[(i, j as usize)] += x;
+        }
+    }
+    a
+}
+
+/// All eigenpairs of `a`, eigenvalues descending.
+fn oracle(a: &Mat<f64>) -> (Vec<f64>, Mat<f64>) {
+    let n = a.nrows();
+    let e = a.self_adjoint_eigen(Side::Lower).unwrap();
+    let values = (0..n).rev().map(|i| e.S().column_vector()[i]).collect();
+    let vectors = Mat::from_fn(n, n, |i, j| e.U()[(i, n - 1 - j)]);
+    (values, vectors)
+}
+
+fn params(count: usize, block_size: usize, tolerance: f64) -> LanczosParams {
+    LanczosParams {
+        count,
+        block_size,
+        tolerance,
+        seed: 7,
+        ..LanczosParams::default()
+    }
+}
+
+/// Frobenius norm of a column range of `m`.
+fn frob(m: MatRef<'_, f64>) -> f64 {
+    let mut s = 0.0;
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            s += m[(i, j)] * m[(i, j)];
+        }
+    }
+    s.sqrt()
+}
+
+/// Check `res` against the dense oracle: values, independent residuals, orthonormality, and
+/// the subspace of every group of eigenvalues separated by `group_gap` from the rest (Davis–
+/// Kahan: `‖sin Θ‖_F ≤ ‖A X − X Θ‖_F / δ`). Returns the oracle values.
+fn check(op: &CsrOperator, res: &EigenResult, k: usize, tol: f64, value_tol: f64) -> Vec<f64> {
+    let a = dense(op);
+    let n = a.nrows();
+    let (ev, evec) = oracle(&a);
+    assert!(res.converged, "not converged: residuals {:?}", res.residuals);
+    assert_eq!(res.values.len(), k);
+    assert_eq!(res.vectors.nrows(), n);
+    assert_eq!(res.vectors.ncols(), k);
+    for i in 0..k {
+        assert!(
+            (res.values[i] - ev[i]).abs() <= value_tol,
+            "value {i}: got {} expected {} (diff {:e})",
+            res.values[i],
+            ev[i],
+            res.values[i] - ev[i]
+        );
+    }
+    let x = &res.vectors;
+    let r = &(&a * x) - &(x * Mat::<f64>::from_fn(k, k, |i, j| {
+        if i == j {
+            res.values[i]
+        } else {
+            0.0
+        }
+    }));
+    for j in 0..k {
+        let rj = frob(r.as_ref().subcols(j, 1));
+        assert!(rj <= tol, "pair {j}: residual {rj:e} > {tol:e}");
+        assert!(
+            (rj - res.residuals[j]).abs() <= 1e-12 + 1e-6 * rj,
+            "pair {j}: reported residual {:e} but it is {rj:e}",
+            res.residuals[j]
+        );
+    }
+    let gram = x.transpose() * x;
+    let ortho = frob((&gram - Mat::<f64>::identity(k, k)).as_ref());
+    assert!(ortho <= 1e-12, "vectors not orthonormal: ‖XᵀX − I‖ = {ortho:e}");
+
+    // Groups of the top k separated from their neighbours by at least `group_gap`.
+    let group_gap = 1e-3;
+    let mut start = 0;
+    for end in 1..=n {
+        if end < n && ev[end - 1] - ev[end] < group_gap {
+            continue;
+        }
+        if end <= k {
+            let g = start..end;
+            let u = evec.as_ref().subcols(start, end - start);
+            let xg = x.as_ref().subcols(start, end - start);
+            let sin = frob((xg - u * (u.transpose() * xg)).as_ref());
+            let delta = g
+                .clone()
+                .flat_map(|j| {
+                    ev.iter()
+                        .enumerate()
+                        .filter(|(i, _)| !g.contains(i))
+                        .map(move |(_, &l)| (res.values[j] - l).abs())
+                })
+                .fold(f64::INFINITY, f64::min);
+            let bound = frob(r.as_ref().subcols(start, end - start)) / delta;
+            assert!(
+                sin <= 1.01 * bound + 1e-13,
+                "group {start}..{end}: sin Θ = {sin:e} above the Davis–Kahan bound {bound:e}"
+            );
+        }
+        start = end;
+    }
+    ev
+}
+
+// ---------------------------------------------------------------- the operator
+
+#[test]
+fn csr_apply_matches_dense() {
+    let op = random_symmetric(300, 5, 1);
+    assert!(op.is_symmetric(0.0));
+    let a = dense(&op);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for b in [1, 3, 8] {
+        let x = Mat::<f64>::from_fn(300, b, |_, _| rng.random::<f64>() - 0.5);
+        let mut y = Mat::<f64>::zeros(300, b);
+        op.apply(x.as_ref(), y.as_mut()).unwrap();
+        let diff = frob((&y - &a * &x).as_ref());
+        assert!(diff <= 1e-13, "width {b}: ‖y − A x‖ = {diff:e}");
+    }
+}
+
+#[test]
+fn csr_sums_duplicates_and_checks_symmetry() {
+    let op = CsrOperator::from_triplets(3, &[(0, 1, 1.0), (0, 1, 2.0), (1, 0, 3.0), (2, 2, 1.0)])
+        .unwrap();
+    assert_eq!(op.nnz(), 3);
+    assert_eq!(op.row(0), (&[1u32][..], &[3.0][..]));
+    assert!(op.is_symmetric(0.0));
+    let skew = CsrOperator::from_triplets(2, &[(0, 1, 1.0), (1, 0, 1.5)]).unwrap();
+    assert!(!skew.is_symmetric(0.1));
+    assert!(skew.is_symmetric(0.5));
+}
+
+#[test]
+fn csr_rejects_bad_input() {
+    let err = |r: Result<CsrOperator>| r.unwrap_err().to_string();
+    assert!(err(CsrOperator::new(2, vec![0, 1], vec![0], vec![1.0])).contains("row_ptr"));
+    assert!(err(CsrOperator::new(2, vec![0, 2, 1], vec![0], vec![1.0])).contains("row_ptr"));
+    assert!(err(CsrOperator::new(2, vec![0, 1, 1], vec![5], vec![1.0])).contains("column 5"));
+    assert!(err(CsrOperator::new(2, vec![0, 1, 1], vec![0], vec![f64::NAN])).contains("entry 0"));
+    assert!(err(CsrOperator::new(2, vec![0, 1, 1], vec![0], vec![])).contains("values"));
+    assert!(err(CsrOperator::from_triplets(2, &[(0, 2, 1.0)])).contains("triplet 0"));
+}
+
+#[test]
+fn normalized_rejects_isolated_row() {
+    let op = CsrOperator::from_triplets(3, &[(0, 1, 1.0), (1, 0, 1.0)]).unwrap();
+    let e = op.normalized().unwrap_err().to_string();
+    assert!(e.contains("row 2"), "{e}");
+}
+
+// ---------------------------------------------------------------- accuracy
+
+#[test]
+fn random_symmetric_top_k() {
+    let op = random_symmetric(400, 6, 11);
+    let res = block_lanczos(&op, &params(20, 4, 1e-8)).unwrap();
+    assert!(!res.dense_fallback);
+    check(&op, &res, 20, 1e-8, 1e-9);
+}
+
+#[test]
+fn normalized_graph_top_60() {
+    let op = normalized_graph(&[1000], 4, 12);
+    let res = block_lanczos(&op, &params(60, 8, 1e-8)).unwrap();
+    let ev = check(&op, &res, 60, 1e-8, 1e-9);
+    assert!((ev[0] - 1.0).abs() < 1e-12, "a connected graph has top eigenvalue 1");
+}
+
+#[test]
+fn tight_tolerance() {
+    let op = normalized_graph(&[600], 4, 13);
+    let res = block_lanczos(&op, &params(12, 4, 1e-11)).unwrap();
+    check(&op, &res, 12, 1e-11, 1e-12);
+}
+
+#[test]
+fn eigenvalue_one_once_per_component() {
+    for (sizes, seed) in [(&[150usize, 120, 90][..], 21), (&[90, 80, 70, 60, 50][..], 22)] {
+        let op = normalized_graph(sizes, 3, seed);
+        let c = sizes.len();
+        for b in [2, 8] {
+            let k = c + 3;
+            let res = block_lanczos(&op, &params(k, b, 1e-8)).unwrap();
+            let ev = check(&op, &res, k, 1e-8, 1e-9);
+            for i in 0..c {
+                assert!((res.values[i] - 1.0).abs() <= 1e-9, "c={c} b={b}: {:?}", res.values);
+            }
+            assert!(ev[c] < 1.0 - 1e-3, "the graph has exactly {c} components");
+        }
+    }
+}
+
+#[test]
+fn close_cluster() {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let mut spectrum = vec![0.99, 0.95, 0.9, 0.9 + 1e-10, 0.9 + 2e-10, 0.85];
+    while spectrum.len() < 400 {
+        spectrum.push(-1.0 + 1.8 * rng.random::<f64>());
+    }
+    let op = rotated_diagonal(&spectrum, 32);
+    assert!(op.is_symmetric(0.0));
+    for b in [2, 4] {
+        let res = block_lanczos(&op, &params(6, b, 1e-8)).unwrap();
+        check(&op, &res, 6, 1e-8, 1e-9);
+        for (got, want) in res.values.iter().zip([0.99, 0.95, 0.9 + 2e-10, 0.9 + 1e-10, 0.9, 0.85])
+        {
+            assert!((got - want).abs() <= 1e-9, "b={b}: {:?}", res.values);
+        }
+    }
+}
+
+#[test]
+fn near_bipartite_returns_the_top() {
+    let op = near_bipartite(600, 41);
+    let a = dense(&op);
+    let (ev, _) = oracle(&a);
+    let bottom = *ev.last().unwrap();
+    assert!(bottom < -0.99 && bottom > -1.0, "bottom eigenvalue {bottom}");
+    let res = block_lanczos(&op, &params(10, 4, 1e-8)).unwrap();
+    check(&op, &res, 10, 1e-8, 1e-9);
+    assert!(res.values.iter().all(|&v| v > 0.5), "{:?}", res.values);
+}
+
+#[test]
+fn explicit_small_basis() {
+    let op = normalized_graph(&[500], 4, 14);
+    let p = LanczosParams {
+        max_basis: Some(24),
+        ..params(8, 4, 1e-8)
+    };
+    let res = block_lanczos(&op, &p).unwrap();
+    check(&op, &res, 8, 1e-8, 1e-9);
+}
+
+// ---------------------------------------------------------------- determinism
+
+fn same_bits(a: &EigenResult, b: &EigenResult) -> bool {
+    let bits = |r: &EigenResult| {
+        let mut v: Vec<u64> = r.values.iter().map(|x| x.to_bits()).collect();
+        v.extend(r.residuals.iter().map(|x| x.to_bits()));
+        for j in 0..r.vectors.ncols() {
+            v.extend(r.vectors.col(j).iter().map(|x| x.to_bits()));
+        }
+        v
+    };
+    a.applications == b.applications && a.restarts == b.restarts && bits(a) == bits(b)
+}
+
+#[test]
+fn same_seed_same_bits() {
+    let op = normalized_graph(&[700], 4, 51);
+    let p = params(10, 4, 1e-8);
+    let a = block_lanczos(&op, &p).unwrap();
+    let b = block_lanczos(&op, &p).unwrap();
+    assert!(same_bits(&a, &b));
+    let c = block_lanczos(&op, &LanczosParams { seed: 8, ..p }).unwrap();
+    assert!(!same_bits(&a, &c), "another seed starts elsewhere");
+    for (x, y) in a.values.iter().zip(&c.values) {
+        assert!((x - y).abs() <= 1e-9);
+    }
+}
+
+#[test]
+fn thread_count_does_not_change_bits() {
+    // n spans several row chunks, so the ordered reductions are exercised.
+    let op = normalized_graph(&[2600], 3, 52);
+    let p = params(8, 4, 1e-8);
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| block_lanczos(&op, &p).unwrap())
+    };
+    let one = run(1);
+    let two = run(2);
+    assert!(one.converged);
+    assert!(same_bits(&one, &two));
+}
+
+// ---------------------------------------------------------------- small problems and errors
+
+#[test]
+fn dense_fallback_for_tiny_problems() {
+    let op = normalized_graph(&[30], 3, 61);
+    for k in [30, 50] {
+        let res = block_lanczos(&op, &params(k, 4, 1e-8)).unwrap();
+        assert!(res.dense_fallback);
+        check(&op, &res, 30, 1e-8, 1e-9);
+    }
+    // k < n but no room for a basis of k + 2b vectors.
+    let op = normalized_graph(&[40], 3, 62);
+    let res = block_lanczos(&op, &params(30, 8, 1e-8)).unwrap();
+    assert!(res.dense_fallback);
+    check(&op, &res, 30, 1e-8, 1e-9);
+}
+
+#[test]
+fn bad_params_are_errors() {
+    let op = normalized_graph(&[50], 3, 63);
+    let bad = |p: LanczosParams| match block_lanczos(&op, &p) {
+        Err(Error::Config { key, .. }) => key,
+        other => panic!("expected a config error, got {other:?}"),
+    };
+    assert_eq!(bad(params(0, 4, 1e-8)), "eigen.count");
+    assert_eq!(bad(params(5, 0, 1e-8)), "eigen.block_size");
+    assert_eq!(bad(params(5, 4, 0.0)), "eigen.tolerance");
+    assert_eq!(bad(params(5, 4, f64::NAN)), "eigen.tolerance");
+    let small = LanczosParams {
+        max_basis: Some(8),
+        ..params(5, 4, 1e-8)
+    };
+    assert_eq!(bad(small), "eigen.max_basis");
+}
+
+/// Fails on its `fail_at`-th application, or returns NaN when `nan` is set.
+struct Faulty {
+    inner: CsrOperator,
+    calls: AtomicUsize,
+    fail_at: usize,
+    nan: bool,
+}
+
+impl BlockOperator for Faulty {
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+    fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
+        if self.calls.fetch_add(1, Ordering::SeqCst) + 1 == self.fail_at {
+            if self.nan {
+                y.fill(f64::NAN);
+                return Ok(());
+            }
+            return Err(Error::corrupt("kernel/chunk-0003.msch", "checksum mismatch"));
+        }
+        self.inner.apply(x, y)
+    }
+}
+
+#[test]
+fn operator_failures_surface() {
+    for nan in [false, true] {
+        let op = Faulty {
+            inner: normalized_graph(&[300], 3, 64),
+            calls: AtomicUsize::new(0),
+            fail_at: 3,
+            nan,
+        };
+        let e = block_lanczos(&op, &params(5, 4, 1e-8)).unwrap_err().to_string();
+        let want = if nan { "not finite" } else { "chunk-0003" };
+        assert!(e.contains(want), "{e}");
+    }
+}
+
+#[test]
+fn unconverged_run_reports_true_residuals() {
+    let op = normalized_graph(&[800], 4, 65);
+    let p = LanczosParams {
+        max_restarts: 0,
+        ..params(30, 4, 1e-8)
+    };
+    let res = block_lanczos(&op, &p).unwrap();
+    let a = dense(&op);
+    for j in 0..30 {
+        let x = res.vectors.as_ref().subcols(j, 1);
+        let r = frob((&a * x - x * faer::Scale(res.values[j])).as_ref());
+        assert!((r - res.residuals[j]).abs() <= 1e-12 + 1e-6 * r);
+    }
+    assert_eq!(res.converged, res.residuals.iter().all(|&r| r <= 1e-8));
+    assert_eq!(res.restarts, 0);
+}
+
+#[test]
+fn estimate_covers_the_basis() {
+    let p = params(300, 8, 1e-8);
+    let n = 1_000_000;
+    let basis_bytes = (n * (600 + 8) * 8) as u64;
+    let est = estimate_bytes(n, &p);
+    assert!(est >= basis_bytes + (n * 300 * 8) as u64, "{est}");
+    assert!(est < 2 * basis_bytes, "{est}");
+    assert!(estimate_bytes(20, &p) >= 20 * 20 * 8);
+}
+
+// ---------------------------------------------------------------- heavy, release only
+
+/// `cargo test --release --lib stages::eigen -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn k300_n3000_report() {
+    let op = normalized_graph(&[3000], 4, 71);
+    let t = std::time::Instant::now();
+    let res = block_lanczos(&op, &params(300, 8, 1e-8)).unwrap();
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "k=300 n=3000 b=8: {} applications, {} restarts, {:.2} s, converged {}, max residual {:e}",
+        res.applications,
+        res.restarts,
+        secs,
+        res.converged,
+        res.residuals.iter().cloned().fold(0.0, f64::max)
+    );
+    check(&op, &res, 300, 1e-8, 1e-9);
+}
+
+#[test]
+#[ignore]
+fn tmp_probe() {
+    let cases: Vec<(&str, CsrOperator, usize, usize)> = vec![
+        ("comp5", normalized_graph(&[90, 80, 70, 60, 50], 3, 22), 8, 2),
+        ("comp3", normalized_graph(&[150, 120, 90], 3, 21), 6, 2),
+        ("g500", normalized_graph(&[500], 4, 14), 8, 4),
+        ("g2600", normalized_graph(&[2600], 3, 52), 8, 4),
+        ("g1000", normalized_graph(&[1000], 4, 12), 60, 8),
+    ];
+    for (name, op, k, b) in &cases {
+        for m in [None, Some(2 * k + 4 * b), Some(3 * k + 8 * b)] {
+            let p = LanczosParams { max_basis: m, ..params(*k, *b, 1e-8) };
+            let t = std::time::Instant::now();
+            let r = block_lanczos(op, &p).unwrap();
+            println!("{name} k={k} b={b} m={m:?}: apps {} restarts {} conv {} {:.2}s", r.applications, r.restarts, r.converged, t.elapsed().as_secs_f64());
+        }
+    }
+}
