@@ -16,12 +16,13 @@ use crate::data::blob;
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
 use crate::io::ply::{write_ply, PlyData};
-use crate::stages::{ingest, kernel, normals, sample};
+use crate::stages::{diffusion, eigen, ingest, kernel, normals, sample, segment};
 
 /// Magic of the stage blobs this module writes.
 const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
 const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
 const WORKING_MAGIC: [u8; 4] = *b"MSWS";
+const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
 /// Version of those blobs' content; part of every fingerprint.
 const STAGE_DATA_VERSION: u16 = 1;
 
@@ -212,6 +213,88 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     let kernel_out = kernel::stage::run_stage(&mut runner, cfg, &work_points, &fp_sample)?;
     outputs.extend(kernel_out.outputs.iter().cloned());
 
+    // 05-eigen
+    let (spectrum, fp_eigen) = eigen::stage::run_stage(&mut runner, cfg, &kernel_out)?;
+    outputs.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
+
+    // 06-diffusion
+    let sources = resolve_sources(cfg, &points)?;
+    let fp_diffusion = fingerprint(
+        "diffusion",
+        &(&cfg.diffusion.t, &sources),
+        &[diffusion::MAP_FORMAT_VERSION, STAGE_DATA_VERSION as u32],
+        &[&fp_eigen],
+    );
+    let map: diffusion::DiffusionMap = runner.stage(
+        "diffusion",
+        "06-diffusion",
+        &fp_diffusion,
+        |run, _| diffusion::DiffusionMap::read(&run.join("06-diffusion/map.f64")),
+        |ctx| {
+            let map = diffusion::DiffusionMap::build(
+                &work_points.positions,
+                &spectrum.connected,
+                &spectrum.degree,
+                &spectrum.values,
+                spectrum.vectors(),
+                cfg.diffusion.t,
+            );
+            let f = ctx.dir.join("map.f64");
+            map.write(&f)?;
+            let mut files = vec![f];
+            for &s in &sources {
+                let d = map.distances_from(working.assign[s] as usize);
+                let full: Vec<f32> = diffusion::carry_back(&d, &working.assign).iter().map(|&v| v as f32).collect();
+                let ply = ctx.dir.join(format!("distance-{s}.ply"));
+                write_full_ply(&ply, &points, vec![("scalar_distance", &full)], vec![], None)?;
+                files.push(ply);
+            }
+            let report = serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": sources});
+            Ok((map, StageOutput { files, report }))
+        },
+    )?;
+    for &s in &sources {
+        outputs.push((format!("diffusion distance from {s}"), format!("06-diffusion/distance-{s}.ply")));
+    }
+
+    // 07-segment
+    let fp_segment = fingerprint(
+        "segment",
+        &(&cfg.segment, seed),
+        &[STAGE_DATA_VERSION as u32],
+        &[&fp_diffusion],
+    );
+    let truth = ing.truth.clone();
+    let _labels: segment::Clustering = runner.stage(
+        "segment",
+        "07-segment",
+        &fp_segment,
+        |run, _| blob::read_bincode(&run.join("07-segment/labels.bin"), SEGMENT_MAGIC, STAGE_DATA_VERSION),
+        |ctx| {
+            let mut data = map.data.clone();
+            segment::normalize(&mut data, map.cols, cfg.segment.normalize);
+            let c = segment::kmeans(&data, map.cols, cfg.segment.parts, cfg.segment.restarts, seed);
+            let full: Vec<i32> = diffusion::carry_back(&c.labels, &working.assign).iter().map(|&l| l as i32).collect();
+            let colours: Vec<[u8; 3]> = full.iter().map(|&l| segment::part_colour(l as u32)).collect();
+            let f = ctx.dir.join("labels.bin");
+            blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
+            let ply = ctx.dir.join("segments.ply");
+            write_full_ply(&ply, &points, vec![], vec![("label", &full)], Some(&colours))?;
+            let ari = truth.as_ref().map(|t| {
+                let t_work: Vec<u32> = working.indices.iter().map(|&i| t[i as usize]).collect();
+                segment::adjusted_rand_index(&c.labels, &t_work)
+            });
+            let report = serde_json::json!({
+                "parts": cfg.segment.parts,
+                "objective": c.objective,
+                "iterations": c.iterations,
+                "ari_vs_truth": ari,
+            });
+            Ok((c, StageOutput { files: vec![f, ply], report }))
+        },
+    )?;
+    outputs.push(("segmentation (label + colours)".into(), "07-segment/segments.ply".into()));
+
     let summary = RunSummary {
         run_dir: runner.run_dir().to_path_buf(),
         stages: runner.timings.clone(),
@@ -246,6 +329,53 @@ fn write_working_ply(
         data.ints.push(("truth_part", l));
     }
     write_ply(path, &data)
+}
+
+/// The full-resolution cloud with per-point properties, in the input's point order.
+fn write_full_ply(
+    path: &Path,
+    points: &PointSet,
+    scalars: Vec<(&str, &[f32])>,
+    ints: Vec<(&str, &[i32])>,
+    colors: Option<&[[u8; 3]]>,
+) -> Result<()> {
+    let abs: Vec<_> = (0..points.len()).map(|i| points.absolute(i)).collect();
+    write_ply(
+        path,
+        &PlyData {
+            positions: &abs,
+            double: needs_double(points),
+            normals: points.normals.as_deref(),
+            scalars,
+            ints,
+            colors,
+            faces: None,
+            comments: vec!["medial-stream".to_string()],
+        },
+    )
+}
+
+/// Input-point indices of the job's distance sources (`diffusion.sources` and the points
+/// nearest to `diffusion.sources_near`), validated.
+fn resolve_sources(cfg: &JobConfig, points: &PointSet) -> Result<Vec<usize>> {
+    let mut out = vec![];
+    for (k, &s) in cfg.diffusion.sources.iter().enumerate() {
+        if s >= points.len() {
+            return Err(Error::config(
+                format!("diffusion.sources[{k}]"),
+                format!("point {s} does not exist: the input has {} points", points.len()),
+            ));
+        }
+        out.push(s);
+    }
+    if !cfg.diffusion.sources_near.is_empty() {
+        let index = crate::spatial::KnnIndex::build(&points.positions);
+        for q in &cfg.diffusion.sources_near {
+            let local = crate::data::point_set::sub(*q, points.origin);
+            out.push(index.nearest(local).0 as usize);
+        }
+    }
+    Ok(out)
 }
 
 /// Coordinates far from the origin lose precision in f32: write doubles then.

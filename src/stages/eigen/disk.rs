@@ -1,0 +1,226 @@
+//! `S = D^{-1/2} M D^{-1/2}` over the kernel's full-row chunk files, restricted to the
+//! connected rows (isolated points have `d_i = 0` and no place in `S`).
+//!
+//! [`ChunkOperator`] streams the chunks on every application: a bounded number of chunks
+//! are decoded at once (in parallel), each decoded chunk's rows are multiplied in parallel,
+//! and each output row is one sequential sum in storage order — so the result is the same bit
+//! for bit whatever the thread count. [`load_in_memory`] builds the same operator as an
+//! in-memory [`CsrOperator`] when it fits the budget (one read instead of one per pass).
+
+use std::path::PathBuf;
+
+use faer::{MatMut, MatRef};
+use rayon::prelude::*;
+
+use super::{BlockOperator, CsrOperator};
+use crate::data::chunk::{read_chunk, RowBlock};
+use crate::error::Result;
+
+/// Degrees and the connected-row map of a kernel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalisation {
+    /// Row sums `d_i` of `M` (f64 sums of the stored f32 values, in column order).
+    pub degree: Vec<f64>,
+    /// Working index of each connected row, ascending.
+    pub connected: Vec<u32>,
+    /// For each working index its position in `connected`, or `u32::MAX` when isolated.
+    pub position: Vec<u32>,
+}
+
+impl Normalisation {
+    /// One pass over the chunks.
+    ///
+    /// # Errors
+    /// Chunk read errors, naming the file.
+    pub fn compute(chunks: &[PathBuf], n: usize) -> Result<Normalisation> {
+        let mut degree = vec![0.0; n];
+        for c in chunks {
+            let (_, blk) = read_chunk(c)?;
+            for r in 0..blk.rows() {
+                let (_, vals) = blk.row(r);
+                degree[blk.row_start as usize + r] = vals.iter().map(|&v| v as f64).sum();
+            }
+        }
+        let connected: Vec<u32> = (0..n as u32).filter(|&i| degree[i as usize] > 0.0).collect();
+        let mut position = vec![u32::MAX; n];
+        for (c, &i) in connected.iter().enumerate() {
+            position[i as usize] = c as u32;
+        }
+        Ok(Normalisation { degree, connected, position })
+    }
+
+    /// `1/√d` per working index (0 for isolated rows).
+    fn inv_sqrt(&self) -> Vec<f64> {
+        self.degree.iter().map(|&d| if d > 0.0 { 1.0 / d.sqrt() } else { 0.0 }).collect()
+    }
+}
+
+/// `S` streamed from the chunk files on every application.
+pub struct ChunkOperator {
+    chunks: Vec<PathBuf>,
+    norm: Normalisation,
+    inv_sqrt: Vec<f64>,
+    max_in_flight: usize,
+}
+
+impl ChunkOperator {
+    /// An operator over `chunks` (full rows, in row order) with at most `max_in_flight`
+    /// chunks decoded at once.
+    pub fn new(chunks: Vec<PathBuf>, norm: Normalisation, max_in_flight: usize) -> ChunkOperator {
+        let inv_sqrt = norm.inv_sqrt();
+        ChunkOperator { chunks, norm, inv_sqrt, max_in_flight: max_in_flight.max(1) }
+    }
+
+    fn apply_block(&self, blk: &RowBlock, x: MatRef<'_, f64>, out: &mut [(usize, Vec<f64>)]) {
+        let b = x.ncols();
+        out.par_iter_mut().for_each(|(r, acc)| {
+            let i = blk.row_start as usize + *r;
+            let (cols, vals) = blk.row(*r);
+            acc.iter_mut().for_each(|a| *a = 0.0);
+            for (&j, &v) in cols.iter().zip(vals) {
+                let pj = self.norm.position[j as usize];
+                if pj == u32::MAX {
+                    continue;
+                }
+                let s = v as f64 * self.inv_sqrt[i] * self.inv_sqrt[j as usize];
+                for (k, a) in acc.iter_mut().enumerate().take(b) {
+                    *a += s * x[(pj as usize, k)];
+                }
+            }
+        });
+    }
+}
+
+impl BlockOperator for ChunkOperator {
+    fn dim(&self) -> usize {
+        self.norm.connected.len()
+    }
+
+    fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
+        let b = x.ncols();
+        for group in self.chunks.chunks(self.max_in_flight) {
+            let decoded: Vec<Result<RowBlock>> =
+                group.par_iter().map(|p| read_chunk(p).map(|(_, blk)| blk)).collect();
+            for blk in decoded {
+                let blk = blk?;
+                let mut rows: Vec<(usize, Vec<f64>)> = (0..blk.rows())
+                    .filter(|&r| self.norm.position[blk.row_start as usize + r] != u32::MAX)
+                    .map(|r| (r, vec![0.0; b]))
+                    .collect();
+                self.apply_block(&blk, x, &mut rows);
+                for (r, acc) in rows {
+                    let pi = self.norm.position[blk.row_start as usize + r] as usize;
+                    for (k, v) in acc.into_iter().enumerate() {
+                        y[(pi, k)] = v;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Bytes [`load_in_memory`] needs for a kernel with `nnz` entries over `n` rows.
+pub fn in_memory_bytes(nnz: u64, n: usize) -> u64 {
+    nnz * 12 + 8 * (n as u64 + 1)
+}
+
+/// `S` as an in-memory CSR operator over the connected rows.
+///
+/// # Errors
+/// Chunk read errors.
+pub fn load_in_memory(chunks: &[PathBuf], norm: &Normalisation) -> Result<CsrOperator> {
+    let inv_sqrt = norm.inv_sqrt();
+    let m = norm.connected.len();
+    let mut row_ptr = Vec::with_capacity(m + 1);
+    row_ptr.push(0usize);
+    let mut cols = Vec::new();
+    let mut vals = Vec::new();
+    for c in chunks {
+        let (_, blk) = read_chunk(c)?;
+        for r in 0..blk.rows() {
+            let i = blk.row_start as usize + r;
+            if norm.position[i] == u32::MAX {
+                continue;
+            }
+            let (cs, vs) = blk.row(r);
+            for (&j, &v) in cs.iter().zip(vs) {
+                let pj = norm.position[j as usize];
+                if pj != u32::MAX {
+                    cols.push(pj);
+                    vals.push(v as f64 * inv_sqrt[i] * inv_sqrt[j as usize]);
+                }
+            }
+            row_ptr.push(cols.len());
+        }
+    }
+    CsrOperator::new(m, row_ptr, cols, vals)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::chunk::{write_chunk, ChunkKind};
+
+    /// A random symmetric sparse matrix with some empty rows, split into full-row chunks.
+    fn setup(dir: &std::path::Path, n: usize, block: usize, seed: u64) -> Vec<PathBuf> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut dense = vec![0f32; n * n];
+        for i in 0..n {
+            for j in i + 1..n {
+                if i % 7 != 3 && j % 7 != 3 && rng.random::<f64>() < 0.2 {
+                    let v = rng.random::<f32>() + 0.01;
+                    dense[i * n + j] = v;
+                    dense[j * n + i] = v;
+                }
+            }
+        }
+        let mut paths = vec![];
+        for (b, a) in (0..n).step_by(block).enumerate() {
+            let mut rb = RowBlock::new(a as u32, n as u32);
+            for i in a..(a + block).min(n) {
+                let cols: Vec<u32> = (0..n as u32).filter(|&j| dense[i * n + j as usize] != 0.0).collect();
+                let vals: Vec<f32> = cols.iter().map(|&j| dense[i * n + j as usize]).collect();
+                rb.push_row(&cols, &vals);
+            }
+            let p = dir.join(format!("chunk-{b:05}.msch"));
+            write_chunk(&p, ChunkKind::Full, &rb).unwrap();
+            paths.push(p);
+        }
+        paths
+    }
+
+    #[test]
+    fn streamed_product_equals_in_memory_product_and_dense_reference() {
+        let dir = tempfile::tempdir().unwrap();
+        let n = 60;
+        let chunks = setup(dir.path(), n, 13, 4);
+        let norm = Normalisation::compute(&chunks, n).unwrap();
+        assert!(norm.connected.len() < n, "the test matrix has isolated rows");
+        let disk = ChunkOperator::new(chunks.clone(), norm.clone(), 2);
+        let mem = load_in_memory(&chunks, &norm).unwrap();
+        let m = disk.dim();
+        let x = faer::Mat::from_fn(m, 3, |i, k| ((i * 7 + k * 3) % 11) as f64 - 5.0);
+        let mut y1 = faer::Mat::zeros(m, 3);
+        let mut y2 = faer::Mat::zeros(m, 3);
+        disk.apply(x.as_ref(), y1.as_mut()).unwrap();
+        mem.apply(x.as_ref(), y2.as_mut()).unwrap();
+        // Dense reference from the chunk contents.
+        let inv = norm.inv_sqrt();
+        for (ci, &i) in norm.connected.iter().enumerate() {
+            for k in 0..3 {
+                let mut want = 0.0;
+                for (cj, &j) in norm.connected.iter().enumerate() {
+                    let (_, blk) = read_chunk(&chunks[i as usize / 13]).unwrap();
+                    let (cols, vals) = blk.row(i as usize - blk.row_start as usize);
+                    if let Ok(p) = cols.binary_search(&j) {
+                        want += vals[p] as f64 * inv[i as usize] * inv[j as usize] * x[(cj, k)];
+                    }
+                }
+                assert!((y1[(ci, k)] - want).abs() < 1e-12, "row {i}");
+                assert!((y2[(ci, k)] - want).abs() < 1e-12, "row {i}");
+            }
+        }
+    }
+}
