@@ -12,7 +12,9 @@
 //! *algebraic*: the kernel is nearly bipartite and its bottom eigenvalue is near −1 (DESIGN
 //! §2a), so a largest-magnitude solver would return the wrong end.
 
+pub mod disk;
 pub mod lanczos;
+pub mod stage;
 pub mod operator;
 mod tall;
 

@@ -24,6 +24,7 @@ pub mod eval;
 pub mod heat;
 pub mod local;
 pub mod reference;
+pub mod stage;
 pub mod tree;
 
 #[cfg(test)]
