@@ -12,9 +12,10 @@
 //! point's squared distance to its nearest pick. After picking `s`, only points closer to `s`
 //! than their current distance change, and those all lie within the current covering radius
 //! of `s` (`s` was the farthest point), so one radius query on a kd-tree finds them. The
-//! maximum is kept in a max-heap whose outdated entries are skipped when they surface and
-//! swept out when the heap doubles. Each step touches about the points of the new pick's
-//! Voronoi cell: O(n log m) updates in all instead of O(n·m).
+//! maximum is kept in a tournament tree whose updates stop at the first node the lowered
+//! point did not win (a lazy max-heap, the obvious alternative, spent 85% of the time
+//! sifting its stale entries at 2M points). Each step touches about the points of the new
+//! pick's Voronoi cell: O(n log m) updates in all instead of O(n·m).
 //!
 //! **Pre-binning** (clouds above `sample.prebin_above` points) is an *approximation*: the
 //! cloud is cut into cubic voxels of a size chosen so that about `8·m` voxels are occupied,
@@ -27,9 +28,6 @@
 //!
 //! The start point is drawn from the job seed (ChaCha8), so the working set depends only on
 //! the points, the size and the seed.
-
-use std::cmp::Ordering;
-use std::collections::BinaryHeap;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -51,27 +49,77 @@ pub struct Fps {
     pub radii: Vec<f64>,
 }
 
-/// A point's squared distance to its nearest pick, as a heap entry: larger distance first,
-/// then lower index.
+/// A point's squared distance to its nearest pick, as a tournament entry: larger distance
+/// wins, then lower index. Picked points and padding hold [`Candidate::OUT`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Candidate {
     d2: f64,
     index: u32,
 }
 
-impl Eq for Candidate {}
+impl Candidate {
+    /// Loses against every real candidate (distances are ≥ 0).
+    const OUT: Candidate = Candidate {
+        d2: -1.0,
+        index: u32::MAX,
+    };
 
-impl Ord for Candidate {
-    fn cmp(&self, other: &Self) -> Ordering {
-        self.d2
-            .total_cmp(&other.d2)
-            .then(other.index.cmp(&self.index))
+    fn beats(self, other: Candidate) -> bool {
+        self.d2 > other.d2 || (self.d2 == other.d2 && self.index < other.index)
     }
 }
 
-impl PartialOrd for Candidate {
-    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
-        Some(self.cmp(other))
+/// A tournament (winner) tree over the unpicked points: every node holds the best candidate
+/// of its subtree, the root the farthest point. Distances only decrease, so an update can
+/// stop climbing at the first node the point did not win: its ancestors cannot change.
+/// Updates mostly end a level or two up, where a heap would sift and leave stale entries.
+struct Tournament {
+    /// Leaves start at `leaves`; node `v` has children `2v`, `2v + 1`; node 0 is unused.
+    nodes: Vec<Candidate>,
+    leaves: usize,
+}
+
+impl Tournament {
+    fn new(dist: &[f64]) -> Tournament {
+        let leaves = dist.len().next_power_of_two();
+        let mut nodes = vec![Candidate::OUT; 2 * leaves];
+        for (i, &d2) in dist.iter().enumerate() {
+            nodes[leaves + i] = Candidate {
+                d2,
+                index: i as u32,
+            };
+        }
+        for v in (1..leaves).rev() {
+            nodes[v] = Self::winner(nodes[2 * v], nodes[2 * v + 1]);
+        }
+        Tournament { nodes, leaves }
+    }
+
+    fn winner(a: Candidate, b: Candidate) -> Candidate {
+        if b.beats(a) {
+            b
+        } else {
+            a
+        }
+    }
+
+    /// The farthest unpicked point, if any.
+    fn top(&self) -> Option<Candidate> {
+        let c = self.nodes[1];
+        (c.d2 >= 0.0).then_some(c)
+    }
+
+    /// Lower point `i`'s entry to `c` (its new distance, or [`Candidate::OUT`] when picked).
+    fn lower(&mut self, i: u32, c: Candidate) {
+        let mut v = self.leaves + i as usize;
+        self.nodes[v] = c;
+        while v > 1 {
+            v /= 2;
+            if self.nodes[v].index != i {
+                break;
+            }
+            self.nodes[v] = Self::winner(self.nodes[2 * v], self.nodes[2 * v + 1]);
+        }
     }
 }
 
@@ -81,12 +129,6 @@ impl PartialOrd for Candidate {
 /// # Panics
 /// When `start` is not a point index (and `m > 0`), or there are more than `u32::MAX` points.
 pub fn farthest_point_sample(points: &[Vec3], m: usize, start: u32) -> Fps {
-    fps_with_heap_limit(points, m, start, (2 * points.len()).max(1024))
-}
-
-/// [`farthest_point_sample`], sweeping outdated heap entries whenever the heap grows beyond
-/// `heap_limit`.
-fn fps_with_heap_limit(points: &[Vec3], m: usize, start: u32, heap_limit: usize) -> Fps {
     let n = points.len();
     let m = m.min(n);
     if m == 0 {
@@ -99,59 +141,39 @@ fn fps_with_heap_limit(points: &[Vec3], m: usize, start: u32, heap_limit: usize)
         (start as usize) < n,
         "FPS start {start} is not one of the {n} points"
     );
-    assert!(n <= u32::MAX as usize, "FPS takes at most u32::MAX points");
+    assert!(
+        n < u32::MAX as usize,
+        "FPS takes fewer than u32::MAX points"
+    );
     let index = KnnIndex::build(points);
     let p0 = points[start as usize];
     let mut dist: Vec<f64> = points.par_iter().map(|&p| dist2(p, p0)).collect();
     dist[start as usize] = 0.0;
-    let entries: Vec<Candidate> = (0..n as u32)
-        .filter(|&i| i != start)
-        .map(|i| Candidate {
-            d2: dist[i as usize],
-            index: i,
-        })
-        .collect();
-    let mut heap = BinaryHeap::from(entries);
+    let mut tour = Tournament::new(&dist);
+    tour.lower(start, Candidate::OUT);
 
     let mut order = Vec::with_capacity(m);
     let mut radii = Vec::with_capacity(m);
     order.push(start);
     loop {
-        let top = top_current(&mut heap, &dist);
+        let top = tour.top();
         radii.push(top.map_or(0.0, |c| c.d2.sqrt()));
         if order.len() == m {
             break;
         }
         let s = top.expect("fewer picks than points leaves a candidate");
-        heap.pop();
         order.push(s.index);
-        let ps = points[s.index as usize];
         dist[s.index as usize] = 0.0;
+        tour.lower(s.index, Candidate::OUT);
         // Every point that gets closer lies within the covering radius (s.d2) of s.
-        index.for_each_within(ps, s.d2, |j, d2| {
+        index.for_each_within(points[s.index as usize], s.d2, |j, d2| {
             if d2 < dist[j as usize] {
                 dist[j as usize] = d2;
-                heap.push(Candidate { d2, index: j });
+                tour.lower(j, Candidate { d2, index: j });
             }
         });
-        if heap.len() > heap_limit {
-            heap.retain(|c| c.d2 == dist[c.index as usize]);
-        }
     }
     Fps { order, radii }
-}
-
-/// The heap's top once outdated entries are discarded: the unpicked point farthest from the
-/// picks (picked points have no current entry; a current entry's distance equals `dist`,
-/// as distances only ever decrease and an entry is pushed at every decrease).
-fn top_current(heap: &mut BinaryHeap<Candidate>, dist: &[f64]) -> Option<Candidate> {
-    while let Some(&c) = heap.peek() {
-        if c.d2 == dist[c.index as usize] {
-            return Some(c);
-        }
-        heap.pop();
-    }
-    None
 }
 
 /// Plain O(n·m) farthest point sampling, the reference for [`farthest_point_sample`]: same
@@ -463,8 +485,6 @@ mod tests {
         let fast = farthest_point_sample(&points, 400, 17);
         let slow = brute_force_fps(&points, 400, 17);
         assert_eq!(fast, slow);
-        // Sweeping the heap after every step changes nothing.
-        assert_eq!(fps_with_heap_limit(&points, 400, 17, 0), slow);
     }
 
     #[test]
