@@ -909,14 +909,18 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (pts, outward) = torus(&mut rng, 1_000_000);
         let t = std::time::Instant::now();
-        let mut normals = estimate_pca(&pts, 16);
+        let nbrs = KnnIndex::build(&pts).knn_all(16);
+        let t_knn = t.elapsed();
+        let t = std::time::Instant::now();
+        let mut normals = pca_from_graph(&pts, &nbrs, 16);
         let t_pca = t.elapsed();
         let t = std::time::Instant::now();
-        let o = orient_mst(&pts, &mut normals, 16);
+        let o = orient_mst_graph(&pts, &mut normals, &nbrs, 16);
         let t_mst = t.elapsed();
         let frac = outward_fraction(&normals, |i| outward[i]);
         println!(
-            "1M torus, k=16, {} threads: PCA {t_pca:.2?} (incl. k-NN), MST orientation {t_mst:.2?} (incl. k-NN), {o:?}, outward {frac}",
+            "1M torus, k=16, {} threads: k-NN {t_knn:.2?}, PCA {t_pca:.2?}, MST orientation \
+             {t_mst:.2?}, {o:?}, outward {frac}",
             rayon::current_num_threads()
         );
         let mut ps = PointSet {
