@@ -164,9 +164,7 @@ fn plan(n: usize, p: &LanczosParams) -> Plan {
     if k >= n {
         return Plan::Dense;
     }
-    let wanted = p
-        .max_basis
-        .unwrap_or_else(|| default_basis(k, b));
+    let wanted = p.max_basis.unwrap_or_else(|| default_basis(k, b));
     let basis = wanted.min(n.saturating_sub(b));
     if basis < k + b {
         return Plan::Dense;
@@ -280,7 +278,7 @@ fn replace_col(mut v: MatMut<'_, f64>, col: usize, rng: &mut ChaCha8Rng) -> Resu
     loop {
         project_out(v.rb_mut(), 0, col);
         let after = col_norm(v.rb_mut(), col);
-        if !(after > RANK_TOL * start) {
+        if after.is_nan() || after <= RANK_TOL * start {
             return Err(numerical(format!(
                 "cannot extend a basis of {col} vectors in dimension {}: no room left",
                 v.nrows()
@@ -304,11 +302,7 @@ struct BlockQr {
 }
 
 /// Orthonormalise columns `c..` of `v` against columns `0..c` (orthonormal) and each other.
-fn orthonormalize_block(
-    mut v: MatMut<'_, f64>,
-    c: usize,
-    rng: &mut ChaCha8Rng,
-) -> Result<BlockQr> {
+fn orthonormalize_block(mut v: MatMut<'_, f64>, c: usize, rng: &mut ChaCha8Rng) -> Result<BlockQr> {
     let b = v.ncols() - c;
     let n0 = col_norms(v.rb().subcols(c, b));
     if let Some(j) = n0.iter().position(|x| !x.is_finite()) {
@@ -572,7 +566,14 @@ fn dense_eigen(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenRe
     let k = params.count.min(n);
     let vectors = vecs.as_ref().subcols(0, k).to_owned();
     let mut ax = Mat::<f64>::zeros(n, k);
-    matmul(ax.as_mut(), Accum::Replace, a.as_ref(), vectors.as_ref(), 1.0, Par::Seq);
+    matmul(
+        ax.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        vectors.as_ref(),
+        1.0,
+        Par::Seq,
+    );
     let residuals = residual_norms(ax.as_ref(), vectors.as_ref(), &values[..k]);
     let converged = residuals.iter().all(|&r| r <= params.tolerance);
     Ok(EigenResult {

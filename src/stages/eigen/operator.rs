@@ -84,7 +84,10 @@ impl CsrOperator {
             )));
         }
         if let Some(e) = vals.iter().position(|v| !v.is_finite()) {
-            return Err(bad(format!("CSR matrix: entry {e} is not finite ({})", vals[e])));
+            return Err(bad(format!(
+                "CSR matrix: entry {e} is not finite ({})",
+                vals[e]
+            )));
         }
         Ok(CsrOperator {
             n,
@@ -135,7 +138,7 @@ impl CsrOperator {
         let mut inv_sqrt = Vec::with_capacity(self.n);
         for i in 0..self.n {
             let d: f64 = self.vals[self.row_ptr[i]..self.row_ptr[i + 1]].iter().sum();
-            if !(d > 0.0) {
+            if d.is_nan() || d <= 0.0 {
                 return Err(bad(format!(
                     "row {i} sums to {d}: cannot normalise (isolated point)"
                 )));
@@ -230,9 +233,21 @@ impl BlockOperator for CsrOperator {
     }
 
     fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()> {
-        assert_eq!(x.nrows(), self.n, "CsrOperator::apply: x has the wrong number of rows");
-        assert_eq!(y.nrows(), self.n, "CsrOperator::apply: y has the wrong number of rows");
-        assert_eq!(x.ncols(), y.ncols(), "CsrOperator::apply: x and y widths differ");
+        assert_eq!(
+            x.nrows(),
+            self.n,
+            "CsrOperator::apply: x has the wrong number of rows"
+        );
+        assert_eq!(
+            y.nrows(),
+            self.n,
+            "CsrOperator::apply: y has the wrong number of rows"
+        );
+        assert_eq!(
+            x.ncols(),
+            y.ncols(),
+            "CsrOperator::apply: x and y widths differ"
+        );
         let b = x.ncols();
         y.par_row_chunks_mut(APPLY_ROWS)
             .enumerate()

@@ -32,7 +32,14 @@ pub(crate) fn gram(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
         .zip(b.par_row_chunks(ROW_CHUNK))
         .map(|(ac, bc)| {
             let mut g = Mat::<f64>::zeros(p, q);
-            matmul(g.as_mut(), Accum::Replace, ac.transpose(), bc, 1.0, Par::Seq);
+            matmul(
+                g.as_mut(),
+                Accum::Replace,
+                ac.transpose(),
+                bc,
+                1.0,
+                Par::Seq,
+            );
             g
         })
         .collect();

@@ -59,7 +59,10 @@ fn graph_weights(sizes: &[usize], per_row: usize, seed: u64) -> (usize, Vec<(u32
 /// `S = D^{-1/2} W D^{-1/2}` of a random graph with the given component sizes.
 fn normalized_graph(sizes: &[usize], per_row: usize, seed: u64) -> CsrOperator {
     let (n, t) = graph_weights(sizes, per_row, seed);
-    CsrOperator::from_triplets(n, &t).unwrap().normalized().unwrap()
+    CsrOperator::from_triplets(n, &t)
+        .unwrap()
+        .normalized()
+        .unwrap()
 }
 
 /// A nearly bipartite graph: strong edges between the two halves, weak ones inside a half,
@@ -177,27 +180,24 @@ fn check(op: &CsrOperator, res: &EigenResult, k: usize, tol: f64, value_tol: f64
     let a = dense(op);
     let n = a.nrows();
     let (ev, evec) = oracle(&a);
-    assert!(res.converged, "not converged: residuals {:?}", res.residuals);
+    assert!(
+        res.converged,
+        "not converged: residuals {:?}",
+        res.residuals
+    );
     assert_eq!(res.values.len(), k);
     assert_eq!(res.vectors.nrows(), n);
     assert_eq!(res.vectors.ncols(), k);
-    for i in 0..k {
+    for (i, (&got, &want)) in res.values.iter().zip(&ev).enumerate() {
         assert!(
-            (res.values[i] - ev[i]).abs() <= value_tol,
-            "value {i}: got {} expected {} (diff {:e})",
-            res.values[i],
-            ev[i],
-            res.values[i] - ev[i]
+            (got - want).abs() <= value_tol,
+            "value {i}: got {got} expected {want} (diff {:e})",
+            got - want
         );
     }
     let x = &res.vectors;
-    let r = &(&a * x) - &(x * Mat::<f64>::from_fn(k, k, |i, j| {
-        if i == j {
-            res.values[i]
-        } else {
-            0.0
-        }
-    }));
+    let r = &(&a * x)
+        - &(x * Mat::<f64>::from_fn(k, k, |i, j| if i == j { res.values[i] } else { 0.0 }));
     for j in 0..k {
         let rj = frob(r.as_ref().subcols(j, 1));
         assert!(rj <= tol, "pair {j}: residual {rj:e} > {tol:e}");
@@ -209,7 +209,10 @@ fn check(op: &CsrOperator, res: &EigenResult, k: usize, tol: f64, value_tol: f64
     }
     let gram = x.transpose() * x;
     let ortho = frob((&gram - Mat::<f64>::identity(k, k)).as_ref());
-    assert!(ortho <= 1e-12, "vectors not orthonormal: ‖XᵀX − I‖ = {ortho:e}");
+    assert!(
+        ortho <= 1e-12,
+        "vectors not orthonormal: ‖XᵀX − I‖ = {ortho:e}"
+    );
 
     // Groups of the top k separated from their neighbours by at least `group_gap`.
     let group_gap = 1e-3;
@@ -305,7 +308,10 @@ fn normalized_graph_top_60() {
     let op = normalized_graph(&[1000], 4, 12);
     let res = block_lanczos(&op, &params(60, 8, 1e-8)).unwrap();
     let ev = check(&op, &res, 60, 1e-8, 1e-9);
-    assert!((ev[0] - 1.0).abs() < 1e-12, "a connected graph has top eigenvalue 1");
+    assert!(
+        (ev[0] - 1.0).abs() < 1e-12,
+        "a connected graph has top eigenvalue 1"
+    );
 }
 
 #[test]
@@ -317,15 +323,25 @@ fn tight_tolerance() {
 
 #[test]
 fn eigenvalue_one_once_per_component() {
-    for (sizes, seed) in [(&[150usize, 120, 90][..], 21), (&[90, 80, 70, 60, 50][..], 22)] {
+    // The last case (b = 1) misses one copy of eigenvalue 1 without the verification cycle.
+    let cases: [(&[usize], u64, &[usize]); 3] = [
+        (&[150, 120, 90], 21, &[2, 8]),
+        (&[90, 80, 70, 60, 50], 22, &[2, 8]),
+        (&[400, 300, 200, 100, 100], 23, &[1]),
+    ];
+    for (sizes, seed, blocks) in cases {
         let op = normalized_graph(sizes, 3, seed);
         let c = sizes.len();
-        for b in [2, 8] {
+        for &b in blocks {
             let k = c + 3;
             let res = block_lanczos(&op, &params(k, b, 1e-8)).unwrap();
             let ev = check(&op, &res, k, 1e-8, 1e-9);
             for i in 0..c {
-                assert!((res.values[i] - 1.0).abs() <= 1e-9, "c={c} b={b}: {:?}", res.values);
+                assert!(
+                    (res.values[i] - 1.0).abs() <= 1e-9,
+                    "c={c} b={b}: {:?}",
+                    res.values
+                );
             }
             assert!(ev[c] < 1.0 - 1e-3, "the graph has exactly {c} components");
         }
@@ -344,7 +360,10 @@ fn close_cluster() {
     for b in [2, 4] {
         let res = block_lanczos(&op, &params(6, b, 1e-8)).unwrap();
         check(&op, &res, 6, 1e-8, 1e-9);
-        for (got, want) in res.values.iter().zip([0.99, 0.95, 0.9 + 2e-10, 0.9 + 1e-10, 0.9, 0.85])
+        for (got, want) in res
+            .values
+            .iter()
+            .zip([0.99, 0.95, 0.9 + 2e-10, 0.9 + 1e-10, 0.9, 0.85])
         {
             assert!((got - want).abs() <= 1e-9, "b={b}: {:?}", res.values);
         }
@@ -357,7 +376,10 @@ fn near_bipartite_returns_the_top() {
     let a = dense(&op);
     let (ev, _) = oracle(&a);
     let bottom = *ev.last().unwrap();
-    assert!(bottom < -0.99 && bottom > -1.0, "bottom eigenvalue {bottom}");
+    assert!(
+        bottom < -0.99 && bottom > -1.0,
+        "bottom eigenvalue {bottom}"
+    );
     let res = block_lanczos(&op, &params(10, 4, 1e-8)).unwrap();
     check(&op, &res, 10, 1e-8, 1e-9);
     assert!(res.values.iter().all(|&v| v > 0.5), "{:?}", res.values);
@@ -372,6 +394,30 @@ fn explicit_small_basis() {
     };
     let res = block_lanczos(&op, &p).unwrap();
     check(&op, &res, 8, 1e-8, 1e-9);
+}
+
+/// `S = I`: every new block lies in the span of the basis, so every column must be replaced.
+#[test]
+fn identity_operator_forces_rank_replacement() {
+    let n = 200;
+    let t: Vec<(u32, u32, f64)> = (0..n as u32).map(|i| (i, i, 1.0)).collect();
+    let op = CsrOperator::from_triplets(n, &t).unwrap();
+    let res = block_lanczos(&op, &params(10, 4, 1e-10)).unwrap();
+    assert!(!res.dense_fallback);
+    check(&op, &res, 10, 1e-10, 1e-12);
+}
+
+/// Rank 3: the Krylov space is exhausted after one block of 4.
+#[test]
+fn low_rank_operator() {
+    let mut spectrum = vec![1.0, 0.8, 0.6];
+    spectrum.resize(300, 0.0);
+    let op = rotated_diagonal(&spectrum, 33);
+    let res = block_lanczos(&op, &params(5, 4, 1e-10)).unwrap();
+    check(&op, &res, 5, 1e-10, 1e-12);
+    for (got, want) in res.values.iter().zip([1.0, 0.8, 0.6, 0.0, 0.0]) {
+        assert!((got - want).abs() <= 1e-12, "{:?}", res.values);
+    }
 }
 
 // ---------------------------------------------------------------- determinism
@@ -473,7 +519,10 @@ impl BlockOperator for Faulty {
                 y.fill(f64::NAN);
                 return Ok(());
             }
-            return Err(Error::corrupt("kernel/chunk-0003.msch", "checksum mismatch"));
+            return Err(Error::corrupt(
+                "kernel/chunk-0003.msch",
+                "checksum mismatch",
+            ));
         }
         self.inner.apply(x, y)
     }
@@ -488,7 +537,9 @@ fn operator_failures_surface() {
             fail_at: 3,
             nan,
         };
-        let e = block_lanczos(&op, &params(5, 4, 1e-8)).unwrap_err().to_string();
+        let e = block_lanczos(&op, &params(5, 4, 1e-8))
+            .unwrap_err()
+            .to_string();
         let want = if nan { "not finite" } else { "chunk-0003" };
         assert!(e.contains(want), "{e}");
     }
@@ -525,41 +576,26 @@ fn estimate_covers_the_basis() {
 
 // ---------------------------------------------------------------- heavy, release only
 
-/// `cargo test --release --lib stages::eigen -- --ignored --nocapture`
+/// `cargo test --release --lib stages::eigen -- --ignored --nocapture`: applications and time
+/// for k = 300 on a random normalised graph, block sizes 8 and 16.
 #[test]
 #[ignore]
 fn k300_n3000_report() {
     let op = normalized_graph(&[3000], 4, 71);
-    let t = std::time::Instant::now();
-    let res = block_lanczos(&op, &params(300, 8, 1e-8)).unwrap();
-    let secs = t.elapsed().as_secs_f64();
-    println!(
-        "k=300 n=3000 b=8: {} applications, {} restarts, {:.2} s, converged {}, max residual {:e}",
-        res.applications,
-        res.restarts,
-        secs,
-        res.converged,
-        res.residuals.iter().cloned().fold(0.0, f64::max)
-    );
-    check(&op, &res, 300, 1e-8, 1e-9);
-}
-
-#[test]
-#[ignore]
-fn tmp_probe() {
-    let cases: Vec<(&str, CsrOperator, usize, usize)> = vec![
-        ("comp5", normalized_graph(&[90, 80, 70, 60, 50], 3, 22), 8, 2),
-        ("comp3", normalized_graph(&[150, 120, 90], 3, 21), 6, 2),
-        ("g500", normalized_graph(&[500], 4, 14), 8, 4),
-        ("g2600", normalized_graph(&[2600], 3, 52), 8, 4),
-        ("g1000", normalized_graph(&[1000], 4, 12), 60, 8),
-    ];
-    for (name, op, k, b) in &cases {
-        for m in [None, Some(2 * k + 4 * b), Some(3 * k + 8 * b)] {
-            let p = LanczosParams { max_basis: m, ..params(*k, *b, 1e-8) };
-            let t = std::time::Instant::now();
-            let r = block_lanczos(op, &p).unwrap();
-            println!("{name} k={k} b={b} m={m:?}: apps {} restarts {} conv {} {:.2}s", r.applications, r.restarts, r.converged, t.elapsed().as_secs_f64());
-        }
+    for b in [8, 16] {
+        let t = std::time::Instant::now();
+        let res = block_lanczos(&op, &params(300, b, 1e-8)).unwrap();
+        let secs = t.elapsed().as_secs_f64();
+        println!(
+            "k=300 n=3000 b={b}: {} applications ({} vectors), {} restarts, {:.2} s, \
+             converged {}, max residual {:e}",
+            res.applications,
+            res.applications * b,
+            res.restarts,
+            secs,
+            res.converged,
+            res.residuals.iter().cloned().fold(0.0, f64::max)
+        );
+        check(&op, &res, 300, 1e-8, 1e-9);
     }
 }
