@@ -228,7 +228,7 @@ pub fn assign_nearest(points: &[Vec3], working: &[Vec3]) -> Vec<u32> {
 }
 
 /// What the `sample` stage did, for the run report.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct SampleReport {
     /// Points in the input.
     pub input_points: usize,
@@ -241,7 +241,7 @@ pub struct SampleReport {
 }
 
 /// The working set and the carry-back map.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct WorkingSet {
     /// Working points as indices into the input, ascending (input order).
     pub indices: Vec<u32>,

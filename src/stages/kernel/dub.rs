@@ -22,7 +22,7 @@ use crate::data::point_set::Vec3;
 pub const TERM_BITS: i32 = 86;
 
 /// One row's (or one pair's) DUB sums in fixed point: `Σφ`, `Σφc` and `Σφr`, each times `2^S`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub struct DubTerm {
     /// `Σ φ · 2^S`.
     pub w: i128,
@@ -33,7 +33,7 @@ pub struct DubTerm {
 }
 
 /// The fixed-point scale `S` of a kernel's DUB sums.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub struct DubScale {
     /// The shift `S`: a term `x` is stored as `round(x · 2^S)`.
     pub shift: i32,
@@ -116,7 +116,7 @@ impl AddAssign for DubTerm {
 }
 
 /// DUB sums of a run of consecutive rows.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct DubSums {
     /// The fixed-point scale of every term.
     pub scale: DubScale,

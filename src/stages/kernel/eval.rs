@@ -204,7 +204,7 @@ impl KernelInput<'_> {
 /// Counts of what happened to the evaluated pairs. Every evaluated pair lands in exactly one of
 /// `coincident`, `exterior`, `no_intersection`, `too_large`, `tau_rejected`, `early_exit`,
 /// `below_threshold`, `kept`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct PairStats {
     /// Pairs looked at.
     pub evaluated: u64,
