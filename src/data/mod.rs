@@ -1,6 +1,8 @@
 //! The small core of types that cross stage boundaries.
 
+pub mod blob;
 pub mod chunk;
+pub mod matrix;
 pub mod point_set;
 
 pub use point_set::{Aabb, PointSet, Vec3};
