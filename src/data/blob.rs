@@ -1,0 +1,412 @@
+//! A small checked container for the binary artefacts that are not kernel chunks (the
+//! diffusion map, the DUB sums of paper §5.2, manifest-side data): the same discipline as
+//! [`crate::data::chunk`] — a caller-chosen magic and version, a zstd-compressed payload, a
+//! crc32 footer, atomic writes — without a schema of its own. Typed helpers store any serde
+//! value with bincode 2.
+//!
+//! # Byte layout
+//!
+//! All integers little-endian; `c` is `compressed_len`.
+//!
+//! | offset  | size | field              | meaning |
+//! |---------|------|--------------------|---------|
+//! | 0       | 4    | magic              | chosen by the artefact, e.g. `b"MSDM"` |
+//! | 4       | 2    | version            | u16, the artefact's own format version (≥ 1) |
+//! | 6       | 1    | codec              | u8: 1 = zstd |
+//! | 7       | 1    | reserved           | zero |
+//! | 8       | c    | payload            | zstd frame(s), level [`BLOB_ZSTD_LEVEL`] |
+//! | 8 + c   | 8    | `uncompressed_len` | u64 |
+//! | 16 + c  | 8    | `compressed_len`   | u64, `c` |
+//! | 24 + c  | 4    | crc32              | crc32 of bytes `[0, 24 + c)` |
+//! | 28 + c  | 4    | end magic          | `b"MSBL"` |
+//!
+//! The lengths sit in the footer so that a blob can be written streaming (the typed helpers
+//! never hold the encoded value in memory). As for chunks, the first six bytes and the
+//! crc/end-magic footer are frozen across versions, so a damaged file ([`Error::Corrupt`]) is
+//! told apart from a sound one of a newer version ([`Error::IncompatibleFormat`]).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::error::{Error, IoContext, Result};
+use crate::io::atomic::write_atomic;
+
+/// Last four bytes of every blob.
+pub const BLOB_END_MAGIC: [u8; 4] = *b"MSBL";
+/// The zstd level blobs are written with.
+pub const BLOB_ZSTD_LEVEL: i32 = 3;
+const HEADER_LEN: usize = 8;
+const FOOTER_LEN: usize = 24;
+const CODEC_ZSTD: u8 = 1;
+
+/// A writer that counts and checksums what goes through it.
+struct Tally<W: Write> {
+    inner: W,
+    crc: crc32fast::Hasher,
+    len: u64,
+}
+
+impl<W: Write> Write for Tally<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let k = self.inner.write(buf)?;
+        self.crc.update(&buf[..k]);
+        self.len += k as u64;
+        Ok(k)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// A writer that counts the uncompressed bytes.
+struct Count<W: Write> {
+    inner: W,
+    len: u64,
+}
+
+impl<W: Write> Write for Count<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let k = self.inner.write(buf)?;
+        self.len += k as u64;
+        Ok(k)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// Write a blob at `path` atomically; `fill` writes the uncompressed payload into the
+/// compressor.
+fn write_blob_with<F>(path: &Path, magic: [u8; 4], version: u16, fill: F) -> Result<()>
+where
+    F: FnOnce(&mut dyn Write) -> Result<()>,
+{
+    assert!(version >= 1, "blob versions start at 1");
+    write_atomic(path, |w: &mut BufWriter<File>| {
+        let mut t = Tally {
+            inner: w,
+            crc: crc32fast::Hasher::new(),
+            len: 0,
+        };
+        t.write_all(&magic).at(path)?;
+        t.write_all(&version.to_le_bytes()).at(path)?;
+        t.write_all(&[CODEC_ZSTD, 0]).at(path)?;
+        let enc = zstd::stream::write::Encoder::new(&mut t, BLOB_ZSTD_LEVEL).at(path)?;
+        let mut counted = Count { inner: enc, len: 0 };
+        fill(&mut counted)?;
+        let raw_len = counted.len;
+        counted.inner.finish().at(path)?;
+        let packed_len = t.len - HEADER_LEN as u64;
+        t.write_all(&raw_len.to_le_bytes()).at(path)?;
+        t.write_all(&packed_len.to_le_bytes()).at(path)?;
+        let crc = t.crc.clone().finalize();
+        t.write_all(&crc.to_le_bytes()).at(path)?;
+        t.write_all(&BLOB_END_MAGIC).at(path)?;
+        Ok(())
+    })
+}
+
+/// Write `payload` as a blob with `magic` and `version` at `path`, atomically.
+///
+/// # Errors
+/// [`Error::Io`] naming the file.
+///
+/// # Panics
+/// If `version == 0` (versions start at 1).
+pub fn write_blob(path: &Path, magic: [u8; 4], version: u16, payload: &[u8]) -> Result<()> {
+    write_blob_with(path, magic, version, |w| w.write_all(payload).at(path))
+}
+
+/// A checked blob: its version and where its compressed payload lies in the file bytes.
+struct Checked {
+    version: u16,
+    packed: std::ops::Range<usize>,
+    raw_len: u64,
+}
+
+fn check_blob(bytes: &[u8], path: &Path, magic: [u8; 4], max_version: u16) -> Result<Checked> {
+    let len = bytes.len();
+    let min = HEADER_LEN + FOOTER_LEN;
+    if len >= 4 && bytes[..4] != magic {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "bad magic {:?}, expected {:?}",
+                String::from_utf8_lossy(&bytes[..4]),
+                String::from_utf8_lossy(&magic)
+            ),
+        ));
+    }
+    if len < min {
+        return Err(Error::corrupt(
+            path,
+            format!("truncated: file has {len} bytes, a blob has at least {min}"),
+        ));
+    }
+    if bytes[len - 4..] != BLOB_END_MAGIC {
+        return Err(Error::corrupt(
+            path,
+            "truncated or damaged: the end marker is missing",
+        ));
+    }
+    let word = |k: usize| u64::from_le_bytes(bytes[k..k + 8].try_into().expect("8 bytes"));
+    let stored = u32::from_le_bytes(bytes[len - 8..len - 4].try_into().expect("4 bytes"));
+    let computed = crc32fast::hash(&bytes[..len - 8]);
+    if stored != computed {
+        return Err(Error::corrupt(
+            path,
+            format!("checksum mismatch: stored {stored:08x}, computed {computed:08x}"),
+        ));
+    }
+    let version = u16::from_le_bytes([bytes[4], bytes[5]]);
+    if version == 0 || version > max_version {
+        return Err(Error::IncompatibleFormat {
+            path: path.to_path_buf(),
+            found: u32::from(version),
+            supported: format!("1..={max_version}"),
+        });
+    }
+    if bytes[6] != CODEC_ZSTD || bytes[7] != 0 {
+        return Err(Error::corrupt(
+            path,
+            format!("unknown codec {} / reserved byte {}", bytes[6], bytes[7]),
+        ));
+    }
+    let raw_len = word(len - FOOTER_LEN);
+    let packed_len = word(len - FOOTER_LEN + 8);
+    if packed_len != (len - min) as u64 {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "length mismatch: file has {len} bytes, its footer says {}",
+                packed_len.saturating_add(min as u64)
+            ),
+        ));
+    }
+    Ok(Checked {
+        version,
+        packed: HEADER_LEN..len - FOOTER_LEN,
+        raw_len,
+    })
+}
+
+/// Read the blob at `path`: check magic, checksum and version, decompress.
+///
+/// # Errors
+/// [`Error::Corrupt`] naming the file ("bad magic", "truncated: …", "checksum mismatch: …",
+/// …), [`Error::IncompatibleFormat`] for a sound blob of version 0 or above `max_version`,
+/// [`Error::Io`].
+pub fn read_blob(path: &Path, magic: [u8; 4], max_version: u16) -> Result<Vec<u8>> {
+    Ok(read_blob_with_version(path, magic, max_version)?.1)
+}
+
+/// [`read_blob`], also returning the version found (for readers of several versions).
+///
+/// # Errors
+/// As [`read_blob`].
+pub fn read_blob_with_version(
+    path: &Path,
+    magic: [u8; 4],
+    max_version: u16,
+) -> Result<(u16, Vec<u8>)> {
+    let bytes = std::fs::read(path).at(path)?;
+    decode_blob(&bytes, path, magic, max_version)
+}
+
+/// Check and decompress the bytes of a blob file; `path` names it in errors.
+fn decode_blob(
+    bytes: &[u8],
+    path: &Path,
+    magic: [u8; 4],
+    max_version: u16,
+) -> Result<(u16, Vec<u8>)> {
+    let c = check_blob(bytes, path, magic, max_version)?;
+    let cap = usize::try_from(c.raw_len)
+        .map_err(|_| Error::corrupt(path, "payload does not fit in memory"))?;
+    let raw = zstd::bulk::decompress(&bytes[c.packed], cap)
+        .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?;
+    if raw.len() != cap {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "payload decompresses to {} bytes, footer says {cap}",
+                raw.len()
+            ),
+        ));
+    }
+    Ok((c.version, raw))
+}
+
+/// Write `value` with bincode 2 (standard config) as a blob, streaming.
+///
+/// # Errors
+/// [`Error::Io`] naming the file (an encoding failure is reported as one).
+///
+/// # Panics
+/// If `version == 0`.
+pub fn write_bincode<T: Serialize>(
+    path: &Path,
+    magic: [u8; 4],
+    version: u16,
+    value: &T,
+) -> Result<()> {
+    write_blob_with(path, magic, version, |w| {
+        bincode::serde::encode_into_std_write(value, &mut &mut *w, bincode::config::standard())
+            .map(|_| ())
+            .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
+    })
+}
+
+/// Read a blob written by [`write_bincode`], decoding as it decompresses.
+///
+/// # Errors
+/// As [`read_blob`], plus [`Error::Corrupt`] when the payload is not a `T` (or has bytes
+/// left over).
+pub fn read_bincode<T: DeserializeOwned>(
+    path: &Path,
+    magic: [u8; 4],
+    max_version: u16,
+) -> Result<T> {
+    let bytes = std::fs::read(path).at(path)?;
+    let c = check_blob(&bytes, path, magic, max_version)?;
+    let dec = zstd::stream::read::Decoder::new(&bytes[c.packed])
+        .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?;
+    let mut counted = CountRead { inner: dec, len: 0 };
+    let value: T = bincode::serde::decode_from_std_read(&mut counted, bincode::config::standard())
+        .map_err(|e| Error::corrupt(path, format!("payload does not decode: {e}")))?;
+    if counted.len != c.raw_len {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "payload decodes from {} of its {} bytes",
+                counted.len, c.raw_len
+            ),
+        ));
+    }
+    Ok(value)
+}
+
+/// A reader that counts the bytes read through it.
+struct CountRead<R: std::io::Read> {
+    inner: R,
+    len: u64,
+}
+
+impl<R: std::io::Read> std::io::Read for CountRead<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let k = self.inner.read(buf)?;
+        self.len += k as u64;
+        Ok(k)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const MAGIC: [u8; 4] = *b"MSTS";
+
+    fn assert_corrupt(err: Error, needle: &str) {
+        let msg = err.to_string();
+        assert!(
+            msg.contains("b.blob"),
+            "message does not name the file: {msg}"
+        );
+        assert!(
+            matches!(err, Error::Corrupt { .. }),
+            "expected Corrupt: {msg}"
+        );
+        assert!(msg.contains(needle), "expected {needle:?} in: {msg}");
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(16))]
+        #[test]
+        fn blob_round_trip(payload in proptest::collection::vec(any::<u8>(), 0..3000), v in 1u16..5) {
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join("b.blob");
+            write_blob(&p, MAGIC, v, &payload).unwrap();
+            prop_assert_eq!(read_blob_with_version(&p, MAGIC, 5).unwrap(), (v, payload));
+        }
+    }
+
+    #[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+    struct Sums {
+        weights: Vec<f64>,
+        name: String,
+        k: Option<u32>,
+    }
+
+    #[test]
+    fn bincode_round_trip_and_type_mismatch() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.blob");
+        let x = Sums {
+            weights: (0..1000).map(|i| (i as f64).sin()).collect(),
+            name: "dub".into(),
+            k: Some(7),
+        };
+        write_bincode(&p, MAGIC, 2, &x).unwrap();
+        assert_eq!(read_bincode::<Sums>(&p, MAGIC, 2).unwrap(), x);
+        // Same bytes as the raw path would give (lengths in the footer are right).
+        let raw = read_blob(&p, MAGIC, 2).unwrap();
+        let direct = bincode::serde::encode_to_vec(&x, bincode::config::standard()).unwrap();
+        assert_eq!(raw, direct);
+        // A value that does not use all bytes is rejected.
+        assert_corrupt(
+            read_bincode::<u8>(&p, MAGIC, 2).unwrap_err(),
+            "payload decodes",
+        );
+    }
+
+    fn sample(dir: &Path) -> (std::path::PathBuf, Vec<u8>) {
+        let p = dir.join("b.blob");
+        let payload: Vec<u8> = (0..500u32).flat_map(|i| (i * i).to_le_bytes()).collect();
+        write_blob(&p, MAGIC, 1, &payload).unwrap();
+        (p.clone(), std::fs::read(&p).unwrap())
+    }
+
+    #[test]
+    fn blob_corruption_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let (p, bytes) = sample(dir.path());
+        let n = bytes.len();
+        // Wrong magic (a file of another artefact).
+        assert_corrupt(read_blob(&p, *b"MSXX", 1).unwrap_err(), "bad magic");
+        // Truncation at several offsets.
+        for cut in [0, 3, 4, 10, 31, n / 2, n - 4, n - 1] {
+            std::fs::write(&p, &bytes[..cut]).unwrap();
+            assert_corrupt(read_blob(&p, MAGIC, 1).unwrap_err(), "truncated");
+        }
+        // Any flipped byte.
+        for k in 0..n {
+            let mut bad = bytes.clone();
+            bad[k] ^= 0x04;
+            let needle = match k {
+                0..4 => "bad magic",
+                _ if k >= n - 4 => "end marker",
+                _ => "checksum mismatch",
+            };
+            assert_corrupt(decode_blob(&bad, &p, MAGIC, 1).unwrap_err(), needle);
+        }
+    }
+
+    #[test]
+    fn newer_blob_version_is_incompatible() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.blob");
+        write_blob(&p, MAGIC, 3, b"payload").unwrap();
+        assert_eq!(read_blob(&p, MAGIC, 3).unwrap(), b"payload");
+        let err = read_blob(&p, MAGIC, 2).unwrap_err();
+        assert!(err.to_string().contains("b.blob"), "{err}");
+        assert!(
+            matches!(err, Error::IncompatibleFormat { found: 3, .. }),
+            "{err}"
+        );
+    }
+}
