@@ -712,11 +712,13 @@ pub fn write_matrix_market(matrix: &ChunkedMatrix, path: &Path, symmetric: bool)
                 }
             }
         }
-        // The chunk list's nnz was checked against every chunk, so this holds.
-        assert_eq!(
-            written, nnz,
-            "MatrixMarket entry count changed while writing"
-        );
+        if written != nnz {
+            // Only possible if a chunk file changed between the counting and the writing pass.
+            return Err(Error::corrupt(
+                matrix.dir(),
+                format!("chunks changed while exporting: counted {nnz} entries, wrote {written}"),
+            ));
+        }
         Ok(())
     })
 }
