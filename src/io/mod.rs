@@ -30,7 +30,9 @@ use std::ops::Deref;
 use std::path::Path;
 
 use memmap2::Mmap;
+use rayon::prelude::*;
 
+use crate::data::point_set::sub;
 use crate::data::{Aabb, PointSet, Vec3};
 use crate::error::{Error, IoContext, Result};
 
@@ -40,8 +42,8 @@ pub use validate::find_duplicates;
 /// A point cloud as read from a file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Cloud {
-    /// The points, recentred via [`PointSet::from_absolute`]; normals normalised to unit length
-    /// when the file has them.
+    /// The points, recentred exactly as [`PointSet::from_absolute`] does; normals normalised
+    /// to unit length when the file has them.
     pub points: PointSet,
     /// Scanner positions in absolute coordinates (the pose translations of an E57 file's
     /// scans); empty for formats without them.
@@ -88,7 +90,7 @@ pub(crate) struct Loaded {
 
 impl Loaded {
     fn into_cloud(self) -> Cloud {
-        let bbox = Aabb::of(&self.positions);
+        let bbox = par_bbox(&self.positions);
         let info = CloudInfo {
             format: self.format,
             count: self.positions.len(),
@@ -98,7 +100,7 @@ impl Loaded {
             header: self.header,
         };
         Cloud {
-            points: PointSet::from_absolute(self.positions, self.normals),
+            points: recentre(self.positions, self.normals, bbox),
             viewpoints: self.viewpoints,
             point_view: self.point_view,
             scalars: self.scalars,
@@ -149,6 +151,31 @@ pub(crate) fn load(path: &Path) -> Result<FileBytes> {
     let mut bytes = Vec::new();
     file.read_to_end(&mut bytes).at(path)?;
     Ok(FileBytes::Owned(bytes))
+}
+
+/// [`Aabb::of`] in parallel. Min and max are exact and order-independent, so the result is
+/// the same bit for bit whatever the thread count.
+fn par_bbox(positions: &[Vec3]) -> Option<Aabb> {
+    positions
+        .par_chunks(1 << 14)
+        .filter_map(Aabb::of)
+        .reduce_with(|a, b| Aabb {
+            min: std::array::from_fn(|k| a.min[k].min(b.min[k])),
+            max: std::array::from_fn(|k| a.max[k].max(b.max[k])),
+        })
+}
+
+/// Exactly what [`PointSet::from_absolute`] computes (origin = bounding-box centre,
+/// subtracted from every position), with the box already known and the subtraction in
+/// parallel: on a 2M-point cloud the serial version costs as much as decoding the file.
+fn recentre(mut positions: Vec<Vec3>, normals: Option<Vec<Vec3>>, bbox: Option<Aabb>) -> PointSet {
+    let origin = bbox.map(|b| b.centre()).unwrap_or([0.0; 3]);
+    positions.par_iter_mut().for_each(|p| *p = sub(*p, origin));
+    PointSet {
+        positions,
+        normals,
+        origin,
+    }
 }
 
 /// The readers [`read_cloud`] dispatches to.
@@ -235,6 +262,27 @@ mod tests {
     fn missing_file_is_io_error() {
         let err = read_cloud(Path::new("/nonexistent/dir/x.ply")).unwrap_err();
         assert!(matches!(err, Error::Io { .. }), "{err}");
+    }
+
+    #[test]
+    fn recentring_equals_from_absolute() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        for n in [1, 2, 100, 40_000] {
+            let p: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    [
+                        rng.random_range(-1e6..1e6),
+                        rng.random(),
+                        rng.random_range(3e6..4e6),
+                    ]
+                })
+                .collect();
+            let want = PointSet::from_absolute(p.clone(), None);
+            assert_eq!(par_bbox(&p), Aabb::of(&p));
+            assert_eq!(recentre(p.clone(), None, par_bbox(&p)), want, "n = {n}");
+        }
+        assert_eq!(par_bbox(&[]), None);
     }
 
     #[test]

@@ -41,7 +41,7 @@ pub(crate) fn check_points<F>(
 where
     F: Fn(usize) -> String,
 {
-    if let Some(i) = positions.par_iter().position_first(|p| !all_finite(p)) {
+    if let Some(i) = first_bad(positions, |p| !all_finite(p)) {
         return Err(Error::input(
             path,
             locate(i),
@@ -52,18 +52,42 @@ where
         return Ok(());
     };
     assert_eq!(normals.len(), positions.len(), "one normal per position");
-    if let Some(i) = normals.par_iter().position_first(|n| !all_finite(n)) {
-        return Err(Error::input(
-            path,
-            locate(i),
-            describe_bad("normal", "n", &normals[i]),
-        ));
+    // One pass that normalises and finds the first bad normal; on error the half-normalised
+    // array is of no use to anyone, so it does not matter that later blocks went on.
+    let bad = normals
+        .par_chunks_mut(BLOCK)
+        .enumerate()
+        .filter_map(|(b, chunk)| {
+            for (j, n) in chunk.iter_mut().enumerate() {
+                if !all_finite(n) || *n == [0.0; 3] {
+                    return Some(b * BLOCK + j);
+                }
+                *n = unit(*n);
+            }
+            None
+        })
+        .min();
+    if let Some(i) = bad {
+        let n = &normals[i];
+        let reason = if all_finite(n) {
+            "zero-length normal".to_string()
+        } else {
+            describe_bad("normal", "n", n)
+        };
+        return Err(Error::input(path, locate(i), reason));
     }
-    if let Some(i) = normals.par_iter().position_first(|n| *n == [0.0; 3]) {
-        return Err(Error::input(path, locate(i), "zero-length normal"));
-    }
-    normals.par_iter_mut().for_each(|n| *n = unit(*n));
     Ok(())
+}
+
+/// Elements per parallel work item: per-element rayon adaptors cost more than the checks.
+const BLOCK: usize = 1 << 14;
+
+/// The lowest index whose element is `bad`.
+fn first_bad<T: Sync>(v: &[T], bad: impl Fn(&T) -> bool + Sync) -> Option<usize> {
+    v.par_chunks(BLOCK)
+        .enumerate()
+        .filter_map(|(b, chunk)| chunk.iter().position(&bad).map(|j| b * BLOCK + j))
+        .min()
 }
 
 fn all_finite(p: &Vec3) -> bool {
