@@ -61,7 +61,12 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
     }
     validate::non_empty(path, positions.len(), "file", "no scan holds a valid point")?;
     validate::check_points(path, &positions, None, |i| {
-        format!("scan {} point {i} of the file", point_view[i])
+        // Scans are read in order, so `point_view` is sorted and a scan's points contiguous.
+        let k = point_view[i];
+        format!(
+            "scan {k} point {}",
+            i - point_view.partition_point(|&v| v < k)
+        )
     })?;
     let mut properties: Vec<String> = Vec::new();
     for scan in &scans {

@@ -259,6 +259,39 @@ mod tests {
     }
 
     #[test]
+    fn inspect_describes_a_ply_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("i.ply");
+        let p = [[1.0, -2.0, 3.0], [5.0, 0.0, 3.5]];
+        let n = [[0.0, 0.0, 3.0]; 2];
+        write_ply(
+            &f,
+            &PlyData {
+                normals: Some(&n),
+                double: true,
+                ..PlyData::new(&p)
+            },
+        )
+        .unwrap();
+        let info = inspect(&f).unwrap();
+        assert_eq!(info.format, "PLY binary_little_endian");
+        assert_eq!(info.count, 2);
+        assert!(info.has_normals);
+        assert_eq!(
+            info.bbox,
+            Some(Aabb {
+                min: [1.0, -2.0, 3.0],
+                max: [5.0, 0.0, 3.5]
+            })
+        );
+        assert_eq!(info.properties, ["x", "y", "z", "nx", "ny", "nz"]);
+        assert!(info
+            .header
+            .unwrap()
+            .starts_with("ply\nformat binary_little_endian 1.0\n"));
+    }
+
+    #[test]
     fn missing_file_is_io_error() {
         let err = read_cloud(Path::new("/nonexistent/dir/x.ply")).unwrap_err();
         assert!(matches!(err, Error::Io { .. }), "{err}");

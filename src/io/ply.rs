@@ -9,8 +9,8 @@
 //! vertices, are skipped — by arithmetic when their records are fixed-size, by walking their
 //! list counts otherwise, so a face list after the vertices is parsed, not guessed.
 //!
-//! Binary bodies are memory-mapped (see [`super`] for the contract of the map); when the vertex element is fixed-size
-//! its records are decoded in parallel (rayon over blocks of records, each writing its own
+//! Binary bodies are memory-mapped (see [`super`] for the contract of the map); when the
+//! vertex element is fixed-size its records are decoded in parallel (rayon over blocks of records, each writing its own
 //! slice of the output: the result does not depend on the thread count).
 //!
 //! The body must hold exactly what the header declares: a short body, trailing bytes, or in
