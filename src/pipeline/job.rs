@@ -254,7 +254,10 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         },
     )?;
     for &s in &sources {
-        outputs.push((format!("diffusion distance from {s}"), format!("06-diffusion/distance-{s}.ply")));
+        outputs.push((
+            format!("diffusion distance from {s}"),
+            format!("06-diffusion/distance-{s}.ply"),
+        ));
     }
 
     // 07-segment
@@ -269,17 +272,41 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "segment",
         "07-segment",
         &fp_segment,
-        |run, _| blob::read_bincode(&run.join("07-segment/labels.bin"), SEGMENT_MAGIC, STAGE_DATA_VERSION),
+        |run, _| {
+            blob::read_bincode(
+                &run.join("07-segment/labels.bin"),
+                SEGMENT_MAGIC,
+                STAGE_DATA_VERSION,
+            )
+        },
         |ctx| {
             let mut data = map.data.clone();
             segment::normalize(&mut data, map.cols, cfg.segment.normalize);
-            let c = segment::kmeans(&data, map.cols, cfg.segment.parts, cfg.segment.restarts, seed);
-            let full: Vec<i32> = diffusion::carry_back(&c.labels, &working.assign).iter().map(|&l| l as i32).collect();
-            let colours: Vec<[u8; 3]> = full.iter().map(|&l| segment::part_colour(l as u32)).collect();
+            let c = segment::kmeans(
+                &data,
+                map.cols,
+                cfg.segment.parts,
+                cfg.segment.restarts,
+                seed,
+            );
+            let full: Vec<i32> = diffusion::carry_back(&c.labels, &working.assign)
+                .iter()
+                .map(|&l| l as i32)
+                .collect();
+            let colours: Vec<[u8; 3]> = full
+                .iter()
+                .map(|&l| segment::part_colour(l as u32))
+                .collect();
             let f = ctx.dir.join("labels.bin");
             blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
             let ply = ctx.dir.join("segments.ply");
-            write_full_ply(&ply, &points, vec![], vec![("label", &full)], Some(&colours))?;
+            write_full_ply(
+                &ply,
+                &points,
+                vec![],
+                vec![("label", &full)],
+                Some(&colours),
+            )?;
             let ari = truth.as_ref().map(|t| {
                 let t_work: Vec<u32> = working.indices.iter().map(|&i| t[i as usize]).collect();
                 segment::adjusted_rand_index(&c.labels, &t_work)
@@ -290,10 +317,19 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                 "iterations": c.iterations,
                 "ari_vs_truth": ari,
             });
-            Ok((c, StageOutput { files: vec![f, ply], report }))
+            Ok((
+                c,
+                StageOutput {
+                    files: vec![f, ply],
+                    report,
+                },
+            ))
         },
     )?;
-    outputs.push(("segmentation (label + colours)".into(), "07-segment/segments.ply".into()));
+    outputs.push((
+        "segmentation (label + colours)".into(),
+        "07-segment/segments.ply".into(),
+    ));
 
     let summary = RunSummary {
         run_dir: runner.run_dir().to_path_buf(),
@@ -363,7 +399,10 @@ fn resolve_sources(cfg: &JobConfig, points: &PointSet) -> Result<Vec<usize>> {
         if s >= points.len() {
             return Err(Error::config(
                 format!("diffusion.sources[{k}]"),
-                format!("point {s} does not exist: the input has {} points", points.len()),
+                format!(
+                    "point {s} does not exist: the input has {} points",
+                    points.len()
+                ),
             ));
         }
         out.push(s);

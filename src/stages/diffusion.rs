@@ -61,7 +61,10 @@ impl DiffusionMap {
         let cols = values.len();
         assert_eq!(vectors.nrows(), connected.len());
         assert_eq!(vectors.ncols(), cols);
-        assert!(!connected.is_empty(), "a diffusion map needs a connected point");
+        assert!(
+            !connected.is_empty(),
+            "a diffusion map needs a connected point"
+        );
         let weights: Vec<f64> = values.iter().map(|&l| signed_pow(l, t)).collect();
         let mut data = vec![0.0; rows * cols];
         let mut has_row = vec![false; rows];
@@ -90,7 +93,12 @@ impl DiffusionMap {
                 dst.copy_from_slice(from);
             }
         }
-        DiffusionMap { rows, cols, t, data }
+        DiffusionMap {
+            rows,
+            cols,
+            t,
+            data,
+        }
     }
 
     /// Row `i`.
@@ -103,7 +111,12 @@ impl DiffusionMap {
         let s = self.row(source).to_vec();
         (0..self.rows)
             .map(|i| {
-                self.row(i).iter().zip(&s).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt()
+                self.row(i)
+                    .iter()
+                    .zip(&s)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f64>()
+                    .sqrt()
             })
             .collect()
     }
@@ -135,7 +148,10 @@ impl DiffusionMap {
     pub fn read(path: &Path) -> Result<DiffusionMap> {
         let bytes = std::fs::read(path).at(path)?;
         if bytes.len() < MAP_HEADER_BYTES || bytes[..4] != MAP_MAGIC {
-            return Err(Error::corrupt(path, "not a diffusion-map file (bad magic or too short)"));
+            return Err(Error::corrupt(
+                path,
+                "not a diffusion-map file (bad magic or too short)",
+            ));
         }
         let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
         let version = u32::from_le_bytes(bytes[4..8].try_into().unwrap());
@@ -152,14 +168,22 @@ impl DiffusionMap {
         if expected != Some(bytes.len() - MAP_HEADER_BYTES) {
             return Err(Error::corrupt(
                 path,
-                format!("truncated: header says {rows}×{cols} but the body holds {} bytes", bytes.len() - MAP_HEADER_BYTES),
+                format!(
+                    "truncated: header says {rows}×{cols} but the body holds {} bytes",
+                    bytes.len() - MAP_HEADER_BYTES
+                ),
             ));
         }
         let data = bytes[MAP_HEADER_BYTES..]
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
             .collect();
-        Ok(DiffusionMap { rows, cols, t, data })
+        Ok(DiffusionMap {
+            rows,
+            cols,
+            t,
+            data,
+        })
     }
 }
 
@@ -186,7 +210,12 @@ mod tests {
 
     fn toy() -> DiffusionMap {
         // Three connected points (0, 1, 3) and one isolated (2, nearest to 3).
-        let positions = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [5.0, 0.0, 0.0], [4.0, 0.0, 0.0]];
+        let positions = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [5.0, 0.0, 0.0],
+            [4.0, 0.0, 0.0],
+        ];
         let connected = vec![0u32, 1, 3];
         let degree = vec![4.0, 1.0, 0.0, 16.0];
         let values = vec![1.0, 0.5];

@@ -44,7 +44,9 @@ pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
             let rows = data.len() / cols;
             for c in 0..cols {
                 let mean = (0..rows).map(|r| data[r * cols + c]).sum::<f64>() / rows as f64;
-                let var = (0..rows).map(|r| (data[r * cols + c] - mean).powi(2)).sum::<f64>()
+                let var = (0..rows)
+                    .map(|r| (data[r * cols + c] - mean).powi(2))
+                    .sum::<f64>()
                     / rows as f64;
                 let sd = var.sqrt();
                 for r in 0..rows {
@@ -140,7 +142,11 @@ fn lloyd(data: &[f64], cols: usize, mut centres: Vec<f64>) -> Clustering {
         labels.iter_mut().zip(&new).for_each(|(l, n)| *l = n.0);
         let objective: f64 = new.iter().map(|n| n.1).sum();
         if !changed || iterations >= 300 {
-            return Clustering { labels, objective, iterations };
+            return Clustering {
+                labels,
+                objective,
+                iterations,
+            };
         }
         let mut sums = vec![0.0; k * cols];
         let mut counts = vec![0usize; k];
@@ -200,7 +206,11 @@ pub fn part_colour(part: u32) -> [u8; 3] {
         _ => (c, 0.0, x),
     };
     let m = v - c;
-    [((r + m) * 255.0) as u8, ((g + m) * 255.0) as u8, ((b + m) * 255.0) as u8]
+    [
+        ((r + m) * 255.0) as u8,
+        ((g + m) * 255.0) as u8,
+        ((b + m) * 255.0) as u8,
+    ]
 }
 
 #[cfg(test)]
@@ -230,16 +240,26 @@ mod tests {
                 continue;
             }
             let mean: Vec<f64> = (0..cols)
-                .map(|j| members.iter().map(|&i| data[i * cols + j]).sum::<f64>() / members.len() as f64)
+                .map(|j| {
+                    members.iter().map(|&i| data[i * cols + j]).sum::<f64>() / members.len() as f64
+                })
                 .collect();
-            total += members.iter().map(|&i| d2(&data[i * cols..(i + 1) * cols], &mean)).sum::<f64>();
+            total += members
+                .iter()
+                .map(|&i| d2(&data[i * cols..(i + 1) * cols], &mean))
+                .sum::<f64>();
         }
         total
     }
 
     #[test]
     fn separated_blobs_are_recovered_exactly() {
-        let (data, truth) = blobs(3, 50, &[[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]], 1.0);
+        let (data, truth) = blobs(
+            3,
+            50,
+            &[[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]],
+            1.0,
+        );
         let c = kmeans(&data, 2, 4, 5, 7);
         assert_eq!(adjusted_rand_index(&c.labels, &truth), 1.0);
         assert!((c.objective - objective(&data, 2, &c.labels, 4)).abs() < 1e-9);
@@ -247,7 +267,12 @@ mod tests {
 
     #[test]
     fn more_restarts_never_worsen_the_objective_and_seed_fixes_result() {
-        let (data, _) = blobs(5, 40, &[[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0], [1.5, 1.5]], 2.5);
+        let (data, _) = blobs(
+            5,
+            40,
+            &[[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0], [1.5, 1.5]],
+            2.5,
+        );
         let one = kmeans(&data, 2, 5, 1, 11);
         let many = kmeans(&data, 2, 5, 8, 11);
         assert!(many.objective <= one.objective + 1e-12);

@@ -41,17 +41,26 @@ impl Normalisation {
                 degree[blk.row_start as usize + r] = vals.iter().map(|&v| v as f64).sum();
             }
         }
-        let connected: Vec<u32> = (0..n as u32).filter(|&i| degree[i as usize] > 0.0).collect();
+        let connected: Vec<u32> = (0..n as u32)
+            .filter(|&i| degree[i as usize] > 0.0)
+            .collect();
         let mut position = vec![u32::MAX; n];
         for (c, &i) in connected.iter().enumerate() {
             position[i as usize] = c as u32;
         }
-        Ok(Normalisation { degree, connected, position })
+        Ok(Normalisation {
+            degree,
+            connected,
+            position,
+        })
     }
 
     /// `1/√d` per working index (0 for isolated rows).
     fn inv_sqrt(&self) -> Vec<f64> {
-        self.degree.iter().map(|&d| if d > 0.0 { 1.0 / d.sqrt() } else { 0.0 }).collect()
+        self.degree
+            .iter()
+            .map(|&d| if d > 0.0 { 1.0 / d.sqrt() } else { 0.0 })
+            .collect()
     }
 }
 
@@ -68,7 +77,12 @@ impl ChunkOperator {
     /// chunks decoded at once.
     pub fn new(chunks: Vec<PathBuf>, norm: Normalisation, max_in_flight: usize) -> ChunkOperator {
         let inv_sqrt = norm.inv_sqrt();
-        ChunkOperator { chunks, norm, inv_sqrt, max_in_flight: max_in_flight.max(1) }
+        ChunkOperator {
+            chunks,
+            norm,
+            inv_sqrt,
+            max_in_flight: max_in_flight.max(1),
+        }
     }
 
     fn apply_block(&self, blk: &RowBlock, x: MatRef<'_, f64>, out: &mut [(usize, Vec<f64>)]) {
@@ -99,8 +113,10 @@ impl BlockOperator for ChunkOperator {
     fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
         let b = x.ncols();
         for group in self.chunks.chunks(self.max_in_flight) {
-            let decoded: Vec<Result<RowBlock>> =
-                group.par_iter().map(|p| read_chunk(p).map(|(_, blk)| blk)).collect();
+            let decoded: Vec<Result<RowBlock>> = group
+                .par_iter()
+                .map(|p| read_chunk(p).map(|(_, blk)| blk))
+                .collect();
             for blk in decoded {
                 let blk = blk?;
                 let mut rows: Vec<(usize, Vec<f64>)> = (0..blk.rows())
@@ -180,7 +196,9 @@ mod tests {
         for (b, a) in (0..n).step_by(block).enumerate() {
             let mut rb = RowBlock::new(a as u32, n as u32);
             for i in a..(a + block).min(n) {
-                let cols: Vec<u32> = (0..n as u32).filter(|&j| dense[i * n + j as usize] != 0.0).collect();
+                let cols: Vec<u32> = (0..n as u32)
+                    .filter(|&j| dense[i * n + j as usize] != 0.0)
+                    .collect();
                 let vals: Vec<f32> = cols.iter().map(|&j| dense[i * n + j as usize]).collect();
                 rb.push_row(&cols, &vals);
             }
@@ -197,7 +215,10 @@ mod tests {
         let n = 60;
         let chunks = setup(dir.path(), n, 13, 4);
         let norm = Normalisation::compute(&chunks, n).unwrap();
-        assert!(norm.connected.len() < n, "the test matrix has isolated rows");
+        assert!(
+            norm.connected.len() < n,
+            "the test matrix has isolated rows"
+        );
         let disk = ChunkOperator::new(chunks.clone(), norm.clone(), 2);
         let mem = load_in_memory(&chunks, &norm).unwrap();
         let m = disk.dim();

@@ -14,8 +14,8 @@
 
 pub mod disk;
 pub mod lanczos;
-pub mod stage;
 pub mod operator;
+pub mod stage;
 mod tall;
 
 #[cfg(test)]

@@ -37,7 +37,11 @@ pub struct Spectrum {
 impl Spectrum {
     /// The eigenvectors as a faer view.
     pub fn vectors(&self) -> faer::MatRef<'_, f64> {
-        faer::MatRef::from_column_major_slice(&self.vectors, self.connected.len(), self.values.len())
+        faer::MatRef::from_column_major_slice(
+            &self.vectors,
+            self.connected.len(),
+            self.values.len(),
+        )
     }
 }
 
@@ -73,7 +77,11 @@ pub struct EigenReport {
 /// # Errors
 /// Chunk errors; [`Error::Numerical`] when no point is connected; [`Error::Budget`] when the
 /// Lanczos basis does not fit the memory budget.
-pub fn run_stage(runner: &mut Runner, cfg: &JobConfig, kernel: &KernelArtifacts) -> Result<(Spectrum, String)> {
+pub fn run_stage(
+    runner: &mut Runner,
+    cfg: &JobConfig,
+    kernel: &KernelArtifacts,
+) -> Result<(Spectrum, String)> {
     let fp = fingerprint(
         "eigen",
         &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
@@ -84,16 +92,32 @@ pub fn run_stage(runner: &mut Runner, cfg: &JobConfig, kernel: &KernelArtifacts)
         "eigen",
         "05-eigen",
         &fp,
-        |run, _| blob::read_bincode(&run.join("05-eigen/vectors.bin"), VECTORS_MAGIC, VECTORS_VERSION),
+        |run, _| {
+            blob::read_bincode(
+                &run.join("05-eigen/vectors.bin"),
+                VECTORS_MAGIC,
+                VECTORS_VERSION,
+            )
+        },
         |ctx| {
             let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n)?;
             let values = ctx.dir.join("eigenvalues.txt");
-            let text: String = spectrum.values.iter().map(|v| format!("{v:.17e}\n")).collect();
+            let text: String = spectrum
+                .values
+                .iter()
+                .map(|v| format!("{v:.17e}\n"))
+                .collect();
             crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
             let vectors = ctx.dir.join("vectors.bin");
             blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
             let report = serde_json::to_value(&report).expect("report serialises");
-            Ok((spectrum, StageOutput { files: vec![values, vectors], report }))
+            Ok((
+                spectrum,
+                StageOutput {
+                    files: vec![values, vectors],
+                    report,
+                },
+            ))
         },
     )?;
     Ok((spectrum, fp))
@@ -111,13 +135,20 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
             ),
         });
     }
-    let nnz: u64 = chunks.iter().map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz)).sum::<Result<u64>>()?;
+    let nnz: u64 = chunks
+        .iter()
+        .map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz))
+        .sum::<Result<u64>>()?;
     let budget = cfg.job.memory_budget.0;
     let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
     let op: Box<dyn BlockOperator> = if in_memory {
         Box::new(load_in_memory(chunks, &norm)?)
     } else {
-        Box::new(ChunkOperator::new(chunks.to_vec(), norm.clone(), 2 * rayon::current_num_threads()))
+        Box::new(ChunkOperator::new(
+            chunks.to_vec(),
+            norm.clone(),
+            2 * rayon::current_num_threads(),
+        ))
     };
     let result = match cfg.eigen.count {
         EigenCount::Fixed(k) => solve(op.as_ref(), cfg, k.min(m), budget)?,
@@ -136,7 +167,11 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
         isolated: n - m,
         count: result.values.len(),
         top: result.values.iter().take(10).cloned().collect(),
-        near_one: result.values.iter().filter(|&&v| (1.0 - v).abs() < 1e-6).count(),
+        near_one: result
+            .values
+            .iter()
+            .filter(|&&v| (1.0 - v).abs() < 1e-6)
+            .count(),
         max_residual: result.residuals.iter().cloned().fold(0.0, f64::max),
         residuals: result.residuals.clone(),
         passes: result.applications,
@@ -151,7 +186,12 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
             vectors.push(result.vectors[(r, c)]);
         }
     }
-    let spectrum = Spectrum { values: result.values, vectors, degree: norm.degree, connected: norm.connected };
+    let spectrum = Spectrum {
+        values: result.values,
+        vectors,
+        degree: norm.degree,
+        connected: norm.connected,
+    };
     Ok((spectrum, report))
 }
 
@@ -159,23 +199,44 @@ fn solve(op: &dyn BlockOperator, cfg: &JobConfig, k: usize, budget: u64) -> Resu
     let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
     let need = estimate_bytes(op.dim(), &params);
     if need > budget / 2 {
-        return Err(Error::Budget { stage: "eigen".into(), requested: need, available: budget / 2 });
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: need,
+            available: budget / 2,
+        });
     }
     block_lanczos(op, &params)
 }
 
 /// `eigen.count = "auto"`: grow k (32, 64, …) until `(λ_k/λ_2)^t < eigen.auto_cut`, i.e. the
 /// last eigenvector no longer moves the diffusion distances at the job's `t`.
-fn solve_auto(op: &dyn BlockOperator, cfg: &JobConfig, m: usize, budget: u64) -> Result<EigenResult> {
+fn solve_auto(
+    op: &dyn BlockOperator,
+    cfg: &JobConfig,
+    m: usize,
+    budget: u64,
+) -> Result<EigenResult> {
     let t = cfg.diffusion.t;
     let mut k = 32.min(m);
     loop {
         let r = solve(op, cfg, k, budget)?;
-        let l2 = r.values.get(1).cloned().unwrap_or(1.0).abs().max(f64::MIN_POSITIVE);
+        let l2 = r
+            .values
+            .get(1)
+            .cloned()
+            .unwrap_or(1.0)
+            .abs()
+            .max(f64::MIN_POSITIVE);
         let lk = r.values.last().cloned().unwrap_or(0.0).abs();
         if (lk / l2).powf(t) < cfg.eigen.auto_cut || k >= m || k >= 1024 {
             // Keep only the pairs that matter.
-            let keep = r.values.iter().take_while(|&&v| (v.abs() / l2).powf(t) >= cfg.eigen.auto_cut).count().max(2).min(r.values.len());
+            let keep = r
+                .values
+                .iter()
+                .take_while(|&&v| (v.abs() / l2).powf(t) >= cfg.eigen.auto_cut)
+                .count()
+                .max(2)
+                .min(r.values.len());
             let mut r = r;
             r.values.truncate(keep);
             r.residuals.truncate(keep);

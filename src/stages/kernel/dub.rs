@@ -22,7 +22,9 @@ use crate::data::point_set::Vec3;
 pub const TERM_BITS: i32 = 86;
 
 /// One row's (or one pair's) DUB sums in fixed point: `Σφ`, `Σφc` and `Σφr`, each times `2^S`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
 pub struct DubTerm {
     /// `Σ φ · 2^S`.
     pub w: i128,

@@ -131,7 +131,10 @@ pub fn run_stage(
     let fp = fingerprint(
         "kernel",
         &(&cfg.kernel, block_rows),
-        &[crate::data::chunk::CHUNK_FORMAT_VERSION as u32, SIDE_VERSION as u32],
+        &[
+            crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
+            SIDE_VERSION as u32,
+        ],
         &[upstream],
     );
     let origin = points.origin;
@@ -184,16 +187,22 @@ fn compute(
     block_rows: usize,
 ) -> Result<Computed> {
     let n = points.len();
-    let normals = points
-        .normals
-        .as_deref()
-        .ok_or_else(|| Error::Numerical { stage: "kernel".into(), reason: "no normals".into() })?;
+    let normals = points.normals.as_deref().ok_or_else(|| Error::Numerical {
+        stage: "kernel".into(),
+        reason: "no normals".into(),
+    })?;
     let diagonal = points.bbox().map(|b| b.diagonal()).unwrap_or(0.0);
-    let input = KernelInput { points: &points.positions, normals };
+    let input = KernelInput {
+        points: &points.positions,
+        normals,
+    };
     let params = KernelParams::from_config(&cfg.kernel, diagonal)?;
     let engine = match cfg.kernel.kind {
         KernelKind::Medial => Engine::Medial(KernelEngine::new(input, params)?),
-        KernelKind::Heat => Engine::Heat(HeatEngine::new(input, HeatParams::from_config(&cfg.kernel, diagonal)?)?),
+        KernelKind::Heat => Engine::Heat(HeatEngine::new(
+            input,
+            HeatParams::from_config(&cfg.kernel, diagonal)?,
+        )?),
     };
     let upper_dir = ctx.dir.join("upper");
     std::fs::create_dir_all(&upper_dir).at(&upper_dir)?;
@@ -219,7 +228,11 @@ fn compute(
         } else {
             let blk = engine.evaluate(rows.clone());
             write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
-            let s = BlockSide { stats: blk.stats, dub_rows: blk.dub_rows, dub_partners: blk.dub_partners };
+            let s = BlockSide {
+                stats: blk.stats,
+                dub_rows: blk.dub_rows,
+                dub_partners: blk.dub_partners,
+            };
             blob::write_bincode(&side, SIDE_MAGIC, SIDE_VERSION, &s)?;
             ctx.commit_partial(&up)?;
             ctx.commit_partial(&side)?;
@@ -254,11 +267,32 @@ fn compute(
 
     let merge_start = Instant::now();
     let merge_limit = cfg.job.memory_budget.0 / 4;
-    let metas = assemble_full(&uppers, n as u32, &ctx.dir, |b| format!("chunk-{b:05}.msch"), merge_limit)?;
+    let assembled = assemble_full(
+        &uppers,
+        n as u32,
+        &ctx.dir,
+        |b| format!("chunk-{b:05}.msch"),
+        merge_limit,
+    )
+    .map_err(|e| match e {
+        Error::Budget {
+            requested,
+            available,
+            ..
+        } => Error::Budget {
+            stage: "kernel".into(),
+            requested,
+            available,
+        },
+        e => e,
+    })?;
     report.merge_seconds = merge_start.elapsed().as_secs_f64();
-    let chunks: Vec<PathBuf> =
-        (0..metas.len()).map(|b| ctx.dir.join(format!("chunk-{b:05}.msch"))).collect();
-    report.nnz = metas.iter().map(|m| m.nnz).sum();
+    let chunks: Vec<PathBuf> = assembled
+        .chunks
+        .iter()
+        .map(|c| ctx.dir.join(&c.name))
+        .collect();
+    report.nnz = assembled.chunks.iter().map(|c| c.meta.nnz).sum();
     report.density = report.nnz as f64 / (n as f64 * n as f64);
     report.isolated_rows = count_isolated(&chunks)?;
     // The upper chunks are garbage now; a crash right here only costs their recomputation.
@@ -281,7 +315,9 @@ pub fn count_isolated(chunks: &[PathBuf]) -> Result<usize> {
     let mut isolated = 0;
     for c in chunks {
         let (_, blk) = read_chunk(c)?;
-        isolated += (0..blk.rows()).filter(|&r| blk.row_ptr[r] == blk.row_ptr[r + 1]).count();
+        isolated += (0..blk.rows())
+            .filter(|&r| blk.row_ptr[r] == blk.row_ptr[r + 1])
+            .count();
     }
     Ok(isolated)
 }
