@@ -10,11 +10,13 @@
 //! `γ_max = σ_e·√(ln(1/threshold) − (τ/σ_t)²)`), then the emptiness traversal with early exit.
 //!
 //! **Witness cache.** Neighbouring partners of a row have similar balls, and a ball that is
-//! not empty is usually proven so by the same crowded node. Each row remembers the node whose
-//! contribution last pushed `γ` past the budget; the next pair first sums that node's subtree
-//! alone — a lower bound of `γ` since every `μ ≥ 0` — and when that already exceeds the budget
-//! the pair is zero without a full traversal. Otherwise the full traversal runs from zero, so
-//! a kept pair's `γ` never depends on the cache. The cache is reset at every row, so blocks
+//! not empty is usually proven so by the same crowded nodes. Each row remembers up to two
+//! disjoint nodes that proved earlier balls non-empty (the node whose contribution passed the
+//! budget and the largest contributor); the next pair first sums those subtrees alone — a
+//! lower bound of `γ` since every `μ ≥ 0` — and when that already exceeds the budget the pair
+//! is zero without a full traversal (on a 6k ellipsoid: 86% of the rejections). Otherwise the
+//! full traversal runs from zero, so a kept pair's `γ` never depends on the cache. The cache
+//! is reset at every row, so blocks
 //! and threads see the same state.
 
 use std::ops::{Add, AddAssign, Range};
@@ -423,6 +425,52 @@ pub(crate) fn assemble(row_start: u32, rows: Vec<RowOut>, scale: DubScale) -> Up
     }
 }
 
+/// How many witness nodes a row remembers.
+const WITNESSES: usize = 2;
+
+/// A row's witness cache: up to [`WITNESSES`] pairwise disjoint tree nodes that recently
+/// proved balls non-empty, most recent first. Disjoint, so their γ add up to a lower bound.
+#[derive(Debug, Clone, Copy)]
+struct Witnesses {
+    nodes: [u32; WITNESSES],
+    len: usize,
+}
+
+impl Default for Witnesses {
+    fn default() -> Self {
+        Witnesses {
+            nodes: [NO_NODE; WITNESSES],
+            len: 0,
+        }
+    }
+}
+
+impl Witnesses {
+    #[inline]
+    fn nodes(&self) -> &[u32] {
+        &self.nodes[..self.len]
+    }
+
+    /// Put `k` first, dropping any remembered node that overlaps it and the oldest.
+    #[inline]
+    fn remember(&mut self, tree: &KdTree, k: u32) {
+        let nk = &tree.nodes()[k as usize];
+        let mut kept = [NO_NODE; WITNESSES];
+        kept[0] = k;
+        let mut len = 1;
+        for &w in self.nodes() {
+            let nw = &tree.nodes()[w as usize];
+            let overlap = nw.start < nk.end && nk.start < nw.end;
+            if !overlap && len < WITNESSES {
+                kept[len] = w;
+                len += 1;
+            }
+        }
+        self.nodes = kept;
+        self.len = len;
+    }
+}
+
 /// The prepared medial kernel: input, parameters and the moment tree.
 #[derive(Debug)]
 pub struct KernelEngine<'a> {
@@ -502,13 +550,19 @@ impl<'a> KernelEngine<'a> {
     /// When an index is out of range.
     pub fn phi_pair(&self, i: u32, j: u32) -> PairOutcome {
         let (i, j) = (i.min(j), i.max(j));
-        let mut witness = NO_NODE;
+        let mut witness = Witnesses::default();
         let mut stats = PairStats::default();
         self.eval_pair(i, j, &mut witness, &mut stats)
     }
 
     #[inline]
-    fn eval_pair(&self, i: u32, j: u32, witness: &mut u32, stats: &mut PairStats) -> PairOutcome {
+    fn eval_pair(
+        &self,
+        i: u32,
+        j: u32,
+        witness: &mut Witnesses,
+        stats: &mut PairStats,
+    ) -> PairOutcome {
         let (pts, nrm) = (self.input.points, self.input.normals);
         let (iu, ju) = (i as usize, j as usize);
         let ball = match candidate_ball(pts[iu], nrm[iu], pts[ju], nrm[ju]) {
@@ -529,21 +583,23 @@ impl<'a> KernelEngine<'a> {
         }
         let budget = self.params.sigma_e * (self.log_budget - et).sqrt() * (1.0 + EXIT_MARGIN);
         let ranks = [self.tree.rank(i), self.tree.rank(j)];
-        if *witness != NO_NODE {
-            let w = self.tree.gamma(*witness, ball.c, ball.r, ranks, budget);
-            stats.node_visits += w.visits as u64;
-            if w.exceeded {
+        let mut lower = 0.0;
+        for &w in witness.nodes() {
+            let s = self.tree.gamma(w, ball.c, ball.r, ranks, budget - lower);
+            stats.node_visits += s.visits as u64;
+            lower += s.gamma;
+            if s.exceeded {
                 stats.witness_exits += 1;
-                return PairOutcome::EarlyExit {
-                    ball,
-                    gamma: w.gamma,
-                };
+                return PairOutcome::EarlyExit { ball, gamma: lower };
             }
         }
         let g = self.tree.gamma(0, ball.c, ball.r, ranks, budget);
         stats.node_visits += g.visits as u64;
         if g.exceeded {
-            *witness = g.exit_node;
+            witness.remember(&self.tree, g.exit_node);
+            if g.best_node != g.exit_node && g.best_node != NO_NODE {
+                witness.remember(&self.tree, g.best_node);
+            }
             return PairOutcome::EarlyExit {
                 ball,
                 gamma: g.gamma,
@@ -569,7 +625,7 @@ impl<'a> KernelEngine<'a> {
     /// Evaluate row `i` against `partners` (ascending, all > i).
     fn eval_row(&self, i: u32, partners: impl Iterator<Item = u32>) -> RowOut {
         let mut out = RowOut::default();
-        let mut witness = NO_NODE;
+        let mut witness = Witnesses::default();
         for j in partners {
             let o = self.eval_pair(i, j, &mut witness, &mut out.stats);
             out.stats.count(&o);

@@ -21,7 +21,7 @@
 use crate::data::point_set::{dist2, dot, sub, Vec3};
 
 /// Largest number of points in a leaf. Nodes above it are split at the median.
-pub const LEAF_SIZE: usize = 32;
+pub const LEAF_SIZE: usize = 16;
 
 /// Subtrees at least this large are built on two threads.
 const PARALLEL_BUILD: usize = 4096;
@@ -182,6 +182,8 @@ pub struct GammaSum {
     pub exceeded: bool,
     /// The node whose contribution passed the budget ([`NO_NODE`] otherwise).
     pub exit_node: u32,
+    /// The node with the largest single contribution ([`NO_NODE`] when none contributed).
+    pub best_node: u32,
     /// Nodes visited.
     pub visits: u32,
 }
@@ -356,6 +358,7 @@ impl KdTree {
             gamma: 0.0,
             exceeded: false,
             exit_node: NO_NODE,
+            best_node: NO_NODE,
             visits: 0,
         };
         if self.nodes.is_empty() {
@@ -368,6 +371,7 @@ impl KdTree {
         stack[0] = root;
         let mut top = 1;
         let mut g = 0.0;
+        let mut best = 0.0;
         while top > 0 {
             top -= 1;
             let k = stack[top];
@@ -401,6 +405,10 @@ impl KdTree {
                 continue;
             };
             g += add;
+            if add > best {
+                best = add;
+                out.best_node = k;
+            }
             if g > budget {
                 out.gamma = g;
                 out.exceeded = true;
