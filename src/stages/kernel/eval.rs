@@ -16,8 +16,7 @@
 //! lower bound of `γ` since every `μ ≥ 0` — and when that already exceeds the budget the pair
 //! is zero without a full traversal (on a 6k ellipsoid: 86% of the rejections). Otherwise the
 //! full traversal runs from zero, so a kept pair's `γ` never depends on the cache. The cache
-//! is reset at every row, so blocks
-//! and threads see the same state.
+//! is reset at every row, so blocks and threads see the same state.
 
 use std::ops::{Add, AddAssign, Range};
 
