@@ -159,7 +159,7 @@ mod tests {
 
     proptest! {
         #[test]
-        fn ball_is_on_the_bisector_and_behind_both_normals(
+        fn ball_is_equidistant_and_on_the_bisector(
             a in prop::array::uniform3(-1.0f64..1.0), b in prop::array::uniform3(-1.0f64..1.0),
             na in prop::array::uniform3(-1.0f64..1.0), nb in prop::array::uniform3(-1.0f64..1.0),
         ) {
