@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use medial_stream::config::JobConfig;
-use medial_stream::pipeline::{self, RunOptions};
+use medial_stream::pipeline::{self, inspect, RunOptions};
 use medial_stream::Error;
 
 /// Volume-aware distances, volumetric segmentation and reconstruction by parts of 3D scans
@@ -59,6 +59,62 @@ enum Command {
     },
     /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
     Check(JobArgs),
+    /// Export a finished run's results for other tools.
+    #[command(subcommand)]
+    Export(ExportWhat),
+    /// Write the diffusion distance from one point to every point of a finished run's cloud
+    /// as a PLY with a `scalar_distance` property.
+    Distance {
+        /// The run directory.
+        #[arg(long, value_name = "DIR")]
+        run: PathBuf,
+        /// The source point: an index into the input cloud.
+        #[arg(
+            long,
+            value_name = "INDEX",
+            conflicts_with = "near",
+            required_unless_present = "near"
+        )]
+        source: Option<usize>,
+        /// The source point: the input point nearest to x,y,z (input coordinates).
+        #[arg(long, value_name = "X,Y,Z", value_parser = parse_xyz)]
+        near: Option<[f64; 3]>,
+        /// Output PLY (default: RUN/distance-INDEX.ply).
+        #[arg(short, long, value_name = "FILE")]
+        output: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum ExportWhat {
+    /// The kernel as a MatrixMarket coordinate file (general, real, 1-based; scipy.io.mmread
+    /// and MATLAB read it), optionally the initial DUB balls as CSV.
+    Kernel {
+        /// The run directory.
+        #[arg(long, value_name = "DIR")]
+        run: PathBuf,
+        /// Output .mtx file.
+        #[arg(short, long, value_name = "FILE.mtx")]
+        output: PathBuf,
+        /// Also write the per-point DUB balls (index, centre, radius) as CSV here.
+        #[arg(long, value_name = "FILE.csv")]
+        dub: Option<PathBuf>,
+    },
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|c| {
+            c.trim()
+                .parse::<f64>()
+                .map_err(|_| format!("`{c}` is not a number"))
+        })
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+        _ => Err(format!("expected x,y,z (three finite numbers), got `{s}`")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -73,11 +129,22 @@ fn main() -> ExitCode {
         Some(Command::Run(j)) => run(&j),
         Some(Command::Check(j)) => check(&j),
         Some(Command::Info { file }) => info(&file),
+        Some(Command::Export(ExportWhat::Kernel { run, output, dub })) => {
+            export_kernel(&run, &output, dub.as_deref())
+        }
+        Some(Command::Distance {
+            run,
+            source,
+            near,
+            output,
+        }) => distance(&run, source, near, output),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("medial-stream: error: {e:#}");
+            // Our errors carry their context in one line already; `{:#}` would repeat the
+            // source error after it.
+            eprintln!("medial-stream: error: {e}");
             let usage = e
                 .downcast_ref::<Error>()
                 .is_some_and(|e| matches!(e, Error::Config { .. }));
@@ -117,6 +184,35 @@ fn run(j: &JobArgs) -> anyhow::Result<()> {
     if !j.quiet {
         println!("{}", summary.render());
     }
+    Ok(())
+}
+
+fn export_kernel(
+    run: &std::path::Path,
+    out: &std::path::Path,
+    dub: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let nnz = inspect::export_kernel(run, out, dub)?;
+    println!("wrote {} ({nnz} entries)", out.display());
+    if let Some(d) = dub {
+        println!("wrote {}", d.display());
+    }
+    Ok(())
+}
+
+fn distance(
+    run: &std::path::Path,
+    source: Option<usize>,
+    near: Option<[f64; 3]>,
+    output: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    let src = match (source, near) {
+        (Some(i), _) => inspect::SourcePoint::Index(i),
+        (None, Some(q)) => inspect::SourcePoint::Near(q),
+        (None, None) => unreachable!("clap requires --source or --near"),
+    };
+    let (s, out) = inspect::distance_field(run, src, output.as_deref())?;
+    println!("wrote {} (source point {s})", out.display());
     Ok(())
 }
 

@@ -99,13 +99,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "ingest",
         "01-ingest",
         &fp_ingest,
-        |run, _| {
-            blob::read_bincode(
-                &run.join("01-ingest/cloud.bin"),
-                CLOUD_MAGIC,
-                STAGE_DATA_VERSION,
-            )
-        },
+        |run, _| load_ingested(run),
         |ctx| {
             let (ing, report) =
                 ingest::run(&cfg.job.input, input_path.as_deref(), &cfg.ingest, seed)?;
@@ -180,13 +174,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "sample",
         "03-sample",
         &fp_sample,
-        |run, _| {
-            blob::read_bincode(
-                &run.join("03-sample/working.bin"),
-                WORKING_MAGIC,
-                STAGE_DATA_VERSION,
-            )
-        },
+        |run, _| load_working_set(run),
         |ctx| {
             let ws = sample::run(&cfg.sample, &points.positions, seed);
             let f = ctx.dir.join("working.bin");
@@ -367,8 +355,49 @@ fn write_working_ply(
     write_ply(path, &data)
 }
 
+/// The validated, recentred input of a run (`01-ingest`).
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load_ingested(run: &Path) -> Result<ingest::Ingested> {
+    blob::read_bincode(
+        &run.join("01-ingest/cloud.bin"),
+        CLOUD_MAGIC,
+        STAGE_DATA_VERSION,
+    )
+}
+
+/// The full-resolution cloud of a run with its oriented normals (`01-ingest` + `02-normals`).
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load_oriented_cloud(run: &Path) -> Result<PointSet> {
+    let ing = load_ingested(run)?;
+    let n: Vec<crate::data::Vec3> = blob::read_bincode(
+        &run.join("02-normals/normals.bin"),
+        NORMALS_MAGIC,
+        STAGE_DATA_VERSION,
+    )?;
+    Ok(PointSet {
+        normals: Some(n),
+        ..ing.points
+    })
+}
+
+/// The working set of a run (`03-sample`).
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load_working_set(run: &Path) -> Result<sample::WorkingSet> {
+    blob::read_bincode(
+        &run.join("03-sample/working.bin"),
+        WORKING_MAGIC,
+        STAGE_DATA_VERSION,
+    )
+}
+
 /// The full-resolution cloud with per-point properties, in the input's point order.
-fn write_full_ply(
+pub fn write_full_ply(
     path: &Path,
     points: &PointSet,
     scalars: Vec<(&str, &[f32])>,
