@@ -3,3 +3,5 @@
 
 #[path = "integration/cli.rs"]
 mod cli;
+#[path = "integration/pipeline.rs"]
+mod pipeline;
