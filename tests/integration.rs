@@ -3,5 +3,7 @@
 
 #[path = "integration/cli.rs"]
 mod cli;
+#[path = "integration/diffusion.rs"]
+mod diffusion;
 #[path = "integration/pipeline.rs"]
 mod pipeline;
