@@ -16,7 +16,7 @@ use crate::data::blob;
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
 use crate::io::ply::{write_ply, PlyData};
-use crate::stages::{diffusion, eigen, ingest, kernel, normals, sample, segment};
+use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, sample, segment};
 
 /// Magic of the stage blobs this module writes.
 const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
@@ -319,6 +319,39 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "07-segment/segments.ply".into(),
     ));
 
+    // 08-dub
+    let fp_dub = fingerprint("dub", &cfg.dub, &[STAGE_DATA_VERSION as u32], &[&fp_eigen]);
+    runner.stage(
+        "dub",
+        "08-dub",
+        &fp_dub,
+        |_, _| Ok(()),
+        |ctx| {
+            let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
+            let balls = dub::diffuse_balls(&matrix, &kernel_out.balls, cfg.dub.t)?;
+            let kept: Vec<(crate::data::Vec3, f64)> = balls.iter().flatten().cloned().collect();
+            let centres: Vec<_> =
+                kept.iter().map(|(c, _)| crate::data::point_set::add(*c, points.origin)).collect();
+            let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
+            let ply = ctx.dir.join("balls.ply");
+            let mut data = PlyData::new(&centres);
+            data.double = needs_double(&points);
+            data.scalars.push(("radius", &radii));
+            data.comments.push(format!("medial-stream union of balls, DUB t = {}", cfg.dub.t));
+            write_ply(&ply, &data)?;
+            let mut files = vec![ply];
+            if !cfg.dub.medialize.is_empty() {
+                files.push(medialize(ctx, cfg, &ing, &points, &working, &matrix, &spectrum)?);
+            }
+            let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len(), "medialized": cfg.dub.medialize});
+            Ok(((), StageOutput { files, report }))
+        },
+    )?;
+    outputs.push((
+        "union of balls (centres + radius)".into(),
+        "08-dub/balls.ply".into(),
+    ));
+
     let summary = RunSummary {
         run_dir: runner.run_dir().to_path_buf(),
         stages: runner.timings.clone(),
@@ -353,6 +386,63 @@ fn write_working_ply(
         data.ints.push(("truth_part", l));
     }
     write_ply(path, &data)
+}
+
+/// Medialize the job's `dub.medialize` input properties: `M̂^t f` on the working set
+/// (exactly by streamed products for `t ≤` [`dub::EXACT_T_MAX`], else through the eigenpairs),
+/// carried back to the full cloud as `scalar_<name>_medial`.
+fn medialize(
+    ctx: &super::StageCtx,
+    cfg: &JobConfig,
+    ing: &ingest::Ingested,
+    points: &PointSet,
+    working: &sample::WorkingSet,
+    matrix: &crate::data::matrix::ChunkedMatrix,
+    spectrum: &eigen::stage::Spectrum,
+) -> Result<PathBuf> {
+    let mut fields: Vec<(String, Vec<f32>)> = vec![];
+    for (k, name) in cfg.dub.medialize.iter().enumerate() {
+        let Some((_, values)) = ing.scalars.iter().find(|(n, _)| n == name) else {
+            let known: Vec<&str> = ing.scalars.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(Error::config(
+                format!("dub.medialize[{k}]"),
+                format!(
+                    "the input has no property `{name}` (it has: {})",
+                    known.join(", ")
+                ),
+            ));
+        };
+        let mut f: Vec<f64> = working
+            .indices
+            .iter()
+            .map(|&i| values[i as usize] as f64)
+            .collect();
+        if cfg.dub.t <= dub::EXACT_T_MAX {
+            let mut known = vec![true; f.len()];
+            dub::diffuse(matrix, &mut f, &mut known, 1, cfg.dub.t)?;
+        } else {
+            f = dub::medialize_spectral(
+                &f,
+                &spectrum.degree,
+                &spectrum.connected,
+                &spectrum.values,
+                spectrum.vectors(),
+                cfg.dub.t as f64,
+            );
+        }
+        let full = diffusion::carry_back(&f, &working.assign)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        fields.push((format!("scalar_{name}_medial"), full));
+    }
+    let ply = ctx.dir.join("medialized.ply");
+    let scalars = fields
+        .iter()
+        .map(|(n, v)| (n.as_str(), v.as_slice()))
+        .collect();
+    write_full_ply(&ply, points, scalars, vec![], None)?;
+    Ok(ply)
 }
 
 /// The validated, recentred input of a run (`01-ingest`).

@@ -1,6 +1,7 @@
 //! One module per pipeline stage, in DAG order.
 
 pub mod diffusion;
+pub mod dub;
 pub mod eigen;
 pub mod ingest;
 pub mod kernel;

@@ -343,3 +343,18 @@ fn write_dub_csv(path: &Path, balls: &[Option<(Vec3, f64)>], origin: Vec3) -> Re
         Ok(())
     })
 }
+
+/// The full-row chunks (absolute or run-relative paths, in row order) as a matrix.
+///
+/// # Errors
+/// Chunk header errors naming the file.
+pub fn open_matrix(chunks: &[PathBuf]) -> Result<crate::data::matrix::ChunkedMatrix> {
+    let entries = chunks
+        .iter()
+        .map(|p| {
+            crate::data::chunk::read_chunk_header(p)
+                .map(|m| crate::data::matrix::ChunkEntry::from_meta(p.clone(), &m))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    crate::data::matrix::ChunkedMatrix::open(".", ChunkKind::Full, entries)
+}
