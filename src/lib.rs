@@ -21,6 +21,7 @@
 //! | [`demo`] | built-in demo shapes with ground-truth parts |
 //! | [`stages`] | one module per pipeline stage, in DAG order |
 //! | [`pipeline`] | running the stages in a run directory |
+//! | [`render`] | PNG previews of a run: point splats, meshes, colormaps |
 //! | [`spatial`] | k-nearest-neighbour queries (kiddo) |
 #![warn(missing_docs)]
 
@@ -30,6 +31,7 @@ pub mod demo;
 pub mod error;
 pub mod io;
 pub mod pipeline;
+pub mod render;
 pub mod spatial;
 pub mod stages;
 
