@@ -1007,8 +1007,9 @@ mod tests {
         assert!(!empty.exists());
     }
 
-    /// Renders the demo hand coloured by its parts into /tmp/hand_preview.png, for a person
-    /// to look at.
+    /// Renders the demo hand coloured by its parts into /tmp/hand_preview.png, by the
+    /// Euclidean distance from its first point into /tmp/hand_field_preview.png, and a
+    /// torus mesh into /tmp/torus_mesh_preview.png, for a person to look at.
     #[test]
     #[ignore]
     fn hand_preview() {
@@ -1016,5 +1017,51 @@ mod tests {
         let colors = label_colors(&hand.labels);
         let img = points_sheet(&hand.points, Some(&hand.normals), &colors, 320);
         write_png(Path::new("/tmp/hand_preview.png"), &img).unwrap();
+
+        let p0 = hand.points[0];
+        let field: Vec<f32> = hand
+            .points
+            .iter()
+            .map(|&p| crate::data::point_set::dist2(p, p0).sqrt() as f32)
+            .collect();
+        let img = points_sheet(&hand.points, Some(&hand.normals), &colormap(&field), 320);
+        write_png(Path::new("/tmp/hand_field_preview.png"), &img).unwrap();
+
+        let (v, f) = torus_mesh(48, 24);
+        let heights: Vec<f32> = v.iter().map(|p| p[2] as f32).collect();
+        let img = contact_sheet(
+            &[
+                mesh_sheet(&v, &f, None, 320),
+                mesh_sheet(&v, &f, Some(&colormap(&heights)), 320),
+            ],
+            1,
+        );
+        write_png(Path::new("/tmp/torus_mesh_preview.png"), &img).unwrap();
+    }
+
+    /// A torus about z tilted a little about x, major radius 0.5, tube radius 0.18.
+    fn torus_mesh(nu: u32, nv: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let mut v = Vec::new();
+        for i in 0..nu {
+            for j in 0..nv {
+                let (u, w) = (
+                    i as f64 / nu as f64 * std::f64::consts::TAU,
+                    j as f64 / nv as f64 * std::f64::consts::TAU,
+                );
+                let r = 0.5 + 0.18 * w.cos();
+                let (x, y, z) = (r * u.cos(), r * u.sin(), 0.18 * w.sin());
+                let (s, c) = 0.5f64.sin_cos();
+                v.push([x, c * y - s * z, s * y + c * z]);
+            }
+        }
+        let id = |i: u32, j: u32| (i % nu) * nv + (j % nv);
+        let mut f = Vec::new();
+        for i in 0..nu {
+            for j in 0..nv {
+                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+            }
+        }
+        (v, f)
     }
 }
