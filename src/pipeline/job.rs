@@ -16,6 +16,7 @@ use crate::data::blob;
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
 use crate::io::ply::{write_ply, PlyData};
+use crate::render;
 use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, sample, segment};
 
 /// Magic of the stage blobs this module writes.
@@ -23,6 +24,8 @@ const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
 const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
 const WORKING_MAGIC: [u8; 4] = *b"MSWS";
 const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
+/// Side of each of the three views of a preview picture.
+const PREVIEW_PIXELS: u32 = 360;
 /// Version of those blobs' content; part of every fingerprint.
 const STAGE_DATA_VERSION: u16 = 1;
 
@@ -237,6 +240,19 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                 write_full_ply(&ply, &points, vec![("scalar_distance", &full)], vec![], None)?;
                 files.push(ply);
             }
+            if let Some(&first) = sources.first() {
+                let d = map.distances_from(working.assign[first] as usize);
+                let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+                let img = render::points_sheet(
+                    &work_points.positions,
+                    work_points.normals.as_deref(),
+                    &render::colormap(&field),
+                    PREVIEW_PIXELS,
+                );
+                let png = ctx.dir.join("preview.png");
+                render::write_png(&png, &img)?;
+                files.push(png);
+            }
             let report = serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": sources});
             Ok((map, StageOutput { files, report }))
         },
@@ -245,6 +261,12 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         outputs.push((
             format!("diffusion distance from {s}"),
             format!("06-diffusion/distance-{s}.ply"),
+        ));
+    }
+    if !sources.is_empty() {
+        outputs.push((
+            "pictures: distance field".into(),
+            "06-diffusion/preview.png".into(),
         ));
     }
 
@@ -287,6 +309,14 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                 .collect();
             let f = ctx.dir.join("labels.bin");
             blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
+            let img = render::points_sheet(
+                &work_points.positions,
+                work_points.normals.as_deref(),
+                &render::label_colors(&c.labels),
+                PREVIEW_PIXELS,
+            );
+            let png = ctx.dir.join("preview.png");
+            render::write_png(&png, &img)?;
             let ply = ctx.dir.join("segments.ply");
             write_full_ply(
                 &ply,
@@ -318,6 +348,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "segmentation (label + colours)".into(),
         "07-segment/segments.ply".into(),
     ));
+    outputs.push(("pictures: segments".into(), "07-segment/preview.png".into()));
 
     // 08-dub
     let fp_dub = fingerprint("dub", &cfg.dub, &[STAGE_DATA_VERSION as u32], &[&fp_eigen]);
