@@ -233,7 +233,8 @@ pub struct MstOrientation {
 }
 
 /// Orient normals consistently by propagation over a minimum spanning tree of the
-/// symmetric k-NN graph, edge weight `1 − |n_i·n_j|` (Hoppe et al. 1992). Each connected
+/// symmetric k-NN graph, edge weight `1 − |n_i·n_j|` (Hoppe et al. 1992) plus a tangent-plane
+/// term (see `edge_weight`). Each connected
 /// component is seeded at its point of largest z (lowest index on ties), whose normal is
 /// turned to +z.
 ///
@@ -260,7 +261,7 @@ fn orient_mst_graph(
     k: usize,
 ) -> MstOrientation {
     let n = points.len();
-    let tree = spanning_forest(normals, nbrs, k);
+    let tree = spanning_forest(points, normals, nbrs, k);
     let (adj_start, adj) = forest_adjacency(n, &tree);
     let mut uf = UnionFind::new(n);
     for &(i, j) in &tree {
@@ -301,12 +302,34 @@ fn orient_mst_graph(
     }
 }
 
+/// Weight of the orientation edge `(i, j)`: Hoppe's `1 − |n_i·n_j|`, plus how far each
+/// point lies off the other's tangent plane, `|u·n_i| + |u·n_j|` with `u` the unit direction
+/// from `p_i` to `p_j`.
+///
+/// Why the second term: across a thin gap (two fingers touching, the two sides of a plate)
+/// the nearest neighbours of a point include points of the facing sheet, whose normals are
+/// anti-parallel. Hoppe's weight alone calls such an edge ideal (|n_i·n_j| = 1) and the
+/// propagation then copies the orientation across the gap — inward. Those neighbours lie
+/// along the normal, not in the tangent plane, and the second term makes them the most
+/// expensive edges instead (measured: the demo hand after random flips went from 44% to
+/// ≥ 99% agreement with the truth).
+fn edge_weight(points: &[Vec3], normals: &[Vec3], i: usize, j: usize) -> f64 {
+    let d = crate::data::point_set::sub(points[j], points[i]);
+    let len = dot(d, d).sqrt();
+    let off_plane = if len > 0.0 {
+        (dot(d, normals[i]).abs() + dot(d, normals[j]).abs()) / len
+    } else {
+        0.0
+    };
+    1.0 - dot(normals[i], normals[j]).abs() + off_plane
+}
+
 /// Kruskal's minimum spanning forest of the symmetric k-NN graph, as `(i, j)` edges.
 ///
 /// An edge is keyed by its weight as f32 bits (non-negative floats order like their bits)
 /// above its position `i·k + slot` in the neighbour array: keys are unique, so the sort, and
 /// hence the forest, is deterministic. An edge listed by both ends is kept once.
-fn spanning_forest(normals: &[Vec3], nbrs: &[u32], k: usize) -> Vec<(u32, u32)> {
+fn spanning_forest(points: &[Vec3], normals: &[Vec3], nbrs: &[u32], k: usize) -> Vec<(u32, u32)> {
     let n = normals.len();
     assert!(
         n * k <= u32::MAX as usize,
@@ -321,7 +344,7 @@ fn spanning_forest(normals: &[Vec3], nbrs: &[u32], k: usize) -> Vec<(u32, u32)> 
                 if j < i && row(j).contains(&(i as u32)) {
                     return None;
                 }
-                let w = 1.0 - dot(normals[i], normals[j]).abs();
+                let w = edge_weight(points, normals, i, j);
                 let w = if w > 0.0 { w as f32 } else { 0.0 };
                 Some((u64::from(w.to_bits()) << 32) | (i * k + slot) as u64)
             })
@@ -730,6 +753,28 @@ mod tests {
         assert_eq!(o.components, 1);
         let frac = outward_fraction(&normals, |i| outward[i]);
         assert!(frac >= 0.99, "two spheres: {frac}");
+    }
+
+    /// The demo hand (fingers close together, undersides missing) with its exact normals
+    /// flipped at random: MST propagation restores the outward orientation almost everywhere.
+    #[test]
+    fn mst_orients_the_demo_hand_after_random_flips() {
+        for shape in ["hand", "hand-missing"] {
+            let demo = crate::demo::builtin(shape, 4000, 3).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(17);
+            let mut normals = demo.normals.clone();
+            flip_randomly(&mut rng, &mut normals);
+            orient_mst(&demo.points, &mut normals, 16);
+            let agree = (0..normals.len())
+                .filter(|&i| dot(normals[i], demo.normals[i]) > 0.0)
+                .count();
+            let frac = agree as f64 / normals.len() as f64;
+            assert!(
+                frac >= 0.99,
+                "{shape}: only {:.2}% oriented like the truth",
+                100.0 * frac
+            );
+        }
     }
 
     #[test]
