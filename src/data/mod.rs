@@ -3,6 +3,7 @@
 pub mod blob;
 pub mod chunk;
 pub mod matrix;
+pub mod mesh;
 pub mod point_set;
 
 pub use point_set::{Aabb, PointSet, Vec3};

@@ -5,5 +5,6 @@ pub mod eigen;
 pub mod ingest;
 pub mod kernel;
 pub mod normals;
+pub mod reconstruct;
 pub mod sample;
 pub mod segment;
