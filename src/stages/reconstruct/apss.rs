@@ -75,7 +75,7 @@ impl AlgebraicSphere {
         let nbrs = index.knn(q, params.k);
         let far2 = nbrs.last()?.1;
         let h2 = params.support * params.support * far2;
-        if !(h2 > 0.0) {
+        if h2.is_nan() || h2 <= 0.0 {
             return None;
         }
         let weights: Vec<f64> = nbrs
@@ -83,7 +83,7 @@ impl AlgebraicSphere {
             .map(|&(_, d2)| (1.0 - d2 / h2).max(0.0).powi(4))
             .collect();
         let sum_w: f64 = weights.iter().sum();
-        if !(sum_w > 0.0) {
+        if sum_w.is_nan() || sum_w <= 0.0 {
             return None;
         }
         let mut m = [0.0; 3];
@@ -99,7 +99,7 @@ impl AlgebraicSphere {
             sum_pn += w * dot(p, n);
             sum_pp += w * dot(p, p);
         }
-        if !(sum_pp > 0.0) {
+        if sum_pp.is_nan() || sum_pp <= 0.0 {
             return None;
         }
         let u4 = 0.5 * sum_pn / sum_pp;
@@ -128,7 +128,7 @@ impl AlgebraicSphere {
     pub fn project(&self, x: Vec3) -> Vec3 {
         let g = self.gradient(x);
         let gn = norm(g);
-        if !(gn > 0.0) {
+        if gn.is_nan() || gn <= 0.0 {
             return x;
         }
         let s = self.value(x);

@@ -193,8 +193,8 @@ pub fn extract_on_grid<F: Fn(&[Vec3], &mut [f64]) + Sync>(
         ));
     }
     let tiles: [usize; 3] = std::array::from_fn(|a| grid.cells[a].div_ceil(tile_cells));
-    let mut vertices: Vec<(u64, Vec3)> = Vec::new();
-    let mut faces: Vec<(u64, [u64; 3])> = Vec::new();
+    let mut vertices = KeyedVertices::new();
+    let mut faces = KeyedFaces::new();
     for tk in 0..tiles[2] {
         for tj in 0..tiles[1] {
             for ti in 0..tiles[0] {
@@ -210,7 +210,7 @@ pub fn extract_on_grid<F: Fn(&[Vec3], &mut [f64]) + Sync>(
 }
 
 /// Number vertices by sorted edge key and faces by sorted face key.
-fn assemble(mut vertices: Vec<(u64, Vec3)>, mut faces: Vec<(u64, [u64; 3])>) -> Mesh {
+fn assemble(mut vertices: KeyedVertices, mut faces: KeyedFaces) -> Mesh {
     vertices.par_sort_unstable_by_key(|v| v.0);
     vertices.dedup_by(|b, a| {
         debug_assert!(a.0 != b.0 || a.1 == b.1, "one grid edge, two positions");
@@ -231,6 +231,11 @@ fn assemble(mut vertices: Vec<(u64, Vec3)>, mut faces: Vec<(u64, [u64; 3])>) -> 
         faces,
     }
 }
+
+/// Vertices keyed by global edge id.
+type KeyedVertices = Vec<(u64, Vec3)>;
+/// Faces keyed by (cell, tetrahedron, sub-triangle), corners by global edge id.
+type KeyedFaces = Vec<(u64, [u64; 3])>;
 
 /// One tile's node values: nodes `lo..=hi` per axis, x fastest.
 struct Tile {
@@ -286,14 +291,9 @@ impl Tile {
     }
 
     /// Triangulate every cell of the tile; cells are independent, layers run in parallel.
-    fn march(
-        &self,
-        grid: &IsoGrid,
-        vertices: &mut Vec<(u64, Vec3)>,
-        faces: &mut Vec<(u64, [u64; 3])>,
-    ) {
+    fn march(&self, grid: &IsoGrid, vertices: &mut KeyedVertices, faces: &mut KeyedFaces) {
         let table = case_table();
-        let layers: Vec<(Vec<(u64, Vec3)>, Vec<(u64, [u64; 3])>)> = (0..self.dims[2] - 1)
+        let layers: Vec<(KeyedVertices, KeyedFaces)> = (0..self.dims[2] - 1)
             .into_par_iter()
             .map(|k| {
                 let mut out = (Vec::new(), Vec::new());
@@ -318,8 +318,8 @@ impl Tile {
         grid: &IsoGrid,
         table: &CaseTable,
         local: [usize; 3],
-        vertices: &mut Vec<(u64, Vec3)>,
-        faces: &mut Vec<(u64, [u64; 3])>,
+        vertices: &mut KeyedVertices,
+        faces: &mut KeyedFaces,
     ) {
         let corner_value = |c: u8| {
             let (i, j, k) = corner_offset(c);
@@ -476,13 +476,12 @@ mod tests {
 
     #[test]
     fn every_case_has_one_triangle_or_one_quad() {
-        let table = case_table();
-        for t in 0..6 {
-            assert!(table[t][0].is_empty() && table[t][15].is_empty());
-            for m in 1..15 {
-                let n = table[t][m].len();
+        for cases in case_table() {
+            assert!(cases[0].is_empty() && cases[15].is_empty());
+            for (m, case) in cases.iter().enumerate().take(15).skip(1) {
+                let n = case.len();
                 let inside = (m as u32).count_ones();
-                assert_eq!(n, if inside == 2 { 4 } else { 3 }, "tet {t} mask {m}");
+                assert_eq!(n, if inside == 2 { 4 } else { 3 }, "mask {m}");
             }
         }
     }
@@ -530,8 +529,12 @@ mod tests {
         let (lo, hi) = ([-1.5, -1.5, -0.4], [1.5, 1.5, 0.4]);
         let one = extract(&f, lo, hi, 0.1, 1000).unwrap();
         assert_closed_single(&one, 0);
-        for tile in [1, 3, 7, 16] {
-            let m = extract(&f, lo, hi, 0.1, tile).unwrap();
+        for (tile, threads) in [(1, 2), (3, 1), (7, 3), (16, 2)] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let m = pool.install(|| extract(&f, lo, hi, 0.1, tile)).unwrap();
             assert_eq!(m.vertices, one.vertices, "tile {tile}");
             assert_eq!(m.faces, one.faces, "tile {tile}");
         }

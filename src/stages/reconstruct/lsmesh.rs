@@ -175,7 +175,7 @@ pub fn solve(
     for d in 0..3 {
         let target: Vec<f64> = x_proj.iter().map(|p| p[d]).collect();
         let (x, iterations, residual) = solve_coordinate(&lap, &target, w * w, params);
-        if !(residual <= params.tolerance) {
+        if residual.is_nan() || residual > params.tolerance {
             return Err(Error::Numerical {
                 stage: "reconstruct".into(),
                 reason: format!(
@@ -337,6 +337,7 @@ mod tests {
         }
     }
 
+    #[allow(clippy::needless_range_loop)]
     fn gauss_solve(mut a: Vec<Vec<f64>>) -> Vec<f64> {
         let n = a.len();
         for c in 0..n {
@@ -400,6 +401,23 @@ mod tests {
             last = e;
         }
         assert!(last < 0.5 * before);
+    }
+
+    #[test]
+    fn thread_count_does_not_change_the_result() {
+        let (m, x_proj) = noisy_sphere(0.1, 0.02, 7);
+        let params = LsMeshParams {
+            weight: 0.3,
+            ..LsMeshParams::default()
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| solve(&m, &x_proj, &params)).unwrap()
+        };
+        assert_eq!(run(1), run(3));
     }
 
     #[test]
