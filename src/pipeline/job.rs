@@ -17,7 +17,7 @@ use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
 use crate::io::ply::{write_ply, PlyData};
 use crate::render;
-use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, sample, segment};
+use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, reconstruct, sample, segment};
 
 /// Magic of the stage blobs this module writes.
 const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
@@ -278,7 +278,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         &[&fp_diffusion],
     );
     let truth = ing.truth.clone();
-    let _labels: segment::Clustering = runner.stage(
+    let labels: segment::Clustering = runner.stage(
         "segment",
         "07-segment",
         &fp_segment,
@@ -338,7 +338,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
             Ok((
                 c,
                 StageOutput {
-                    files: vec![f, ply],
+                    files: vec![f, ply, png],
                     report,
                 },
             ))
@@ -382,6 +382,75 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "union of balls (centres + radius)".into(),
         "08-dub/balls.ply".into(),
     ));
+
+    // 09-reconstruct
+    if cfg.reconstruct.enabled {
+        let fp_rec = fingerprint(
+            "reconstruct",
+            &cfg.reconstruct,
+            &[STAGE_DATA_VERSION as u32],
+            &[&fp_dub, &fp_segment],
+        );
+        runner.stage(
+            "reconstruct",
+            "09-reconstruct",
+            &fp_rec,
+            |_, _| Ok(()),
+            |ctx| {
+                let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
+                let balls = dub::diffuse_balls(&matrix, &kernel_out.balls, cfg.dub.t)?;
+                let (mesh, report) = reconstruct::reconstruct_union(
+                    &cfg.reconstruct,
+                    &work_points,
+                    &balls,
+                    &labels.labels,
+                )?;
+                let abs: Vec<_> = mesh
+                    .mesh
+                    .vertices
+                    .iter()
+                    .map(|v| crate::data::point_set::add(*v, points.origin))
+                    .collect();
+                let normals = mesh.mesh.vertex_normals();
+                let parts: Vec<i32> = mesh.vertex_part.iter().map(|&p| p as i32).collect();
+                let colours: Vec<[u8; 3]> = mesh
+                    .vertex_part
+                    .iter()
+                    .map(|&p| segment::part_colour(p))
+                    .collect();
+                let ply = ctx.dir.join("mesh.ply");
+                let mut data = PlyData::new(&abs);
+                data.double = needs_double(&points);
+                data.normals = Some(&normals);
+                data.ints.push(("part", &parts));
+                data.colors = Some(&colours);
+                data.faces = Some(&mesh.mesh.faces);
+                data.comments
+                    .push("medial-stream reconstruction (union of diffused balls)".into());
+                write_ply(&ply, &data)?;
+                let img = render::mesh_sheet(
+                    &mesh.mesh.vertices,
+                    &mesh.mesh.faces,
+                    Some(&colours),
+                    PREVIEW_PIXELS,
+                );
+                let png = ctx.dir.join("preview.png");
+                render::write_png(&png, &img)?;
+                Ok((
+                    (),
+                    StageOutput {
+                        files: vec![ply, png],
+                        report: to_json(&report),
+                    },
+                ))
+            },
+        )?;
+        outputs.push((
+            "reconstructed mesh".into(),
+            "09-reconstruct/mesh.ply".into(),
+        ));
+        outputs.push(("pictures: mesh".into(), "09-reconstruct/preview.png".into()));
+    }
 
     let summary = RunSummary {
         run_dir: runner.run_dir().to_path_buf(),

@@ -16,6 +16,7 @@ fn run_demo(dir: &Path, shape: &str, extra: &[&str]) -> std::path::PathBuf {
         format!("job.run_dir=\"{}\"", run.display()),
         "ingest.builtin_points=2000".into(),
         "eigen.count=40".into(),
+        "reconstruct.enabled=false".into(),
     ];
     sets.extend(extra.iter().map(|s| s.to_string()));
     let (cfg, source) = JobConfig::load(None, &sets).unwrap();

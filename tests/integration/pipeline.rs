@@ -17,6 +17,8 @@ const SMALL: &[&str] = &[
     "diffusion.sources=[0, 5]",
     "--set",
     "segment.parts=6",
+    "--set",
+    "reconstruct.voxel=0.02",
 ];
 
 fn args<'a>(extra: &[&'a str]) -> Vec<&'a str> {
@@ -107,6 +109,9 @@ fn demo_run_writes_every_output_and_a_rerun_reuses_everything() {
         "06-diffusion/distance-0.ply",
         "06-diffusion/distance-5.ply",
         "07-segment/segments.ply",
+        "07-segment/preview.png",
+        "08-dub/balls.ply",
+        "09-reconstruct/mesh.ply",
     ] {
         assert!(run.join(f).is_file(), "missing {f}");
     }
@@ -114,6 +119,9 @@ fn demo_run_writes_every_output_and_a_rerun_reuses_everything() {
         serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["stages"]["kernel"]["n"], 1200);
     assert!(report["stages"]["eigen"]["converged"].as_bool().unwrap());
+    assert!(report["stages"]["reconstruct"]["closed_manifold"]
+        .as_bool()
+        .unwrap());
     let eigenvalues = std::fs::read_to_string(run.join("05-eigen/eigenvalues.txt")).unwrap();
     assert_eq!(eigenvalues.lines().count(), 24);
     let before = outputs(&run);

@@ -8,6 +8,9 @@ pub mod apss;
 pub mod isosurface;
 pub mod lsmesh;
 pub mod union;
+pub mod whole;
+
+pub use whole::reconstruct_union;
 
 use rayon::prelude::*;
 
