@@ -7,6 +7,7 @@
 //! `MS_KERNEL_NS` (exact sizes, default `5000,10000,20000,40000`), `MS_BRUTE_NS` (default
 //! `1000,1500`; add 3000 to time it directly), `MS_LOCAL_N` (100000), `MS_MASS_N` (4000),
 //! `MS_MASS_MAX` (data clouds larger than this are FPS-subsampled to it, default 10000),
+//! `MS_MASS_DATA=0` (mass on the demo shapes only),
 //! `MS_BENCH_RUNS`.
 
 mod common;
@@ -172,19 +173,21 @@ fn bench_local() {
 }
 
 fn mass_row(label: &str, ps: &PointSet) {
-    let exact = evaluate(ps, params(ps, &KernelConfig::default()));
-    let capped_cfg = KernelConfig {
-        max_radius: Some(0.5),
-        ..Default::default()
+    let capped = |mut c: KernelConfig| {
+        c.max_radius = Some(0.5);
+        c
     };
-    let capped = evaluate(ps, params(ps, &capped_cfg));
+    let exact = evaluate(ps, params(ps, &KernelConfig::default()));
+    let exact_capped = evaluate(ps, params(ps, &capped(KernelConfig::default())));
     let mut cells = vec![];
     for f in [1.25, 2.0] {
         let loc = evaluate(ps, params(ps, &local_config(f)));
+        let loc_capped = evaluate(ps, params(ps, &capped(local_config(f))));
         cells.push(format!(
-            "factor {f}: {:.2}% of exact, {:.2}% of exact r<=diag/2 ({:.1}% of pairs evaluated)",
+            "factor {f}: {:.2}% of exact; with r <= diag/2 in both: {:.2}% ({:.1}% of pairs \
+             evaluated)",
             100.0 * loc.mass / exact.mass,
-            100.0 * loc.mass / capped.mass,
+            100.0 * loc_capped.mass / exact_capped.mass,
             100.0 * loc.stats.evaluated as f64 / exact.stats.evaluated as f64
         ));
     }
@@ -195,6 +198,9 @@ fn bench_mass() {
     let n: usize = list("MS_MASS_N", "4000")[0];
     for name in medial_stream::demo::NAMES {
         mass_row(&format!("demo {name}"), &common::demo(name, n, 1));
+    }
+    if std::env::var("MS_MASS_DATA").as_deref() == Ok("0") {
+        return;
     }
     let Some(dir) = common::data_dir() else {
         return;
