@@ -46,7 +46,11 @@ impl RunSummary {
         let mut s = format!("run directory: {}\n", self.run_dir.display());
         for t in &self.stages {
             let how = if t.reused { "reused" } else { "ran" };
-            s += &format!("  {:<10} {how:<6} {:>8.2} s\n", t.stage, t.wall_seconds);
+            let peak = t
+                .peak_rss_bytes
+                .map(|b| format!("{:>8.1} MiB peak", b as f64 / (1 << 20) as f64))
+                .unwrap_or_default();
+            s += &format!("  {:<12} {how:<6} {:>8.2} s {peak}\n", t.stage, t.wall_seconds);
         }
         s += "outputs:\n";
         for (what, path) in &self.outputs {

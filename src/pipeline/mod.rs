@@ -91,6 +91,18 @@ pub struct StageTiming {
     pub reused: bool,
     /// Wall-clock seconds (loading time when reused).
     pub wall_seconds: f64,
+    /// Peak resident memory of the process so far, in bytes, read when the stage ended
+    /// (`VmHWM`; `None` where /proc is not available). Monotone over the run: the stage
+    /// whose figure jumps is the one that raised the peak.
+    pub peak_rss_bytes: Option<u64>,
+}
+
+/// The process's peak resident set size so far (`VmHWM` of /proc/self/status), in bytes.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// Drives stages in one run directory.
@@ -195,6 +207,7 @@ impl Runner {
                         stage: name.into(),
                         reused: true,
                         wall_seconds: start.elapsed().as_secs_f64(),
+                        peak_rss_bytes: peak_rss_bytes(),
                     });
                     return Ok(v);
                 }
@@ -234,6 +247,7 @@ impl Runner {
             stage: name.into(),
             reused: false,
             wall_seconds: wall,
+            peak_rss_bytes: peak_rss_bytes(),
         });
         Ok(value)
     }
