@@ -50,7 +50,10 @@ impl RunSummary {
                 .peak_rss_bytes
                 .map(|b| format!("{:>8.1} MiB peak", b as f64 / (1 << 20) as f64))
                 .unwrap_or_default();
-            s += &format!("  {:<12} {how:<6} {:>8.2} s {peak}\n", t.stage, t.wall_seconds);
+            s += &format!(
+                "  {:<12} {how:<6} {:>8.2} s {peak}\n",
+                t.stage, t.wall_seconds
+            );
         }
         s += "outputs:\n";
         for (what, path) in &self.outputs {
