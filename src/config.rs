@@ -539,16 +539,7 @@ impl JobConfig {
     /// # Errors
     /// [`Error::Config`] naming the first offending key.
     pub fn validate(&self) -> Result<()> {
-        fn pos(key: &str, v: f64) -> Result<()> {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(Error::config(
-                    key,
-                    format!("must be a positive number, got {v}"),
-                ))
-            }
-        }
+        let pos = require_positive;
         fn at_least(key: &str, v: usize, min: usize) -> Result<()> {
             if v >= min {
                 Ok(())
@@ -626,6 +617,22 @@ impl JobConfig {
             (Some(job), true) => job.parent().map(|d| d.join(&p)).unwrap_or(p),
             _ => p,
         })
+    }
+}
+
+/// `Ok` when `v` is a positive finite number, else [`Error::Config`] naming `key`. The one
+/// range check every stage's parameters share.
+///
+/// # Errors
+/// [`Error::Config`].
+pub fn require_positive(key: &str, v: f64) -> Result<()> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::config(
+            key,
+            format!("must be a positive number, got {v}"),
+        ))
     }
 }
 

@@ -137,13 +137,8 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         "02-normals",
         &fp_normals,
         |run, _| {
-            let n: Vec<crate::data::Vec3> = blob::read_bincode(
-                &run.join("02-normals/normals.bin"),
-                NORMALS_MAGIC,
-                STAGE_DATA_VERSION,
-            )?;
             Ok(PointSet {
-                normals: Some(n),
+                normals: Some(load_normals(run)?),
                 ..ing.points.clone()
             })
         },
@@ -570,15 +565,19 @@ pub fn load_ingested(run: &Path) -> Result<ingest::Ingested> {
 /// Blob errors naming the file.
 pub fn load_oriented_cloud(run: &Path) -> Result<PointSet> {
     let ing = load_ingested(run)?;
-    let n: Vec<crate::data::Vec3> = blob::read_bincode(
+    Ok(PointSet {
+        normals: Some(load_normals(run)?),
+        ..ing.points
+    })
+}
+
+/// The oriented normals of a run (`02-normals`).
+fn load_normals(run: &Path) -> Result<Vec<crate::data::Vec3>> {
+    blob::read_bincode(
         &run.join("02-normals/normals.bin"),
         NORMALS_MAGIC,
         STAGE_DATA_VERSION,
-    )?;
-    Ok(PointSet {
-        normals: Some(n),
-        ..ing.points
-    })
+    )
 }
 
 /// The working set of a run (`03-sample`).

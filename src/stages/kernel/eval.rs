@@ -114,16 +114,7 @@ impl KernelParams {
     /// # Errors
     /// [`Error::Config`] naming the `kernel.*` key.
     pub fn validate(&self) -> Result<()> {
-        let pos = |key: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(Error::config(
-                    key,
-                    format!("must be positive and finite, got {v}"),
-                ))
-            }
-        };
+        let pos = crate::config::require_positive;
         pos("kernel.sigma_e", self.sigma_e)?;
         pos("kernel.sigma_t", self.sigma_t)?;
         pos("kernel.threshold", self.threshold)?;

@@ -40,16 +40,7 @@ impl HeatParams {
             sigma_n: cfg.heat_sigma_n,
             threshold: cfg.threshold,
         };
-        let pos = |key: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(Error::config(
-                    key,
-                    format!("must be positive and finite, got {v}"),
-                ))
-            }
-        };
+        let pos = crate::config::require_positive;
         pos("kernel.heat_sigma_p", p.sigma_p)?;
         pos("kernel.heat_sigma_n", p.sigma_n)?;
         pos("kernel.threshold", p.threshold)?;
