@@ -723,6 +723,30 @@ pub fn write_matrix_market(matrix: &ChunkedMatrix, path: &Path, symmetric: bool)
     })
 }
 
+/// A full [`ChunkedMatrix`] in `dir` from a dense matrix, `rows_per_chunk` rows per chunk
+/// (tests of the stages that stream the kernel).
+#[cfg(test)]
+pub(crate) fn from_dense_for_tests(
+    dir: &std::path::Path,
+    dense: &[Vec<f32>],
+    rows_per_chunk: usize,
+) -> ChunkedMatrix {
+    let n = dense.len();
+    let mut entries = vec![];
+    for (b, a) in (0..n).step_by(rows_per_chunk.max(1)).enumerate() {
+        let mut rb = RowBlock::new(a as u32, n as u32);
+        for row in dense.iter().take((a + rows_per_chunk).min(n)).skip(a) {
+            let cols: Vec<u32> = (0..n as u32).filter(|&j| row[j as usize] != 0.0).collect();
+            let vals: Vec<f32> = cols.iter().map(|&j| row[j as usize]).collect();
+            rb.push_row(&cols, &vals);
+        }
+        let name = format!("c{b}.msch");
+        let meta = write_chunk(&dir.join(&name), ChunkKind::Full, &rb).unwrap();
+        entries.push(ChunkEntry::from_meta(name, &meta));
+    }
+    ChunkedMatrix::open(dir, ChunkKind::Full, entries).unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

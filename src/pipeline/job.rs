@@ -390,7 +390,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         let fp_rec = fingerprint(
             "reconstruct",
             &cfg.reconstruct,
-            &[STAGE_DATA_VERSION as u32],
+            &[STAGE_DATA_VERSION as u32, reconstruct::METHOD_VERSION],
             &[&fp_dub, &fp_segment],
         );
         runner.stage(
@@ -400,12 +400,19 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
             |_, _| Ok(()),
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
-                let balls = dub::diffuse_balls(&matrix, &kernel_out.balls, cfg.dub.t)?;
-                let (mesh, report) = reconstruct::reconstruct_union(
+                let settings = reconstruct::PartSettings {
+                    normalize: cfg.segment.normalize,
+                    restarts: cfg.segment.restarts,
+                    seed,
+                    dub_t: cfg.dub.t,
+                };
+                let (mesh, report) = reconstruct::reconstruct_by_parts(
                     &cfg.reconstruct,
+                    &settings,
                     &work_points,
-                    &balls,
-                    &labels.labels,
+                    &map,
+                    &matrix,
+                    &kernel_out.balls,
                 )?;
                 let abs: Vec<_> = mesh
                     .mesh
@@ -415,20 +422,27 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                     .collect();
                 let normals = mesh.mesh.vertex_normals();
                 let parts: Vec<i32> = mesh.vertex_part.iter().map(|&p| p as i32).collect();
-                let colours: Vec<[u8; 3]> = mesh
-                    .vertex_part
+                // Colour by the segmentation (what the user looks at); `part` is the
+                // reconstruction part (reconstruct.parts clusters).
+                let segments: Vec<i32> = mesh
+                    .vertex_owner
                     .iter()
-                    .map(|&p| segment::part_colour(p))
+                    .map(|&i| labels.labels[i as usize] as i32)
+                    .collect();
+                let colours: Vec<[u8; 3]> = segments
+                    .iter()
+                    .map(|&s| segment::part_colour(s as u32))
                     .collect();
                 let ply = ctx.dir.join("mesh.ply");
                 let mut data = PlyData::new(&abs);
                 data.double = needs_double(&points);
                 data.normals = Some(&normals);
                 data.ints.push(("part", &parts));
+                data.ints.push(("segment", &segments));
                 data.colors = Some(&colours);
                 data.faces = Some(&mesh.mesh.faces);
                 data.comments
-                    .push("medial-stream reconstruction (union of diffused balls)".into());
+                    .push("medial-stream reconstruction by parts (union of per-part DUB balls)".into());
                 write_ply(&ply, &data)?;
                 let img = render::mesh_sheet(
                     &mesh.mesh.vertices,

@@ -140,24 +140,9 @@ pub fn medialize_spectral(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::chunk::{write_chunk, ChunkKind, RowBlock};
-    use crate::data::matrix::ChunkEntry;
 
     fn matrix(dir: &std::path::Path, dense: &[Vec<f32>]) -> ChunkedMatrix {
-        let n = dense.len();
-        let mut entries = vec![];
-        for (b, a) in (0..n).step_by(2).enumerate() {
-            let mut rb = RowBlock::new(a as u32, n as u32);
-            for row in dense.iter().take((a + 2).min(n)).skip(a) {
-                let cols: Vec<u32> = (0..n as u32).filter(|&j| row[j as usize] != 0.0).collect();
-                let vals: Vec<f32> = cols.iter().map(|&j| row[j as usize]).collect();
-                rb.push_row(&cols, &vals);
-            }
-            let name = format!("c{b}.msch");
-            let meta = write_chunk(&dir.join(&name), ChunkKind::Full, &rb).unwrap();
-            entries.push(ChunkEntry::from_meta(name, &meta));
-        }
-        ChunkedMatrix::open(dir, ChunkKind::Full, entries).unwrap()
+        crate::data::matrix::from_dense_for_tests(dir, dense, 2)
     }
 
     fn dense() -> Vec<Vec<f32>> {

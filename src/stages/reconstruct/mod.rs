@@ -7,10 +7,14 @@
 pub mod apss;
 pub mod isosurface;
 pub mod lsmesh;
+pub mod parts;
 pub mod union;
-pub mod whole;
 
-pub use whole::reconstruct_union;
+/// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
+/// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud).
+pub const METHOD_VERSION: u32 = 2;
+
+pub use parts::{reconstruct_by_parts, PartMesh, PartSettings, ReconstructReport};
 
 use rayon::prelude::*;
 

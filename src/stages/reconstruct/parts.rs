@@ -1,0 +1,600 @@
+//! Reconstruction by parts (paper §5.3, DESIGN.md §2): the `reconstruct` stage's method.
+//!
+//! 1. **Parts.** k-means on the diffusion map into `reconstruct.parts` parts (the segment
+//!    stage's normalisation, restarts and seed).
+//! 2. **Padding.** For every working point, its `reconstruct.padding` nearest working points in
+//!    diffusion space; those of other parts join the point's part ("a k-nearest neighbors
+//!    query with respect to the diffusion map across all of the points in a segment, adding
+//!    points which belong to different segments", k = 25). A point may so belong to several
+//!    padded parts.
+//! 3. **DUB per part.** Inside each padded part the balls diffuse with the kernel restricted
+//!    to the part and re-normalised: `c^t = (D_P⁻¹ M_P)^t c`, likewise `r` (default t = 4). The
+//!    initial balls are the whole kernel's (eq. 9 from the per-row sums): the per-pair balls
+//!    that a restricted initial ball would need are never stored (DESIGN §2, "never store
+//!    per-pair centres"), and the paper restricts the *diffusion*, which is where dissimilar
+//!    balls contaminate each other. All parts diffuse together in one streamed pass over the
+//!    chunks per step, so DUB by parts costs `t` passes, as the whole-cloud DUB does.
+//! 4. **One implicit function.** The union of all balls of all parts, isosurfaced tile by tile
+//!    ([`super::isosurface`]), each vertex owned by the part of the ball that attains the
+//!    union's minimum there.
+//! 5. **Refinement** restricted to parts: each vertex projects (APSS) onto the points of its
+//!    own padded part only ("restricting the projection step to the individual clusters"),
+//!    interleaved with the least-squares mesh step ([`super::refine`]).
+//!
+//! With one part this is DUB on the whole cloud followed by projection: the paper's Figure 8
+//! "mid-left" baseline, kept for comparison (`reconstruct.parts = 1`).
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use super::apss::{project_with, ApssParams};
+use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
+use super::lsmesh::LsMeshParams;
+use super::refine;
+use super::union::BallUnion;
+use crate::config::{Normalize, ReconstructConfig};
+use crate::data::matrix::ChunkedMatrix;
+use crate::data::mesh::Mesh;
+use crate::data::{PointSet, Vec3};
+use crate::error::{Error, Result};
+use crate::spatial::KnnIndex;
+use crate::stages::diffusion::DiffusionMap;
+use crate::stages::segment;
+
+/// How the parts are formed: the segment stage's clustering settings, reused.
+#[derive(Debug, Clone, Copy)]
+pub struct PartSettings {
+    /// Normalisation of the diffusion coordinates before k-means.
+    pub normalize: Normalize,
+    /// k-means restarts.
+    pub restarts: usize,
+    /// The job's seed.
+    pub seed: u64,
+    /// DUB diffusion time.
+    pub dub_t: usize,
+}
+
+/// A reconstructed mesh with each vertex's part and the working point that owns it.
+#[derive(Debug, Clone)]
+pub struct PartMesh {
+    /// The mesh, in the point set's local frame.
+    pub mesh: Mesh,
+    /// Reconstruction part of every vertex.
+    pub vertex_part: Vec<u32>,
+    /// Working point whose (diffused) ball attains the union's minimum at every vertex.
+    pub vertex_owner: Vec<u32>,
+}
+
+/// What the reconstruction reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReconstructReport {
+    /// Parts (k-means clusters) reconstructed.
+    pub parts: usize,
+    /// Working points per part before padding.
+    pub part_sizes: Vec<usize>,
+    /// Points per part after padding.
+    pub padded_sizes: Vec<usize>,
+    /// Balls in the union (a point in several padded parts has one ball in each).
+    pub balls: usize,
+    /// Grid spacing (absolute).
+    pub h: f64,
+    /// Vertices of the final mesh.
+    pub vertices: usize,
+    /// Faces.
+    pub faces: usize,
+    /// Connected components.
+    pub components: usize,
+    /// Genus per component (`null` where not a closed oriented manifold).
+    pub genus: Vec<Option<u32>>,
+    /// Whether every edge has exactly two consistently oriented faces.
+    pub closed_manifold: bool,
+    /// Enclosed volume.
+    pub volume: f64,
+    /// Surface area.
+    pub area: f64,
+}
+
+/// The `k` nearest working points of every working point in diffusion space (itself
+/// excluded), nearest first, ties broken by the lower index: `n × k` row-major (`k` is capped
+/// at `n − 1`).
+///
+/// Exact, by brute force over all pairs with an early exit: columns are visited in order of
+/// decreasing variance and a candidate is dropped as soon as its partial squared distance
+/// reaches the current k-th best (partial sums of squares only grow). `O(n²)` in the worst
+/// case; fine for working sets of tens of thousands (k-d trees do not help in the tens to
+/// hundreds of dimensions of a diffusion map).
+pub fn diffusion_knn(map: &DiffusionMap, k: usize) -> Vec<u32> {
+    let n = map.rows;
+    let k = k.min(n.saturating_sub(1));
+    if k == 0 {
+        return vec![];
+    }
+    let order = columns_by_variance(map);
+    // Reordered copy so the early exit reads contiguous memory.
+    let data: Vec<f64> = (0..n)
+        .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
+        .collect();
+    let cols = map.cols;
+    (0..n)
+        .into_par_iter()
+        .flat_map_iter(|i| {
+            let q = &data[i * cols..(i + 1) * cols];
+            let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
+            for j in 0..n {
+                if j == i {
+                    continue;
+                }
+                let bound = if best.len() == k { best[k - 1].0 } else { f64::INFINITY };
+                let row = &data[j * cols..(j + 1) * cols];
+                let mut d = 0.0;
+                let mut pruned = false;
+                for (a, b) in q.iter().zip(row) {
+                    d += (a - b) * (a - b);
+                    // `>` keeps equal distances: a tie with a lower index never displaces.
+                    if d > bound {
+                        pruned = true;
+                        break;
+                    }
+                }
+                if pruned || (best.len() == k && d >= bound) {
+                    continue;
+                }
+                let at = best.partition_point(|&(bd, _)| bd <= d);
+                best.insert(at, (d, j as u32));
+                best.truncate(k);
+            }
+            best.into_iter().map(|(_, j)| j)
+        })
+        .collect()
+}
+
+/// Column indices sorted by decreasing variance (ties: lower index first).
+fn columns_by_variance(map: &DiffusionMap) -> Vec<usize> {
+    let n = map.rows.max(1) as f64;
+    let var: Vec<f64> = (0..map.cols)
+        .map(|c| {
+            let mean = (0..map.rows).map(|i| map.data[i * map.cols + c]).sum::<f64>() / n;
+            (0..map.rows)
+                .map(|i| (map.data[i * map.cols + c] - mean).powi(2))
+                .sum::<f64>()
+        })
+        .collect();
+    let mut order: Vec<usize> = (0..map.cols).collect();
+    order.sort_by(|&a, &b| var[b].total_cmp(&var[a]).then(a.cmp(&b)));
+    order
+}
+
+/// Padded parts: part `p` holds its own points and, for each of them, the neighbours
+/// (`knn`, `n × k`) that belong to other parts. Members are sorted ascending.
+pub fn pad_parts(labels: &[u32], parts: usize, knn: &[u32], k: usize) -> Vec<Vec<u32>> {
+    let n = labels.len();
+    let mut member = vec![vec![false; n]; parts];
+    for (i, &l) in labels.iter().enumerate() {
+        member[l as usize][i] = true;
+        if k > 0 {
+            for &j in &knn[i * k..(i + 1) * k] {
+                member[l as usize][j as usize] = true;
+            }
+        }
+    }
+    member
+        .into_iter()
+        .map(|m| (0..n as u32).filter(|&i| m[i as usize]).collect())
+        .collect()
+}
+
+/// DUB inside every padded part at once: the balls diffuse `t` times with the kernel
+/// restricted to the part and re-normalised (masked as in [`crate::stages::dub::diffuse`]: a
+/// product averages over the part's neighbours that have a ball; a member with none keeps its
+/// own). Returns, per part, the diffused ball of every member (`None`: no ball reached it).
+/// One streamed pass over the chunks per step serves all parts.
+///
+/// # Errors
+/// Chunk read errors.
+pub fn diffuse_in_parts(
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+    parts: &[Vec<u32>],
+    t: usize,
+) -> Result<Vec<Vec<Option<(Vec3, f64)>>>> {
+    let n = matrix.n() as usize;
+    assert_eq!(initial.len(), n);
+    // local[p][j]: j's index within part p, or NOT_MEMBER. parts × n × 4 bytes: the price of
+    // an O(1) membership test in the inner loop.
+    const NOT_MEMBER: u32 = u32::MAX;
+    let local: Vec<Vec<u32>> = parts
+        .iter()
+        .map(|m| {
+            let mut l = vec![NOT_MEMBER; n];
+            for (li, &j) in m.iter().enumerate() {
+                l[j as usize] = li as u32;
+            }
+            l
+        })
+        .collect();
+    let mut memberships: Vec<Vec<(u32, u32)>> = vec![vec![]; n];
+    for (p, m) in parts.iter().enumerate() {
+        for (li, &i) in m.iter().enumerate() {
+            memberships[i as usize].push((p as u32, li as u32));
+        }
+    }
+    let mut values: Vec<Vec<Option<[f64; 4]>>> = parts
+        .iter()
+        .map(|m| {
+            m.iter()
+                .map(|&i| initial[i as usize].map(|(c, r)| [c[0], c[1], c[2], r]))
+                .collect()
+        })
+        .collect();
+    for _ in 0..t {
+        let mut next = values.clone();
+        for blk in matrix.prefetch_blocks(2) {
+            let blk = blk?;
+            let updates: Vec<(u32, u32, Option<[f64; 4]>)> = (0..blk.rows())
+                .into_par_iter()
+                .flat_map_iter(|r| {
+                    let i = blk.row_start as usize + r;
+                    let (cols, vals) = blk.row(r);
+                    let values = &values;
+                    let local = &local;
+                    memberships[i].iter().map(move |&(p, li)| {
+                        let (p_local, p_values) = (&local[p as usize], &values[p as usize]);
+                        let mut sum = [0.0; 4];
+                        let mut w = 0.0;
+                        for (&j, &m) in cols.iter().zip(vals) {
+                            let lj = p_local[j as usize];
+                            if lj == NOT_MEMBER {
+                                continue;
+                            }
+                            if let Some(v) = p_values[lj as usize] {
+                                let m = m as f64;
+                                w += m;
+                                for k in 0..4 {
+                                    sum[k] += m * v[k];
+                                }
+                            }
+                        }
+                        let out = if w > 0.0 {
+                            Some(sum.map(|s| s / w))
+                        } else {
+                            p_values[li as usize]
+                        };
+                        (p, li, out)
+                    })
+                })
+                .collect();
+            for (p, li, v) in updates {
+                next[p as usize][li as usize] = v;
+            }
+        }
+        values = next;
+    }
+    Ok(values
+        .into_iter()
+        .map(|part| {
+            part.into_iter()
+                .map(|v| v.map(|v| ([v[0], v[1], v[2]], v[3])))
+                .collect()
+        })
+        .collect())
+}
+
+/// The parts of the working set: k-means on the (normalised) diffusion map.
+pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) -> Vec<u32> {
+    let mut data = map.data.clone();
+    segment::normalize(&mut data, map.cols, settings.normalize);
+    segment::kmeans(&data, map.cols, parts, settings.restarts, settings.seed).labels
+}
+
+/// Reconstruct by parts (module docs) from the working `points` (oriented), their diffusion
+/// `map`, the kernel `matrix` and the initial balls.
+///
+/// # Errors
+/// [`Error::Numerical`] when no ball survives; chunk, isosurfacing and least-squares errors.
+pub fn reconstruct_by_parts(
+    cfg: &ReconstructConfig,
+    settings: &PartSettings,
+    points: &PointSet,
+    map: &DiffusionMap,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+) -> Result<(PartMesh, ReconstructReport)> {
+    let n = points.len();
+    if map.rows != n || initial.len() != n || matrix.n() as usize != n {
+        return Err(Error::Numerical {
+            stage: "reconstruct".into(),
+            reason: format!(
+                "inputs disagree: {n} working points, diffusion map of {} rows, kernel of {} \
+                 rows, {} initial balls",
+                map.rows,
+                matrix.n(),
+                initial.len()
+            ),
+        });
+    }
+    let labels = cluster_parts(map, cfg.parts, settings);
+    let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+    let k = cfg.padding.min(n.saturating_sub(1));
+    let knn = diffusion_knn(map, k);
+    let members = pad_parts(&labels, count, &knn, k);
+    let balls = diffuse_in_parts(matrix, initial, &members, settings.dub_t)?;
+
+    // The union of all balls of all parts; `owners[b]` = (part, working point) of ball b.
+    let mut centres = vec![];
+    let mut radii = vec![];
+    let mut owners: Vec<(u32, u32)> = vec![];
+    for (p, (m, bs)) in members.iter().zip(&balls).enumerate() {
+        for (&i, b) in m.iter().zip(bs) {
+            if let Some((c, r)) = *b {
+                centres.push(c);
+                radii.push(r);
+                owners.push((p as u32, i));
+            }
+        }
+    }
+    if owners.is_empty() {
+        return Err(Error::Numerical {
+            stage: "reconstruct".into(),
+            reason: "no DUB ball to reconstruct from".into(),
+        });
+    }
+    let diag = points.bbox().map(|b| b.diagonal()).unwrap_or(1.0);
+    let h = cfg.voxel * diag;
+    let union = BallUnion::new(&centres, &radii, 2.0 * h)?;
+    let (lo, hi) = union.bounds().expect("non-empty union");
+    let mesh = extract_batched(
+        &|xs: &[Vec3], out: &mut [f64]| union.values(xs, out),
+        lo,
+        hi,
+        h,
+        DEFAULT_TILE_CELLS,
+    )?;
+    let owner_of = |v: Vec3| {
+        union
+            .value_and_ball(v)
+            .1
+            .map(|b| owners[b as usize])
+            .unwrap_or(owners[0])
+    };
+    // Owners are decided on the isosurface, where every vertex is within reach of its ball;
+    // refinement keeps the connectivity, so they carry over.
+    let (vertex_part, vertex_owner): (Vec<u32>, Vec<u32>) =
+        mesh.vertices.iter().map(|&v| owner_of(v)).unzip();
+
+    let normals = points
+        .normals
+        .as_deref()
+        .expect("working points are oriented");
+    let part_points: Vec<(Vec<Vec3>, Vec<Vec3>, KnnIndex)> = members
+        .par_iter()
+        .map(|m| {
+            let pos: Vec<Vec3> = m.iter().map(|&i| points.positions[i as usize]).collect();
+            let nor: Vec<Vec3> = m.iter().map(|&i| normals[i as usize]).collect();
+            let index = KnnIndex::build(&pos);
+            (pos, nor, index)
+        })
+        .collect();
+    let apss = ApssParams::default();
+    let project = |vi: usize, x: Vec3| {
+        let (pos, nor, index) = &part_points[vertex_part[vi] as usize];
+        project_with(pos, nor, index, x, &apss)
+    };
+    let params = LsMeshParams {
+        weight: cfg.refine_weight,
+        ..Default::default()
+    };
+    let (mesh, _) = refine(&mesh, &project, cfg.refine_iterations, &params)?;
+
+    let edges = mesh.edge_manifold_report();
+    let report = ReconstructReport {
+        parts: count,
+        part_sizes: (0..count)
+            .map(|p| labels.iter().filter(|&&l| l as usize == p).count())
+            .collect(),
+        padded_sizes: members.iter().map(Vec::len).collect(),
+        balls: owners.len(),
+        h,
+        vertices: mesh.vertices.len(),
+        faces: mesh.faces.len(),
+        components: mesh.components().count,
+        genus: mesh.genus(),
+        closed_manifold: edges.is_closed_oriented_manifold(),
+        volume: mesh.volume(),
+        area: mesh.area(),
+    };
+    Ok((
+        PartMesh {
+            mesh,
+            vertex_part,
+            vertex_owner,
+        },
+        report,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::matrix::from_dense_for_tests;
+    use crate::stages::dub;
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_map(rng: &mut ChaCha8Rng, rows: usize, cols: usize, distinct: usize) -> DiffusionMap {
+        // `distinct` prototype rows repeated: plenty of exact ties.
+        let protos: Vec<Vec<f64>> = (0..distinct)
+            .map(|_| (0..cols).map(|c| rng.random_range(-1.0..1.0) / (1 + c) as f64).collect())
+            .collect();
+        let data = (0..rows)
+            .flat_map(|_| protos[rng.random_range(0..distinct)].clone())
+            .collect();
+        DiffusionMap {
+            rows,
+            cols,
+            t: 1.0,
+            data,
+        }
+    }
+
+    /// Plain k-NN: every distance, sorted by (distance, index).
+    fn knn_brute(map: &DiffusionMap, k: usize) -> Vec<u32> {
+        let mut out = vec![];
+        for i in 0..map.rows {
+            let mut d: Vec<(f64, u32)> = (0..map.rows)
+                .filter(|&j| j != i)
+                .map(|j| {
+                    let d = map.row(i).iter().zip(map.row(j)).map(|(a, b)| (a - b) * (a - b));
+                    (d.sum::<f64>(), j as u32)
+                })
+                .collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            out.extend(d.iter().take(k).map(|&(_, j)| j));
+        }
+        out
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(40))]
+        #[test]
+        fn early_exit_knn_equals_brute_force(
+            seed in 0u64..1000, rows in 2usize..60, cols in 1usize..12, k in 1usize..30,
+            distinct in 1usize..40,
+        ) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let map = random_map(&mut rng, rows, cols, distinct);
+            let k = k.min(rows - 1);
+            prop_assert_eq!(diffusion_knn(&map, k), knn_brute(&map, k));
+        }
+    }
+
+    /// Plain DUB in one part: the dense kernel restricted to `members`, masked means.
+    fn diffuse_part_dense(
+        dense: &[Vec<f32>],
+        initial: &[Option<(Vec3, f64)>],
+        members: &[u32],
+        t: usize,
+    ) -> Vec<Option<(Vec3, f64)>> {
+        let mut v: Vec<Option<[f64; 4]>> = members
+            .iter()
+            .map(|&i| initial[i as usize].map(|(c, r)| [c[0], c[1], c[2], r]))
+            .collect();
+        for _ in 0..t {
+            v = members
+                .iter()
+                .enumerate()
+                .map(|(a, &i)| {
+                    let mut s = [0.0; 4];
+                    let mut w = 0.0;
+                    for (b, &j) in members.iter().enumerate() {
+                        let m = dense[i as usize][j as usize] as f64;
+                        if let (true, Some(x)) = (m != 0.0, v[b]) {
+                            w += m;
+                            (0..4).for_each(|q| s[q] += m * x[q]);
+                        }
+                    }
+                    if w > 0.0 {
+                        Some(s.map(|x| x / w))
+                    } else {
+                        v[a]
+                    }
+                })
+                .collect();
+        }
+        v.into_iter().map(|x| x.map(|x| ([x[0], x[1], x[2]], x[3]))).collect()
+    }
+
+    fn random_symmetric(rng: &mut ChaCha8Rng, n: usize, density: f64) -> Vec<Vec<f32>> {
+        let mut d = vec![vec![0.0f32; n]; n];
+        for i in 0..n {
+            for j in i + 1..n {
+                if rng.random_bool(density) {
+                    let v = rng.random_range(0.01f32..1.0);
+                    d[i][j] = v;
+                    d[j][i] = v;
+                }
+            }
+        }
+        d
+    }
+
+    fn random_balls(rng: &mut ChaCha8Rng, n: usize) -> Vec<Option<(Vec3, f64)>> {
+        (0..n)
+            .map(|_| {
+                rng.random_bool(0.8).then(|| {
+                    let c = [rng.random(), rng.random(), rng.random()];
+                    (c, rng.random_range(0.1..1.0))
+                })
+            })
+            .collect()
+    }
+
+    fn close(a: &[Option<(Vec3, f64)>], b: &[Option<(Vec3, f64)>]) -> bool {
+        a.len() == b.len()
+            && a.iter().zip(b).all(|(x, y)| match (x, y) {
+                (None, None) => true,
+                (Some((c, r)), Some((d, s))) => {
+                    (r - s).abs() < 1e-12 && (0..3).all(|q| (c[q] - d[q]).abs() < 1e-12)
+                }
+                _ => false,
+            })
+    }
+
+    #[test]
+    fn streamed_dub_in_parts_equals_dense_dub_of_each_restricted_kernel() {
+        for seed in 0..8u64 {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let n = 37;
+            let dense = random_symmetric(&mut rng, n, 0.2);
+            let dir = tempfile::tempdir().unwrap();
+            let m = from_dense_for_tests(dir.path(), &dense, 5);
+            let initial = random_balls(&mut rng, n);
+            let labels: Vec<u32> = (0..n).map(|_| rng.random_range(0..4)).collect();
+            let map = random_map(&mut rng, n, 5, n);
+            let knn = diffusion_knn(&map, 3);
+            let parts = pad_parts(&labels, 4, &knn, 3);
+            let got = diffuse_in_parts(&m, &initial, &parts, 4).unwrap();
+            for (p, members) in parts.iter().enumerate() {
+                let want = diffuse_part_dense(&dense, &initial, members, 4);
+                assert!(close(&got[p], &want), "seed {seed} part {p}");
+            }
+        }
+    }
+
+    #[test]
+    fn one_part_holding_everything_is_whole_cloud_dub() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let n = 41;
+        let dense = random_symmetric(&mut rng, n, 0.15);
+        let dir = tempfile::tempdir().unwrap();
+        let m = from_dense_for_tests(dir.path(), &dense, 8);
+        let initial = random_balls(&mut rng, n);
+        let all: Vec<u32> = (0..n as u32).collect();
+        let got = diffuse_in_parts(&m, &initial, &[all], 4).unwrap();
+        let want = dub::diffuse_balls(&m, &initial, 4).unwrap();
+        assert!(close(&got[0], &want));
+    }
+
+    #[test]
+    fn padding_adds_exactly_the_other_parts_neighbours() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = 50;
+        let map = random_map(&mut rng, n, 4, n);
+        let labels: Vec<u32> = (0..n).map(|i| (i % 3) as u32).collect();
+        let k = 5;
+        let knn = diffusion_knn(&map, k);
+        let parts = pad_parts(&labels, 3, &knn, k);
+        for (p, members) in parts.iter().enumerate() {
+            assert!(members.windows(2).all(|w| w[0] < w[1]));
+            let own: Vec<usize> = (0..n).filter(|&i| labels[i] as usize == p).collect();
+            let mut want: Vec<u32> = own.iter().map(|&i| i as u32).collect();
+            for &i in &own {
+                want.extend_from_slice(&knn[i * k..(i + 1) * k]);
+            }
+            want.sort_unstable();
+            want.dedup();
+            assert_eq!(members, &want, "part {p}");
+            assert!(members.len() > own.len(), "part {p} got no padding");
+        }
+    }
+}
