@@ -414,6 +414,18 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                     &matrix,
                     &kernel_out.balls,
                 )?;
+                if report.components > 1 {
+                    tracing::warn!(
+                        "reconstruct: the mesh has {} components{}",
+                        report.components,
+                        if cfg.kernel.max_radius.is_none() {
+                            "; on scans with missing data, huge nearly-empty balls can pull \
+                             parts apart: try kernel.max_radius = 0.5"
+                        } else {
+                            ""
+                        }
+                    );
+                }
                 let abs: Vec<_> = mesh
                     .mesh
                     .vertices

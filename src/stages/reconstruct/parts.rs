@@ -92,6 +92,23 @@ pub struct ReconstructReport {
     pub volume: f64,
     /// Surface area.
     pub area: f64,
+    /// Wall seconds per step: parts, padding, dub, isosurface, refine.
+    pub seconds: StepSeconds,
+}
+
+/// Wall-clock seconds of each step of [`reconstruct_by_parts`].
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StepSeconds {
+    /// k-means into parts.
+    pub parts: f64,
+    /// Diffusion-space k-NN and padding.
+    pub padding: f64,
+    /// DUB in all parts (streamed passes over the kernel).
+    pub dub: f64,
+    /// Ball-union isosurface.
+    pub isosurface: f64,
+    /// APSS projection + least-squares rounds.
+    pub refine: f64,
 }
 
 /// The `k` nearest working points of every working point in diffusion space (itself
@@ -279,6 +296,16 @@ pub fn diffuse_in_parts(
         .collect())
 }
 
+/// Seconds since the previous lap.
+struct Lap(std::time::Instant);
+
+impl Lap {
+    fn lap(&mut self) -> f64 {
+        let now = std::time::Instant::now();
+        (now - std::mem::replace(&mut self.0, now)).as_secs_f64()
+    }
+}
+
 /// The parts of the working set: k-means on the (normalised) diffusion map.
 pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) -> Vec<u32> {
     let mut data = map.data.clone();
@@ -312,12 +339,17 @@ pub fn reconstruct_by_parts(
             ),
         });
     }
+    let mut seconds = StepSeconds::default();
+    let mut clock = Lap(std::time::Instant::now());
     let labels = cluster_parts(map, cfg.parts, settings);
+    seconds.parts = clock.lap();
     let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let k = cfg.padding.min(n.saturating_sub(1));
     let knn = diffusion_knn(map, k);
     let members = pad_parts(&labels, count, &knn, k);
+    seconds.padding = clock.lap();
     let balls = diffuse_in_parts(matrix, initial, &members, settings.dub_t)?;
+    seconds.dub = clock.lap();
 
     // The union of all balls of all parts; `owners[b]` = (part, working point) of ball b.
     let mut centres = vec![];
@@ -349,6 +381,7 @@ pub fn reconstruct_by_parts(
         h,
         DEFAULT_TILE_CELLS,
     )?;
+    seconds.isosurface = clock.lap();
     let owner_of = |v: Vec3| {
         union
             .value_and_ball(v)
@@ -384,6 +417,7 @@ pub fn reconstruct_by_parts(
         ..Default::default()
     };
     let (mesh, _) = refine(&mesh, &project, cfg.refine_iterations, &params)?;
+    seconds.refine = clock.lap();
 
     let edges = mesh.edge_manifold_report();
     let report = ReconstructReport {
@@ -401,6 +435,7 @@ pub fn reconstruct_by_parts(
         closed_manifold: edges.is_closed_oriented_manifold(),
         volume: mesh.volume(),
         area: mesh.area(),
+        seconds,
     };
     Ok((
         PartMesh {
