@@ -233,6 +233,24 @@ fn hand_finger_x(k: usize) -> f64 {
     (1.5 - k as f64) * pitch
 }
 
+/// The hand's four fingers as capsules `(axis start, axis end, radius)`, index first: the
+/// ground truth that reconstruction tests check finger separation against.
+pub fn hand_fingers() -> Vec<(Vec3, Vec3, f64)> {
+    let top = HAND_PALM_HALF[1];
+    HAND_FINGER_LENGTHS
+        .iter()
+        .enumerate()
+        .map(|(k, len)| {
+            let x = hand_finger_x(k);
+            (
+                [x, top - HAND_FINGER_ROOT_DEPTH, 0.0],
+                [x, top + len, 0.0],
+                HAND_FINGER_RADIUS,
+            )
+        })
+        .collect()
+}
+
 fn hand() -> Model {
     let rho = HAND_PALM_EDGE_RADIUS;
     let mut parts = vec![
@@ -253,15 +271,9 @@ fn hand() -> Model {
             label: 1,
         },
     ];
-    let top = HAND_PALM_HALF[1];
-    for (k, len) in HAND_FINGER_LENGTHS.iter().enumerate() {
-        let x = hand_finger_x(k);
+    for (k, (a, b, r)) in hand_fingers().into_iter().enumerate() {
         parts.push(Part {
-            prim: Primitive::Capsule {
-                a: [x, top - HAND_FINGER_ROOT_DEPTH, 0.0],
-                b: [x, top + len, 0.0],
-                r: HAND_FINGER_RADIUS,
-            },
+            prim: Primitive::Capsule { a, b, r },
             label: 2 + k as u32,
         });
     }

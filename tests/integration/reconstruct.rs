@@ -1,0 +1,136 @@
+//! Reconstruction by parts end to end (issue 5): the demo hand with its finger undersides
+//! missing must come out as one watertight genus-0 surface, fingers apart, close to the true
+//! solid; and the whole chain must run on the heat kernel too.
+
+use std::path::{Path, PathBuf};
+
+use medial_stream::config::JobConfig;
+use medial_stream::data::mesh::Mesh;
+use medial_stream::data::point_set::{add, dist2, dot, norm, scale, sub, Vec3};
+use medial_stream::demo;
+use medial_stream::eval;
+use medial_stream::io::ply::read_mesh;
+use medial_stream::pipeline::{job, RunOptions};
+
+fn run(dir: &Path, sets: &[&str]) -> PathBuf {
+    let run = dir.join("run");
+    let mut all: Vec<String> = vec![format!("job.run_dir=\"{}\"", run.display())];
+    all.extend(sets.iter().map(|s| s.to_string()));
+    let (cfg, source) = JobConfig::load(None, &all).unwrap();
+    let opts = RunOptions {
+        force: false,
+        quiet: true,
+    };
+    job::run(&cfg, &source, &opts).unwrap();
+    run
+}
+
+/// The demo job (config/demo.toml) at a coarser grid, so a debug build runs it in seconds.
+const HAND: &[&str] = &[
+    "job.input=builtin:hand-missing",
+    "job.seed=1",
+    "ingest.builtin_points=3000",
+    "kernel.max_radius=0.5",
+    "eigen.count=60",
+    "segment.parts=6",
+    "reconstruct.voxel=0.008",
+];
+
+/// Distance from `p` to the segment `a`–`b`.
+fn segment_distance(p: Vec3, a: Vec3, b: Vec3) -> f64 {
+    let ab = sub(b, a);
+    let s = (dot(sub(p, a), ab) / dot(ab, ab)).clamp(0.0, 1.0);
+    norm(sub(p, add(a, scale(ab, s))))
+}
+
+/// Points of the mesh (vertices and face centroids) that lie in the open gap between two
+/// neighbouring fingers, away from both by more than a quarter of the gap and above the palm.
+fn points_between_fingers(mesh: &Mesh) -> usize {
+    let fingers = demo::hand_fingers();
+    let quarter = 0.25 * demo::HAND_FINGER_GAP;
+    let centroids = (0..mesh.faces.len()).map(|f| {
+        let [a, b, c] = mesh.triangle(f);
+        scale(add(add(a, b), c), 1.0 / 3.0)
+    });
+    let palm_top = fingers[0].0[1] + 0.12 + 0.02;
+    mesh.vertices
+        .iter()
+        .copied()
+        .chain(centroids)
+        .filter(|&p| {
+            fingers.windows(2).any(|w| {
+                let (fa, fb) = (w[0], w[1]);
+                let (lo, hi) = (fa.0[0].min(fb.0[0]), fa.0[0].max(fb.0[0]));
+                let tip = fa.1[1].min(fb.1[1]);
+                p[0] > lo
+                    && p[0] < hi
+                    && p[1] > palm_top
+                    && p[1] < tip
+                    && segment_distance(p, fa.0, fa.1) > fa.2 + quarter
+                    && segment_distance(p, fb.0, fb.1) > fb.2 + quarter
+            })
+        })
+        .count()
+}
+
+#[test]
+fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = run(dir.path(), HAND);
+    let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
+    assert!(
+        mesh.edge_manifold_report().is_closed_oriented_manifold(),
+        "{:?}",
+        mesh.edge_manifold_report()
+    );
+    assert_eq!(mesh.components().count, 1, "components");
+    assert_eq!(mesh.genus(), vec![Some(0)], "genus");
+    assert_eq!(points_between_fingers(&mesh), 0, "mesh bridges two fingers");
+
+    // Symmetric Chamfer distance to the true solid: mesh → truth exactly by the solid's
+    // signed distance, truth → mesh from samples of the complete hand (undersides included).
+    let (truth, _) = demo::sample_surface("hand", 20_000, 3);
+    let lo = truth.iter().fold([f64::MAX; 3], |m, p| std::array::from_fn(|a| m[a].min(p[a])));
+    let hi = truth.iter().fold([f64::MIN; 3], |m, p| std::array::from_fn(|a| m[a].max(p[a])));
+    let diag = dist2(lo, hi).sqrt();
+    let on_mesh = eval::sample_mesh(&mesh, 20_000, 5);
+    let mesh_to_truth = on_mesh
+        .iter()
+        .map(|&p| demo::signed_distance("hand", p).abs())
+        .sum::<f64>()
+        / on_mesh.len() as f64;
+    let d = eval::point_to_mesh_distances(&truth, &mesh);
+    let truth_to_mesh = d.iter().sum::<f64>() / d.len() as f64;
+    let chamfer = mesh_to_truth + truth_to_mesh;
+    assert!(
+        chamfer <= 0.01 * diag,
+        "Chamfer {chamfer:.5} = {mesh_to_truth:.5} + {truth_to_mesh:.5} > 1% of diagonal {diag:.3}"
+    );
+
+    // The mesh's `part` and `segment` vertex properties are there for every vertex.
+    let cloud = medial_stream::io::read_cloud(&run.join("09-reconstruct/mesh.ply")).unwrap();
+    let names: Vec<&str> = cloud.scalars.iter().map(|(n, _)| n.as_str()).collect();
+    assert!(names.contains(&"part") && names.contains(&"segment"), "{names:?}");
+}
+
+#[test]
+fn the_whole_chain_runs_on_the_heat_kernel() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = run(
+        dir.path(),
+        &[
+            "job.input=builtin:hand-missing",
+            "ingest.builtin_points=1500",
+            "kernel.kind=heat",
+            "eigen.count=30",
+            "reconstruct.voxel=0.015",
+        ],
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let rec = &report["stages"]["reconstruct"];
+    assert!(rec["closed_manifold"].as_bool().unwrap(), "{rec}");
+    assert!(rec["balls"].as_u64().unwrap() > 0);
+    let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
+    assert_eq!(mesh.faces.len() as u64, rec["faces"].as_u64().unwrap());
+}
