@@ -453,8 +453,9 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
                 data.ints.push(("segment", &segments));
                 data.colors = Some(&colours);
                 data.faces = Some(&mesh.mesh.faces);
-                data.comments
-                    .push("medial-stream reconstruction by parts (union of per-part DUB balls)".into());
+                data.comments.push(
+                    "medial-stream reconstruction by parts (union of per-part DUB balls)".into(),
+                );
                 write_ply(&ply, &data)?;
                 let img = render::mesh_sheet(
                     &mesh.mesh.vertices,

@@ -141,7 +141,11 @@ pub fn diffusion_knn(map: &DiffusionMap, k: usize) -> Vec<u32> {
                 if j == i {
                     continue;
                 }
-                let bound = if best.len() == k { best[k - 1].0 } else { f64::INFINITY };
+                let bound = if best.len() == k {
+                    best[k - 1].0
+                } else {
+                    f64::INFINITY
+                };
                 let row = &data[j * cols..(j + 1) * cols];
                 let mut d = 0.0;
                 let mut pruned = false;
@@ -170,7 +174,10 @@ fn columns_by_variance(map: &DiffusionMap) -> Vec<usize> {
     let n = map.rows.max(1) as f64;
     let var: Vec<f64> = (0..map.cols)
         .map(|c| {
-            let mean = (0..map.rows).map(|i| map.data[i * map.cols + c]).sum::<f64>() / n;
+            let mean = (0..map.rows)
+                .map(|i| map.data[i * map.cols + c])
+                .sum::<f64>()
+                / n;
             (0..map.rows)
                 .map(|i| (map.data[i * map.cols + c] - mean).powi(2))
                 .sum::<f64>()
@@ -459,7 +466,11 @@ mod tests {
     fn random_map(rng: &mut ChaCha8Rng, rows: usize, cols: usize, distinct: usize) -> DiffusionMap {
         // `distinct` prototype rows repeated: plenty of exact ties.
         let protos: Vec<Vec<f64>> = (0..distinct)
-            .map(|_| (0..cols).map(|c| rng.random_range(-1.0..1.0) / (1 + c) as f64).collect())
+            .map(|_| {
+                (0..cols)
+                    .map(|c| rng.random_range(-1.0..1.0) / (1 + c) as f64)
+                    .collect()
+            })
             .collect();
         let data = (0..rows)
             .flat_map(|_| protos[rng.random_range(0..distinct)].clone())
@@ -479,7 +490,11 @@ mod tests {
             let mut d: Vec<(f64, u32)> = (0..map.rows)
                 .filter(|&j| j != i)
                 .map(|j| {
-                    let d = map.row(i).iter().zip(map.row(j)).map(|(a, b)| (a - b) * (a - b));
+                    let d = map
+                        .row(i)
+                        .iter()
+                        .zip(map.row(j))
+                        .map(|(a, b)| (a - b) * (a - b));
                     (d.sum::<f64>(), j as u32)
                 })
                 .collect();
@@ -536,7 +551,9 @@ mod tests {
                 })
                 .collect();
         }
-        v.into_iter().map(|x| x.map(|x| ([x[0], x[1], x[2]], x[3]))).collect()
+        v.into_iter()
+            .map(|x| x.map(|x| ([x[0], x[1], x[2]], x[3])))
+            .collect()
     }
 
     fn random_symmetric(rng: &mut ChaCha8Rng, n: usize, density: f64) -> Vec<Vec<f32>> {
