@@ -23,12 +23,14 @@
 //! | [`pipeline`] | running the stages in a run directory |
 //! | [`render`] | PNG previews of a run: point splats, meshes, colormaps |
 //! | [`spatial`] | k-nearest-neighbour queries (kiddo) |
+//! | [`faults`] | fault injection for the crash tests (`MEDIAL_STREAM_KILL_AT`) |
 #![warn(missing_docs)]
 
 pub mod config;
 pub mod data;
 pub mod demo;
 pub mod error;
+pub mod faults;
 pub mod io;
 pub mod pipeline;
 pub mod render;

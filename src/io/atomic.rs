@@ -37,8 +37,11 @@ where
             .map_err(|e| Error::io(&tmp, e.into_error()))?;
         file.sync_all().at(&tmp)?;
         drop(file);
+        crate::faults::checkpoint_file("write_atomic: before rename", path);
         fs::rename(&tmp, path).at(path)?;
-        sync_dir(path)
+        sync_dir(path)?;
+        crate::faults::checkpoint_file("write_atomic: after rename", path);
+        Ok(())
     })();
     if result.is_err() {
         let _ = fs::remove_file(&tmp);

@@ -100,7 +100,10 @@ impl Manifest {
     pub fn save(&self, run_dir: &Path) -> Result<()> {
         let mut text = serde_json::to_string_pretty(self).expect("manifest serialises");
         text.push('\n');
-        write_bytes_atomic(&run_dir.join(MANIFEST_FILE), text.as_bytes())
+        crate::faults::checkpoint("manifest: before save");
+        write_bytes_atomic(&run_dir.join(MANIFEST_FILE), text.as_bytes())?;
+        crate::faults::checkpoint("manifest: after save");
+        Ok(())
     }
 
     /// The entry of `stage` if its fingerprint matches and every output verifies.
@@ -251,6 +254,25 @@ pub fn remove_unlisted(
     Ok(removed)
 }
 
+/// Remove the files under `dir` (a stage directory of `run_dir`) that the manifest does not
+/// list, and the subdirectories that this leaves empty: what a stage leaves behind once its
+/// outputs are committed (the kernel's upper chunks).
+///
+/// # Errors
+/// [`Error::Io`].
+pub fn remove_unlisted_under(
+    run_dir: &Path,
+    manifest: &Manifest,
+    dir: &Path,
+) -> Result<Vec<PathBuf>> {
+    let listed: std::collections::HashSet<&str> = manifest.listed_files().collect();
+    let mut removed = Vec::new();
+    if dir.is_dir() {
+        remove_unlisted_in(run_dir, dir, &listed, &mut removed)?;
+    }
+    Ok(removed)
+}
+
 fn remove_unlisted_in(
     run_dir: &Path,
     dir: &Path,
@@ -262,6 +284,9 @@ fn remove_unlisted_in(
         let path = entry.path();
         if entry.file_type().at(&path)?.is_dir() {
             remove_unlisted_in(run_dir, &path, listed, removed)?;
+            if std::fs::read_dir(&path).at(&path)?.next().is_none() {
+                std::fs::remove_dir(&path).at(&path)?;
+            }
             continue;
         }
         let rel = path

@@ -48,9 +48,13 @@ pub struct StageCtx<'a> {
     name: &'a str,
     fingerprint: &'a str,
     manifest: &'a mut Manifest,
-    /// Outputs of an interrupted earlier attempt with the same fingerprint, already verified
-    /// (resumable stages reuse them).
+    /// Outputs of an earlier attempt with the same fingerprint that still verify: of an
+    /// interrupted attempt, or of a finished one of which some output is damaged or missing.
+    /// Resumable stages reuse them and redo only the rest.
     pub resumable: Vec<PathBuf>,
+    /// The report of that earlier attempt when it had finished (`Null` otherwise): what a
+    /// stage that repairs only part of its outputs needs of the statistics it does not redo.
+    pub previous_report: serde_json::Value,
 }
 
 impl StageCtx<'_> {
@@ -215,16 +219,18 @@ impl Runner {
             }
         }
         let dir = self.run_dir.join(dir_name);
-        let resumable = self.take_resumable(name, fingerprint);
+        let (resumable, previous_report) = self.take_resumable(name, fingerprint);
         std::fs::create_dir_all(&dir).at(&dir)?;
         self.log(format_args!("{name}: running"));
+        crate::faults::checkpoint_file("stage start", Path::new(name));
         let mut ctx = StageCtx {
-            dir,
+            dir: dir.clone(),
             run_dir: &self.run_dir,
             name,
             fingerprint,
             manifest: &mut self.manifest,
             resumable,
+            previous_report,
         };
         let (value, out) = compute(&mut ctx)?;
         let mut outputs = Vec::with_capacity(out.files.len());
@@ -242,6 +248,9 @@ impl Runner {
             },
         );
         self.manifest.save(&self.run_dir)?;
+        crate::faults::checkpoint_file("stage committed", Path::new(name));
+        // Intermediate files of the stage (the kernel's upper chunks) are garbage now.
+        manifest::remove_unlisted_under(&self.run_dir, &self.manifest, &dir)?;
         self.log(format_args!("{name}: done in {wall:.2} s"));
         self.timings.push(StageTiming {
             stage: name.into(),
@@ -252,27 +261,34 @@ impl Runner {
         Ok(value)
     }
 
-    /// Verified outputs of an interrupted attempt with this fingerprint; any other entry of
-    /// the stage is dropped (its files become garbage and are removed).
-    fn take_resumable(&mut self, name: &str, fingerprint: &str) -> Vec<PathBuf> {
-        let Some(entry) = self.manifest.stages.get(name) else {
-            return vec![];
+    /// Verified outputs of an earlier attempt with this fingerprint (interrupted, or finished
+    /// but no longer valid as a whole) and the report of that attempt if it had finished. The
+    /// entry stays in the manifest, incomplete, with only the verified outputs, so that a
+    /// crash during the redo keeps them; an entry with another fingerprint is dropped (its
+    /// files become garbage and are removed).
+    fn take_resumable(
+        &mut self,
+        name: &str,
+        fingerprint: &str,
+    ) -> (Vec<PathBuf>, serde_json::Value) {
+        let Some(entry) = self.manifest.stages.get_mut(name) else {
+            return (vec![], serde_json::Value::Null);
         };
-        if entry.fingerprint != fingerprint || entry.complete {
+        if entry.fingerprint != fingerprint {
             self.manifest.stages.remove(name);
-            return vec![];
+            return (vec![], serde_json::Value::Null);
         }
-        let good: Vec<_> = entry
+        let run_dir = &self.run_dir;
+        entry
+            .outputs
+            .retain(|a| manifest::verify_artifact(run_dir, a).is_ok());
+        entry.complete = false;
+        let paths = entry
             .outputs
             .iter()
-            .filter(|a| manifest::verify_artifact(&self.run_dir, a).is_ok())
-            .cloned()
+            .map(|a| run_dir.join(&a.path))
             .collect();
-        let paths = good.iter().map(|a| self.run_dir.join(&a.path)).collect();
-        if let Some(e) = self.manifest.stages.get_mut(name) {
-            e.outputs = good;
-        }
-        paths
+        (paths, entry.report.clone())
     }
 
     fn log(&self, args: std::fmt::Arguments) {
@@ -282,12 +298,25 @@ impl Runner {
     }
 }
 
+/// Whether `dir` holds anything but the temporary manifest that a run killed while writing
+/// its first manifest leaves behind (that one is removed: the directory is then still new).
 fn dir_has_entries(dir: &Path) -> Result<bool> {
-    match std::fs::read_dir(dir) {
-        Ok(mut it) => Ok(it.next().is_some()),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
-        Err(e) => Err(Error::io(dir, e)),
+    let torn = crate::io::atomic::temp_path(&dir.join(MANIFEST_FILE));
+    let entries = match std::fs::read_dir(dir) {
+        Ok(it) => it,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(Error::io(dir, e)),
+    };
+    let mut any = false;
+    for entry in entries {
+        let path = entry.at(dir)?.path();
+        if path == torn {
+            std::fs::remove_file(&path).at(&path)?;
+        } else {
+            any = true;
+        }
     }
+    Ok(any)
 }
 
 /// Remove the stage directories and the manifest of a run directory (for `--force`).

@@ -466,6 +466,7 @@ impl<'a> Solver<'a> {
             }
             self.r_last = qr.r;
             self.cur += b;
+            crate::faults::checkpoint("eigen: block applied");
         }
         Ok(())
     }

@@ -76,8 +76,15 @@ pub struct KernelReport {
     pub isolated_rows: usize,
     /// Pair statistics (medial kernel; zero for heat).
     pub pairs: PairStats,
-    /// Blocks reused from an interrupted run.
-    pub blocks_resumed: usize,
+    /// Blocks evaluated in this run.
+    pub blocks_computed: usize,
+    /// Blocks whose upper chunk and DUB side file an interrupted run had left (not evaluated
+    /// again).
+    pub blocks_reused: usize,
+    /// Full chunks of an earlier run that still verified and were kept.
+    pub chunks_kept: usize,
+    /// Full chunks rebuilt alone, because they were damaged or missing.
+    pub chunks_rebuilt: usize,
     /// Seconds spent evaluating blocks in this run.
     pub evaluate_seconds: f64,
     /// Seconds of the transpose merge.
@@ -137,7 +144,6 @@ pub fn run_stage(
         ],
         &[upstream],
     );
-    let origin = points.origin;
     let artifacts = runner.stage(
         "kernel",
         "04-kernel",
@@ -154,16 +160,15 @@ pub fn run_stage(
             Ok((chunks, balls))
         },
         |ctx| {
-            let (chunks, balls, report) = compute(ctx, cfg, points, block_rows)?;
-            let dub_bin = ctx.dir.join("dub.bin");
-            blob::write_bincode(&dub_bin, DUB_MAGIC, SIDE_VERSION, &balls)?;
-            let dub_csv = ctx.dir.join("dub.csv");
-            write_dub_csv(&dub_csv, &balls, origin)?;
-            let mut files = chunks.clone();
-            files.push(dub_bin);
-            files.push(dub_csv);
-            let report = serde_json::to_value(&report).expect("report serialises");
-            Ok(((chunks, balls), StageOutput { files, report }))
+            let c = compute(ctx, cfg, points, block_rows)?;
+            let report = serde_json::to_value(&c.report).expect("report serialises");
+            Ok((
+                (c.chunks, c.balls),
+                StageOutput {
+                    files: c.files,
+                    report,
+                },
+            ))
         },
     )?;
     Ok(KernelArtifacts {
@@ -178,8 +183,50 @@ pub fn run_stage(
     })
 }
 
-type Computed = (Vec<PathBuf>, Vec<Option<(Vec3, f64)>>, KernelReport);
+/// What [`compute`] hands back: the full-row chunks in row order, the DUB balls, the files
+/// to commit and the report.
+struct Computed {
+    chunks: Vec<PathBuf>,
+    balls: Vec<Option<(Vec3, f64)>>,
+    files: Vec<PathBuf>,
+    report: KernelReport,
+}
 
+/// The stage's files for `block_rows`-row blocks: where block `b`'s pieces live.
+struct Layout {
+    dir: PathBuf,
+    upper_dir: PathBuf,
+}
+
+impl Layout {
+    fn chunk(&self, b: usize) -> PathBuf {
+        self.dir.join(format!("chunk-{b:05}.msch"))
+    }
+    fn upper(&self, b: usize) -> PathBuf {
+        self.upper_dir.join(format!("upper-{b:05}.msch"))
+    }
+    fn side(&self, b: usize) -> PathBuf {
+        self.upper_dir.join(format!("side-{b:05}.bin"))
+    }
+    fn dub_bin(&self) -> PathBuf {
+        self.dir.join("dub.bin")
+    }
+    fn dub_csv(&self) -> PathBuf {
+        self.dir.join("dub.csv")
+    }
+}
+
+/// Compute the stage, reusing every verified output of an earlier attempt
+/// (`ctx.resumable`): upper chunks and DUB side files of an interrupted run, and full chunks
+/// and the DUB balls of a finished run of which some file is damaged or missing.
+///
+/// A block is evaluated only when something still needs it: its upper rows, to build a full
+/// chunk that is missing, or its DUB partial sums, when the balls are missing. With no full
+/// chunk kept, the full chunks come from the out-of-core transpose merge of all upper chunks
+/// ([`assemble_full`]); with some kept (a repair), each missing chunk `b` is rebuilt alone
+/// from its own recomputed upper block and the columns `R_b` of the blocks above it — read
+/// from their kept full chunks, whose entries right of the diagonal are exactly their upper
+/// rows — so a flipped byte in one chunk costs one block, not the kernel.
 fn compute(
     ctx: &mut crate::pipeline::StageCtx,
     cfg: &JobConfig,
@@ -204,8 +251,10 @@ fn compute(
             HeatParams::from_config(&cfg.kernel, diagonal)?,
         )?),
     };
-    let upper_dir = ctx.dir.join("upper");
-    std::fs::create_dir_all(&upper_dir).at(&upper_dir)?;
+    let layout = Layout {
+        dir: ctx.dir.clone(),
+        upper_dir: ctx.dir.join("upper"),
+    };
     let blocks: Vec<Range<u32>> = (0..n)
         .step_by(block_rows.max(1))
         .map(|a| a as u32..(a + block_rows).min(n) as u32)
@@ -217,87 +266,212 @@ fn compute(
         chunks: blocks.len(),
         ..Default::default()
     };
+
+    let kept: Vec<bool> = (0..blocks.len())
+        .map(|b| ctx.resumable.contains(&layout.chunk(b)))
+        .collect();
+    report.chunks_kept = kept.iter().filter(|&&k| k).count();
+    let kept_balls: Option<Vec<Option<(Vec3, f64)>>> = ctx
+        .resumable
+        .contains(&layout.dub_bin())
+        .then(|| blob::read_bincode(&layout.dub_bin(), DUB_MAGIC, SIDE_VERSION).ok())
+        .flatten()
+        .filter(|b: &Vec<_>| b.len() == n);
+
+    // 1. Evaluate what is needed.
     let start = Instant::now();
-    let mut uppers = Vec::with_capacity(blocks.len());
-    let mut sides = Vec::with_capacity(blocks.len());
+    let need_side = kept_balls.is_none();
     for (b, rows) in blocks.iter().enumerate() {
-        let up = upper_dir.join(format!("upper-{b:05}.msch"));
-        let side = upper_dir.join(format!("side-{b:05}.bin"));
-        if ctx.resumable.contains(&up) && ctx.resumable.contains(&side) {
-            report.blocks_resumed += 1;
-        } else {
-            let blk = engine.evaluate(rows.clone());
-            write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
-            let s = BlockSide {
-                stats: blk.stats,
-                dub_rows: blk.dub_rows,
-                dub_partners: blk.dub_partners,
-            };
-            blob::write_bincode(&side, SIDE_MAGIC, SIDE_VERSION, &s)?;
-            ctx.commit_partial(&up)?;
-            ctx.commit_partial(&side)?;
-            tracing::info!(
-                "kernel: block {}/{} (rows {}..{}) done, {:.1} s",
-                b + 1,
-                blocks.len(),
-                rows.start,
-                rows.end,
-                start.elapsed().as_secs_f64()
-            );
+        let need_upper = !kept[b];
+        if !need_upper && !need_side {
+            continue;
         }
-        uppers.push(up);
-        sides.push(side);
+        let have = |p: PathBuf| ctx.resumable.contains(&p);
+        if (!need_upper || have(layout.upper(b))) && (!need_side || have(layout.side(b))) {
+            report.blocks_reused += 1;
+            continue;
+        }
+        std::fs::create_dir_all(&layout.upper_dir).at(&layout.upper_dir)?;
+        let blk = engine.evaluate(rows.clone());
+        let (up, side) = (layout.upper(b), layout.side(b));
+        write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
+        let s = BlockSide {
+            stats: blk.stats,
+            dub_rows: blk.dub_rows,
+            dub_partners: blk.dub_partners,
+        };
+        blob::write_bincode(&side, SIDE_MAGIC, SIDE_VERSION, &s)?;
+        ctx.commit_partial(&up)?;
+        ctx.commit_partial(&side)?;
+        report.blocks_computed += 1;
+        crate::faults::checkpoint("kernel: block committed");
+        tracing::info!(
+            "kernel: block {}/{} (rows {}..{}) done, {:.1} s",
+            b + 1,
+            blocks.len(),
+            rows.start,
+            rows.end,
+            start.elapsed().as_secs_f64()
+        );
     }
     report.evaluate_seconds = start.elapsed().as_secs_f64();
 
-    let dub_scale = match &engine {
-        Engine::Medial(e) => Some(e.dub_scale()),
-        Engine::Heat(_) => None,
-    };
-    let mut totals = dub_scale.map(|s| DubTotals::new(n, s));
-    for side in &sides {
-        let s: BlockSide = blob::read_bincode(side, SIDE_MAGIC, SIDE_VERSION)?;
-        report.pairs = report.pairs + s.stats;
-        if let Some(t) = totals.as_mut() {
-            t.add_block(&s.dub_rows, &s.dub_partners);
+    // 2. The DUB balls: kept, or summed from every block's side file.
+    let mut files = vec![];
+    let balls = match kept_balls {
+        Some(balls) => {
+            // The statistics come with the side files; a repair keeps the earlier ones.
+            report.pairs = ctx
+                .previous_report
+                .get("pairs")
+                .and_then(|p| serde_json::from_value(p.clone()).ok())
+                .unwrap_or_default();
+            balls
         }
+        None => {
+            let dub_scale = match &engine {
+                Engine::Medial(e) => Some(e.dub_scale()),
+                Engine::Heat(_) => None,
+            };
+            let mut totals = dub_scale.map(|s| DubTotals::new(n, s));
+            for b in 0..blocks.len() {
+                let s: BlockSide = blob::read_bincode(&layout.side(b), SIDE_MAGIC, SIDE_VERSION)?;
+                report.pairs = report.pairs + s.stats;
+                if let Some(t) = totals.as_mut() {
+                    t.add_block(&s.dub_rows, &s.dub_partners);
+                }
+            }
+            let balls = totals.map(|t| t.balls()).unwrap_or_else(|| vec![None; n]);
+            blob::write_bincode(&layout.dub_bin(), DUB_MAGIC, SIDE_VERSION, &balls)?;
+            balls
+        }
+    };
+    files.push(layout.dub_bin());
+    if !ctx.resumable.contains(&layout.dub_csv()) || need_side {
+        write_dub_csv(&layout.dub_csv(), &balls, points.origin)?;
     }
-    let balls = totals.map(|t| t.balls()).unwrap_or_else(|| vec![None; n]);
+    files.push(layout.dub_csv());
     report.dub_balls = balls.iter().filter(|b| b.is_some()).count();
 
+    // 3. The full chunks.
     let merge_start = Instant::now();
-    let merge_limit = cfg.job.memory_budget.0 / 4;
-    let assembled = assemble_full(
-        &uppers,
-        n as u32,
-        &ctx.dir,
-        |b| format!("chunk-{b:05}.msch"),
-        merge_limit,
-    )
-    .map_err(|e| match e {
-        Error::Budget {
-            requested,
-            available,
-            ..
-        } => Error::Budget {
-            stage: "kernel".into(),
-            requested,
-            available,
-        },
-        e => e,
-    })?;
+    let chunks: Vec<PathBuf> = (0..blocks.len()).map(|b| layout.chunk(b)).collect();
+    if report.chunks_kept == 0 {
+        let uppers: Vec<PathBuf> = (0..blocks.len()).map(|b| layout.upper(b)).collect();
+        let merge_limit = cfg.job.memory_budget.0 / 4;
+        assemble_full(
+            &uppers,
+            n as u32,
+            &ctx.dir,
+            |b| format!("chunk-{b:05}.msch"),
+            merge_limit,
+        )
+        .map_err(|e| match e {
+            Error::Budget {
+                requested,
+                available,
+                ..
+            } => Error::Budget {
+                stage: "kernel".into(),
+                requested,
+                available,
+            },
+            e => e,
+        })?;
+    } else {
+        for b in (0..blocks.len()).filter(|&b| !kept[b]) {
+            rebuild_full_chunk(&layout, &blocks, &kept, b, n as u32)?;
+            ctx.commit_partial(&layout.chunk(b))?;
+            report.chunks_rebuilt += 1;
+            crate::faults::checkpoint("kernel: chunk rebuilt");
+        }
+    }
     report.merge_seconds = merge_start.elapsed().as_secs_f64();
-    let chunks: Vec<PathBuf> = assembled
-        .chunks
+    report.nnz = chunks
         .iter()
-        .map(|c| ctx.dir.join(&c.name))
-        .collect();
-    report.nnz = assembled.chunks.iter().map(|c| c.meta.nnz).sum();
+        .map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz))
+        .sum::<Result<u64>>()?;
     report.density = report.nnz as f64 / (n as f64 * n as f64);
     report.isolated_rows = count_isolated(&chunks)?;
-    // The upper chunks are garbage now; a crash right here only costs their recomputation.
-    std::fs::remove_dir_all(&upper_dir).at(&upper_dir)?;
-    Ok((chunks, balls, report))
+    // The upper chunks and side files are removed by the runner once the stage is committed.
+    files.splice(0..0, chunks.iter().cloned());
+    Ok(Computed {
+        chunks,
+        balls,
+        files,
+        report,
+    })
+}
+
+/// Rebuild full chunk `b` alone: row `i` of block `b` holds the mirrors `M[j][i]` of the
+/// rows `j < i` — from the blocks above (their upper rows: the recomputed upper chunk, or
+/// the kept full chunk's entries right of its diagonal, which are the same values) and from
+/// block `b`'s own upper rows — then its own upper entries. The same entries, in the same
+/// canonical order, as [`assemble_full`] writes, hence the same bytes.
+fn rebuild_full_chunk(
+    layout: &Layout,
+    blocks: &[Range<u32>],
+    kept: &[bool],
+    b: usize,
+    n: u32,
+) -> Result<()> {
+    let rows = blocks[b].clone();
+    let in_rows = |c: &[u32]| {
+        let lo = c.partition_point(|&x| x < rows.start);
+        let hi = c.partition_point(|&x| x < rows.end);
+        lo..hi
+    };
+    let mut mirrors: Vec<Vec<(u32, f32)>> = vec![vec![]; rows.len()];
+    let mut take_mirrors = |blk: &RowBlock| {
+        for r in 0..blk.rows() {
+            let j = blk.row_start + r as u32;
+            let (cols, vals) = blk.row(r);
+            let range = in_rows(cols);
+            for (&c, &v) in cols[range.clone()].iter().zip(&vals[range]) {
+                if c > j {
+                    mirrors[(c - rows.start) as usize].push((j, v));
+                }
+            }
+        }
+    };
+    for above in 0..b {
+        let (path, want) = if kept[above] {
+            (layout.chunk(above), ChunkKind::Full)
+        } else {
+            (layout.upper(above), ChunkKind::Upper)
+        };
+        let blk = read_source(&path, want, &blocks[above], n)?;
+        take_mirrors(&blk);
+    }
+    let own = read_source(&layout.upper(b), ChunkKind::Upper, &rows, n)?;
+    take_mirrors(&own);
+    let mut full = RowBlock::new(rows.start, n);
+    for (r, seg) in mirrors.iter_mut().enumerate() {
+        seg.sort_unstable_by_key(|&(c, _)| c);
+        let (cols, vals) = own.row(r);
+        let mut c: Vec<u32> = seg.iter().map(|&(c, _)| c).collect();
+        let mut v: Vec<f32> = seg.iter().map(|&(_, v)| v).collect();
+        c.extend_from_slice(cols);
+        v.extend_from_slice(vals);
+        full.push_row(&c, &v);
+    }
+    write_chunk(&layout.chunk(b), ChunkKind::Full, &full)?;
+    Ok(())
+}
+
+/// Read a chunk that a repair builds on, checking that it is the block it should be.
+fn read_source(path: &Path, want: ChunkKind, rows: &Range<u32>, n: u32) -> Result<RowBlock> {
+    let (kind, blk) = read_chunk(path)?;
+    if kind != want || blk.row_start != rows.start || blk.row_end() != rows.end || blk.ncols != n {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "expected the {want:?} chunk of rows {}..{} of an {n}-column kernel",
+                rows.start, rows.end
+            ),
+        ));
+    }
+    Ok(blk)
 }
 
 fn to_row_block(blk: &UpperBlock, n: usize) -> RowBlock {

@@ -203,6 +203,7 @@ pub fn extract_on_grid<F: Fn(&[Vec3], &mut [f64]) + Sync>(
                     std::array::from_fn(|a| (lo[a] + tile_cells).min(grid.cells[a]));
                 let tile = Tile::evaluate(f, grid, lo, hi)?;
                 tile.march(grid, &mut vertices, &mut faces);
+                crate::faults::checkpoint("reconstruct: tile");
             }
         }
     }

@@ -47,6 +47,7 @@ pub fn refine<P: Fn(usize, Vec3) -> Vec3 + Sync>(
         let (x, r) = lsmesh::solve(&out, &projected, params)?;
         out.vertices = x;
         report.rounds.push(r);
+        crate::faults::checkpoint("reconstruct: refine round");
     }
     Ok((out, report))
 }

@@ -1,0 +1,114 @@
+//! Fault injection for the crash tests (issue #6 "Must show"; DESIGN §3 run directories).
+//!
+//! The code calls [`checkpoint`] at the points where a crash matters: around the rename of
+//! every atomic write, around every manifest save, between stages, after each kernel block,
+//! inside the Lanczos loop, after each reconstruction tile. Checkpoints are numbered from 1
+//! in the order the process reaches them; with `MEDIAL_STREAM_KILL_AT=N` in the environment
+//! the process sends itself SIGKILL at checkpoint `N` — the hardest crash there is (no
+//! destructor, no flush, no signal handler), and at a point that is the same in every run of
+//! the same job, so a test needs no sleeps. `MEDIAL_STREAM_CHECKPOINTS=1` prints every
+//! checkpoint as `checkpoint N LABEL` on stderr, so that a test can see where each number
+//! falls.
+//!
+//! With neither variable set a checkpoint costs one read of an initialised `OnceLock` and a
+//! branch: the environment is read once per process.
+//!
+//! Checkpoints are only placed where the calling code is sequential, so the numbering does not
+//! depend on the thread count.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
+
+/// Environment variable: kill the process at this checkpoint number (1-based).
+pub const KILL_AT_VAR: &str = "MEDIAL_STREAM_KILL_AT";
+/// Environment variable: print every checkpoint on stderr when set to `1`.
+pub const TRACE_VAR: &str = "MEDIAL_STREAM_CHECKPOINTS";
+
+#[derive(Debug, Clone, Copy)]
+struct Plan {
+    kill_at: Option<u64>,
+    trace: bool,
+}
+
+static PLAN: OnceLock<Option<Plan>> = OnceLock::new();
+static COUNT: AtomicU64 = AtomicU64::new(0);
+
+fn plan() -> Option<Plan> {
+    *PLAN.get_or_init(|| {
+        let kill_at = std::env::var(KILL_AT_VAR)
+            .ok()
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .filter(|&n| n > 0);
+        let trace = std::env::var(TRACE_VAR).is_ok_and(|v| v == "1");
+        (kill_at.is_some() || trace).then_some(Plan { kill_at, trace })
+    })
+}
+
+/// A point where a crash is interesting; `label` says where (for the trace).
+///
+/// Kills the process with SIGKILL when this is checkpoint number `MEDIAL_STREAM_KILL_AT`.
+#[inline]
+pub fn checkpoint(label: &str) {
+    if let Some(p) = plan() {
+        hit(p, label);
+    }
+}
+
+/// [`checkpoint`] about a file: the trace names the file as well.
+#[inline]
+pub fn checkpoint_file(label: &str, path: &std::path::Path) {
+    if let Some(p) = plan() {
+        hit(p, &format!("{label} {}", path.display()));
+    }
+}
+
+#[cold]
+fn hit(p: Plan, label: &str) {
+    let n = COUNT.fetch_add(1, Ordering::SeqCst) + 1;
+    if p.trace {
+        eprintln!("checkpoint {n} {label}");
+    }
+    if p.kill_at == Some(n) {
+        if p.trace {
+            eprintln!("checkpoint {n}: killing the process");
+        }
+        kill_self();
+    }
+}
+
+/// Checkpoints reached so far by this process (0 while fault injection is off).
+pub fn count() -> u64 {
+    COUNT.load(Ordering::SeqCst)
+}
+
+#[cfg(unix)]
+fn kill_self() -> ! {
+    // SAFETY: getpid and kill have no preconditions; SIGKILL cannot be caught, so kill does
+    // not return when it succeeds.
+    unsafe {
+        libc::kill(libc::getpid(), libc::SIGKILL);
+    }
+    std::process::abort()
+}
+
+#[cfg(not(unix))]
+fn kill_self() -> ! {
+    std::process::abort()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoints_are_free_and_silent_without_the_variables() {
+        // The test binary runs without MEDIAL_STREAM_KILL_AT (a set variable would kill it).
+        if std::env::var_os(KILL_AT_VAR).is_some() || std::env::var_os(TRACE_VAR).is_some() {
+            return;
+        }
+        for _ in 0..1000 {
+            checkpoint("test");
+        }
+        assert_eq!(count(), 0, "nothing is counted when fault injection is off");
+    }
+}
