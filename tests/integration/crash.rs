@@ -178,24 +178,24 @@ fn manifest_outputs(run: &Path) -> BTreeMap<String, Value> {
         .collect()
 }
 
+/// Report keys that depend on the run's history, not on the job.
+const HISTORY: [&str; 7] = [
+    "timings",
+    "run_dir",
+    "blocks_computed",
+    "blocks_reused",
+    "chunks_kept",
+    "chunks_rebuilt",
+    "resumed_at_restart",
+];
+
 /// `report.json` without what depends on the run's history: timings, peak memory, and the
 /// kernel's counts of reused and recomputed work.
 fn report_without_timings(run: &Path) -> Value {
     fn strip(v: &mut Value) {
         match v {
             Value::Object(map) => {
-                map.retain(|k, _| {
-                    !k.ends_with("_seconds")
-                        && ![
-                            "timings",
-                            "run_dir",
-                            "blocks_computed",
-                            "blocks_reused",
-                            "chunks_kept",
-                        ]
-                        .contains(&k.as_str())
-                        && k != "chunks_rebuilt"
-                });
+                map.retain(|k, _| !k.ends_with("_seconds") && !HISTORY.contains(&k.as_str()));
                 map.values_mut().for_each(strip);
             }
             Value::Array(a) => a.iter_mut().for_each(strip),
@@ -275,6 +275,7 @@ fn assert_same_as(reference: &Reference, run: &Path, what: &str) {
 
 /// Kill points spread over the whole run: `per_stage[s]` evenly spaced checkpoints strictly
 /// inside stage `s`, the checkpoints right after the kernel's and the eigen stage's commits,
+/// three in the middle of Lanczos restart cycles,
 /// the torn and the renamed first manifest (2, 3) and the very last checkpoint (the report).
 fn kill_points(trace: &[(u64, String)], per_stage: &[(&str, usize)]) -> Vec<u64> {
     let ranges = stage_ranges(trace);
@@ -291,6 +292,19 @@ fn kill_points(trace: &[(u64, String)], per_stage: &[(&str, usize)]) -> Vec<u64>
         }
     }
     points.extend(["kernel", "eigen"].map(|s| ranges[s].1));
+    // A few block steps after the first, a middle and the last saved Lanczos restart.
+    let restarts: Vec<u64> = trace
+        .iter()
+        .filter(|(_, l)| l == "eigen: restart")
+        .map(|(n, _)| *n)
+        .collect();
+    assert!(
+        restarts.len() >= 3,
+        "the eigen stage restarts: {restarts:?}"
+    );
+    for r in [0, restarts.len() / 2, restarts.len() - 1] {
+        points.insert(restarts[r] + 3);
+    }
     points.into_iter().collect()
 }
 
@@ -304,16 +318,15 @@ fn killed_at_any_point_and_resumed_gives_the_bytes_of_an_uninterrupted_run() {
         &[
             ("ingest", 2),
             ("normals", 1),
-            ("sample", 1),
             ("kernel", 5),
-            ("eigen", 4),
+            ("eigen", 3),
             ("diffusion", 1),
-            ("dub", 1),
             ("reconstruct", 3),
         ],
     );
     let mut landed: BTreeMap<String, usize> = BTreeMap::new();
     let mut kills = 0;
+    let mut lanczos_resumes = 0;
     for (i, &k) in points.iter().enumerate() {
         let name = format!("kill{i}");
         let run_dir = dir.path().join(&name);
@@ -350,10 +363,21 @@ fn killed_at_any_point_and_resumed_gives_the_bytes_of_an_uninterrupted_run() {
         let o = run(dir.path(), &name, None);
         assert_finished(&o, &format!("{what}, resumed"));
         assert_same_as(reference, &run_dir, &format!("{what}, resumed"));
+        let eigen = &report(&run_dir)["stages"]["eigen"];
+        if eigen["resumed_at_restart"].as_u64().unwrap_or(0) > 0 {
+            lanczos_resumes += 1;
+        }
         std::fs::remove_dir_all(&run_dir).unwrap();
     }
-    eprintln!("kills: {kills}; stage each kill landed in: {landed:?}");
+    eprintln!(
+        "kills: {kills}; stage each kill landed in: {landed:?}; Lanczos resumed from a \
+         restart {lanczos_resumes} times"
+    );
     assert!(kills >= 20, "only {kills} kills");
+    assert!(
+        lanczos_resumes >= 3,
+        "the eigen stage continued from a saved restart only {lanczos_resumes} times"
+    );
     for stage in ["ingest", "kernel", "eigen", "reconstruct"] {
         assert!(
             landed.get(stage).copied().unwrap_or(0) >= 3,
@@ -406,9 +430,7 @@ fn killed_from_outside_when_a_stage_starts_and_resumed_gives_the_same_bytes() {
 
 /// For each stage, whether the last run reused it (from `report.json`).
 fn reused(run: &Path) -> BTreeMap<String, bool> {
-    let r: Value =
-        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
-    r["timings"]
+    report(run)["timings"]
         .as_array()
         .unwrap()
         .iter()
@@ -421,10 +443,12 @@ fn reused(run: &Path) -> BTreeMap<String, bool> {
         .collect()
 }
 
+fn report(run: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap()
+}
+
 fn kernel_report(run: &Path) -> Value {
-    let r: Value =
-        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
-    r["stages"]["kernel"].clone()
+    report(run)["stages"]["kernel"].clone()
 }
 
 /// Damage the run, rerun, and check that exactly `redone` stages ran and the result equals

@@ -44,6 +44,17 @@
 //! fixed row chunks and their partial sums added in order, and dense eigenproblems are solved
 //! sequentially, so the result is bit-identical whatever the number of rayon threads.
 //!
+//! # Checkpoints at restarts
+//!
+//! Right after every restart (thick or verification) the whole state of the iteration is
+//! small and explicit: the `cur + b` basis columns, `H = diag(θ)`, the position in the
+//! random stream, the values of a pending verification and the counters ([`RestartState`]).
+//! [`block_lanczos_resumable`] hands it to a callback (the eigen stage writes it into the run
+//! directory) and can start from one ([`Resume`]) instead of the random start block: because
+//! nothing else carries over a restart (the rest of `H` and of the basis is overwritten before
+//! it is read again, `R` of the last block is recomputed by the first expansion), the
+//! resumed iteration is the uninterrupted one, bit for bit.
+//!
 //! # Small problems
 //!
 //! When `k ≥ n`, or when a basis of `k + 2b` vectors does not fit in `ℝⁿ`, the solver builds
@@ -53,9 +64,11 @@
 
 use faer::linalg::matmul::matmul;
 use faer::reborrow::{Reborrow, ReborrowMut};
+use faer::MatRef;
 use faer::{Accum, Mat, MatMut, Par};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use super::operator::BlockOperator;
 use super::tall::{
@@ -143,6 +156,55 @@ pub struct EigenResult {
     pub converged: bool,
     /// Whether the problem was small enough to be solved densely instead.
     pub dense_fallback: bool,
+}
+
+/// Where block Lanczos stands right after a restart, besides the basis columns: enough to
+/// continue bit for bit (see the module docs, "Checkpoints at restarts").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RestartHeader {
+    /// Operator dimension `n`.
+    pub n: usize,
+    /// Wanted pairs `k`.
+    pub count: usize,
+    /// Block size `b`.
+    pub block_size: usize,
+    /// Rayleigh–Ritz basis size `m`.
+    pub basis: usize,
+    /// Ritz vectors kept at a thick restart.
+    pub keep: usize,
+    /// Seed of the random stream.
+    pub seed: u64,
+    /// Tolerance (it decides when the iteration stops, so a resume must use the same).
+    pub tolerance: f64,
+    /// Columns already applied (`H` is `cur × cur`); the next block follows them.
+    pub cur: usize,
+    /// `H = diag(theta)`, `theta.len() == cur`.
+    pub theta: Vec<f64>,
+    /// Position (in 32-bit words) in the ChaCha8 stream.
+    pub rng_word_pos: u128,
+    /// The values of the last verification cycle's start, if one is pending.
+    pub verified: Option<Vec<f64>>,
+    /// Operator applications so far.
+    pub applications: usize,
+    /// Restarts so far.
+    pub restarts: usize,
+}
+
+/// The state handed to the restart callback of [`block_lanczos_resumable`].
+pub struct RestartState<'a> {
+    /// Everything but the basis.
+    pub header: RestartHeader,
+    /// The basis columns that matter, `n × (cur + b)`: the kept vectors and the next block.
+    pub columns: MatRef<'a, f64>,
+}
+
+/// A saved [`RestartState`] to start [`block_lanczos_resumable`] from.
+#[derive(Debug, Clone)]
+pub struct Resume {
+    /// Everything but the basis.
+    pub header: RestartHeader,
+    /// `n × (cur + b)` basis columns.
+    pub columns: Mat<f64>,
 }
 
 /// How a problem of dimension `n` will be solved.
@@ -238,11 +300,30 @@ pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
 /// are then the best available, with their true residuals. Errors: invalid parameters, an
 /// operator error (I/O), non-finite operator output.
 pub fn block_lanczos(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenResult> {
+    block_lanczos_resumable(op, params, None, &mut |_| Ok(()))
+}
+
+/// [`block_lanczos`] that calls `on_restart` with the iteration's state right after every
+/// restart, and starts from `resume` when given one that belongs to this problem (same
+/// dimension and parameters; another one is ignored with a warning). The result is the same,
+/// bit for bit, as that of an uninterrupted [`block_lanczos`] (see the module docs). The
+/// dense fallback has no restarts and neither calls nor reads anything.
+///
+/// # Errors
+/// As [`block_lanczos`], and whatever `on_restart` returns.
+pub fn block_lanczos_resumable(
+    op: &dyn BlockOperator,
+    params: &LanczosParams,
+    resume: Option<Resume>,
+    on_restart: &mut dyn FnMut(RestartState<'_>) -> Result<()>,
+) -> Result<EigenResult> {
     let n = op.dim();
     validate(n, params)?;
     match plan(n, params) {
         Plan::Dense => dense_eigen(op, params),
-        Plan::Lanczos { basis, keep } => Solver::new(op, params, basis, keep).run(),
+        Plan::Lanczos { basis, keep } => {
+            Solver::new(op, params, basis, keep).run(resume, on_restart)
+        }
     }
 }
 
@@ -366,6 +447,7 @@ struct Solver<'a> {
     /// Ritz vectors kept at a thick restart.
     keep: usize,
     rng: ChaCha8Rng,
+    seed: u64,
     /// `n × (m + b)`; columns `0..cur` applied, `cur..cur + b` the next block.
     v: Mat<f64>,
     /// `m × m`; the leading `cur × cur` part is `Vᵀ S V`.
@@ -391,6 +473,7 @@ impl<'a> Solver<'a> {
             basis,
             keep,
             rng: ChaCha8Rng::seed_from_u64(p.seed),
+            seed: p.seed,
             v: Mat::zeros(n, basis + p.block_size),
             h: Mat::zeros(basis, basis),
             cur: 0,
@@ -401,11 +484,37 @@ impl<'a> Solver<'a> {
         }
     }
 
-    fn run(mut self) -> Result<EigenResult> {
+    fn run(
+        mut self,
+        resume: Option<Resume>,
+        on_restart: &mut dyn FnMut(RestartState<'_>) -> Result<()>,
+    ) -> Result<EigenResult> {
         let (k, b) = (self.k, self.b);
-        fill_random(self.v.as_mut().subcols_mut(0, b), &mut self.rng);
-        orthonormalize_block(self.v.as_mut().subcols_mut(0, b), 0, &mut self.rng)?;
         let mut verified: Option<Vec<f64>> = None;
+        match resume {
+            Some(r) if self.accepts(&r) => {
+                let cur = r.header.cur;
+                self.v
+                    .as_mut()
+                    .subcols_mut(0, cur + b)
+                    .copy_from(&r.columns);
+                self.reset_h(&r.header.theta);
+                self.cur = cur;
+                self.rng.set_word_pos(r.header.rng_word_pos);
+                self.applications = r.header.applications;
+                self.restarts = r.header.restarts;
+                verified = r.header.verified;
+            }
+            other => {
+                if other.is_some() {
+                    tracing::warn!(
+                        "eigen: the saved Lanczos state is of another problem; starting over"
+                    );
+                }
+                fill_random(self.v.as_mut().subcols_mut(0, b), &mut self.rng);
+                orthonormalize_block(self.v.as_mut().subcols_mut(0, b), 0, &mut self.rng)?;
+            }
+        }
         loop {
             self.expand()?;
             let cur = self.cur;
@@ -431,11 +540,55 @@ impl<'a> Solver<'a> {
                 if passed {
                     verified = Some(theta[..k].to_vec());
                     self.restart_verify(&theta[..k])?;
+                    on_restart(self.state(&theta[..k], &verified))?;
+                    crate::faults::checkpoint("eigen: restart");
                     continue;
                 }
             }
             self.restart_thick(&theta[..self.keep]);
+            on_restart(self.state(&theta[..self.keep], &verified))?;
+            crate::faults::checkpoint("eigen: restart");
         }
+    }
+
+    /// The state right after a restart that left `H = diag(theta)`.
+    fn state(&self, theta: &[f64], verified: &Option<Vec<f64>>) -> RestartState<'_> {
+        RestartState {
+            header: RestartHeader {
+                n: self.v.nrows(),
+                count: self.k,
+                block_size: self.b,
+                basis: self.basis,
+                keep: self.keep,
+                seed: self.seed,
+                tolerance: self.tol,
+                cur: self.cur,
+                theta: theta.to_vec(),
+                rng_word_pos: self.rng.get_word_pos(),
+                verified: verified.clone(),
+                applications: self.applications,
+                restarts: self.restarts,
+            },
+            columns: self.v.as_ref().subcols(0, self.cur + self.b),
+        }
+    }
+
+    /// Whether `r` is a state of this very problem.
+    fn accepts(&self, r: &Resume) -> bool {
+        let h = &r.header;
+        h.n == self.v.nrows()
+            && h.count == self.k
+            && h.block_size == self.b
+            && h.basis == self.basis
+            && h.keep == self.keep
+            && h.seed == self.seed
+            && h.tolerance.to_bits() == self.tol.to_bits()
+            && h.theta.len() == h.cur
+            && h.cur >= self.k.min(self.keep)
+            && h.cur + self.b <= self.basis
+            && r.columns.nrows() == h.n
+            && r.columns.ncols() == h.cur + self.b
+            && h.verified.as_ref().is_none_or(|v| v.len() == self.k)
     }
 
     /// Apply `S` block by block until the Rayleigh–Ritz basis is full.
@@ -586,4 +739,118 @@ fn dense_eigen(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenRe
         converged,
         dense_fallback: true,
     })
+}
+
+#[cfg(test)]
+mod resume_tests {
+    use super::super::operator::CsrOperator;
+    use super::*;
+
+    /// `S` of a random graph of two components (so that the verification cycle runs too).
+    fn operator(n: usize, seed: u64) -> CsrOperator {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let half = n as u32 / 2;
+        let mut t = Vec::new();
+        for i in 0..n as u32 {
+            let (lo, len) = if i < half {
+                (0, half)
+            } else {
+                (half, n as u32 - half)
+            };
+            let ring = lo + (i - lo + 1) % len;
+            t.push((i, ring, 1.0));
+            t.push((ring, i, 1.0));
+            for _ in 0..3 {
+                let j = lo + rng.random_range(0..len);
+                if j != i {
+                    let w: f64 = rng.random();
+                    t.push((i, j, w));
+                    t.push((j, i, w));
+                }
+            }
+        }
+        CsrOperator::from_triplets(n, &t)
+            .unwrap()
+            .normalized()
+            .unwrap()
+    }
+
+    fn same(a: &EigenResult, b: &EigenResult) -> bool {
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let cols = |m: &Mat<f64>| {
+            (0..m.ncols())
+                .flat_map(|j| (0..m.nrows()).map(move |i| m[(i, j)].to_bits()))
+                .collect::<Vec<_>>()
+        };
+        bits(&a.values) == bits(&b.values)
+            && bits(&a.residuals) == bits(&b.residuals)
+            && cols(&a.vectors) == cols(&b.vectors)
+            && (a.applications, a.restarts, a.converged)
+                == (b.applications, b.restarts, b.converged)
+    }
+
+    #[test]
+    fn resuming_from_any_restart_gives_the_uninterrupted_result_bit_for_bit() {
+        let op = operator(400, 3);
+        let params = LanczosParams {
+            count: 10,
+            block_size: 2,
+            tolerance: 1e-9,
+            max_restarts: 100,
+            max_basis: Some(24),
+            seed: 11,
+        };
+        let mut saved = vec![];
+        let full = block_lanczos_resumable(&op, &params, None, &mut |s| {
+            saved.push(Resume {
+                header: s.header,
+                columns: s.columns.to_owned(),
+            });
+            Ok(())
+        })
+        .unwrap();
+        assert!(full.converged);
+        assert!(saved.len() >= 3, "only {} restarts", saved.len());
+        assert!(
+            saved.iter().any(|s| s.header.verified.is_some()),
+            "a verification cycle was saved"
+        );
+        assert!(same(&full, &block_lanczos(&op, &params).unwrap()));
+        for r in saved {
+            let at = r.header.restarts;
+            let mut later = 0;
+            let resumed = block_lanczos_resumable(&op, &params, Some(r), &mut |s| {
+                assert!(s.header.restarts > at);
+                later += 1;
+                Ok(())
+            })
+            .unwrap();
+            assert!(same(&full, &resumed), "resumed from restart {at}");
+            assert_eq!(later, full.restarts - at, "restarts after {at}");
+        }
+    }
+
+    #[test]
+    fn a_state_of_another_problem_is_ignored() {
+        let op = operator(300, 5);
+        let params = LanczosParams {
+            count: 6,
+            block_size: 2,
+            tolerance: 1e-9,
+            max_basis: Some(20),
+            ..Default::default()
+        };
+        let mut first = None;
+        block_lanczos_resumable(&op, &params, None, &mut |s| {
+            first.get_or_insert_with(|| Resume {
+                header: s.header,
+                columns: s.columns.to_owned(),
+            });
+            Ok(())
+        })
+        .unwrap();
+        let other = LanczosParams { seed: 99, ..params };
+        let resumed = block_lanczos_resumable(&op, &other, first, &mut |_| Ok(())).unwrap();
+        assert!(same(&resumed, &block_lanczos(&op, &other).unwrap()));
+    }
 }

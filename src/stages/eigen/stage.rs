@@ -3,23 +3,31 @@
 //! streamed from the chunks on every pass.
 //!
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
-//! eigenvectors over the connected rows, with the degrees and the connected-row map).
+//! eigenvectors over the connected rows, with the degrees and the connected-row map). While
+//! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of the last restart of the
+//! solve for `k = NNNNN` pairs, committed to the manifest at every restart, so that a killed
+//! (or preempted and requeued) run continues from there and ends with the same bytes
+//! (see [`super::lanczos`], "Checkpoints at restarts"). The runner removes these files once the
+//! stage is committed.
 
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
 use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation};
-use super::{block_lanczos, estimate_bytes, BlockOperator, EigenResult, LanczosParams};
+use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
+use super::{estimate_bytes, BlockOperator, EigenResult, LanczosParams};
 use crate::config::{EigenCount, JobConfig};
 use crate::data::blob;
 use crate::error::{Error, Result};
 use crate::pipeline::manifest::fingerprint;
-use crate::pipeline::{Runner, StageOutput};
+use crate::pipeline::{Runner, StageCtx, StageOutput};
 use crate::stages::kernel::stage::KernelArtifacts;
 
 const VECTORS_MAGIC: [u8; 4] = *b"MSEV";
 const VECTORS_VERSION: u16 = 1;
+const RESTART_MAGIC: [u8; 4] = *b"MSLR";
+const RESTART_VERSION: u16 = 1;
 
 /// Eigenpairs over the connected working points, and what is needed to use them.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -70,6 +78,8 @@ pub struct EigenReport {
     pub operator: String,
     /// Whether all residuals reached the tolerance.
     pub converged: bool,
+    /// Restart from which this run continued the solve of an interrupted one (0: none).
+    pub resumed_at_restart: usize,
 }
 
 /// Run (or reuse) the eigen stage.
@@ -100,7 +110,7 @@ pub fn run_stage(
             )
         },
         |ctx| {
-            let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n)?;
+            let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n)?;
             let values = ctx.dir.join("eigenvalues.txt");
             let text: String = spectrum
                 .values
@@ -123,7 +133,12 @@ pub fn run_stage(
     Ok((spectrum, fp))
 }
 
-fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, EigenReport)> {
+fn compute(
+    ctx: &mut StageCtx,
+    cfg: &JobConfig,
+    chunks: &[PathBuf],
+    n: usize,
+) -> Result<(Spectrum, EigenReport)> {
     let norm = Normalisation::compute(chunks, n)?;
     let m = norm.connected.len();
     if m < 2 {
@@ -150,9 +165,10 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
             2 * rayon::current_num_threads(),
         ))
     };
+    let mut resumed_at_restart = 0;
     let result = match cfg.eigen.count {
-        EigenCount::Fixed(k) => solve(op.as_ref(), cfg, k.min(m), budget)?,
-        EigenCount::Auto => solve_auto(op.as_ref(), cfg, m, budget)?,
+        EigenCount::Fixed(k) => solve(ctx, op.as_ref(), cfg, k.min(m), &mut resumed_at_restart)?,
+        EigenCount::Auto => solve_auto(ctx, op.as_ref(), cfg, m, &mut resumed_at_restart)?,
     };
     if !result.converged {
         tracing::warn!(
@@ -178,6 +194,7 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
         restarts: result.restarts,
         operator: if in_memory { "memory" } else { "disk" }.into(),
         converged: result.converged,
+        resumed_at_restart,
     };
     let k = result.values.len();
     let mut vectors = Vec::with_capacity(m * k);
@@ -195,7 +212,16 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
     Ok((spectrum, report))
 }
 
-fn solve(op: &dyn BlockOperator, cfg: &JobConfig, k: usize, budget: u64) -> Result<EigenResult> {
+/// Solve for `k` pairs, continuing from the saved state of an interrupted run if there is one
+/// and saving the state at every restart (`resumed_at` gets the restart resumed from).
+fn solve(
+    ctx: &mut StageCtx,
+    op: &dyn BlockOperator,
+    cfg: &JobConfig,
+    k: usize,
+    resumed_at: &mut usize,
+) -> Result<EigenResult> {
+    let budget = cfg.job.memory_budget.0;
     let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
     let need = estimate_bytes(op.dim(), &params);
     if need > budget / 2 {
@@ -205,21 +231,102 @@ fn solve(op: &dyn BlockOperator, cfg: &JobConfig, k: usize, budget: u64) -> Resu
             available: budget / 2,
         });
     }
-    block_lanczos(op, &params)
+    let path = ctx.dir.join(format!("restart-k{k:05}.bin"));
+    let resume = if ctx.resumable.contains(&path) {
+        match read_restart(&path) {
+            Ok(r) => Some(r),
+            Err(e) => {
+                tracing::warn!("eigen: saved Lanczos state unusable ({e}); starting over");
+                None
+            }
+        }
+    } else {
+        None
+    };
+    if let Some(r) = &resume {
+        *resumed_at = r.header.restarts;
+        tracing::info!(
+            "eigen: continuing the solve for {k} pairs from restart {}",
+            r.header.restarts
+        );
+    }
+    block_lanczos_resumable(op, &params, resume, &mut |state| {
+        write_restart(&path, &state)?;
+        ctx.commit_partial(&path)
+    })
+}
+
+/// The wire form of a [`RestartState`]: the header, then the columns, column after column.
+#[derive(Serialize)]
+struct RestartOut<'a> {
+    header: &'a RestartHeader,
+    columns: Columns<'a>,
+}
+
+/// The same, read back.
+#[derive(Deserialize)]
+struct RestartIn {
+    header: RestartHeader,
+    columns: Vec<f64>,
+}
+
+/// Basis columns serialised as one sequence, streamed (no copy of the basis).
+struct Columns<'a>(faer::MatRef<'a, f64>);
+
+impl Serialize for Columns<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        use serde::ser::SerializeSeq;
+        let m = self.0;
+        let mut seq = s.serialize_seq(Some(m.nrows() * m.ncols()))?;
+        for j in 0..m.ncols() {
+            for i in 0..m.nrows() {
+                seq.serialize_element(&m[(i, j)])?;
+            }
+        }
+        seq.end()
+    }
+}
+
+fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
+    let out = RestartOut {
+        header: &state.header,
+        columns: Columns(state.columns),
+    };
+    blob::write_bincode(path, RESTART_MAGIC, RESTART_VERSION, &out)
+}
+
+fn read_restart(path: &std::path::Path) -> Result<Resume> {
+    let r: RestartIn = blob::read_bincode(path, RESTART_MAGIC, RESTART_VERSION)?;
+    let (n, cols) = (r.header.n, r.header.cur + r.header.block_size);
+    if r.columns.len() != n * cols {
+        return Err(Error::corrupt(
+            path,
+            format!(
+                "{} basis values, the header says {n} × {cols}",
+                r.columns.len()
+            ),
+        ));
+    }
+    let columns = faer::Mat::from_fn(n, cols, |i, j| r.columns[j * n + i]);
+    Ok(Resume {
+        header: r.header,
+        columns,
+    })
 }
 
 /// `eigen.count = "auto"`: grow k (32, 64, …) until `(λ_k/λ_2)^t < eigen.auto_cut`, i.e. the
 /// last eigenvector no longer moves the diffusion distances at the job's `t`.
 fn solve_auto(
+    ctx: &mut StageCtx,
     op: &dyn BlockOperator,
     cfg: &JobConfig,
     m: usize,
-    budget: u64,
+    resumed_at: &mut usize,
 ) -> Result<EigenResult> {
     let t = cfg.diffusion.t;
     let mut k = 32.min(m);
     loop {
-        let r = solve(op, cfg, k, budget)?;
+        let r = solve(ctx, op, cfg, k, resumed_at)?;
         let l2 = r
             .values
             .get(1)
