@@ -31,17 +31,17 @@ const STAGES: [&str; 9] = [
     "reconstruct",
 ];
 
-/// A small demo job with every stage, the kernel in eight blocks: about half a second in the
-/// debug build.
+/// A small demo job with every stage, the kernel in eight blocks, eleven Lanczos restarts:
+/// about 0.4 s of CPU in the debug build.
 fn job(run_dir: &str) -> Vec<String> {
     [
         "job.input=builtin:hand-missing",
-        "ingest.builtin_points=1200",
+        "ingest.builtin_points=800",
         "eigen.count=24",
         "diffusion.sources=[0, 5]",
         "segment.parts=6",
-        "reconstruct.voxel=0.02",
-        "kernel.block_rows=150",
+        "reconstruct.voxel=0.03",
+        "kernel.block_rows=100",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -54,9 +54,16 @@ fn job(run_dir: &str) -> Vec<String> {
 /// Run the job in `dir` into `dir/run_dir`; with `kill_at`, the process kills itself at that
 /// checkpoint. The checkpoint trace is on stderr.
 fn run(dir: &Path, run_dir: &str, kill_at: Option<u64>) -> Output {
+    run_on(dir, run_dir, kill_at, 0)
+}
+
+/// [`run`] on `threads` worker threads (0: one per core). The thread count is not part of
+/// the job's identity: a run may be resumed on another machine.
+fn run_on(dir: &Path, run_dir: &str, kill_at: Option<u64>, threads: usize) -> Output {
     let mut cmd = bin();
     cmd.current_dir(dir)
         .args(job(run_dir))
+        .args(["--set".to_string(), format!("job.threads={threads}")])
         .env("MEDIAL_STREAM_CHECKPOINTS", "1")
         .env_remove("MEDIAL_STREAM_KILL_AT");
     if let Some(k) = kill_at {
@@ -360,7 +367,8 @@ fn killed_at_any_point_and_resumed_gives_the_bytes_of_an_uninterrupted_run() {
                 kills += 1;
             }
         }
-        let o = run(dir.path(), &name, None);
+        // Every other resume runs on one thread (the killed runs use one per core).
+        let o = run_on(dir.path(), &name, None, i % 2);
         assert_finished(&o, &format!("{what}, resumed"));
         assert_same_as(reference, &run_dir, &format!("{what}, resumed"));
         let eigen = &report(&run_dir)["stages"]["eigen"];
