@@ -31,7 +31,7 @@ const STAGES: [&str; 9] = [
     "reconstruct",
 ];
 
-/// A small demo job with every stage, the kernel in eight blocks, eleven Lanczos restarts:
+/// A small demo job with every stage, the kernel in eight blocks, nine Lanczos restarts:
 /// about 0.4 s of CPU in the debug build.
 fn job(run_dir: &str) -> Vec<String> {
     [
