@@ -62,7 +62,7 @@ fn main() {
                 .and_then(|t| t.iter().find(|s| s["stage"] == "reconstruct"))
                 .cloned()
                 .unwrap_or_default();
-            let s = &rec["seconds"];
+            let s = &rec["step_seconds"];
             let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
             println!(
                 "| {n} | {} | {voxel} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.0} |",

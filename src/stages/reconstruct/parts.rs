@@ -92,8 +92,8 @@ pub struct ReconstructReport {
     pub volume: f64,
     /// Surface area.
     pub area: f64,
-    /// Wall seconds per step: parts, padding, dub, isosurface, refine.
-    pub seconds: StepSeconds,
+    /// Wall seconds per step (`*_seconds` keys are history, not results: tests that compare reports skip them).
+    pub step_seconds: StepSeconds,
 }
 
 /// Wall-clock seconds of each step of [`reconstruct_by_parts`].
@@ -442,7 +442,7 @@ pub fn reconstruct_by_parts(
         closed_manifold: edges.is_closed_oriented_manifold(),
         volume: mesh.volume(),
         area: mesh.area(),
-        seconds,
+        step_seconds: seconds,
     };
     Ok((
         PartMesh {
