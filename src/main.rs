@@ -59,6 +59,9 @@ enum Command {
     },
     /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
     Check(JobArgs),
+    /// Print the stage graph with each stage's state in the run directory (done, stale,
+    /// corrupt, partial, not started) and what a run would do. Writes nothing.
+    Plan(JobArgs),
     /// Export a finished run's results for other tools.
     #[command(subcommand)]
     Export(ExportWhat),
@@ -120,7 +123,7 @@ fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let quiet = match &cli.command {
-        Some(Command::Run(j)) | Some(Command::Check(j)) => j.quiet,
+        Some(Command::Run(j)) | Some(Command::Check(j)) | Some(Command::Plan(j)) => j.quiet,
         _ => cli.job.quiet,
     };
     init_logging(quiet);
@@ -128,6 +131,7 @@ fn main() -> ExitCode {
         None => run(&cli.job),
         Some(Command::Run(j)) => run(&j),
         Some(Command::Check(j)) => check(&j),
+        Some(Command::Plan(j)) => plan(&j),
         Some(Command::Info { file }) => info(&file),
         Some(Command::Export(ExportWhat::Kernel { run, output, dub })) => {
             export_kernel(&run, &output, dub.as_deref())
@@ -219,6 +223,12 @@ fn distance(
 fn check(j: &JobArgs) -> anyhow::Result<()> {
     let (cfg, _) = load(j)?;
     print!("{}", toml::to_string(&cfg)?);
+    Ok(())
+}
+
+fn plan(j: &JobArgs) -> anyhow::Result<()> {
+    let (cfg, source) = load(j)?;
+    print!("{}", pipeline::graph::plan(&cfg, &source)?.render());
     Ok(())
 }
 

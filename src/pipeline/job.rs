@@ -1,14 +1,11 @@
-//! The job's stage graph, declared in one place: which stage reads what, in which directory
-//! it writes, and what goes into its fingerprint.
-//!
-//! ```text
-//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► …
-//! ```
+//! Running a job: every stage of the graph ([`super::graph::STAGES`]) in order, each with
+//! the fingerprint [`super::graph::fingerprints`] gives it, through [`Runner::stage`].
 
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use super::graph::{self, Fingerprints, STAGE_DATA_VERSION};
 use super::manifest::{fingerprint, hash_file};
 use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
@@ -26,8 +23,6 @@ const WORKING_MAGIC: [u8; 4] = *b"MSWS";
 const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
 /// Side of each of the three views of a preview picture.
 const PREVIEW_PIXELS: u32 = 360;
-/// Version of those blobs' content; part of every fingerprint.
-const STAGE_DATA_VERSION: u16 = 1;
 
 /// What a finished run tells the user.
 #[derive(Debug, Serialize)]
@@ -94,21 +89,16 @@ pub fn run(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSum
 fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSummary> {
     let input_path = cfg.input_path(source);
     let input_fp = input_fingerprint(cfg, source)?;
+    let fps = graph::fingerprints(cfg, &input_fp);
     let mut runner = Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, opts)?;
     let mut outputs = vec![];
 
     // 01-ingest
     let seed = cfg.job.seed;
-    let fp_ingest = fingerprint(
+    let ing: ingest::Ingested = stage(
+        &mut runner,
+        &fps,
         "ingest",
-        &(&cfg.ingest, &input_fp, seed),
-        &[STAGE_DATA_VERSION as u32],
-        &[],
-    );
-    let ing: ingest::Ingested = runner.stage(
-        "ingest",
-        "01-ingest",
-        &fp_ingest,
         |run, _| load_ingested(run),
         |ctx| {
             let (ing, report) =
@@ -126,16 +116,10 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     )?;
 
     // 02-normals
-    let fp_normals = fingerprint(
+    let points: PointSet = stage(
+        &mut runner,
+        &fps,
         "normals",
-        &cfg.normals,
-        &[STAGE_DATA_VERSION as u32],
-        &[&fp_ingest],
-    );
-    let points: PointSet = runner.stage(
-        "normals",
-        "02-normals",
-        &fp_normals,
         |run, _| {
             Ok(PointSet {
                 normals: Some(load_normals(run)?),
@@ -169,16 +153,10 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     )?;
 
     // 03-sample
-    let fp_sample = fingerprint(
+    let working: sample::WorkingSet = stage(
+        &mut runner,
+        &fps,
         "sample",
-        &(&cfg.sample, seed),
-        &[STAGE_DATA_VERSION as u32],
-        &[&fp_normals],
-    );
-    let working: sample::WorkingSet = runner.stage(
-        "sample",
-        "03-sample",
-        &fp_sample,
         |run, _| load_working_set(run),
         |ctx| {
             let ws = sample::run(&cfg.sample, &points.positions, seed);
@@ -203,25 +181,21 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     let work_points = points.select(&working.indices);
 
     // 04-kernel
-    let kernel_out = kernel::stage::run_stage(&mut runner, cfg, &work_points, &fp_sample)?;
+    let kernel_out = kernel::stage::run_stage(&mut runner, cfg, &work_points, fps.get("sample"))?;
+    debug_assert_eq!(kernel_out.fingerprint, fps.get("kernel"));
     outputs.extend(kernel_out.outputs.iter().cloned());
 
     // 05-eigen
     let (spectrum, fp_eigen) = eigen::stage::run_stage(&mut runner, cfg, &kernel_out)?;
+    debug_assert_eq!(fp_eigen, fps.get("eigen"));
     outputs.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
 
     // 06-diffusion
     let sources = resolve_sources(cfg, &points)?;
-    let fp_diffusion = fingerprint(
+    let map: diffusion::DiffusionMap = stage(
+        &mut runner,
+        &fps,
         "diffusion",
-        &(&cfg.diffusion.t, &sources),
-        &[diffusion::MAP_FORMAT_VERSION, STAGE_DATA_VERSION as u32],
-        &[&fp_eigen],
-    );
-    let map: diffusion::DiffusionMap = runner.stage(
-        "diffusion",
-        "06-diffusion",
-        &fp_diffusion,
         |run, _| diffusion::DiffusionMap::read(&run.join("06-diffusion/map.f64")),
         |ctx| {
             let map = diffusion::DiffusionMap::build(
@@ -237,9 +211,18 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
             let mut files = vec![f];
             for &s in &sources {
                 let d = map.distances_from(working.assign[s] as usize);
-                let full: Vec<f32> = diffusion::carry_back(&d, &working.assign).iter().map(|&v| v as f32).collect();
+                let full: Vec<f32> = diffusion::carry_back(&d, &working.assign)
+                    .iter()
+                    .map(|&v| v as f32)
+                    .collect();
                 let ply = ctx.dir.join(format!("distance-{s}.ply"));
-                write_full_ply(&ply, &points, vec![("scalar_distance", &full)], vec![], None)?;
+                write_full_ply(
+                    &ply,
+                    &points,
+                    vec![("scalar_distance", &full)],
+                    vec![],
+                    None,
+                )?;
                 files.push(ply);
             }
             if let Some(&first) = sources.first() {
@@ -273,17 +256,11 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     }
 
     // 07-segment
-    let fp_segment = fingerprint(
-        "segment",
-        &(&cfg.segment, seed),
-        &[STAGE_DATA_VERSION as u32],
-        &[&fp_diffusion],
-    );
     let truth = ing.truth.clone();
-    let labels: segment::Clustering = runner.stage(
+    let labels: segment::Clustering = stage(
+        &mut runner,
+        &fps,
         "segment",
-        "07-segment",
-        &fp_segment,
         |run, _| {
             blob::read_bincode(
                 &run.join("07-segment/labels.bin"),
@@ -353,28 +330,34 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     outputs.push(("pictures: segments".into(), "07-segment/preview.png".into()));
 
     // 08-dub
-    let fp_dub = fingerprint("dub", &cfg.dub, &[STAGE_DATA_VERSION as u32], &[&fp_eigen]);
-    runner.stage(
+    stage(
+        &mut runner,
+        &fps,
         "dub",
-        "08-dub",
-        &fp_dub,
         |_, _| Ok(()),
         |ctx| {
             let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
             let balls = dub::diffuse_balls(&matrix, &kernel_out.balls, cfg.dub.t)?;
             let kept: Vec<(crate::data::Vec3, f64)> = balls.iter().flatten().cloned().collect();
-            let centres: Vec<_> =
-                kept.iter().map(|(c, _)| crate::data::point_set::add(*c, points.origin)).collect();
+            let centres: Vec<_> = kept
+                .iter()
+                .map(|(c, _)| crate::data::point_set::add(*c, points.origin))
+                .collect();
             let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
             let ply = ctx.dir.join("balls.ply");
             let mut data = PlyData::new(&centres);
             data.double = needs_double(&points);
             data.scalars.push(("radius", &radii));
-            data.comments.push(format!("medial-stream union of balls, DUB t = {}", cfg.dub.t));
+            data.comments.push(format!(
+                "medial-stream union of balls, DUB t = {}",
+                cfg.dub.t
+            ));
             write_ply(&ply, &data)?;
             let mut files = vec![ply];
             if !cfg.dub.medialize.is_empty() {
-                files.push(medialize(ctx, cfg, &ing, &points, &working, &matrix, &spectrum)?);
+                files.push(medialize(
+                    ctx, cfg, &ing, &points, &working, &matrix, &spectrum,
+                )?);
             }
             let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len(), "medialized": cfg.dub.medialize});
             Ok(((), StageOutput { files, report }))
@@ -386,6 +369,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     ));
 
     // 09-reconstruct
+    let (fp_dub, fp_segment) = (fps.get("dub"), fps.get("segment"));
     if cfg.reconstruct.enabled {
         let fp_rec = fingerprint(
             "reconstruct",
@@ -393,6 +377,7 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
             &[STAGE_DATA_VERSION as u32],
             &[&fp_dub, &fp_segment],
         );
+        debug_assert_eq!(fp_rec, fps.get("reconstruct"));
         runner.stage(
             "reconstruct",
             "09-reconstruct",
@@ -461,6 +446,18 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
     };
     write_report(&runner, &summary)?;
     Ok(summary)
+}
+
+/// [`Runner::stage`] for stage `name` of the graph, in its directory, with its fingerprint.
+fn stage<T>(
+    runner: &mut Runner,
+    fps: &Fingerprints,
+    name: &str,
+    reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
+    compute: impl FnOnce(&mut super::StageCtx) -> Result<(T, StageOutput)>,
+) -> Result<T> {
+    let dir = graph::spec(name).dir;
+    runner.stage(name, dir, fps.get(name), reuse, compute)
 }
 
 /// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.

@@ -10,6 +10,7 @@
 //! The run directory is guarded: one made from another input refuses to run (unless
 //! `--force`), and a non-empty directory that is not a run directory is never written into.
 
+pub mod graph;
 pub mod inspect;
 pub mod job;
 pub mod manifest;

@@ -91,3 +91,93 @@ fn help_documents_every_flag() {
         assert!(s.contains(flag), "--help lacks {flag}:\n{s}");
     }
 }
+
+/// A small job for the plan and progress tests (no mesh: it is the slow part).
+const PLAN_JOB: &[&str] = &[
+    "--set",
+    "job.input=builtin:hand-missing",
+    "--set",
+    "ingest.builtin_points=1200",
+    "--set",
+    "eigen.count=24",
+    "--set",
+    "reconstruct.enabled=false",
+];
+
+fn with<'a>(base: &[&'a str], extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = base.to_vec();
+    v.extend_from_slice(extra);
+    v
+}
+
+/// `plan`'s status word per stage name.
+fn plan_status(dir: &Path, extra: &[&str]) -> Vec<(String, String)> {
+    let o = run_in(dir, &with(&with(&["plan"], PLAN_JOB), extra));
+    assert!(o.status.success(), "plan failed: {}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    out.lines()
+        .filter_map(|l| {
+            let w: Vec<&str> = l.split_whitespace().collect();
+            let dir = w.first()?;
+            let stage = dir.strip_prefix(|c: char| c.is_ascii_digit())?;
+            let stage = stage
+                .strip_prefix(|c: char| c.is_ascii_digit())?
+                .strip_prefix('-')?;
+            Some((stage.to_string(), w.get(2)?.to_string()))
+        })
+        .collect()
+}
+
+fn status_of<'a>(plan: &'a [(String, String)], stage: &str) -> &'a str {
+    &plan
+        .iter()
+        .find(|(s, _)| s == stage)
+        .unwrap_or_else(|| panic!("no {stage} in plan {plan:?}"))
+        .1
+}
+
+#[test]
+fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = plan_status(dir.path(), &[]);
+    assert_eq!(fresh.len(), 9, "{fresh:?}");
+    for (s, st) in &fresh {
+        let want = if s == "reconstruct" {
+            "disabled"
+        } else {
+            "not-started"
+        };
+        assert_eq!(st, want, "{s}");
+    }
+    assert!(!dir.path().join("run").exists(), "plan writes nothing");
+
+    let o = run_in(dir.path(), &with(PLAN_JOB, &["--quiet"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (s, st) in &plan_status(dir.path(), &[]) {
+        let want = if s == "reconstruct" {
+            "disabled"
+        } else {
+            "done"
+        };
+        assert_eq!(st, want, "{s}");
+    }
+
+    let changed = plan_status(dir.path(), &["--set", "kernel.sigma_t=0.6"]);
+    for s in ["ingest", "normals", "sample"] {
+        assert_eq!(status_of(&changed, s), "done", "{s}");
+    }
+    for s in ["kernel", "eigen", "diffusion", "segment", "dub"] {
+        assert_eq!(status_of(&changed, s), "stale", "{s}");
+    }
+
+    // A damaged output is found, and only its stage is redone.
+    let values = dir.path().join("run/05-eigen/eigenvalues.txt");
+    let mut bytes = std::fs::read(&values).unwrap();
+    bytes[3] ^= 1;
+    std::fs::write(&values, bytes).unwrap();
+    let damaged = plan_status(dir.path(), &[]);
+    assert_eq!(status_of(&damaged, "eigen"), "corrupt");
+    for s in ["kernel", "diffusion", "dub"] {
+        assert_eq!(status_of(&damaged, s), "done", "{s}");
+    }
+}

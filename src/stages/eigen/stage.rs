@@ -72,6 +72,16 @@ pub struct EigenReport {
     pub converged: bool,
 }
 
+/// The eigen stage's fingerprint, from the job and the `kernel` stage's fingerprint.
+pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
+    fingerprint(
+        "eigen",
+        &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
+        &[VECTORS_VERSION as u32],
+        &[kernel_fingerprint],
+    )
+}
+
 /// Run (or reuse) the eigen stage.
 ///
 /// # Errors
@@ -82,12 +92,7 @@ pub fn run_stage(
     cfg: &JobConfig,
     kernel: &KernelArtifacts,
 ) -> Result<(Spectrum, String)> {
-    let fp = fingerprint(
-        "eigen",
-        &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
-        &[VECTORS_VERSION as u32],
-        &[&kernel.fingerprint],
-    );
+    let fp = stage_fingerprint(cfg, &kernel.fingerprint);
     let spectrum = runner.stage(
         "eigen",
         "05-eigen",

@@ -96,6 +96,33 @@ pub fn block_rows_for(budget_bytes: u64, n: usize) -> usize {
     rows.clamp(64, 8192).min(n.max(1))
 }
 
+/// Rows per block for the job: `kernel.block_rows`, or derived from the budget for the
+/// largest working set the job can have (`sample.size`), so that it follows from the job
+/// alone; the stage uses at most the working-set size of rows.
+pub fn planned_block_rows(cfg: &JobConfig) -> usize {
+    if cfg.kernel.block_rows > 0 {
+        cfg.kernel.block_rows
+    } else {
+        block_rows_for(cfg.job.memory_budget.0, cfg.sample.size.max(1))
+    }
+}
+
+/// The kernel stage's fingerprint, from the job and the `sample` stage's fingerprint.
+///
+/// The block size changes chunk boundaries, not the kernel: it is part of the fingerprint
+/// because the chunk files differ.
+pub fn stage_fingerprint(cfg: &JobConfig, upstream: &str) -> String {
+    fingerprint(
+        "kernel",
+        &(&cfg.kernel, planned_block_rows(cfg)),
+        &[
+            crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
+            SIDE_VERSION as u32,
+        ],
+        &[upstream],
+    )
+}
+
 enum Engine<'a> {
     Medial(KernelEngine<'a>),
     Heat(HeatEngine<'a>),
@@ -121,22 +148,8 @@ pub fn run_stage(
     upstream: &str,
 ) -> Result<KernelArtifacts> {
     let n = points.len();
-    let block_rows = if cfg.kernel.block_rows > 0 {
-        cfg.kernel.block_rows.min(n)
-    } else {
-        block_rows_for(cfg.job.memory_budget.0, n)
-    };
-    // The block size changes chunk boundaries, not the kernel: it is part of the
-    // fingerprint because the chunk files differ.
-    let fp = fingerprint(
-        "kernel",
-        &(&cfg.kernel, block_rows),
-        &[
-            crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
-            SIDE_VERSION as u32,
-        ],
-        &[upstream],
-    );
+    let block_rows = planned_block_rows(cfg).min(n).max(1);
+    let fp = stage_fingerprint(cfg, upstream);
     let origin = points.origin;
     let artifacts = runner.stage(
         "kernel",

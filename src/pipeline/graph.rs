@@ -1,0 +1,486 @@
+//! The stage graph, declared once: every stage's name, directory, upstream stages and what it
+//! produces ([`STAGES`]), and its fingerprint ([`fingerprints`]). The runner
+//! ([`super::job`]) and `medial-stream plan` ([`plan`]) both read it.
+//!
+//! ```text
+//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─┬─► 06-diffusion ─► 07-segment ─┐
+//!                                                                └─► 08-dub ─────────────────────┴─► 09-reconstruct
+//! ```
+//!
+//! A fingerprint is a hash of the stage's own parameters, the format versions it writes and
+//! its upstream stages' fingerprints (DESIGN §3), so it depends on the job and on the input's
+//! fingerprint only, never on data computed by a stage: a plan can compute every fingerprint
+//! without running anything, and changing a parameter changes the fingerprints of exactly
+//! that stage and its descendants.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::manifest::{self, fingerprint, Manifest, StageEntry, MANIFEST_FILE};
+use crate::config::{JobConfig, Source};
+use crate::error::Result;
+use crate::stages::{diffusion, eigen, kernel};
+
+/// Version of the stage blobs `job` writes (cloud, normals, working set, labels); part of
+/// their stages' fingerprints.
+pub const STAGE_DATA_VERSION: u16 = 1;
+
+/// One stage of the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StageSpec {
+    /// The stage's name: its `[table]` in the job file, its module, its manifest key.
+    pub name: &'static str,
+    /// Its directory inside the run directory, `NN-name`.
+    pub dir: &'static str,
+    /// The stages whose fingerprints its fingerprint includes (what it reads directly; what
+    /// they read comes with their fingerprints).
+    pub upstream: &'static [&'static str],
+    /// What it produces, for people.
+    pub produces: &'static str,
+    /// True when an interrupted run keeps its committed parts (the kernel, per row block).
+    pub resumable: bool,
+}
+
+/// The stage graph, in run order (every stage after its upstream stages).
+pub const STAGES: &[StageSpec] = &[
+    StageSpec {
+        name: "ingest",
+        dir: "01-ingest",
+        upstream: &[],
+        produces: "the validated, recentred cloud",
+        resumable: false,
+    },
+    StageSpec {
+        name: "normals",
+        dir: "02-normals",
+        upstream: &["ingest"],
+        produces: "oriented normals",
+        resumable: false,
+    },
+    StageSpec {
+        name: "sample",
+        dir: "03-sample",
+        upstream: &["normals"],
+        produces: "the working set and the carry-back map",
+        resumable: false,
+    },
+    StageSpec {
+        name: "kernel",
+        dir: "04-kernel",
+        upstream: &["sample"],
+        produces: "kernel chunks and initial DUB balls",
+        resumable: true,
+    },
+    StageSpec {
+        name: "eigen",
+        dir: "05-eigen",
+        upstream: &["kernel"],
+        produces: "eigenpairs of the normalised kernel",
+        resumable: false,
+    },
+    StageSpec {
+        name: "diffusion",
+        dir: "06-diffusion",
+        upstream: &["eigen"],
+        produces: "the diffusion map and distance fields",
+        resumable: false,
+    },
+    StageSpec {
+        name: "segment",
+        dir: "07-segment",
+        upstream: &["diffusion"],
+        produces: "volumetric parts",
+        resumable: false,
+    },
+    StageSpec {
+        name: "dub",
+        dir: "08-dub",
+        upstream: &["eigen"],
+        produces: "the diffused union of balls",
+        resumable: false,
+    },
+    StageSpec {
+        name: "reconstruct",
+        dir: "09-reconstruct",
+        upstream: &["dub", "segment"],
+        produces: "the reconstructed mesh",
+        resumable: false,
+    },
+];
+
+/// The spec of stage `name`.
+///
+/// # Panics
+/// When `name` is not a stage of [`STAGES`] (a programming error).
+pub fn spec(name: &str) -> &'static StageSpec {
+    STAGES
+        .iter()
+        .find(|s| s.name == name)
+        .unwrap_or_else(|| panic!("`{name}` is not a stage of the graph"))
+}
+
+/// Every stage's fingerprint for one job.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Fingerprints(BTreeMap<&'static str, String>);
+
+impl Fingerprints {
+    /// The fingerprint of stage `name`.
+    ///
+    /// # Panics
+    /// When `name` is not a stage of [`STAGES`].
+    pub fn get(&self, name: &str) -> &str {
+        self.0
+            .get(name)
+            .unwrap_or_else(|| panic!("`{name}` is not a stage of the graph"))
+    }
+}
+
+/// Every stage's fingerprint, from the job and the input's fingerprint alone.
+pub fn fingerprints(cfg: &JobConfig, input_fingerprint: &str) -> Fingerprints {
+    let mut fps = Fingerprints::default();
+    for s in STAGES {
+        let up: Vec<&str> = s.upstream.iter().map(|u| fps.get(u)).collect();
+        let fp = own_fingerprint(s.name, cfg, input_fingerprint, &up);
+        fps.0.insert(s.name, fp);
+    }
+    fps
+}
+
+/// One stage's fingerprint from its parameters and its upstream fingerprints (in the order
+/// of [`StageSpec::upstream`]).
+fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> String {
+    let v = [STAGE_DATA_VERSION as u32];
+    let seed = cfg.job.seed;
+    match name {
+        "ingest" => fingerprint(name, &(&cfg.ingest, input_fp, seed), &v, up),
+        "normals" => fingerprint(name, &cfg.normals, &v, up),
+        "sample" => fingerprint(name, &(&cfg.sample, seed), &v, up),
+        "kernel" => kernel::stage::stage_fingerprint(cfg, up[0]),
+        "eigen" => eigen::stage::stage_fingerprint(cfg, up[0]),
+        "diffusion" => fingerprint(
+            name,
+            &cfg.diffusion,
+            &[diffusion::MAP_FORMAT_VERSION, STAGE_DATA_VERSION as u32],
+            up,
+        ),
+        "segment" => fingerprint(name, &(&cfg.segment, seed), &v, up),
+        "dub" => fingerprint(name, &cfg.dub, &v, up),
+        "reconstruct" => fingerprint(name, &cfg.reconstruct, &v, up),
+        other => panic!("no fingerprint rule for stage `{other}`"),
+    }
+}
+
+/// A stage's state in a run directory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Status {
+    /// Complete, same fingerprint, every output verifies: a run reuses it.
+    Done,
+    /// Recorded with another fingerprint: its parameters or an upstream stage's changed.
+    Stale,
+    /// Complete and current, but an output is missing or damaged (the reason says which).
+    Corrupt(String),
+    /// An interrupted resumable stage with the current fingerprint: `kept` parts verify (of
+    /// `total` when known).
+    Partial {
+        /// Parts that verify and will be kept.
+        kept: usize,
+        /// All parts, when the plan can tell.
+        total: Option<usize>,
+    },
+    /// No trace in the manifest.
+    NotStarted,
+    /// Switched off by the job (`reconstruct.enabled = false`).
+    Disabled,
+}
+
+impl Status {
+    /// One word for the status column.
+    pub fn word(&self) -> &'static str {
+        match self {
+            Status::Done => "done",
+            Status::Stale => "stale",
+            Status::Corrupt(_) => "corrupt",
+            Status::Partial { .. } => "partial",
+            Status::NotStarted => "not-started",
+            Status::Disabled => "disabled",
+        }
+    }
+
+    /// What a run would do with a stage in this state.
+    pub fn action(&self) -> String {
+        match self {
+            Status::Done => "reuse".into(),
+            Status::Stale => "rerun (parameters changed)".into(),
+            Status::Corrupt(why) => format!("redo ({why})"),
+            Status::Partial { kept, total } => match total {
+                Some(t) => format!("resume ({kept} of {t} blocks kept)"),
+                None => format!("resume ({kept} blocks kept)"),
+            },
+            Status::NotStarted => "run".into(),
+            Status::Disabled => "skip".into(),
+        }
+    }
+}
+
+/// One stage of a [`Plan`].
+#[derive(Debug, Clone)]
+pub struct PlannedStage {
+    /// The stage.
+    pub spec: &'static StageSpec,
+    /// Its fingerprint for this job.
+    pub fingerprint: String,
+    /// Its state in the run directory.
+    pub status: Status,
+}
+
+/// What a run of a job would do in its run directory.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// Why a run would refuse to start (another input; not a run directory), if it would.
+    pub refusal: Option<String>,
+    /// Every stage, in run order.
+    pub stages: Vec<PlannedStage>,
+}
+
+/// The plan of a job: every stage with its state in the run directory. Reads only; writes
+/// nothing.
+///
+/// # Errors
+/// [`crate::Error::Io`] reading the input or the run directory; a manifest that does not parse.
+pub fn plan(cfg: &JobConfig, source: &Source) -> Result<Plan> {
+    let run_dir = cfg.job.run_dir.clone();
+    let input_fp = super::job::input_fingerprint(cfg, source)?;
+    let fps = fingerprints(cfg, &input_fp);
+    let mut refusal = None;
+    let manifest = match Manifest::load(&run_dir)? {
+        Some(m) if m.input_fingerprint == input_fp => Some(m),
+        Some(m) => {
+            refusal = Some(format!(
+                "the run directory was made from input `{}`, not `{}`: a run refuses \
+                 (--force starts over and runs every stage)",
+                m.input, cfg.job.input
+            ));
+            None
+        }
+        None => {
+            if has_entries(&run_dir) {
+                refusal = Some(format!(
+                    "{} exists, is not empty and has no {MANIFEST_FILE}: a run refuses to \
+                     write into it",
+                    run_dir.display()
+                ));
+            }
+            None
+        }
+    };
+    let stages = STAGES
+        .iter()
+        .map(|s| {
+            let fp = fps.get(s.name).to_string();
+            let status = if s.name == "reconstruct" && !cfg.reconstruct.enabled {
+                Status::Disabled
+            } else {
+                match manifest.as_ref().and_then(|m| m.stages.get(s.name)) {
+                    None => Status::NotStarted,
+                    Some(e) => status_of(&run_dir, cfg, manifest.as_ref(), s, e, &fp),
+                }
+            };
+            PlannedStage {
+                spec: s,
+                fingerprint: fp,
+                status,
+            }
+        })
+        .collect();
+    Ok(Plan {
+        run_dir,
+        refusal,
+        stages,
+    })
+}
+
+fn status_of(
+    run_dir: &Path,
+    cfg: &JobConfig,
+    manifest: Option<&Manifest>,
+    spec: &StageSpec,
+    e: &StageEntry,
+    fp: &str,
+) -> Status {
+    if e.fingerprint != fp {
+        return Status::Stale;
+    }
+    if !e.complete {
+        let good: Vec<&str> = e
+            .outputs
+            .iter()
+            .filter(|a| manifest::verify_artifact(run_dir, a).is_ok())
+            .map(|a| a.path.as_str())
+            .collect();
+        let (kept, total) = if spec.name == "kernel" {
+            kernel_blocks(cfg, manifest, &good)
+        } else {
+            (good.len(), None)
+        };
+        return Status::Partial { kept, total };
+    }
+    match e
+        .outputs
+        .iter()
+        .find_map(|a| manifest::verify_artifact(run_dir, a).err())
+    {
+        None => Status::Done,
+        Some(err) => Status::Corrupt(err.to_string()),
+    }
+}
+
+/// Kernel blocks of an interrupted run that a resumed run keeps (both the upper chunk and
+/// its side file verify), and the number of blocks when the working set is known.
+fn kernel_blocks(
+    cfg: &JobConfig,
+    manifest: Option<&Manifest>,
+    good: &[&str],
+) -> (usize, Option<usize>) {
+    let kept = good
+        .iter()
+        .filter_map(|p| p.strip_prefix("04-kernel/upper/upper-"))
+        .filter_map(|rest| rest.strip_suffix(".msch"))
+        .filter(|b| good.contains(&format!("04-kernel/upper/side-{b}.bin").as_str()))
+        .count();
+    let n = manifest
+        .and_then(|m| m.stages.get("sample"))
+        .and_then(|s| s.report.get("working_points"))
+        .and_then(|v| v.as_u64())
+        .map(|n| n as usize);
+    let total = n.map(|n| {
+        let rows = kernel::stage::planned_block_rows(cfg).min(n).max(1);
+        n.div_ceil(rows)
+    });
+    (kept, total)
+}
+
+fn has_entries(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|mut it| it.next().is_some())
+}
+
+impl Plan {
+    /// The plan as text: the graph in run order, each stage with its upstream stages, its
+    /// status and what a run would do, then a one-line summary.
+    pub fn render(&self) -> String {
+        let mut s = format!("run directory: {}\n", self.run_dir.display());
+        if let Some(r) = &self.refusal {
+            s += &format!("note: {r}\n");
+        }
+        s += &format!(
+            "  {:<16} {:<18} {:<12} {:<34} {}\n",
+            "stage", "reads", "status", "a run would", "produces"
+        );
+        for p in &self.stages {
+            let reads = if p.spec.upstream.is_empty() {
+                "(input)".to_string()
+            } else {
+                p.spec.upstream.join(",")
+            };
+            s += &format!(
+                "  {:<16} {:<18} {:<12} {:<34} {}\n",
+                p.spec.dir,
+                reads,
+                p.status.word(),
+                p.status.action(),
+                p.spec.produces
+            );
+        }
+        let (reuse, run): (Vec<_>, Vec<_>) = self
+            .stages
+            .iter()
+            .filter(|p| p.status != Status::Disabled)
+            .partition(|p| p.status == Status::Done);
+        let names =
+            |v: &[&PlannedStage]| v.iter().map(|p| p.spec.name).collect::<Vec<_>>().join(", ");
+        s += &match (reuse.is_empty(), run.is_empty()) {
+            (_, true) => "a run would reuse every stage: nothing to do\n".to_string(),
+            (true, false) => format!("a run would run every stage: {}\n", names(&run)),
+            (false, false) => format!(
+                "a run would reuse {} and run {}\n",
+                names(&reuse),
+                names(&run)
+            ),
+        };
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn graph_is_in_run_order_with_numbered_directories() {
+        for (i, s) in STAGES.iter().enumerate() {
+            assert_eq!(s.dir, format!("{:02}-{}", i + 1, s.name));
+            for u in s.upstream {
+                let j = STAGES.iter().position(|t| t.name == *u).expect("known");
+                assert!(j < i, "{} reads {u}, which comes later", s.name);
+            }
+        }
+    }
+
+    fn cfg(sets: &[&str]) -> JobConfig {
+        let mut v = vec!["job.input=builtin:torus".to_string()];
+        v.extend(sets.iter().map(|s| s.to_string()));
+        JobConfig::load(None, &v).unwrap().0
+    }
+
+    /// Stages whose fingerprint differs between two jobs.
+    fn changed(a: &JobConfig, b: &JobConfig) -> Vec<&'static str> {
+        let (fa, fb) = (fingerprints(a, "x"), fingerprints(b, "x"));
+        STAGES
+            .iter()
+            .map(|s| s.name)
+            .filter(|n| fa.get(n) != fb.get(n))
+            .collect()
+    }
+
+    /// Every stage that reaches `from` through upstream links, `from` included.
+    fn descendants(from: &str) -> Vec<&'static str> {
+        let mut out: Vec<&'static str> = vec![];
+        for s in STAGES {
+            if s.name == from || s.upstream.iter().any(|u| out.contains(u)) {
+                out.push(s.name);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_parameter_change_moves_exactly_its_stage_and_descendants() {
+        let base = cfg(&[]);
+        for (set, stage) in [
+            ("ingest.builtin_points=500", "ingest"),
+            ("normals.knn=12", "normals"),
+            ("sample.prebin_above=10", "sample"),
+            ("kernel.sigma_e=1.5", "kernel"),
+            ("eigen.count=20", "eigen"),
+            ("diffusion.sources=[3]", "diffusion"),
+            ("segment.parts=3", "segment"),
+            ("dub.t=2", "dub"),
+            ("reconstruct.voxel=0.01", "reconstruct"),
+        ] {
+            assert_eq!(changed(&base, &cfg(&[set])), descendants(stage), "{set}");
+        }
+        // Options that do not change results move nothing.
+        assert!(changed(&base, &cfg(&["job.threads=1"])).is_empty());
+        assert!(changed(&base, &cfg(&["job.run_dir=elsewhere"])).is_empty());
+        // The seed feeds every random choice.
+        assert_eq!(changed(&base, &cfg(&["job.seed=9"])), descendants("ingest"));
+    }
+
+    #[test]
+    fn input_fingerprint_moves_everything() {
+        let c = cfg(&[]);
+        let (a, b) = (fingerprints(&c, "x"), fingerprints(&c, "y"));
+        assert!(STAGES.iter().all(|s| a.get(s.name) != b.get(s.name)));
+    }
+}
