@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use medial_stream::config::JobConfig;
+use medial_stream::pipeline::progress::{self, Display, Progress};
 use medial_stream::pipeline::{self, inspect, RunOptions};
 use medial_stream::Error;
 
@@ -46,6 +47,10 @@ struct JobArgs {
     /// Print nothing but errors.
     #[arg(short, long)]
     quiet: bool,
+    /// Also write the stages' progress to FILE as JSON lines (start, progress and finish
+    /// events with counts and elapsed seconds).
+    #[arg(long, value_name = "FILE")]
+    progress: Option<PathBuf>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -163,7 +168,7 @@ fn init_logging(quiet: bool) {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(progress::stderr)
         .with_target(false)
         .init();
 }
@@ -184,7 +189,15 @@ fn run(j: &JobArgs) -> anyhow::Result<()> {
         force: j.force,
         quiet: j.quiet,
     };
-    let summary = pipeline::job::run(&cfg, &source, &opts)?;
+    let display = if j.quiet {
+        Display::Silent
+    } else if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        Display::Bars
+    } else {
+        Display::Log
+    };
+    let progress = Progress::new(display, j.progress.as_deref())?;
+    let summary = pipeline::job::run_reporting(&cfg, &source, &opts, &progress)?;
     if !j.quiet {
         println!("{}", summary.render());
     }

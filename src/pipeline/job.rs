@@ -7,6 +7,7 @@ use serde::Serialize;
 
 use super::graph::{self, Fingerprints, STAGE_DATA_VERSION};
 use super::manifest::{fingerprint, hash_file};
+use super::progress::Progress;
 use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
 use crate::data::blob;
@@ -79,18 +80,37 @@ pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
 /// # Errors
 /// The first stage error.
 pub fn run(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSummary> {
+    run_reporting(cfg, source, opts, &Progress::default())
+}
+
+/// Run the whole job, reporting the stages' progress to `progress`.
+///
+/// # Errors
+/// The first stage error.
+pub fn run_reporting(
+    cfg: &JobConfig,
+    source: &Source,
+    opts: &RunOptions,
+    progress: &Progress,
+) -> Result<RunSummary> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(cfg.job.threads)
         .build()
         .map_err(|e| Error::config("job.threads", e.to_string()))?;
-    pool.install(|| run_in_pool(cfg, source, opts))
+    pool.install(|| run_in_pool(cfg, source, opts, progress))
 }
 
-fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<RunSummary> {
+fn run_in_pool(
+    cfg: &JobConfig,
+    source: &Source,
+    opts: &RunOptions,
+    progress: &Progress,
+) -> Result<RunSummary> {
     let input_path = cfg.input_path(source);
     let input_fp = input_fingerprint(cfg, source)?;
     let fps = graph::fingerprints(cfg, &input_fp);
     let mut runner = Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, opts)?;
+    runner.set_progress(progress.clone());
     let mut outputs = vec![];
 
     // 01-ingest

@@ -14,6 +14,7 @@ pub mod graph;
 pub mod inspect;
 pub mod job;
 pub mod manifest;
+pub mod progress;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -113,6 +114,7 @@ pub struct Runner {
     /// Per-stage timings, in run order.
     pub timings: Vec<StageTiming>,
     quiet: bool,
+    progress: progress::Progress,
 }
 
 impl Runner {
@@ -170,12 +172,18 @@ impl Runner {
             manifest,
             timings: vec![],
             quiet: opts.quiet,
+            progress: progress::Progress::default(),
         })
     }
 
     /// The run directory.
     pub fn run_dir(&self) -> &Path {
         &self.run_dir
+    }
+
+    /// Report the stages' progress to `progress` (by default nothing is reported).
+    pub fn set_progress(&mut self, progress: progress::Progress) {
+        self.progress = progress;
     }
 
     /// The manifest as it stands.
@@ -199,11 +207,13 @@ impl Runner {
         compute: impl FnOnce(&mut StageCtx) -> Result<(T, StageOutput)>,
     ) -> Result<T> {
         let start = Instant::now();
+        let prog = self.progress.stage(name);
         if let Some(entry) = self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
             let entry = entry.clone();
             match reuse(&self.run_dir, &entry) {
                 Ok(v) => {
                     self.log(format_args!("{name}: done earlier, reused"));
+                    prog.finish_reused();
                     self.timings.push(StageTiming {
                         stage: name.into(),
                         reused: true,
@@ -227,7 +237,11 @@ impl Runner {
             manifest: &mut self.manifest,
             resumable,
         };
-        let (value, out) = compute(&mut ctx)?;
+        let computed = {
+            let _current = prog.enter();
+            compute(&mut ctx)
+        };
+        let (value, out) = computed.inspect_err(|_| prog.fail())?;
         let mut outputs = Vec::with_capacity(out.files.len());
         for f in &out.files {
             outputs.push(artifact(&self.run_dir, f)?);
@@ -243,6 +257,7 @@ impl Runner {
             },
         );
         self.manifest.save(&self.run_dir)?;
+        prog.finish();
         self.log(format_args!("{name}: done in {wall:.2} s"));
         self.timings.push(StageTiming {
             stage: name.into(),

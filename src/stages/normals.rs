@@ -35,6 +35,7 @@ use crate::config::{NormalsConfig, Orientation};
 use crate::data::point_set::{dist2, dot, scale, sub, Vec3};
 use crate::data::PointSet;
 use crate::error::{Error, Result};
+use crate::pipeline::progress::{self, StageProgress};
 use crate::spatial::KnnIndex;
 
 /// Unit, unoriented normals by PCA over each point and its `k` nearest neighbours.
@@ -46,15 +47,16 @@ pub fn estimate_pca(points: &[Vec3], k: usize) -> Vec<Vec3> {
     }
     let k = k.min(points.len() - 1);
     let nbrs = KnnIndex::build(points).knn_all(k);
-    pca_from_graph(points, &nbrs, k)
+    pca_from_graph(points, &nbrs, k, &StageProgress::default())
 }
 
 /// PCA normals from a flat `n × k` neighbour array (see [`KnnIndex::knn_all`]).
-fn pca_from_graph(points: &[Vec3], nbrs: &[u32], k: usize) -> Vec<Vec3> {
+fn pca_from_graph(points: &[Vec3], nbrs: &[u32], k: usize, prog: &StageProgress) -> Vec<Vec3> {
     points
         .par_iter()
         .enumerate()
         .map(|(i, &p)| {
+            prog.inc(1);
             let row = &nbrs[i * k..(i + 1) * k];
             let cov = covariance(p, row.iter().map(|&j| points[j as usize]));
             smallest_eigenvector(cov)
@@ -511,9 +513,13 @@ pub fn run(
         Orientation::Viewpoints => true,
     };
 
+    // Progress counts each point three times: neighbours, PCA, orientation.
+    let prog = progress::current();
+    prog.set_total(3 * n as u64, "points");
     let positions = &points.positions;
     let nbrs = KnnIndex::build(positions).knn_all(k);
-    let mut normals = pca_from_graph(positions, &nbrs, k);
+    prog.inc(n as u64);
+    let mut normals = pca_from_graph(positions, &nbrs, k, &prog);
     let (method, flipped, components) = if use_viewpoints {
         drop(nbrs);
         let flipped = orient_toward(positions, &mut normals, viewpoints_local, point_view);
@@ -522,6 +528,7 @@ pub fn run(
         let o = orient_mst_graph(positions, &mut normals, &nbrs, k);
         ("pca+mst", o.flipped, o.components)
     };
+    prog.inc(n as u64);
     let disagree_with_input = points.normals.as_ref().map(|given| {
         given
             .par_iter()
@@ -957,7 +964,7 @@ mod tests {
         let nbrs = KnnIndex::build(&pts).knn_all(16);
         let t_knn = t.elapsed();
         let t = std::time::Instant::now();
-        let mut normals = pca_from_graph(&pts, &nbrs, 16);
+        let mut normals = pca_from_graph(&pts, &nbrs, 16, &StageProgress::default());
         let t_pca = t.elapsed();
         let t = std::time::Instant::now();
         let o = orient_mst_graph(&pts, &mut normals, &nbrs, 16);

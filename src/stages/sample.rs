@@ -145,6 +145,8 @@ pub fn farthest_point_sample(points: &[Vec3], m: usize, start: u32) -> Fps {
         n < u32::MAX as usize,
         "FPS takes fewer than u32::MAX points"
     );
+    let prog = crate::pipeline::progress::current();
+    prog.set_total(m as u64, "picks");
     let index = KnnIndex::build(points);
     let p0 = points[start as usize];
     let mut dist: Vec<f64> = points.par_iter().map(|&p| dist2(p, p0)).collect();
@@ -155,6 +157,7 @@ pub fn farthest_point_sample(points: &[Vec3], m: usize, start: u32) -> Fps {
     let mut order = Vec::with_capacity(m);
     let mut radii = Vec::with_capacity(m);
     order.push(start);
+    prog.inc(1);
     loop {
         let top = tour.top();
         radii.push(top.map_or(0.0, |c| c.d2.sqrt()));
@@ -162,6 +165,7 @@ pub fn farthest_point_sample(points: &[Vec3], m: usize, start: u32) -> Fps {
             break;
         }
         let s = top.expect("fewer picks than points leaves a candidate");
+        prog.inc(1);
         order.push(s.index);
         dist[s.index as usize] = 0.0;
         tour.lower(s.index, Candidate::OUT);

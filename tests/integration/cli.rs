@@ -181,3 +181,95 @@ fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
         assert_eq!(status_of(&damaged, s), "done", "{s}");
     }
 }
+
+#[test]
+fn progress_file_has_start_monotone_counts_and_finish_for_every_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let job = with(
+        PLAN_JOB,
+        &[
+            "--set",
+            "kernel.block_rows=300",
+            "--set",
+            "normals.recompute=true",
+            "--progress",
+            "progress.jsonl",
+            "--quiet",
+        ],
+    );
+    let o = run_in(dir.path(), &job);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        o.stderr.is_empty(),
+        "--quiet prints nothing: {}",
+        stderr(&o)
+    );
+    let check = |expect_reused: bool| {
+        let text = std::fs::read_to_string(dir.path().join("progress.jsonl")).unwrap();
+        let events: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+            .collect();
+        let stages = [
+            "ingest",
+            "normals",
+            "sample",
+            "kernel",
+            "eigen",
+            "diffusion",
+            "segment",
+            "dub",
+        ];
+        for s in stages {
+            let mine: Vec<&serde_json::Value> = events.iter().filter(|e| e["stage"] == s).collect();
+            assert_eq!(
+                mine.first().map(|e| &e["event"]),
+                Some(&"start".into()),
+                "{s}"
+            );
+            let last = mine.last().unwrap();
+            assert_eq!(last["event"], "finish", "{s}");
+            assert_eq!(last["reused"], expect_reused, "{s}");
+            assert_eq!(
+                mine.iter().filter(|e| e["event"] == "start").count(),
+                1,
+                "{s}"
+            );
+            let done: Vec<u64> = mine.iter().filter_map(|e| e["done"].as_u64()).collect();
+            assert!(done.windows(2).all(|w| w[0] <= w[1]), "{s}: {done:?}");
+            let times: Vec<f64> = mine
+                .iter()
+                .map(|e| e["elapsed_s"].as_f64().unwrap())
+                .collect();
+            assert!(times.windows(2).all(|w| w[0] <= w[1]), "{s}: {times:?}");
+            if let (Some(t), false) = (last["total"].as_u64(), expect_reused) {
+                assert_eq!(last["done"].as_u64(), Some(t), "{s} counts all its work");
+            }
+        }
+        // Stages run one after the other: each starts after the previous finished.
+        let order: Vec<&str> = events
+            .iter()
+            .filter(|e| e["event"] == "start")
+            .map(|e| e["stage"].as_str().unwrap())
+            .collect();
+        assert_eq!(order, stages);
+        events
+    };
+    let events = check(false);
+    let kernel_total = events
+        .iter()
+        .find(|e| e["stage"] == "kernel" && e["event"] == "finish")
+        .unwrap()["total"]
+        .as_u64();
+    assert_eq!(kernel_total, Some(1200 * 1199 / 2), "kernel counts pairs");
+    let normals_total = events
+        .iter()
+        .find(|e| e["stage"] == "normals" && e["event"] == "finish")
+        .unwrap()["total"]
+        .as_u64();
+    assert_eq!(normals_total, Some(3 * 1200));
+    // A rerun reuses everything and says so.
+    let o = run_in(dir.path(), &job);
+    assert!(o.status.success(), "{}", stderr(&o));
+    check(true);
+}

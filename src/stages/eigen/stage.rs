@@ -155,9 +155,14 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
             2 * rayon::current_num_threads(),
         ))
     };
+    let counted = Counted {
+        op: op.as_ref(),
+        progress: crate::pipeline::progress::current(),
+    };
+    counted.progress.set_unit("passes");
     let result = match cfg.eigen.count {
-        EigenCount::Fixed(k) => solve(op.as_ref(), cfg, k.min(m), budget)?,
-        EigenCount::Auto => solve_auto(op.as_ref(), cfg, m, budget)?,
+        EigenCount::Fixed(k) => solve(&counted, cfg, k.min(m), budget)?,
+        EigenCount::Auto => solve_auto(&counted, cfg, m, budget)?,
     };
     if !result.converged {
         tracing::warn!(
@@ -198,6 +203,24 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
         connected: norm.connected,
     };
     Ok((spectrum, report))
+}
+
+/// An operator that counts its applications (passes over the kernel) as progress.
+struct Counted<'a> {
+    op: &'a dyn BlockOperator,
+    progress: crate::pipeline::progress::StageProgress,
+}
+
+impl BlockOperator for Counted<'_> {
+    fn dim(&self) -> usize {
+        self.op.dim()
+    }
+
+    fn apply(&self, x: faer::MatRef<'_, f64>, y: faer::MatMut<'_, f64>) -> Result<()> {
+        self.op.apply(x, y)?;
+        self.progress.inc(1);
+        Ok(())
+    }
 }
 
 fn solve(op: &dyn BlockOperator, cfg: &JobConfig, k: usize, budget: u64) -> Result<EigenResult> {

@@ -231,6 +231,10 @@ fn compute(
         ..Default::default()
     };
     let start = Instant::now();
+    let prog = crate::pipeline::progress::current();
+    // Counted in pairs: the first rows of the upper triangle hold the most.
+    let pairs = |r: &Range<u32>| (r.start..r.end).map(|i| (n - 1 - i as usize) as u64).sum();
+    prog.set_total((n as u64 * n.saturating_sub(1) as u64) / 2, "pairs");
     let mut uppers = Vec::with_capacity(blocks.len());
     let mut sides = Vec::with_capacity(blocks.len());
     for (b, rows) in blocks.iter().enumerate() {
@@ -258,6 +262,7 @@ fn compute(
                 start.elapsed().as_secs_f64()
             );
         }
+        prog.inc(pairs(rows));
         uppers.push(up);
         sides.push(side);
     }
