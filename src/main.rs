@@ -153,13 +153,30 @@ fn main() -> ExitCode {
         Err(e) => {
             // Our errors carry their context in one line already; `{:#}` would repeat the
             // source error after it.
-            eprintln!("medial-stream: error: {e}");
+            match e.downcast_ref::<Error>() {
+                Some(Error::Budget {
+                    stage,
+                    requested,
+                    available,
+                }) => eprintln!(
+                    "medial-stream: error: {stage}: needs at least {} but the memory budget \
+                     leaves it {} (raise job.memory_budget)",
+                    mib(*requested),
+                    mib(*available)
+                ),
+                _ => eprintln!("medial-stream: error: {e}"),
+            }
             let usage = e
                 .downcast_ref::<Error>()
                 .is_some_and(|e| matches!(e, Error::Config { .. }));
             ExitCode::from(if usage { 2 } else { 1 })
         }
     }
+}
+
+/// Bytes as MiB with one decimal.
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
 }
 
 fn init_logging(quiet: bool) {

@@ -5,5 +5,7 @@
 mod cli;
 #[path = "integration/diffusion.rs"]
 mod diffusion;
+#[path = "integration/memory.rs"]
+mod memory;
 #[path = "integration/pipeline.rs"]
 mod pipeline;

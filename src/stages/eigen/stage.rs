@@ -93,6 +93,16 @@ pub fn run_stage(
     kernel: &KernelArtifacts,
 ) -> Result<(Spectrum, String)> {
     let fp = stage_fingerprint(cfg, &kernel.fingerprint);
+    let reusable = runner
+        .manifest()
+        .valid_entry(runner.run_dir(), "eigen", &fp)
+        .is_some();
+    // Before the stage starts: fail now if its minimum does not fit the budget.
+    let memory = if reusable {
+        None
+    } else {
+        Some(memory_plan(cfg, &kernel.chunks, kernel.n)?)
+    };
     let spectrum = runner.stage(
         "eigen",
         "05-eigen",
@@ -105,7 +115,11 @@ pub fn run_stage(
             )
         },
         |ctx| {
-            let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n)?;
+            let memory = match memory {
+                Some(m) => m,
+                None => memory_plan(cfg, &kernel.chunks, kernel.n)?,
+            };
+            let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n, &memory)?;
             let values = ctx.dir.join("eigenvalues.txt");
             let text: String = spectrum
                 .values
@@ -128,7 +142,85 @@ pub fn run_stage(
     Ok((spectrum, fp))
 }
 
-fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, EigenReport)> {
+/// How the eigen stage shares the budget: the Lanczos basis at most half, the kernel operator
+/// (in memory, or the chunks decoded at once when streamed) at most a quarter; the rest is
+/// for the degrees and the process itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MemoryPlan {
+    /// Hold the normalised kernel in memory (else stream the chunks on every pass).
+    pub in_memory: bool,
+    /// Chunks decoded at once by the streamed operator.
+    pub chunks_in_flight: usize,
+    /// Estimated bytes of the Lanczos basis and workspace for the first solve.
+    pub lanczos_bytes: u64,
+}
+
+/// Bytes one decoded chunk takes while the streamed operator applies it to `b` vectors: the
+/// file, the decompressed payload, the decoded rows and the per-row accumulators.
+fn decoded_chunk_bytes(meta: &crate::data::chunk::ChunkMeta, b: usize) -> u64 {
+    let rows = meta.row_count as u64;
+    let csr = meta.nnz * 8 + (rows + 1) * 8;
+    meta.file_len_bytes + 2 * csr + rows * (32 + 8 * b as u64)
+}
+
+/// The eigen stage's memory plan for kernel `chunks` over `n` working points, from the chunk
+/// headers alone.
+///
+/// # Errors
+/// [`Error::Budget`] naming the part that cannot fit its share (the Lanczos basis, for the
+/// problem size bounded by `n`; one decoded chunk); chunk header errors.
+pub fn memory_plan(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<MemoryPlan> {
+    let budget = cfg.job.memory_budget.0;
+    let metas = chunks
+        .iter()
+        .map(|c| crate::data::chunk::read_chunk_header(c))
+        .collect::<Result<Vec<_>>>()?;
+    let nnz: u64 = metas.iter().map(|m| m.nnz).sum();
+    let k = match cfg.eigen.count {
+        EigenCount::Fixed(k) => k,
+        EigenCount::Auto => 32,
+    }
+    .min(n);
+    let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
+    let lanczos_bytes = estimate_bytes(n, &params);
+    if lanczos_bytes > budget / 2 {
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: lanczos_bytes,
+            available: budget / 2,
+        });
+    }
+    let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
+    let largest = metas
+        .iter()
+        .map(|m| decoded_chunk_bytes(m, params.block_size))
+        .max()
+        .unwrap_or(0);
+    let chunks_in_flight = if in_memory {
+        0
+    } else if largest > budget / 4 {
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: largest,
+            available: budget / 4,
+        });
+    } else {
+        let fit = (budget / 4 / largest.max(1)) as usize;
+        fit.clamp(1, 2 * rayon::current_num_threads())
+    };
+    Ok(MemoryPlan {
+        in_memory,
+        chunks_in_flight,
+        lanczos_bytes,
+    })
+}
+
+fn compute(
+    cfg: &JobConfig,
+    chunks: &[PathBuf],
+    n: usize,
+    memory: &MemoryPlan,
+) -> Result<(Spectrum, EigenReport)> {
     let norm = Normalisation::compute(chunks, n)?;
     let m = norm.connected.len();
     if m < 2 {
@@ -140,19 +232,15 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
             ),
         });
     }
-    let nnz: u64 = chunks
-        .iter()
-        .map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz))
-        .sum::<Result<u64>>()?;
     let budget = cfg.job.memory_budget.0;
-    let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
+    let in_memory = memory.in_memory;
     let op: Box<dyn BlockOperator> = if in_memory {
         Box::new(load_in_memory(chunks, &norm)?)
     } else {
         Box::new(ChunkOperator::new(
             chunks.to_vec(),
             norm.clone(),
-            2 * rayon::current_num_threads(),
+            memory.chunks_in_flight,
         ))
     };
     let counted = Counted {

@@ -91,9 +91,26 @@ pub struct KernelReport {
 /// the densest kernels measured (6% of a row in the upper triangle, DESIGN §2a); capped at
 /// 8192 rows so that a killed run loses little work.
 pub fn block_rows_for(budget_bytes: u64, n: usize) -> usize {
-    let per_row = 0.06 * n as f64 * 12.0 + 2.0 * 84.0;
+    let per_row = block_row_bytes(n);
     let rows = (budget_bytes as f64 / 4.0 / per_row) as usize;
     rows.clamp(64, 8192).min(n.max(1))
+}
+
+/// Estimated bytes of one block row while it is evaluated (see [`block_rows_for`]).
+fn block_row_bytes(n: usize) -> f64 {
+    0.06 * n as f64 * 12.0 + 2.0 * 84.0
+}
+
+/// Estimated bytes per working point that the stage holds throughout: positions and normals,
+/// the kd-tree with its node moments, the DUB sums and balls.
+const RESIDENT_BYTES_PER_POINT: u64 = 256;
+
+/// The least memory budget the kernel stage runs in with `n` working points and blocks of
+/// `block_rows` rows: what it holds throughout, plus four times a block's estimated size
+/// ([`block_rows_for`] gives a block a quarter of the budget; the merge gets another).
+pub fn min_bytes(n: usize, block_rows: usize) -> u64 {
+    let block = (block_rows.min(n) as f64 * block_row_bytes(n)) as u64;
+    RESIDENT_BYTES_PER_POINT * n as u64 + 4 * block
 }
 
 /// Rows per block for the job: `kernel.block_rows`, or derived from the budget for the
@@ -150,6 +167,21 @@ pub fn run_stage(
     let n = points.len();
     let block_rows = planned_block_rows(cfg).min(n).max(1);
     let fp = stage_fingerprint(cfg, upstream);
+    // Before the stage starts: fail now if its minimum does not fit the budget.
+    if runner
+        .manifest()
+        .valid_entry(runner.run_dir(), "kernel", &fp)
+        .is_none()
+    {
+        let need = min_bytes(n, block_rows);
+        if need > cfg.job.memory_budget.0 {
+            return Err(Error::Budget {
+                stage: "kernel".into(),
+                requested: need,
+                available: cfg.job.memory_budget.0,
+            });
+        }
+    }
     let origin = points.origin;
     let artifacts = runner.stage(
         "kernel",

@@ -1,0 +1,176 @@
+//! The memory budget: a run with a small `job.memory_budget` stays under it (peak RSS of the
+//! child process, `VmHWM`, as report.json records it per stage) and gives the same results as
+//! a run with a large one; a job whose stage cannot fit its minimum fails before that stage
+//! starts, with one line naming the stage and the amounts.
+
+use std::path::Path;
+
+use crate::cli::run_in;
+
+const MIB: u64 = 1 << 20;
+
+/// The demo hand at 4000 points, no mesh. `sample.size` bounds the working set the kernel
+/// plans its blocks for (the block size follows from the job alone): at 20000 points and a
+/// 64 MiB budget a block holds 1151 rows, so the 4000-row kernel spills 4 chunks.
+fn job(budget: &str) -> Vec<String> {
+    [
+        "job.input=builtin:hand-missing",
+        "ingest.builtin_points=4000",
+        "sample.size=20000",
+        "eigen.count=40",
+        "diffusion.sources=[0]",
+        "reconstruct.enabled=false",
+        &format!("job.memory_budget=\"{budget}\""),
+    ]
+    .iter()
+    .flat_map(|s| ["--set".to_string(), s.to_string()])
+    .collect()
+}
+
+fn run(dir: &Path, args: &[String]) -> serde_json::Value {
+    let mut a: Vec<&str> = args.iter().map(String::as_str).collect();
+    a.push("--quiet");
+    let o = run_in(dir, &a);
+    assert!(
+        o.status.success(),
+        "run failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&std::fs::read(dir.join("run/report.json")).unwrap()).unwrap()
+}
+
+/// Every result file except the kernel chunks (their boundaries follow the block size) and
+/// the manifest and report (they hold timings and checksums of the chunks).
+fn results(run: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = vec![];
+    let mut dirs = vec![run.to_path_buf()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            let rel = p.strip_prefix(run).unwrap().to_string_lossy().into_owned();
+            let chunk = rel.starts_with("04-kernel/chunk-");
+            if !chunk && rel != "manifest.json" && rel != "report.json" {
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_small_budget_bounds_peak_memory_and_changes_no_result() {
+    let small = tempfile::tempdir().unwrap();
+    let report = run(small.path(), &job("64MiB"));
+    let chunks = report["stages"]["kernel"]["chunks"].as_u64().unwrap();
+    assert!(
+        chunks >= 3,
+        "the kernel should spill several chunks, got {chunks}"
+    );
+    let peaks: Vec<u64> = report["timings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            t["peak_rss_bytes"]
+                .as_u64()
+                .expect("VmHWM is read on Linux")
+        })
+        .collect();
+    let peak = *peaks.iter().max().unwrap();
+    assert!(
+        peak < 64 * MIB,
+        "peak RSS {:.1} MiB exceeds the 64 MiB budget",
+        peak as f64 / MIB as f64
+    );
+
+    let large = tempfile::tempdir().unwrap();
+    let report = run(large.path(), &job("4GiB"));
+    assert_eq!(report["stages"]["kernel"]["chunks"], 1);
+    let (a, b) = (
+        results(&small.path().join("run")),
+        results(&large.path().join("run")),
+    );
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&a), names(&b));
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(
+            x == y,
+            "{name} differs between the 64 MiB and the 4 GiB run"
+        );
+    }
+}
+
+/// One error line; the run exits with 1.
+fn budget_error(dir: &Path, args: &[&str]) -> String {
+    let o = run_in(dir, args);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    let lines: Vec<&str> = err.lines().filter(|l| l.contains("error")).collect();
+    assert_eq!(lines.len(), 1, "{err}");
+    lines[0].to_string()
+}
+
+#[test]
+fn a_kernel_that_cannot_fit_fails_before_it_starts() {
+    // 400k working points: even 64-row blocks need more than a quarter of 64 MiB.
+    let dir = tempfile::tempdir().unwrap();
+    let e = budget_error(
+        dir.path(),
+        &[
+            "--set",
+            "job.input=builtin:hand-missing",
+            "--set",
+            "ingest.builtin_points=400000",
+            "--set",
+            "sample.size=400000",
+            "--set",
+            "job.memory_budget=\"64MiB\"",
+            "--quiet",
+        ],
+    );
+    assert!(
+        e.contains("kernel: needs at least") && e.contains("64.0 MiB"),
+        "{e}"
+    );
+    let need: f64 = e
+        .split("needs at least ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no amount in {e}"));
+    assert!(need > 64.0, "{e}");
+    assert!(
+        !dir.path().join("run/04-kernel").exists(),
+        "the kernel stage must not have started"
+    );
+}
+
+#[test]
+fn an_eigen_basis_that_cannot_fit_fails_before_the_stage_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let e = budget_error(
+        dir.path(),
+        &[
+            "--set",
+            "job.input=builtin:hand-missing",
+            "--set",
+            "ingest.builtin_points=1200",
+            "--set",
+            "eigen.count=1000",
+            "--set",
+            "job.memory_budget=\"64MiB\"",
+            "--quiet",
+        ],
+    );
+    assert!(e.contains("eigen: needs at least"), "{e}");
+    assert!(dir.path().join("run/04-kernel").is_dir(), "the kernel ran");
+    assert!(
+        !dir.path().join("run/05-eigen").exists(),
+        "the eigen stage must not have started"
+    );
+}
