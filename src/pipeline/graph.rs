@@ -478,6 +478,72 @@ mod tests {
     }
 
     #[test]
+    fn an_interrupted_kernel_is_partial_with_its_verified_blocks() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        let c = cfg(&[
+            &format!("job.run_dir=\"{}\"", run.display()),
+            "kernel.block_rows=100",
+        ]);
+        let fps = fingerprints(&c, &c.job.input);
+        let mut m = Manifest::new(&c.job.input, &c.job.input);
+        let upper = run.join("04-kernel/upper");
+        std::fs::create_dir_all(&upper).unwrap();
+        let mut outputs = vec![];
+        for (name, body) in [
+            ("upper-00000.msch", "a"),
+            ("side-00000.bin", "b"),
+            ("upper-00001.msch", "c"),
+            ("side-00001.bin", "d"),
+            ("upper-00002.msch", "e"),
+        ] {
+            let p = upper.join(name);
+            std::fs::write(&p, body).unwrap();
+            outputs.push(manifest::artifact(&run, &p).unwrap());
+        }
+        // Block 1's side file is damaged afterwards: only block 0 is kept.
+        std::fs::write(upper.join("side-00001.bin"), "x").unwrap();
+        m.stages.insert(
+            "sample".into(),
+            StageEntry {
+                fingerprint: fps.get("sample").into(),
+                complete: true,
+                outputs: vec![],
+                report: serde_json::json!({"working_points": 450}),
+            },
+        );
+        m.stages.insert(
+            "kernel".into(),
+            StageEntry {
+                fingerprint: fps.get("kernel").into(),
+                complete: false,
+                outputs,
+                report: serde_json::Value::Null,
+            },
+        );
+        m.save(&run).unwrap();
+        let p = plan(&c, &Source::default()).unwrap();
+        let status = |n: &str| {
+            p.stages
+                .iter()
+                .find(|s| s.spec.name == n)
+                .unwrap()
+                .status
+                .clone()
+        };
+        assert_eq!(status("sample"), Status::Done);
+        assert_eq!(
+            status("kernel"),
+            Status::Partial {
+                kept: 1,
+                total: Some(5)
+            }
+        );
+        assert_eq!(status("ingest"), Status::NotStarted);
+        assert!(p.render().contains("resume (1 of 5 blocks kept)"));
+    }
+
+    #[test]
     fn input_fingerprint_moves_everything() {
         let c = cfg(&[]);
         let (a, b) = (fingerprints(&c, "x"), fingerprints(&c, "y"));

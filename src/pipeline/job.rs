@@ -389,7 +389,7 @@ fn run_in_pool(
     ));
 
     // 09-reconstruct
-    let (fp_dub, fp_segment) = (fps.get("dub"), fps.get("segment"));
+    let (fp_dub, fp_segment) = (fps.get("dub").to_string(), fps.get("segment").to_string());
     if cfg.reconstruct.enabled {
         let fp_rec = fingerprint(
             "reconstruct",
