@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use medial_stream::config::JobConfig;
+use medial_stream::pipeline::progress::{self, Display, Progress};
 use medial_stream::pipeline::{self, inspect, RunOptions};
 use medial_stream::Error;
 
@@ -46,6 +47,10 @@ struct JobArgs {
     /// Print nothing but errors.
     #[arg(short, long)]
     quiet: bool,
+    /// Also write the stages' progress to FILE as JSON lines (start, progress and finish
+    /// events with counts and elapsed seconds).
+    #[arg(long, value_name = "FILE")]
+    progress: Option<PathBuf>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -59,6 +64,9 @@ enum Command {
     },
     /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
     Check(JobArgs),
+    /// Print the stage graph with each stage's state in the run directory (done, stale,
+    /// corrupt, partial, not started) and what a run would do. Writes nothing.
+    Plan(JobArgs),
     /// Export a finished run's results for other tools.
     #[command(subcommand)]
     Export(ExportWhat),
@@ -120,7 +128,7 @@ fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let quiet = match &cli.command {
-        Some(Command::Run(j)) | Some(Command::Check(j)) => j.quiet,
+        Some(Command::Run(j)) | Some(Command::Check(j)) | Some(Command::Plan(j)) => j.quiet,
         _ => cli.job.quiet,
     };
     init_logging(quiet);
@@ -128,6 +136,7 @@ fn main() -> ExitCode {
         None => run(&cli.job),
         Some(Command::Run(j)) => run(&j),
         Some(Command::Check(j)) => check(&j),
+        Some(Command::Plan(j)) => plan(&j),
         Some(Command::Info { file }) => info(&file),
         Some(Command::Export(ExportWhat::Kernel { run, output, dub })) => {
             export_kernel(&run, &output, dub.as_deref())
@@ -144,7 +153,19 @@ fn main() -> ExitCode {
         Err(e) => {
             // Our errors carry their context in one line already; `{:#}` would repeat the
             // source error after it.
-            eprintln!("medial-stream: error: {e}");
+            match e.downcast_ref::<Error>() {
+                Some(Error::Budget {
+                    stage,
+                    requested,
+                    available,
+                }) => eprintln!(
+                    "medial-stream: error: {stage}: needs at least {} but the memory budget \
+                     leaves it {} (raise job.memory_budget)",
+                    mib(*requested),
+                    mib(*available)
+                ),
+                _ => eprintln!("medial-stream: error: {e}"),
+            }
             let usage = e
                 .downcast_ref::<Error>()
                 .is_some_and(|e| matches!(e, Error::Config { .. }));
@@ -153,13 +174,18 @@ fn main() -> ExitCode {
     }
 }
 
+/// Bytes as MiB with one decimal.
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
+}
+
 fn init_logging(quiet: bool) {
     let default = if quiet { "warn" } else { "info" };
     let filter = tracing_subscriber::EnvFilter::try_from_env("MEDIAL_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(progress::stderr)
         .with_target(false)
         .init();
 }
@@ -180,7 +206,15 @@ fn run(j: &JobArgs) -> anyhow::Result<()> {
         force: j.force,
         quiet: j.quiet,
     };
-    let summary = pipeline::job::run(&cfg, &source, &opts)?;
+    let display = if j.quiet {
+        Display::Silent
+    } else if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        Display::Bars
+    } else {
+        Display::Log
+    };
+    let progress = Progress::new(display, j.progress.as_deref())?;
+    let summary = pipeline::job::run_reporting(&cfg, &source, &opts, &progress)?;
     if !j.quiet {
         println!("{}", summary.render());
     }
@@ -219,6 +253,12 @@ fn distance(
 fn check(j: &JobArgs) -> anyhow::Result<()> {
     let (cfg, _) = load(j)?;
     print!("{}", toml::to_string(&cfg)?);
+    Ok(())
+}
+
+fn plan(j: &JobArgs) -> anyhow::Result<()> {
+    let (cfg, source) = load(j)?;
+    print!("{}", pipeline::graph::plan(&cfg, &source)?.render());
     Ok(())
 }
 

@@ -7,5 +7,7 @@ mod cli;
 mod crash;
 #[path = "integration/diffusion.rs"]
 mod diffusion;
+#[path = "integration/memory.rs"]
+mod memory;
 #[path = "integration/pipeline.rs"]
 mod pipeline;

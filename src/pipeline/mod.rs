@@ -10,9 +10,11 @@
 //! The run directory is guarded: one made from another input refuses to run (unless
 //! `--force`), and a non-empty directory that is not a run directory is never written into.
 
+pub mod graph;
 pub mod inspect;
 pub mod job;
 pub mod manifest;
+pub mod progress;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -116,6 +118,7 @@ pub struct Runner {
     /// Per-stage timings, in run order.
     pub timings: Vec<StageTiming>,
     quiet: bool,
+    progress: progress::Progress,
 }
 
 impl Runner {
@@ -173,12 +176,18 @@ impl Runner {
             manifest,
             timings: vec![],
             quiet: opts.quiet,
+            progress: progress::Progress::default(),
         })
     }
 
     /// The run directory.
     pub fn run_dir(&self) -> &Path {
         &self.run_dir
+    }
+
+    /// Report the stages' progress to `progress` (by default nothing is reported).
+    pub fn set_progress(&mut self, progress: progress::Progress) {
+        self.progress = progress;
     }
 
     /// The manifest as it stands.
@@ -202,11 +211,13 @@ impl Runner {
         compute: impl FnOnce(&mut StageCtx) -> Result<(T, StageOutput)>,
     ) -> Result<T> {
         let start = Instant::now();
+        let prog = self.progress.stage(name);
         if let Some(entry) = self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
             let entry = entry.clone();
             match reuse(&self.run_dir, &entry) {
                 Ok(v) => {
                     self.log(format_args!("{name}: done earlier, reused"));
+                    prog.finish_reused();
                     self.timings.push(StageTiming {
                         stage: name.into(),
                         reused: true,
@@ -232,7 +243,11 @@ impl Runner {
             resumable,
             previous_report,
         };
-        let (value, out) = compute(&mut ctx)?;
+        let computed = {
+            let _current = prog.enter();
+            compute(&mut ctx)
+        };
+        let (value, out) = computed.inspect_err(|_| prog.fail())?;
         let mut outputs = Vec::with_capacity(out.files.len());
         for f in &out.files {
             outputs.push(artifact(&self.run_dir, f)?);
@@ -251,6 +266,7 @@ impl Runner {
         crate::faults::checkpoint_file("stage committed", Path::new(name));
         // Intermediate files of the stage (the kernel's upper chunks) are garbage now.
         manifest::remove_unlisted_under(&self.run_dir, &self.manifest, &dir)?;
+        prog.finish();
         self.log(format_args!("{name}: done in {wall:.2} s"));
         self.timings.push(StageTiming {
             stage: name.into(),

@@ -82,6 +82,16 @@ pub struct EigenReport {
     pub resumed_at_restart: usize,
 }
 
+/// The eigen stage's fingerprint, from the job and the `kernel` stage's fingerprint.
+pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
+    fingerprint(
+        "eigen",
+        &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
+        &[VECTORS_VERSION as u32],
+        &[kernel_fingerprint],
+    )
+}
+
 /// Run (or reuse) the eigen stage.
 ///
 /// # Errors
@@ -92,12 +102,17 @@ pub fn run_stage(
     cfg: &JobConfig,
     kernel: &KernelArtifacts,
 ) -> Result<(Spectrum, String)> {
-    let fp = fingerprint(
-        "eigen",
-        &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
-        &[VECTORS_VERSION as u32],
-        &[&kernel.fingerprint],
-    );
+    let fp = stage_fingerprint(cfg, &kernel.fingerprint);
+    let reusable = runner
+        .manifest()
+        .valid_entry(runner.run_dir(), "eigen", &fp)
+        .is_some();
+    // Before the stage starts: fail now if its minimum does not fit the budget.
+    let memory = if reusable {
+        None
+    } else {
+        Some(memory_plan(cfg, &kernel.chunks, kernel.n)?)
+    };
     let spectrum = runner.stage(
         "eigen",
         "05-eigen",
@@ -110,7 +125,11 @@ pub fn run_stage(
             )
         },
         |ctx| {
-            let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n)?;
+            let memory = match memory {
+                Some(m) => m,
+                None => memory_plan(cfg, &kernel.chunks, kernel.n)?,
+            };
+            let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n, &memory)?;
             let values = ctx.dir.join("eigenvalues.txt");
             let text: String = spectrum
                 .values
@@ -133,11 +152,85 @@ pub fn run_stage(
     Ok((spectrum, fp))
 }
 
+/// How the eigen stage shares the budget: the Lanczos basis at most half, the kernel operator
+/// (in memory, or the chunks decoded at once when streamed) at most a quarter; the rest is
+/// for the degrees and the process itself.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MemoryPlan {
+    /// Hold the normalised kernel in memory (else stream the chunks on every pass).
+    pub in_memory: bool,
+    /// Chunks decoded at once by the streamed operator.
+    pub chunks_in_flight: usize,
+    /// Estimated bytes of the Lanczos basis and workspace for the first solve.
+    pub lanczos_bytes: u64,
+}
+
+/// Bytes one decoded chunk takes while the streamed operator applies it to `b` vectors: the
+/// file, the decompressed payload, the decoded rows and the per-row accumulators.
+fn decoded_chunk_bytes(meta: &crate::data::chunk::ChunkMeta, b: usize) -> u64 {
+    let rows = meta.row_count as u64;
+    let csr = meta.nnz * 8 + (rows + 1) * 8;
+    meta.file_len_bytes + 2 * csr + rows * (32 + 8 * b as u64)
+}
+
+/// The eigen stage's memory plan for kernel `chunks` over `n` working points, from the chunk
+/// headers alone.
+///
+/// # Errors
+/// [`Error::Budget`] naming the part that cannot fit its share (the Lanczos basis, for the
+/// problem size bounded by `n`; one decoded chunk); chunk header errors.
+pub fn memory_plan(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<MemoryPlan> {
+    let budget = cfg.job.memory_budget.0;
+    let metas = chunks
+        .iter()
+        .map(|c| crate::data::chunk::read_chunk_header(c))
+        .collect::<Result<Vec<_>>>()?;
+    let nnz: u64 = metas.iter().map(|m| m.nnz).sum();
+    let k = match cfg.eigen.count {
+        EigenCount::Fixed(k) => k,
+        EigenCount::Auto => 32,
+    }
+    .min(n);
+    let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
+    let lanczos_bytes = estimate_bytes(n, &params);
+    if lanczos_bytes > budget / 2 {
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: lanczos_bytes,
+            available: budget / 2,
+        });
+    }
+    let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
+    let largest = metas
+        .iter()
+        .map(|m| decoded_chunk_bytes(m, params.block_size))
+        .max()
+        .unwrap_or(0);
+    let chunks_in_flight = if in_memory {
+        0
+    } else if largest > budget / 4 {
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: largest,
+            available: budget / 4,
+        });
+    } else {
+        let fit = (budget / 4 / largest.max(1)) as usize;
+        fit.clamp(1, 2 * rayon::current_num_threads())
+    };
+    Ok(MemoryPlan {
+        in_memory,
+        chunks_in_flight,
+        lanczos_bytes,
+    })
+}
+
 fn compute(
     ctx: &mut StageCtx,
     cfg: &JobConfig,
     chunks: &[PathBuf],
     n: usize,
+    memory: &MemoryPlan,
 ) -> Result<(Spectrum, EigenReport)> {
     let norm = Normalisation::compute(chunks, n)?;
     let m = norm.connected.len();
@@ -150,25 +243,25 @@ fn compute(
             ),
         });
     }
-    let nnz: u64 = chunks
-        .iter()
-        .map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz))
-        .sum::<Result<u64>>()?;
-    let budget = cfg.job.memory_budget.0;
-    let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
+    let in_memory = memory.in_memory;
     let op: Box<dyn BlockOperator> = if in_memory {
         Box::new(load_in_memory(chunks, &norm)?)
     } else {
         Box::new(ChunkOperator::new(
             chunks.to_vec(),
             norm.clone(),
-            2 * rayon::current_num_threads(),
+            memory.chunks_in_flight,
         ))
     };
+    let counted = Counted {
+        op: op.as_ref(),
+        progress: crate::pipeline::progress::current(),
+    };
+    counted.progress.set_unit("passes");
     let mut resumed_at_restart = 0;
     let result = match cfg.eigen.count {
-        EigenCount::Fixed(k) => solve(ctx, op.as_ref(), cfg, k.min(m), &mut resumed_at_restart)?,
-        EigenCount::Auto => solve_auto(ctx, op.as_ref(), cfg, m, &mut resumed_at_restart)?,
+        EigenCount::Fixed(k) => solve(ctx, &counted, cfg, k.min(m), &mut resumed_at_restart)?,
+        EigenCount::Auto => solve_auto(ctx, &counted, cfg, m, &mut resumed_at_restart)?,
     };
     if !result.converged {
         tracing::warn!(
@@ -210,6 +303,24 @@ fn compute(
         connected: norm.connected,
     };
     Ok((spectrum, report))
+}
+
+/// An operator that counts its applications (passes over the kernel) as progress.
+struct Counted<'a> {
+    op: &'a dyn BlockOperator,
+    progress: crate::pipeline::progress::StageProgress,
+}
+
+impl BlockOperator for Counted<'_> {
+    fn dim(&self) -> usize {
+        self.op.dim()
+    }
+
+    fn apply(&self, x: faer::MatRef<'_, f64>, y: faer::MatMut<'_, f64>) -> Result<()> {
+        self.op.apply(x, y)?;
+        self.progress.inc(1);
+        Ok(())
+    }
 }
 
 /// Solve for `k` pairs, continuing from the saved state of an interrupted run if there is one

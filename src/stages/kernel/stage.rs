@@ -98,9 +98,53 @@ pub struct KernelReport {
 /// the densest kernels measured (6% of a row in the upper triangle, DESIGN §2a); capped at
 /// 8192 rows so that a killed run loses little work.
 pub fn block_rows_for(budget_bytes: u64, n: usize) -> usize {
-    let per_row = 0.06 * n as f64 * 12.0 + 2.0 * 84.0;
+    let per_row = block_row_bytes(n);
     let rows = (budget_bytes as f64 / 4.0 / per_row) as usize;
     rows.clamp(64, 8192).min(n.max(1))
+}
+
+/// Estimated bytes of one block row while it is evaluated (see [`block_rows_for`]).
+fn block_row_bytes(n: usize) -> f64 {
+    0.06 * n as f64 * 12.0 + 2.0 * 84.0
+}
+
+/// Estimated bytes per working point that the stage holds throughout: positions and normals,
+/// the kd-tree with its node moments, the DUB sums and balls.
+const RESIDENT_BYTES_PER_POINT: u64 = 256;
+
+/// The least memory budget the kernel stage runs in with `n` working points and blocks of
+/// `block_rows` rows: what it holds throughout, plus four times a block's estimated size
+/// ([`block_rows_for`] gives a block a quarter of the budget; the merge gets another).
+pub fn min_bytes(n: usize, block_rows: usize) -> u64 {
+    let block = (block_rows.min(n) as f64 * block_row_bytes(n)) as u64;
+    RESIDENT_BYTES_PER_POINT * n as u64 + 4 * block
+}
+
+/// Rows per block for the job: `kernel.block_rows`, or derived from the budget for the
+/// largest working set the job can have (`sample.size`), so that it follows from the job
+/// alone; the stage uses at most the working-set size of rows.
+pub fn planned_block_rows(cfg: &JobConfig) -> usize {
+    if cfg.kernel.block_rows > 0 {
+        cfg.kernel.block_rows
+    } else {
+        block_rows_for(cfg.job.memory_budget.0, cfg.sample.size.max(1))
+    }
+}
+
+/// The kernel stage's fingerprint, from the job and the `sample` stage's fingerprint.
+///
+/// The block size changes chunk boundaries, not the kernel: it is part of the fingerprint
+/// because the chunk files differ.
+pub fn stage_fingerprint(cfg: &JobConfig, upstream: &str) -> String {
+    fingerprint(
+        "kernel",
+        &(&cfg.kernel, planned_block_rows(cfg)),
+        &[
+            crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
+            SIDE_VERSION as u32,
+        ],
+        &[upstream],
+    )
 }
 
 enum Engine<'a> {
@@ -128,22 +172,23 @@ pub fn run_stage(
     upstream: &str,
 ) -> Result<KernelArtifacts> {
     let n = points.len();
-    let block_rows = if cfg.kernel.block_rows > 0 {
-        cfg.kernel.block_rows.min(n)
-    } else {
-        block_rows_for(cfg.job.memory_budget.0, n)
-    };
-    // The block size changes chunk boundaries, not the kernel: it is part of the
-    // fingerprint because the chunk files differ.
-    let fp = fingerprint(
-        "kernel",
-        &(&cfg.kernel, block_rows),
-        &[
-            crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
-            SIDE_VERSION as u32,
-        ],
-        &[upstream],
-    );
+    let block_rows = planned_block_rows(cfg).min(n).max(1);
+    let fp = stage_fingerprint(cfg, upstream);
+    // Before the stage starts: fail now if its minimum does not fit the budget.
+    if runner
+        .manifest()
+        .valid_entry(runner.run_dir(), "kernel", &fp)
+        .is_none()
+    {
+        let need = min_bytes(n, block_rows);
+        if need > cfg.job.memory_budget.0 {
+            return Err(Error::Budget {
+                stage: "kernel".into(),
+                requested: need,
+                available: cfg.job.memory_budget.0,
+            });
+        }
+    }
     let artifacts = runner.stage(
         "kernel",
         "04-kernel",
@@ -281,14 +326,20 @@ fn compute(
     // 1. Evaluate what is needed.
     let start = Instant::now();
     let need_side = kept_balls.is_none();
+    let prog = crate::pipeline::progress::current();
+    // Counted in pairs: the first rows of the upper triangle hold the most.
+    let pairs = |r: &Range<u32>| (r.start..r.end).map(|i| (n - 1 - i as usize) as u64).sum();
+    prog.set_total((n as u64 * n.saturating_sub(1) as u64) / 2, "pairs");
     for (b, rows) in blocks.iter().enumerate() {
         let need_upper = !kept[b];
         if !need_upper && !need_side {
+            prog.inc(pairs(rows));
             continue;
         }
         let have = |p: PathBuf| ctx.resumable.contains(&p);
         if (!need_upper || have(layout.upper(b))) && (!need_side || have(layout.side(b))) {
             report.blocks_reused += 1;
+            prog.inc(pairs(rows));
             continue;
         }
         std::fs::create_dir_all(&layout.upper_dir).at(&layout.upper_dir)?;
@@ -313,6 +364,7 @@ fn compute(
             rows.end,
             start.elapsed().as_secs_f64()
         );
+        prog.inc(pairs(rows));
     }
     report.evaluate_seconds = start.elapsed().as_secs_f64();
 
