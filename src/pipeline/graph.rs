@@ -165,7 +165,12 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
         ),
         "segment" => fingerprint(name, &(&cfg.segment, seed), &v, up),
         "dub" => fingerprint(name, &cfg.dub, &v, up),
-        "reconstruct" => fingerprint(name, &cfg.reconstruct, &v, up),
+        "reconstruct" => fingerprint(
+            name,
+            &cfg.reconstruct,
+            &[STAGE_DATA_VERSION as u32, crate::stages::reconstruct::METHOD_VERSION],
+            up,
+        ),
         other => panic!("no fingerprint rule for stage `{other}`"),
     }
 }

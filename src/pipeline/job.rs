@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::graph::{self, Fingerprints, STAGE_DATA_VERSION};
-use super::manifest::{fingerprint, hash_file};
+use super::manifest::hash_file;
 use super::progress::Progress;
 use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
@@ -389,15 +389,8 @@ fn run_in_pool(
     ));
 
     // 09-reconstruct
-    let (fp_dub, fp_segment) = (fps.get("dub").to_string(), fps.get("segment").to_string());
     if cfg.reconstruct.enabled {
-        let fp_rec = fingerprint(
-            "reconstruct",
-            &cfg.reconstruct,
-            &[STAGE_DATA_VERSION as u32, reconstruct::METHOD_VERSION],
-            &[&fp_dub, &fp_segment],
-        );
-        debug_assert_eq!(fp_rec, fps.get("reconstruct"));
+        let fp_rec = fps.get("reconstruct").to_string();
         runner.stage(
             "reconstruct",
             "09-reconstruct",
