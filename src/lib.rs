@@ -15,6 +15,7 @@
 //!
 //! | module | owns |
 //! |---|---|
+//! | [`cluster`] | running as several MPI ranks (feature `mpi`), Slurm submission |
 //! | [`config`] | the job file: `[job]` and one table per stage |
 //! | [`data`] | the few types that cross stage boundaries: [`data::PointSet`], kernel chunks |
 //! | [`io`] | point-cloud readers (PLY, text, LAS/LAZ, E57) and the PLY writer |
@@ -25,6 +26,7 @@
 //! | [`spatial`] | k-nearest-neighbour queries (kiddo) |
 #![warn(missing_docs)]
 
+pub mod cluster;
 pub mod config;
 pub mod data;
 pub mod demo;

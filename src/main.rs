@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
+use medial_stream::cluster::{self, submit};
 use medial_stream::config::JobConfig;
 use medial_stream::pipeline::{self, inspect, RunOptions};
 use medial_stream::Error;
@@ -59,6 +60,10 @@ enum Command {
     },
     /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
     Check(JobArgs),
+    /// Write a Slurm batch script (`--requeue`) that runs the job on MPI ranks with
+    /// `srun --mpi=pmix` (or `mpirun`); with `--now` submit it and print the job id.
+    /// Running the script needs a build with `--features mpi`.
+    Submit(SubmitArgs),
     /// Export a finished run's results for other tools.
     #[command(subcommand)]
     Export(ExportWhat),
@@ -83,6 +88,34 @@ enum Command {
         #[arg(short, long, value_name = "FILE")]
         output: Option<PathBuf>,
     },
+}
+
+/// `medial-stream submit`: the job and the Slurm resources.
+#[derive(Args, Debug)]
+struct SubmitArgs {
+    #[command(flatten)]
+    job: JobArgs,
+    /// Submit the script with `sbatch` and print the job id.
+    #[arg(long)]
+    now: bool,
+    /// Nodes (`#SBATCH --nodes`).
+    #[arg(long, value_name = "N")]
+    nodes: Option<u32>,
+    /// MPI ranks (`#SBATCH --ntasks`).
+    #[arg(long, value_name = "N")]
+    ntasks: Option<u32>,
+    /// Wall-time limit (`#SBATCH --time`).
+    #[arg(long, value_name = "HH:MM:SS")]
+    time: Option<String>,
+    /// Partition (`#SBATCH --partition`).
+    #[arg(long, value_name = "P")]
+    partition: Option<String>,
+    /// How the script starts the ranks: `srun` (`srun --mpi=pmix`) or `mpirun`.
+    #[arg(long, value_name = "srun|mpirun", default_value = "srun")]
+    launcher: submit::Launcher,
+    /// Where to write the script (default: RUN_DIR/submit.sbatch).
+    #[arg(short, long, value_name = "FILE")]
+    output: Option<PathBuf>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -119,15 +152,22 @@ fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Under mpirun/srun: MPI until the end of main (dropping the session finalises it).
+    #[cfg(feature = "mpi")]
+    let _mpi = cluster::mpi::init();
+    let world = cluster::world();
     let quiet = match &cli.command {
         Some(Command::Run(j)) | Some(Command::Check(j)) => j.quiet,
+        Some(Command::Submit(s)) => s.job.quiet,
         _ => cli.job.quiet,
     };
-    init_logging(quiet);
+    // Rank 0 speaks for the job; the other ranks report only warnings and errors.
+    init_logging(quiet || world.rank() != 0);
     let result = match cli.command {
         None => run(&cli.job),
         Some(Command::Run(j)) => run(&j),
         Some(Command::Check(j)) => check(&j),
+        Some(Command::Submit(s)) => submit_job(&s),
         Some(Command::Info { file }) => info(&file),
         Some(Command::Export(ExportWhat::Kernel { run, output, dub })) => {
             export_kernel(&run, &output, dub.as_deref())
@@ -148,7 +188,13 @@ fn main() -> ExitCode {
             let usage = e
                 .downcast_ref::<Error>()
                 .is_some_and(|e| matches!(e, Error::Config { .. }));
-            ExitCode::from(if usage { 2 } else { 1 })
+            let code = if usage { 2 } else { 1 };
+            if world.size() > 1 {
+                // Other ranks may wait in a collective for this one: end them all.
+                eprintln!("medial-stream: {}: aborting the job", world.describe());
+                world.abort(code.into());
+            }
+            ExitCode::from(code)
         }
     }
 }
@@ -181,8 +227,72 @@ fn run(j: &JobArgs) -> anyhow::Result<()> {
         quiet: j.quiet,
     };
     let summary = pipeline::job::run(&cfg, &source, &opts)?;
-    if !j.quiet {
+    if !j.quiet && cluster::world().rank() == 0 {
         println!("{}", summary.render());
+    }
+    Ok(())
+}
+
+fn submit_job(a: &SubmitArgs) -> anyhow::Result<()> {
+    let j = &a.job;
+    if j.config.is_none() && j.sets.is_empty() {
+        anyhow::bail!(Error::config(
+            "job.input",
+            "no job given: use --config job.toml or --set job.input=FILE (see --help)"
+        ));
+    }
+    let (cfg, source) = load(j)?;
+    // Open the run directory now: one made from another input is refused here, not hours
+    // later in the queue; `--force` starts over now and is not repeated by a requeued job.
+    let input_fp = pipeline::job::input_fingerprint(&cfg, &source)?;
+    let opts = RunOptions {
+        force: j.force,
+        quiet: j.quiet,
+    };
+    pipeline::Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, &opts)?;
+    let cwd = std::env::current_dir()?;
+    let mut args = vec!["run".to_string()];
+    if let Some(c) = &j.config {
+        args.push("--config".into());
+        args.push(cwd.join(c).to_string_lossy().into_owned());
+    }
+    for s in &j.sets {
+        args.push("--set".into());
+        args.push(s.clone());
+    }
+    if j.quiet {
+        args.push("--quiet".into());
+    }
+    let run_dir = cwd.join(&cfg.job.run_dir);
+    let job = submit::JobCommand {
+        exe: std::env::current_exe()?,
+        workdir: cwd,
+        args,
+        run_dir: run_dir.clone(),
+    };
+    let opts = submit::SubmitOptions {
+        nodes: a.nodes,
+        ntasks: a.ntasks,
+        time: a.time.clone(),
+        partition: a.partition.clone(),
+        launcher: a.launcher,
+    };
+    let script = submit::sbatch_script(&job, &opts)?;
+    let path = a
+        .output
+        .clone()
+        .unwrap_or_else(|| run_dir.join("submit.sbatch"));
+    medial_stream::io::atomic::write_bytes_atomic(&path, script.as_bytes())?;
+    if a.now {
+        eprintln!("wrote {}", path.display());
+        let id = submit::sbatch(&path)?;
+        println!("{id}");
+    } else {
+        println!(
+            "wrote {} (submit it with `sbatch {}`)",
+            path.display(),
+            path.display()
+        );
     }
     Ok(())
 }

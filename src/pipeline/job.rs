@@ -459,7 +459,9 @@ fn run_in_pool(cfg: &JobConfig, source: &Source, opts: &RunOptions) -> Result<Ru
         stages: runner.timings.clone(),
         outputs,
     };
-    write_report(&runner, &summary)?;
+    if runner.is_root() {
+        write_report(&runner, &summary)?;
+    }
     Ok(summary)
 }
 

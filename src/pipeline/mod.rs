@@ -9,16 +9,24 @@
 //!
 //! The run directory is guarded: one made from another input refuses to run (unless
 //! `--force`), and a non-empty directory that is not a run directory is never written into.
+//!
+//! Under MPI ([`crate::cluster`]) every rank has a `Runner` on the same (shared) run
+//! directory, but only rank 0 writes the manifest. [`Runner::stage`] runs a stage on rank 0
+//! alone; the other ranks wait for its commit and load the outputs. [`Runner::stage_collective`]
+//! runs a stage's computation on every rank (the kernel and eigen stages split their work),
+//! and rank 0 commits it.
 
 pub mod inspect;
 pub mod job;
 pub mod manifest;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::cluster::{self, Comm};
 use crate::error::{Error, IoContext, Result};
 use manifest::{artifact, Manifest, StageEntry, MANIFEST_FILE};
 
@@ -51,6 +59,7 @@ pub struct StageCtx<'a> {
     /// Outputs of an interrupted earlier attempt with the same fingerprint, already verified
     /// (resumable stages reuse them).
     pub resumable: Vec<PathBuf>,
+    comm: Arc<dyn Comm>,
 }
 
 impl StageCtx<'_> {
@@ -59,7 +68,12 @@ impl StageCtx<'_> {
     ///
     /// # Errors
     /// [`Error::Io`] while hashing the file or writing the manifest.
+    /// Only rank 0 writes the manifest: on the other ranks this does nothing, and rank 0
+    /// commits their files after the stage's barrier.
     pub fn commit_partial(&mut self, file: &Path) -> Result<()> {
+        if self.comm.rank() != 0 {
+            return Ok(());
+        }
         let a = artifact(self.run_dir, file)?;
         let entry = self
             .manifest
@@ -79,6 +93,16 @@ impl StageCtx<'_> {
     /// The run directory (to read upstream outputs).
     pub fn run_dir(&self) -> &Path {
         self.run_dir
+    }
+
+    /// The ranks this stage runs on ([`cluster::Local`] outside MPI).
+    pub fn comm(&self) -> Arc<dyn Comm> {
+        self.comm.clone()
+    }
+
+    /// Whether this is rank 0, the one that writes shared outputs and the manifest.
+    pub fn is_root(&self) -> bool {
+        self.comm.rank() == 0
     }
 }
 
@@ -112,10 +136,12 @@ pub struct Runner {
     /// Per-stage timings, in run order.
     pub timings: Vec<StageTiming>,
     quiet: bool,
+    comm: Arc<dyn Comm>,
 }
 
 impl Runner {
-    /// Open (or create) `run_dir` for a job on the input with `input_fingerprint`.
+    /// Open (or create) `run_dir` for a job on the input with `input_fingerprint`, on the
+    /// process's ranks ([`cluster::world`]).
     ///
     /// # Errors
     /// [`Error::RunDir`] when the directory belongs to another input (without `force`) or is
@@ -126,6 +152,47 @@ impl Runner {
         input_fingerprint: &str,
         opts: &RunOptions,
     ) -> Result<Runner> {
+        Runner::open_with_comm(run_dir, input, input_fingerprint, opts, cluster::world())
+    }
+
+    /// [`Runner::open`] on the ranks of `comm`: rank 0 opens (and cleans) the directory, the
+    /// others then read its manifest.
+    ///
+    /// # Errors
+    /// As [`Runner::open`]; on the other ranks, rank 0's failure.
+    pub fn open_with_comm(
+        run_dir: &Path,
+        input: &str,
+        input_fingerprint: &str,
+        opts: &RunOptions,
+        comm: Arc<dyn Comm>,
+    ) -> Result<Runner> {
+        let opened = if comm.rank() == 0 {
+            Runner::open_root(run_dir, input, input_fingerprint, opts)
+        } else {
+            Ok(Manifest::new(input, input_fingerprint))
+        };
+        let manifest = cluster::share_outcome(comm.as_ref(), opened, |m| remote(run_dir, m))?;
+        let manifest = if comm.rank() == 0 {
+            manifest
+        } else {
+            committed_manifest(run_dir)?
+        };
+        Ok(Runner {
+            run_dir: run_dir.to_path_buf(),
+            manifest,
+            timings: vec![],
+            quiet: opts.quiet,
+            comm,
+        })
+    }
+
+    fn open_root(
+        run_dir: &Path,
+        input: &str,
+        input_fingerprint: &str,
+        opts: &RunOptions,
+    ) -> Result<Manifest> {
         let existing = Manifest::load(run_dir)?;
         let manifest = match existing {
             Some(m) if m.input_fingerprint == input_fingerprint => m,
@@ -164,12 +231,17 @@ impl Runner {
         std::fs::create_dir_all(run_dir).at(run_dir)?;
         let _ = manifest::remove_unlisted(run_dir, &manifest, &[])?;
         manifest.save(run_dir)?;
-        Ok(Runner {
-            run_dir: run_dir.to_path_buf(),
-            manifest,
-            timings: vec![],
-            quiet: opts.quiet,
-        })
+        Ok(manifest)
+    }
+
+    /// Whether this is rank 0, the one that writes the manifest and the shared outputs.
+    pub fn is_root(&self) -> bool {
+        self.comm.rank() == 0
+    }
+
+    /// The ranks this run is on.
+    pub fn comm(&self) -> Arc<dyn Comm> {
+        self.comm.clone()
     }
 
     /// The run directory.
@@ -185,11 +257,194 @@ impl Runner {
     /// Run (or reuse) stage `name` in directory `dir_name` (`NN-name`).
     ///
     /// `reuse` loads the stage's value from a verified earlier entry; `compute` produces it
-    /// (writing its files into `ctx.dir`). Either way the value comes back.
+    /// (writing its files into `ctx.dir`). Either way the value comes back. Under MPI only
+    /// rank 0 runs `compute`; the other ranks wait for its commit and `reuse` the outputs.
+    ///
+    /// # Errors
+    /// Whatever the stage returns (on every rank); I/O errors committing it.
+    pub fn stage<T>(
+        &mut self,
+        name: &str,
+        dir_name: &str,
+        fingerprint: &str,
+        reuse: impl FnOnce(&Path, &StageEntry) -> Result<T>,
+        compute: impl FnOnce(&mut StageCtx) -> Result<(T, StageOutput)>,
+    ) -> Result<T> {
+        if self.comm.size() == 1 {
+            return self.stage_here(name, dir_name, fingerprint, reuse, compute);
+        }
+        let comm = self.comm.clone();
+        let run_dir = self.run_dir.clone();
+        if self.is_root() {
+            let done = self.stage_here(name, dir_name, fingerprint, reuse, compute);
+            return cluster::share_outcome(comm.as_ref(), done, |m| remote(&run_dir, m));
+        }
+        let start = Instant::now();
+        cluster::share_outcome(comm.as_ref(), Ok(()), |m| remote(&run_dir, m))?;
+        let value = self.load_committed(name, reuse)?;
+        self.push_timing(name, true, start);
+        Ok(value)
+    }
+
+    /// Run (or reuse) a stage whose computation every rank takes part in (it splits its work
+    /// with [`StageCtx::comm`]); rank 0 decides whether to reuse, hands every rank the same
+    /// resumable files, and commits the outputs. `compute` returns `Some` on rank 0 (the value
+    /// and the files); another rank returns `Some` when it has the value too (its files are
+    /// ignored) or `None` to load it with `reuse` once rank 0 has committed.
+    ///
+    /// A rank whose `compute` fails returns the error at once: the other ranks may be inside
+    /// a collective, so the caller must end the whole job ([`Comm::abort`]), as `main` does.
     ///
     /// # Errors
     /// Whatever the stage returns; I/O errors committing it.
-    pub fn stage<T>(
+    pub fn stage_collective<T>(
+        &mut self,
+        name: &str,
+        dir_name: &str,
+        fingerprint: &str,
+        reuse: impl FnOnce(&Path, &StageEntry) -> Result<T>,
+        compute: impl FnOnce(&mut StageCtx) -> Result<Option<(T, StageOutput)>>,
+    ) -> Result<T> {
+        if self.comm.size() == 1 {
+            return self.stage_here(name, dir_name, fingerprint, reuse, |ctx| {
+                Ok(compute(ctx)?.expect("a single rank's compute returns the value"))
+            });
+        }
+        let start = Instant::now();
+        let comm = self.comm.clone();
+        let run_dir = self.run_dir.clone();
+        let dir = self.run_dir.join(dir_name);
+        let mut reuse = Some(reuse);
+        // Rank 0's decision: `None` = reused, `Some(files)` = compute, resuming these.
+        let decided: Result<(Option<T>, Option<Vec<PathBuf>>)> = if self.is_root() {
+            let reused = match self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
+                Some(entry) => {
+                    let entry = entry.clone();
+                    let f = reuse.take().expect("reuse is called once");
+                    match f(&self.run_dir, &entry) {
+                        Ok(v) => Some(v),
+                        Err(e) => {
+                            tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing");
+                            None
+                        }
+                    }
+                }
+                None => None,
+            };
+            if reused.is_some() {
+                Ok((reused, None))
+            } else {
+                let resumable = self.take_resumable(name, fingerprint);
+                std::fs::create_dir_all(&dir)
+                    .at(&dir)
+                    .map(|()| (None, Some(resumable)))
+            }
+        } else {
+            Ok((None, None))
+        };
+        let (value, plan) =
+            cluster::share_outcome(comm.as_ref(), decided, |m| remote(&run_dir, m))?;
+        let plan = cluster::broadcast_json(comm.as_ref(), 0, self.is_root().then_some(plan));
+        let Some(resumable) = plan else {
+            let value = match value {
+                Some(v) => v,
+                None => {
+                    let f = reuse.take().expect("reuse is called once");
+                    self.load_committed(name, f)?
+                }
+            };
+            self.log(format_args!("{name}: done earlier, reused"));
+            self.push_timing(name, true, start);
+            return Ok(value);
+        };
+        if self.is_root() {
+            self.log(format_args!("{name}: running on {} ranks", comm.size()));
+        }
+        let mut ctx = StageCtx {
+            dir,
+            run_dir: &self.run_dir,
+            name,
+            fingerprint,
+            manifest: &mut self.manifest,
+            resumable,
+            comm: comm.clone(),
+        };
+        let computed = compute(&mut ctx)?;
+        if self.is_root() {
+            let (value, out) =
+                computed.expect("rank 0's compute of a collective stage returns the value");
+            let committed = self.commit(name, fingerprint, out, start);
+            cluster::share_outcome(comm.as_ref(), committed, |m| remote(&run_dir, m))?;
+            return Ok(value);
+        }
+        cluster::share_outcome(comm.as_ref(), Ok(()), |m| remote(&run_dir, m))?;
+        let value = match computed {
+            Some((v, _)) => v,
+            None => {
+                let f = reuse.take().expect("reuse is called once");
+                self.load_committed(name, f)?
+            }
+        };
+        self.push_timing(name, false, start);
+        Ok(value)
+    }
+
+    /// The value of a stage rank 0 has committed, through `reuse` (on the other ranks).
+    fn load_committed<T>(
+        &mut self,
+        name: &str,
+        reuse: impl FnOnce(&Path, &StageEntry) -> Result<T>,
+    ) -> Result<T> {
+        self.manifest = committed_manifest(&self.run_dir)?;
+        let entry = self
+            .manifest
+            .stages
+            .get(name)
+            .filter(|e| e.complete)
+            .cloned()
+            .ok_or_else(|| remote(&self.run_dir, format!("rank 0 committed no `{name}` stage")))?;
+        reuse(&self.run_dir, &entry)
+    }
+
+    fn push_timing(&mut self, name: &str, reused: bool, start: Instant) {
+        self.timings.push(StageTiming {
+            stage: name.into(),
+            reused,
+            wall_seconds: start.elapsed().as_secs_f64(),
+            peak_rss_bytes: peak_rss_bytes(),
+        });
+    }
+
+    /// Record a computed stage's outputs in the manifest and save it (rank 0).
+    fn commit(
+        &mut self,
+        name: &str,
+        fingerprint: &str,
+        out: StageOutput,
+        start: Instant,
+    ) -> Result<()> {
+        let mut outputs = Vec::with_capacity(out.files.len());
+        for f in &out.files {
+            outputs.push(artifact(&self.run_dir, f)?);
+        }
+        let wall = start.elapsed().as_secs_f64();
+        self.manifest.stages.insert(
+            name.to_string(),
+            StageEntry {
+                fingerprint: fingerprint.to_string(),
+                complete: true,
+                outputs,
+                report: out.report,
+            },
+        );
+        self.manifest.save(&self.run_dir)?;
+        self.log(format_args!("{name}: done in {wall:.2} s"));
+        self.push_timing(name, false, start);
+        Ok(())
+    }
+
+    /// [`Runner::stage`] in this process alone.
+    fn stage_here<T>(
         &mut self,
         name: &str,
         dir_name: &str,
@@ -225,30 +480,10 @@ impl Runner {
             fingerprint,
             manifest: &mut self.manifest,
             resumable,
+            comm: self.comm.clone(),
         };
         let (value, out) = compute(&mut ctx)?;
-        let mut outputs = Vec::with_capacity(out.files.len());
-        for f in &out.files {
-            outputs.push(artifact(&self.run_dir, f)?);
-        }
-        let wall = start.elapsed().as_secs_f64();
-        self.manifest.stages.insert(
-            name.to_string(),
-            StageEntry {
-                fingerprint: fingerprint.to_string(),
-                complete: true,
-                outputs,
-                report: out.report,
-            },
-        );
-        self.manifest.save(&self.run_dir)?;
-        self.log(format_args!("{name}: done in {wall:.2} s"));
-        self.timings.push(StageTiming {
-            stage: name.into(),
-            reused: false,
-            wall_seconds: wall,
-            peak_rss_bytes: peak_rss_bytes(),
-        });
+        self.commit(name, fingerprint, out, start)?;
         Ok(value)
     }
 
@@ -279,6 +514,19 @@ impl Runner {
         if !self.quiet {
             tracing::info!("{args}");
         }
+    }
+}
+
+/// The manifest rank 0 has saved (read by the other ranks).
+fn committed_manifest(run_dir: &Path) -> Result<Manifest> {
+    Manifest::load(run_dir)?.ok_or_else(|| remote(run_dir, "rank 0 saved no manifest".into()))
+}
+
+/// An error on a rank other than 0 about rank 0's work.
+fn remote(run_dir: &Path, reason: String) -> Error {
+    Error::RunDir {
+        path: run_dir.to_path_buf(),
+        reason,
     }
 }
 

@@ -6,14 +6,21 @@
 //! and each output row is one sequential sum in storage order — so the result is the same bit
 //! for bit whatever the thread count. [`load_in_memory`] builds the same operator as an
 //! in-memory [`CsrOperator`] when it fits the budget (one read instead of one per pass).
+//!
+//! Under MPI ([`crate::cluster`]) [`SplitOperator`] splits the rows: each rank multiplies the
+//! connected rows of the chunks it owns and the row slices are gathered, so every rank gets the
+//! whole `S X`, each row summed exactly as above, whatever the number of ranks.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
+use faer::reborrow::ReborrowMut;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
 use super::{BlockOperator, CsrOperator};
-use crate::data::chunk::{read_chunk, RowBlock};
+use crate::cluster::{owner, Comm};
+use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
 use crate::error::Result;
 
 /// Degrees and the connected-row map of a kernel.
@@ -41,6 +48,38 @@ impl Normalisation {
                 degree[blk.row_start as usize + r] = vals.iter().map(|&v| v as f64).sum();
             }
         }
+        let connected: Vec<u32> = (0..n as u32)
+            .filter(|&i| degree[i as usize] > 0.0)
+            .collect();
+        let mut position = vec![u32::MAX; n];
+        for (c, &i) in connected.iter().enumerate() {
+            position[i as usize] = c as u32;
+        }
+        Ok(Normalisation {
+            degree,
+            connected,
+            position,
+        })
+    }
+
+    /// [`Normalisation::compute`] with the chunks split over the ranks of `comm`: each rank
+    /// sums its own chunks' rows, and the degrees are combined by a sum in which every entry
+    /// has one non-zero term, so they are exact and the same on every rank.
+    ///
+    /// # Errors
+    /// Chunk read errors, naming the file.
+    pub fn compute_split(chunks: &[PathBuf], n: usize, comm: &dyn Comm) -> Result<Normalisation> {
+        if comm.size() == 1 {
+            return Normalisation::compute(chunks, n);
+        }
+        let own: Vec<PathBuf> = chunks
+            .iter()
+            .enumerate()
+            .filter(|(c, _)| owner(*c, comm.size()) == comm.rank())
+            .map(|(_, p)| p.clone())
+            .collect();
+        let mut degree = Normalisation::compute(&own, n)?.degree;
+        comm.allreduce_sum_f64(&mut degree);
         let connected: Vec<u32> = (0..n as u32)
             .filter(|&i| degree[i as usize] > 0.0)
             .collect();
@@ -130,6 +169,175 @@ impl BlockOperator for ChunkOperator {
                         y[(pi, k)] = v;
                     }
                 }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The rows of `S` one rank holds in memory: CSR over its own connected rows.
+struct LocalRows {
+    /// Eigen-row (position in `connected`) of each local row.
+    rows: Vec<u32>,
+    row_ptr: Vec<usize>,
+    cols: Vec<u32>,
+    vals: Vec<f64>,
+}
+
+impl LocalRows {
+    /// `(S x)[rows]`, row-major (`rows.len() × b`), each entry summed in storage order as
+    /// [`CsrOperator::apply`] does.
+    fn apply(&self, x: MatRef<'_, f64>) -> Vec<f64> {
+        let b = x.ncols();
+        let mut out = vec![0.0; self.rows.len() * b];
+        if b == 0 {
+            return out;
+        }
+        out.par_chunks_mut(b).enumerate().for_each(|(r, acc)| {
+            let e = self.row_ptr[r]..self.row_ptr[r + 1];
+            for (&j, &v) in self.cols[e.clone()].iter().zip(&self.vals[e]) {
+                let xr = x.row(j as usize);
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a += v * xr[c];
+                }
+            }
+        });
+        out
+    }
+}
+
+enum LocalPart {
+    Memory(LocalRows),
+    Disk(ChunkOperator),
+}
+
+/// `S` with its rows split over the ranks of a communicator: chunk `c` belongs to rank
+/// [`owner`]`(c, R)`, which multiplies its connected rows; [`Comm::allgatherv_f64`] hands
+/// every rank all the row slices. A row's value is one rank's sequential sum, the same as
+/// [`ChunkOperator`]'s and [`CsrOperator`]'s, so the product is bit-identical to theirs.
+///
+/// An I/O error on one rank returns before the gather while the others wait in it: the
+/// caller must end the job ([`Comm::abort`]).
+pub struct SplitOperator {
+    comm: Arc<dyn Comm>,
+    dim: usize,
+    local: LocalPart,
+    /// This rank's eigen-rows, in the order of its slice.
+    own: Vec<u32>,
+    /// Rows per rank.
+    counts: Vec<usize>,
+    /// Every rank's eigen-rows, concatenated in rank order (the gathered layout).
+    all_rows: Vec<u32>,
+}
+
+impl SplitOperator {
+    /// This rank's share of `S` over `chunks` (full rows, in row order): held in memory when
+    /// `in_memory`, else streamed from its chunks with at most `max_in_flight` decoded at once.
+    ///
+    /// # Errors
+    /// Chunk read errors, naming the file.
+    pub fn new(
+        chunks: &[PathBuf],
+        norm: &Normalisation,
+        in_memory: bool,
+        max_in_flight: usize,
+        comm: Arc<dyn Comm>,
+    ) -> Result<SplitOperator> {
+        let (rank, size) = (comm.rank(), comm.size());
+        let mut per_rank: Vec<Vec<u32>> = vec![vec![]; size];
+        for (c, path) in chunks.iter().enumerate() {
+            let meta = read_chunk_header(path)?;
+            let rows = meta.row_start..meta.row_start + meta.row_count;
+            per_rank[owner(c, size)].extend(
+                rows.map(|i| norm.position[i as usize])
+                    .filter(|&p| p != u32::MAX),
+            );
+        }
+        let own_chunks: Vec<PathBuf> = chunks
+            .iter()
+            .enumerate()
+            .filter(|(c, _)| owner(*c, size) == rank)
+            .map(|(_, p)| p.clone())
+            .collect();
+        let local = if in_memory {
+            LocalPart::Memory(load_rows(&own_chunks, norm, &per_rank[rank])?)
+        } else {
+            LocalPart::Disk(ChunkOperator::new(own_chunks, norm.clone(), max_in_flight))
+        };
+        Ok(SplitOperator {
+            comm,
+            dim: norm.connected.len(),
+            local,
+            own: per_rank[rank].clone(),
+            counts: per_rank.iter().map(Vec::len).collect(),
+            all_rows: per_rank.concat(),
+        })
+    }
+}
+
+/// The connected rows of `chunks` as [`LocalRows`] (`rows` are their eigen-rows, in order).
+fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<LocalRows> {
+    let inv_sqrt = norm.inv_sqrt();
+    let mut row_ptr = Vec::with_capacity(rows.len() + 1);
+    row_ptr.push(0usize);
+    let (mut cols, mut vals) = (Vec::new(), Vec::new());
+    for c in chunks {
+        let (_, blk) = read_chunk(c)?;
+        for r in 0..blk.rows() {
+            let i = blk.row_start as usize + r;
+            if norm.position[i] == u32::MAX {
+                continue;
+            }
+            let (cs, vs) = blk.row(r);
+            for (&j, &v) in cs.iter().zip(vs) {
+                let pj = norm.position[j as usize];
+                if pj != u32::MAX {
+                    cols.push(pj);
+                    vals.push(v as f64 * inv_sqrt[i] * inv_sqrt[j as usize]);
+                }
+            }
+            row_ptr.push(cols.len());
+        }
+    }
+    assert_eq!(
+        row_ptr.len(),
+        rows.len() + 1,
+        "own rows and own chunks agree"
+    );
+    Ok(LocalRows {
+        rows: rows.to_vec(),
+        row_ptr,
+        cols,
+        vals,
+    })
+}
+
+impl BlockOperator for SplitOperator {
+    fn dim(&self) -> usize {
+        self.dim
+    }
+
+    fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
+        let b = x.ncols();
+        let mine = match &self.local {
+            LocalPart::Memory(rows) => {
+                debug_assert_eq!(rows.rows, self.own);
+                rows.apply(x)
+            }
+            LocalPart::Disk(op) => {
+                op.apply(x, y.rb_mut())?;
+                let mut mine = Vec::with_capacity(self.own.len() * b);
+                for &p in &self.own {
+                    mine.extend((0..b).map(|k| y[(p as usize, k)]));
+                }
+                mine
+            }
+        };
+        let counts: Vec<usize> = self.counts.iter().map(|c| c * b).collect();
+        let all = self.comm.allgatherv_f64(&mine, &counts);
+        for (r, &p) in self.all_rows.iter().enumerate() {
+            for k in 0..b {
+                y[(p as usize, k)] = all[r * b + k];
             }
         }
         Ok(())

@@ -2,15 +2,20 @@
 //! Lanczos on `S` — in memory when the normalised kernel fits a quarter of the budget, else
 //! streamed from the chunks on every pass.
 //!
+//! Under MPI the operator's rows are split over the ranks ([`super::disk::SplitOperator`]) and
+//! every rank runs the same Lanczos iteration on the gathered products; rank 0 writes.
+//!
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
 //! eigenvectors over the connected rows, with the degrees and the connected-row map).
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation};
+use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation, SplitOperator};
 use super::{block_lanczos, estimate_bytes, BlockOperator, EigenResult, LanczosParams};
+use crate::cluster::Comm;
 use crate::config::{EigenCount, JobConfig};
 use crate::data::blob;
 use crate::error::{Error, Result};
@@ -88,7 +93,7 @@ pub fn run_stage(
         &[VECTORS_VERSION as u32],
         &[&kernel.fingerprint],
     );
-    let spectrum = runner.stage(
+    let spectrum = runner.stage_collective(
         "eigen",
         "05-eigen",
         &fp,
@@ -100,7 +105,10 @@ pub fn run_stage(
             )
         },
         |ctx| {
-            let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n)?;
+            let (spectrum, report) = compute(cfg, &kernel.chunks, kernel.n, ctx.comm())?;
+            if !ctx.is_root() {
+                return Ok(Some((spectrum, StageOutput::default())));
+            }
             let values = ctx.dir.join("eigenvalues.txt");
             let text: String = spectrum
                 .values
@@ -111,20 +119,25 @@ pub fn run_stage(
             let vectors = ctx.dir.join("vectors.bin");
             blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
             let report = serde_json::to_value(&report).expect("report serialises");
-            Ok((
+            Ok(Some((
                 spectrum,
                 StageOutput {
                     files: vec![values, vectors],
                     report,
                 },
-            ))
+            )))
         },
     )?;
     Ok((spectrum, fp))
 }
 
-fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, EigenReport)> {
-    let norm = Normalisation::compute(chunks, n)?;
+fn compute(
+    cfg: &JobConfig,
+    chunks: &[PathBuf],
+    n: usize,
+    comm: Arc<dyn Comm>,
+) -> Result<(Spectrum, EigenReport)> {
+    let norm = Normalisation::compute_split(chunks, n, comm.as_ref())?;
     let m = norm.connected.len();
     if m < 2 {
         return Err(Error::Numerical {
@@ -141,7 +154,15 @@ fn compute(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<(Spectrum, E
         .sum::<Result<u64>>()?;
     let budget = cfg.job.memory_budget.0;
     let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
-    let op: Box<dyn BlockOperator> = if in_memory {
+    let op: Box<dyn BlockOperator> = if comm.size() > 1 {
+        Box::new(SplitOperator::new(
+            chunks,
+            &norm,
+            in_memory,
+            2 * rayon::current_num_threads(),
+            comm,
+        )?)
+    } else if in_memory {
         Box::new(load_in_memory(chunks, &norm)?)
     } else {
         Box::new(ChunkOperator::new(

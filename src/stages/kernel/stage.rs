@@ -10,6 +10,11 @@
 //! The block size follows from the memory budget ([`block_rows_for`]). The assembled kernel
 //! does not depend on it (nor on the thread count); the DUB sums are exact fixed-point sums
 //! and do not depend on it either.
+//!
+//! Under MPI, block `b` is evaluated by rank [`crate::cluster::owner`]`(b, R)`, which
+//! publishes its upper chunk and side file by rename; after a barrier rank 0 commits the
+//! other ranks' blocks, sums the sides and assembles the full rows. A block's bytes do not
+//! depend on which rank made it, so the outputs do not depend on `R`.
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -138,7 +143,7 @@ pub fn run_stage(
         &[upstream],
     );
     let origin = points.origin;
-    let artifacts = runner.stage(
+    let artifacts = runner.stage_collective(
         "kernel",
         "04-kernel",
         &fp,
@@ -154,7 +159,9 @@ pub fn run_stage(
             Ok((chunks, balls))
         },
         |ctx| {
-            let (chunks, balls, report) = compute(ctx, cfg, points, block_rows)?;
+            let Some((chunks, balls, report)) = compute(ctx, cfg, points, block_rows)? else {
+                return Ok(None);
+            };
             let dub_bin = ctx.dir.join("dub.bin");
             blob::write_bincode(&dub_bin, DUB_MAGIC, SIDE_VERSION, &balls)?;
             let dub_csv = ctx.dir.join("dub.csv");
@@ -163,7 +170,7 @@ pub fn run_stage(
             files.push(dub_bin);
             files.push(dub_csv);
             let report = serde_json::to_value(&report).expect("report serialises");
-            Ok(((chunks, balls), StageOutput { files, report }))
+            Ok(Some(((chunks, balls), StageOutput { files, report })))
         },
     )?;
     Ok(KernelArtifacts {
@@ -185,7 +192,7 @@ fn compute(
     cfg: &JobConfig,
     points: &PointSet,
     block_rows: usize,
-) -> Result<Computed> {
+) -> Result<Option<Computed>> {
     let n = points.len();
     let normals = points.normals.as_deref().ok_or_else(|| Error::Numerical {
         stage: "kernel".into(),
@@ -218,13 +225,17 @@ fn compute(
         ..Default::default()
     };
     let start = Instant::now();
+    let comm = ctx.comm();
     let mut uppers = Vec::with_capacity(blocks.len());
     let mut sides = Vec::with_capacity(blocks.len());
+    let mut others = vec![];
     for (b, rows) in blocks.iter().enumerate() {
         let up = upper_dir.join(format!("upper-{b:05}.msch"));
         let side = upper_dir.join(format!("side-{b:05}.bin"));
         if ctx.resumable.contains(&up) && ctx.resumable.contains(&side) {
             report.blocks_resumed += 1;
+        } else if crate::cluster::owner(b, comm.size()) != comm.rank() {
+            others.push((up.clone(), side.clone()));
         } else {
             let blk = engine.evaluate(rows.clone());
             write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
@@ -247,6 +258,17 @@ fn compute(
         }
         uppers.push(up);
         sides.push(side);
+    }
+    if comm.size() > 1 {
+        // Every rank's blocks are on disk after this; rank 0 alone goes on.
+        comm.barrier();
+        if !ctx.is_root() {
+            return Ok(None);
+        }
+        for (up, side) in &others {
+            ctx.commit_partial(up)?;
+            ctx.commit_partial(side)?;
+        }
     }
     report.evaluate_seconds = start.elapsed().as_secs_f64();
 
@@ -297,7 +319,7 @@ fn compute(
     report.isolated_rows = count_isolated(&chunks)?;
     // The upper chunks are garbage now; a crash right here only costs their recomputation.
     std::fs::remove_dir_all(&upper_dir).at(&upper_dir)?;
-    Ok((chunks, balls, report))
+    Ok(Some((chunks, balls, report)))
 }
 
 fn to_row_block(blk: &UpperBlock, n: usize) -> RowBlock {
