@@ -26,6 +26,9 @@ pub mod threads;
 #[cfg(feature = "mpi")]
 pub mod mpi;
 
+#[cfg(test)]
+mod split_tests;
+
 use std::sync::{Arc, OnceLock};
 
 use serde::de::DeserializeOwned;

@@ -417,6 +417,61 @@ mod tests {
         paths
     }
 
+    fn bits(m: faer::MatRef<'_, f64>) -> Vec<u64> {
+        (0..m.ncols())
+            .flat_map(|j| (0..m.nrows()).map(move |i| m[(i, j)].to_bits()))
+            .collect()
+    }
+
+    /// R = 1, 2, 3 ranks (threads), in memory and streamed: the same degrees, the same
+    /// products and the same Lanczos eigenpairs as one process, bit for bit.
+    #[test]
+    fn split_operator_is_bit_identical_to_one_process_for_any_rank_count() {
+        use crate::cluster::threads::run_ranks;
+        use crate::stages::eigen::{block_lanczos, LanczosParams};
+        let dir = tempfile::tempdir().unwrap();
+        let n = 90;
+        let chunks = setup(dir.path(), n, 11, 9);
+        let norm = Normalisation::compute(&chunks, n).unwrap();
+        let single = load_in_memory(&chunks, &norm).unwrap();
+        let m = single.dim();
+        let x = faer::Mat::from_fn(m, 3, |i, k| ((i * 5 + k * 7) % 13) as f64 / 3.0 - 2.0);
+        let mut want = faer::Mat::zeros(m, 3);
+        single.apply(x.as_ref(), want.as_mut()).unwrap();
+        let params = LanczosParams {
+            count: 5,
+            block_size: 2,
+            tolerance: 1e-10,
+            ..Default::default()
+        };
+        let eig = block_lanczos(&single, &params).unwrap();
+        assert!(eig.converged && !eig.dense_fallback);
+        for ranks in 1..=3 {
+            for in_memory in [true, false] {
+                let out = run_ranks(ranks, |c| {
+                    let nm = Normalisation::compute_split(&chunks, n, c.as_ref()).unwrap();
+                    let op = SplitOperator::new(&chunks, &nm, in_memory, 2, c).unwrap();
+                    let mut y = faer::Mat::zeros(m, 3);
+                    op.apply(x.as_ref(), y.as_mut()).unwrap();
+                    let e = block_lanczos(&op, &params).unwrap();
+                    (nm, y, e)
+                });
+                for (rank, (nm, y, e)) in out.iter().enumerate() {
+                    let what = format!("{ranks} ranks, rank {rank}, in memory {in_memory}");
+                    assert_eq!(nm, &norm, "{what}: degrees");
+                    assert_eq!(bits(y.as_ref()), bits(want.as_ref()), "{what}: S x");
+                    assert_eq!(e.values, eig.values, "{what}: eigenvalues");
+                    assert_eq!(
+                        bits(e.vectors.as_ref()),
+                        bits(eig.vectors.as_ref()),
+                        "{what}: eigenvectors"
+                    );
+                    assert_eq!(e.applications, eig.applications, "{what}");
+                }
+            }
+        }
+    }
+
     #[test]
     fn streamed_product_equals_in_memory_product_and_dense_reference() {
         let dir = tempfile::tempdir().unwrap();
