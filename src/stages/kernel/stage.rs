@@ -89,6 +89,9 @@ pub struct KernelReport {
     pub merge_seconds: f64,
     /// Working points that received a DUB ball.
     pub dub_balls: usize,
+    /// MPI ranks that evaluated the blocks (1 outside MPI).
+    #[serde(default)]
+    pub ranks: usize,
 }
 
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
@@ -222,6 +225,7 @@ fn compute(
         n,
         block_rows,
         chunks: blocks.len(),
+        ranks: ctx.comm().size(),
         ..Default::default()
     };
     let start = Instant::now();
