@@ -168,7 +168,10 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
         "reconstruct" => fingerprint(
             name,
             &cfg.reconstruct,
-            &[STAGE_DATA_VERSION as u32, crate::stages::reconstruct::METHOD_VERSION],
+            &[
+                STAGE_DATA_VERSION as u32,
+                crate::stages::reconstruct::METHOD_VERSION,
+            ],
             up,
         ),
         other => panic!("no fingerprint rule for stage `{other}`"),

@@ -484,7 +484,9 @@ fn run_in_pool(
         stages: runner.timings.clone(),
         outputs,
     };
-    write_report(&runner, &summary)?;
+    if runner.is_root() {
+        write_report(&runner, &summary)?;
+    }
     Ok(summary)
 }
 

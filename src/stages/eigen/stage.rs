@@ -2,6 +2,9 @@
 //! Lanczos on `S` — in memory when the normalised kernel fits a quarter of the budget, else
 //! streamed from the chunks on every pass.
 //!
+//! Under MPI the operator's rows are split over the ranks ([`super::disk::SplitOperator`]) and
+//! every rank runs the same Lanczos iteration on the gathered products; rank 0 writes.
+//!
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
 //! eigenvectors over the connected rows, with the degrees and the connected-row map). While
 //! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of the last restart of the
@@ -14,7 +17,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation};
+use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation, SplitOperator};
 use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
 use super::{estimate_bytes, BlockOperator, EigenResult, LanczosParams};
 use crate::config::{EigenCount, JobConfig};
@@ -113,7 +116,7 @@ pub fn run_stage(
     } else {
         Some(memory_plan(cfg, &kernel.chunks, kernel.n)?)
     };
-    let spectrum = runner.stage(
+    let spectrum = runner.stage_collective(
         "eigen",
         "05-eigen",
         &fp,
@@ -130,6 +133,9 @@ pub fn run_stage(
                 None => memory_plan(cfg, &kernel.chunks, kernel.n)?,
             };
             let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n, &memory)?;
+            if !ctx.is_root() {
+                return Ok(Some((spectrum, StageOutput::default())));
+            }
             let values = ctx.dir.join("eigenvalues.txt");
             let text: String = spectrum
                 .values
@@ -140,13 +146,13 @@ pub fn run_stage(
             let vectors = ctx.dir.join("vectors.bin");
             blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
             let report = serde_json::to_value(&report).expect("report serialises");
-            Ok((
+            Ok(Some((
                 spectrum,
                 StageOutput {
                     files: vec![values, vectors],
                     report,
                 },
-            ))
+            )))
         },
     )?;
     Ok((spectrum, fp))
@@ -232,7 +238,8 @@ fn compute(
     n: usize,
     memory: &MemoryPlan,
 ) -> Result<(Spectrum, EigenReport)> {
-    let norm = Normalisation::compute(chunks, n)?;
+    let comm = ctx.comm();
+    let norm = Normalisation::compute_split(chunks, n, comm.as_ref())?;
     let m = norm.connected.len();
     if m < 2 {
         return Err(Error::Numerical {
@@ -244,7 +251,15 @@ fn compute(
         });
     }
     let in_memory = memory.in_memory;
-    let op: Box<dyn BlockOperator> = if in_memory {
+    let op: Box<dyn BlockOperator> = if comm.size() > 1 {
+        Box::new(SplitOperator::new(
+            chunks,
+            &norm,
+            in_memory,
+            memory.chunks_in_flight.max(1),
+            comm,
+        )?)
+    } else if in_memory {
         Box::new(load_in_memory(chunks, &norm)?)
     } else {
         Box::new(ChunkOperator::new(
@@ -362,6 +377,10 @@ fn solve(
         );
     }
     block_lanczos_resumable(op, &params, resume, &mut |state| {
+        // Every rank holds the same state; rank 0 alone keeps it.
+        if !ctx.is_root() {
+            return Ok(());
+        }
         write_restart(&path, &state)?;
         ctx.commit_partial(&path)
     })

@@ -10,6 +10,11 @@
 //! The block size follows from the memory budget ([`block_rows_for`]). The assembled kernel
 //! does not depend on it (nor on the thread count); the DUB sums are exact fixed-point sums
 //! and do not depend on it either.
+//!
+//! Under MPI, block `b` is evaluated by rank [`crate::cluster::owner`]`(b, R)`, which
+//! publishes its upper chunk and side file by rename; after a barrier rank 0 commits the
+//! other ranks' blocks, sums the sides and assembles the full rows. A block's bytes do not
+//! depend on which rank made it, so the outputs do not depend on `R`.
 
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -91,6 +96,9 @@ pub struct KernelReport {
     pub merge_seconds: f64,
     /// Working points that received a DUB ball.
     pub dub_balls: usize,
+    /// MPI ranks that evaluated the blocks (1 outside MPI).
+    #[serde(default)]
+    pub ranks: usize,
 }
 
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
@@ -189,7 +197,7 @@ pub fn run_stage(
             });
         }
     }
-    let artifacts = runner.stage(
+    let artifacts = runner.stage_collective(
         "kernel",
         "04-kernel",
         &fp,
@@ -205,15 +213,17 @@ pub fn run_stage(
             Ok((chunks, balls))
         },
         |ctx| {
-            let c = compute(ctx, cfg, points, block_rows)?;
+            let Some(c) = compute(ctx, cfg, points, block_rows)? else {
+                return Ok(None);
+            };
             let report = serde_json::to_value(&c.report).expect("report serialises");
-            Ok((
+            Ok(Some((
                 (c.chunks, c.balls),
                 StageOutput {
                     files: c.files,
                     report,
                 },
-            ))
+            )))
         },
     )?;
     Ok(KernelArtifacts {
@@ -277,7 +287,7 @@ fn compute(
     cfg: &JobConfig,
     points: &PointSet,
     block_rows: usize,
-) -> Result<Computed> {
+) -> Result<Option<Computed>> {
     let n = points.len();
     let normals = points.normals.as_deref().ok_or_else(|| Error::Numerical {
         stage: "kernel".into(),
@@ -309,6 +319,7 @@ fn compute(
         n,
         block_rows,
         chunks: blocks.len(),
+        ranks: ctx.comm().size(),
         ..Default::default()
     };
 
@@ -326,6 +337,10 @@ fn compute(
     // 1. Evaluate what is needed.
     let start = Instant::now();
     let need_side = kept_balls.is_none();
+    let comm = ctx.comm();
+    // Blocks evaluated by the other ranks (block b belongs to rank b % R), which rank 0
+    // commits once they are all on disk.
+    let mut others = vec![];
     let prog = crate::pipeline::progress::current();
     // Counted in pairs: the first rows of the upper triangle hold the most.
     let pairs = |r: &Range<u32>| (r.start..r.end).map(|i| (n - 1 - i as usize) as u64).sum();
@@ -339,6 +354,11 @@ fn compute(
         let have = |p: PathBuf| ctx.resumable.contains(&p);
         if (!need_upper || have(layout.upper(b))) && (!need_side || have(layout.side(b))) {
             report.blocks_reused += 1;
+            prog.inc(pairs(rows));
+            continue;
+        }
+        if crate::cluster::owner(b, comm.size()) != comm.rank() {
+            others.push(b);
             prog.inc(pairs(rows));
             continue;
         }
@@ -365,6 +385,18 @@ fn compute(
             start.elapsed().as_secs_f64()
         );
         prog.inc(pairs(rows));
+    }
+    if comm.size() > 1 {
+        // Every rank's blocks are on disk after this; rank 0 alone goes on.
+        comm.barrier();
+        if !ctx.is_root() {
+            return Ok(None);
+        }
+        for &b in &others {
+            ctx.commit_partial(&layout.upper(b))?;
+            ctx.commit_partial(&layout.side(b))?;
+            report.blocks_computed += 1;
+        }
     }
     report.evaluate_seconds = start.elapsed().as_secs_f64();
 
@@ -447,12 +479,12 @@ fn compute(
     report.isolated_rows = count_isolated(&chunks)?;
     // The upper chunks and side files are removed by the runner once the stage is committed.
     files.splice(0..0, chunks.iter().cloned());
-    Ok(Computed {
+    Ok(Some(Computed {
         chunks,
         balls,
         files,
         report,
-    })
+    }))
 }
 
 /// Rebuild full chunk `b` alone: row `i` of block `b` holds the mirrors `M[j][i]` of the
