@@ -31,6 +31,7 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use super::{validate, Loaded};
+use crate::data::mesh::Mesh;
 use crate::data::Vec3;
 use crate::error::{Error, IoContext, Result};
 
@@ -490,9 +491,9 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
     let vertex = &header.elements[header.vertex];
     let plan = Plan::new(path, vertex)?;
     let (mut cols, loc) = match header.encoding {
-        Encoding::Ascii => decode_ascii(path, bytes, &header, &plan)?,
-        Encoding::Le => decode_binary::<false>(path, bytes, &header, &plan)?,
-        Encoding::Be => decode_binary::<true>(path, bytes, &header, &plan)?,
+        Encoding::Ascii => decode_ascii(path, bytes, &header, &plan, None)?,
+        Encoding::Le => decode_binary::<false>(path, bytes, &header, &plan, None)?,
+        Encoding::Be => decode_binary::<true>(path, bytes, &header, &plan, None)?,
     };
     validate::non_empty(path, cols.positions.len(), "header", "element vertex 0")?;
     validate::check_points(path, &cols.positions, cols.normals.as_deref_mut(), |i| {
@@ -521,15 +522,22 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
 /// Records per parallel work item.
 const BLOCK: usize = 1 << 14;
 
+/// Decode the vertex element of a binary body and walk the others; the `face` element goes
+/// to `faces` when given, every other element is skipped.
 fn decode_binary<const BE: bool>(
     path: &Path,
     bytes: &[u8],
     h: &Header,
     plan: &Plan,
+    mut faces: Option<&mut FaceSink>,
 ) -> Result<(Columns, VertexLoc)> {
     let mut pos = h.body_start;
     let mut out = None;
     for (i, el) in h.elements.iter().enumerate() {
+        if let Some(sink) = faces.as_deref_mut().filter(|s| s.element == i) {
+            pos = sink.read_binary::<BE>(path, bytes, pos, el)?;
+            continue;
+        }
         if i != h.vertex {
             pos = skip_binary::<BE>(path, bytes, pos, el)?;
             continue;
@@ -596,12 +604,14 @@ enum Walk {
 }
 
 /// Walk one record of `el` starting at `pos`, storing its scalar values in `row` (by property
-/// index) when given. Returns the offset after the record.
+/// index) when given, and the items of list property `list.0` in `list.1` when given. Returns
+/// the offset after the record.
 fn walk_record<const BE: bool>(
     bytes: &[u8],
     mut pos: usize,
     el: &Element,
     mut row: Option<&mut [f64]>,
+    mut list: Option<(usize, &mut Vec<f64>)>,
 ) -> Result<usize, Walk> {
     for (k, p) in el.props.iter().enumerate() {
         match p.kind {
@@ -626,6 +636,11 @@ fn walk_record<const BE: bool>(
                 let len = n as u128 * item.size() as u128;
                 if len > (bytes.len() - pos) as u128 {
                     return Err(Walk::Truncated);
+                }
+                if let Some((_, items)) = list.as_mut().filter(|(want, _)| *want == k) {
+                    items.clear();
+                    let body = &bytes[pos..pos + len as usize];
+                    items.extend(body.chunks_exact(item.size()).map(|b| item.read::<BE>(b)));
                 }
                 pos += len as usize;
             }
@@ -661,7 +676,7 @@ fn skip_binary<const BE: bool>(
     }
     // Every record holds at least one byte (a list count), so this loop ends with the file.
     for r in 0..el.count {
-        pos = walk_record::<BE>(bytes, pos, el, None)
+        pos = walk_record::<BE>(bytes, pos, el, None, None)
             .map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
     }
     Ok(pos)
@@ -679,7 +694,7 @@ fn decode_variable<const BE: bool>(
     let mut cols = Columns::with_capacity(plan, cap);
     let mut row = vec![0.0; el.props.len()];
     for r in 0..el.count {
-        pos = walk_record::<BE>(bytes, pos, el, Some(&mut row))
+        pos = walk_record::<BE>(bytes, pos, el, Some(&mut row), None)
             .map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
         cols.push_row(plan, &row);
     }
@@ -807,11 +822,14 @@ fn show(t: &[u8]) -> String {
     }
 }
 
+/// Decode the vertex element of an ascii body and check the others; the `face` element goes to
+/// `faces` when given.
 fn decode_ascii(
     path: &Path,
     bytes: &[u8],
     h: &Header,
     plan: &Plan,
+    mut faces: Option<&mut FaceSink>,
 ) -> Result<(Columns, VertexLoc)> {
     let body = &bytes[h.body_start..];
     let mut lines = body_lines(body);
@@ -838,7 +856,15 @@ fn decode_ascii(
                 ));
             };
             line += 1;
-            parse_ascii_record(path, line, text, el, r, &mut row)?;
+            match faces.as_deref_mut().filter(|s| s.element == i) {
+                Some(sink) => {
+                    let list = Some((sink.list, &mut sink.items));
+                    parse_ascii_record(path, line, text, el, r, &mut row, list)?;
+                    sink.push_polygon()
+                        .map_err(|reason| line_err(path, line, format!("`face` {r}: {reason}")))?;
+                }
+                None => parse_ascii_record(path, line, text, el, r, &mut row, None)?,
+            }
             if is_vertex {
                 cols.push_row(plan, &row);
             }
@@ -861,7 +887,8 @@ fn decode_ascii(
     Ok(out.expect("the header has a vertex element"))
 }
 
-/// Parse record `r` of `el` from one ascii line into `row` (scalar values by property index).
+/// Parse record `r` of `el` from one ascii line into `row` (scalar values by property index),
+/// and the items of list property `list.0` into `list.1` when given.
 fn parse_ascii_record(
     path: &Path,
     line: usize,
@@ -869,6 +896,7 @@ fn parse_ascii_record(
     el: &Element,
     r: u64,
     row: &mut [f64],
+    mut list: Option<(usize, &mut Vec<f64>)>,
 ) -> Result<()> {
     let err = |reason: String| line_err(path, line, format!("`{}` {r}: {reason}", el.name));
     let mut toks = tokens(text);
@@ -897,8 +925,15 @@ fn parse_ascii_record(
                             p.name
                         ))
                     })?;
+                let mut items = list.as_mut().filter(|(want, _)| *want == k);
+                if let Some((_, items)) = items.as_mut() {
+                    items.clear();
+                }
                 for _ in 0..n {
-                    number(next(&p.name)?, &p.name)?;
+                    let v = number(next(&p.name)?, &p.name)?;
+                    if let Some((_, items)) = items.as_mut() {
+                        items.push(v);
+                    }
                 }
             }
         }
@@ -911,6 +946,167 @@ fn parse_ascii_record(
         )));
     }
     Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// meshes
+
+/// Read a triangle mesh from a PLY file in any encoding the cloud reader supports.
+///
+/// Vertices are the `x y z` of element `vertex` in the file's (absolute) coordinates; faces are
+/// the list property `vertex_indices` (or `vertex_index`) of element `face`, with any integer
+/// count and index types; polygons are fan-triangulated (`v0 v1 v2`, `v0 v2 v3`, ...), keeping
+/// their orientation. Every other element and property is walked over and dropped. Vertices
+/// no face uses are kept, so indices stay those of the file.
+///
+/// # Errors
+/// [`Error::Input`] naming the file and where: no `face` element or no index list (header),
+/// a non-finite coordinate (vertex), a face with fewer than 3 vertices or an index outside
+/// the vertex element (face index, and byte offset or line), a truncated body; plus every
+/// error of [`read_cloud`](super::read_cloud)'s PLY reader.
+pub fn read_mesh(path: &Path) -> Result<Mesh> {
+    let bytes = super::load(path)?;
+    let header = parse_header(path, &bytes)?;
+    let mut plan = Plan::new(path, &header.elements[header.vertex])?;
+    // A mesh keeps only positions: no normals to validate, no extra columns to decode.
+    plan.normals = None;
+    plan.extras.clear();
+    let mut sink = FaceSink::new(path, &header, bytes.len())?;
+    let (cols, loc) = match header.encoding {
+        Encoding::Ascii => decode_ascii(path, &bytes, &header, &plan, Some(&mut sink))?,
+        Encoding::Le => decode_binary::<false>(path, &bytes, &header, &plan, Some(&mut sink))?,
+        Encoding::Be => decode_binary::<true>(path, &bytes, &header, &plan, Some(&mut sink))?,
+    };
+    validate::check_points(path, &cols.positions, None, |i| loc.name(i))?;
+    Ok(Mesh {
+        vertices: cols.positions,
+        faces: sink.triangles,
+    })
+}
+
+/// Collects the triangles of the `face` element while [`decode_binary`] or [`decode_ascii`]
+/// walks the body: the walkers hand it each record's index list, it checks and triangulates.
+#[derive(Debug)]
+struct FaceSink {
+    /// Index of the `face` element in the header.
+    element: usize,
+    /// Index of the index-list property within it.
+    list: usize,
+    /// Vertices the header declares (the body must hold exactly these).
+    vertices: u64,
+    /// The current record's indices.
+    items: Vec<f64>,
+    triangles: Vec<[u32; 3]>,
+}
+
+impl FaceSink {
+    fn new(path: &Path, h: &Header, file_len: usize) -> Result<FaceSink> {
+        let mut faces = h
+            .elements
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| e.name == "face");
+        let Some((element, el)) = faces.next() else {
+            return Err(Error::input(
+                path,
+                "header",
+                "no `face` element (a point cloud, not a mesh)",
+            ));
+        };
+        if let Some((_, second)) = faces.next() {
+            return Err(line_err(path, second.line, "second `face` element"));
+        }
+        let Some(list) = el
+            .prop("vertex_indices")
+            .or_else(|| el.prop("vertex_index"))
+        else {
+            return Err(line_err(
+                path,
+                el.line,
+                "element `face` has no property `vertex_indices` or `vertex_index`",
+            ));
+        };
+        let name = &el.props[list].name;
+        match el.props[list].kind {
+            Kind::List(_, item) if item.is_integer() => {}
+            Kind::List(..) => {
+                return Err(line_err(
+                    path,
+                    el.line,
+                    format!("face property `{name}` holds non-integer items"),
+                ))
+            }
+            Kind::Scalar(_) => {
+                return Err(line_err(
+                    path,
+                    el.line,
+                    format!("face property `{name}` is a scalar, expected a list"),
+                ))
+            }
+        }
+        let vertices = h.elements[h.vertex].count;
+        if vertices > 1 << 32 {
+            return Err(line_err(
+                path,
+                h.elements[h.vertex].line,
+                format!("{vertices} vertices: meshes index at most 2^32"),
+            ));
+        }
+        // A record takes at least `min_size` bytes: bounds the allocation when the declared
+        // count is a lie.
+        let cap = (el.count as usize).min(file_len / el.min_size().max(1));
+        Ok(FaceSink {
+            element,
+            list,
+            vertices,
+            items: Vec::new(),
+            triangles: Vec::with_capacity(cap),
+        })
+    }
+
+    /// Check the face whose indices are in `items` and append its fan of triangles; the error
+    /// is the reason, for the caller to locate.
+    fn push_polygon(&mut self) -> std::result::Result<(), String> {
+        let n = self.items.len();
+        if n < 3 {
+            return Err(format!("{n} vertex indices (a face needs at least 3)"));
+        }
+        for &v in &self.items {
+            if v.fract() != 0.0 {
+                return Err(format!("vertex index `{v}` is not an integer"));
+            }
+            if v < 0.0 || v >= self.vertices as f64 {
+                return Err(format!(
+                    "vertex index {v} out of range (the file has {} vertices)",
+                    self.vertices
+                ));
+            }
+        }
+        let first = self.items[0] as u32;
+        for w in self.items[1..].windows(2) {
+            self.triangles.push([first, w[0] as u32, w[1] as u32]);
+        }
+        Ok(())
+    }
+
+    /// Walk the binary `face` element at `pos`; returns the offset after it.
+    fn read_binary<const BE: bool>(
+        &mut self,
+        path: &Path,
+        bytes: &[u8],
+        mut pos: usize,
+        el: &Element,
+    ) -> Result<usize> {
+        // Every record holds at least one byte (a list count), so this loop ends with the file.
+        for r in 0..el.count {
+            let start = pos;
+            pos = walk_record::<BE>(bytes, pos, el, None, Some((self.list, &mut self.items)))
+                .map_err(|e| walk_error(path, el, r, start, bytes, e))?;
+            self.push_polygon()
+                .map_err(|reason| Error::input(path, format!("face {r} (byte {start})"), reason))?;
+        }
+        Ok(pos)
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1832,6 +2028,311 @@ mod tests {
         let _ = write_ply(Path::new("/nonexistent/never.ply"), &data);
     }
 
+    // -- meshes -------------------------------------------------------------------------
+
+    /// Polygons and the triangles `read_mesh` must make of them (fans from the first index).
+    fn polygons(rng: &mut ChaCha8Rng, n: usize, vertices: usize) -> (Vec<Vec<f64>>, Vec<[u32; 3]>) {
+        let mut polys = Vec::new();
+        let mut tris = Vec::new();
+        for _ in 0..n {
+            let len = rng.random_range(3..7);
+            let p: Vec<u32> = (0..len)
+                .map(|_| rng.random_range(0..vertices as u32))
+                .collect();
+            for k in 1..len - 1 {
+                tris.push([p[0], p[k], p[k + 1]]);
+            }
+            polys.push(p.iter().map(|&i| i as f64).collect());
+        }
+        (polys, tris)
+    }
+
+    fn mesh_file(
+        enc: Encoding,
+        before: bool,
+        count: Scalar,
+        item: Scalar,
+        name: &'static str,
+    ) -> (Vec<u8>, Mesh) {
+        let mut rng = ChaCha8Rng::seed_from_u64(count as u64 * 31 + item as u64);
+        let (v, e) = vertices(&mut rng, 40, Scalar::F64, true, false);
+        let (polys, tris) = polygons(&mut rng, 25, 40);
+        let f = TElem {
+            name: "face",
+            props: vec![
+                TProp::S(Scalar::U8, "flags"),
+                TProp::L(count, item, name),
+                TProp::L(Scalar::U8, Scalar::F32, "texcoord"),
+            ],
+            rows: polys
+                .into_iter()
+                .map(|p| vec![vec![2.0], p, vec![0.25, 0.5]])
+                .collect(),
+        };
+        let edges = TElem {
+            name: "edge",
+            props: vec![
+                TProp::S(Scalar::I32, "vertex1"),
+                TProp::S(Scalar::I32, "vertex2"),
+            ],
+            rows: vec![vec![vec![0.0], vec![1.0]]; 3],
+        };
+        let elems = if before {
+            vec![f, edges, v]
+        } else {
+            vec![v, edges, f]
+        };
+        let want = Mesh {
+            vertices: e.positions,
+            faces: tris,
+        };
+        (encode(enc, &elems, false), want)
+    }
+
+    fn mesh_err(bytes: &[u8]) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let f = write_tmp(&dir, "mesh.ply", bytes);
+        let msg = read_mesh(&f).unwrap_err().to_string();
+        assert!(msg.contains("mesh.ply") && !msg.contains('\n'), "{msg}");
+        msg
+    }
+
+    #[test]
+    fn mesh_round_trips_with_write_ply() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let pos: Vec<Vec3> = (0..500)
+            .map(|_| {
+                [
+                    rng.random_range(-5.0..5.0),
+                    rng.random(),
+                    rng.random_range(1e3..1e4),
+                ]
+            })
+            .collect();
+        let faces: Vec<[u32; 3]> = (0..900)
+            .map(|_| [0, 1, 2].map(|_| rng.random_range(0..500)))
+            .collect();
+        let nor = vec![[0.0, 0.0, 1.0]; pos.len()];
+        let f = dir.path().join("m.ply");
+        write_ply(
+            &f,
+            &PlyData {
+                double: true,
+                normals: Some(&nor),
+                faces: Some(&faces),
+                ..PlyData::new(&pos)
+            },
+        )
+        .unwrap();
+        let m = read_mesh(&f).unwrap();
+        assert_eq!(
+            m,
+            Mesh {
+                vertices: pos,
+                faces
+            }
+        );
+    }
+
+    #[test]
+    fn mesh_every_encoding_and_index_type_with_polygons() {
+        let dir = tempfile::tempdir().unwrap();
+        let types = [
+            (Scalar::U8, Scalar::I32, "vertex_indices"),
+            (Scalar::I8, Scalar::U16, "vertex_index"),
+            (Scalar::U16, Scalar::U32, "vertex_indices"),
+            (Scalar::I32, Scalar::U8, "vertex_index"),
+            (Scalar::U32, Scalar::I16, "vertex_indices"),
+        ];
+        for enc in [Encoding::Ascii, Encoding::Le, Encoding::Be] {
+            for (case, &(count, item, name)) in types.iter().enumerate() {
+                let (bytes, want) = mesh_file(enc, case % 2 == 1, count, item, name);
+                let f = write_tmp(&dir, "m.ply", &bytes);
+                let what = format!("{} {count:?} {item:?} {name}", enc.name());
+                let m = read_mesh(&f).unwrap_or_else(|e| panic!("{what}: {e}"));
+                assert_eq!(m, want, "{what}");
+                // The same file still reads as a cloud.
+                assert_eq!(read_cloud(&f).unwrap().info.count, 40, "{what}");
+            }
+        }
+    }
+
+    #[test]
+    fn mesh_quads_become_two_triangles_each() {
+        let text = "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\n\
+                    property float z\nelement face 2\nproperty list uchar uint vertex_indices\n\
+                    end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n0 0 1\n4 0 1 2 3\n3 0 4 1\n";
+        let dir = tempfile::tempdir().unwrap();
+        let m = read_mesh(&write_tmp(&dir, "q.ply", text.as_bytes())).unwrap();
+        assert_eq!(m.faces, vec![[0, 1, 2], [0, 2, 3], [0, 4, 1]]);
+        assert_eq!(m.vertices[2], [1.0, 1.0, 0.0]);
+        assert!((m.area() - 1.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn mesh_errors_name_the_face() {
+        let bad = |enc: Encoding, face: usize, indices: Vec<f64>, item: Scalar| {
+            let f = TElem {
+                name: "face",
+                props: vec![TProp::L(Scalar::U8, item, "vertex_indices")],
+                rows: (0..6)
+                    .map(|r| {
+                        vec![if r == face {
+                            indices.clone()
+                        } else {
+                            vec![0.0, 1.0, 2.0]
+                        }]
+                    })
+                    .collect(),
+            };
+            mesh_err(&encode(enc, &[xyz_elem(10), f], false))
+        };
+        for enc in [Encoding::Ascii, Encoding::Le, Encoding::Be] {
+            let at = |face: usize| match enc {
+                // Header: 10 lines, then 10 vertex lines.
+                Encoding::Ascii => format!(": line {}: `face` {face}: ", 21 + face),
+                _ => format!(": face {face} (byte "),
+            };
+            let msg = bad(enc, 3, vec![0.0, 10.0, 2.0], Scalar::I32);
+            assert!(
+                msg.contains(&at(3))
+                    && msg.contains("vertex index 10 out of range (the file has 10 vertices)"),
+                "{msg}"
+            );
+            let msg = bad(enc, 4, vec![0.0, -1.0, 2.0, 3.0], Scalar::I16);
+            assert!(
+                msg.contains(&at(4)) && msg.contains("vertex index -1 out of range"),
+                "{msg}"
+            );
+            let msg = bad(enc, 2, vec![5.0, 6.0], Scalar::U32);
+            assert!(
+                msg.contains(&at(2)) && msg.contains("2 vertex indices (a face needs at least 3)"),
+                "{msg}"
+            );
+            let msg = bad(enc, 0, vec![], Scalar::U8);
+            assert!(
+                msg.contains(&at(0)) && msg.contains("0 vertex indices"),
+                "{msg}"
+            );
+        }
+        // Truncated binary face body.
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let (polys, _) = polygons(&mut rng, 8, 10);
+        let f = TElem {
+            name: "face",
+            props: vec![TProp::L(Scalar::U8, Scalar::I32, "vertex_indices")],
+            rows: polys.into_iter().map(|p| vec![p]).collect(),
+        };
+        let bytes = encode(Encoding::Be, &[xyz_elem(10), f.clone()], false);
+        let msg = mesh_err(&bytes[..bytes.len() - 3]);
+        assert!(
+            msg.contains(": face 7 (byte ")
+                && msg.contains("truncated: header declares 8 `face` elements"),
+            "{msg}"
+        );
+        let bytes = encode(Encoding::Ascii, &[xyz_elem(10), f], false);
+        let last_line = bytes[..bytes.len() - 1]
+            .iter()
+            .rposition(|&b| b == b'\n')
+            .unwrap();
+        let msg = mesh_err(&bytes[..last_line + 1]);
+        assert!(
+            msg.contains("unexpected end of file: header declares 8 `face` elements"),
+            "{msg}"
+        );
+        // Header problems.
+        let msg = mesh_err(&encode(Encoding::Le, &[xyz_elem(3)], false));
+        assert!(msg.contains(": header: no `face` element"), "{msg}");
+        let f = |props| TElem {
+            name: "face",
+            props,
+            rows: vec![],
+        };
+        let msg = mesh_err(&encode(
+            Encoding::Le,
+            &[
+                xyz_elem(3),
+                f(vec![TProp::L(Scalar::U8, Scalar::I32, "corners")]),
+            ],
+            false,
+        ));
+        assert!(
+            msg.contains(": line 8: element `face` has no property `vertex_indices`"),
+            "{msg}"
+        );
+        let msg = mesh_err(&encode(
+            Encoding::Le,
+            &[
+                xyz_elem(3),
+                f(vec![TProp::L(Scalar::U8, Scalar::F32, "vertex_indices")]),
+            ],
+            false,
+        ));
+        assert!(msg.contains("holds non-integer items"), "{msg}");
+        let msg = mesh_err(&encode(
+            Encoding::Le,
+            &[xyz_elem(3), f(vec![TProp::S(Scalar::I32, "vertex_index")])],
+            false,
+        ));
+        assert!(msg.contains("is a scalar, expected a list"), "{msg}");
+        // An ascii index written as a fraction.
+        let text = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+                    property float z\nelement face 1\nproperty list uchar int vertex_indices\n\
+                    end_header\n0 0 0\n1 0 0\n1 1 0\n3 0 1.5 2\n";
+        let msg = mesh_err(text.as_bytes());
+        assert!(
+            msg.contains(": line 13: `face` 0: vertex index `1.5` is not an integer"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn mesh_reader_on_the_cloud_fixtures() {
+        // The CRLF fixture's second face is empty: a cloud (faces skipped) but not a mesh.
+        let msg = read_mesh(&fixture("good_ascii_crlf.ply"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("good_ascii_crlf.ply: line 13: `face` 1: 0 vertex indices"),
+            "{msg}"
+        );
+        assert_eq!(
+            read_cloud(&fixture("good_ascii_crlf.ply"))
+                .unwrap()
+                .info
+                .count,
+            3
+        );
+    }
+
+    /// The developer set's ground-truth meshes (`../shared/data` or `/work/shared/data`; the
+    /// test passes with a notice when neither exists).
+    #[test]
+    fn shared_ground_truth_meshes_read() {
+        let roots = [
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
+            PathBuf::from("/work/shared/data"),
+        ];
+        let Some(root) = roots.iter().find(|r| r.join("hand_mesh.ply").exists()) else {
+            eprintln!("shared data set not found: skipped");
+            return;
+        };
+        for (name, v, f) in [
+            ("hand_mesh.ply", 7_993, 15_982),
+            ("camel_mesh.ply", 9_770, 19_536),
+            ("bunny_zipper_mesh.ply", 34_834, 69_451),
+        ] {
+            let m = read_mesh(&root.join(name)).unwrap();
+            assert_eq!((m.vertices.len(), m.faces.len()), (v, f), "{name}");
+            m.validate().unwrap();
+        }
+        let m = read_mesh(&root.join("hand_mesh.ply")).unwrap();
+        assert!(m.edge_manifold_report().is_closed_oriented_manifold());
+        assert_eq!(m.genus(), vec![Some(0)]);
+        assert!(m.volume() > 0.0);
+    }
+
     // -- robustness ---------------------------------------------------------------------
 
     #[test]
@@ -1926,12 +2427,12 @@ mod throughput {
         let decode = best(Box::new(|| {
             let h = parse_header(&f, &bytes).unwrap();
             let plan = Plan::new(&f, &h.elements[h.vertex]).unwrap();
-            let (c, _) = decode_binary::<false>(&f, &bytes, &h, &plan).unwrap();
+            let (c, _) = decode_binary::<false>(&f, &bytes, &h, &plan, None).unwrap();
             assert_eq!(c.positions.len(), n);
         }));
         let h = parse_header(&f, &bytes).unwrap();
         let plan = Plan::new(&f, &h.elements[h.vertex]).unwrap();
-        let (mut c, _) = decode_binary::<false>(&f, &bytes, &h, &plan).unwrap();
+        let (mut c, _) = decode_binary::<false>(&f, &bytes, &h, &plan, None).unwrap();
         let touch = best(Box::new(|| {
             let mut v = vec![[0.0f64; 3]; 2 * n];
             v.par_chunks_mut(BLOCK)
