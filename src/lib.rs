@@ -29,6 +29,7 @@ pub mod config;
 pub mod data;
 pub mod demo;
 pub mod error;
+pub mod eval;
 pub mod io;
 pub mod pipeline;
 pub mod render;
