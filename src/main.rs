@@ -83,6 +83,24 @@ enum Command {
         #[arg(short, long, value_name = "FILE")]
         output: Option<PathBuf>,
     },
+    /// Compare a mesh with a reference mesh: size and topology of both, sampled symmetric
+    /// Chamfer and Hausdorff distances, absolute and in % of the reference's bounding-box
+    /// diagonal (definitions: the library's `eval` module).
+    Compare {
+        /// The mesh to measure (PLY with a `face` element).
+        mesh: PathBuf,
+        /// The reference surface (PLY with a `face` element), e.g. a ground-truth mesh.
+        reference: PathBuf,
+        /// Area-uniform samples drawn on each surface.
+        #[arg(long, value_name = "N", default_value_t = 100_000)]
+        samples: usize,
+        /// Seed of the sampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand, Debug)]
@@ -138,6 +156,13 @@ fn main() -> ExitCode {
             near,
             output,
         }) => distance(&run, source, near, output),
+        Some(Command::Compare {
+            mesh,
+            reference,
+            samples,
+            seed,
+            json,
+        }) => compare_meshes(&mesh, &reference, samples, seed, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -246,5 +271,103 @@ fn info(file: &std::path::Path) -> anyhow::Result<()> {
     if let Some(h) = info.header {
         println!("header:\n{}", h.trim_end());
     }
+    Ok(())
+}
+
+fn compare_meshes(
+    mesh: &std::path::Path,
+    reference: &std::path::Path,
+    samples: usize,
+    seed: u64,
+    json: bool,
+) -> anyhow::Result<()> {
+    use medial_stream::eval::{self, MeshSummary};
+    if samples == 0 {
+        anyhow::bail!(Error::config("--samples", "must be at least 1"));
+    }
+    let read =
+        |path: &std::path::Path| -> anyhow::Result<(medial_stream::data::mesh::Mesh, MeshSummary)> {
+            let m = medial_stream::io::ply::read_mesh(path)?;
+            let s = eval::summarize(&m);
+            if s.area <= 0.0 || !s.area.is_finite() {
+                anyhow::bail!(Error::input(
+                    path,
+                    "faces",
+                    "no face of positive area: nothing to compare"
+                ));
+            }
+            Ok((m, s))
+        };
+    let (a, sa) = read(mesh)?;
+    let (b, sb) = read(reference)?;
+    let d = eval::compare(&a, &b, samples, seed);
+    let diag = sb.diagonal();
+    let pct = |v: f64| 100.0 * v / diag;
+    if json {
+        let out = serde_json::json!({
+            "mesh": { "path": mesh, "summary": sa },
+            "reference": { "path": reference, "summary": sb },
+            "seed": seed,
+            "reference_diagonal": diag,
+            "distance": d,
+            "chamfer_percent": pct(d.chamfer),
+            "hausdorff_percent": pct(d.hausdorff),
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    let genus = |s: &MeshSummary| -> String {
+        let g = |x: &Option<u32>| x.map_or("open".to_string(), |g| g.to_string());
+        if s.genus.len() <= 10 {
+            return s.genus.iter().map(g).collect::<Vec<_>>().join(" ");
+        }
+        // Many components: how many of each genus.
+        let mut counts = std::collections::BTreeMap::new();
+        for x in &s.genus {
+            *counts.entry(*x).or_insert(0usize) += 1;
+        }
+        counts
+            .iter()
+            .map(|(x, n)| format!("{}\u{d7}{n}", g(x)))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    for (what, path, s) in [("mesh", mesh, &sa), ("reference", reference, &sb)] {
+        println!("{what}: {}", path.display());
+        println!(
+            "  vertices {}, faces {}, components {}, genus per component: {}",
+            s.vertices,
+            s.faces,
+            s.components,
+            genus(s)
+        );
+        println!(
+            "  closed manifold: {} (boundary edges {}, non-manifold edges {}, inconsistently \
+             oriented edges {}); area {:.6}; bbox diagonal {:.6}",
+            if s.closed_manifold { "yes" } else { "no" },
+            s.boundary_edges,
+            s.non_manifold_edges,
+            s.inconsistent_edges,
+            s.area,
+            s.diagonal()
+        );
+    }
+    println!("samples:   {samples} per surface (seed {seed})");
+    println!(
+        "chamfer:   {:.6e} ({:.4} % of the reference diagonal; mean mesh->reference {:.6e}, \
+         reference->mesh {:.6e})",
+        d.chamfer,
+        pct(d.chamfer),
+        d.mean_a_to_b,
+        d.mean_b_to_a
+    );
+    println!(
+        "hausdorff: {:.6e} ({:.4} % of the reference diagonal; max mesh->reference {:.6e}, \
+         reference->mesh {:.6e})",
+        d.hausdorff,
+        pct(d.hausdorff),
+        d.max_a_to_b,
+        d.max_b_to_a
+    );
     Ok(())
 }

@@ -3,6 +3,8 @@
 
 #[path = "integration/cli.rs"]
 mod cli;
+#[path = "integration/compare.rs"]
+mod compare;
 #[path = "integration/diffusion.rs"]
 mod diffusion;
 #[path = "integration/pipeline.rs"]
