@@ -19,6 +19,10 @@
 //! taken at the precision they are written (parsed as `f64`), whatever type the header
 //! declares: a `float` column written with nine digits keeps them.
 //!
+//! **Meshes.** [`read_mesh`] reads the same encodings through the same header parser and
+//! record walkers, and keeps the `face` element's index lists instead of skipping them
+//! (polygons fan-triangulated): the ground-truth meshes of issue 5 and any tool's output.
+//!
 //! **Writer.** [`write_ply`] always writes `binary_little_endian`, atomically, with the
 //! property order `x y z nx ny nz <scalars> <ints> red green blue` and an optional triangle
 //! `face` element: the layout MeshLab and CloudCompare read (their `scalar_*` convention for
