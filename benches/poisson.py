@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Screened Poisson reconstruction of a point cloud with normals: the reference point of issue 5.
 
-    python3 benches/poisson.py CLOUD.ply OUT.ply [--depth 8] [--point-weight 4] [--threads N]
+    python3 benches/poisson.py CLOUD.ply OUT.ply [--depth 8] [--point-weight 4] [--threads 1]
                                [--samples-per-node 1.5] [--json]
 
 Runs Kazhdan & Hoppe's screened Poisson reconstruction (2013) through pymeshlab (MeshLab's
@@ -30,7 +30,6 @@ Then compare with the ground truth:
 
 import argparse
 import json
-import os
 import resource
 import sys
 import time
@@ -173,7 +172,11 @@ def main():
         help="minimum samples per octree node (pymeshlab only; default 1.5)",
     )
     p.add_argument(
-        "--threads", type=int, default=os.cpu_count() or 1, help="threads (default: every core)"
+        "--threads",
+        type=int,
+        default=1,
+        help="threads (default 1: MeshLab's Poisson with more threads gives a slightly different "
+        "mesh from run to run; one thread is byte-for-byte reproducible)",
     )
     p.add_argument(
         "--backend",
