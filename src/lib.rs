@@ -25,6 +25,7 @@
 //! | [`render`] | PNG previews of a run: point splats, meshes, colormaps |
 //! | [`spatial`] | k-nearest-neighbour queries (kiddo) |
 //! | [`faults`] | fault injection for the crash tests (`MEDIAL_STREAM_KILL_AT`) |
+//! | [`eval`] | surface comparison: mesh sampling, point-to-mesh distance, Chamfer / Hausdorff |
 #![warn(missing_docs)]
 
 pub mod cluster;
@@ -32,6 +33,7 @@ pub mod config;
 pub mod data;
 pub mod demo;
 pub mod error;
+pub mod eval;
 pub mod faults;
 pub mod io;
 pub mod pipeline;

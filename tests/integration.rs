@@ -3,6 +3,8 @@
 
 #[path = "integration/cli.rs"]
 mod cli;
+#[path = "integration/compare.rs"]
+mod compare;
 #[path = "integration/crash.rs"]
 mod crash;
 #[path = "integration/diffusion.rs"]
@@ -11,3 +13,5 @@ mod diffusion;
 mod memory;
 #[path = "integration/pipeline.rs"]
 mod pipeline;
+#[path = "integration/reconstruct.rs"]
+mod reconstruct;

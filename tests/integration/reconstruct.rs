@@ -43,8 +43,9 @@ fn segment_distance(p: Vec3, a: Vec3, b: Vec3) -> f64 {
     norm(sub(p, add(a, scale(ab, s))))
 }
 
-/// Points of the mesh (vertices and face centroids) that lie in the open gap between two
-/// neighbouring fingers, away from both by more than a quarter of the gap and above the palm.
+/// Points of the mesh (vertices and face centroids) that lie in the slab between two
+/// neighbouring fingers (`|z|` below the finger radius, `x` between the two finger surfaces),
+/// away from both by more than a quarter of the gap, above the palm: where a bridge would be.
 fn points_between_fingers(mesh: &Mesh) -> usize {
     let fingers = demo::hand_fingers();
     let quarter = 0.25 * demo::HAND_FINGER_GAP;
@@ -62,8 +63,9 @@ fn points_between_fingers(mesh: &Mesh) -> usize {
                 let (fa, fb) = (w[0], w[1]);
                 let (lo, hi) = (fa.0[0].min(fb.0[0]), fa.0[0].max(fb.0[0]));
                 let tip = fa.1[1].min(fb.1[1]);
-                p[0] > lo
-                    && p[0] < hi
+                p[0] > lo + fa.2 + quarter
+                    && p[0] < hi - fb.2 - quarter
+                    && p[2].abs() < fa.2
                     && p[1] > palm_top
                     && p[1] < tip
                     && segment_distance(p, fa.0, fa.1) > fa.2 + quarter
@@ -90,8 +92,12 @@ fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_trut
     // Symmetric Chamfer distance to the true solid: mesh → truth exactly by the solid's
     // signed distance, truth → mesh from samples of the complete hand (undersides included).
     let (truth, _) = demo::sample_surface("hand", 20_000, 3);
-    let lo = truth.iter().fold([f64::MAX; 3], |m, p| std::array::from_fn(|a| m[a].min(p[a])));
-    let hi = truth.iter().fold([f64::MIN; 3], |m, p| std::array::from_fn(|a| m[a].max(p[a])));
+    let lo = truth.iter().fold([f64::MAX; 3], |m, p| {
+        std::array::from_fn(|a| m[a].min(p[a]))
+    });
+    let hi = truth.iter().fold([f64::MIN; 3], |m, p| {
+        std::array::from_fn(|a| m[a].max(p[a]))
+    });
     let diag = dist2(lo, hi).sqrt();
     let on_mesh = eval::sample_mesh(&mesh, 20_000, 5);
     let mesh_to_truth = on_mesh
@@ -110,22 +116,21 @@ fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_trut
     // The mesh's `part` and `segment` vertex properties are there for every vertex.
     let cloud = medial_stream::io::read_cloud(&run.join("09-reconstruct/mesh.ply")).unwrap();
     let names: Vec<&str> = cloud.scalars.iter().map(|(n, _)| n.as_str()).collect();
-    assert!(names.contains(&"part") && names.contains(&"segment"), "{names:?}");
+    assert!(
+        names.contains(&"part") && names.contains(&"segment"),
+        "{names:?}"
+    );
 }
 
+/// The same job on the heat kernel of Öztireli et al. runs through every stage, and shows
+/// why the medial kernel exists: its parts leak across the finger gap and the mesh bridges
+/// the fingers (which also shows the bridge check can fail).
 #[test]
-fn the_whole_chain_runs_on_the_heat_kernel() {
+fn the_whole_chain_runs_on_the_heat_kernel_and_bridges_the_fingers() {
     let dir = tempfile::tempdir().unwrap();
-    let run = run(
-        dir.path(),
-        &[
-            "job.input=builtin:hand-missing",
-            "ingest.builtin_points=1500",
-            "kernel.kind=heat",
-            "eigen.count=30",
-            "reconstruct.voxel=0.015",
-        ],
-    );
+    let mut sets = HAND.to_vec();
+    sets.push("kernel.kind=heat");
+    let run = run(dir.path(), &sets);
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
     let rec = &report["stages"]["reconstruct"];
@@ -133,4 +138,8 @@ fn the_whole_chain_runs_on_the_heat_kernel() {
     assert!(rec["balls"].as_u64().unwrap() > 0);
     let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
     assert_eq!(mesh.faces.len() as u64, rec["faces"].as_u64().unwrap());
+    assert!(
+        points_between_fingers(&mesh) > 0,
+        "the heat kernel's mesh keeps the fingers apart"
+    );
 }

@@ -4,13 +4,17 @@
 //! An entry can reach the threshold only when `(|p_i−p_j|/σ_p)² ≤ ln(1/threshold)`, so each
 //! row asks the tree for the points within `σ_p·√ln(1/threshold)` and evaluates those with
 //! `j > i`. Output is the same [`UpperBlock`] as the medial kernel's. The heat kernel has no
-//! balls: its DUB sums are all zero (a run that needs DUB uses the medial kernel), and of the
-//! statistics only `evaluated` (pairs within reach), `kept` and `below_threshold` are used.
+//! balls of its own; so that the whole chain (DUB, reconstruction) can be compared on it,
+//! its DUB sums are eq. 9 with the heat kernel as the weight: every kept pair adds its medial
+//! candidate ball ([`candidate_ball`], the same construction as the medial kernel's) weighted
+//! by `k_ij`, under the same `kernel.dub_max_radius` bound. Of the statistics only
+//! `evaluated` (pairs within reach), `kept` and `below_threshold` are used.
 
 use std::ops::Range;
 
 use rayon::prelude::*;
 
+use super::ball::{candidate_ball, BallOutcome};
 use super::dub::DubScale;
 use super::eval::{assemble, KernelInput, RowOut, UpperBlock};
 use super::tree::KdTree;
@@ -27,6 +31,8 @@ pub struct HeatParams {
     pub sigma_n: f64,
     /// Entries below this are zero.
     pub threshold: f64,
+    /// Candidate balls bigger than this stay out of the DUB sums (absolute).
+    pub dub_max_radius: f64,
 }
 
 impl HeatParams {
@@ -39,11 +45,13 @@ impl HeatParams {
             sigma_p: cfg.heat_sigma_p * diagonal,
             sigma_n: cfg.heat_sigma_n,
             threshold: cfg.threshold,
+            dub_max_radius: cfg.dub_max_radius * diagonal,
         };
         let pos = crate::config::require_positive;
         pos("kernel.heat_sigma_p", p.sigma_p)?;
         pos("kernel.heat_sigma_n", p.sigma_n)?;
         pos("kernel.threshold", p.threshold)?;
+        pos("kernel.dub_max_radius", p.dub_max_radius)?;
         if p.threshold >= 1.0 {
             return Err(Error::config("kernel.threshold", "must be below 1"));
         }
@@ -81,10 +89,15 @@ impl<'a> HeatEngine<'a> {
             input,
             params,
             tree: KdTree::build(input.points),
-            scale: DubScale::new(input.max_abs_coord(), 0.0),
+            scale: DubScale::new(input.max_abs_coord(), params.dub_max_radius),
             // A hair more than the exact reach, so that rounding never loses an entry.
             reach2: params.sigma_p * params.sigma_p * log_budget * (1.0 + 1e-9),
         })
+    }
+
+    /// The fixed-point scale of the DUB sums.
+    pub fn dub_scale(&self) -> DubScale {
+        self.scale
     }
 
     /// Number of points (rows).
@@ -140,6 +153,15 @@ impl<'a> HeatEngine<'a> {
                 out.stats.kept += 1;
                 out.cols.push(j);
                 out.vals.push(k);
+                let (p, n) = (self.input.points, self.input.normals);
+                let (a, b) = (i as usize, j as usize);
+                if let BallOutcome::Ball(ball) = candidate_ball(p[a], n[a], p[b], n[b]) {
+                    if ball.r <= self.params.dub_max_radius {
+                        let t = self.scale.term(k, ball.c, ball.r);
+                        out.dub += t;
+                        out.partners.push((j, t));
+                    }
+                }
             } else {
                 out.stats.below_threshold += 1;
             }

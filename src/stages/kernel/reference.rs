@@ -143,6 +143,34 @@ pub fn brute_force_dub(
         .collect()
 }
 
+/// The heat kernel's DUB balls (eq. 9 with the heat kernel as the weight of each pair's
+/// candidate ball), pair by pair.
+pub fn brute_force_heat_dub(
+    points: &[Vec3],
+    normals: &[Vec3],
+    params: &HeatParams,
+) -> Vec<Option<(Vec3, f64)>> {
+    let n = points.len();
+    let mut acc = vec![(0.0, [0.0; 3], 0.0); n];
+    for (i, j, k) in brute_force_heat(points, normals, params) {
+        let (i, j) = (i as usize, j as usize);
+        let Some((c, r, _, _)) = brute_force_dissimilarity(points, normals, i, j) else {
+            continue;
+        };
+        if r > params.dub_max_radius {
+            continue;
+        }
+        for m in [i, j] {
+            acc[m].0 += k;
+            acc[m].1 = add(acc[m].1, scale(c, k));
+            acc[m].2 += k * r;
+        }
+    }
+    acc.into_iter()
+        .map(|(w, c, r)| (w > 0.0).then(|| (scale(c, 1.0 / w), r / w)))
+        .collect()
+}
+
 /// Every pair `i < j` with heat kernel value `≥ threshold`, ordered by `(i, j)`.
 pub fn brute_force_heat(
     points: &[Vec3],

@@ -415,7 +415,7 @@ fn compute(
         None => {
             let dub_scale = match &engine {
                 Engine::Medial(e) => Some(e.dub_scale()),
-                Engine::Heat(_) => None,
+                Engine::Heat(e) => Some(e.dub_scale()),
             };
             let mut totals = dub_scale.map(|s| DubTotals::new(n, s));
             for b in 0..blocks.len() {

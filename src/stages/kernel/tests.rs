@@ -4,7 +4,9 @@ use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::reference::{brute_force_dub, brute_force_heat, brute_force_kernel, brute_force_phi};
+use super::reference::{
+    brute_force_dub, brute_force_heat, brute_force_heat_dub, brute_force_kernel, brute_force_phi,
+};
 use super::*;
 use crate::config::KernelConfig;
 use crate::data::point_set::{add, dist2, norm, scale, Aabb, Vec3};
@@ -492,7 +494,26 @@ fn heat_kernel_matches_brute_force() {
     let want = brute_force_heat(&cloud.0, &cloud.1, &params);
     assert!(want.len() > 400);
     assert_same_kernel(&whole.triplets(), &want, 1e-12, "heat");
-    assert!(whole.dub_rows.rows.iter().all(|t| *t == DubTerm::default()));
+    // DUB sums: eq. 9 with the heat kernel weighting each pair's candidate ball.
+    let mut totals = DubTotals::new(400, e.dub_scale());
+    totals.add_block(&whole.dub_rows, &whole.dub_partners);
+    let want_balls = brute_force_heat_dub(&cloud.0, &cloud.1, &params);
+    let got_balls = totals.balls();
+    let mut some = 0;
+    for (i, (g, w)) in got_balls.iter().zip(&want_balls).enumerate() {
+        match (g, w) {
+            (Some((gc, gr)), Some((wc, wr))) => {
+                some += 1;
+                assert!(
+                    dist2(*gc, *wc).sqrt() < 1e-9 && (gr - wr).abs() < 1e-9,
+                    "row {i}"
+                );
+            }
+            (None, None) => {}
+            _ => panic!("row {i}: {g:?} vs {w:?}"),
+        }
+    }
+    assert!(some > 300, "{some} rows with a heat DUB ball");
     let parts: Vec<(u32, u32, f64)> = in_pool(2, || {
         blocks_of(400, &[13, 200, 201])
             .into_iter()
