@@ -366,7 +366,8 @@ impl Default for SegmentConfig {
 pub struct DubConfig {
     /// Diffusion time of the union of balls (paper: 4).
     pub t: usize,
-    /// Per-point input properties to medialize as `scalar_<name>_medial`.
+    /// Per-point fields to medialize as `scalar_<name>_medial`: input properties, or
+    /// `distance_N`, the diffusion distance from source `N` of `diffusion.sources`.
     pub medialize: Vec<String>,
 }
 

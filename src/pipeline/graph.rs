@@ -3,8 +3,8 @@
 //! ([`super::job`]) and `medial-stream plan` ([`plan`]) both read it.
 //!
 //! ```text
-//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─┬─► 06-diffusion ─► 07-segment ─┐
-//!                                                                └─► 08-dub ─────────────────────┴─► 09-reconstruct
+//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─► 06-diffusion ─┬─► 07-segment ─┐
+//!                                                                                └─► 08-dub ─────┴─► 09-reconstruct
 //! ```
 //!
 //! A fingerprint is a hash of the stage's own parameters, the format versions it writes and
@@ -95,7 +95,8 @@ pub const STAGES: &[StageSpec] = &[
     StageSpec {
         name: "dub",
         dir: "08-dub",
-        upstream: &["eigen"],
+        // diffusion: the distance fields can be medialized (`dub.medialize = ["distance_N"]`).
+        upstream: &["eigen", "diffusion"],
         produces: "the diffused union of balls",
         resumable: false,
     },

@@ -376,7 +376,7 @@ fn run_in_pool(
             let mut files = vec![ply];
             if !cfg.dub.medialize.is_empty() {
                 files.push(medialize(
-                    ctx, cfg, &ing, &points, &working, &matrix, &spectrum,
+                    ctx, cfg, &ing, &points, &working, &matrix, &spectrum, &map, &sources,
                 )?);
             }
             let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len(), "medialized": cfg.dub.medialize});
@@ -540,24 +540,27 @@ fn medialize(
     working: &sample::WorkingSet,
     matrix: &crate::data::matrix::ChunkedMatrix,
     spectrum: &eigen::stage::Spectrum,
+    map: &diffusion::DiffusionMap,
+    sources: &[usize],
 ) -> Result<PathBuf> {
     let mut fields: Vec<(String, Vec<f32>)> = vec![];
     for (k, name) in cfg.dub.medialize.iter().enumerate() {
-        let Some((_, values)) = ing.scalars.iter().find(|(n, _)| n == name) else {
-            let known: Vec<&str> = ing.scalars.iter().map(|(n, _)| n.as_str()).collect();
-            return Err(Error::config(
+        let mut f = medialize_input(name, ing, working, map, sources).ok_or_else(|| {
+            let mut known: Vec<String> = ing.scalars.iter().map(|(n, _)| n.clone()).collect();
+            known.extend(sources.iter().map(|s| format!("distance_{s}")));
+            Error::config(
                 format!("dub.medialize[{k}]"),
                 format!(
-                    "the input has no property `{name}` (it has: {})",
-                    known.join(", ")
+                    "no per-point property `{name}` (the input's properties and the run's \
+                     distance fields: {})",
+                    if known.is_empty() {
+                        "none".to_string()
+                    } else {
+                        known.join(", ")
+                    }
                 ),
-            ));
-        };
-        let mut f: Vec<f64> = working
-            .indices
-            .iter()
-            .map(|&i| values[i as usize] as f64)
-            .collect();
+            )
+        })?;
         if cfg.dub.t <= dub::EXACT_T_MAX {
             let mut known = vec![true; f.len()];
             dub::diffuse(matrix, &mut f, &mut known, 1, cfg.dub.t)?;
@@ -584,6 +587,30 @@ fn medialize(
         .collect();
     write_full_ply(&ply, points, scalars, vec![], None)?;
     Ok(ply)
+}
+
+/// The working-set values of a field to medialize: an input property, or `distance_N`, the
+/// diffusion distance from source point `N` of `diffusion.sources`.
+fn medialize_input(
+    name: &str,
+    ing: &ingest::Ingested,
+    working: &sample::WorkingSet,
+    map: &diffusion::DiffusionMap,
+    sources: &[usize],
+) -> Option<Vec<f64>> {
+    if let Some((_, values)) = ing.scalars.iter().find(|(n, _)| n == name) {
+        return Some(
+            working
+                .indices
+                .iter()
+                .map(|&i| values[i as usize] as f64)
+                .collect(),
+        );
+    }
+    let source: usize = name.strip_prefix("distance_")?.parse().ok()?;
+    sources
+        .contains(&source)
+        .then(|| map.distances_from(working.assign[source] as usize))
 }
 
 /// The validated, recentred input of a run (`01-ingest`).

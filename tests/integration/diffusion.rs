@@ -131,3 +131,56 @@ fn plates_are_told_apart() {
         .unwrap();
     assert!(ari > 0.99, "ARI {ari}");
 }
+
+/// A distance field the run produced can be medialized (`dub.medialize = ["distance_N"]`):
+/// `M̂^t` takes weighted means, so the medialized field stays within the field's range; and an
+/// unknown name is a config error that lists the fields there are.
+#[test]
+fn a_distance_field_is_medialized_within_its_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = run_demo(
+        dir.path(),
+        "hand-missing",
+        &["diffusion.sources=[7]", "dub.medialize=[\"distance_7\"]"],
+    );
+    let field = |file: &str, name: &str| -> Vec<f32> {
+        let cloud = medial_stream::io::read_cloud(&run.join(file)).unwrap();
+        cloud
+            .scalars
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("{file} has no {name}"))
+            .1
+    };
+    let d = field("06-diffusion/distance-7.ply", "scalar_distance");
+    let m = field("08-dub/medialized.ply", "scalar_distance_7_medial");
+    assert_eq!(d.len(), m.len());
+    let (lo, hi) = d
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let slack = 1e-6 * (hi - lo).max(1e-30);
+    assert!(m
+        .iter()
+        .all(|&v| v.is_finite() && v >= lo - slack && v <= hi + slack));
+    assert!(m != d, "medializing changed nothing");
+
+    let sets = [
+        "job.input=builtin:hand-missing".to_string(),
+        format!("job.run_dir=\"{}\"", dir.path().join("bad").display()),
+        "ingest.builtin_points=300".into(),
+        "dub.medialize=[\"distance_8\"]".into(),
+        "diffusion.sources=[7]".into(),
+        "eigen.count=10".into(),
+        "reconstruct.enabled=false".into(),
+    ];
+    let (cfg, source) = JobConfig::load(None, &sets).unwrap();
+    let opts = RunOptions {
+        force: false,
+        quiet: true,
+    };
+    let e = job::run(&cfg, &source, &opts).unwrap_err().to_string();
+    assert!(
+        e.contains("dub.medialize[0]") && e.contains("distance_7"),
+        "{e}"
+    );
+}
