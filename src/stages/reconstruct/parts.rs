@@ -348,15 +348,21 @@ pub fn reconstruct_by_parts(
     }
     let mut seconds = StepSeconds::default();
     let mut clock = Lap(std::time::Instant::now());
+    // Progress in steps: parts, padding, DUB, isosurface, then one per refinement round.
+    let prog = crate::pipeline::progress::current();
+    prog.set_total(4 + cfg.refine_iterations as u64, "steps");
     let labels = cluster_parts(map, cfg.parts, settings);
     seconds.parts = clock.lap();
+    prog.inc(1);
     let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let k = cfg.padding.min(n.saturating_sub(1));
     let knn = diffusion_knn(map, k);
     let members = pad_parts(&labels, count, &knn, k);
     seconds.padding = clock.lap();
+    prog.inc(1);
     let balls = diffuse_in_parts(matrix, initial, &members, settings.dub_t)?;
     seconds.dub = clock.lap();
+    prog.inc(1);
 
     // The union of all balls of all parts; `owners[b]` = (part, working point) of ball b.
     let mut centres = vec![];
@@ -389,6 +395,7 @@ pub fn reconstruct_by_parts(
         DEFAULT_TILE_CELLS,
     )?;
     seconds.isosurface = clock.lap();
+    prog.inc(1);
     let owner_of = |v: Vec3| {
         union
             .value_and_ball(v)
@@ -425,6 +432,7 @@ pub fn reconstruct_by_parts(
     };
     let (mesh, _) = refine(&mesh, &project, cfg.refine_iterations, &params)?;
     seconds.refine = clock.lap();
+    prog.inc(cfg.refine_iterations as u64);
 
     let edges = mesh.edge_manifold_report();
     let report = ReconstructReport {
