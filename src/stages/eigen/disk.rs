@@ -275,10 +275,16 @@ impl SplitOperator {
     }
 }
 
-/// The connected rows of `chunks` as [`LocalRows`] (`rows` are their eigen-rows, in order).
-fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<LocalRows> {
+/// The connected rows of `chunks` normalised (`D^{-1/2} M D^{-1/2}` on the connected
+/// points, columns renumbered to eigen-rows) as CSR arrays; `rows_hint` sizes `row_ptr`.
+/// [`load_in_memory`] and each rank's [`load_rows`] build their operators from it.
+fn normalised_csr(
+    chunks: &[PathBuf],
+    norm: &Normalisation,
+    rows_hint: usize,
+) -> Result<(Vec<usize>, Vec<u32>, Vec<f64>)> {
     let inv_sqrt = norm.inv_sqrt();
-    let mut row_ptr = Vec::with_capacity(rows.len() + 1);
+    let mut row_ptr = Vec::with_capacity(rows_hint + 1);
     row_ptr.push(0usize);
     let (mut cols, mut vals) = (Vec::new(), Vec::new());
     for c in chunks {
@@ -299,6 +305,12 @@ fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<L
             row_ptr.push(cols.len());
         }
     }
+    Ok((row_ptr, cols, vals))
+}
+
+/// The connected rows of `chunks` as [`LocalRows`] (`rows` are their eigen-rows, in order).
+fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<LocalRows> {
+    let (row_ptr, cols, vals) = normalised_csr(chunks, norm, rows.len())?;
     assert_eq!(
         row_ptr.len(),
         rows.len() + 1,
@@ -354,30 +366,8 @@ pub fn in_memory_bytes(nnz: u64, n: usize) -> u64 {
 /// # Errors
 /// Chunk read errors.
 pub fn load_in_memory(chunks: &[PathBuf], norm: &Normalisation) -> Result<CsrOperator> {
-    let inv_sqrt = norm.inv_sqrt();
     let m = norm.connected.len();
-    let mut row_ptr = Vec::with_capacity(m + 1);
-    row_ptr.push(0usize);
-    let mut cols = Vec::new();
-    let mut vals = Vec::new();
-    for c in chunks {
-        let (_, blk) = read_chunk(c)?;
-        for r in 0..blk.rows() {
-            let i = blk.row_start as usize + r;
-            if norm.position[i] == u32::MAX {
-                continue;
-            }
-            let (cs, vs) = blk.row(r);
-            for (&j, &v) in cs.iter().zip(vs) {
-                let pj = norm.position[j as usize];
-                if pj != u32::MAX {
-                    cols.push(pj);
-                    vals.push(v as f64 * inv_sqrt[i] * inv_sqrt[j as usize]);
-                }
-            }
-            row_ptr.push(cols.len());
-        }
-    }
+    let (row_ptr, cols, vals) = normalised_csr(chunks, norm, m)?;
     CsrOperator::new(m, row_ptr, cols, vals)
 }
 
