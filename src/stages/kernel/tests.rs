@@ -453,8 +453,22 @@ fn dub_sums_match_plain_weighted_means() {
     }
     let want = brute_force_dub(&cloud.0, &cloud.1, &params);
     let got = totals.balls();
+    let some = assert_same_balls(&got, &want);
+    assert!(got.iter().flatten().all(|&(_, r)| r <= 0.45 + 1e-12));
+    // The small sphere (rows 100..) has radius 0.35 < cap: every row has a ball; the big
+    // one's own balls (r = 0.5) are over the cap.
+    assert!(
+        got[100..].iter().all(|g| g.is_some()) && some >= 100,
+        "{some}"
+    );
+}
+
+/// Per row: both have a ball, equal to 1e-9 in centre and radius, or neither has one.
+/// Returns how many rows have a ball.
+fn assert_same_balls(got: &[Option<(Vec3, f64)>], want: &[Option<(Vec3, f64)>]) -> usize {
+    assert_eq!(got.len(), want.len());
     let mut some = 0;
-    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
         match (g, w) {
             (Some((gc, gr)), Some((wc, wr))) => {
                 some += 1;
@@ -462,18 +476,12 @@ fn dub_sums_match_plain_weighted_means() {
                     dist2(*gc, *wc).sqrt() < 1e-9 && (gr - wr).abs() < 1e-9,
                     "row {i}"
                 );
-                assert!(*gr <= 0.45 + 1e-12);
             }
             (None, None) => {}
             _ => panic!("row {i}: {g:?} vs {w:?}"),
         }
     }
-    // The small sphere (rows 100..) has radius 0.35 < cap: every row has a ball; the big
-    // one's own balls (r = 0.5) are over the cap.
-    assert!(
-        got[100..].iter().all(|g| g.is_some()) && some >= 100,
-        "{some}"
-    );
+    some
 }
 
 #[test]
@@ -498,21 +506,7 @@ fn heat_kernel_matches_brute_force() {
     let mut totals = DubTotals::new(400, e.dub_scale());
     totals.add_block(&whole.dub_rows, &whole.dub_partners);
     let want_balls = brute_force_heat_dub(&cloud.0, &cloud.1, &params);
-    let got_balls = totals.balls();
-    let mut some = 0;
-    for (i, (g, w)) in got_balls.iter().zip(&want_balls).enumerate() {
-        match (g, w) {
-            (Some((gc, gr)), Some((wc, wr))) => {
-                some += 1;
-                assert!(
-                    dist2(*gc, *wc).sqrt() < 1e-9 && (gr - wr).abs() < 1e-9,
-                    "row {i}"
-                );
-            }
-            (None, None) => {}
-            _ => panic!("row {i}: {g:?} vs {w:?}"),
-        }
-    }
+    let some = assert_same_balls(&totals.balls(), &want_balls);
     assert!(some > 300, "{some} rows with a heat DUB ball");
     let parts: Vec<(u32, u32, f64)> = in_pool(2, || {
         blocks_of(400, &[13, 200, 201])
