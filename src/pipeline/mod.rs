@@ -487,12 +487,7 @@ impl Runner {
                 Ok(v) => {
                     self.log(format_args!("{name}: done earlier, reused"));
                     prog.finish_reused();
-                    self.timings.push(StageTiming {
-                        stage: name.into(),
-                        reused: true,
-                        wall_seconds: start.elapsed().as_secs_f64(),
-                        peak_rss_bytes: peak_rss_bytes(),
-                    });
+                    self.push_timing(name, true, start);
                     return Ok(v);
                 }
                 Err(e) => tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing"),
