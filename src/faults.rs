@@ -14,7 +14,8 @@
 //! branch: the environment is read once per process.
 //!
 //! Checkpoints are only placed where the calling code is sequential, so the numbering does not
-//! depend on the thread count.
+//! depend on the thread count; and while fault injection is on, the stages run one at a time
+//! ([`active`]), so it does not depend on the schedule either.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;
@@ -74,6 +75,13 @@ fn hit(p: Plan, label: &str) {
         }
         kill_self();
     }
+}
+
+/// Whether fault injection (or its trace) is on in this process. The stage graph then runs
+/// its stages one at a time ([`crate::pipeline::dag`]), so that checkpoint numbers, which
+/// count across the whole process, stay the same from run to run.
+pub fn active() -> bool {
+    plan().is_some()
 }
 
 /// Checkpoints reached so far by this process (0 while fault injection is off).

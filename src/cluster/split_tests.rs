@@ -63,10 +63,10 @@ fn run_kernel_and_eigen(run_dir: &Path, ranks: usize) -> Vec<RankResult> {
     let cfg = job(run_dir);
     let points = cloud();
     run_ranks(ranks, |c| {
-        let mut runner = Runner::open_with_comm(run_dir, "test", "input-fp", &opts(), c).unwrap();
-        let k = kernel::stage::run_stage(&mut runner, &cfg, &points, "upstream").unwrap();
-        let (spectrum, _) = eigen::stage::run_stage(&mut runner, &cfg, &k).unwrap();
-        let reused = runner.timings.iter().map(|t| t.reused).collect();
+        let runner = Runner::open_with_comm(run_dir, "test", "input-fp", &opts(), c).unwrap();
+        let k = kernel::stage::run_stage(&runner, &cfg, &points, "upstream").unwrap();
+        let (spectrum, _) = eigen::stage::run_stage(&runner, &cfg, &k).unwrap();
+        let reused = runner.timings().iter().map(|t| t.reused).collect();
         (k.balls, spectrum, reused)
     })
 }
@@ -114,7 +114,7 @@ fn a_rank_zero_stage_computes_once_and_every_rank_gets_its_value() {
     let dir = tempfile::tempdir().unwrap();
     let calls = AtomicUsize::new(0);
     let values = run_ranks(3, |c| {
-        let mut runner = Runner::open_with_comm(dir.path(), "x", "fp", &opts(), c).unwrap();
+        let runner = Runner::open_with_comm(dir.path(), "x", "fp", &opts(), c).unwrap();
         runner
             .stage(
                 "ingest",

@@ -3,9 +3,14 @@
 //! ([`super::job`]) and `medial-stream plan` ([`plan`]) both read it.
 //!
 //! ```text
-//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─► 06-diffusion ─┬─► 07-segment ─┐
-//!                                                                                └─► 08-dub ─────┴─► 09-reconstruct
+//!                                        ┌─► 08-dub
+//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─► 06-diffusion ─┬─► 07-segment ─► 09-reconstruct
+//!                                                                                └─► 10-medialize
 //! ```
+//!
+//! (`09-reconstruct` also reads the kernel, `10-medialize` the kernel and the eigenpairs.)
+//! Stages on different branches run at the same time ([`super::dag`]); the directories are
+//! numbered in one topological order.
 //!
 //! A fingerprint is a hash of the stage's own parameters, the format versions it writes and
 //! its upstream stages' fingerprints (DESIGN §3), so it depends on the job and on the input's
@@ -95,19 +100,38 @@ pub const STAGES: &[StageSpec] = &[
     StageSpec {
         name: "dub",
         dir: "08-dub",
-        // diffusion: the distance fields can be medialized (`dub.medialize = ["distance_N"]`).
-        upstream: &["eigen", "diffusion"],
+        upstream: &["kernel"],
         produces: "the diffused union of balls",
         resumable: false,
     },
     StageSpec {
         name: "reconstruct",
         dir: "09-reconstruct",
-        upstream: &["dub", "segment"],
+        // The kernel (per-part DUB), the diffusion map (parts, padding), the segments (colours).
+        upstream: &["kernel", "diffusion", "segment"],
         produces: "the reconstructed mesh",
         resumable: false,
     },
+    StageSpec {
+        name: "medialize",
+        dir: "10-medialize",
+        // Its parameters are `dub.medialize` and `dub.t`; the diffusion stage gives the
+        // distance fields (`distance_N`) and the eigenpairs the spectral path for large t.
+        upstream: &["kernel", "eigen", "diffusion"],
+        produces: "medialized per-point fields",
+        resumable: false,
+    },
 ];
+
+/// Whether the job runs stage `name` at all (`reconstruct.enabled`; `medialize` when
+/// `dub.medialize` lists fields).
+pub fn enabled(name: &str, cfg: &JobConfig) -> bool {
+    match name {
+        "reconstruct" => cfg.reconstruct.enabled,
+        "medialize" => !cfg.dub.medialize.is_empty(),
+        _ => true,
+    }
+}
 
 /// The spec of stage `name`.
 ///
@@ -165,10 +189,12 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             up,
         ),
         "segment" => fingerprint(name, &(&cfg.segment, seed), &v, up),
-        "dub" => fingerprint(name, &cfg.dub, &v, up),
+        "dub" => fingerprint(name, &cfg.dub.t, &v, up),
+        "medialize" => fingerprint(name, &(&cfg.dub.medialize, cfg.dub.t), &v, up),
         "reconstruct" => fingerprint(
             name,
-            &cfg.reconstruct,
+            // dub.t: the per-part DUB runs for the job's DUB time.
+            &(&cfg.reconstruct, cfg.dub.t),
             &[
                 STAGE_DATA_VERSION as u32,
                 crate::stages::reconstruct::METHOD_VERSION,
@@ -198,7 +224,7 @@ pub enum Status {
     },
     /// No trace in the manifest.
     NotStarted,
-    /// Switched off by the job (`reconstruct.enabled = false`).
+    /// Switched off by the job ([`enabled`]).
     Disabled,
 }
 
@@ -288,7 +314,7 @@ pub fn plan(cfg: &JobConfig, source: &Source) -> Result<Plan> {
         .iter()
         .map(|s| {
             let fp = fps.get(s.name).to_string();
-            let status = if s.name == "reconstruct" && !cfg.reconstruct.enabled {
+            let status = if !enabled(s.name, cfg) {
                 Status::Disabled
             } else {
                 match manifest.as_ref().and_then(|m| m.stages.get(s.name)) {
@@ -474,11 +500,16 @@ mod tests {
             ("eigen.count=20", "eigen"),
             ("diffusion.sources=[3]", "diffusion"),
             ("segment.parts=3", "segment"),
-            ("dub.t=2", "dub"),
             ("reconstruct.voxel=0.01", "reconstruct"),
+            ("dub.medialize=[\"distance_3\"]", "medialize"),
         ] {
             assert_eq!(changed(&base, &cfg(&[set])), descendants(stage), "{set}");
         }
+        // The DUB time is also the time of reconstruct's per-part DUB and of medialize.
+        let mut dub_t = descendants("dub");
+        dub_t.extend(descendants("reconstruct"));
+        dub_t.extend(descendants("medialize"));
+        assert_eq!(changed(&base, &cfg(&["dub.t=2"])), dub_t);
         // Options that do not change results move nothing.
         assert!(changed(&base, &cfg(&["job.threads=1"])).is_empty());
         assert!(changed(&base, &cfg(&["job.run_dir=elsewhere"])).is_empty());

@@ -1,10 +1,13 @@
-//! Running a job: every stage of the graph ([`super::graph::STAGES`]) in order, each with
-//! the fingerprint [`super::graph::fingerprints`] gives it, through [`Runner::stage`].
+//! Running a job: every stage of the graph ([`super::graph::STAGES`]) as an actor of
+//! [`super::dag`], each with the fingerprint [`super::graph::fingerprints`] gives it, through
+//! [`Runner::stage`]. One method of [`Job`] per stage: what it reads, what it computes, the
+//! files it writes.
 
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
+use super::dag;
 use super::graph::{self, Fingerprints, STAGE_DATA_VERSION};
 use super::manifest::hash_file;
 use super::progress::Progress;
@@ -97,320 +100,491 @@ pub fn run_reporting(
         .num_threads(cfg.job.threads)
         .build()
         .map_err(|e| Error::config("job.threads", e.to_string()))?;
-    pool.install(|| run_in_pool(cfg, source, opts, progress))
-}
-
-fn run_in_pool(
-    cfg: &JobConfig,
-    source: &Source,
-    opts: &RunOptions,
-    progress: &Progress,
-) -> Result<RunSummary> {
-    let input_path = cfg.input_path(source);
     let input_fp = input_fingerprint(cfg, source)?;
-    let fps = graph::fingerprints(cfg, &input_fp);
     let mut runner = Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, opts)?;
     runner.set_progress(progress.clone());
-    let mut outputs = vec![];
-
-    // 01-ingest
-    let seed = cfg.job.seed;
-    let ing: ingest::Ingested = stage(
-        &mut runner,
-        &fps,
-        "ingest",
-        |run, _| load_ingested(run),
-        |ctx| {
-            let (ing, report) =
-                ingest::run(&cfg.job.input, input_path.as_deref(), &cfg.ingest, seed)?;
-            let f = ctx.dir.join("cloud.bin");
-            blob::write_bincode(&f, CLOUD_MAGIC, STAGE_DATA_VERSION, &ing)?;
-            Ok((
-                ing,
-                StageOutput {
-                    files: vec![f],
-                    report: to_json(&report),
-                },
-            ))
-        },
-    )?;
-
-    // 02-normals
-    let points: PointSet = stage(
-        &mut runner,
-        &fps,
-        "normals",
-        |run, _| {
-            Ok(PointSet {
-                normals: Some(load_normals(run)?),
-                ..ing.points.clone()
-            })
-        },
-        |ctx| {
-            let mut points = ing.points.clone();
-            let mut viewpoints = ing.viewpoints.clone();
-            let origin = points.origin;
-            for v in &cfg.normals.viewpoints {
-                viewpoints.push(crate::data::point_set::sub(*v, origin));
-            }
-            let report = normals::run(
-                &cfg.normals,
-                &mut points,
-                &viewpoints,
-                ing.point_view.as_deref(),
-            )?;
-            let f = ctx.dir.join("normals.bin");
-            let n = points.normals.as_ref().expect("normals stage sets normals");
-            blob::write_bincode(&f, NORMALS_MAGIC, STAGE_DATA_VERSION, n)?;
-            Ok((
-                points,
-                StageOutput {
-                    files: vec![f],
-                    report: to_json(&report),
-                },
-            ))
-        },
-    )?;
-
-    // 03-sample
-    let working: sample::WorkingSet = stage(
-        &mut runner,
-        &fps,
-        "sample",
-        |run, _| load_working_set(run),
-        |ctx| {
-            let ws = sample::run(&cfg.sample, &points.positions, seed);
-            let f = ctx.dir.join("working.bin");
-            blob::write_bincode(&f, WORKING_MAGIC, STAGE_DATA_VERSION, &ws)?;
-            let ply = ctx.dir.join("working.ply");
-            write_working_ply(&ply, &points, &ws, ing.truth.as_deref())?;
-            let report = to_json(&ws.report);
-            Ok((
-                ws,
-                StageOutput {
-                    files: vec![f, ply],
-                    report,
-                },
-            ))
-        },
-    )?;
-    outputs.push((
-        "oriented working cloud".to_string(),
-        "03-sample/working.ply".to_string(),
-    ));
-    let work_points = points.select(&working.indices);
-
-    // 04-kernel
-    let kernel_out = kernel::stage::run_stage(&mut runner, cfg, &work_points, fps.get("sample"))?;
-    debug_assert_eq!(kernel_out.fingerprint, fps.get("kernel"));
-    outputs.extend(kernel_out.outputs.iter().cloned());
-
-    // 05-eigen
-    let (spectrum, fp_eigen) = eigen::stage::run_stage(&mut runner, cfg, &kernel_out)?;
-    debug_assert_eq!(fp_eigen, fps.get("eigen"));
-    outputs.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
-
-    // 06-diffusion
-    let sources = resolve_sources(cfg, &points)?;
-    let map: diffusion::DiffusionMap = stage(
-        &mut runner,
-        &fps,
-        "diffusion",
-        |run, _| diffusion::DiffusionMap::read(&run.join("06-diffusion/map.f64")),
-        |ctx| {
-            let map = diffusion::DiffusionMap::build(
-                &work_points.positions,
-                &spectrum.connected,
-                &spectrum.degree,
-                &spectrum.values,
-                spectrum.vectors(),
-                cfg.diffusion.t,
+    runner.set_memory_budget(cfg.job.memory_budget.0);
+    let job = Job {
+        cfg,
+        input_path: cfg.input_path(source),
+        fps: graph::fingerprints(cfg, &input_fp),
+        runner: &runner,
+    };
+    // Serial under MPI (collectives in one order on every rank) and under fault injection
+    // (reproducible checkpoint numbers); see `dag`.
+    let serial = runner.comm().size() > 1 || crate::faults::active();
+    let (ing_out, ing) = dag::port();
+    let (pts_out, pts) = dag::port();
+    let (work_out, work) = dag::port();
+    let (kern_out, kern) = dag::port();
+    let (eig_out, eig) = dag::port();
+    let (map_out, map) = dag::port();
+    let (seg_out, seg) = dag::port();
+    let (dub_out, _) = dag::port();
+    let (rec_out, _) = dag::port();
+    let (med_out, _) = dag::port();
+    let job = &job;
+    dag::run(&pool, serial, |d| {
+        d.block_on(async {
+            let reconstruct = async {
+                if graph::enabled("reconstruct", cfg) {
+                    let inputs = async {
+                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
+                        Some((w, k, map.clone().get().await?, seg.clone().get().await?))
+                    };
+                    d.actor("reconstruct", inputs, rec_out, |(w, k, m, s)| {
+                        job.reconstruct(&w, &k, &m, &s)
+                    })
+                    .await;
+                } else {
+                    d.skip("reconstruct").await;
+                }
+            };
+            let medialize = async {
+                if graph::enabled("medialize", cfg) {
+                    let inputs = async {
+                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
+                        let (k, e) = (kern.clone().get().await?, eig.clone().get().await?);
+                        Some((i, w, k, e, map.clone().get().await?))
+                    };
+                    d.actor("medialize", inputs, med_out, |(i, w, k, e, m)| {
+                        job.medialize(&i, &w, &k, &e, &m)
+                    })
+                    .await;
+                } else {
+                    d.skip("medialize").await;
+                }
+            };
+            tokio::join!(
+                d.actor("ingest", async { Some(()) }, ing_out, |()| job.ingest()),
+                d.actor("normals", ing.clone().get(), pts_out, |i| job.normals(&i)),
+                d.actor(
+                    "sample",
+                    async { Some((ing.clone().get().await?, pts.clone().get().await?)) },
+                    work_out,
+                    |(i, p)| job.sample(&i, &p)
+                ),
+                d.actor("kernel", work.clone().get(), kern_out, |w| job.kernel(&w)),
+                d.actor("eigen", kern.clone().get(), eig_out, |k| job.eigen(&k)),
+                d.actor(
+                    "diffusion",
+                    async { Some((work.clone().get().await?, eig.clone().get().await?)) },
+                    map_out,
+                    |(w, e)| job.diffusion(&w, &e)
+                ),
+                d.actor(
+                    "segment",
+                    async {
+                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
+                        Some((i, w, map.clone().get().await?))
+                    },
+                    seg_out,
+                    |(i, w, m)| job.segment(&i, &w, &m)
+                ),
+                d.actor(
+                    "dub",
+                    async { Some((work.clone().get().await?, kern.clone().get().await?)) },
+                    dub_out,
+                    |(w, k)| job.dub(&w, &k)
+                ),
+                reconstruct,
+                medialize,
             );
-            let f = ctx.dir.join("map.f64");
-            map.write(&f)?;
-            let mut files = vec![f];
-            for &s in &sources {
-                let d = map.distances_from(working.assign[s] as usize);
-                let full: Vec<f32> = diffusion::carry_back(&d, &working.assign)
-                    .iter()
-                    .map(|&v| v as f32)
-                    .collect();
-                let ply = ctx.dir.join(format!("distance-{s}.ply"));
-                write_full_ply(
-                    &ply,
-                    &points,
-                    vec![("scalar_distance", &full)],
-                    vec![],
-                    None,
-                )?;
-                files.push(ply);
-            }
-            if let Some(&first) = sources.first() {
-                let d = map.distances_from(working.assign[first] as usize);
-                let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
-                let img = render::points_sheet(
-                    &work_points.positions,
-                    work_points.normals.as_deref(),
-                    &render::colormap(&field),
-                    PREVIEW_PIXELS,
-                );
-                let png = ctx.dir.join("preview.png");
-                render::write_png(&png, &img)?;
-                files.push(png);
-            }
-            let report = serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": sources});
-            Ok((map, StageOutput { files, report }))
-        },
-    )?;
-    for &s in &sources {
-        outputs.push((
+        })
+    })?;
+    let diffused = map.peek().expect("the diffusion stage ran");
+    let summary = RunSummary {
+        run_dir: runner.run_dir().to_path_buf(),
+        stages: in_graph_order(runner.timings()),
+        outputs: output_list(
+            cfg,
+            &kern.peek().expect("the kernel ran"),
+            &diffused.sources,
+        ),
+    };
+    if runner.is_root() {
+        write_report(&runner, &summary)?;
+    }
+    Ok(summary)
+}
+
+/// The timings in the order of [`graph::STAGES`] (they end in the order the schedule gave).
+fn in_graph_order(mut timings: Vec<StageTiming>) -> Vec<StageTiming> {
+    let at = |name: &str| graph::STAGES.iter().position(|s| s.name == name);
+    timings.sort_by_key(|t| at(&t.stage));
+    timings
+}
+
+/// The user-facing outputs of a finished run, in stage order.
+fn output_list(
+    cfg: &JobConfig,
+    kernel: &kernel::stage::KernelArtifacts,
+    sources: &[usize],
+) -> Vec<(String, String)> {
+    let mut out: Vec<(String, String)> = vec![(
+        "oriented working cloud".into(),
+        "03-sample/working.ply".into(),
+    )];
+    out.extend(kernel.outputs.iter().cloned());
+    out.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
+    for &s in sources {
+        out.push((
             format!("diffusion distance from {s}"),
             format!("06-diffusion/distance-{s}.ply"),
         ));
     }
     if !sources.is_empty() {
-        outputs.push((
+        out.push((
             "pictures: distance field".into(),
             "06-diffusion/preview.png".into(),
         ));
     }
-
-    // 07-segment
-    let truth = ing.truth.clone();
-    let labels: segment::Clustering = stage(
-        &mut runner,
-        &fps,
-        "segment",
-        |run, _| {
-            blob::read_bincode(
-                &run.join("07-segment/labels.bin"),
-                SEGMENT_MAGIC,
-                STAGE_DATA_VERSION,
-            )
-        },
-        |ctx| {
-            let mut data = map.data.clone();
-            segment::normalize(&mut data, map.cols, cfg.segment.normalize);
-            let c = segment::kmeans(
-                &data,
-                map.cols,
-                cfg.segment.parts,
-                cfg.segment.restarts,
-                seed,
-            );
-            let full: Vec<i32> = diffusion::carry_back(&c.labels, &working.assign)
-                .iter()
-                .map(|&l| l as i32)
-                .collect();
-            let colours: Vec<[u8; 3]> = full
-                .iter()
-                .map(|&l| segment::part_colour(l as u32))
-                .collect();
-            let f = ctx.dir.join("labels.bin");
-            blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
-            let img = render::points_sheet(
-                &work_points.positions,
-                work_points.normals.as_deref(),
-                &render::label_colors(&c.labels),
-                PREVIEW_PIXELS,
-            );
-            let png = ctx.dir.join("preview.png");
-            render::write_png(&png, &img)?;
-            let ply = ctx.dir.join("segments.ply");
-            write_full_ply(
-                &ply,
-                &points,
-                vec![],
-                vec![("label", &full)],
-                Some(&colours),
-            )?;
-            let ari = truth.as_ref().map(|t| {
-                let t_work: Vec<u32> = working.indices.iter().map(|&i| t[i as usize]).collect();
-                segment::adjusted_rand_index(&c.labels, &t_work)
-            });
-            let report = serde_json::json!({
-                "parts": cfg.segment.parts,
-                "objective": c.objective,
-                "iterations": c.iterations,
-                "ari_vs_truth": ari,
-            });
-            Ok((
-                c,
-                StageOutput {
-                    files: vec![f, ply, png],
-                    report,
-                },
-            ))
-        },
-    )?;
-    outputs.push((
+    out.push((
         "segmentation (label + colours)".into(),
         "07-segment/segments.ply".into(),
     ));
-    outputs.push(("pictures: segments".into(), "07-segment/preview.png".into()));
-
-    // 08-dub
-    stage(
-        &mut runner,
-        &fps,
-        "dub",
-        |_, _| Ok(()),
-        |ctx| {
-            let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
-            let balls = dub::diffuse_balls(&matrix, &kernel_out.balls, cfg.dub.t)?;
-            let kept: Vec<(crate::data::Vec3, f64)> = balls.iter().flatten().cloned().collect();
-            let centres: Vec<_> = kept
-                .iter()
-                .map(|(c, _)| crate::data::point_set::add(*c, points.origin))
-                .collect();
-            let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
-            let ply = ctx.dir.join("balls.ply");
-            let mut data = PlyData::new(&centres);
-            data.double = needs_double(&points);
-            data.scalars.push(("radius", &radii));
-            data.comments.push(format!(
-                "medial-stream union of balls, DUB t = {}",
-                cfg.dub.t
-            ));
-            write_ply(&ply, &data)?;
-            let mut files = vec![ply];
-            if !cfg.dub.medialize.is_empty() {
-                files.push(medialize(
-                    ctx, cfg, &ing, &points, &working, &matrix, &spectrum, &map, &sources,
-                )?);
-            }
-            let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len(), "medialized": cfg.dub.medialize});
-            Ok(((), StageOutput { files, report }))
-        },
-    )?;
-    outputs.push((
+    out.push(("pictures: segments".into(), "07-segment/preview.png".into()));
+    out.push((
         "union of balls (centres + radius)".into(),
         "08-dub/balls.ply".into(),
     ));
+    if graph::enabled("reconstruct", cfg) {
+        out.push((
+            "reconstructed mesh".into(),
+            "09-reconstruct/mesh.ply".into(),
+        ));
+        out.push(("pictures: mesh".into(), "09-reconstruct/preview.png".into()));
+    }
+    if graph::enabled("medialize", cfg) {
+        out.push((
+            "medialized fields".into(),
+            "10-medialize/medialized.ply".into(),
+        ));
+    }
+    out
+}
 
-    // 09-reconstruct
-    if cfg.reconstruct.enabled {
-        let fp_rec = fps.get("reconstruct").to_string();
-        runner.stage(
-            "reconstruct",
-            "09-reconstruct",
-            &fp_rec,
+/// One job in its run directory: what every stage's computation needs besides its inputs.
+struct Job<'a> {
+    cfg: &'a JobConfig,
+    input_path: Option<PathBuf>,
+    fps: Fingerprints,
+    runner: &'a Runner,
+}
+
+/// The working set and its points (positions and oriented normals), in working order.
+struct Working {
+    set: sample::WorkingSet,
+    points: PointSet,
+}
+
+/// The diffusion map and the source points of the job's distance fields.
+struct Diffused {
+    map: diffusion::DiffusionMap,
+    sources: Vec<usize>,
+}
+
+impl Job<'_> {
+    /// [`Runner::stage`] for stage `name` of the graph, in its directory, with its
+    /// fingerprint.
+    fn stage<T>(
+        &self,
+        name: &str,
+        reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
+        compute: impl FnOnce(&mut super::StageCtx) -> Result<(T, StageOutput)>,
+    ) -> Result<T> {
+        let dir = graph::spec(name).dir;
+        self.runner
+            .stage(name, dir, self.fps.get(name), reuse, compute)
+    }
+
+    /// 01-ingest: the validated, recentred cloud.
+    fn ingest(&self) -> Result<ingest::Ingested> {
+        let cfg = self.cfg;
+        self.stage(
+            "ingest",
+            |run, _| load_ingested(run),
+            |ctx| {
+                let (ing, report) = ingest::run(
+                    &cfg.job.input,
+                    self.input_path.as_deref(),
+                    &cfg.ingest,
+                    cfg.job.seed,
+                )?;
+                let f = ctx.dir.join("cloud.bin");
+                blob::write_bincode(&f, CLOUD_MAGIC, STAGE_DATA_VERSION, &ing)?;
+                Ok((ing, outputs(vec![f], to_json(&report))))
+            },
+        )
+    }
+
+    /// 02-normals: the full cloud with oriented normals.
+    fn normals(&self, ing: &ingest::Ingested) -> Result<PointSet> {
+        let cfg = self.cfg;
+        self.stage(
+            "normals",
+            |run, _| {
+                Ok(PointSet {
+                    normals: Some(load_normals(run)?),
+                    ..ing.points.clone()
+                })
+            },
+            |ctx| {
+                let mut points = ing.points.clone();
+                let mut viewpoints = ing.viewpoints.clone();
+                let origin = points.origin;
+                for v in &cfg.normals.viewpoints {
+                    viewpoints.push(crate::data::point_set::sub(*v, origin));
+                }
+                let report = normals::run(
+                    &cfg.normals,
+                    &mut points,
+                    &viewpoints,
+                    ing.point_view.as_deref(),
+                )?;
+                let f = ctx.dir.join("normals.bin");
+                let n = points.normals.as_ref().expect("normals stage sets normals");
+                blob::write_bincode(&f, NORMALS_MAGIC, STAGE_DATA_VERSION, n)?;
+                Ok((points, outputs(vec![f], to_json(&report))))
+            },
+        )
+    }
+
+    /// 03-sample: the working set, the carry-back map and the working cloud as PLY.
+    fn sample(&self, ing: &ingest::Ingested, points: &PointSet) -> Result<Working> {
+        let cfg = self.cfg;
+        let set = self.stage(
+            "sample",
+            |run, _| load_working_set(run),
+            |ctx| {
+                let ws = sample::run(&cfg.sample, &points.positions, cfg.job.seed);
+                let f = ctx.dir.join("working.bin");
+                blob::write_bincode(&f, WORKING_MAGIC, STAGE_DATA_VERSION, &ws)?;
+                let ply = ctx.dir.join("working.ply");
+                write_working_ply(&ply, points, &ws, ing.truth.as_deref())?;
+                let report = to_json(&ws.report);
+                Ok((ws, outputs(vec![f, ply], report)))
+            },
+        )?;
+        Ok(Working {
+            points: points.select(&set.indices),
+            set,
+        })
+    }
+
+    /// 04-kernel: the kernel chunks and the initial DUB balls.
+    fn kernel(&self, w: &Working) -> Result<kernel::stage::KernelArtifacts> {
+        let n = w.points.len();
+        let rows = kernel::stage::planned_block_rows(self.cfg).min(n).max(1);
+        self.runner
+            .plan_memory("kernel", kernel::stage::min_bytes(n, rows));
+        let k = kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.get("sample"))?;
+        debug_assert_eq!(k.fingerprint, self.fps.get("kernel"));
+        Ok(k)
+    }
+
+    /// 05-eigen: the eigenpairs of the normalised kernel.
+    fn eigen(&self, k: &kernel::stage::KernelArtifacts) -> Result<eigen::stage::Spectrum> {
+        if self
+            .runner
+            .valid_entry("eigen", self.fps.get("eigen"))
+            .is_none()
+        {
+            // The Lanczos basis and workspace, and the operator's share (a quarter of the
+            // budget by the stage's own plan).
+            let plan = eigen::stage::memory_plan(self.cfg, &k.chunks, k.n)?;
+            let need = plan.lanczos_bytes + self.cfg.job.memory_budget.0 / 4;
+            self.runner.plan_memory("eigen", need);
+        }
+        let (spectrum, fp) = eigen::stage::run_stage(self.runner, self.cfg, k)?;
+        debug_assert_eq!(fp, self.fps.get("eigen"));
+        Ok(spectrum)
+    }
+
+    /// 06-diffusion: the diffusion map, the distance fields from the job's sources carried
+    /// to the full cloud, and their picture.
+    fn diffusion(&self, w: &Working, spectrum: &eigen::stage::Spectrum) -> Result<Diffused> {
+        let cfg = self.cfg;
+        let points = load_oriented_cloud(self.runner.run_dir())?;
+        let sources = resolve_sources(cfg, &points)?;
+        let cols = spectrum.values.len();
+        self.runner
+            .plan_memory("diffusion", 2 * (w.points.len() * cols * 8) as u64);
+        let map = self.stage(
+            "diffusion",
+            |run, _| diffusion::DiffusionMap::read(&run.join("06-diffusion/map.f64")),
+            |ctx| {
+                let map = diffusion::DiffusionMap::build(
+                    &w.points.positions,
+                    &spectrum.connected,
+                    &spectrum.degree,
+                    &spectrum.values,
+                    spectrum.vectors(),
+                    cfg.diffusion.t,
+                );
+                let f = ctx.dir.join("map.f64");
+                map.write(&f)?;
+                let mut files = vec![f];
+                for &s in &sources {
+                    let full = map_to_full(&map.distances_from(w.set.assign[s] as usize), &w.set);
+                    let ply = ctx.dir.join(format!("distance-{s}.ply"));
+                    write_full_ply(&ply, &points, vec![("scalar_distance", &full)], vec![], None)?;
+                    files.push(ply);
+                }
+                if let Some(&first) = sources.first() {
+                    let d = map.distances_from(w.set.assign[first] as usize);
+                    let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+                    let img = render::points_sheet(
+                        &w.points.positions,
+                        w.points.normals.as_deref(),
+                        &render::colormap(&field),
+                        PREVIEW_PIXELS,
+                    );
+                    let png = ctx.dir.join("preview.png");
+                    render::write_png(&png, &img)?;
+                    files.push(png);
+                }
+                let report = serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": sources});
+                Ok((map, outputs(files, report)))
+            },
+        )?;
+        Ok(Diffused { map, sources })
+    }
+
+    /// 07-segment: k-means of the diffusion map, carried to the full cloud, with its picture.
+    fn segment(
+        &self,
+        ing: &ingest::Ingested,
+        w: &Working,
+        d: &Diffused,
+    ) -> Result<segment::Clustering> {
+        let cfg = self.cfg;
+        let map = &d.map;
+        // The normalised copy of the map, and the labels and distances of k-means.
+        self.runner
+            .plan_memory("segment", (map.rows * (map.cols * 8 + 16)) as u64);
+        self.stage(
+            "segment",
+            |run, _| {
+                blob::read_bincode(
+                    &run.join("07-segment/labels.bin"),
+                    SEGMENT_MAGIC,
+                    STAGE_DATA_VERSION,
+                )
+            },
+            |ctx| {
+                let points = load_oriented_cloud(ctx.run_dir())?;
+                let mut data = map.data.clone();
+                segment::normalize(&mut data, map.cols, cfg.segment.normalize);
+                let c = segment::kmeans(
+                    &data,
+                    map.cols,
+                    cfg.segment.parts,
+                    cfg.segment.restarts,
+                    cfg.job.seed,
+                );
+                let full: Vec<i32> = diffusion::carry_back(&c.labels, &w.set.assign)
+                    .iter()
+                    .map(|&l| l as i32)
+                    .collect();
+                let colours: Vec<[u8; 3]> = full
+                    .iter()
+                    .map(|&l| segment::part_colour(l as u32))
+                    .collect();
+                let f = ctx.dir.join("labels.bin");
+                blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
+                let img = render::points_sheet(
+                    &w.points.positions,
+                    w.points.normals.as_deref(),
+                    &render::label_colors(&c.labels),
+                    PREVIEW_PIXELS,
+                );
+                let png = ctx.dir.join("preview.png");
+                render::write_png(&png, &img)?;
+                let ply = ctx.dir.join("segments.ply");
+                write_full_ply(
+                    &ply,
+                    &points,
+                    vec![],
+                    vec![("label", &full)],
+                    Some(&colours),
+                )?;
+                let ari = ing.truth.as_ref().map(|t| {
+                    let t_work: Vec<u32> = w.set.indices.iter().map(|&i| t[i as usize]).collect();
+                    segment::adjusted_rand_index(&c.labels, &t_work)
+                });
+                let report = serde_json::json!({
+                    "parts": cfg.segment.parts,
+                    "objective": c.objective,
+                    "iterations": c.iterations,
+                    "ari_vs_truth": ari,
+                });
+                Ok((c, outputs(vec![f, ply, png], report)))
+            },
+        )
+    }
+
+    /// 08-dub: the diffused union of balls (centres and radii).
+    fn dub(&self, w: &Working, k: &kernel::stage::KernelArtifacts) -> Result<()> {
+        let cfg = self.cfg;
+        let origin = w.points.origin;
+        self.runner
+            .plan_memory("dub", streamed_need(&k.chunks, k.n, 4)?);
+        self.stage(
+            "dub",
             |_, _| Ok(()),
             |ctx| {
-                let matrix = kernel::stage::open_matrix(&kernel_out.chunks)?;
+                let matrix = kernel::stage::open_matrix(&k.chunks)?;
+                let balls = dub::diffuse_balls(&matrix, &k.balls, cfg.dub.t)?;
+                let kept: Vec<(crate::data::Vec3, f64)> = balls.iter().flatten().cloned().collect();
+                let centres: Vec<_> = kept
+                    .iter()
+                    .map(|(c, _)| crate::data::point_set::add(*c, origin))
+                    .collect();
+                let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
+                let ply = ctx.dir.join("balls.ply");
+                let mut data = PlyData::new(&centres);
+                data.double = needs_double(&w.points);
+                data.scalars.push(("radius", &radii));
+                data.comments.push(format!(
+                    "medial-stream union of balls, DUB t = {}",
+                    cfg.dub.t
+                ));
+                write_ply(&ply, &data)?;
+                let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len()});
+                Ok(((), outputs(vec![ply], report)))
+            },
+        )
+    }
+
+    /// 09-reconstruct: the mesh by parts, coloured by segment, with its picture.
+    fn reconstruct(
+        &self,
+        w: &Working,
+        k: &kernel::stage::KernelArtifacts,
+        d: &Diffused,
+        labels: &segment::Clustering,
+    ) -> Result<()> {
+        let cfg = self.cfg;
+        let origin = w.points.origin;
+        self.stage(
+            "reconstruct",
+            |_, _| Ok(()),
+            |ctx| {
+                let matrix = kernel::stage::open_matrix(&k.chunks)?;
                 let settings = reconstruct::PartSettings {
                     normalize: cfg.segment.normalize,
                     restarts: cfg.segment.restarts,
-                    seed,
+                    seed: cfg.job.seed,
                     dub_t: cfg.dub.t,
                 };
                 let (mesh, report) = reconstruct::reconstruct_by_parts(
                     &cfg.reconstruct,
                     &settings,
-                    &work_points,
-                    &map,
+                    &w.points,
+                    &d.map,
                     &matrix,
-                    &kernel_out.balls,
+                    &k.balls,
                 )?;
                 if report.components > 1 {
                     tracing::warn!(
@@ -428,7 +602,7 @@ fn run_in_pool(
                     .mesh
                     .vertices
                     .iter()
-                    .map(|v| crate::data::point_set::add(*v, points.origin))
+                    .map(|v| crate::data::point_set::add(*v, origin))
                     .collect();
                 let normals = mesh.mesh.vertex_normals();
                 let parts: Vec<i32> = mesh.vertex_part.iter().map(|&p| p as i32).collect();
@@ -445,7 +619,7 @@ fn run_in_pool(
                     .collect();
                 let ply = ctx.dir.join("mesh.ply");
                 let mut data = PlyData::new(&abs);
-                data.double = needs_double(&points);
+                data.double = needs_double(&w.points);
                 data.normals = Some(&normals);
                 data.ints.push(("part", &parts));
                 data.ints.push(("segment", &segments));
@@ -463,43 +637,66 @@ fn run_in_pool(
                 );
                 let png = ctx.dir.join("preview.png");
                 render::write_png(&png, &img)?;
-                Ok((
-                    (),
-                    StageOutput {
-                        files: vec![ply, png],
-                        report: to_json(&report),
-                    },
-                ))
+                Ok(((), outputs(vec![ply, png], to_json(&report))))
             },
-        )?;
-        outputs.push((
-            "reconstructed mesh".into(),
-            "09-reconstruct/mesh.ply".into(),
-        ));
-        outputs.push(("pictures: mesh".into(), "09-reconstruct/preview.png".into()));
+        )
     }
 
-    let summary = RunSummary {
-        run_dir: runner.run_dir().to_path_buf(),
-        stages: runner.timings.clone(),
-        outputs,
-    };
-    if runner.is_root() {
-        write_report(&runner, &summary)?;
+    /// 10-medialize: the job's `dub.medialize` fields through the medial basis.
+    fn medialize(
+        &self,
+        ing: &ingest::Ingested,
+        w: &Working,
+        k: &kernel::stage::KernelArtifacts,
+        spectrum: &eigen::stage::Spectrum,
+        d: &Diffused,
+    ) -> Result<()> {
+        let fields = self.cfg.dub.medialize.len();
+        self.runner.plan_memory(
+            "medialize",
+            streamed_need(&k.chunks, k.n, 1)? * fields as u64,
+        );
+        self.stage(
+            "medialize",
+            |_, _| Ok(()),
+            |ctx| {
+                let points = load_oriented_cloud(ctx.run_dir())?;
+                let matrix = kernel::stage::open_matrix(&k.chunks)?;
+                let ply = medialize(
+                    ctx, self.cfg, ing, &points, &w.set, &matrix, spectrum, &d.map, &d.sources,
+                )?;
+                let report =
+                    serde_json::json!({"t": self.cfg.dub.t, "fields": self.cfg.dub.medialize});
+                Ok(((), outputs(vec![ply], report)))
+            },
+        )
     }
-    Ok(summary)
 }
 
-/// [`Runner::stage`] for stage `name` of the graph, in its directory, with its fingerprint.
-fn stage<T>(
-    runner: &mut Runner,
-    fps: &Fingerprints,
-    name: &str,
-    reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
-    compute: impl FnOnce(&mut super::StageCtx) -> Result<(T, StageOutput)>,
-) -> Result<T> {
-    let dir = graph::spec(name).dir;
-    runner.stage(name, dir, fps.get(name), reuse, compute)
+/// A stage's files and report.
+fn outputs(files: Vec<PathBuf>, report: serde_json::Value) -> StageOutput {
+    StageOutput { files, report }
+}
+
+/// Working-set values carried to every point of the full cloud, as f32.
+fn map_to_full(values: &[f64], set: &sample::WorkingSet) -> Vec<f32> {
+    diffusion::carry_back(values, &set.assign)
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
+}
+
+/// Peak bytes of a stage that streams the kernel over `width` values per working point
+/// ([`dub::diffuse`]): the values, their next step and the weights per row, and two decoded
+/// chunks in flight (the largest ones), each as file, payload and CSR rows.
+fn streamed_need(chunks: &[PathBuf], n: usize, width: usize) -> Result<u64> {
+    let mut largest = 0u64;
+    for c in chunks {
+        let m = crate::data::chunk::read_chunk_header(c)?;
+        let csr = m.nnz * 8 + (m.row_count as u64 + 1) * 8;
+        largest = largest.max(m.file_len_bytes + 2 * csr);
+    }
+    Ok(n as u64 * (3 * 8 * width as u64 + 16) + 2 * largest)
 }
 
 /// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.

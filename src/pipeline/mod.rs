@@ -16,14 +16,16 @@
 //! runs a stage's computation on every rank (the kernel and eigen stages split their work),
 //! and rank 0 commits it.
 
+pub mod dag;
 pub mod graph;
 pub mod inspect;
 pub mod job;
 pub mod manifest;
 pub mod progress;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -54,10 +56,9 @@ pub struct StageOutput {
 pub struct StageCtx<'a> {
     /// The stage's own directory, `run_dir/NN-name/`; a stage writes only here.
     pub dir: PathBuf,
-    run_dir: &'a Path,
+    runner: &'a Runner,
     name: &'a str,
     fingerprint: &'a str,
-    manifest: &'a mut Manifest,
     /// Outputs of an earlier attempt with the same fingerprint that still verify: of an
     /// interrupted attempt, or of a finished one of which some output is damaged or missing.
     /// Resumable stages reuse them and redo only the rest.
@@ -65,7 +66,6 @@ pub struct StageCtx<'a> {
     /// The report of that earlier attempt when it had finished (`Null` otherwise): what a
     /// stage that repairs only part of its outputs needs of the statistics it does not redo.
     pub previous_report: serde_json::Value,
-    comm: Arc<dyn Comm>,
 }
 
 impl StageCtx<'_> {
@@ -76,13 +76,15 @@ impl StageCtx<'_> {
     /// [`Error::Io`] while hashing the file or writing the manifest.
     /// Only rank 0 writes the manifest: on the other ranks this does nothing, and rank 0
     /// commits their files after the stage's barrier.
-    pub fn commit_partial(&mut self, file: &Path) -> Result<()> {
-        if self.comm.rank() != 0 {
+    ///
+    /// Takes `&self`: a stage's writer thread commits while its compute threads go on.
+    pub fn commit_partial(&self, file: &Path) -> Result<()> {
+        if !self.is_root() {
             return Ok(());
         }
-        let a = artifact(self.run_dir, file)?;
-        let entry = self
-            .manifest
+        let a = artifact(&self.runner.run_dir, file)?;
+        let mut manifest = self.runner.lock_manifest();
+        let entry = manifest
             .stages
             .entry(self.name.to_string())
             .or_insert_with(|| StageEntry {
@@ -93,22 +95,22 @@ impl StageCtx<'_> {
             });
         entry.outputs.retain(|o| o.path != a.path);
         entry.outputs.push(a);
-        self.manifest.save(self.run_dir)
+        manifest.save(&self.runner.run_dir)
     }
 
     /// The run directory (to read upstream outputs).
     pub fn run_dir(&self) -> &Path {
-        self.run_dir
+        &self.runner.run_dir
     }
 
     /// The ranks this stage runs on ([`cluster::Local`] outside MPI).
     pub fn comm(&self) -> Arc<dyn Comm> {
-        self.comm.clone()
+        self.runner.comm.clone()
     }
 
     /// Whether this is rank 0, the one that writes shared outputs and the manifest.
     pub fn is_root(&self) -> bool {
-        self.comm.rank() == 0
+        self.runner.is_root()
     }
 }
 
@@ -136,14 +138,70 @@ pub fn peak_rss_bytes() -> Option<u64> {
 }
 
 /// Drives stages in one run directory.
+///
+/// Every method takes `&self`: independent stages run at the same time on one runner
+/// ([`super::dag`]). The manifest is behind a lock held only while it is read or saved,
+/// never while a stage computes, so each commit is one consistent manifest on disk.
 pub struct Runner {
     run_dir: PathBuf,
-    manifest: Manifest,
-    /// Per-stage timings, in run order.
-    pub timings: Vec<StageTiming>,
+    manifest: Mutex<Manifest>,
+    timings: Mutex<Vec<StageTiming>>,
     quiet: bool,
     progress: progress::Progress,
     comm: Arc<dyn Comm>,
+    budget: Option<MemoryBudget>,
+    /// Each stage's estimated peak, reserved from the budget while it computes.
+    needs: Mutex<BTreeMap<String, u64>>,
+}
+
+/// The job's memory budget, shared by the stages that compute at the same time.
+struct MemoryBudget {
+    total: u64,
+    used: Mutex<u64>,
+    freed: Condvar,
+}
+
+/// Bytes of a [`MemoryBudget`] held by a computing stage, given back on drop.
+struct Reservation<'a> {
+    budget: &'a MemoryBudget,
+    bytes: u64,
+}
+
+impl MemoryBudget {
+    /// Reserve `bytes` for `stage`, waiting while the stages computing now hold too much.
+    fn reserve(&self, stage: &str, bytes: u64) -> Result<Reservation<'_>> {
+        if bytes > self.total {
+            return Err(Error::Budget {
+                stage: stage.into(),
+                requested: bytes,
+                available: self.total,
+            });
+        }
+        let mut used = self.used.lock().unwrap_or_else(PoisonError::into_inner);
+        while *used + bytes > self.total {
+            used = self
+                .freed
+                .wait(used)
+                .unwrap_or_else(PoisonError::into_inner);
+        }
+        *used += bytes;
+        Ok(Reservation {
+            budget: self,
+            bytes,
+        })
+    }
+}
+
+impl Drop for Reservation<'_> {
+    fn drop(&mut self) {
+        let mut used = self
+            .budget
+            .used
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        *used -= self.bytes;
+        self.budget.freed.notify_all();
+    }
 }
 
 impl Runner {
@@ -187,11 +245,13 @@ impl Runner {
         };
         Ok(Runner {
             run_dir: run_dir.to_path_buf(),
-            manifest,
-            timings: vec![],
+            manifest: Mutex::new(manifest),
+            timings: Mutex::new(vec![]),
             quiet: opts.quiet,
             progress: progress::Progress::default(),
             comm,
+            budget: None,
+            needs: Mutex::new(BTreeMap::new()),
         })
     }
 
@@ -262,9 +322,72 @@ impl Runner {
         self.progress = progress;
     }
 
-    /// The manifest as it stands.
-    pub fn manifest(&self) -> &Manifest {
-        &self.manifest
+    /// Bound the memory of the stages that compute at the same time by `bytes` (the job's
+    /// `memory_budget`); without it, stages reserve nothing.
+    pub fn set_memory_budget(&mut self, bytes: u64) {
+        self.budget = Some(MemoryBudget {
+            total: bytes,
+            used: Mutex::new(0),
+            freed: Condvar::new(),
+        });
+    }
+
+    /// Stage `name` needs `bytes` at its peak when it computes (not when it is reused): it
+    /// reserves them from the budget first, waits while stages computing at the same time
+    /// hold too much, and fails before it starts when they exceed the whole budget.
+    pub fn plan_memory(&self, name: &str, bytes: u64) {
+        self.needs
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .insert(name.into(), bytes);
+    }
+
+    fn reserve(&self, name: &str) -> Result<Option<Reservation<'_>>> {
+        let need = self
+            .needs
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(name)
+            .copied();
+        match (&self.budget, need) {
+            (Some(budget), Some(bytes)) => budget.reserve(name, bytes).map(Some),
+            _ => Ok(None),
+        }
+    }
+
+    /// A copy of the manifest as it stands.
+    pub fn manifest(&self) -> Manifest {
+        self.lock_manifest().clone()
+    }
+
+    /// The per-stage timings so far, in the order the stages ended.
+    pub fn timings(&self) -> Vec<StageTiming> {
+        self.timings
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    /// The complete entry of stage `name` with this fingerprint whose outputs all verify.
+    /// The outputs are hashed without holding the manifest lock.
+    pub fn valid_entry(&self, name: &str, fingerprint: &str) -> Option<StageEntry> {
+        let entry = self
+            .lock_manifest()
+            .stages
+            .get(name)
+            .filter(|e| e.complete && e.fingerprint == fingerprint)
+            .cloned()?;
+        entry
+            .outputs
+            .iter()
+            .all(|a| manifest::verify_artifact(&self.run_dir, a).is_ok())
+            .then_some(entry)
+    }
+
+    fn lock_manifest(&self) -> MutexGuard<'_, Manifest> {
+        // A stage that panicked while holding the lock aborts the run anyway; the manifest
+        // on disk is whatever it last saved, which is always consistent.
+        self.manifest.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Run (or reuse) stage `name` in directory `dir_name` (`NN-name`).
@@ -276,7 +399,7 @@ impl Runner {
     /// # Errors
     /// Whatever the stage returns (on every rank); I/O errors committing it.
     pub fn stage<T>(
-        &mut self,
+        &self,
         name: &str,
         dir_name: &str,
         fingerprint: &str,
@@ -286,14 +409,13 @@ impl Runner {
         if self.comm.size() == 1 {
             return self.stage_here(name, dir_name, fingerprint, reuse, compute);
         }
-        let comm = self.comm.clone();
-        let run_dir = self.run_dir.clone();
+        let comm = self.comm.as_ref();
         if self.is_root() {
             let done = self.stage_here(name, dir_name, fingerprint, reuse, compute);
-            return cluster::share_outcome(comm.as_ref(), done, |m| remote(&run_dir, m));
+            return cluster::share_outcome(comm, done, |m| remote(&self.run_dir, m));
         }
         let start = Instant::now();
-        cluster::share_outcome(comm.as_ref(), Ok(()), |m| remote(&run_dir, m))?;
+        cluster::share_outcome(comm, Ok(()), |m| remote(&self.run_dir, m))?;
         let value = self.load_committed(name, reuse)?;
         self.push_timing(name, true, start);
         Ok(value)
@@ -311,7 +433,7 @@ impl Runner {
     /// # Errors
     /// Whatever the stage returns; I/O errors committing it.
     pub fn stage_collective<T>(
-        &mut self,
+        &self,
         name: &str,
         dir_name: &str,
         fingerprint: &str,
@@ -324,27 +446,22 @@ impl Runner {
             });
         }
         let start = Instant::now();
-        let comm = self.comm.clone();
-        let run_dir = self.run_dir.clone();
+        let comm = self.comm.as_ref();
+        let remote_err = |m| remote(&self.run_dir, m);
         let dir = self.run_dir.join(dir_name);
+        let prog = self.progress.stage(name);
         let mut reuse = Some(reuse);
         let mut previous_report = serde_json::Value::Null;
         // Rank 0's decision: `None` = reused, `Some(files)` = compute, resuming these.
         let decided: Result<(Option<T>, Option<Vec<PathBuf>>)> = if self.is_root() {
-            let reused = match self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
-                Some(entry) => {
-                    let entry = entry.clone();
-                    let f = reuse.take().expect("reuse is called once");
-                    match f(&self.run_dir, &entry) {
-                        Ok(v) => Some(v),
-                        Err(e) => {
-                            tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing");
-                            None
-                        }
-                    }
-                }
-                None => None,
-            };
+            let reused = self.valid_entry(name, fingerprint).and_then(|entry| {
+                let f = reuse.take().expect("reuse is called once");
+                f(&self.run_dir, &entry)
+                    .inspect_err(|e| {
+                        tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing")
+                    })
+                    .ok()
+            });
             if reused.is_some() {
                 Ok((reused, None))
             } else {
@@ -357,9 +474,8 @@ impl Runner {
         } else {
             Ok((None, None))
         };
-        let (value, plan) =
-            cluster::share_outcome(comm.as_ref(), decided, |m| remote(&run_dir, m))?;
-        let plan = cluster::broadcast_json(comm.as_ref(), 0, self.is_root().then_some(plan));
+        let (value, plan) = cluster::share_outcome(comm, decided, remote_err)?;
+        let plan = cluster::broadcast_json(comm, 0, self.is_root().then_some(plan));
         let Some(resumable) = plan else {
             let value = match value {
                 Some(v) => v,
@@ -369,24 +485,16 @@ impl Runner {
                 }
             };
             self.log(format_args!("{name}: done earlier, reused"));
+            prog.finish_reused();
             self.push_timing(name, true, start);
             return Ok(value);
         };
         if self.is_root() {
             self.log(format_args!("{name}: running on {} ranks", comm.size()));
         }
-        let mut ctx = StageCtx {
-            dir: dir.clone(),
-            run_dir: &self.run_dir,
-            name,
-            fingerprint,
-            manifest: &mut self.manifest,
-            resumable,
-            previous_report,
-            comm: comm.clone(),
-        };
+        let _held = self.reserve(name)?;
+        let mut ctx = self.ctx(name, fingerprint, dir.clone(), resumable, previous_report);
         crate::faults::checkpoint_file("stage start", Path::new(name));
-        let prog = self.progress.stage(name);
         let computed = {
             let _current = prog.enter();
             compute(&mut ctx)
@@ -397,10 +505,10 @@ impl Runner {
             let (value, out) =
                 computed.expect("rank 0's compute of a collective stage returns the value");
             let committed = self.commit(name, fingerprint, &dir, out, start);
-            cluster::share_outcome(comm.as_ref(), committed, |m| remote(&run_dir, m))?;
+            cluster::share_outcome(comm, committed, remote_err)?;
             return Ok(value);
         }
-        cluster::share_outcome(comm.as_ref(), Ok(()), |m| remote(&run_dir, m))?;
+        cluster::share_outcome(comm, Ok(()), remote_err)?;
         let value = match computed {
             Some((v, _)) => v,
             None => {
@@ -412,35 +520,57 @@ impl Runner {
         Ok(value)
     }
 
+    /// The context a stage's computation gets.
+    fn ctx<'a>(
+        &'a self,
+        name: &'a str,
+        fingerprint: &'a str,
+        dir: PathBuf,
+        resumable: Vec<PathBuf>,
+        previous_report: serde_json::Value,
+    ) -> StageCtx<'a> {
+        StageCtx {
+            dir,
+            runner: self,
+            name,
+            fingerprint,
+            resumable,
+            previous_report,
+        }
+    }
+
     /// The value of a stage rank 0 has committed, through `reuse` (on the other ranks).
     fn load_committed<T>(
-        &mut self,
+        &self,
         name: &str,
         reuse: impl FnOnce(&Path, &StageEntry) -> Result<T>,
     ) -> Result<T> {
-        self.manifest = committed_manifest(&self.run_dir)?;
-        let entry = self
-            .manifest
+        let committed = committed_manifest(&self.run_dir)?;
+        let entry = committed
             .stages
             .get(name)
             .filter(|e| e.complete)
             .cloned()
             .ok_or_else(|| remote(&self.run_dir, format!("rank 0 committed no `{name}` stage")))?;
+        *self.lock_manifest() = committed;
         reuse(&self.run_dir, &entry)
     }
 
-    fn push_timing(&mut self, name: &str, reused: bool, start: Instant) {
-        self.timings.push(StageTiming {
-            stage: name.into(),
-            reused,
-            wall_seconds: start.elapsed().as_secs_f64(),
-            peak_rss_bytes: peak_rss_bytes(),
-        });
+    fn push_timing(&self, name: &str, reused: bool, start: Instant) {
+        self.timings
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(StageTiming {
+                stage: name.into(),
+                reused,
+                wall_seconds: start.elapsed().as_secs_f64(),
+                peak_rss_bytes: peak_rss_bytes(),
+            });
     }
 
     /// Record a computed stage's outputs in the manifest and save it (rank 0).
     fn commit(
-        &mut self,
+        &self,
         name: &str,
         fingerprint: &str,
         dir: &Path,
@@ -452,19 +582,22 @@ impl Runner {
             outputs.push(artifact(&self.run_dir, f)?);
         }
         let wall = start.elapsed().as_secs_f64();
-        self.manifest.stages.insert(
-            name.to_string(),
-            StageEntry {
-                fingerprint: fingerprint.to_string(),
-                complete: true,
-                outputs,
-                report: out.report,
-            },
-        );
-        self.manifest.save(&self.run_dir)?;
-        crate::faults::checkpoint_file("stage committed", Path::new(name));
-        // Intermediate files of the stage (the kernel's upper chunks) are garbage now.
-        manifest::remove_unlisted_under(&self.run_dir, &self.manifest, dir)?;
+        {
+            let mut manifest = self.lock_manifest();
+            manifest.stages.insert(
+                name.to_string(),
+                StageEntry {
+                    fingerprint: fingerprint.to_string(),
+                    complete: true,
+                    outputs,
+                    report: out.report,
+                },
+            );
+            manifest.save(&self.run_dir)?;
+            crate::faults::checkpoint_file("stage committed", Path::new(name));
+            // Intermediate files of the stage (the kernel's upper chunks) are garbage now.
+            manifest::remove_unlisted_under(&self.run_dir, &manifest, dir)?;
+        }
         self.log(format_args!("{name}: done in {wall:.2} s"));
         self.push_timing(name, false, start);
         Ok(())
@@ -472,7 +605,7 @@ impl Runner {
 
     /// [`Runner::stage`] in this process alone.
     fn stage_here<T>(
-        &mut self,
+        &self,
         name: &str,
         dir_name: &str,
         fingerprint: &str,
@@ -481,8 +614,7 @@ impl Runner {
     ) -> Result<T> {
         let start = Instant::now();
         let prog = self.progress.stage(name);
-        if let Some(entry) = self.manifest.valid_entry(&self.run_dir, name, fingerprint) {
-            let entry = entry.clone();
+        if let Some(entry) = self.valid_entry(name, fingerprint) {
             match reuse(&self.run_dir, &entry) {
                 Ok(v) => {
                     self.log(format_args!("{name}: done earlier, reused"));
@@ -493,21 +625,13 @@ impl Runner {
                 Err(e) => tracing::warn!("{name}: earlier outputs unusable ({e}); recomputing"),
             }
         }
+        let _held = self.reserve(name)?;
         let dir = self.run_dir.join(dir_name);
         let (resumable, previous_report) = self.take_resumable(name, fingerprint);
         std::fs::create_dir_all(&dir).at(&dir)?;
         self.log(format_args!("{name}: running"));
         crate::faults::checkpoint_file("stage start", Path::new(name));
-        let mut ctx = StageCtx {
-            dir: dir.clone(),
-            run_dir: &self.run_dir,
-            name,
-            fingerprint,
-            manifest: &mut self.manifest,
-            resumable,
-            previous_report,
-            comm: self.comm.clone(),
-        };
+        let mut ctx = self.ctx(name, fingerprint, dir.clone(), resumable, previous_report);
         let computed = {
             let _current = prog.enter();
             compute(&mut ctx)
@@ -523,16 +647,13 @@ impl Runner {
     /// entry stays in the manifest, incomplete, with only the verified outputs, so that a
     /// crash during the redo keeps them; an entry with another fingerprint is dropped (its
     /// files become garbage and are removed).
-    fn take_resumable(
-        &mut self,
-        name: &str,
-        fingerprint: &str,
-    ) -> (Vec<PathBuf>, serde_json::Value) {
-        let Some(entry) = self.manifest.stages.get_mut(name) else {
+    fn take_resumable(&self, name: &str, fingerprint: &str) -> (Vec<PathBuf>, serde_json::Value) {
+        let mut manifest = self.lock_manifest();
+        let Some(entry) = manifest.stages.get_mut(name) else {
             return (vec![], serde_json::Value::Null);
         };
         if entry.fingerprint != fingerprint {
-            self.manifest.stages.remove(name);
+            manifest.stages.remove(name);
             return (vec![], serde_json::Value::Null);
         }
         let run_dir = &self.run_dir;

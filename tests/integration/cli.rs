@@ -140,9 +140,9 @@ fn status_of<'a>(plan: &'a [(String, String)], stage: &str) -> &'a str {
 fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
     let dir = tempfile::tempdir().unwrap();
     let fresh = plan_status(dir.path(), &[]);
-    assert_eq!(fresh.len(), 9, "{fresh:?}");
+    assert_eq!(fresh.len(), 10, "{fresh:?}");
     for (s, st) in &fresh {
-        let want = if s == "reconstruct" {
+        let want = if s == "reconstruct" || s == "medialize" {
             "disabled"
         } else {
             "not-started"
@@ -154,7 +154,7 @@ fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
     let o = run_in(dir.path(), &with(PLAN_JOB, &["--quiet"]));
     assert!(o.status.success(), "{}", stderr(&o));
     for (s, st) in &plan_status(dir.path(), &[]) {
-        let want = if s == "reconstruct" {
+        let want = if s == "reconstruct" || s == "medialize" {
             "disabled"
         } else {
             "done"
@@ -246,13 +246,22 @@ fn progress_file_has_start_monotone_counts_and_finish_for_every_stage() {
                 assert_eq!(last["done"].as_u64(), Some(t), "{s} counts all its work");
             }
         }
-        // Stages run one after the other: each starts after the previous finished.
-        let order: Vec<&str> = events
-            .iter()
-            .filter(|e| e["event"] == "start")
-            .map(|e| e["stage"].as_str().unwrap())
-            .collect();
-        assert_eq!(order, stages);
+        // Each stage starts after every stage it reads has finished (independent ones may
+        // overlap).
+        let at = |stage: &str, event: &str| {
+            events
+                .iter()
+                .position(|e| e["stage"] == stage && e["event"] == event)
+        };
+        for s in stages {
+            let spec = medial_stream::pipeline::graph::spec(s);
+            for up in spec.upstream {
+                assert!(
+                    at(up, "finish") < at(s, "start"),
+                    "{s} started before {up} finished"
+                );
+            }
+        }
         events
     };
     let events = check(false);

@@ -42,6 +42,7 @@ fn job(run_dir: &str) -> Vec<String> {
         "segment.parts=6",
         "reconstruct.voxel=0.03",
         "kernel.block_rows=100",
+        "dub.medialize=[\"distance_5\"]",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -277,6 +278,27 @@ fn assert_same_as(reference: &Reference, run: &Path, what: &str) {
         report_without_timings(run),
         reference.report,
         "{what}: report differs"
+    );
+}
+
+/// The crash runs are serial (fault injection orders the stages); a run without it runs
+/// independent stages at the same time, and must give the same bytes.
+#[test]
+fn a_concurrent_run_gives_the_bytes_of_the_serial_reference() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = bin()
+        .current_dir(dir.path())
+        .args(job("concurrent"))
+        .env_remove("MEDIAL_STREAM_CHECKPOINTS")
+        .env_remove("MEDIAL_STREAM_KILL_AT")
+        .output()
+        .expect("binary runs");
+    assert_finished(&o, "concurrent run");
+    assert!(trace(&o).is_empty(), "no fault injection in this run");
+    assert_same_as(
+        reference(),
+        &dir.path().join("concurrent"),
+        "concurrent run",
     );
 }
 

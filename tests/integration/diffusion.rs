@@ -153,7 +153,7 @@ fn a_distance_field_is_medialized_within_its_range() {
             .1
     };
     let d = field("06-diffusion/distance-7.ply", "scalar_distance");
-    let m = field("08-dub/medialized.ply", "scalar_distance_7_medial");
+    let m = field("10-medialize/medialized.ply", "scalar_distance_7_medial");
     assert_eq!(d.len(), m.len());
     let (lo, hi) = d
         .iter()

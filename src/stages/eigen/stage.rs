@@ -101,15 +101,12 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
 /// Chunk errors; [`Error::Numerical`] when no point is connected; [`Error::Budget`] when the
 /// Lanczos basis does not fit the memory budget.
 pub fn run_stage(
-    runner: &mut Runner,
+    runner: &Runner,
     cfg: &JobConfig,
     kernel: &KernelArtifacts,
 ) -> Result<(Spectrum, String)> {
     let fp = stage_fingerprint(cfg, &kernel.fingerprint);
-    let reusable = runner
-        .manifest()
-        .valid_entry(runner.run_dir(), "eigen", &fp)
-        .is_some();
+    let reusable = runner.valid_entry("eigen", &fp).is_some();
     // Before the stage starts: fail now if its minimum does not fit the budget.
     let memory = if reusable {
         None

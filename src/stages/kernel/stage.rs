@@ -174,7 +174,7 @@ impl Engine<'_> {
 /// # Errors
 /// Invalid parameters, I/O errors, corrupt chunks.
 pub fn run_stage(
-    runner: &mut Runner,
+    runner: &Runner,
     cfg: &JobConfig,
     points: &PointSet,
     upstream: &str,
@@ -183,11 +183,7 @@ pub fn run_stage(
     let block_rows = planned_block_rows(cfg).min(n).max(1);
     let fp = stage_fingerprint(cfg, upstream);
     // Before the stage starts: fail now if its minimum does not fit the budget.
-    if runner
-        .manifest()
-        .valid_entry(runner.run_dir(), "kernel", &fp)
-        .is_none()
-    {
+    if runner.valid_entry("kernel", &fp).is_none() {
         let need = min_bytes(n, block_rows);
         if need > cfg.job.memory_budget.0 {
             return Err(Error::Budget {

@@ -1,0 +1,356 @@
+//! The actor runtime that runs the stage graph ([`super::graph::STAGES`]).
+//!
+//! Every stage is an actor: a tokio future that awaits its typed inputs ([`Input`], the
+//! [`Port`]s of its upstream actors), then runs the stage's computation on an OS thread of
+//! its own inside the job's rayon pool, and publishes its value on its port. Actors whose
+//! inputs are ready run at the same time: after the kernel, `eigen` and `dub` stream the
+//! chunks together; after the diffusion map, `segment` and `medialize`.
+//!
+//! Why this shape:
+//! - tokio drives the graph (awaiting inputs, ordering, failure) on one current-thread
+//!   runtime, and never blocks: the computations are CPU-bound rayon work, which belongs on
+//!   threads of its own, not on the async executor.
+//! - The threads are scoped ([`std::thread::scope`]), so stages borrow the job and their
+//!   inputs instead of cloning everything into `'static` closures.
+//! - Memory: each stage reserves its estimated peak from the job's budget before it
+//!   computes ([`super::Runner::plan_memory`]); a stage whose reservation does not fit next
+//!   to the running ones waits, one that cannot fit at all fails before it starts.
+//!
+//! Results never depend on the schedule: a stage's value depends on its inputs only, and
+//! the manifest is a map saved whole under a lock, so concurrent commits give the same file.
+//!
+//! Under MPI ([`crate::cluster`]) the actors run one after another in the order of
+//! [`super::graph::STAGES`]: every rank must enter the stages' collectives in the same
+//! order, and two stages interleaving collectives on one communicator could deadlock.
+//! (Concurrent stages under MPI would need a duplicated communicator per stage; the ranks
+//! already parallelise within each stage.)
+//!
+//! With fault injection on ([`crate::faults::active`]) the graph is serial as well, so that
+//! the crash tests' kill points are reproducible; a test compares a concurrent run's bytes
+//! with theirs.
+//!
+//! A failing stage stops the graph: actors not yet started do not start, those waiting on
+//! it end, running ones finish (their work is committed and reused by the next run), and
+//! the first error is the run's error.
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::sync::{Arc, Mutex, PoisonError};
+
+use tokio::sync::{oneshot, watch};
+
+use super::graph::STAGES;
+use crate::error::{Error, Result};
+
+/// Where an actor publishes its value.
+pub struct Port<T>(watch::Sender<Option<Arc<T>>>);
+
+/// An actor's input: the value of an upstream actor, once it is published.
+pub struct Input<T>(watch::Receiver<Option<Arc<T>>>);
+
+impl<T> Clone for Input<T> {
+    fn clone(&self) -> Self {
+        Input(self.0.clone())
+    }
+}
+
+/// A new port and an input on it (clone the input for every actor that reads it).
+pub fn port<T>() -> (Port<T>, Input<T>) {
+    let (tx, rx) = watch::channel(None);
+    (Port(tx), Input(rx))
+}
+
+impl<T> Input<T> {
+    /// The value, once published; `None` when the producer ended without one (it failed or
+    /// a stage upstream of it did).
+    pub async fn get(mut self) -> Option<Arc<T>> {
+        let value = self.0.wait_for(Option::is_some).await.ok()?;
+        value.clone()
+    }
+
+    /// The value if it has been published (after the graph has run).
+    pub fn peek(&self) -> Option<Arc<T>> {
+        self.0.borrow().clone()
+    }
+}
+
+/// The running graph: where actors run their computations and record failures.
+pub struct Dag<'scope, 'env> {
+    rt: tokio::runtime::Runtime,
+    scope: &'scope std::thread::Scope<'scope, 'env>,
+    pool: &'env rayon::ThreadPool,
+    serial: bool,
+    ended: BTreeMap<&'static str, watch::Sender<bool>>,
+    failure: Mutex<Option<Error>>,
+}
+
+impl<'scope, 'env> Dag<'scope, 'env> {
+    /// A graph whose computations run on threads of `scope` inside `pool`; `serial` runs the
+    /// actors one at a time in the order of [`STAGES`] (under MPI).
+    fn new(
+        rt: tokio::runtime::Runtime,
+        scope: &'scope std::thread::Scope<'scope, 'env>,
+        pool: &'env rayon::ThreadPool,
+        serial: bool,
+    ) -> Self {
+        let ended = STAGES
+            .iter()
+            .map(|s| (s.name, watch::channel(false).0))
+            .collect();
+        Dag {
+            rt,
+            scope,
+            pool,
+            serial,
+            ended,
+            failure: Mutex::new(None),
+        }
+    }
+
+    /// The actor of stage `name`: awaits `inputs` (`None` when an upstream actor failed),
+    /// runs `work` on them (`None` from `work`'s caller's point of view means the stage is
+    /// switched off), and publishes the value on `out`.
+    pub async fn actor<I, T>(
+        &self,
+        name: &'static str,
+        inputs: impl Future<Output = Option<I>>,
+        out: Port<T>,
+        work: impl FnOnce(I) -> Result<T> + Send + 'scope,
+    ) where
+        I: Send + 'scope,
+        T: Send + Sync + 'scope,
+    {
+        self.turn(name).await;
+        let inputs = inputs.await;
+        if let Some(inputs) = inputs.filter(|_| !self.failed()) {
+            let (tx, rx) = oneshot::channel();
+            let pool = self.pool;
+            self.scope.spawn(move || {
+                let _ = tx.send(pool.install(|| work(inputs)));
+            });
+            match rx.await {
+                Ok(Ok(value)) => {
+                    out.0.send_replace(Some(Arc::new(value)));
+                }
+                Ok(Err(e)) => self.fail(e),
+                // The thread panicked; the scope re-raises the panic when it joins.
+                Err(_) => self.fail(Error::Numerical {
+                    stage: name.into(),
+                    reason: "the stage panicked".into(),
+                }),
+            }
+        }
+        drop(out);
+        self.ended[name].send_replace(true);
+    }
+
+    /// Drive `actors` (the graph's actors, joined) to the end.
+    pub fn block_on<F: Future>(&self, actors: F) -> F::Output {
+        self.rt.block_on(actors)
+    }
+
+    /// A stage the job switches off: it only ends (so that a serial graph moves on).
+    pub async fn skip(&self, name: &'static str) {
+        self.turn(name).await;
+        self.ended[name].send_replace(true);
+    }
+
+    /// The run's outcome: the first failure, if any.
+    ///
+    /// # Errors
+    /// The first stage error.
+    pub fn outcome(self) -> Result<()> {
+        match self
+            .failure
+            .into_inner()
+            .unwrap_or_else(PoisonError::into_inner)
+        {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// In a serial graph, wait until the stage before `name` in [`STAGES`] has ended.
+    async fn turn(&self, name: &'static str) {
+        if !self.serial {
+            return;
+        }
+        let at = STAGES
+            .iter()
+            .position(|s| s.name == name)
+            .unwrap_or_else(|| panic!("`{name}` is not a stage of the graph"));
+        if let Some(before) = at.checked_sub(1) {
+            let mut ended = self.ended[STAGES[before].name].subscribe();
+            // The sender lives as long as the graph: `Err` cannot happen.
+            let _ = ended.wait_for(|&e| e).await;
+        }
+    }
+
+    fn failed(&self) -> bool {
+        self.failure
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .is_some()
+    }
+
+    fn fail(&self, e: Error) {
+        let mut first = self.failure.lock().unwrap_or_else(PoisonError::into_inner);
+        if first.is_none() {
+            *first = Some(e);
+        }
+    }
+}
+
+/// Run `graph`, which joins the actors on [`Dag::block_on`], on a current-thread tokio
+/// runtime inside a thread scope (the stages' threads end before this returns).
+///
+/// # Errors
+/// The first stage error.
+pub fn run<'env>(
+    pool: &'env rayon::ThreadPool,
+    serial: bool,
+    graph: impl for<'a, 'scope> FnOnce(&'a Dag<'scope, 'env>),
+) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .map_err(|e| Error::Numerical {
+            stage: "runtime".into(),
+            reason: format!("cannot start the tokio runtime: {e}"),
+        })?;
+    std::thread::scope(|scope| {
+        let dag = Dag::new(rt, scope, pool, serial);
+        graph(&dag);
+        dag.outcome()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Barrier;
+
+    fn pool() -> rayon::ThreadPool {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap()
+    }
+
+    #[test]
+    fn values_flow_along_the_edges() {
+        let pool = pool();
+        let seen = Mutex::new(None);
+        run(&pool, false, |dag| {
+            dag.block_on(async {
+                let (a_out, a) = port::<u32>();
+                let (b_out, b) = port::<u32>();
+                let (c_out, c) = port::<u32>();
+                let (d_out, _) = port::<()>();
+                tokio::join!(
+                    dag.actor("ingest", async { Some(()) }, a_out, |()| Ok(20)),
+                    dag.actor("normals", a.clone().get(), b_out, |a| Ok(*a + 1)),
+                    dag.actor("sample", a.get(), c_out, |a| Ok(*a * 2)),
+                    dag.actor(
+                        "kernel",
+                        async { Some((b.get().await?, c.get().await?)) },
+                        d_out,
+                        |(b, c)| {
+                            *seen.lock().unwrap() = Some(*b + *c);
+                            Ok(())
+                        }
+                    ),
+                );
+            })
+        })
+        .unwrap();
+        assert_eq!(*seen.lock().unwrap(), Some(61));
+    }
+
+    /// Two actors with the same input meet at a barrier: the test would hang (and fail by
+    /// the harness's timeout) if the graph ran them one after the other.
+    #[test]
+    fn independent_actors_run_at_the_same_time() {
+        let pool = pool();
+        let barrier = Barrier::new(2);
+        run(&pool, false, |dag| {
+            dag.block_on(async {
+                let (a_out, a) = port::<()>();
+                let (b_out, _) = port::<()>();
+                let (c_out, _) = port::<()>();
+                tokio::join!(
+                    dag.actor("kernel", async { Some(()) }, a_out, |()| Ok(())),
+                    dag.actor("eigen", a.clone().get(), b_out, |_| {
+                        barrier.wait();
+                        Ok(())
+                    }),
+                    dag.actor("dub", a.get(), c_out, |_| {
+                        barrier.wait();
+                        Ok(())
+                    }),
+                );
+            })
+        })
+        .unwrap();
+    }
+
+    #[test]
+    fn a_serial_graph_runs_in_stage_order() {
+        let pool = pool();
+        let order = Mutex::new(vec![]);
+        let log = |s: &'static str| {
+            order.lock().unwrap().push(s);
+            Ok(())
+        };
+        run(&pool, true, |dag| {
+            dag.block_on(async {
+                let (a_out, a) = port::<()>();
+                let (b_out, _) = port::<()>();
+                let (c_out, _) = port::<()>();
+                // Declared out of order, both ready at once: the serial graph still runs dub
+                // after eigen, as STAGES lists them.
+                tokio::join!(
+                    dag.actor("dub", a.clone().get(), c_out, move |_| log("dub")),
+                    dag.actor("eigen", a.get(), b_out, move |_| log("eigen")),
+                    dag.actor("kernel", async { Some(()) }, a_out, move |()| log("kernel")),
+                    dag.skip("ingest"),
+                    dag.skip("normals"),
+                    dag.skip("sample"),
+                    dag.skip("diffusion"),
+                    dag.skip("segment"),
+                );
+            })
+        })
+        .unwrap();
+        assert_eq!(*order.lock().unwrap(), ["kernel", "eigen", "dub"]);
+    }
+
+    #[test]
+    fn a_failure_stops_what_depends_on_it_and_is_the_outcome() {
+        let pool = pool();
+        let ran = AtomicUsize::new(0);
+        let err = run(&pool, false, |dag| {
+            dag.block_on(async {
+                let (a_out, a) = port::<()>();
+                let (b_out, b) = port::<()>();
+                let (c_out, _) = port::<()>();
+                tokio::join!(
+                    dag.actor("kernel", async { Some(()) }, a_out, |()| {
+                        Err(Error::config("kernel.kind", "broken"))
+                    }),
+                    dag.actor("eigen", a.get(), b_out, |_| {
+                        ran.fetch_add(1, Ordering::SeqCst);
+                        Ok(())
+                    }),
+                    dag.actor("diffusion", b.get(), c_out, |_| {
+                        ran.fetch_add(1, Ordering::SeqCst);
+                        Ok(())
+                    }),
+                );
+            })
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("kernel.kind"), "{err}");
+        assert_eq!(ran.load(Ordering::SeqCst), 0);
+    }
+}
