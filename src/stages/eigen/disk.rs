@@ -8,8 +8,11 @@
 //! in-memory [`CsrOperator`] when it fits the budget (one read instead of one per pass).
 //!
 //! Under MPI ([`crate::cluster`]) [`SplitOperator`] splits the rows: each rank multiplies the
-//! connected rows of the chunks it owns and the row slices are gathered, so every rank gets the
-//! whole `S X`, each row summed exactly as above, whatever the number of ranks.
+//! connected rows of the chunks it owns ([`BlockOperator::apply_own`]; the Lanczos basis is
+//! split the same way), each row summed exactly as above, whatever the number of ranks.
+//! Both operators report the chunks' connected rows as their row blocks
+//! ([`BlockOperator::rows`]), so the eigensolver's reductions are the same on one process and
+//! on any number of ranks.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -18,6 +21,7 @@ use faer::reborrow::ReborrowMut;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
+use super::operator::{RowBlocks, RowSplit};
 use super::{BlockOperator, CsrOperator};
 use crate::cluster::{owner, Comm};
 use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
@@ -150,6 +154,17 @@ impl BlockOperator for ChunkOperator {
     }
 
     fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
+        self.for_each_row(x, |pi, acc| {
+            for (k, &v) in acc.iter().enumerate() {
+                y[(pi, k)] = v;
+            }
+        })
+    }
+}
+
+impl ChunkOperator {
+    /// `(S x)` row by row: `put(eigen_row, values)` for every connected row of the chunks.
+    fn for_each_row(&self, x: MatRef<'_, f64>, mut put: impl FnMut(usize, &[f64])) -> Result<()> {
         let b = x.ncols();
         for group in self.chunks.chunks(self.max_in_flight) {
             let decoded: Vec<Result<RowBlock>> = group
@@ -164,10 +179,10 @@ impl BlockOperator for ChunkOperator {
                     .collect();
                 self.apply_block(&blk, x, &mut rows);
                 for (r, acc) in rows {
-                    let pi = self.norm.position[blk.row_start as usize + r] as usize;
-                    for (k, v) in acc.into_iter().enumerate() {
-                        y[(pi, k)] = v;
-                    }
+                    put(
+                        self.norm.position[blk.row_start as usize + r] as usize,
+                        &acc,
+                    );
                 }
             }
         }
@@ -228,6 +243,8 @@ pub struct SplitOperator {
     counts: Vec<usize>,
     /// Every rank's eigen-rows, concatenated in rank order (the gathered layout).
     all_rows: Vec<u32>,
+    /// The connected rows of each chunk, as eigen-row blocks.
+    blocks: RowBlocks,
 }
 
 impl SplitOperator {
@@ -245,14 +262,19 @@ impl SplitOperator {
     ) -> Result<SplitOperator> {
         let (rank, size) = (comm.rank(), comm.size());
         let mut per_rank: Vec<Vec<u32>> = vec![vec![]; size];
+        let mut sizes = Vec::with_capacity(chunks.len());
         for (c, path) in chunks.iter().enumerate() {
             let meta = read_chunk_header(path)?;
             let rows = meta.row_start..meta.row_start + meta.row_count;
+            let before = per_rank[owner(c, size)].len();
             per_rank[owner(c, size)].extend(
                 rows.map(|i| norm.position[i as usize])
                     .filter(|&p| p != u32::MAX),
             );
+            sizes.push(per_rank[owner(c, size)].len() - before);
         }
+        let blocks = RowBlocks::from_sizes(sizes);
+        assert_eq!(blocks.rows(), norm.connected.len(), "chunks cover the rows");
         let own_chunks: Vec<PathBuf> = chunks
             .iter()
             .enumerate()
@@ -271,6 +293,7 @@ impl SplitOperator {
             own: per_rank[rank].clone(),
             counts: per_rank.iter().map(Vec::len).collect(),
             all_rows: per_rank.concat(),
+            blocks,
         })
     }
 }
@@ -282,13 +305,15 @@ fn normalised_csr(
     chunks: &[PathBuf],
     norm: &Normalisation,
     rows_hint: usize,
-) -> Result<(Vec<usize>, Vec<u32>, Vec<f64>)> {
+) -> Result<(Vec<usize>, Vec<u32>, Vec<f64>, Vec<usize>)> {
     let inv_sqrt = norm.inv_sqrt();
     let mut row_ptr = Vec::with_capacity(rows_hint + 1);
     row_ptr.push(0usize);
     let (mut cols, mut vals) = (Vec::new(), Vec::new());
+    let mut sizes = Vec::with_capacity(chunks.len());
     for c in chunks {
         let (_, blk) = read_chunk(c)?;
+        let before = row_ptr.len();
         for r in 0..blk.rows() {
             let i = blk.row_start as usize + r;
             if norm.position[i] == u32::MAX {
@@ -304,13 +329,14 @@ fn normalised_csr(
             }
             row_ptr.push(cols.len());
         }
+        sizes.push(row_ptr.len() - before);
     }
-    Ok((row_ptr, cols, vals))
+    Ok((row_ptr, cols, vals, sizes))
 }
 
 /// The connected rows of `chunks` as [`LocalRows`] (`rows` are their eigen-rows, in order).
 fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<LocalRows> {
-    let (row_ptr, cols, vals) = normalised_csr(chunks, norm, rows.len())?;
+    let (row_ptr, cols, vals, _) = normalised_csr(chunks, norm, rows.len())?;
     assert_eq!(
         row_ptr.len(),
         rows.len() + 1,
@@ -327,6 +353,46 @@ fn load_rows(chunks: &[PathBuf], norm: &Normalisation, rows: &[u32]) -> Result<L
 impl BlockOperator for SplitOperator {
     fn dim(&self) -> usize {
         self.dim
+    }
+
+    fn rows(&self) -> RowSplit {
+        RowSplit {
+            blocks: self.blocks.clone(),
+            comm: self.comm.clone(),
+        }
+    }
+
+    /// This rank's rows only: no communication (the caller gathered `x`).
+    fn apply_own(&self, x: MatRef<'_, f64>, y: &mut [MatMut<'_, f64>]) -> Result<()> {
+        let b = x.ncols();
+        let own = self.rows().own_blocks();
+        debug_assert_eq!(own.len(), y.len(), "one output per own block");
+        match &self.local {
+            LocalPart::Memory(rows) => {
+                let out = rows.apply(x);
+                let mut at = 0;
+                for part in y.iter_mut() {
+                    for i in 0..part.nrows() {
+                        for k in 0..b {
+                            part[(i, k)] = out[(at + i) * b + k];
+                        }
+                    }
+                    at += part.nrows();
+                }
+            }
+            LocalPart::Disk(op) => {
+                let starts: Vec<usize> = own.iter().map(|&c| self.blocks.range(c).start).collect();
+                op.for_each_row(x, |pi, acc| {
+                    // Own blocks are ascending ranges: the last one starting at or before pi.
+                    let i = starts.partition_point(|&s| s <= pi) - 1;
+                    let row = pi - starts[i];
+                    for (k, &v) in acc.iter().enumerate() {
+                        y[i][(row, k)] = v;
+                    }
+                })?;
+            }
+        }
+        Ok(())
     }
 
     fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
@@ -361,14 +427,15 @@ pub fn in_memory_bytes(nnz: u64, n: usize) -> u64 {
     nnz * 12 + 8 * (n as u64 + 1)
 }
 
-/// `S` as an in-memory CSR operator over the connected rows.
+/// `S` as an in-memory CSR operator over the connected rows, with the chunks' connected rows
+/// as its row blocks (so it solves exactly as a [`SplitOperator`] over the same chunks).
 ///
 /// # Errors
 /// Chunk read errors.
 pub fn load_in_memory(chunks: &[PathBuf], norm: &Normalisation) -> Result<CsrOperator> {
     let m = norm.connected.len();
-    let (row_ptr, cols, vals) = normalised_csr(chunks, norm, m)?;
-    CsrOperator::new(m, row_ptr, cols, vals)
+    let (row_ptr, cols, vals, sizes) = normalised_csr(chunks, norm, m)?;
+    Ok(CsrOperator::new(m, row_ptr, cols, vals)?.with_row_blocks(RowBlocks::from_sizes(sizes)))
 }
 
 #[cfg(test)]

@@ -37,12 +37,29 @@
 //! eigenvalue was found, and convergence plus verification repeat. One verification costs
 //! about `(m − k)/b + 1` applications.
 //!
+//! # The basis split over ranks
+//!
+//! The rows of the operator come in fixed blocks ([`BlockOperator::rows`]: the kernel's
+//! chunks on the real problem) and block `b` lives on rank `b % R` (the SLEPc / Trilinos
+//! layout). A rank holds only its rows of the basis and of `S V_j`; the small problems (`H`,
+//! the block QR's `R`, the Ritz pairs) are replicated. Every inner product (Gram blocks,
+//! norms, residuals) is a per-block partial, gathered from all ranks and summed in block
+//! order, and orthogonalisation is Gram–Schmidt through these reductions, so nothing depends
+//! on `R`: one process runs the very same code with [`crate::cluster::Local`] and the results
+//! are the same bit for bit for any number of ranks. Each application gathers its input
+//! block whole (`n × b`, one allgatherv) and computes the own rows
+//! ([`BlockOperator::apply_own`]); random vectors are drawn whole on every rank (the same
+//! stream) and each keeps its rows. The true-residual check gathers the `k` Ritz vectors on
+//! every rank (they are the result, [`EigenResult::vectors`], on every rank).
+//!
 //! # Determinism
 //!
-//! Everything depends only on the operator, the parameters and the seed: the random blocks
-//! come from `ChaCha8Rng::seed_from_u64(seed)` in a fixed order, tall products are cut into
-//! fixed row chunks and their partial sums added in order, and dense eigenproblems are solved
-//! sequentially, so the result is bit-identical whatever the number of rayon threads.
+//! Everything depends only on the operator, its row blocks, the parameters and the seed: the
+//! random blocks come from `ChaCha8Rng::seed_from_u64(seed)` in a fixed order, each row block
+//! is its own allocation (so faer sees the same shapes and alignment on whichever rank holds
+//! it), cut into fixed row chunks whose partial sums are added in order, and dense
+//! eigenproblems are solved sequentially, so the result is bit-identical whatever the number
+//! of rayon threads or of ranks.
 //!
 //! # Checkpoints at restarts
 //!
@@ -55,6 +72,13 @@
 //! it is read again, `R` of the last block is recomputed by the first expansion), the
 //! resumed iteration is the uninterrupted one, bit for bit.
 //!
+//! Under MPI the columns are gathered to rank 0, one block of `b` columns at a time
+//! ([`RestartState::gather_columns`]; every rank takes part, the solver completes the gather
+//! where the callback did not ask for it), and rank 0 alone streams them into one file, the
+//! same bytes as one process writes. The file does not depend on `R`, so a run may resume on
+//! any number of ranks: each rank reads the file and keeps its rows ([`Resume`] holds all
+//! rows, a transient of the whole basis at resume time).
+//!
 //! # Small problems
 //!
 //! When `k ≥ n`, or when a basis of `k + 2b` vectors does not fit in `ℝⁿ`, the solver builds
@@ -62,8 +86,10 @@
 //! eigendecomposition; [`EigenResult::dense_fallback`] says so. With `k > n` only `n` pairs
 //! exist and `n` are returned.
 
+use std::cell::Cell;
+use std::rc::Rc;
+
 use faer::linalg::matmul::matmul;
-use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::MatRef;
 use faer::{Accum, Mat, MatMut, Par};
 use rand::{Rng, SeedableRng};
@@ -71,9 +97,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::operator::BlockOperator;
-use super::tall::{
-    col_norms, eigh_desc, gram, residual_norms, rotate_in_place, scale_col, sub_mul, ROW_CHUNK,
-};
+use super::tall::{eigh_desc, residual_norms, Dist, Tall, ROW_CHUNK};
 use crate::error::{Error, Result};
 
 /// A column whose remainder after orthogonalisation is below this fraction of its original
@@ -191,11 +215,98 @@ pub struct RestartHeader {
 }
 
 /// The state handed to the restart callback of [`block_lanczos_resumable`].
+///
+/// The basis columns are split over the ranks: [`RestartState::gather_columns`] brings
+/// them together. It is a collective that the solver completes itself on every rank after
+/// the callback, so a callback may call it once or not at all, on any rank.
 pub struct RestartState<'a> {
     /// Everything but the basis.
     pub header: RestartHeader,
-    /// The basis columns that matter, `n × (cur + b)`: the kept vectors and the next block.
-    pub columns: MatRef<'a, f64>,
+    columns: Rc<Columns<'a>>,
+}
+
+/// The split basis columns `0..width` of a restart.
+struct Columns<'a> {
+    dist: &'a Dist,
+    v: &'a Tall,
+    width: usize,
+    /// Columns gathered at once.
+    group: usize,
+    gathered: Cell<bool>,
+}
+
+impl Columns<'_> {
+    fn gather(&self, sink: &mut dyn FnMut(MatRef<'_, f64>) -> Result<()>) -> Result<()> {
+        assert!(
+            !self.gathered.replace(true),
+            "restart columns are gathered once"
+        );
+        let mut first_err = None;
+        let mut c0 = 0;
+        while c0 < self.width {
+            let w = self.group.min(self.width - c0);
+            let g = self.dist.gather(self.v, c0, w);
+            if first_err.is_none() {
+                first_err = sink(g.as_ref()).err();
+            }
+            c0 += w;
+        }
+        first_err.map_or(Ok(()), Err)
+    }
+
+    /// Gather now if the callback did not (the other ranks may have).
+    fn finish(&self) {
+        if !self.gathered.get() {
+            self.gather(&mut |_| Ok(()))
+                .expect("a no-op sink cannot fail");
+        }
+    }
+}
+
+impl<'a> RestartState<'a> {
+    fn clone_view(&self) -> RestartState<'a> {
+        RestartState {
+            header: self.header.clone(),
+            columns: self.columns.clone(),
+        }
+    }
+
+    /// Dimension `n` and number of basis columns (`cur + b`) of the state.
+    pub fn shape(&self) -> (usize, usize) {
+        (self.header.n, self.columns.width)
+    }
+
+    /// Hand the basis columns `0..cur + b` (all `n` rows) to `sink` in order, a few columns
+    /// (one block) at a time, so that no rank ever holds the whole basis. A collective: the
+    /// ranks gather together (also after `sink` failed: its first error is returned at the
+    /// end). At most once per state.
+    ///
+    /// # Errors
+    /// The first error of `sink`.
+    pub fn gather_columns(
+        &self,
+        sink: &mut dyn FnMut(MatRef<'_, f64>) -> Result<()>,
+    ) -> Result<()> {
+        self.columns.gather(sink)
+    }
+
+    /// The state as a [`Resume`], gathering the whole basis on every rank (for tests and
+    /// small problems).
+    pub fn to_resume(&self) -> Resume {
+        let (n, width) = self.shape();
+        let mut columns = Mat::<f64>::zeros(n, width);
+        let mut c0 = 0;
+        self.gather_columns(&mut |g| {
+            columns.as_mut().subcols_mut(c0, g.ncols()).copy_from(g);
+            c0 += g.ncols();
+            Ok(())
+        })
+        .expect("copying cannot fail");
+        Resume {
+            header: self.header.clone(),
+            columns,
+        }
+    }
 }
 
 /// A saved [`RestartState`] to start [`block_lanczos_resumable`] from.
@@ -272,11 +383,24 @@ fn validate(n: usize, p: &LanczosParams) -> Result<()> {
     Ok(())
 }
 
-/// Bytes [`block_lanczos`] allocates for a problem of dimension `n` (the operator's own memory
-/// not included): the basis `n × (m + b)`, one `n × k` block for the true residuals and the
-/// result, the projected problem (`3 m²`), the per-chunk partial inner products and the
-/// rotation temporaries. For the dense fallback, about four `n × n` matrices.
+/// Bytes [`block_lanczos`] allocates on one process for a problem of dimension `n` (the
+/// operator's own memory not included); [`estimate_rank_bytes`] with every row here.
 pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
+    estimate_rank_bytes(n, n, n.div_ceil(ROW_CHUNK), params)
+}
+
+/// Bytes [`block_lanczos`] allocates on one rank that holds `own_rows` of the `n` rows, split
+/// in `blocks` row blocks in all: its rows of the basis `own_rows × (m + b)` and of `S X` in
+/// the true-residual check (`own_rows × k`), the Ritz vectors gathered for that check and
+/// returned (`n × k`, on every rank), one gathered block (`n b`), the
+/// projected problem (`3 m²`), the gathered per-block partial inner products (`blocks · m · b`)
+/// and the rotation temporaries. For the dense fallback, about four `n × n` matrices.
+pub fn estimate_rank_bytes(
+    n: usize,
+    own_rows: usize,
+    blocks: usize,
+    params: &LanczosParams,
+) -> u64 {
     let (n64, k, b) = (n as u64, params.count as u64, params.block_size as u64);
     let words = match plan(n, params) {
         Plan::Dense => {
@@ -284,13 +408,22 @@ pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
             4 * n64 * n64 + 2 * n64 * k.min(n64) + n64 * w
         }
         Plan::Lanczos { basis, .. } => {
-            let m = basis as u64;
-            let chunks = n64.div_ceil(ROW_CHUNK as u64);
+            let (m, own) = (basis as u64, own_rows as u64);
             let threads = rayon::current_num_threads() as u64;
-            n64 * (m + b) + n64 * k + 3 * m * m + chunks * m * b + threads * ROW_CHUNK as u64 * m
+            own * (m + b + k)
+                + n64 * (k + b)
+                + 3 * m * m
+                + blocks as u64 * m * b
+                + threads * ROW_CHUNK as u64 * m
         }
     };
     words.saturating_mul(8)
+}
+
+/// [`estimate_rank_bytes`] of this rank for operator `op` (its [`BlockOperator::rows`]).
+pub fn estimate_op_bytes(op: &dyn BlockOperator, params: &LanczosParams) -> u64 {
+    let split = op.rows();
+    estimate_rank_bytes(op.dim(), split.own_rows(), split.blocks.count(), params)
 }
 
 /// The top-`count` largest-algebraic eigenpairs of the symmetric operator `op`, by block
@@ -300,7 +433,7 @@ pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
 /// are then the best available, with their true residuals. Errors: invalid parameters, an
 /// operator error (I/O), non-finite operator output.
 pub fn block_lanczos(op: &dyn BlockOperator, params: &LanczosParams) -> Result<EigenResult> {
-    block_lanczos_resumable(op, params, None, &mut |_| Ok(()))
+    solve(op, params, None, None)
 }
 
 /// [`block_lanczos`] that calls `on_restart` with the iteration's state right after every
@@ -316,6 +449,15 @@ pub fn block_lanczos_resumable(
     params: &LanczosParams,
     resume: Option<Resume>,
     on_restart: &mut dyn FnMut(RestartState<'_>) -> Result<()>,
+) -> Result<EigenResult> {
+    solve(op, params, resume, Some(on_restart))
+}
+
+fn solve(
+    op: &dyn BlockOperator,
+    params: &LanczosParams,
+    resume: Option<Resume>,
+    on_restart: Option<&mut dyn FnMut(RestartState<'_>) -> Result<()>>,
 ) -> Result<EigenResult> {
     let n = op.dim();
     validate(n, params)?;
@@ -336,37 +478,43 @@ fn fill_random(mut v: MatMut<'_, f64>, rng: &mut ChaCha8Rng) {
     }
 }
 
-fn col_norm(v: MatMut<'_, f64>, j: usize) -> f64 {
-    col_norms(v.rb().subcols(j, 1))[0]
+/// Fill columns `c0..c0 + w` of the split `v` as [`fill_random`] fills the whole matrix: every
+/// rank draws all `n` values of a column (so the stream does not depend on the split) and
+/// keeps its rows.
+fn fill_random_split(d: &Dist, v: &mut Tall, c0: usize, w: usize, rng: &mut ChaCha8Rng) {
+    let mut full = Mat::<f64>::zeros(d.n(), w);
+    fill_random(full.as_mut(), rng);
+    d.scatter(full.as_ref(), v, c0);
+}
+
+fn col_norm(d: &Dist, v: &Tall, j: usize) -> f64 {
+    d.col_norms(v, j, 1)[0]
 }
 
 /// Remove from column `col` of `v` its components along columns `lo..col`; return them.
-fn project_out(v: MatMut<'_, f64>, lo: usize, col: usize) -> Mat<f64> {
-    let (left, right) = v.split_at_col_mut(col);
-    let basis = left.rb().subcols(lo, col - lo);
-    let target = right.subcols_mut(0, 1);
-    let g = gram(basis, target.rb());
-    sub_mul(target, basis, g.as_ref());
+fn project_out(d: &Dist, v: &mut Tall, lo: usize, col: usize) -> Mat<f64> {
+    let g = d.gram(v, lo, col - lo, col, 1);
+    v.sub_mul(col, lo, g.as_ref());
     g
 }
 
 /// Replace column `col` of `v` by a random unit vector orthogonal to columns `0..col`.
-fn replace_col(mut v: MatMut<'_, f64>, col: usize, rng: &mut ChaCha8Rng) -> Result<()> {
-    fill_random(v.rb_mut().subcols_mut(col, 1), rng);
-    let start = col_norm(v.rb_mut(), col);
+fn replace_col(d: &Dist, v: &mut Tall, col: usize, rng: &mut ChaCha8Rng) -> Result<()> {
+    fill_random_split(d, v, col, 1, rng);
+    let start = col_norm(d, v, col);
     let mut before = start;
     let mut pass = 0;
     loop {
-        project_out(v.rb_mut(), 0, col);
-        let after = col_norm(v.rb_mut(), col);
+        project_out(d, v, 0, col);
+        let after = col_norm(d, v, col);
         if after.is_nan() || after <= RANK_TOL * start {
             return Err(numerical(format!(
                 "cannot extend a basis of {col} vectors in dimension {}: no room left",
-                v.nrows()
+                d.n()
             )));
         }
         if pass >= 1 && after >= REORTH * before {
-            scale_col(v.rb_mut(), col, 1.0 / after);
+            v.scale_col(col, 1.0 / after);
             return Ok(());
         }
         before = after;
@@ -382,10 +530,17 @@ struct BlockQr {
     r: Mat<f64>,
 }
 
-/// Orthonormalise columns `c..` of `v` against columns `0..c` (orthonormal) and each other.
-fn orthonormalize_block(mut v: MatMut<'_, f64>, c: usize, rng: &mut ChaCha8Rng) -> Result<BlockQr> {
-    let b = v.ncols() - c;
-    let n0 = col_norms(v.rb().subcols(c, b));
+/// Orthonormalise columns `c..c + b` of `v` against columns `0..c` (orthonormal) and each
+/// other. Every inner product is a block-ordered reduction ([`Dist`]), so the result does
+/// not depend on the number of ranks.
+fn orthonormalize_block(
+    d: &Dist,
+    v: &mut Tall,
+    c: usize,
+    b: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<BlockQr> {
+    let n0 = d.col_norms(v, c, b);
     if let Some(j) = n0.iter().position(|x| !x.is_finite()) {
         return Err(numerical(format!(
             "block column {j} is not finite: the operator returned NaN or infinity"
@@ -394,50 +549,51 @@ fn orthonormalize_block(mut v: MatMut<'_, f64>, c: usize, rng: &mut ChaCha8Rng) 
     let mut coeffs = Mat::<f64>::zeros(c, b);
     if c > 0 {
         for _ in 0..2 {
-            let (basis, block) = v.rb_mut().split_at_col_mut(c);
-            let g = gram(basis.rb(), block.rb());
-            sub_mul(block, basis.rb(), g.as_ref());
+            let g = d.gram(v, 0, c, c, b);
+            v.sub_mul(c, 0, g.as_ref());
             coeffs += &g;
         }
     }
     let mut r = Mat::<f64>::zeros(b, b);
     for j in 0..b {
         let col = c + j;
-        let after_block = col_norm(v.rb_mut(), col);
+        let after_block = col_norm(d, v, col);
         let mut norm = after_block;
         if j > 0 {
             for _ in 0..2 {
-                let g = project_out(v.rb_mut(), c, col);
+                let g = project_out(d, v, c, col);
                 for i in 0..j {
                     r[(i, j)] += g[(i, 0)];
                 }
             }
-            norm = col_norm(v.rb_mut(), col);
+            norm = col_norm(d, v, col);
         }
         if norm > RANK_TOL * n0[j] && norm < REORTH * after_block {
             // Heavy cancellation inside the block can bring back components along the basis.
-            let g = project_out(v.rb_mut(), 0, col);
+            let g = project_out(d, v, 0, col);
             for i in 0..c {
                 coeffs[(i, j)] += g[(i, 0)];
             }
             for i in 0..j {
                 r[(i, j)] += g[(c + i, 0)];
             }
-            norm = col_norm(v.rb_mut(), col);
+            norm = col_norm(d, v, col);
         }
         if norm > RANK_TOL * n0[j] {
-            scale_col(v.rb_mut(), col, 1.0 / norm);
+            v.scale_col(col, 1.0 / norm);
             r[(j, j)] = norm;
         } else {
-            replace_col(v.rb_mut(), col, rng)?;
+            replace_col(d, v, col, rng)?;
         }
     }
     Ok(BlockQr { coeffs, r })
 }
 
-/// The state of one block Lanczos run.
+/// The state of one block Lanczos run. The basis is split by rows ([`Dist`], [`Tall`]);
+/// everything else (`H`, `R`, the Ritz values, the random stream) is the same on every rank.
 struct Solver<'a> {
     op: &'a dyn BlockOperator,
+    dist: Dist,
     k: usize,
     b: usize,
     tol: f64,
@@ -448,14 +604,15 @@ struct Solver<'a> {
     keep: usize,
     rng: ChaCha8Rng,
     seed: u64,
-    /// `n × (m + b)`; columns `0..cur` applied, `cur..cur + b` the next block.
-    v: Mat<f64>,
+    /// This rank's rows of the `n × (m + b)` basis; columns `0..cur` applied, `cur..cur + b`
+    /// the next block.
+    v: Tall,
     /// `m × m`; the leading `cur × cur` part is `Vᵀ S V`.
     h: Mat<f64>,
     cur: usize,
     /// `R` of the last applied block, for the residual estimates.
     r_last: Mat<f64>,
-    /// `n × k`: `S X` during the true-residual check, then the result.
+    /// `n × k`, every row: the Ritz vectors of the last true-residual check (the result).
     out: Option<Mat<f64>>,
     applications: usize,
     restarts: usize,
@@ -463,9 +620,16 @@ struct Solver<'a> {
 
 impl<'a> Solver<'a> {
     fn new(op: &'a dyn BlockOperator, p: &LanczosParams, basis: usize, keep: usize) -> Self {
-        let n = op.dim();
+        let dist = Dist::new(op.rows());
+        assert_eq!(
+            dist.n(),
+            op.dim(),
+            "the operator's row blocks cover its rows"
+        );
+        let v = dist.zeros(basis + p.block_size);
         Solver {
             op,
+            dist,
             k: p.count,
             b: p.block_size,
             tol: p.tolerance,
@@ -474,7 +638,7 @@ impl<'a> Solver<'a> {
             keep,
             rng: ChaCha8Rng::seed_from_u64(p.seed),
             seed: p.seed,
-            v: Mat::zeros(n, basis + p.block_size),
+            v,
             h: Mat::zeros(basis, basis),
             cur: 0,
             r_last: Mat::zeros(p.block_size, p.block_size),
@@ -487,17 +651,14 @@ impl<'a> Solver<'a> {
     fn run(
         mut self,
         resume: Option<Resume>,
-        on_restart: &mut dyn FnMut(RestartState<'_>) -> Result<()>,
+        mut on_restart: Option<&mut dyn FnMut(RestartState<'_>) -> Result<()>>,
     ) -> Result<EigenResult> {
         let (k, b) = (self.k, self.b);
         let mut verified: Option<Vec<f64>> = None;
         match resume {
             Some(r) if self.accepts(&r) => {
                 let cur = r.header.cur;
-                self.v
-                    .as_mut()
-                    .subcols_mut(0, cur + b)
-                    .copy_from(&r.columns);
+                self.dist.scatter(r.columns.as_ref(), &mut self.v, 0);
                 self.reset_h(&r.header.theta);
                 self.cur = cur;
                 self.rng.set_word_pos(r.header.rng_word_pos);
@@ -511,8 +672,8 @@ impl<'a> Solver<'a> {
                         "eigen: the saved Lanczos state is of another problem; starting over"
                     );
                 }
-                fill_random(self.v.as_mut().subcols_mut(0, b), &mut self.rng);
-                orthonormalize_block(self.v.as_mut().subcols_mut(0, b), 0, &mut self.rng)?;
+                fill_random_split(&self.dist, &mut self.v, 0, b, &mut self.rng);
+                orthonormalize_block(&self.dist, &mut self.v, 0, b, &mut self.rng)?;
             }
         }
         loop {
@@ -522,11 +683,8 @@ impl<'a> Solver<'a> {
             let estimates = self.estimates(&y);
             let exhausted = self.restarts >= self.max_restarts;
             let estimated = estimates.iter().all(|&e| e <= self.tol);
-            rotate_in_place(
-                self.v.as_mut().subcols_mut(0, cur),
-                y.as_ref().subcols(0, self.keep),
-            );
-            if estimated || exhausted {
+            self.v.rotate(y.as_ref().subcols(0, self.keep));
+            let kept = if estimated || exhausted {
                 let residuals = self.true_residuals(&theta[..k])?;
                 let passed = residuals.iter().all(|&r| r <= self.tol);
                 let unchanged = verified.as_deref().is_some_and(|old| {
@@ -540,13 +698,22 @@ impl<'a> Solver<'a> {
                 if passed {
                     verified = Some(theta[..k].to_vec());
                     self.restart_verify(&theta[..k])?;
-                    on_restart(self.state(&theta[..k], &verified))?;
-                    crate::faults::checkpoint("eigen: restart");
-                    continue;
+                    k
+                } else {
+                    self.restart_thick(&theta[..self.keep]);
+                    self.keep
                 }
+            } else {
+                self.restart_thick(&theta[..self.keep]);
+                self.keep
+            };
+            if let Some(f) = on_restart.as_deref_mut() {
+                let state = self.state(&theta[..kept], &verified);
+                let outcome = f(state.clone_view());
+                // Every rank takes part in the gather, whatever its callback did.
+                state.columns.finish();
+                outcome?;
             }
-            self.restart_thick(&theta[..self.keep]);
-            on_restart(self.state(&theta[..self.keep], &verified))?;
             crate::faults::checkpoint("eigen: restart");
         }
     }
@@ -555,7 +722,7 @@ impl<'a> Solver<'a> {
     fn state(&self, theta: &[f64], verified: &Option<Vec<f64>>) -> RestartState<'_> {
         RestartState {
             header: RestartHeader {
-                n: self.v.nrows(),
+                n: self.dist.n(),
                 count: self.k,
                 block_size: self.b,
                 basis: self.basis,
@@ -569,14 +736,20 @@ impl<'a> Solver<'a> {
                 applications: self.applications,
                 restarts: self.restarts,
             },
-            columns: self.v.as_ref().subcols(0, self.cur + self.b),
+            columns: Rc::new(Columns {
+                dist: &self.dist,
+                v: &self.v,
+                width: self.cur + self.b,
+                group: self.b,
+                gathered: Cell::new(false),
+            }),
         }
     }
 
     /// Whether `r` is a state of this very problem.
     fn accepts(&self, r: &Resume) -> bool {
         let h = &r.header;
-        h.n == self.v.nrows()
+        h.n == self.dist.n()
             && h.count == self.k
             && h.block_size == self.b
             && h.basis == self.basis
@@ -591,22 +764,23 @@ impl<'a> Solver<'a> {
             && h.verified.as_ref().is_none_or(|v| v.len() == self.k)
     }
 
+    /// `S` on columns `c0..c0 + w` of the basis, into columns `t..t + w` (this rank's rows);
+    /// returns the gathered input (`n × w`).
+    fn apply(&mut self, c0: usize, w: usize, t: usize) -> Result<Mat<f64>> {
+        let x = self.dist.gather(&self.v, c0, w);
+        let mut out = self.v.cols_mut(t, w);
+        self.op.apply_own(x.as_ref(), &mut out)?;
+        self.applications += 1;
+        Ok(x)
+    }
+
     /// Apply `S` block by block until the Rayleigh–Ritz basis is full.
     fn expand(&mut self) -> Result<()> {
         let b = self.b;
         while self.cur + b <= self.basis {
             let cur = self.cur;
-            {
-                let (left, right) = self.v.as_mut().split_at_col_mut(cur + b);
-                self.op
-                    .apply(left.rb().subcols(cur, b), right.subcols_mut(0, b))?;
-            }
-            self.applications += 1;
-            let qr = orthonormalize_block(
-                self.v.as_mut().subcols_mut(0, cur + 2 * b),
-                cur + b,
-                &mut self.rng,
-            )?;
+            self.apply(cur, b, cur + b)?;
+            let qr = orthonormalize_block(&self.dist, &mut self.v, cur + b, b, &mut self.rng)?;
             for j in 0..b {
                 for i in 0..cur {
                     self.h[(i, cur + j)] = qr.coeffs[(i, j)];
@@ -642,12 +816,13 @@ impl<'a> Solver<'a> {
 
     /// Apply `S` to the first `k` (rotated) Ritz vectors and return their true residuals.
     fn true_residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
-        let (n, k) = (self.v.nrows(), self.k);
-        let out = self.out.get_or_insert_with(|| Mat::zeros(n, k));
-        let x = self.v.as_ref().subcols(0, k);
-        self.op.apply(x, out.as_mut())?;
+        let k = self.k;
+        let x = self.dist.gather(&self.v, 0, k);
+        let mut sx = self.dist.zeros(k);
+        self.op.apply_own(x.as_ref(), &mut sx.cols_mut(0, k))?;
         self.applications += 1;
-        Ok(residual_norms(out.as_ref(), x, theta))
+        self.out = Some(x);
+        Ok(self.dist.residual_norms(&sx, &self.v, theta))
     }
 
     /// Thick restart: keep the rotated Ritz vectors `0..keep`, move the unapplied residual
@@ -657,8 +832,7 @@ impl<'a> Solver<'a> {
         debug_assert!(cur > keep);
         // Columns move left (keep < cur), so copying in increasing order is safe.
         for i in 0..self.b {
-            let (left, right) = self.v.as_mut().split_at_col_mut(cur + i);
-            left.col_mut(keep + i).copy_from(right.col(0));
+            self.v.copy_col(cur + i, keep + i);
         }
         self.reset_h(theta);
         self.cur = keep;
@@ -669,8 +843,8 @@ impl<'a> Solver<'a> {
     /// random block orthogonal to them.
     fn restart_verify(&mut self, theta: &[f64]) -> Result<()> {
         let (k, b) = (self.k, self.b);
-        fill_random(self.v.as_mut().subcols_mut(k, b), &mut self.rng);
-        orthonormalize_block(self.v.as_mut().subcols_mut(0, k + b), k, &mut self.rng)?;
+        fill_random_split(&self.dist, &mut self.v, k, b, &mut self.rng);
+        orthonormalize_block(&self.dist, &mut self.v, k, b, &mut self.rng)?;
         self.reset_h(theta);
         self.cur = k;
         self.restarts += 1;
@@ -687,8 +861,7 @@ impl<'a> Solver<'a> {
     }
 
     fn finish(mut self, theta: &[f64], residuals: Vec<f64>, converged: bool) -> EigenResult {
-        let mut vectors = self.out.take().expect("true residuals were computed");
-        vectors.copy_from(self.v.as_ref().subcols(0, self.k));
+        let vectors = self.out.take().expect("true residuals were computed");
         EigenResult {
             values: theta.to_vec(),
             vectors,
@@ -802,10 +975,7 @@ mod resume_tests {
         };
         let mut saved = vec![];
         let full = block_lanczos_resumable(&op, &params, None, &mut |s| {
-            saved.push(Resume {
-                header: s.header,
-                columns: s.columns.to_owned(),
-            });
+            saved.push(s.to_resume());
             Ok(())
         })
         .unwrap();
@@ -842,10 +1012,7 @@ mod resume_tests {
         };
         let mut first = None;
         block_lanczos_resumable(&op, &params, None, &mut |s| {
-            first.get_or_insert_with(|| Resume {
-                header: s.header,
-                columns: s.columns.to_owned(),
-            });
+            first.get_or_insert_with(|| s.to_resume());
             Ok(())
         })
         .unwrap();

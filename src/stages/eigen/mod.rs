@@ -5,7 +5,9 @@
 //! | module | owns |
 //! |---|---|
 //! | [`operator`] | [`BlockOperator`] (`y = S x` for a block, fallible), [`CsrOperator`] in memory |
+//! | [`operator`] (split) | [`RowBlocks`], [`RowSplit`]: the fixed row blocks and the ranks holding them |
 //! | [`lanczos`] | [`block_lanczos`], its [`LanczosParams`], [`EigenResult`] and [`estimate_bytes`] |
+//! | [`disk`] | the kernel chunks as operators: streamed, in memory, split over ranks |
 //!
 //! Cost is counted in operator applications (passes over the kernel): blocks of `b` vectors
 //! per pass, thick restarts and one final true-residual pass keep them few. Largest
@@ -21,5 +23,8 @@ mod tall;
 #[cfg(test)]
 mod tests;
 
-pub use lanczos::{block_lanczos, estimate_bytes, EigenResult, LanczosParams};
-pub use operator::{BlockOperator, CsrOperator};
+pub use lanczos::{
+    block_lanczos, estimate_bytes, estimate_op_bytes, estimate_rank_bytes, EigenResult,
+    LanczosParams,
+};
+pub use operator::{BlockOperator, CsrOperator, RowBlocks, RowSplit};

@@ -7,11 +7,107 @@
 //! vector at a time, hence a trait of our own.
 //!
 //! [`CsrOperator`] is the in-memory version, for tests and for problems small enough to hold.
+//!
+//! Under MPI the Lanczos basis is split by rows over the ranks ([`RowSplit`]): the rows are
+//! cut into fixed blocks ([`RowBlocks`]; the kernel's chunks on the real problem) that do not
+//! depend on the number of ranks, block `b` lives on rank [`owner`]`(b, R)`, and
+//! [`BlockOperator::apply_own`] computes only this rank's rows of `S x`.
 
-use faer::{MatMut, MatRef};
+use std::sync::Arc;
+
+use faer::{Mat, MatMut, MatRef};
 use rayon::prelude::*;
 
+use crate::cluster::{owner, Comm, Local};
 use crate::error::{Error, Result};
+
+/// Rows per block of the default partition ([`RowBlocks::uniform`]) of operators that have
+/// no natural one.
+pub const DEFAULT_BLOCK_ROWS: usize = 1024;
+
+/// A fixed partition of the rows `0..n` into contiguous blocks. Every sum over rows the
+/// eigensolver makes is a per-block partial result (one sequential computation per block)
+/// added in block order, so it depends on the partition only, never on the ranks.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RowBlocks {
+    /// `bounds[b]..bounds[b + 1]` are the rows of block `b`; `bounds[0] = 0`, last `= n`.
+    bounds: Vec<usize>,
+}
+
+impl RowBlocks {
+    /// Blocks of `rows` rows (the last one shorter) over `0..n`.
+    pub fn uniform(n: usize, rows: usize) -> RowBlocks {
+        let rows = rows.max(1);
+        let mut bounds: Vec<usize> = (0..n.div_ceil(rows)).map(|b| b * rows).collect();
+        bounds.push(n);
+        RowBlocks { bounds }
+    }
+
+    /// Blocks of the given sizes, in order (empty blocks allowed).
+    pub fn from_sizes(sizes: impl IntoIterator<Item = usize>) -> RowBlocks {
+        let mut bounds = vec![0];
+        for s in sizes {
+            bounds.push(bounds.last().expect("bounds start with 0") + s);
+        }
+        RowBlocks { bounds }
+    }
+
+    /// Number of rows `n`.
+    pub fn rows(&self) -> usize {
+        *self.bounds.last().expect("bounds start with 0")
+    }
+
+    /// Number of blocks.
+    pub fn count(&self) -> usize {
+        self.bounds.len() - 1
+    }
+
+    /// The rows of block `b`.
+    pub fn range(&self, b: usize) -> std::ops::Range<usize> {
+        self.bounds[b]..self.bounds[b + 1]
+    }
+}
+
+/// The row blocks of an operator and the ranks that share them: block `b` belongs to rank
+/// [`owner`]`(b, comm.size())`.
+#[derive(Clone)]
+pub struct RowSplit {
+    /// The fixed partition of the rows.
+    pub blocks: RowBlocks,
+    /// The ranks.
+    pub comm: Arc<dyn Comm>,
+}
+
+impl RowSplit {
+    /// All blocks on one process.
+    pub fn local(blocks: RowBlocks) -> RowSplit {
+        RowSplit {
+            blocks,
+            comm: Arc::new(Local),
+        }
+    }
+
+    /// The blocks rank `rank` owns, ascending.
+    pub fn blocks_of(&self, rank: usize) -> Vec<usize> {
+        let size = self.comm.size();
+        (0..self.blocks.count())
+            .filter(|&b| owner(b, size) == rank)
+            .collect()
+    }
+
+    /// The blocks this rank owns, ascending.
+    pub fn own_blocks(&self) -> Vec<usize> {
+        self.blocks_of(self.comm.rank())
+    }
+
+    /// Rows this rank owns.
+    pub fn own_rows(&self) -> usize {
+        self.own_blocks()
+            .iter()
+            .map(|&b| self.blocks.range(b).len())
+            .sum()
+    }
+}
 
 /// A symmetric linear operator applied to blocks of vectors.
 ///
@@ -24,6 +120,27 @@ pub trait BlockOperator: Sync {
     /// `y = S x` for an `n × b` block `x`; `y` is `n × b` too and is overwritten.
     /// Any `b ≥ 1` may be passed; one call is one pass over the operator's data.
     fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()>;
+
+    /// How the rows are split into blocks and over ranks. Default: blocks of
+    /// [`DEFAULT_BLOCK_ROWS`] rows, all on this process.
+    fn rows(&self) -> RowSplit {
+        RowSplit::local(RowBlocks::uniform(self.dim(), DEFAULT_BLOCK_ROWS))
+    }
+
+    /// This rank's rows of `S x` for the whole `n × b` block `x`: `y[i]` is block
+    /// `rows().own_blocks()[i]`'s rows (`rows × b`), overwritten. The eigensolver gathers `x`
+    /// itself, so an implementation needs no communication. Default: [`BlockOperator::apply`]
+    /// (which must then not be a collective), then the own rows.
+    fn apply_own(&self, x: MatRef<'_, f64>, y: &mut [MatMut<'_, f64>]) -> Result<()> {
+        let split = self.rows();
+        let mut full = Mat::<f64>::zeros(self.dim(), x.ncols());
+        self.apply(x, full.as_mut())?;
+        for (part, b) in y.iter_mut().zip(split.own_blocks()) {
+            let r = split.blocks.range(b);
+            part.copy_from(full.as_ref().subrows(r.start, r.len()));
+        }
+        Ok(())
+    }
 }
 
 /// Rows per parallel task in [`CsrOperator::apply`]. Each output entry is summed over its row
@@ -38,6 +155,8 @@ pub struct CsrOperator {
     row_ptr: Vec<usize>,
     cols: Vec<u32>,
     vals: Vec<f64>,
+    /// The row partition reported by [`BlockOperator::rows`] (`None`: the default one).
+    blocks: Option<RowBlocks>,
 }
 
 fn bad(reason: String) -> Error {
@@ -94,6 +213,7 @@ impl CsrOperator {
             row_ptr,
             cols,
             vals,
+            blocks: None,
         })
     }
 
@@ -155,6 +275,22 @@ impl CsrOperator {
             vals,
             ..self.clone()
         })
+    }
+
+    /// The same operator reporting `blocks` as its row partition ([`BlockOperator::rows`]),
+    /// e.g. the kernel's chunks, so that it computes what a split operator over the same
+    /// chunks computes, bit for bit.
+    ///
+    /// # Panics
+    /// When `blocks` does not cover the `n` rows (a broken invariant of the caller).
+    pub fn with_row_blocks(mut self, blocks: RowBlocks) -> Self {
+        assert_eq!(
+            blocks.rows(),
+            self.n,
+            "row blocks cover the operator's rows"
+        );
+        self.blocks = Some(blocks);
+        self
     }
 
     /// Number of stored entries.
@@ -230,6 +366,14 @@ fn merge_diff(a: &[(u32, f64)], b: &[(u32, f64)]) -> f64 {
 impl BlockOperator for CsrOperator {
     fn dim(&self) -> usize {
         self.n
+    }
+
+    fn rows(&self) -> RowSplit {
+        RowSplit::local(
+            self.blocks
+                .clone()
+                .unwrap_or_else(|| RowBlocks::uniform(self.n, DEFAULT_BLOCK_ROWS)),
+        )
     }
 
     fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()> {

@@ -2,8 +2,10 @@
 //! Lanczos on `S` — in memory when the normalised kernel fits a quarter of the budget, else
 //! streamed from the chunks on every pass.
 //!
-//! Under MPI the operator's rows are split over the ranks ([`super::disk::SplitOperator`]) and
-//! every rank runs the same Lanczos iteration on the gathered products; rank 0 writes.
+//! The operator's rows, and the Lanczos basis with them, are split over the ranks
+//! ([`super::disk::SplitOperator`], one process being the case of one rank); every rank runs
+//! the same iteration on its rows, the eigenvectors are gathered at the end, and rank 0
+//! writes.
 //!
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
 //! eigenvectors over the connected rows, with the degrees and the connected-row map). While
@@ -17,9 +19,9 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use super::disk::{in_memory_bytes, load_in_memory, ChunkOperator, Normalisation, SplitOperator};
+use super::disk::{in_memory_bytes, Normalisation, SplitOperator};
 use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
-use super::{estimate_bytes, BlockOperator, EigenResult, LanczosParams};
+use super::{estimate_bytes, estimate_op_bytes, BlockOperator, EigenResult, LanczosParams};
 use crate::config::{EigenCount, JobConfig};
 use crate::data::blob;
 use crate::error::{Error, Result};
@@ -251,23 +253,15 @@ fn compute(
         });
     }
     let in_memory = memory.in_memory;
-    let op: Box<dyn BlockOperator> = if comm.size() > 1 {
-        Box::new(SplitOperator::new(
-            chunks,
-            &norm,
-            in_memory,
-            memory.chunks_in_flight.max(1),
-            comm,
-        )?)
-    } else if in_memory {
-        Box::new(load_in_memory(chunks, &norm)?)
-    } else {
-        Box::new(ChunkOperator::new(
-            chunks.to_vec(),
-            norm.clone(),
-            memory.chunks_in_flight,
-        ))
-    };
+    // One process runs the very code of R ranks (with `Local`): the same row blocks, the
+    // same reductions, the same bits.
+    let op: Box<dyn BlockOperator> = Box::new(SplitOperator::new(
+        chunks,
+        &norm,
+        in_memory,
+        memory.chunks_in_flight.max(1),
+        comm,
+    )?);
     let counted = Counted {
         op: op.as_ref(),
         progress: crate::pipeline::progress::current(),
@@ -336,6 +330,16 @@ impl BlockOperator for Counted<'_> {
         self.progress.inc(1);
         Ok(())
     }
+
+    fn rows(&self) -> super::RowSplit {
+        self.op.rows()
+    }
+
+    fn apply_own(&self, x: faer::MatRef<'_, f64>, y: &mut [faer::MatMut<'_, f64>]) -> Result<()> {
+        self.op.apply_own(x, y)?;
+        self.progress.inc(1);
+        Ok(())
+    }
 }
 
 /// Solve for `k` pairs, continuing from the saved state of an interrupted run if there is one
@@ -349,7 +353,8 @@ fn solve(
 ) -> Result<EigenResult> {
     let budget = cfg.job.memory_budget.0;
     let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
-    let need = estimate_bytes(op.dim(), &params);
+    // This rank's share: its rows of the basis (see `lanczos::estimate_rank_bytes`).
+    let need = estimate_op_bytes(op, &params);
     if need > budget / 2 {
         return Err(Error::Budget {
             stage: "eigen".into(),
@@ -377,7 +382,9 @@ fn solve(
         );
     }
     block_lanczos_resumable(op, &params, resume, &mut |state| {
-        // Every rank holds the same state; rank 0 alone keeps it.
+        // The basis rows are split over the ranks: they are gathered a block of columns at a
+        // time (the solver completes the gather on the ranks that do not write) and rank 0
+        // alone streams them into the file.
         if !ctx.is_root() {
             return Ok(());
         }
@@ -390,7 +397,7 @@ fn solve(
 #[derive(Serialize)]
 struct RestartOut<'a> {
     header: &'a RestartHeader,
-    columns: Columns<'a>,
+    columns: Columns<'a, 'a>,
 }
 
 /// The same, read back.
@@ -400,19 +407,31 @@ struct RestartIn {
     columns: Vec<f64>,
 }
 
-/// Basis columns serialised as one sequence, streamed (no copy of the basis).
-struct Columns<'a>(faer::MatRef<'a, f64>);
+/// Basis columns serialised as one sequence, streamed as they are gathered (no copy of the
+/// basis).
+struct Columns<'a, 'b>(&'a RestartState<'b>);
 
-impl Serialize for Columns<'_> {
+impl Serialize for Columns<'_, '_> {
     fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
         use serde::ser::SerializeSeq;
-        let m = self.0;
-        let mut seq = s.serialize_seq(Some(m.nrows() * m.ncols()))?;
-        for j in 0..m.ncols() {
-            for i in 0..m.nrows() {
-                seq.serialize_element(&m[(i, j)])?;
+        let (n, width) = self.0.shape();
+        let mut seq = s.serialize_seq(Some(n * width))?;
+        let mut failed = None;
+        // The gather runs to its end whatever happens, so the ranks stay in step.
+        let gathered = self.0.gather_columns(&mut |m| {
+            for j in 0..m.ncols() {
+                for i in 0..m.nrows() {
+                    if failed.is_none() {
+                        failed = seq.serialize_element(&m[(i, j)]).err();
+                    }
+                }
             }
+            Ok(())
+        });
+        if let Some(e) = failed {
+            return Err(e);
         }
+        gathered.map_err(|e| serde::ser::Error::custom(e.to_string()))?;
         seq.end()
     }
 }
@@ -420,7 +439,7 @@ impl Serialize for Columns<'_> {
 fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
     let out = RestartOut {
         header: &state.header,
-        columns: Columns(state.columns),
+        columns: Columns(state),
     };
     blob::write_bincode(path, RESTART_MAGIC, RESTART_VERSION, &out)
 }

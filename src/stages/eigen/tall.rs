@@ -5,6 +5,13 @@
 //! sequential faer call, and reductions over rows (inner products) sum the per-chunk partial
 //! results in chunk order. Row-wise updates need no reduction at all. The small eigenproblem is
 //! solved with `Par::Seq`, since faer's global default (`Par::rayon(0)`) follows the pool size.
+//!
+//! [`Tall`] and [`Dist`] lift these kernels to a basis split by rows over ranks: a [`Tall`]
+//! holds one matrix per row block this rank owns (each block its own allocation, so its
+//! layout, and thus every faer call on it, is the same whichever rank holds it), and [`Dist`]
+//! makes every reduction a per-block partial gathered from all ranks and summed in block
+//! order. One rank runs exactly the same code with [`crate::cluster::Local`], so the results
+//! are the same bit for bit for any number of ranks.
 
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::evd::{self, ComputeEigenvectors};
@@ -13,6 +20,7 @@ use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
+use super::operator::RowSplit;
 use crate::error::{Error, Result};
 
 /// Rows per task. Fixed, so the partition (and thus every floating-point sum) depends only on
@@ -75,26 +83,6 @@ pub(crate) fn rotate_in_place(v: MatMut<'_, f64>, y: MatRef<'_, f64>) {
         matmul(t.as_mut(), Accum::Replace, vc.rb(), y, 1.0, Par::Seq);
         vc.subcols_mut(0, p).copy_from(&t);
     });
-}
-
-/// Euclidean norms of the columns of `a`.
-pub(crate) fn col_norms(a: MatRef<'_, f64>) -> Vec<f64> {
-    let q = a.ncols();
-    let parts: Vec<Vec<f64>> = a
-        .par_row_chunks(ROW_CHUNK)
-        .map(|ac| {
-            (0..q)
-                .map(|j| ac.col(j).iter().map(|x| x * x).sum::<f64>())
-                .collect()
-        })
-        .collect();
-    let mut out = vec![0.0; q];
-    for part in &parts {
-        for (o, s) in out.iter_mut().zip(part) {
-            *o += s;
-        }
-    }
-    out.into_iter().map(f64::sqrt).collect()
 }
 
 /// Norms `‖sx[:, j] − θ_j x[:, j]‖` (true eigen-residuals once `sx = S x`).
@@ -182,4 +170,230 @@ pub(crate) fn eigh_desc(h: MatRef<'_, f64>) -> Result<(Vec<f64>, Mat<f64>)> {
     let values: Vec<f64> = (0..n).rev().map(|i| s.column_vector()[i]).collect();
     let vectors = Mat::from_fn(n, n, |i, j| u[(i, n - 1 - j)]);
     Ok((values, vectors))
+}
+
+/// A tall `n × c` matrix split by row blocks: this rank's blocks, in block order.
+pub(crate) struct Tall {
+    pub(crate) parts: Vec<Mat<f64>>,
+}
+
+impl Tall {
+    /// `w[:, t..t+q] -= a[:, lo..lo+p] · c` (`lo + p ≤ t`), block by block.
+    pub(crate) fn sub_mul(&mut self, t: usize, lo: usize, c: MatRef<'_, f64>) {
+        let (p, q) = (c.nrows(), c.ncols());
+        assert!(lo + p <= t, "sub_mul: the basis lies left of the target");
+        self.parts.par_iter_mut().for_each(|m| {
+            let (left, right) = m.as_mut().split_at_col_mut(t);
+            sub_mul(right.subcols_mut(0, q), left.rb().subcols(lo, p), c);
+        });
+    }
+
+    /// `v[:, 0..p] = v[:, 0..c] · y` in place (`y` is `c × p`).
+    pub(crate) fn rotate(&mut self, y: MatRef<'_, f64>) {
+        let c = y.nrows();
+        self.parts
+            .par_iter_mut()
+            .for_each(|m| rotate_in_place(m.as_mut().subcols_mut(0, c), y));
+    }
+
+    /// Multiply column `j` by `s`.
+    pub(crate) fn scale_col(&mut self, j: usize, s: f64) {
+        self.parts
+            .par_iter_mut()
+            .for_each(|m| scale_col(m.as_mut(), j, s));
+    }
+
+    /// Copy column `from` over column `to`.
+    pub(crate) fn copy_col(&mut self, from: usize, to: usize) {
+        for m in &mut self.parts {
+            let (lo, hi) = (from.min(to), from.max(to));
+            let (left, right) = m.as_mut().split_at_col_mut(hi);
+            let (mut left, mut right) = (left, right);
+            if from < to {
+                right.rb_mut().col_mut(0).copy_from(left.rb().col(lo));
+            } else {
+                left.rb_mut().col_mut(lo).copy_from(right.rb().col(0));
+            }
+        }
+    }
+
+    /// Mutable views of columns `c0..c0 + w` of every part.
+    pub(crate) fn cols_mut(&mut self, c0: usize, w: usize) -> Vec<MatMut<'_, f64>> {
+        self.parts
+            .iter_mut()
+            .map(|m| m.as_mut().subcols_mut(c0, w))
+            .collect()
+    }
+}
+
+/// The ranks' view of a row-split basis: which blocks are here, and the block-ordered
+/// reductions and gathers over all ranks (collectives: every rank calls them in the same
+/// order).
+pub(crate) struct Dist {
+    split: RowSplit,
+    own: Vec<usize>,
+    /// Blocks of each rank, ascending.
+    per_rank: Vec<Vec<usize>>,
+}
+
+impl Dist {
+    pub(crate) fn new(split: RowSplit) -> Dist {
+        let per_rank: Vec<Vec<usize>> =
+            (0..split.comm.size()).map(|r| split.blocks_of(r)).collect();
+        Dist {
+            own: per_rank[split.comm.rank()].clone(),
+            split,
+            per_rank,
+        }
+    }
+
+    /// Rows `n` of the whole matrix.
+    pub(crate) fn n(&self) -> usize {
+        self.split.blocks.rows()
+    }
+
+    /// Rows held here.
+    pub(crate) fn own_rows(&self) -> usize {
+        self.own
+            .iter()
+            .map(|&b| self.split.blocks.range(b).len())
+            .sum()
+    }
+
+    /// This rank's blocks of an `n × c` zero matrix.
+    pub(crate) fn zeros(&self, c: usize) -> Tall {
+        Tall {
+            parts: self
+                .own
+                .iter()
+                .map(|&b| Mat::zeros(self.split.blocks.range(b).len(), c))
+                .collect(),
+        }
+    }
+
+    /// Sum over all blocks, in block order, of per-block partials of length `len` (`parts[i]`
+    /// is own block `i`'s).
+    fn reduce(&self, parts: &[Vec<f64>], len: usize) -> Vec<f64> {
+        debug_assert!(parts.iter().all(|p| p.len() == len));
+        let mine: Vec<f64> = parts.concat();
+        let counts: Vec<usize> = self.per_rank.iter().map(|b| b.len() * len).collect();
+        let all = self.split.comm.allgatherv_f64(&mine, &counts);
+        let starts: Vec<usize> = counts
+            .iter()
+            .scan(0, |acc, &c| {
+                let s = *acc;
+                *acc += c;
+                Some(s)
+            })
+            .collect();
+        let size = self.per_rank.len();
+        let mut out = vec![0.0; len];
+        for b in 0..self.split.blocks.count() {
+            let at = starts[b % size] + (b / size) * len;
+            for (o, x) in out.iter_mut().zip(&all[at..at + len]) {
+                *o += x;
+            }
+        }
+        out
+    }
+
+    /// `a[:, a0..a0+p]ᵀ · a[:, b0..b0+q]` over all rows.
+    pub(crate) fn gram(&self, t: &Tall, a0: usize, p: usize, b0: usize, q: usize) -> Mat<f64> {
+        let parts: Vec<Vec<f64>> = t
+            .parts
+            .par_iter()
+            .map(|m| {
+                let g = gram(m.as_ref().subcols(a0, p), m.as_ref().subcols(b0, q));
+                (0..q)
+                    .flat_map(|j| (0..p).map(move |i| (i, j)))
+                    .map(|(i, j)| g[(i, j)])
+                    .collect()
+            })
+            .collect();
+        let sum = self.reduce(&parts, p * q);
+        Mat::from_fn(p, q, |i, j| sum[j * p + i])
+    }
+
+    /// Norms of columns `c0..c0 + w` over all rows.
+    pub(crate) fn col_norms(&self, t: &Tall, c0: usize, w: usize) -> Vec<f64> {
+        let parts: Vec<Vec<f64>> = t
+            .parts
+            .par_iter()
+            .map(|m| {
+                let sub = m.as_ref().subcols(c0, w);
+                (0..w)
+                    .map(|j| sub.col(j).iter().map(|x| x * x).sum::<f64>())
+                    .collect()
+            })
+            .collect();
+        self.reduce(&parts, w).into_iter().map(f64::sqrt).collect()
+    }
+
+    /// `‖sx[:, j] − θ_j x[:, j]‖` over all rows (`sx` has `θ.len()` columns, `x` at least).
+    pub(crate) fn residual_norms(&self, sx: &Tall, x: &Tall, theta: &[f64]) -> Vec<f64> {
+        let q = theta.len();
+        let parts: Vec<Vec<f64>> = sx
+            .parts
+            .par_iter()
+            .zip(x.parts.par_iter())
+            .map(|(s, v)| {
+                let (s, v) = (s.as_ref(), v.as_ref().subcols(0, q));
+                (0..q)
+                    .map(|j| {
+                        s.col(j)
+                            .iter()
+                            .zip(v.col(j).iter())
+                            .map(|(a, b)| {
+                                let r = a - theta[j] * b;
+                                r * r
+                            })
+                            .sum::<f64>()
+                    })
+                    .collect()
+            })
+            .collect();
+        self.reduce(&parts, q).into_iter().map(f64::sqrt).collect()
+    }
+
+    /// Columns `c0..c0 + w` of the whole matrix, on every rank.
+    pub(crate) fn gather(&self, t: &Tall, c0: usize, w: usize) -> Mat<f64> {
+        let blocks = &self.split.blocks;
+        let mut mine = Vec::with_capacity(self.own_rows() * w);
+        for m in &t.parts {
+            for j in 0..w {
+                mine.extend(m.as_ref().col(c0 + j).iter());
+            }
+        }
+        let counts: Vec<usize> = self
+            .per_rank
+            .iter()
+            .map(|bs| bs.iter().map(|&b| blocks.range(b).len() * w).sum())
+            .collect();
+        let all = self.split.comm.allgatherv_f64(&mine, &counts);
+        let mut out = Mat::<f64>::zeros(self.n(), w);
+        let mut at = 0;
+        for bs in &self.per_rank {
+            for &b in bs {
+                let r = blocks.range(b);
+                for j in 0..w {
+                    for i in r.clone() {
+                        out[(i, j)] = all[at];
+                        at += 1;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Own rows of the whole `n × w` matrix `full` into columns `c0..c0 + w` of `t`.
+    pub(crate) fn scatter(&self, full: MatRef<'_, f64>, t: &mut Tall, c0: usize) {
+        let w = full.ncols();
+        for (m, &b) in t.parts.iter_mut().zip(&self.own) {
+            let r = self.split.blocks.range(b);
+            m.as_mut()
+                .subcols_mut(c0, w)
+                .copy_from(full.subrows(r.start, r.len()));
+        }
+    }
 }

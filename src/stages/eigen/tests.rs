@@ -569,9 +569,19 @@ fn estimate_covers_the_basis() {
     let n = 1_000_000;
     let basis_bytes = (n * (600 + 8) * 8) as u64;
     let est = estimate_bytes(n, &p);
-    assert!(est >= basis_bytes + (n * 300 * 8) as u64, "{est}");
-    assert!(est < 2 * basis_bytes, "{est}");
+    // The basis, this rank's rows of S X and the gathered Ritz vectors of the residual check.
+    let ritz = (n * 300 * 8) as u64;
+    assert!(est >= basis_bytes + 2 * ritz, "{est}");
+    assert!(est < basis_bytes + 2 * ritz + basis_bytes / 10, "{est}");
     assert!(estimate_bytes(20, &p) >= 20 * 20 * 8);
+    // Three ranks: a third of the rows of the basis each, the gathered vectors whole.
+    let blocks = n.div_ceil(1000);
+    let third = estimate_rank_bytes(n, n.div_ceil(3), blocks, &p);
+    assert!(third >= basis_bytes / 3 + ritz + ritz / 3, "{third}");
+    assert!(
+        third < basis_bytes / 3 + ritz + ritz / 3 + basis_bytes / 10,
+        "{third}"
+    );
 }
 
 // ---------------------------------------------------------------- heavy, release only
@@ -597,5 +607,91 @@ fn k300_n3000_report() {
             res.residuals.iter().cloned().fold(0.0, f64::max)
         );
         check(&op, &res, 300, 1e-8, 1e-9);
+    }
+}
+
+// ---------------------------------------------------------------- basis split over ranks
+
+/// `op` with its rows in fixed `blocks` split over the ranks of a communicator; each rank
+/// computes its own rows through the default [`BlockOperator::apply_own`].
+struct Split<'a> {
+    op: &'a CsrOperator,
+    split: RowSplit,
+}
+
+impl BlockOperator for Split<'_> {
+    fn dim(&self) -> usize {
+        self.op.dim()
+    }
+    fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()> {
+        self.op.apply(x, y)
+    }
+    fn rows(&self) -> RowSplit {
+        self.split.clone()
+    }
+}
+
+/// R = 1, 2, 3 ranks (threads), each holding only its blocks of the basis: the same bits as
+/// one process, which is right against the dense oracle; a checkpoint saved on one process
+/// (gathered from the split basis) resumes on any number of ranks to the same bits.
+#[test]
+fn basis_split_over_ranks_is_bit_identical_to_one_process() {
+    use crate::cluster::threads::run_ranks;
+    use lanczos::block_lanczos_resumable;
+    // Two components: the verification cycle runs too. Uneven blocks, one empty.
+    let op = normalized_graph(&[300, 250], 4, 61);
+    let blocks = RowBlocks::from_sizes([97, 0, 130, 61, 200, 62]);
+    let p = LanczosParams {
+        max_basis: Some(30),
+        ..params(8, 3, 1e-9)
+    };
+    let local = Split {
+        op: &op,
+        split: RowSplit::local(blocks.clone()),
+    };
+    let mut saved = vec![];
+    let want = block_lanczos_resumable(&local, &p, None, &mut |s| {
+        saved.push(s.to_resume());
+        Ok(())
+    })
+    .unwrap();
+    check(&op, &want, 8, 1e-9, 1e-9);
+    assert!(saved.len() >= 3, "only {} restarts", saved.len());
+    let mid = &saved[saved.len() / 2];
+    let one_rank = estimate_op_bytes(&local, &p);
+    for ranks in 1..=3 {
+        let out = run_ranks(ranks, |c| {
+            let rank = c.rank();
+            let s = Split {
+                op: &op,
+                split: RowSplit {
+                    blocks: blocks.clone(),
+                    comm: c,
+                },
+            };
+            let full = block_lanczos(&s, &p).unwrap();
+            // Only rank 0 gathers the checkpoints; the solver completes the others' part.
+            let mut states = 0;
+            let resumed = block_lanczos_resumable(&s, &p, Some(mid.clone()), &mut |st| {
+                if rank == 0 {
+                    assert_eq!(st.to_resume().columns.nrows(), 550);
+                    states += 1;
+                }
+                Ok(())
+            })
+            .unwrap();
+            (full, resumed, states, estimate_op_bytes(&s, &p))
+        });
+        for (rank, (full, resumed, states, bytes)) in out.iter().enumerate() {
+            let what = format!("{ranks} ranks, rank {rank}");
+            assert!(same_bits(full, &want), "{what}: uninterrupted");
+            assert!(same_bits(resumed, &want), "{what}: resumed");
+            if rank == 0 {
+                assert_eq!(*states, want.restarts - mid.header.restarts, "{what}");
+            }
+            if ranks > 1 {
+                assert!(*bytes < one_rank, "{what}: {bytes} >= {one_rank} bytes");
+            }
+        }
     }
 }
