@@ -127,7 +127,7 @@ pub struct LanczosParams {
     pub max_restarts: usize,
     /// Basis vectors `m` that the Rayleigh–Ritz step works on. The basis storage is
     /// `m + block_size` vectors of `n` doubles (see [`estimate_bytes`]). Default
-    /// `max(2k, k + 8b)`; always clamped to `n − b`; must be at least `k + b`. A larger basis
+    /// `max(2k, k + 16b)`; always clamped to `n − b`; must be at least `k + b`. A larger basis
     /// means fewer applications (and restarts) for more memory.
     pub max_basis: Option<usize>,
     /// Seed of the ChaCha8 stream of the start block and of every replacement vector.
@@ -325,11 +325,15 @@ enum Plan {
     Lanczos { basis: usize, keep: usize },
 }
 
-/// `max(2k, k + 8b)`: twice the wanted count, and for small `k` room for at least four
-/// blocks per restart cycle besides the kept vectors (with `k + 4b`, e.g. `k = 8, b = 4`
-/// took twice the applications of `k + 8b` on random graphs).
+/// `max(2k, k + 16b)`: twice the wanted count, and for small `k` room for at least eight
+/// blocks per restart cycle besides the kept vectors. With `k + 4b`, `k = 8, b = 4` took twice
+/// the applications of `k + 8b` on random graphs; with `k + 8b` the heat kernel of the demo
+/// plates (eigenvalues clustered below 1, gaps down to 2e-5; issue #4) needed 298 restarts and
+/// 1210 passes for `k = 32` (and failed at the default 200 restarts), 199 restarts and 817
+/// passes for `k = 60`; with `k + 16b` 53 restarts / 454 passes and 46 / 401. On the medial
+/// demo kernel it changed 90 → 86 passes (`k = 32`) and 101 → 97 (`k = 60`).
 fn default_basis(k: usize, b: usize) -> usize {
-    (2 * k).max(k + 8 * b)
+    (2 * k).max(k + 16 * b)
 }
 
 fn plan(n: usize, p: &LanczosParams) -> Plan {
