@@ -770,3 +770,66 @@ fn chunk_kernel_report() {
         );
     }
 }
+
+/// Issue #4: the heat kernel (DESIGN §2 "Comparison kernel") of the demo plates has its top
+/// eigenvalues clustered just below 1 (gaps down to ~1e-5); with the former default basis
+/// `k + 8b` the 32 pairs `eigen.count = "auto"` starts with needed more than the default 200
+/// restarts. The default basis converges within them, to the dense oracle. About 10 s in
+/// the debug profile, hence ignored: `cargo test --lib stages::eigen -- --ignored heat`.
+#[test]
+#[ignore]
+fn heat_kernel_of_the_plates_converges_within_the_default_restarts() {
+    use crate::stages::kernel::{HeatEngine, HeatParams, KernelInput};
+    let n = 1500;
+    let (points, normals) = crate::demo::sample_surface("plates", n, 1);
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in &points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let diagonal = (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt();
+    let params =
+        HeatParams::from_config(&crate::config::KernelConfig::default(), diagonal).unwrap();
+    let input = KernelInput {
+        points: &points,
+        normals: &normals,
+    };
+    let upper = HeatEngine::new(input, params)
+        .unwrap()
+        .evaluate_upper_block(0..n as u32)
+        .triplets();
+    let mut t = Vec::with_capacity(2 * upper.len());
+    for &(i, j, v) in &upper {
+        t.push((i, j, v));
+        if i != j {
+            t.push((j, i, v));
+        }
+    }
+    let op = CsrOperator::from_triplets(n, &t)
+        .unwrap()
+        .normalized()
+        .unwrap();
+    let p = LanczosParams {
+        count: 32,
+        seed: 1,
+        ..LanczosParams::default()
+    };
+    let res = block_lanczos(&op, &p).unwrap();
+    println!(
+        "heat plates n {n}: {} passes, {} restarts",
+        res.applications, res.restarts
+    );
+    assert!(res.restarts < p.max_restarts, "{} restarts", res.restarts);
+    check(&op, &res, 32, 1e-8, 1e-9);
+    let old = LanczosParams {
+        max_basis: Some(32 + 8 * 8),
+        ..p
+    };
+    let before = block_lanczos(&op, &old).unwrap();
+    println!(
+        "with basis k + 8b: {} passes, {} restarts, converged {}",
+        before.applications, before.restarts, before.converged
+    );
+}
