@@ -298,6 +298,9 @@ impl SplitOperator {
     }
 }
 
+/// CSR arrays (`row_ptr`, `cols`, `vals`) and the connected rows of each chunk.
+type NormalisedCsr = (Vec<usize>, Vec<u32>, Vec<f64>, Vec<usize>);
+
 /// The connected rows of `chunks` normalised (`D^{-1/2} M D^{-1/2}` on the connected
 /// points, columns renumbered to eigen-rows) as CSR arrays; `rows_hint` sizes `row_ptr`.
 /// [`load_in_memory`] and each rank's [`load_rows`] build their operators from it.
@@ -305,7 +308,7 @@ fn normalised_csr(
     chunks: &[PathBuf],
     norm: &Normalisation,
     rows_hint: usize,
-) -> Result<(Vec<usize>, Vec<u32>, Vec<f64>, Vec<usize>)> {
+) -> Result<NormalisedCsr> {
     let inv_sqrt = norm.inv_sqrt();
     let mut row_ptr = Vec::with_capacity(rows_hint + 1);
     row_ptr.push(0usize);

@@ -214,6 +214,9 @@ pub struct RestartHeader {
     pub restarts: usize,
 }
 
+/// The restart callback of [`block_lanczos_resumable`].
+type OnRestart<'c> = &'c mut dyn FnMut(RestartState<'_>) -> Result<()>;
+
 /// The state handed to the restart callback of [`block_lanczos_resumable`].
 ///
 /// The basis columns are split over the ranks: [`RestartState::gather_columns`] brings
@@ -461,7 +464,7 @@ fn solve(
     op: &dyn BlockOperator,
     params: &LanczosParams,
     resume: Option<Resume>,
-    on_restart: Option<&mut dyn FnMut(RestartState<'_>) -> Result<()>>,
+    on_restart: Option<OnRestart<'_>>,
 ) -> Result<EigenResult> {
     let n = op.dim();
     validate(n, params)?;
@@ -655,7 +658,7 @@ impl<'a> Solver<'a> {
     fn run(
         mut self,
         resume: Option<Resume>,
-        mut on_restart: Option<&mut dyn FnMut(RestartState<'_>) -> Result<()>>,
+        mut on_restart: Option<OnRestart<'_>>,
     ) -> Result<EigenResult> {
         let (k, b) = (self.k, self.b);
         let mut verified: Option<Vec<f64>> = None;
