@@ -569,9 +569,19 @@ fn estimate_covers_the_basis() {
     let n = 1_000_000;
     let basis_bytes = (n * (600 + 8) * 8) as u64;
     let est = estimate_bytes(n, &p);
-    assert!(est >= basis_bytes + (n * 300 * 8) as u64, "{est}");
-    assert!(est < 2 * basis_bytes, "{est}");
+    // The basis, this rank's rows of S X and the gathered Ritz vectors of the residual check.
+    let ritz = (n * 300 * 8) as u64;
+    assert!(est >= basis_bytes + 2 * ritz, "{est}");
+    assert!(est < basis_bytes + 2 * ritz + basis_bytes / 10, "{est}");
     assert!(estimate_bytes(20, &p) >= 20 * 20 * 8);
+    // Three ranks: a third of the rows of the basis each, the gathered vectors whole.
+    let blocks = n.div_ceil(1000);
+    let third = estimate_rank_bytes(n, n.div_ceil(3), blocks, &p);
+    assert!(third >= basis_bytes / 3 + ritz + ritz / 3, "{third}");
+    assert!(
+        third < basis_bytes / 3 + ritz + ritz / 3 + basis_bytes / 10,
+        "{third}"
+    );
 }
 
 // ---------------------------------------------------------------- heavy, release only
@@ -598,4 +608,228 @@ fn k300_n3000_report() {
         );
         check(&op, &res, 300, 1e-8, 1e-9);
     }
+}
+
+// ---------------------------------------------------------------- basis split over ranks
+
+/// `op` with its rows in fixed `blocks` split over the ranks of a communicator; each rank
+/// computes its own rows through the default [`BlockOperator::apply_own`].
+struct Split<'a> {
+    op: &'a CsrOperator,
+    split: RowSplit,
+}
+
+impl BlockOperator for Split<'_> {
+    fn dim(&self) -> usize {
+        self.op.dim()
+    }
+    fn apply(&self, x: MatRef<'_, f64>, y: MatMut<'_, f64>) -> Result<()> {
+        self.op.apply(x, y)
+    }
+    fn rows(&self) -> RowSplit {
+        self.split.clone()
+    }
+}
+
+/// R = 1, 2, 3 ranks (threads), each holding only its blocks of the basis: the same bits as
+/// one process, which is right against the dense oracle; a checkpoint saved on one process
+/// (gathered from the split basis) resumes on any number of ranks to the same bits.
+#[test]
+fn basis_split_over_ranks_is_bit_identical_to_one_process() {
+    use crate::cluster::threads::run_ranks;
+    use lanczos::block_lanczos_resumable;
+    // Two components: the verification cycle runs too. Uneven blocks, one empty.
+    let op = normalized_graph(&[300, 250], 4, 61);
+    let blocks = RowBlocks::from_sizes([97, 0, 130, 61, 200, 62]);
+    let p = LanczosParams {
+        max_basis: Some(30),
+        ..params(8, 3, 1e-9)
+    };
+    let local = Split {
+        op: &op,
+        split: RowSplit::local(blocks.clone()),
+    };
+    let mut saved = vec![];
+    let want = block_lanczos_resumable(&local, &p, None, &mut |s| {
+        saved.push(s.to_resume());
+        Ok(())
+    })
+    .unwrap();
+    check(&op, &want, 8, 1e-9, 1e-9);
+    assert!(saved.len() >= 3, "only {} restarts", saved.len());
+    let mid = &saved[saved.len() / 2];
+    let one_rank = estimate_op_bytes(&local, &p);
+    for ranks in 1..=3 {
+        let out = run_ranks(ranks, |c| {
+            let rank = c.rank();
+            let s = Split {
+                op: &op,
+                split: RowSplit {
+                    blocks: blocks.clone(),
+                    comm: c,
+                },
+            };
+            let full = block_lanczos(&s, &p).unwrap();
+            // Only rank 0 gathers the checkpoints; the solver completes the others' part.
+            let mut states = 0;
+            let resumed = block_lanczos_resumable(&s, &p, Some(mid.clone()), &mut |st| {
+                if rank == 0 {
+                    assert_eq!(st.to_resume().columns.nrows(), 550);
+                    states += 1;
+                }
+                Ok(())
+            })
+            .unwrap();
+            (full, resumed, states, estimate_op_bytes(&s, &p))
+        });
+        for (rank, (full, resumed, states, bytes)) in out.iter().enumerate() {
+            let what = format!("{ranks} ranks, rank {rank}");
+            assert!(same_bits(full, &want), "{what}: uninterrupted");
+            assert!(same_bits(resumed, &want), "{what}: resumed");
+            if rank == 0 {
+                assert_eq!(*states, want.restarts - mid.header.restarts, "{what}");
+            }
+            if ranks > 1 {
+                assert!(*bytes < one_rank, "{what}: {bytes} >= {one_rank} bytes");
+            }
+        }
+    }
+}
+
+/// Issue #4 figures: `MS_EIGEN_CHUNKS=RUN/04-kernel MS_EIGEN_K=60 cargo test --lib
+/// stages::eigen::tests::chunk_kernel_report -- --ignored --nocapture` runs block Lanczos on a
+/// finished run's kernel for several basis sizes and prints passes, restarts and residuals.
+#[test]
+#[ignore]
+fn chunk_kernel_report() {
+    use super::disk::{load_in_memory, Normalisation};
+    let Some(dir) = std::env::var_os("MS_EIGEN_CHUNKS") else {
+        return;
+    };
+    let k: usize = std::env::var("MS_EIGEN_K").map_or(60, |v| v.parse().unwrap());
+    let mut chunks: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "msch"))
+        .collect();
+    chunks.sort();
+    let n = chunks
+        .iter()
+        .map(|c| {
+            let h = crate::data::chunk::read_chunk_header(c).unwrap();
+            (h.row_start + h.row_count) as usize
+        })
+        .max()
+        .unwrap();
+    let norm = Normalisation::compute(&chunks, n).unwrap();
+    let op = load_in_memory(&chunks, &norm).unwrap();
+    let dense_top = {
+        let (ev, _) = oracle(&dense(&op));
+        ev
+    };
+    println!(
+        "n {} k {k}: λ_1..3 {:?}, λ_k {:.9} λ_k+1 {:.9} gap {:.3e}, λ_min {:.6}",
+        op.dim(),
+        &dense_top[..3],
+        dense_top[k - 1],
+        dense_top[k],
+        dense_top[k - 1] - dense_top[k],
+        dense_top.last().unwrap()
+    );
+    let factors: Vec<f64> = std::env::var("MS_EIGEN_BASIS")
+        .map_or("2,3,4".into(), |v| v)
+        .split(',')
+        .map(|f| f.parse().unwrap())
+        .collect();
+    for f in factors {
+        let m = ((f * k as f64) as usize).max(k + 8 * 8);
+        let p = LanczosParams {
+            count: k,
+            block_size: 8,
+            tolerance: 1e-8,
+            max_restarts: 2000,
+            max_basis: Some(m),
+            seed: 1,
+        };
+        let t = std::time::Instant::now();
+        let r = block_lanczos(&op, &p).unwrap();
+        let worst = r.residuals.iter().cloned().fold(0.0, f64::max);
+        let err = r
+            .values
+            .iter()
+            .zip(&dense_top)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        println!(
+            "basis {m}: passes {} restarts {} converged {} max residual {worst:.2e} max value \
+             error {err:.2e} ({:.1} s)",
+            r.applications,
+            r.restarts,
+            r.converged,
+            t.elapsed().as_secs_f64()
+        );
+    }
+}
+
+/// Issue #4: the heat kernel (DESIGN §2 "Comparison kernel") of the demo plates has its top
+/// eigenvalues clustered just below 1 (gaps down to ~1e-5); with the former default basis
+/// `k + 8b` the 32 pairs `eigen.count = "auto"` starts with needed more than the default 200
+/// restarts. The default basis converges within them, to the dense oracle. About 10 s in
+/// the debug profile, hence ignored: `cargo test --lib stages::eigen -- --ignored heat`.
+#[test]
+#[ignore]
+fn heat_kernel_of_the_plates_converges_within_the_default_restarts() {
+    use crate::stages::kernel::{HeatEngine, HeatParams, KernelInput};
+    let n = 1500;
+    let (points, normals) = crate::demo::sample_surface("plates", n, 1);
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in &points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let diagonal = (0..3).map(|a| (hi[a] - lo[a]).powi(2)).sum::<f64>().sqrt();
+    let params =
+        HeatParams::from_config(&crate::config::KernelConfig::default(), diagonal).unwrap();
+    let input = KernelInput {
+        points: &points,
+        normals: &normals,
+    };
+    let upper = HeatEngine::new(input, params)
+        .unwrap()
+        .evaluate_upper_block(0..n as u32)
+        .triplets();
+    let mut t = Vec::with_capacity(2 * upper.len());
+    for &(i, j, v) in &upper {
+        t.push((i, j, v));
+        if i != j {
+            t.push((j, i, v));
+        }
+    }
+    let op = CsrOperator::from_triplets(n, &t)
+        .unwrap()
+        .normalized()
+        .unwrap();
+    let p = LanczosParams {
+        count: 32,
+        seed: 1,
+        ..LanczosParams::default()
+    };
+    let res = block_lanczos(&op, &p).unwrap();
+    println!(
+        "heat plates n {n}: {} passes, {} restarts",
+        res.applications, res.restarts
+    );
+    assert!(res.restarts < p.max_restarts, "{} restarts", res.restarts);
+    check(&op, &res, 32, 1e-8, 1e-9);
+    let old = LanczosParams {
+        max_basis: Some(32 + 8 * 8),
+        ..p
+    };
+    let before = block_lanczos(&op, &old).unwrap();
+    println!(
+        "with basis k + 8b: {} passes, {} restarts, converged {}",
+        before.applications, before.restarts, before.converged
+    );
 }
