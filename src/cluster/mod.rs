@@ -10,13 +10,16 @@
 //! - the kernel's row block `b` is evaluated by rank [`owner`]`(b, R)`; every rank publishes
 //!   its chunks by rename into the shared run directory; rank 0 alone writes the manifest and
 //!   assembles the full rows after a barrier;
-//! - the eigen stage's operator rows are split the same way: each rank multiplies its own
-//!   chunks' rows and the row slices are gathered ([`Comm::allgatherv_f64`]), so every rank
-//!   holds the same `S X` bit for bit and runs the same (deterministic) Lanczos iteration;
+//! - the eigen stage's operator rows and Lanczos basis rows are split the same way: each rank
+//!   holds and multiplies the rows of its own chunks; the small projected problems are
+//!   replicated; every sum over rows (Gram blocks, norms, residuals) is a per-chunk partial,
+//!   gathered ([`Comm::allgatherv_f64`]) and added in chunk order
+//!   ([`crate::stages::eigen::lanczos`]);
 //! - every other stage runs on rank 0; the others wait and then load its committed outputs.
 //!
-//! No floating-point sum is ever split across ranks: a row's value is always one rank's
-//! sequential sum, so the outputs do not depend on the number of ranks.
+//! So no floating-point sum depends on the number of ranks: a row's value is one rank's
+//! sequential sum, and a sum over rows is added in the fixed order of the chunks, whoever
+//! holds them; the outputs are the same bits for any number of ranks.
 //! [`Comm::allreduce_sum_f64`] is only used where each element has at most one non-zero
 //! contribution (or integer values), where the sum is exact in any order.
 

@@ -392,7 +392,8 @@ impl Job<'_> {
         {
             // The Lanczos basis and workspace, and the operator's share (a quarter of the
             // budget by the stage's own plan).
-            let plan = eigen::stage::memory_plan(self.cfg, &k.chunks, k.n)?;
+            let plan =
+                eigen::stage::memory_plan(self.cfg, &k.chunks, k.n, self.runner.comm().as_ref())?;
             let need = plan.lanczos_bytes + self.cfg.job.memory_budget.0 / 4;
             self.runner.plan_memory("eigen", need);
         }

@@ -21,7 +21,7 @@ use faer::reborrow::ReborrowMut;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
-use super::operator::{RowBlocks, RowSplit};
+use super::operator::{RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{BlockOperator, CsrOperator};
 use crate::cluster::{owner, Comm};
 use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
@@ -262,19 +262,17 @@ impl SplitOperator {
     ) -> Result<SplitOperator> {
         let (rank, size) = (comm.rank(), comm.size());
         let mut per_rank: Vec<Vec<u32>> = vec![vec![]; size];
-        let mut sizes = Vec::with_capacity(chunks.len());
         for (c, path) in chunks.iter().enumerate() {
             let meta = read_chunk_header(path)?;
             let rows = meta.row_start..meta.row_start + meta.row_count;
-            let before = per_rank[owner(c, size)].len();
             per_rank[owner(c, size)].extend(
                 rows.map(|i| norm.position[i as usize])
                     .filter(|&p| p != u32::MAX),
             );
-            sizes.push(per_rank[owner(c, size)].len() - before);
         }
-        let blocks = RowBlocks::from_sizes(sizes);
-        assert_eq!(blocks.rows(), norm.connected.len(), "chunks cover the rows");
+        let covered: usize = per_rank.iter().map(Vec::len).sum();
+        assert_eq!(covered, norm.connected.len(), "chunks cover the rows");
+        let blocks = RowBlocks::uniform(norm.connected.len(), DEFAULT_BLOCK_ROWS);
         let own_chunks: Vec<PathBuf> = chunks
             .iter()
             .enumerate()
@@ -365,38 +363,11 @@ impl BlockOperator for SplitOperator {
         }
     }
 
-    /// This rank's rows only: no communication (the caller gathered `x`).
-    fn apply_own(&self, x: MatRef<'_, f64>, y: &mut [MatMut<'_, f64>]) -> Result<()> {
-        let b = x.ncols();
-        let own = self.rows().own_blocks();
-        debug_assert_eq!(own.len(), y.len(), "one output per own block");
-        match &self.local {
-            LocalPart::Memory(rows) => {
-                let out = rows.apply(x);
-                let mut at = 0;
-                for part in y.iter_mut() {
-                    for i in 0..part.nrows() {
-                        for k in 0..b {
-                            part[(i, k)] = out[(at + i) * b + k];
-                        }
-                    }
-                    at += part.nrows();
-                }
-            }
-            LocalPart::Disk(op) => {
-                let starts: Vec<usize> = own.iter().map(|&c| self.blocks.range(c).start).collect();
-                op.for_each_row(x, |pi, acc| {
-                    // Own blocks are ascending ranges: the last one starting at or before pi.
-                    let i = starts.partition_point(|&s| s <= pi) - 1;
-                    let row = pi - starts[i];
-                    for (k, &v) in acc.iter().enumerate() {
-                        y[i][(row, k)] = v;
-                    }
-                })?;
-            }
-        }
-        Ok(())
-    }
+    // `apply_own` is the default: all of `S x` (gathered), then the own blocks. The blocks
+    // of the basis are fixed-size row ranges, not the chunks, so that the solver's sums over
+    // rows — and so every output bit — do not depend on how the kernel was cut into chunks
+    // (the block size follows from the memory budget). The price is one more gather of the
+    // `n × b` product per pass.
 
     fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
         let b = x.ncols();
@@ -437,8 +408,9 @@ pub fn in_memory_bytes(nnz: u64, n: usize) -> u64 {
 /// Chunk read errors.
 pub fn load_in_memory(chunks: &[PathBuf], norm: &Normalisation) -> Result<CsrOperator> {
     let m = norm.connected.len();
-    let (row_ptr, cols, vals, sizes) = normalised_csr(chunks, norm, m)?;
-    Ok(CsrOperator::new(m, row_ptr, cols, vals)?.with_row_blocks(RowBlocks::from_sizes(sizes)))
+    let (row_ptr, cols, vals, _) = normalised_csr(chunks, norm, m)?;
+    // The default fixed-size row blocks, as the split operator's: the same bits.
+    Ok(CsrOperator::new(m, row_ptr, cols, vals)?)
 }
 
 #[cfg(test)]

@@ -21,7 +21,11 @@ use serde::{Deserialize, Serialize};
 
 use super::disk::{in_memory_bytes, Normalisation, SplitOperator};
 use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
-use super::{estimate_bytes, estimate_op_bytes, BlockOperator, EigenResult, LanczosParams};
+use super::operator::DEFAULT_BLOCK_ROWS;
+use super::{
+    estimate_bytes, estimate_op_bytes, estimate_rank_bytes, BlockOperator, EigenResult,
+    LanczosParams,
+};
 use crate::config::{EigenCount, JobConfig};
 use crate::data::blob;
 use crate::error::{Error, Result};
@@ -113,7 +117,12 @@ pub fn run_stage(
     let memory = if reusable {
         None
     } else {
-        Some(memory_plan(cfg, &kernel.chunks, kernel.n)?)
+        Some(memory_plan(
+            cfg,
+            &kernel.chunks,
+            kernel.n,
+            runner.comm().as_ref(),
+        )?)
     };
     let spectrum = runner.stage_collective(
         "eigen",
@@ -129,7 +138,7 @@ pub fn run_stage(
         |ctx| {
             let memory = match memory {
                 Some(m) => m,
-                None => memory_plan(cfg, &kernel.chunks, kernel.n)?,
+                None => memory_plan(cfg, &kernel.chunks, kernel.n, runner.comm().as_ref())?,
             };
             let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n, &memory)?;
             if !ctx.is_root() {
@@ -178,26 +187,46 @@ fn decoded_chunk_bytes(meta: &crate::data::chunk::ChunkMeta, b: usize) -> u64 {
     meta.file_len_bytes + 2 * csr + rows * (32 + 8 * b as u64)
 }
 
-/// The eigen stage's memory plan for kernel `chunks` over `n` working points, from the chunk
-/// headers alone.
+/// The eigen stage's memory plan for kernel `chunks` over `n` working points on the ranks of
+/// `comm`, from the chunk headers alone. Under MPI a rank holds only the basis rows and the
+/// operator rows of its own chunks ([`crate::cluster::owner`]); the plan is for the rank that
+/// holds the most, so that every rank makes the same decisions.
 ///
 /// # Errors
 /// [`Error::Budget`] naming the part that cannot fit its share (the Lanczos basis, for the
 /// problem size bounded by `n`; one decoded chunk); chunk header errors.
-pub fn memory_plan(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<MemoryPlan> {
+pub fn memory_plan(
+    cfg: &JobConfig,
+    chunks: &[PathBuf],
+    n: usize,
+    comm: &dyn crate::cluster::Comm,
+) -> Result<MemoryPlan> {
     let budget = cfg.job.memory_budget.0;
     let metas = chunks
         .iter()
         .map(|c| crate::data::chunk::read_chunk_header(c))
         .collect::<Result<Vec<_>>>()?;
-    let nnz: u64 = metas.iter().map(|m| m.nnz).sum();
+    // The operator's rows follow the chunks (rank `owner(c, R)` holds chunk c); the basis
+    // rows follow fixed blocks of DEFAULT_BLOCK_ROWS (see `disk::SplitOperator`).
+    let ranks = comm.size();
+    let mut own_nnz = vec![0u64; ranks];
+    for (c, m) in metas.iter().enumerate() {
+        own_nnz[crate::cluster::owner(c, ranks)] += m.nnz;
+    }
+    let nnz = own_nnz.iter().copied().max().unwrap_or(0);
+    let blocks = n.div_ceil(DEFAULT_BLOCK_ROWS);
+    let own_rows = (blocks.div_ceil(ranks) * DEFAULT_BLOCK_ROWS).min(n);
     let k = match cfg.eigen.count {
         EigenCount::Fixed(k) => k,
         EigenCount::Auto => 32,
     }
     .min(n);
     let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
-    let lanczos_bytes = estimate_bytes(n, &params);
+    let lanczos_bytes = if ranks == 1 {
+        estimate_bytes(n, &params)
+    } else {
+        estimate_rank_bytes(n, own_rows, blocks, &params)
+    };
     if lanczos_bytes > budget / 2 {
         return Err(Error::Budget {
             stage: "eigen".into(),
@@ -205,7 +234,7 @@ pub fn memory_plan(cfg: &JobConfig, chunks: &[PathBuf], n: usize) -> Result<Memo
             available: budget / 2,
         });
     }
-    let in_memory = in_memory_bytes(nnz, n) <= budget / 4;
+    let in_memory = in_memory_bytes(nnz, n.div_ceil(ranks)) <= budget / 4;
     let largest = metas
         .iter()
         .map(|m| decoded_chunk_bytes(m, params.block_size))
