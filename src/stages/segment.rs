@@ -58,8 +58,59 @@ pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
     }
 }
 
+/// k-means of a diffusion map (`rows × cols` row-major `data`) into `parts` clusters: the
+/// coordinates normalised as `normalize` says (on a copy), then [`kmeans`] with `restarts`
+/// restarts from `seed`. The one clustering of the segment stage and of the reconstruction's
+/// parts ([`crate::stages::reconstruct::parts::cluster_parts`]).
+///
+/// # Panics
+/// When `parts == 0`, `cols == 0` or `data` is empty.
+pub fn cluster_map(
+    data: &[f64],
+    cols: usize,
+    parts: usize,
+    normalize: Normalize,
+    restarts: usize,
+    seed: u64,
+) -> Clustering {
+    if normalize == Normalize::None {
+        return kmeans(data, cols, parts, restarts, seed);
+    }
+    let mut copy = data.to_vec();
+    self::normalize(&mut copy, cols, normalize);
+    kmeans(&copy, cols, parts, restarts, seed)
+}
+
+/// Minimum bytes [`cluster_map`] needs for `rows × cols` coordinates into `parts` clusters,
+/// beyond the input itself: the normalised copy (`8·rows·cols`, only when `normalized`), the
+/// assignment buffer (`16·rows`), the labels of the current and the best restart
+/// (`2 · 4·rows`), the k-means++ distances (`8·rows`) and the centres and sums
+/// (`2 · 8·parts·cols`).
+pub fn min_bytes(rows: usize, cols: usize, parts: usize, normalized: bool) -> u64 {
+    let (r, c, k) = (rows as u64, cols as u64, parts.min(rows) as u64);
+    let copy = if normalized { 8 * r * c } else { 0 };
+    copy + 16 * r + 8 * r + 8 * r + 16 * k * c
+}
+
 fn d2(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+/// `d2(a, b)` if it is at most `bound`, else some value `> bound` (the partial sum at which
+/// the sum stopped). Summed in the same order as [`d2`], and floating-point addition of
+/// non-negative terms never decreases a sum, so `d2_within(a, b, bound) <= bound` exactly
+/// when `d2(a, b) <= bound`, and then the two are equal bit for bit: pruning with it changes
+/// no result. Diffusion coordinates decay fast along the columns, so most far centres stop
+/// after a few of them.
+fn d2_within(a: &[f64], b: &[f64], bound: f64) -> f64 {
+    let mut d = 0.0;
+    for (x, y) in a.iter().zip(b) {
+        d += (x - y) * (x - y);
+        if d > bound {
+            return d;
+        }
+    }
+    d
 }
 
 /// k-means with k-means++ seeding on `rows × cols` row-major `data`; `restarts` runs from
@@ -109,7 +160,7 @@ fn seed_plus_plus(data: &[f64], cols: usize, k: usize, rng: &mut ChaCha8Rng) -> 
         };
         let c = row(pick).to_vec();
         for (i, n) in nearest.iter_mut().enumerate() {
-            *n = n.min(d2(row(i), &c));
+            *n = n.min(d2_within(row(i), &c, *n));
         }
         centres.extend_from_slice(&c);
     }
@@ -128,10 +179,21 @@ fn lloyd(data: &[f64], cols: usize, mut centres: Vec<f64>) -> Clustering {
             .into_par_iter()
             .map(|i| {
                 let r = &data[i * cols..(i + 1) * cols];
-                let mut best = (0u32, f64::INFINITY);
+                // Start from the previous centre: its distance is usually the smallest, so
+                // the others stop early. Ties go to the lower index, as in a plain scan.
+                let centre = |c: usize| &centres[c * cols..(c + 1) * cols];
+                let start = if labels[i] == u32::MAX {
+                    0
+                } else {
+                    labels[i] as usize
+                };
+                let mut best = (start as u32, d2(r, centre(start)));
                 for c in 0..k {
-                    let d = d2(r, &centres[c * cols..(c + 1) * cols]);
-                    if d < best.1 {
+                    if c == start {
+                        continue;
+                    }
+                    let d = d2_within(r, centre(c), best.1);
+                    if d < best.1 || (d == best.1 && (c as u32) < best.0) {
                         best = (c as u32, d);
                     }
                 }
@@ -250,6 +312,145 @@ mod tests {
                 .sum::<f64>();
         }
         total
+    }
+
+    /// The plain k-means the pruned one must equal: k-means++ and Lloyd with every distance
+    /// in full, centres scanned in index order.
+    fn kmeans_plain(data: &[f64], cols: usize, k: usize, restarts: usize, seed: u64) -> Clustering {
+        let rows = data.len() / cols;
+        let k = k.min(rows);
+        let row = |i: usize| &data[i * cols..(i + 1) * cols];
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut best: Option<Clustering> = None;
+        for _ in 0..restarts.max(1) {
+            let first = rng.random_range(0..rows);
+            let mut centres = row(first).to_vec();
+            let mut nearest: Vec<f64> = (0..rows).map(|i| d2(row(i), row(first))).collect();
+            while centres.len() / cols < k {
+                let total: f64 = nearest.iter().sum();
+                let pick = if total > 0.0 {
+                    let mut target = rng.random::<f64>() * total;
+                    let mut chosen = rows - 1;
+                    for (i, &w) in nearest.iter().enumerate() {
+                        if target < w {
+                            chosen = i;
+                            break;
+                        }
+                        target -= w;
+                    }
+                    chosen
+                } else {
+                    rng.random_range(0..rows)
+                };
+                let c = row(pick).to_vec();
+                for (i, n) in nearest.iter_mut().enumerate() {
+                    *n = n.min(d2(row(i), &c));
+                }
+                centres.extend_from_slice(&c);
+            }
+            let mut labels = vec![u32::MAX; rows];
+            let mut iterations = 0;
+            let c = loop {
+                iterations += 1;
+                let new: Vec<(u32, f64)> = (0..rows)
+                    .map(|i| {
+                        let mut b = (0u32, f64::INFINITY);
+                        for c in 0..k {
+                            let d = d2(row(i), &centres[c * cols..(c + 1) * cols]);
+                            if d < b.1 {
+                                b = (c as u32, d);
+                            }
+                        }
+                        b
+                    })
+                    .collect();
+                let changed = new.iter().zip(&labels).any(|(n, l)| n.0 != *l);
+                labels = new.iter().map(|n| n.0).collect();
+                if !changed || iterations >= 300 {
+                    break Clustering {
+                        labels,
+                        objective: new.iter().map(|n| n.1).sum(),
+                        iterations,
+                    };
+                }
+                let mut sums = vec![0.0; k * cols];
+                let mut counts = vec![0usize; k];
+                for (i, &l) in labels.iter().enumerate() {
+                    counts[l as usize] += 1;
+                    for c in 0..cols {
+                        sums[l as usize * cols + c] += data[i * cols + c];
+                    }
+                }
+                for c in 0..k {
+                    if counts[c] > 0 {
+                        for j in 0..cols {
+                            centres[c * cols + j] = sums[c * cols + j] / counts[c] as f64;
+                        }
+                    }
+                }
+            };
+            if best.as_ref().is_none_or(|b| c.objective < b.objective) {
+                best = Some(c);
+            }
+        }
+        best.unwrap()
+    }
+
+    /// Rows like a diffusion map's (column c scaled by 0.7^c), from `distinct` prototypes so
+    /// that exact ties occur, with small grid-valued noise (more ties) or none.
+    fn decaying(seed: u64, rows: usize, cols: usize, distinct: usize) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let protos: Vec<Vec<f64>> = (0..distinct)
+            .map(|_| {
+                (0..cols)
+                    .map(|c| rng.random_range(-1.0..1.0) * 0.7f64.powi(c as i32))
+                    .collect()
+            })
+            .collect();
+        (0..rows)
+            .flat_map(|_| {
+                let p = &protos[rng.random_range(0..distinct)];
+                let noisy = rng.random_bool(0.5);
+                p.iter()
+                    .map(|v| {
+                        if noisy {
+                            v + rng.random_range(-4..=4) as f64 / 64.0
+                        } else {
+                            *v
+                        }
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+        #[test]
+        fn pruned_kmeans_equals_plain_kmeans_bit_for_bit(
+            seed in 0u64..10_000, rows in 1usize..120, cols in 1usize..16, k in 1usize..12,
+            distinct in 1usize..30, restarts in 1usize..4,
+        ) {
+            let data = decaying(seed, rows, cols, distinct);
+            let got = kmeans(&data, cols, k, restarts, seed);
+            let want = kmeans_plain(&data, cols, k, restarts, seed);
+            proptest::prop_assert_eq!(&got.labels, &want.labels);
+            proptest::prop_assert_eq!(got.objective.to_bits(), want.objective.to_bits());
+            proptest::prop_assert_eq!(got.iterations, want.iterations);
+        }
+    }
+
+    #[test]
+    fn cluster_map_is_normalise_then_kmeans() {
+        let data = decaying(4, 90, 6, 20);
+        for how in [Normalize::None, Normalize::Unit, Normalize::Standardize] {
+            let mut copy = data.clone();
+            normalize(&mut copy, 6, how);
+            assert_eq!(
+                cluster_map(&data, 6, 5, how, 3, 9),
+                kmeans(&copy, 6, 5, 3, 9)
+            );
+        }
     }
 
     #[test]

@@ -113,60 +113,229 @@ pub struct StepSeconds {
 
 /// The `k` nearest working points of every working point in diffusion space (itself
 /// excluded), nearest first, ties broken by the lower index: `n × k` row-major (`k` is capped
-/// at `n − 1`).
-///
-/// Exact, by brute force over all pairs with an early exit: columns are visited in order of
-/// decreasing variance and a candidate is dropped as soon as its partial squared distance
-/// reaches the current k-th best (partial sums of squares only grow). `O(n²)` in the worst
-/// case; fine for working sets of tens of thousands (k-d trees do not help in the tens to
-/// hundreds of dimensions of a diffusion map).
+/// at `n − 1`). Exact: see [`DiffusionKnn`].
 pub fn diffusion_knn(map: &DiffusionMap, k: usize) -> Vec<u32> {
-    let n = map.rows;
-    let k = k.min(n.saturating_sub(1));
-    if k == 0 {
-        return vec![];
+    DiffusionKnn::new(map).query_rows(0..map.rows, k)
+}
+
+/// Points per k-d tree leaf.
+const LEAF: usize = 16;
+
+/// Leading (highest-variance) columns the k-d tree splits on: the diffusion coordinates are
+/// `λ_k^t ψ_k` and decay fast, so the first few hold nearly all the spread.
+const TREE_COLS: usize = 12;
+
+/// Exact k-nearest-neighbour queries in diffusion space.
+///
+/// Squared distances are summed over the columns in order of decreasing variance (ties:
+/// lower index first), and a candidate is dropped as soon as its partial sum exceeds the
+/// current k-th best (partial sums of non-negative terms only grow, also in floating point).
+/// Candidates come from a k-d tree on the leading [`TREE_COLS`] columns: a node is skipped
+/// when the squared distance from the query to its bounding box over those columns, summed in
+/// the same column order, exceeds the k-th best. That sum is term by term at most the
+/// candidate's own partial sum (rounding is monotone), so it never exceeds any member's
+/// distance: the tail columns are bounded by zero, and the result is exactly the brute force's
+/// (sort all others by (distance, index), keep `k`), distances bit for bit included.
+pub struct DiffusionKnn {
+    rows: usize,
+    cols: usize,
+    /// Row-major copy with the columns in decreasing-variance order.
+    data: Vec<f64>,
+    /// Columns the tree's boxes cover (`min(cols, TREE_COLS)`).
+    tree_cols: usize,
+    nodes: Vec<KdNode>,
+    /// Point indices, each node a contiguous range.
+    perm: Vec<u32>,
+}
+
+struct KdNode {
+    /// Range of `perm`.
+    start: u32,
+    end: u32,
+    /// Children (`u32::MAX`: leaf).
+    left: u32,
+    right: u32,
+    /// Bounding box over the tree columns: `lo`, then `hi`.
+    bounds: Vec<f64>,
+}
+
+impl DiffusionKnn {
+    /// Index the rows of `map`.
+    pub fn new(map: &DiffusionMap) -> DiffusionKnn {
+        let (rows, cols) = (map.rows, map.cols);
+        let order = columns_by_variance(map);
+        // Reordered copy so the early exit reads contiguous memory.
+        let data: Vec<f64> = (0..rows)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * cols + c]))
+            .collect();
+        let mut knn = DiffusionKnn {
+            rows,
+            cols,
+            data,
+            tree_cols: cols.min(TREE_COLS),
+            nodes: Vec::new(),
+            perm: (0..rows as u32).collect(),
+        };
+        if rows > 0 && cols > 0 {
+            knn.build(0, rows);
+        }
+        knn
     }
-    let order = columns_by_variance(map);
-    // Reordered copy so the early exit reads contiguous memory.
-    let data: Vec<f64> = (0..n)
-        .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
-        .collect();
-    let cols = map.cols;
-    (0..n)
-        .into_par_iter()
-        .flat_map_iter(|i| {
-            let q = &data[i * cols..(i + 1) * cols];
-            let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
-            for j in 0..n {
-                if j == i {
+
+    fn row(&self, i: usize) -> &[f64] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+
+    /// Build the node over `perm[start..end]`, return its index.
+    fn build(&mut self, start: usize, end: usize) -> u32 {
+        let m = self.tree_cols;
+        let mut bounds = vec![f64::INFINITY; m];
+        bounds.extend(std::iter::repeat_n(f64::NEG_INFINITY, m));
+        for &i in &self.perm[start..end] {
+            let r = &self.data[i as usize * self.cols..];
+            for c in 0..m {
+                bounds[c] = bounds[c].min(r[c]);
+                bounds[m + c] = bounds[m + c].max(r[c]);
+            }
+        }
+        let id = self.nodes.len() as u32;
+        self.nodes.push(KdNode {
+            start: start as u32,
+            end: end as u32,
+            left: u32::MAX,
+            right: u32::MAX,
+            bounds: bounds.clone(),
+        });
+        let widest = (0..m)
+            .max_by(|&a, &b| (bounds[m + a] - bounds[a]).total_cmp(&(bounds[m + b] - bounds[b])))
+            .expect("at least one column");
+        if end - start <= LEAF || bounds[m + widest] <= bounds[widest] {
+            return id;
+        }
+        let mid = start + (end - start) / 2;
+        let (data, cols) = (&self.data, self.cols);
+        self.perm[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
+            let (x, y) = (
+                data[a as usize * cols + widest],
+                data[b as usize * cols + widest],
+            );
+            x.total_cmp(&y).then(a.cmp(&b))
+        });
+        let left = self.build(start, mid);
+        let right = self.build(mid, end);
+        let node = &mut self.nodes[id as usize];
+        node.left = left;
+        node.right = right;
+        id
+    }
+
+    /// Squared distance from `q` to the node's box over the tree columns, in column order:
+    /// a lower bound, in floating point too, of every member's distance.
+    fn box_bound(&self, node: &KdNode, q: &[f64]) -> f64 {
+        let m = self.tree_cols;
+        let mut d = 0.0;
+        for (c, &x) in q.iter().enumerate().take(m) {
+            let (lo, hi) = (node.bounds[c], node.bounds[m + c]);
+            let g = if x < lo {
+                lo - x
+            } else if x > hi {
+                x - hi
+            } else {
+                0.0
+            };
+            d += g * g;
+        }
+        d
+    }
+
+    /// The `k` nearest rows of row `i` (itself excluded; `k < rows`), appended to `out`.
+    fn query_into(&self, i: usize, k: usize, out: &mut Vec<u32>) {
+        let q = self.row(i);
+        let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
+        let bound = |best: &Vec<(f64, u32)>| {
+            if best.len() == k {
+                best[k - 1].0
+            } else {
+                f64::INFINITY
+            }
+        };
+        let mut stack: Vec<(f64, u32)> = vec![(0.0, 0)];
+        while let Some((lb, id)) = stack.pop() {
+            // `>`: a member at exactly the k-th distance may still win on its index.
+            if lb > bound(&best) {
+                continue;
+            }
+            let node = &self.nodes[id as usize];
+            if node.left != u32::MAX {
+                let (l, r) = (
+                    &self.nodes[node.left as usize],
+                    &self.nodes[node.right as usize],
+                );
+                let (bl, br) = (self.box_bound(l, q), self.box_bound(r, q));
+                // Nearer child last, so it is searched first.
+                if bl <= br {
+                    stack.push((br, node.right));
+                    stack.push((bl, node.left));
+                } else {
+                    stack.push((bl, node.left));
+                    stack.push((br, node.right));
+                }
+                continue;
+            }
+            for &j in &self.perm[node.start as usize..node.end as usize] {
+                if j as usize == i {
                     continue;
                 }
-                let bound = if best.len() == k {
-                    best[k - 1].0
-                } else {
-                    f64::INFINITY
-                };
-                let row = &data[j * cols..(j + 1) * cols];
+                let b = bound(&best);
+                let row = self.row(j as usize);
                 let mut d = 0.0;
                 let mut pruned = false;
-                for (a, b) in q.iter().zip(row) {
-                    d += (a - b) * (a - b);
-                    // `>` keeps equal distances: a tie with a lower index never displaces.
-                    if d > bound {
+                for (a, c) in q.iter().zip(row) {
+                    d += (a - c) * (a - c);
+                    if d > b {
                         pruned = true;
                         break;
                     }
                 }
-                if pruned || (best.len() == k && d >= bound) {
+                let key = (d, j);
+                let less = |x: &(f64, u32), y: &(f64, u32)| x.0 < y.0 || (x.0 == y.0 && x.1 < y.1);
+                if pruned || (best.len() == k && !less(&key, &best[k - 1])) {
                     continue;
                 }
-                let at = best.partition_point(|&(bd, _)| bd <= d);
-                best.insert(at, (d, j as u32));
+                let at = best.partition_point(|x| less(x, &key));
+                best.insert(at, key);
                 best.truncate(k);
             }
-            best.into_iter().map(|(_, j)| j)
-        })
-        .collect()
+        }
+        out.extend(best.into_iter().map(|(_, j)| j));
+    }
+
+    /// The `k` nearest rows (capped at `rows − 1`) of every row in `range`, nearest first,
+    /// ties by the lower index: `range.len() × k` row-major.
+    pub fn query_rows(&self, range: std::ops::Range<usize>, k: usize) -> Vec<u32> {
+        let k = k.min(self.rows.saturating_sub(1));
+        if k == 0 {
+            return vec![];
+        }
+        if self.cols == 0 {
+            // Every distance is zero: the lowest indices win.
+            return range
+                .flat_map(|i| {
+                    (0..self.rows as u32)
+                        .filter(move |&j| j as usize != i)
+                        .take(k)
+                })
+                .collect();
+        }
+        range
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let mut out = Vec::with_capacity(k);
+                self.query_into(i, k, &mut out);
+                out
+            })
+            .collect()
+    }
 }
 
 /// Column indices sorted by decreasing variance (ties: lower index first).
@@ -315,9 +484,15 @@ impl Lap {
 
 /// The parts of the working set: k-means on the (normalised) diffusion map.
 pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) -> Vec<u32> {
-    let mut data = map.data.clone();
-    segment::normalize(&mut data, map.cols, settings.normalize);
-    segment::kmeans(&data, map.cols, parts, settings.restarts, settings.seed).labels
+    segment::cluster_map(
+        &map.data,
+        map.cols,
+        parts,
+        settings.normalize,
+        settings.restarts,
+        settings.seed,
+    )
+    .labels
 }
 
 /// Reconstruct by parts (module docs) from the working `points` (oriented), their diffusion
@@ -510,6 +685,99 @@ mod tests {
             out.extend(d.iter().take(k).map(|&(_, j)| j));
         }
         out
+    }
+
+    /// The previous implementation: every pair, columns by variance, early exit. The k-d
+    /// tree must agree with it exactly (same summation order, so bit for bit).
+    fn knn_early_exit(map: &DiffusionMap, k: usize) -> Vec<u32> {
+        let n = map.rows;
+        let k = k.min(n.saturating_sub(1));
+        let order = columns_by_variance(map);
+        let data: Vec<f64> = (0..n)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
+            .collect();
+        let cols = map.cols;
+        let mut out = vec![];
+        for i in 0..n {
+            let q = &data[i * cols..(i + 1) * cols];
+            let mut best: Vec<(f64, u32)> = vec![];
+            for j in (0..n).filter(|&j| j != i) {
+                let bound = if best.len() == k {
+                    best[k - 1].0
+                } else {
+                    f64::INFINITY
+                };
+                let row = &data[j * cols..(j + 1) * cols];
+                let d: f64 = q
+                    .iter()
+                    .zip(row)
+                    .fold(0.0, |d, (a, b)| d + (a - b) * (a - b));
+                if best.len() == k && d >= bound {
+                    continue;
+                }
+                let at = best.partition_point(|&(bd, _)| bd <= d);
+                best.insert(at, (d, j as u32));
+                best.truncate(k);
+            }
+            out.extend(best.into_iter().map(|(_, j)| j));
+        }
+        out
+    }
+
+    /// A map like a real one: column c scaled by `decay^c`, clustered around a few
+    /// prototypes (with exact duplicates).
+    fn decaying_map(rng: &mut ChaCha8Rng, rows: usize, cols: usize, decay: f64) -> DiffusionMap {
+        let protos: Vec<Vec<f64>> = (0..6)
+            .map(|_| (0..cols).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let data = (0..rows)
+            .flat_map(|_| {
+                let p = protos[rng.random_range(0..6)].clone();
+                let dup = rng.random_bool(0.2);
+                let noise: Vec<f64> = (0..cols).map(|_| rng.random_range(-0.3..0.3)).collect();
+                (0..cols)
+                    .map(move |c| (p[c] + if dup { 0.0 } else { noise[c] }) * decay.powi(c as i32))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        DiffusionMap {
+            rows,
+            cols,
+            t: 1.0,
+            data,
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn kd_tree_knn_equals_all_pairs_on_decaying_maps(
+            seed in 0u64..1000, rows in 2usize..400, cols in 1usize..40, k in 1usize..30,
+            decay in 0.3f64..1.0,
+        ) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let map = decaying_map(&mut rng, rows, cols, decay);
+            let k = k.min(rows - 1);
+            let got = diffusion_knn(&map, k);
+            prop_assert_eq!(&got, &knn_early_exit(&map, k));
+            prop_assert_eq!(&got, &knn_brute(&map, k));
+        }
+    }
+
+    #[test]
+    fn knn_of_a_row_range_is_that_slice_of_all_rows() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let map = decaying_map(&mut rng, 300, 20, 0.7);
+        let index = DiffusionKnn::new(&map);
+        let all = index.query_rows(0..300, 7);
+        assert_eq!(index.query_rows(40..95, 7), all[40 * 7..95 * 7]);
+        let flat = DiffusionMap {
+            rows: 5,
+            cols: 0,
+            t: 1.0,
+            data: vec![],
+        };
+        assert_eq!(diffusion_knn(&flat, 2), [1, 2, 0, 2, 0, 1, 0, 1, 0, 1]);
     }
 
     proptest! {
