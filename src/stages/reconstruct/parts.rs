@@ -30,8 +30,9 @@ use serde::Serialize;
 use super::apss::{project_with, ApssParams};
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
-use super::refine;
 use super::union::BallUnion;
+use super::{gather_owned, refine_on, split_rows};
+use crate::cluster::{owner, Comm};
 use crate::config::{Normalize, ReconstructConfig};
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
@@ -472,6 +473,70 @@ pub fn diffuse_in_parts(
         .collect())
 }
 
+/// [`diffusion_knn`] with the query rows split over the ranks of `comm` (blocks of
+/// [`super::SPLIT_BLOCK`] rows) and gathered: the same `n × k` on every rank, for any number
+/// of ranks (each row's neighbours are one rank's exact answer).
+pub fn split_knn(comm: &dyn Comm, map: &DiffusionMap, k: usize) -> Vec<u32> {
+    let k = k.min(map.rows.saturating_sub(1));
+    if comm.size() == 1 || k == 0 {
+        return diffusion_knn(map, k);
+    }
+    let index = DiffusionKnn::new(map);
+    // Indices below 2^32 are exact in f64.
+    split_rows(comm, map.rows, k, |range| {
+        index
+            .query_rows(range, k)
+            .into_iter()
+            .map(f64::from)
+            .collect()
+    })
+    .into_iter()
+    .map(|j| j as u32)
+    .collect()
+}
+
+/// [`diffuse_in_parts`] with the parts split over the ranks of `comm` (part `p` diffused by
+/// rank [`owner`]`(p, size)`, all of a rank's parts in one streamed pass per step) and
+/// gathered to every rank. Parts do not interact, so the balls are those of one process bit
+/// for bit.
+///
+/// # Errors
+/// Chunk read errors (every rank must then fail alike: a rank whose chunk read fails returns
+/// before the gather, and the job aborts).
+pub fn split_diffuse_in_parts(
+    comm: &dyn Comm,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+    parts: &[Vec<u32>],
+    t: usize,
+) -> Result<Vec<Vec<Option<(Vec3, f64)>>>> {
+    let size = comm.size();
+    if size == 1 {
+        return diffuse_in_parts(matrix, initial, parts, t);
+    }
+    let mine: Vec<Vec<u32>> = (0..parts.len())
+        .filter(|&p| owner(p, size) == comm.rank())
+        .map(|p| parts[p].clone())
+        .collect();
+    let local: Vec<f64> = diffuse_in_parts(matrix, initial, &mine, t)?
+        .into_iter()
+        .flatten()
+        .flat_map(|b| match b {
+            Some((c, r)) => [1.0, c[0], c[1], c[2], r],
+            None => [0.0; 5],
+        })
+        .collect();
+    let lens: Vec<usize> = parts.iter().map(|m| 5 * m.len()).collect();
+    Ok(gather_owned(comm, &lens, local)
+        .into_iter()
+        .map(|part| {
+            part.chunks_exact(5)
+                .map(|v| (v[0] == 1.0).then(|| ([v[1], v[2], v[3]], v[4])))
+                .collect()
+        })
+        .collect())
+}
+
 /// Seconds since the previous lap.
 struct Lap(std::time::Instant);
 
@@ -496,11 +561,42 @@ pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) 
 }
 
 /// Reconstruct by parts (module docs) from the working `points` (oriented), their diffusion
-/// `map`, the kernel `matrix` and the initial balls.
+/// `map`, the kernel `matrix` and the initial balls, in one process:
+/// [`reconstruct_by_parts_on`] with [`crate::cluster::Local`].
+///
+/// # Errors
+/// As [`reconstruct_by_parts_on`].
+pub fn reconstruct_by_parts(
+    cfg: &ReconstructConfig,
+    settings: &PartSettings,
+    points: &PointSet,
+    map: &DiffusionMap,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+) -> Result<(PartMesh, ReconstructReport)> {
+    reconstruct_by_parts_on(
+        &crate::cluster::Local,
+        cfg,
+        settings,
+        points,
+        map,
+        matrix,
+        initial,
+    )
+}
+
+/// Reconstruct by parts on every rank of `comm` (issue 6): every rank must call it with the
+/// same inputs, and every rank returns the same mesh and report (`step_seconds` aside), equal
+/// byte for byte to the one-process result for any number of ranks. Split over the ranks:
+/// the padding k-NN's query rows ([`split_knn`]), the DUB of the parts
+/// ([`split_diffuse_in_parts`]) and the APSS projections of every refinement round
+/// ([`super::refine_on`]); the k-means, the isosurface and the least-squares steps run on
+/// every rank (deterministic, so identical).
 ///
 /// # Errors
 /// [`Error::Numerical`] when no ball survives; chunk, isosurfacing and least-squares errors.
-pub fn reconstruct_by_parts(
+pub fn reconstruct_by_parts_on(
+    comm: &dyn Comm,
     cfg: &ReconstructConfig,
     settings: &PartSettings,
     points: &PointSet,
@@ -531,11 +627,11 @@ pub fn reconstruct_by_parts(
     prog.inc(1);
     let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let k = cfg.padding.min(n.saturating_sub(1));
-    let knn = diffusion_knn(map, k);
+    let knn = split_knn(comm, map, k);
     let members = pad_parts(&labels, count, &knn, k);
     seconds.padding = clock.lap();
     prog.inc(1);
-    let balls = diffuse_in_parts(matrix, initial, &members, settings.dub_t)?;
+    let balls = split_diffuse_in_parts(comm, matrix, initial, &members, settings.dub_t)?;
     seconds.dub = clock.lap();
     prog.inc(1);
 
@@ -605,7 +701,7 @@ pub fn reconstruct_by_parts(
         weight: cfg.refine_weight,
         ..Default::default()
     };
-    let (mesh, _) = refine(&mesh, &project, cfg.refine_iterations, &params)?;
+    let (mesh, _) = refine_on(comm, &mesh, &project, cfg.refine_iterations, &params)?;
     seconds.refine = clock.lap();
     prog.inc(cfg.refine_iterations as u64);
 
@@ -901,6 +997,159 @@ mod tests {
         let got = diffuse_in_parts(&m, &initial, &[all], 4).unwrap();
         let want = dub::diffuse_balls(&m, &initial, 4).unwrap();
         assert!(close(&got[0], &want));
+    }
+
+    /// An ellipsoid's points and normals, a Gaussian kernel between them, a diffusion-like
+    /// map (decaying polynomial coordinates) and balls just inside the surface.
+    fn ellipsoid_job(
+        n: usize,
+    ) -> (
+        PointSet,
+        DiffusionMap,
+        Vec<Vec<f32>>,
+        Vec<Option<(Vec3, f64)>>,
+    ) {
+        let axes = [1.0, 0.6, 0.4];
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let (mut pos, mut nor) = (vec![], vec![]);
+        for i in 0..n {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let s = (1.0 - z * z).sqrt();
+            let a = golden * i as f64;
+            let u = [s * a.cos(), s * a.sin(), z];
+            let p: Vec3 = std::array::from_fn(|d| axes[d] * u[d]);
+            let g: Vec3 = std::array::from_fn(|d| u[d] / axes[d]);
+            let l = crate::data::point_set::norm(g);
+            pos.push(p);
+            nor.push(g.map(|x| x / l));
+        }
+        let dense: Vec<Vec<f32>> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| {
+                        let d2 = crate::data::point_set::dist2(pos[i], pos[j]);
+                        if i != j && d2 < 0.09 {
+                            (-d2 / 0.02).exp() as f32
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let data = pos
+            .iter()
+            .flat_map(|p| {
+                [
+                    p[0],
+                    0.5 * p[1],
+                    0.25 * p[2],
+                    0.1 * p[0] * p[1],
+                    0.05 * p[2] * p[2],
+                ]
+            })
+            .collect();
+        let map = DiffusionMap {
+            rows: n,
+            cols: 5,
+            t: 1.0,
+            data,
+        };
+        let balls = pos
+            .iter()
+            .zip(&nor)
+            .map(|(p, m)| Some((std::array::from_fn(|d| p[d] - 0.2 * m[d]), 0.2)))
+            .collect();
+        let points = PointSet {
+            positions: pos,
+            normals: Some(nor),
+            origin: [0.0; 3],
+        };
+        (points, map, dense, balls)
+    }
+
+    #[test]
+    fn reconstruction_is_the_same_bytes_on_one_two_and_three_ranks() {
+        let (points, map, dense, balls) = ellipsoid_job(400);
+        let dir = tempfile::tempdir().unwrap();
+        let matrix = from_dense_for_tests(dir.path(), &dense, 50);
+        let cfg = ReconstructConfig {
+            parts: 5,
+            padding: 6,
+            voxel: 0.04,
+            refine_iterations: 2,
+            ..Default::default()
+        };
+        let settings = PartSettings {
+            normalize: Normalize::None,
+            restarts: 2,
+            seed: 3,
+            dub_t: 3,
+        };
+        let key = |(m, r): (PartMesh, ReconstructReport)| {
+            let mut report = serde_json::to_value(&r).unwrap();
+            report.as_object_mut().unwrap().remove("step_seconds");
+            let bits: Vec<[u64; 3]> = m
+                .mesh
+                .vertices
+                .iter()
+                .map(|v| v.map(f64::to_bits))
+                .collect();
+            (bits, m.mesh.faces, m.vertex_part, m.vertex_owner, report)
+        };
+        let one =
+            key(reconstruct_by_parts(&cfg, &settings, &points, &map, &matrix, &balls).unwrap());
+        // Enough vertices and rows that every rank owns blocks.
+        assert!(
+            one.0.len() > 3 * crate::stages::reconstruct::SPLIT_BLOCK,
+            "{}",
+            one.0.len()
+        );
+        assert!(one.4["closed_manifold"].as_bool().unwrap());
+        for size in 1..=3 {
+            let runs = crate::cluster::threads::run_ranks(size, |comm| {
+                key(reconstruct_by_parts_on(
+                    comm.as_ref(),
+                    &cfg,
+                    &settings,
+                    &points,
+                    &map,
+                    &matrix,
+                    &balls,
+                )
+                .unwrap())
+            });
+            for (rank, got) in runs.into_iter().enumerate() {
+                assert!(got == one, "{size} ranks: rank {rank} differs");
+            }
+        }
+    }
+
+    #[test]
+    fn split_knn_and_split_dub_equal_one_process() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = 150;
+        let dense = random_symmetric(&mut rng, n, 0.1);
+        let dir = tempfile::tempdir().unwrap();
+        let m = from_dense_for_tests(dir.path(), &dense, 16);
+        let initial = random_balls(&mut rng, n);
+        let map = decaying_map(&mut rng, n, 9, 0.6);
+        let labels: Vec<u32> = (0..n).map(|_| rng.random_range(0..5)).collect();
+        let knn = diffusion_knn(&map, 4);
+        let parts = pad_parts(&labels, 5, &knn, 4);
+        let want = diffuse_in_parts(&m, &initial, &parts, 3).unwrap();
+        for size in 1..=3 {
+            let runs = crate::cluster::threads::run_ranks(size, |comm| {
+                (
+                    split_knn(comm.as_ref(), &map, 4),
+                    split_diffuse_in_parts(comm.as_ref(), &m, &initial, &parts, 3).unwrap(),
+                )
+            });
+            for (k, b) in runs {
+                assert_eq!(k, knn);
+                assert_eq!(b, want);
+            }
+        }
     }
 
     #[test]
