@@ -441,6 +441,13 @@ mod tests {
     }
 
     #[test]
+    fn min_bytes_counts_the_copy_and_the_per_row_buffers() {
+        let raw = min_bytes(10_000, 60, 24, false);
+        assert!(raw >= 10_000 * (16 + 8 + 8));
+        assert_eq!(min_bytes(10_000, 60, 24, true), raw + 8 * 10_000 * 60);
+    }
+
+    #[test]
     fn cluster_map_is_normalise_then_kmeans() {
         let data = decaying(4, 90, 6, 20);
         for how in [Normalize::None, Normalize::Unit, Normalize::Standardize] {

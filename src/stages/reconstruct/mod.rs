@@ -25,6 +25,67 @@ use crate::data::mesh::Mesh;
 use crate::data::point_set::Vec3;
 use crate::error::Result;
 
+/// Mesh vertices per squared inverse voxel (`reconstruct.voxel`, fraction of the bbox
+/// diagonal) that [`estimate_vertices`] assumes: measured 4.0 on the demo hand at voxel
+/// 0.01, 0.007 and 0.005 (benches/README.md). It is the surface's area over the squared
+/// diagonal times about 2 (an isosurface has about two vertices per cell it crosses per unit
+/// area): a sphere gives about 2, a thin or folded shape more.
+pub const VERTICES_PER_INVERSE_VOXEL2: f64 = 4.0;
+
+/// Expected vertices of the reconstructed mesh at grid spacing `voxel` (a fraction of the
+/// diagonal): `VERTICES_PER_INVERSE_VOXEL2 / voxel²`.
+pub fn estimate_vertices(voxel: f64) -> usize {
+    if !(voxel.is_finite() && voxel > 0.0) {
+        return 0;
+    }
+    (VERTICES_PER_INVERSE_VOXEL2 / (voxel * voxel)).ceil() as usize
+}
+
+/// An honest lower estimate of the bytes the reconstruct stage holds at its peak, besides its
+/// inputs (points, diffusion map, initial balls; the kernel is streamed), for `n` working
+/// points, a diffusion map of `cols` columns, `parts` parts padded with `padding` neighbours,
+/// a mesh of `vertices` vertices (e.g. [`estimate_vertices`]) and `ranks` ranks (each rank
+/// needs this much). `m` is the padded part sizes summed, counted as its minimum `n`
+/// (padding typically adds 15–20 %), `k = min(padding, n − 1)`, `V` = vertices. The peak is
+/// the largest of the steps, each with what lives through it (labels `4·n`, membership lists
+/// `4·m`, diffused balls `40·m`):
+///
+/// - parts: [`crate::stages::segment::min_bytes`]`(n, cols, parts, normalized)`;
+/// - padding k-NN: the reordered map `8·n·cols`, the k-d tree `4·n + (16 + 16·min(cols,
+///   12))·n/8`, the neighbours `4·n·k` (with several ranks `16·n·k` more of gather buffers),
+///   the membership table `parts·n` bytes;
+/// - DUB: the parts' index tables `4·parts·n`, memberships `8·m`, two generations of balls
+///   `80·m` (with several ranks `40·m` more gathered);
+/// - mesh: the union's balls, owners and cell index `48·m`; the isosurface `112·V` (vertex
+///   keys and positions, two faces per vertex); refinement `208·V` (two meshes, the one-rings,
+///   projections, six conjugate-gradient vectors, each vertex's part and owner) and the parts'
+///   APSS point copies and k-d trees `96·m`.
+pub fn min_bytes(
+    n: usize,
+    cols: usize,
+    parts: usize,
+    padding: usize,
+    vertices: usize,
+    ranks: usize,
+    normalized: bool,
+) -> u64 {
+    let (n64, c, p, v) = (n as u64, cols as u64, parts.min(n) as u64, vertices as u64);
+    let k = padding.min(n.saturating_sub(1)) as u64;
+    let m = n64;
+    let split = ranks > 1;
+    let labels = 4 * n64;
+    let clustering = crate::stages::segment::min_bytes(n, cols, parts, normalized);
+    let knn = 8 * n64 * c
+        + 4 * n64
+        + (16 + 16 * c.min(12)) * n64 / 8
+        + 4 * n64 * k
+        + if split { 16 * n64 * k } else { 0 }
+        + p * n64;
+    let dub = 4 * m + 4 * p * n64 + 8 * m + 80 * m + if split { 40 * m } else { 0 };
+    let mesh = 4 * m + 40 * m + 48 * m + 112 * v + 208 * v + 96 * m;
+    labels + clustering.max(knn).max(dub).max(mesh)
+}
+
 /// What [`refine`] did, round by round.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RefineReport {
@@ -148,6 +209,50 @@ mod tests {
     use super::*;
     use crate::data::point_set::norm;
     use crate::spatial::KnnIndex;
+
+    #[test]
+    fn min_bytes_grows_with_every_size_and_covers_its_largest_buffers() {
+        let base = min_bytes(8000, 60, 24, 25, 160_000, 1, false);
+        assert!(min_bytes(16_000, 60, 24, 25, 160_000, 1, false) > base);
+        assert!(min_bytes(8000, 60, 24, 25, 320_000, 1, false) > base);
+        assert!(min_bytes(8000, 60, 24, 25, 160_000, 2, false) >= base);
+        assert!(
+            min_bytes(2_000_000, 60, 48, 25, 0, 1, false)
+                > min_bytes(2_000_000, 60, 24, 25, 0, 1, false)
+        );
+        // At least the refinement's two meshes (24 B a vertex, two 12 B faces a vertex) and
+        // the DUB's part index tables.
+        assert!(base >= 2 * 48 * 160_000);
+        assert!(min_bytes(1_000_000, 60, 24, 25, 0, 1, false) >= 4 * 24 * 1_000_000);
+        assert_eq!(estimate_vertices(0.01), 40_000);
+        assert_eq!(estimate_vertices(0.0), 0);
+    }
+
+    #[test]
+    fn split_rows_and_gather_owned_reassemble_in_order() {
+        for size in 1..=3 {
+            let rows = 5 * SPLIT_BLOCK + 7;
+            let out = crate::cluster::threads::run_ranks(size, |comm| {
+                let flat = split_rows(comm.as_ref(), rows, 2, |r| {
+                    r.flat_map(|i| [i as f64, -(i as f64)]).collect()
+                });
+                let lens = [3, 0, 2, 4];
+                let local: Vec<f64> = (0..4)
+                    .filter(|&i| owner(i, comm.size()) == comm.rank())
+                    .flat_map(|i| vec![i as f64; lens[i]])
+                    .collect();
+                (flat, gather_owned(comm.as_ref(), &lens, local))
+            });
+            let want: Vec<f64> = (0..rows).flat_map(|i| [i as f64, -(i as f64)]).collect();
+            for (flat, items) in out {
+                assert_eq!(flat, want);
+                assert_eq!(
+                    items,
+                    vec![vec![0.0; 3], vec![], vec![2.0; 2], vec![3.0; 4]]
+                );
+            }
+        }
+    }
 
     #[test]
     fn refine_pulls_a_shrunken_ball_union_onto_the_points() {

@@ -629,6 +629,7 @@ pub fn reconstruct_by_parts_on(
     let k = cfg.padding.min(n.saturating_sub(1));
     let knn = split_knn(comm, map, k);
     let members = pad_parts(&labels, count, &knn, k);
+    drop(knn);
     seconds.padding = clock.lap();
     prog.inc(1);
     let balls = split_diffuse_in_parts(comm, matrix, initial, &members, settings.dub_t)?;
