@@ -275,48 +275,20 @@ pub fn part_colour(part: u32) -> [u8; 3] {
     ]
 }
 
+/// The plain reference k-means, shared by the tests of the modules that cluster.
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests_support {
     use super::*;
-
-    fn blobs(seed: u64, per: usize, centres: &[[f64; 2]], spread: f64) -> (Vec<f64>, Vec<u32>) {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut data = vec![];
-        let mut truth = vec![];
-        for (c, ctr) in centres.iter().enumerate() {
-            for _ in 0..per {
-                data.push(ctr[0] + spread * (rng.random::<f64>() - 0.5));
-                data.push(ctr[1] + spread * (rng.random::<f64>() - 0.5));
-                truth.push(c as u32);
-            }
-        }
-        (data, truth)
-    }
-
-    /// Plain reference objective: recompute from labels.
-    fn objective(data: &[f64], cols: usize, labels: &[u32], k: usize) -> f64 {
-        let mut total = 0.0;
-        for c in 0..k as u32 {
-            let members: Vec<usize> = (0..labels.len()).filter(|&i| labels[i] == c).collect();
-            if members.is_empty() {
-                continue;
-            }
-            let mean: Vec<f64> = (0..cols)
-                .map(|j| {
-                    members.iter().map(|&i| data[i * cols + j]).sum::<f64>() / members.len() as f64
-                })
-                .collect();
-            total += members
-                .iter()
-                .map(|&i| d2(&data[i * cols..(i + 1) * cols], &mean))
-                .sum::<f64>();
-        }
-        total
-    }
 
     /// The plain k-means the pruned one must equal: k-means++ and Lloyd with every distance
     /// in full, centres scanned in index order.
-    fn kmeans_plain(data: &[f64], cols: usize, k: usize, restarts: usize, seed: u64) -> Clustering {
+    pub(crate) fn kmeans_plain(
+        data: &[f64],
+        cols: usize,
+        k: usize,
+        restarts: usize,
+        seed: u64,
+    ) -> Clustering {
         let rows = data.len() / cols;
         let k = k.min(rows);
         let row = |i: usize| &data[i * cols..(i + 1) * cols];
@@ -394,6 +366,47 @@ mod tests {
             }
         }
         best.unwrap()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tests_support::kmeans_plain;
+    use super::*;
+
+    fn blobs(seed: u64, per: usize, centres: &[[f64; 2]], spread: f64) -> (Vec<f64>, Vec<u32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut data = vec![];
+        let mut truth = vec![];
+        for (c, ctr) in centres.iter().enumerate() {
+            for _ in 0..per {
+                data.push(ctr[0] + spread * (rng.random::<f64>() - 0.5));
+                data.push(ctr[1] + spread * (rng.random::<f64>() - 0.5));
+                truth.push(c as u32);
+            }
+        }
+        (data, truth)
+    }
+
+    /// Plain reference objective: recompute from labels.
+    fn objective(data: &[f64], cols: usize, labels: &[u32], k: usize) -> f64 {
+        let mut total = 0.0;
+        for c in 0..k as u32 {
+            let members: Vec<usize> = (0..labels.len()).filter(|&i| labels[i] == c).collect();
+            if members.is_empty() {
+                continue;
+            }
+            let mean: Vec<f64> = (0..cols)
+                .map(|j| {
+                    members.iter().map(|&i| data[i * cols + j]).sum::<f64>() / members.len() as f64
+                })
+                .collect();
+            total += members
+                .iter()
+                .map(|&i| d2(&data[i * cols..(i + 1) * cols], &mean))
+                .sum::<f64>();
+        }
+        total
     }
 
     /// Rows like a diffusion map's (column c scaled by 0.7^c), from `distinct` prototypes so

@@ -1153,6 +1153,106 @@ mod tests {
         }
     }
 
+    /// Before/after of the two steps that grow with the working set, on the demo hand's own
+    /// diffusion map (`MS_REC_N` working points, default 8000): the plain k-means and the
+    /// all-pairs k-NN (the previous implementations, kept above as references) against the
+    /// pruned k-means and the k-d tree, with equal results asserted.
+    #[test]
+    #[ignore = "timing run: cargo test --lib time_parts_and_padding -- --ignored --nocapture"]
+    fn time_parts_and_padding_on_the_demo_hand() {
+        let n: usize = std::env::var("MS_REC_N")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(8000);
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        let sets: Vec<String> = vec![
+            format!("job.run_dir=\"{}\"", run.display()),
+            format!("ingest.builtin_points={n}"),
+            format!("sample.size={n}"),
+            "reconstruct.enabled=false".into(),
+        ];
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/demo.toml");
+        let (cfg, source) = crate::config::JobConfig::load(Some(&path), &sets).unwrap();
+        let opts = crate::pipeline::RunOptions {
+            force: false,
+            quiet: true,
+        };
+        crate::pipeline::job::run(&cfg, &source, &opts).unwrap();
+        let map = DiffusionMap::read(&run.join("06-diffusion/map.f64")).unwrap();
+        let time = |f: &mut dyn FnMut()| {
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        };
+        let (parts, restarts, seed) = (24, cfg.segment.restarts, cfg.job.seed);
+        let (mut new, mut old) = (None, None);
+        let t_new =
+            time(&mut || new = Some(segment::kmeans(&map.data, map.cols, parts, restarts, seed)));
+        let t_old = time(&mut || {
+            old = Some(segment::tests_support::kmeans_plain(
+                &map.data, map.cols, parts, restarts, seed,
+            ))
+        });
+        assert_eq!(new, old);
+        let (mut kn, mut ko) = (vec![], vec![]);
+        let k = cfg.reconstruct.padding;
+        let t_knn = time(&mut || kn = diffusion_knn(&map, k));
+        let t_brute = time(&mut || ko = knn_early_exit_parallel(&map, k));
+        assert_eq!(kn, ko);
+        println!(
+            "n {} cols {}: k-means {parts} parts x {restarts} restarts: plain {t_old:.2} s, \
+             pruned {t_new:.2} s; padding k-NN k = {k}: all pairs {t_brute:.2} s, k-d tree \
+             {t_knn:.2} s",
+            map.rows, map.cols
+        );
+    }
+
+    /// The previous implementation verbatim (parallel over rows, early exit): the timing
+    /// reference of [`time_parts_and_padding_on_the_demo_hand`].
+    fn knn_early_exit_parallel(map: &DiffusionMap, k: usize) -> Vec<u32> {
+        let n = map.rows;
+        let order = columns_by_variance(map);
+        let data: Vec<f64> = (0..n)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
+            .collect();
+        let cols = map.cols;
+        (0..n)
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let q = &data[i * cols..(i + 1) * cols];
+                let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
+                for j in 0..n {
+                    if j == i {
+                        continue;
+                    }
+                    let bound = if best.len() == k {
+                        best[k - 1].0
+                    } else {
+                        f64::INFINITY
+                    };
+                    let row = &data[j * cols..(j + 1) * cols];
+                    let mut d = 0.0;
+                    let mut pruned = false;
+                    for (a, b) in q.iter().zip(row) {
+                        d += (a - b) * (a - b);
+                        if d > bound {
+                            pruned = true;
+                            break;
+                        }
+                    }
+                    if pruned || (best.len() == k && d >= bound) {
+                        continue;
+                    }
+                    let at = best.partition_point(|&(bd, _)| bd <= d);
+                    best.insert(at, (d, j as u32));
+                    best.truncate(k);
+                }
+                best.into_iter().map(|(_, j)| j)
+            })
+            .collect()
+    }
+
     #[test]
     fn padding_adds_exactly_the_other_parts_neighbours() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
