@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::cluster::{owner, Comm, Local};
 use crate::config::Normalize;
 
 /// The result of [`kmeans`].
@@ -73,12 +74,29 @@ pub fn cluster_map(
     restarts: usize,
     seed: u64,
 ) -> Clustering {
+    cluster_map_on(&Local, data, cols, parts, normalize, restarts, seed)
+}
+
+/// [`cluster_map`] with the restarts split over the ranks of `comm` ([`kmeans_on`]): the
+/// same clustering on every rank, equal to [`cluster_map`]'s. Every rank must call it.
+///
+/// # Panics
+/// As [`cluster_map`].
+pub fn cluster_map_on(
+    comm: &dyn Comm,
+    data: &[f64],
+    cols: usize,
+    parts: usize,
+    normalize: Normalize,
+    restarts: usize,
+    seed: u64,
+) -> Clustering {
     if normalize == Normalize::None {
-        return kmeans(data, cols, parts, restarts, seed);
+        return kmeans_on(comm, data, cols, parts, restarts, seed);
     }
     let mut copy = data.to_vec();
     self::normalize(&mut copy, cols, normalize);
-    kmeans(&copy, cols, parts, restarts, seed)
+    kmeans_on(comm, &copy, cols, parts, restarts, seed)
 }
 
 /// Minimum bytes [`cluster_map`] needs for `rows × cols` coordinates into `parts` clusters,
@@ -119,19 +137,76 @@ fn d2_within(a: &[f64], b: &[f64], bound: f64) -> f64 {
 /// # Panics
 /// When `k == 0` or `data` is empty.
 pub fn kmeans(data: &[f64], cols: usize, k: usize, restarts: usize, seed: u64) -> Clustering {
+    kmeans_on(&Local, data, cols, k, restarts, seed)
+}
+
+/// [`kmeans`] with the restarts' Lloyd iterations split over the ranks of `comm` (restart `r`
+/// on rank [`owner`]`(r, size)`): every rank draws every restart's k-means++ seeding from the
+/// one seeded stream (cheap, and it keeps the stream identical), runs Lloyd on its own
+/// restarts, the objectives are gathered and the winner's rank broadcasts its labels. Every
+/// rank returns the same clustering, equal to [`kmeans`]'s for any number of ranks. Every
+/// rank must call it.
+///
+/// # Panics
+/// When `k == 0` or `data` is empty.
+pub fn kmeans_on(
+    comm: &dyn Comm,
+    data: &[f64],
+    cols: usize,
+    k: usize,
+    restarts: usize,
+    seed: u64,
+) -> Clustering {
     assert!(k > 0 && cols > 0 && !data.is_empty());
     let rows = data.len() / cols;
     let k = k.min(rows);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut best: Option<Clustering> = None;
-    for _ in 0..restarts.max(1) {
+    let restarts = restarts.max(1);
+    let size = comm.size();
+    if size == 1 {
+        let mut best: Option<Clustering> = None;
+        for _ in 0..restarts {
+            let centres = seed_plus_plus(data, cols, k, &mut rng);
+            let c = lloyd(data, cols, centres);
+            if best.as_ref().is_none_or(|b| c.objective < b.objective) {
+                best = Some(c);
+            }
+        }
+        return best.expect("at least one restart");
+    }
+    let mut mine: Vec<(usize, Clustering)> = Vec::new();
+    for r in 0..restarts {
         let centres = seed_plus_plus(data, cols, k, &mut rng);
-        let c = lloyd(data, cols, centres);
-        if best.as_ref().is_none_or(|b| c.objective < b.objective) {
-            best = Some(c);
+        if owner(r, size) == comm.rank() {
+            mine.push((r, lloyd(data, cols, centres)));
         }
     }
-    best.expect("at least one restart")
+    let local: Vec<f64> = mine
+        .iter()
+        .flat_map(|(_, c)| [c.objective, c.iterations as f64])
+        .collect();
+    let summaries = crate::stages::reconstruct::gather_owned(comm, &vec![2; restarts], local);
+    // The earliest restart of the lowest objective, as the sequential loop picks it.
+    let mut winner = 0;
+    for (r, s) in summaries.iter().enumerate() {
+        if s[0] < summaries[winner][0] {
+            winner = r;
+        }
+    }
+    let root = owner(winner, size);
+    let mut bytes = match mine.iter().find(|(r, _)| *r == winner) {
+        Some((_, c)) => c.labels.iter().flat_map(|l| l.to_le_bytes()).collect(),
+        None => Vec::new(),
+    };
+    comm.broadcast_bytes(root, &mut bytes);
+    Clustering {
+        labels: bytes
+            .chunks_exact(4)
+            .map(|b| u32::from_le_bytes(b.try_into().expect("4 bytes")))
+            .collect(),
+        objective: summaries[winner][0],
+        iterations: summaries[winner][1] as usize,
+    }
 }
 
 /// k-means++ (Arthur & Vassilvitskii 2007): each next centre drawn with probability
@@ -458,6 +533,24 @@ mod tests {
         let raw = min_bytes(10_000, 60, 24, false);
         assert!(raw >= 10_000 * (16 + 8 + 8));
         assert_eq!(min_bytes(10_000, 60, 24, true), raw + 8 * 10_000 * 60);
+    }
+
+    #[test]
+    fn kmeans_split_over_ranks_equals_one_process() {
+        let data = decaying(8, 200, 7, 25);
+        for restarts in [1, 2, 5] {
+            let want = kmeans(&data, 7, 6, restarts, 21);
+            for size in 1..=3 {
+                let runs = crate::cluster::threads::run_ranks(size, |c| {
+                    cluster_map_on(c.as_ref(), &data, 7, 6, Normalize::None, restarts, 21)
+                });
+                for got in runs {
+                    assert_eq!(got.labels, want.labels);
+                    assert_eq!(got.objective.to_bits(), want.objective.to_bits());
+                    assert_eq!(got.iterations, want.iterations);
+                }
+            }
+        }
     }
 
     #[test]

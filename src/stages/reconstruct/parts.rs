@@ -549,7 +549,19 @@ impl Lap {
 
 /// The parts of the working set: k-means on the (normalised) diffusion map.
 pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) -> Vec<u32> {
-    segment::cluster_map(
+    cluster_parts_on(&crate::cluster::Local, map, parts, settings)
+}
+
+/// [`cluster_parts`] with the k-means restarts split over the ranks of `comm`
+/// ([`segment::cluster_map_on`]): the same labels on every rank.
+pub fn cluster_parts_on(
+    comm: &dyn Comm,
+    map: &DiffusionMap,
+    parts: usize,
+    settings: &PartSettings,
+) -> Vec<u32> {
+    segment::cluster_map_on(
+        comm,
         &map.data,
         map.cols,
         parts,
@@ -590,8 +602,8 @@ pub fn reconstruct_by_parts(
 /// byte for byte to the one-process result for any number of ranks. Split over the ranks:
 /// the padding k-NN's query rows ([`split_knn`]), the DUB of the parts
 /// ([`split_diffuse_in_parts`]) and the APSS projections of every refinement round
-/// ([`super::refine_on`]); the k-means, the isosurface and the least-squares steps run on
-/// every rank (deterministic, so identical).
+/// ([`super::refine_on`]) and the k-means restarts ([`cluster_parts_on`]); the isosurface
+/// and the least-squares steps run on every rank (deterministic, so identical).
 ///
 /// # Errors
 /// [`Error::Numerical`] when no ball survives; chunk, isosurfacing and least-squares errors.
@@ -622,7 +634,7 @@ pub fn reconstruct_by_parts_on(
     // Progress in steps: parts, padding, DUB, isosurface, then one per refinement round.
     let prog = crate::pipeline::progress::current();
     prog.set_total(4 + cfg.refine_iterations as u64, "steps");
-    let labels = cluster_parts(map, cfg.parts, settings);
+    let labels = cluster_parts_on(comm, map, cfg.parts, settings);
     seconds.parts = clock.lap();
     prog.inc(1);
     let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
