@@ -30,8 +30,9 @@ use serde::Serialize;
 use super::apss::{project_with, ApssParams};
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
-use super::refine;
 use super::union::BallUnion;
+use super::{gather_owned, refine_on, split_rows};
+use crate::cluster::{owner, Comm};
 use crate::config::{Normalize, ReconstructConfig};
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
@@ -113,60 +114,229 @@ pub struct StepSeconds {
 
 /// The `k` nearest working points of every working point in diffusion space (itself
 /// excluded), nearest first, ties broken by the lower index: `n × k` row-major (`k` is capped
-/// at `n − 1`).
-///
-/// Exact, by brute force over all pairs with an early exit: columns are visited in order of
-/// decreasing variance and a candidate is dropped as soon as its partial squared distance
-/// reaches the current k-th best (partial sums of squares only grow). `O(n²)` in the worst
-/// case; fine for working sets of tens of thousands (k-d trees do not help in the tens to
-/// hundreds of dimensions of a diffusion map).
+/// at `n − 1`). Exact: see [`DiffusionKnn`].
 pub fn diffusion_knn(map: &DiffusionMap, k: usize) -> Vec<u32> {
-    let n = map.rows;
-    let k = k.min(n.saturating_sub(1));
-    if k == 0 {
-        return vec![];
+    DiffusionKnn::new(map).query_rows(0..map.rows, k)
+}
+
+/// Points per k-d tree leaf.
+const LEAF: usize = 16;
+
+/// Leading (highest-variance) columns the k-d tree splits on: the diffusion coordinates are
+/// `λ_k^t ψ_k` and decay fast, so the first few hold nearly all the spread.
+const TREE_COLS: usize = 12;
+
+/// Exact k-nearest-neighbour queries in diffusion space.
+///
+/// Squared distances are summed over the columns in order of decreasing variance (ties:
+/// lower index first), and a candidate is dropped as soon as its partial sum exceeds the
+/// current k-th best (partial sums of non-negative terms only grow, also in floating point).
+/// Candidates come from a k-d tree on the leading [`TREE_COLS`] columns: a node is skipped
+/// when the squared distance from the query to its bounding box over those columns, summed in
+/// the same column order, exceeds the k-th best. That sum is term by term at most the
+/// candidate's own partial sum (rounding is monotone), so it never exceeds any member's
+/// distance: the tail columns are bounded by zero, and the result is exactly the brute force's
+/// (sort all others by (distance, index), keep `k`), distances bit for bit included.
+pub struct DiffusionKnn {
+    rows: usize,
+    cols: usize,
+    /// Row-major copy with the columns in decreasing-variance order.
+    data: Vec<f64>,
+    /// Columns the tree's boxes cover (`min(cols, TREE_COLS)`).
+    tree_cols: usize,
+    nodes: Vec<KdNode>,
+    /// Point indices, each node a contiguous range.
+    perm: Vec<u32>,
+}
+
+struct KdNode {
+    /// Range of `perm`.
+    start: u32,
+    end: u32,
+    /// Children (`u32::MAX`: leaf).
+    left: u32,
+    right: u32,
+    /// Bounding box over the tree columns: `lo`, then `hi`.
+    bounds: Vec<f64>,
+}
+
+impl DiffusionKnn {
+    /// Index the rows of `map`.
+    pub fn new(map: &DiffusionMap) -> DiffusionKnn {
+        let (rows, cols) = (map.rows, map.cols);
+        let order = columns_by_variance(map);
+        // Reordered copy so the early exit reads contiguous memory.
+        let data: Vec<f64> = (0..rows)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * cols + c]))
+            .collect();
+        let mut knn = DiffusionKnn {
+            rows,
+            cols,
+            data,
+            tree_cols: cols.min(TREE_COLS),
+            nodes: Vec::new(),
+            perm: (0..rows as u32).collect(),
+        };
+        if rows > 0 && cols > 0 {
+            knn.build(0, rows);
+        }
+        knn
     }
-    let order = columns_by_variance(map);
-    // Reordered copy so the early exit reads contiguous memory.
-    let data: Vec<f64> = (0..n)
-        .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
-        .collect();
-    let cols = map.cols;
-    (0..n)
-        .into_par_iter()
-        .flat_map_iter(|i| {
-            let q = &data[i * cols..(i + 1) * cols];
-            let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
-            for j in 0..n {
-                if j == i {
+
+    fn row(&self, i: usize) -> &[f64] {
+        &self.data[i * self.cols..(i + 1) * self.cols]
+    }
+
+    /// Build the node over `perm[start..end]`, return its index.
+    fn build(&mut self, start: usize, end: usize) -> u32 {
+        let m = self.tree_cols;
+        let mut bounds = vec![f64::INFINITY; m];
+        bounds.extend(std::iter::repeat_n(f64::NEG_INFINITY, m));
+        for &i in &self.perm[start..end] {
+            let r = &self.data[i as usize * self.cols..];
+            for c in 0..m {
+                bounds[c] = bounds[c].min(r[c]);
+                bounds[m + c] = bounds[m + c].max(r[c]);
+            }
+        }
+        let id = self.nodes.len() as u32;
+        self.nodes.push(KdNode {
+            start: start as u32,
+            end: end as u32,
+            left: u32::MAX,
+            right: u32::MAX,
+            bounds: bounds.clone(),
+        });
+        let widest = (0..m)
+            .max_by(|&a, &b| (bounds[m + a] - bounds[a]).total_cmp(&(bounds[m + b] - bounds[b])))
+            .expect("at least one column");
+        if end - start <= LEAF || bounds[m + widest] <= bounds[widest] {
+            return id;
+        }
+        let mid = start + (end - start) / 2;
+        let (data, cols) = (&self.data, self.cols);
+        self.perm[start..end].select_nth_unstable_by(mid - start, |&a, &b| {
+            let (x, y) = (
+                data[a as usize * cols + widest],
+                data[b as usize * cols + widest],
+            );
+            x.total_cmp(&y).then(a.cmp(&b))
+        });
+        let left = self.build(start, mid);
+        let right = self.build(mid, end);
+        let node = &mut self.nodes[id as usize];
+        node.left = left;
+        node.right = right;
+        id
+    }
+
+    /// Squared distance from `q` to the node's box over the tree columns, in column order:
+    /// a lower bound, in floating point too, of every member's distance.
+    fn box_bound(&self, node: &KdNode, q: &[f64]) -> f64 {
+        let m = self.tree_cols;
+        let mut d = 0.0;
+        for (c, &x) in q.iter().enumerate().take(m) {
+            let (lo, hi) = (node.bounds[c], node.bounds[m + c]);
+            let g = if x < lo {
+                lo - x
+            } else if x > hi {
+                x - hi
+            } else {
+                0.0
+            };
+            d += g * g;
+        }
+        d
+    }
+
+    /// The `k` nearest rows of row `i` (itself excluded; `k < rows`), appended to `out`.
+    fn query_into(&self, i: usize, k: usize, out: &mut Vec<u32>) {
+        let q = self.row(i);
+        let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
+        let bound = |best: &Vec<(f64, u32)>| {
+            if best.len() == k {
+                best[k - 1].0
+            } else {
+                f64::INFINITY
+            }
+        };
+        let mut stack: Vec<(f64, u32)> = vec![(0.0, 0)];
+        while let Some((lb, id)) = stack.pop() {
+            // `>`: a member at exactly the k-th distance may still win on its index.
+            if lb > bound(&best) {
+                continue;
+            }
+            let node = &self.nodes[id as usize];
+            if node.left != u32::MAX {
+                let (l, r) = (
+                    &self.nodes[node.left as usize],
+                    &self.nodes[node.right as usize],
+                );
+                let (bl, br) = (self.box_bound(l, q), self.box_bound(r, q));
+                // Nearer child last, so it is searched first.
+                if bl <= br {
+                    stack.push((br, node.right));
+                    stack.push((bl, node.left));
+                } else {
+                    stack.push((bl, node.left));
+                    stack.push((br, node.right));
+                }
+                continue;
+            }
+            for &j in &self.perm[node.start as usize..node.end as usize] {
+                if j as usize == i {
                     continue;
                 }
-                let bound = if best.len() == k {
-                    best[k - 1].0
-                } else {
-                    f64::INFINITY
-                };
-                let row = &data[j * cols..(j + 1) * cols];
+                let b = bound(&best);
+                let row = self.row(j as usize);
                 let mut d = 0.0;
                 let mut pruned = false;
-                for (a, b) in q.iter().zip(row) {
-                    d += (a - b) * (a - b);
-                    // `>` keeps equal distances: a tie with a lower index never displaces.
-                    if d > bound {
+                for (a, c) in q.iter().zip(row) {
+                    d += (a - c) * (a - c);
+                    if d > b {
                         pruned = true;
                         break;
                     }
                 }
-                if pruned || (best.len() == k && d >= bound) {
+                let key = (d, j);
+                let less = |x: &(f64, u32), y: &(f64, u32)| x.0 < y.0 || (x.0 == y.0 && x.1 < y.1);
+                if pruned || (best.len() == k && !less(&key, &best[k - 1])) {
                     continue;
                 }
-                let at = best.partition_point(|&(bd, _)| bd <= d);
-                best.insert(at, (d, j as u32));
+                let at = best.partition_point(|x| less(x, &key));
+                best.insert(at, key);
                 best.truncate(k);
             }
-            best.into_iter().map(|(_, j)| j)
-        })
-        .collect()
+        }
+        out.extend(best.into_iter().map(|(_, j)| j));
+    }
+
+    /// The `k` nearest rows (capped at `rows − 1`) of every row in `range`, nearest first,
+    /// ties by the lower index: `range.len() × k` row-major.
+    pub fn query_rows(&self, range: std::ops::Range<usize>, k: usize) -> Vec<u32> {
+        let k = k.min(self.rows.saturating_sub(1));
+        if k == 0 {
+            return vec![];
+        }
+        if self.cols == 0 {
+            // Every distance is zero: the lowest indices win.
+            return range
+                .flat_map(|i| {
+                    (0..self.rows as u32)
+                        .filter(move |&j| j as usize != i)
+                        .take(k)
+                })
+                .collect();
+        }
+        range
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let mut out = Vec::with_capacity(k);
+                self.query_into(i, k, &mut out);
+                out
+            })
+            .collect()
+    }
 }
 
 /// Column indices sorted by decreasing variance (ties: lower index first).
@@ -303,6 +473,70 @@ pub fn diffuse_in_parts(
         .collect())
 }
 
+/// [`diffusion_knn`] with the query rows split over the ranks of `comm` (blocks of
+/// [`super::SPLIT_BLOCK`] rows) and gathered: the same `n × k` on every rank, for any number
+/// of ranks (each row's neighbours are one rank's exact answer).
+pub fn split_knn(comm: &dyn Comm, map: &DiffusionMap, k: usize) -> Vec<u32> {
+    let k = k.min(map.rows.saturating_sub(1));
+    if comm.size() == 1 || k == 0 {
+        return diffusion_knn(map, k);
+    }
+    let index = DiffusionKnn::new(map);
+    // Indices below 2^32 are exact in f64.
+    split_rows(comm, map.rows, k, |range| {
+        index
+            .query_rows(range, k)
+            .into_iter()
+            .map(f64::from)
+            .collect()
+    })
+    .into_iter()
+    .map(|j| j as u32)
+    .collect()
+}
+
+/// [`diffuse_in_parts`] with the parts split over the ranks of `comm` (part `p` diffused by
+/// rank [`owner`]`(p, size)`, all of a rank's parts in one streamed pass per step) and
+/// gathered to every rank. Parts do not interact, so the balls are those of one process bit
+/// for bit.
+///
+/// # Errors
+/// Chunk read errors (every rank must then fail alike: a rank whose chunk read fails returns
+/// before the gather, and the job aborts).
+pub fn split_diffuse_in_parts(
+    comm: &dyn Comm,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+    parts: &[Vec<u32>],
+    t: usize,
+) -> Result<Vec<Vec<Option<(Vec3, f64)>>>> {
+    let size = comm.size();
+    if size == 1 {
+        return diffuse_in_parts(matrix, initial, parts, t);
+    }
+    let mine: Vec<Vec<u32>> = (0..parts.len())
+        .filter(|&p| owner(p, size) == comm.rank())
+        .map(|p| parts[p].clone())
+        .collect();
+    let local: Vec<f64> = diffuse_in_parts(matrix, initial, &mine, t)?
+        .into_iter()
+        .flatten()
+        .flat_map(|b| match b {
+            Some((c, r)) => [1.0, c[0], c[1], c[2], r],
+            None => [0.0; 5],
+        })
+        .collect();
+    let lens: Vec<usize> = parts.iter().map(|m| 5 * m.len()).collect();
+    Ok(gather_owned(comm, &lens, local)
+        .into_iter()
+        .map(|part| {
+            part.chunks_exact(5)
+                .map(|v| (v[0] == 1.0).then(|| ([v[1], v[2], v[3]], v[4])))
+                .collect()
+        })
+        .collect())
+}
+
 /// Seconds since the previous lap.
 struct Lap(std::time::Instant);
 
@@ -315,17 +549,66 @@ impl Lap {
 
 /// The parts of the working set: k-means on the (normalised) diffusion map.
 pub fn cluster_parts(map: &DiffusionMap, parts: usize, settings: &PartSettings) -> Vec<u32> {
-    let mut data = map.data.clone();
-    segment::normalize(&mut data, map.cols, settings.normalize);
-    segment::kmeans(&data, map.cols, parts, settings.restarts, settings.seed).labels
+    cluster_parts_on(&crate::cluster::Local, map, parts, settings)
+}
+
+/// [`cluster_parts`] with the k-means restarts split over the ranks of `comm`
+/// ([`segment::cluster_map_on`]): the same labels on every rank.
+pub fn cluster_parts_on(
+    comm: &dyn Comm,
+    map: &DiffusionMap,
+    parts: usize,
+    settings: &PartSettings,
+) -> Vec<u32> {
+    segment::cluster_map_on(
+        comm,
+        &map.data,
+        map.cols,
+        parts,
+        settings.normalize,
+        settings.restarts,
+        settings.seed,
+    )
+    .labels
 }
 
 /// Reconstruct by parts (module docs) from the working `points` (oriented), their diffusion
-/// `map`, the kernel `matrix` and the initial balls.
+/// `map`, the kernel `matrix` and the initial balls, in one process:
+/// [`reconstruct_by_parts_on`] with [`crate::cluster::Local`].
+///
+/// # Errors
+/// As [`reconstruct_by_parts_on`].
+pub fn reconstruct_by_parts(
+    cfg: &ReconstructConfig,
+    settings: &PartSettings,
+    points: &PointSet,
+    map: &DiffusionMap,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+) -> Result<(PartMesh, ReconstructReport)> {
+    reconstruct_by_parts_on(
+        &crate::cluster::Local,
+        cfg,
+        settings,
+        points,
+        map,
+        matrix,
+        initial,
+    )
+}
+
+/// Reconstruct by parts on every rank of `comm` (issue 6): every rank must call it with the
+/// same inputs, and every rank returns the same mesh and report (`step_seconds` aside), equal
+/// byte for byte to the one-process result for any number of ranks. Split over the ranks:
+/// the padding k-NN's query rows ([`split_knn`]), the DUB of the parts
+/// ([`split_diffuse_in_parts`]) and the APSS projections of every refinement round
+/// ([`super::refine_on`]) and the k-means restarts ([`cluster_parts_on`]); the isosurface
+/// and the least-squares steps run on every rank (deterministic, so identical).
 ///
 /// # Errors
 /// [`Error::Numerical`] when no ball survives; chunk, isosurfacing and least-squares errors.
-pub fn reconstruct_by_parts(
+pub fn reconstruct_by_parts_on(
+    comm: &dyn Comm,
     cfg: &ReconstructConfig,
     settings: &PartSettings,
     points: &PointSet,
@@ -351,16 +634,17 @@ pub fn reconstruct_by_parts(
     // Progress in steps: parts, padding, DUB, isosurface, then one per refinement round.
     let prog = crate::pipeline::progress::current();
     prog.set_total(4 + cfg.refine_iterations as u64, "steps");
-    let labels = cluster_parts(map, cfg.parts, settings);
+    let labels = cluster_parts_on(comm, map, cfg.parts, settings);
     seconds.parts = clock.lap();
     prog.inc(1);
     let count = labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
     let k = cfg.padding.min(n.saturating_sub(1));
-    let knn = diffusion_knn(map, k);
+    let knn = split_knn(comm, map, k);
     let members = pad_parts(&labels, count, &knn, k);
+    drop(knn);
     seconds.padding = clock.lap();
     prog.inc(1);
-    let balls = diffuse_in_parts(matrix, initial, &members, settings.dub_t)?;
+    let balls = split_diffuse_in_parts(comm, matrix, initial, &members, settings.dub_t)?;
     seconds.dub = clock.lap();
     prog.inc(1);
 
@@ -430,7 +714,7 @@ pub fn reconstruct_by_parts(
         weight: cfg.refine_weight,
         ..Default::default()
     };
-    let (mesh, _) = refine(&mesh, &project, cfg.refine_iterations, &params)?;
+    let (mesh, _) = refine_on(comm, &mesh, &project, cfg.refine_iterations, &params)?;
     seconds.refine = clock.lap();
     prog.inc(cfg.refine_iterations as u64);
 
@@ -510,6 +794,99 @@ mod tests {
             out.extend(d.iter().take(k).map(|&(_, j)| j));
         }
         out
+    }
+
+    /// The previous implementation: every pair, columns by variance, early exit. The k-d
+    /// tree must agree with it exactly (same summation order, so bit for bit).
+    fn knn_early_exit(map: &DiffusionMap, k: usize) -> Vec<u32> {
+        let n = map.rows;
+        let k = k.min(n.saturating_sub(1));
+        let order = columns_by_variance(map);
+        let data: Vec<f64> = (0..n)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
+            .collect();
+        let cols = map.cols;
+        let mut out = vec![];
+        for i in 0..n {
+            let q = &data[i * cols..(i + 1) * cols];
+            let mut best: Vec<(f64, u32)> = vec![];
+            for j in (0..n).filter(|&j| j != i) {
+                let bound = if best.len() == k {
+                    best[k - 1].0
+                } else {
+                    f64::INFINITY
+                };
+                let row = &data[j * cols..(j + 1) * cols];
+                let d: f64 = q
+                    .iter()
+                    .zip(row)
+                    .fold(0.0, |d, (a, b)| d + (a - b) * (a - b));
+                if best.len() == k && d >= bound {
+                    continue;
+                }
+                let at = best.partition_point(|&(bd, _)| bd <= d);
+                best.insert(at, (d, j as u32));
+                best.truncate(k);
+            }
+            out.extend(best.into_iter().map(|(_, j)| j));
+        }
+        out
+    }
+
+    /// A map like a real one: column c scaled by `decay^c`, clustered around a few
+    /// prototypes (with exact duplicates).
+    fn decaying_map(rng: &mut ChaCha8Rng, rows: usize, cols: usize, decay: f64) -> DiffusionMap {
+        let protos: Vec<Vec<f64>> = (0..6)
+            .map(|_| (0..cols).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect();
+        let data = (0..rows)
+            .flat_map(|_| {
+                let p = protos[rng.random_range(0..6)].clone();
+                let dup = rng.random_bool(0.2);
+                let noise: Vec<f64> = (0..cols).map(|_| rng.random_range(-0.3..0.3)).collect();
+                (0..cols)
+                    .map(move |c| (p[c] + if dup { 0.0 } else { noise[c] }) * decay.powi(c as i32))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        DiffusionMap {
+            rows,
+            cols,
+            t: 1.0,
+            data,
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn kd_tree_knn_equals_all_pairs_on_decaying_maps(
+            seed in 0u64..1000, rows in 2usize..400, cols in 1usize..40, k in 1usize..30,
+            decay in 0.3f64..1.0,
+        ) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let map = decaying_map(&mut rng, rows, cols, decay);
+            let k = k.min(rows - 1);
+            let got = diffusion_knn(&map, k);
+            prop_assert_eq!(&got, &knn_early_exit(&map, k));
+            prop_assert_eq!(&got, &knn_brute(&map, k));
+        }
+    }
+
+    #[test]
+    fn knn_of_a_row_range_is_that_slice_of_all_rows() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let map = decaying_map(&mut rng, 300, 20, 0.7);
+        let index = DiffusionKnn::new(&map);
+        let all = index.query_rows(0..300, 7);
+        assert_eq!(index.query_rows(40..95, 7), all[40 * 7..95 * 7]);
+        let flat = DiffusionMap {
+            rows: 5,
+            cols: 0,
+            t: 1.0,
+            data: vec![],
+        };
+        assert_eq!(diffusion_knn(&flat, 2), [1, 2, 0, 2, 0, 1, 0, 1, 0, 1]);
     }
 
     proptest! {
@@ -633,6 +1010,259 @@ mod tests {
         let got = diffuse_in_parts(&m, &initial, &[all], 4).unwrap();
         let want = dub::diffuse_balls(&m, &initial, 4).unwrap();
         assert!(close(&got[0], &want));
+    }
+
+    /// An ellipsoid's points and normals, a Gaussian kernel between them, a diffusion-like
+    /// map (decaying polynomial coordinates) and balls just inside the surface.
+    fn ellipsoid_job(
+        n: usize,
+    ) -> (
+        PointSet,
+        DiffusionMap,
+        Vec<Vec<f32>>,
+        Vec<Option<(Vec3, f64)>>,
+    ) {
+        let axes = [1.0, 0.6, 0.4];
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let (mut pos, mut nor) = (vec![], vec![]);
+        for i in 0..n {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let s = (1.0 - z * z).sqrt();
+            let a = golden * i as f64;
+            let u = [s * a.cos(), s * a.sin(), z];
+            let p: Vec3 = std::array::from_fn(|d| axes[d] * u[d]);
+            let g: Vec3 = std::array::from_fn(|d| u[d] / axes[d]);
+            let l = crate::data::point_set::norm(g);
+            pos.push(p);
+            nor.push(g.map(|x| x / l));
+        }
+        let dense: Vec<Vec<f32>> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .map(|j| {
+                        let d2 = crate::data::point_set::dist2(pos[i], pos[j]);
+                        if i != j && d2 < 0.09 {
+                            (-d2 / 0.02).exp() as f32
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let data = pos
+            .iter()
+            .flat_map(|p| {
+                [
+                    p[0],
+                    0.5 * p[1],
+                    0.25 * p[2],
+                    0.1 * p[0] * p[1],
+                    0.05 * p[2] * p[2],
+                ]
+            })
+            .collect();
+        let map = DiffusionMap {
+            rows: n,
+            cols: 5,
+            t: 1.0,
+            data,
+        };
+        let balls = pos
+            .iter()
+            .zip(&nor)
+            .map(|(p, m)| Some((std::array::from_fn(|d| p[d] - 0.2 * m[d]), 0.2)))
+            .collect();
+        let points = PointSet {
+            positions: pos,
+            normals: Some(nor),
+            origin: [0.0; 3],
+        };
+        (points, map, dense, balls)
+    }
+
+    #[test]
+    fn reconstruction_is_the_same_bytes_on_one_two_and_three_ranks() {
+        let (points, map, dense, balls) = ellipsoid_job(400);
+        let dir = tempfile::tempdir().unwrap();
+        let matrix = from_dense_for_tests(dir.path(), &dense, 50);
+        let cfg = ReconstructConfig {
+            parts: 5,
+            padding: 6,
+            voxel: 0.04,
+            refine_iterations: 2,
+            ..Default::default()
+        };
+        let settings = PartSettings {
+            normalize: Normalize::None,
+            restarts: 2,
+            seed: 3,
+            dub_t: 3,
+        };
+        let key = |(m, r): (PartMesh, ReconstructReport)| {
+            let mut report = serde_json::to_value(&r).unwrap();
+            report.as_object_mut().unwrap().remove("step_seconds");
+            let bits: Vec<[u64; 3]> = m
+                .mesh
+                .vertices
+                .iter()
+                .map(|v| v.map(f64::to_bits))
+                .collect();
+            (bits, m.mesh.faces, m.vertex_part, m.vertex_owner, report)
+        };
+        let one =
+            key(reconstruct_by_parts(&cfg, &settings, &points, &map, &matrix, &balls).unwrap());
+        // Enough vertices and rows that every rank owns blocks.
+        assert!(
+            one.0.len() > 3 * crate::stages::reconstruct::SPLIT_BLOCK,
+            "{}",
+            one.0.len()
+        );
+        assert!(one.4["closed_manifold"].as_bool().unwrap());
+        for size in 1..=3 {
+            let runs = crate::cluster::threads::run_ranks(size, |comm| {
+                key(reconstruct_by_parts_on(
+                    comm.as_ref(),
+                    &cfg,
+                    &settings,
+                    &points,
+                    &map,
+                    &matrix,
+                    &balls,
+                )
+                .unwrap())
+            });
+            for (rank, got) in runs.into_iter().enumerate() {
+                assert!(got == one, "{size} ranks: rank {rank} differs");
+            }
+        }
+    }
+
+    #[test]
+    fn split_knn_and_split_dub_equal_one_process() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = 150;
+        let dense = random_symmetric(&mut rng, n, 0.1);
+        let dir = tempfile::tempdir().unwrap();
+        let m = from_dense_for_tests(dir.path(), &dense, 16);
+        let initial = random_balls(&mut rng, n);
+        let map = decaying_map(&mut rng, n, 9, 0.6);
+        let labels: Vec<u32> = (0..n).map(|_| rng.random_range(0..5)).collect();
+        let knn = diffusion_knn(&map, 4);
+        let parts = pad_parts(&labels, 5, &knn, 4);
+        let want = diffuse_in_parts(&m, &initial, &parts, 3).unwrap();
+        for size in 1..=3 {
+            let runs = crate::cluster::threads::run_ranks(size, |comm| {
+                (
+                    split_knn(comm.as_ref(), &map, 4),
+                    split_diffuse_in_parts(comm.as_ref(), &m, &initial, &parts, 3).unwrap(),
+                )
+            });
+            for (k, b) in runs {
+                assert_eq!(k, knn);
+                assert_eq!(b, want);
+            }
+        }
+    }
+
+    /// Before/after of the two steps that grow with the working set, on the demo hand's own
+    /// diffusion map (`MS_REC_N` working points, default 8000): the plain k-means and the
+    /// all-pairs k-NN (the previous implementations, kept above as references) against the
+    /// pruned k-means and the k-d tree, with equal results asserted.
+    #[test]
+    #[ignore = "timing run: cargo test --lib time_parts_and_padding -- --ignored --nocapture"]
+    fn time_parts_and_padding_on_the_demo_hand() {
+        let n: usize = std::env::var("MS_REC_N")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(8000);
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        let sets: Vec<String> = vec![
+            format!("job.run_dir=\"{}\"", run.display()),
+            format!("ingest.builtin_points={n}"),
+            format!("sample.size={n}"),
+            "reconstruct.enabled=false".into(),
+        ];
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/demo.toml");
+        let (cfg, source) = crate::config::JobConfig::load(Some(&path), &sets).unwrap();
+        let opts = crate::pipeline::RunOptions {
+            force: false,
+            quiet: true,
+        };
+        crate::pipeline::job::run(&cfg, &source, &opts).unwrap();
+        let map = DiffusionMap::read(&run.join("06-diffusion/map.f64")).unwrap();
+        let time = |f: &mut dyn FnMut()| {
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        };
+        let (parts, restarts, seed) = (24, cfg.segment.restarts, cfg.job.seed);
+        let (mut new, mut old) = (None, None);
+        let t_new =
+            time(&mut || new = Some(segment::kmeans(&map.data, map.cols, parts, restarts, seed)));
+        let t_old = time(&mut || {
+            old = Some(segment::tests_support::kmeans_plain(
+                &map.data, map.cols, parts, restarts, seed,
+            ))
+        });
+        assert_eq!(new, old);
+        let (mut kn, mut ko) = (vec![], vec![]);
+        let k = cfg.reconstruct.padding;
+        let t_knn = time(&mut || kn = diffusion_knn(&map, k));
+        let t_brute = time(&mut || ko = knn_early_exit_parallel(&map, k));
+        assert_eq!(kn, ko);
+        println!(
+            "n {} cols {}: k-means {parts} parts x {restarts} restarts: plain {t_old:.2} s, \
+             pruned {t_new:.2} s; padding k-NN k = {k}: all pairs {t_brute:.2} s, k-d tree \
+             {t_knn:.2} s",
+            map.rows, map.cols
+        );
+    }
+
+    /// The previous implementation verbatim (parallel over rows, early exit): the timing
+    /// reference of [`time_parts_and_padding_on_the_demo_hand`].
+    fn knn_early_exit_parallel(map: &DiffusionMap, k: usize) -> Vec<u32> {
+        let n = map.rows;
+        let order = columns_by_variance(map);
+        let data: Vec<f64> = (0..n)
+            .flat_map(|i| order.iter().map(move |&c| map.data[i * map.cols + c]))
+            .collect();
+        let cols = map.cols;
+        (0..n)
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let q = &data[i * cols..(i + 1) * cols];
+                let mut best: Vec<(f64, u32)> = Vec::with_capacity(k + 1);
+                for j in 0..n {
+                    if j == i {
+                        continue;
+                    }
+                    let bound = if best.len() == k {
+                        best[k - 1].0
+                    } else {
+                        f64::INFINITY
+                    };
+                    let row = &data[j * cols..(j + 1) * cols];
+                    let mut d = 0.0;
+                    let mut pruned = false;
+                    for (a, b) in q.iter().zip(row) {
+                        d += (a - b) * (a - b);
+                        if d > bound {
+                            pruned = true;
+                            break;
+                        }
+                    }
+                    if pruned || (best.len() == k && d >= bound) {
+                        continue;
+                    }
+                    let at = best.partition_point(|&(bd, _)| bd <= d);
+                    best.insert(at, (d, j as u32));
+                    best.truncate(k);
+                }
+                best.into_iter().map(|(_, j)| j)
+            })
+            .collect()
     }
 
     #[test]
