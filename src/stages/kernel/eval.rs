@@ -35,6 +35,9 @@ use crate::error::{Error, Result};
 /// force decides it.
 const EXIT_MARGIN: f64 = 1e-9;
 
+/// `PARALLEL_EPS²`: the sign test's threshold, squared, for the tangent-plane skip.
+const PRUNE_EPS2: f64 = super::ball::PARALLEL_EPS * super::ball::PARALLEL_EPS;
+
 /// Which pairs the engine evaluates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PairSelection {
@@ -612,42 +615,128 @@ impl<'a> KernelEngine<'a> {
         }
     }
 
-    /// Evaluate row `i` against `partners` (ascending, all > i).
-    fn eval_row(&self, i: u32, partners: impl Iterator<Item = u32>) -> RowOut {
-        let mut out = RowOut::default();
-        let mut witness = Witnesses::default();
-        for j in partners {
-            let o = self.eval_pair(i, j, &mut witness, &mut out.stats);
-            out.stats.count(&o);
-            if let PairOutcome::Kept { ball, phi, .. } = o {
-                out.cols.push(j);
-                out.vals.push(phi);
-                if ball.r <= self.params.dub_max_radius {
-                    let t = self.scale.term(phi, ball.c, ball.r);
-                    out.dub += t;
-                    out.partners.push((j, t));
-                }
+    /// Evaluate one partner `j` of row `i` into the row's results.
+    #[inline]
+    fn visit(&self, i: u32, j: u32, witness: &mut Witnesses, out: &mut RowOut) {
+        let o = self.eval_pair(i, j, witness, &mut out.stats);
+        out.stats.count(&o);
+        if let PairOutcome::Kept { ball, phi, .. } = o {
+            out.cols.push(j);
+            out.vals.push(phi);
+            if ball.r <= self.params.dub_max_radius {
+                let t = self.scale.term(phi, ball.c, ball.r);
+                out.dub += t;
+                out.partners.push((j, t));
             }
+        }
+    }
+
+    /// Put a row's entries, found in tree order, into ascending column order. The DUB terms
+    /// are exact fixed-point sums, so their order does not matter.
+    fn finish_row(mut out: RowOut) -> RowOut {
+        if !out.cols.is_sorted() {
+            let mut e: Vec<(u32, f64)> = out
+                .cols
+                .iter()
+                .copied()
+                .zip(out.vals.iter().copied())
+                .collect();
+            e.sort_unstable_by_key(|x| x.0);
+            out.cols = e.iter().map(|x| x.0).collect();
+            out.vals = e.iter().map(|x| x.1).collect();
         }
         out
     }
 
-    /// The partners `j > i` of row `i` in scale mode, ascending.
-    fn local_partners(&self, i: u32, radii: &[f64], factor: f64) -> Vec<u32> {
+    /// Row `i` of the exact kernel: every partner `j > i`, visited in tree order so that
+    /// consecutive partners are neighbours in space and the witness cache keeps working
+    /// whatever the input order (an FPS working set is as incoherent as an order gets).
+    ///
+    /// Two exact skips: a node whose points all have indices `≤ i` belongs to earlier rows,
+    /// and a node lying wholly on the outer side of `p_i`'s tangent plane (every partner has
+    /// `n_i·(p_j − p_i) > 0` by a margin far above rounding) holds only pairs that
+    /// [`candidate_ball`] would reject as exterior — they are counted as such, unvisited.
+    fn eval_row_all(&self, i: u32) -> RowOut {
+        let mut out = RowOut::default();
+        let mut witness = Witnesses::default();
+        let tree = &self.tree;
+        let (nodes, pos, index) = (tree.nodes(), tree.pos(), tree.index());
+        if nodes.is_empty() {
+            return out;
+        }
+        let (p, nrm) = (
+            self.input.points[i as usize],
+            self.input.normals[i as usize],
+        );
+        let mut stack = [0u32; super::tree::STACK];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let node = &nodes[stack[top] as usize];
+            if node.max_index <= i {
+                continue;
+            }
+            if self.outside_tangent_plane(p, nrm, node) {
+                let skipped = index[node.start as usize..node.end as usize]
+                    .iter()
+                    .filter(|&&j| j > i)
+                    .count() as u64;
+                out.stats.evaluated += skipped;
+                out.stats.exterior += skipped;
+                continue;
+            }
+            if node.is_leaf() {
+                for t in node.start as usize..node.end as usize {
+                    let j = index[t];
+                    if j > i {
+                        debug_assert_eq!(pos[t], self.input.points[j as usize]);
+                        self.visit(i, j, &mut witness, &mut out);
+                    }
+                }
+            } else {
+                let (near, far) = if p[node.axis as usize] < node.split {
+                    (node.left, node.right)
+                } else {
+                    (node.right, node.left)
+                };
+                stack[top] = far;
+                stack[top + 1] = near;
+                top += 2;
+            }
+        }
+        Self::finish_row(out)
+    }
+
+    /// True when every point `q` of `node` has `n·(q − p) ≥ 2·10⁻⁹·|q − p|`: each pair with
+    /// `p` is exterior by the sign test of [`candidate_ball`] (`PARALLEL_EPS` = 10⁻⁹). The
+    /// box bounds `n·(q − p)` from below and `|q − p|` from above; the margin of one more
+    /// `10⁻⁹·|q − p|` dwarfs the rounding of either side (~10⁻¹⁶ relative).
+    #[inline]
+    fn outside_tangent_plane(&self, p: Vec3, n: Vec3, node: &super::tree::Node) -> bool {
+        let mut min_a = 0.0;
+        for k in 0..3 {
+            let edge = if n[k] > 0.0 { node.lo[k] } else { node.hi[k] };
+            min_a += n[k] * (edge - p[k]);
+        }
+        min_a > 0.0 && min_a * min_a > 4.0 * PRUNE_EPS2 * node.max_dist2(p)
+    }
+
+    /// Row `i` in scale mode: the partners `j > i` within its reach, in tree order.
+    fn eval_row_local(&self, i: u32, radii: &[f64], factor: f64) -> RowOut {
+        let mut out = RowOut::default();
+        let mut witness = Witnesses::default();
         let ri = radii[i as usize];
         let reach = 2.0 * factor * ri;
-        let mut js = Vec::new();
         self.tree
             .for_each_within(self.input.points[i as usize], reach * reach, |j, d2| {
                 if j > i {
                     let lim = 2.0 * factor * ri.min(radii[j as usize]);
                     if d2 <= lim * lim {
-                        js.push(j);
+                        self.visit(i, j, &mut witness, &mut out);
                     }
                 }
             });
-        js.sort_unstable();
-        js
+        Self::finish_row(out)
     }
 
     /// Evaluate the pairs `(i, j)`, `j > i`, of every row `i` in `rows` (all pairs, or in
@@ -666,15 +755,12 @@ impl<'a> KernelEngine<'a> {
             (PairSelection::Local { factor, .. }, Some(radii)) => rows
                 .clone()
                 .into_par_iter()
-                .map(|i| {
-                    let js = self.local_partners(i, radii, factor);
-                    self.eval_row(i, js.into_iter())
-                })
+                .map(|i| self.eval_row_local(i, radii, factor))
                 .collect(),
             _ => rows
                 .clone()
                 .into_par_iter()
-                .map(|i| self.eval_row(i, i + 1..n))
+                .map(|i| self.eval_row_all(i))
                 .collect(),
         };
         assemble(rows.start, out, self.scale)

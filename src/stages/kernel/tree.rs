@@ -120,6 +120,8 @@ pub struct Node {
     pub axis: u32,
     /// Split coordinate.
     pub split: f64,
+    /// Largest original index among the node's points (lets a row skip nodes of earlier rows).
+    pub max_index: u32,
 }
 
 impl Default for Node {
@@ -133,6 +135,7 @@ impl Default for Node {
             right: NO_NODE,
             axis: 0,
             split: 0.0,
+            max_index: 0,
         }
     }
 }
@@ -245,6 +248,7 @@ fn build_rec(
         hi,
         start,
         end: start + m as u32,
+        max_index: idx.iter().copied().max().unwrap_or(0),
         ..Node::default()
     };
     moments[0] = Moments::of(idx.iter().map(|&i| &points[i as usize]), centre);
@@ -339,6 +343,16 @@ impl KdTree {
     pub fn node_points(&self, k: u32) -> &[u32] {
         let n = &self.nodes[k as usize];
         &self.index[n.start as usize..n.end as usize]
+    }
+
+    /// Positions in tree order (node `k` holds `pos()[start..end]`).
+    pub fn pos(&self) -> &[Vec3] {
+        &self.pos
+    }
+
+    /// Original indices in tree order.
+    pub fn index(&self) -> &[u32] {
+        &self.index
     }
 
     /// Position of original point `i` in the tree order.
@@ -548,6 +562,7 @@ mod tests {
             let idx = t.node_points(k as u32);
             let (lo, hi) = bbox(&pts, idx);
             assert_eq!((lo, hi), (node.lo, node.hi));
+            assert_eq!(Some(&node.max_index), idx.iter().max());
             if node.is_leaf() {
                 assert!(idx.len() <= LEAF_SIZE && idx.len() >= LEAF_SIZE / 2);
             } else {
