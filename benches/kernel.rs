@@ -218,6 +218,119 @@ fn bench_mass() {
     }
 }
 
+/// Partner bounds compared on one cloud: for every pair (i < j) that the candidate step does
+/// not reject, which bounds admit it, and how much of the exact kernel's mass they keep.
+fn bound_row(label: &str, ps: &PointSet) {
+    use medial_stream::data::point_set::{dot, sub};
+    use medial_stream::stages::kernel::{candidate_ball, BallOutcome};
+    let n = ps.len();
+    let diag = common::diagonal(&ps.positions);
+    let nrm = ps.normals.as_deref().unwrap();
+    let pts = &ps.positions;
+    let exact = {
+        let input = KernelInput {
+            points: pts,
+            normals: nrm,
+        };
+        let e = KernelEngine::new(input, params(ps, &KernelConfig::default())).unwrap();
+        e.evaluate_upper_block(0..n as u32).triplets()
+    };
+    let radii = {
+        let input = KernelInput {
+            points: pts,
+            normals: nrm,
+        };
+        let e = KernelEngine::new(input, params(ps, &local_config(1.0))).unwrap();
+        e.local_radii().unwrap().to_vec()
+    };
+    let total: f64 = exact.iter().map(|t| t.2).sum();
+    let factors = [1.0, 1.25, 1.5];
+    // (L/diag, least n_i·n_j) of the huge-ball slab.
+    let huge = [(0.5, 0.0), (0.5, 0.8), (0.5, 0.9), (0.5, 0.95), (0.25, 0.9)];
+    // Bound k: local factor f, optionally OR the huge-ball slab of L·diag.
+    let mut names = vec![];
+    for f in factors {
+        names.push(format!("L{f}"));
+        for h in huge {
+            names.push(format!("L{f}+H{}/{}", h.0, h.1));
+        }
+    }
+    for h in huge {
+        names.push(format!("H{}/{}", h.0, h.1));
+    }
+    let admits = |i: usize, j: usize| -> Vec<bool> {
+        let d = sub(pts[j], pts[i]);
+        let d2 = dot(d, d);
+        let (ai, aj) = (dot(nrm[i], d).abs(), dot(nrm[j], d).abs());
+        let mut v = vec![];
+        let h_of = |(h, c): (f64, f64)| {
+            let lim = d2 / (2.0 * h * diag);
+            ai < lim && aj < lim && dot(nrm[i], nrm[j]) >= c
+        };
+        for f in factors {
+            let lim = 2.0 * f * radii[i].min(radii[j]);
+            let l = d2 <= lim * lim;
+            v.push(l);
+            for h in huge {
+                v.push(l || h_of(h));
+            }
+        }
+        for h in huge {
+            v.push(h_of(h));
+        }
+        v
+    };
+    let mut mass = vec![0.0; names.len()];
+    for &(i, j, phi) in &exact {
+        for (k, a) in admits(i as usize, j as usize).into_iter().enumerate() {
+            if a {
+                mass[k] += phi;
+            }
+        }
+    }
+    let mut cost = vec![0u64; names.len()];
+    let mut balls = 0u64;
+    for i in 0..n {
+        for j in i + 1..n {
+            if !matches!(
+                candidate_ball(pts[i], nrm[i], pts[j], nrm[j]),
+                BallOutcome::Ball(_)
+            ) {
+                continue;
+            }
+            balls += 1;
+            for (k, a) in admits(i, j).into_iter().enumerate() {
+                cost[k] += a as u64;
+            }
+        }
+    }
+    let cells: Vec<String> = names
+        .iter()
+        .enumerate()
+        .map(|(k, nm)| {
+            format!(
+                "{nm} {:.2}% mass, {:.1}% balls",
+                100.0 * mass[k] / total,
+                100.0 * cost[k] as f64 / balls as f64
+            )
+        })
+        .collect();
+    println!("bound: {label} n={n} balls {balls} | {}", cells.join(" | "));
+}
+
+fn bench_bound() {
+    let n: usize = list("MS_MASS_N", "3000")[0];
+    for name in medial_stream::demo::NAMES {
+        bound_row(&format!("demo {name}"), &common::demo(name, n, 1));
+    }
+    if let Some(dir) = common::data_dir() {
+        for f in ["hand_scan2v_noisy.ply", "camel_10k.ply", "plane_10k.ply"] {
+            let ps = common::load(&dir.join(f));
+            bound_row(f, &common::fps_subset(&ps, n));
+        }
+    }
+}
+
 fn main() {
     common::print_machine("kernel");
     let args = common::args();
@@ -234,5 +347,8 @@ fn main() {
     }
     if want("mass") {
         bench_mass();
+    }
+    if args.iter().any(|a| a == "bound") {
+        bench_bound();
     }
 }

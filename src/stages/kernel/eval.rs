@@ -367,6 +367,21 @@ impl UpperBlock {
     }
 }
 
+/// True when every point `q` of `node` has `|n·(q − p)| ≥ |q − p|²/(2L)`, with margin: no
+/// pair with `p` is a huge-ball pair of [`local::PartnerRule`].
+#[inline]
+fn outside_slab(p: Vec3, n: Vec3, node: &super::tree::Node, huge: f64) -> bool {
+    let (mut lo, mut hi) = (0.0, 0.0);
+    for k in 0..3 {
+        let (a, b) = (n[k] * (node.lo[k] - p[k]), n[k] * (node.hi[k] - p[k]));
+        lo += a.min(b);
+        hi += a.max(b);
+    }
+    let max_d2 = node.max_dist2(p);
+    let slab = max_d2 / (2.0 * huge) * (1.0 + 1e-9) + 1e-12 * max_d2.sqrt();
+    lo > slab || hi < -slab
+}
+
 /// One row's results.
 #[derive(Default)]
 pub(crate) struct RowOut {
@@ -721,21 +736,58 @@ impl<'a> KernelEngine<'a> {
         min_a > 0.0 && min_a * min_a > 4.0 * PRUNE_EPS2 * node.max_dist2(p)
     }
 
-    /// Row `i` in scale mode: the partners `j > i` within its reach, in tree order.
-    fn eval_row_local(&self, i: u32, radii: &[f64], factor: f64) -> RowOut {
+    /// Row `i` in scale mode: the partners `j > i` that [`local::PartnerRule`] admits, in
+    /// tree order. A node is skipped when it holds only earlier rows, lies wholly outside
+    /// `p_i`'s tangent plane (exterior pairs), or is both beyond the near reach and wholly
+    /// outside the huge-ball slab `|n_i·d| < |d|²/(2L)` (bounded over its box, with a margin
+    /// so that rounding never skips a pair the per-pair test admits).
+    fn eval_row_local(&self, i: u32, radii: &[f64], rule: &local::PartnerRule) -> RowOut {
         let mut out = RowOut::default();
         let mut witness = Witnesses::default();
-        let ri = radii[i as usize];
-        let reach = 2.0 * factor * ri;
-        self.tree
-            .for_each_within(self.input.points[i as usize], reach * reach, |j, d2| {
-                if j > i {
-                    let lim = 2.0 * factor * ri.min(radii[j as usize]);
-                    if d2 <= lim * lim {
+        let tree = &self.tree;
+        let (nodes, pos, index) = (tree.nodes(), tree.pos(), tree.index());
+        if nodes.is_empty() {
+            return out;
+        }
+        let iu = i as usize;
+        let (p, nrm, ri) = (self.input.points[iu], self.input.normals[iu], radii[iu]);
+        let reach = 2.0 * rule.factor * ri;
+        let reach2 = reach * reach;
+        let mut stack = [0u32; super::tree::STACK];
+        let mut top = 1;
+        while top > 0 {
+            top -= 1;
+            let node = &nodes[stack[top] as usize];
+            if node.max_index <= i || self.outside_tangent_plane(p, nrm, node) {
+                continue;
+            }
+            if node.min_dist2(p) > reach2 && outside_slab(p, nrm, node, rule.huge) {
+                continue;
+            }
+            if node.is_leaf() {
+                for t in node.start as usize..node.end as usize {
+                    let j = index[t];
+                    if j <= i {
+                        continue;
+                    }
+                    let q = pos[t];
+                    let nj = self.input.normals[j as usize];
+                    let d2 = crate::data::point_set::dist2(p, q);
+                    if rule.near(d2, ri, radii[j as usize]) || rule.huge_ball(p, nrm, q, nj) {
                         self.visit(i, j, &mut witness, &mut out);
                     }
                 }
-            });
+            } else {
+                let (near, far) = if p[node.axis as usize] < node.split {
+                    (node.left, node.right)
+                } else {
+                    (node.right, node.left)
+                };
+                stack[top] = far;
+                stack[top + 1] = near;
+                top += 2;
+            }
+        }
         Self::finish_row(out)
     }
 
@@ -752,11 +804,13 @@ impl<'a> KernelEngine<'a> {
             "rows {rows:?} outside 0..{n}"
         );
         let out: Vec<RowOut> = match (self.params.pairs, &self.local) {
-            (PairSelection::Local { factor, .. }, Some(radii)) => rows
-                .clone()
-                .into_par_iter()
-                .map(|i| self.eval_row_local(i, radii, factor))
-                .collect(),
+            (PairSelection::Local { factor, max_ball }, Some(radii)) => {
+                let rule = local::PartnerRule::new(factor, max_ball);
+                rows.clone()
+                    .into_par_iter()
+                    .map(|i| self.eval_row_local(i, radii, &rule))
+                    .collect()
+            }
             _ => rows
                 .clone()
                 .into_par_iter()

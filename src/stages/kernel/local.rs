@@ -12,7 +12,66 @@
 use rayon::prelude::*;
 
 use super::tree::KdTree;
-use crate::data::point_set::{scale, sub, Vec3};
+use crate::data::point_set::{dot, scale, sub, Vec3};
+
+/// The huge-ball slab: pairs whose candidate ball may be larger than this fraction of the
+/// largest soft ball (the bbox diagonal) are evaluated too, when their normals agree.
+pub const HUGE_BALL: f64 = 0.5;
+
+/// Least `n_i·n_j` of a huge-ball pair (see [`PartnerRule`]).
+pub const HUGE_COS: f64 = 0.95;
+
+/// Which pairs scale mode evaluates: `(i, j)` when it is *near*,
+/// `|p_i − p_j| ≤ 2·factor·min(R_i, R_j)`, or a *huge-ball* pair: both
+/// `|n_i·d|, |n_j·d| < |d|²/(2L)` (`d = p_j − p_i`) and `n_i·n_j ≥ cos`.
+///
+/// Why the second kind. The candidate ball's radius is at most that of the normal-line
+/// intersections it chooses between, `|d|²/(2|n·d|)`, so a ball larger than `L` needs both
+/// conditions on `n·d`; its tangency `τ ≥ |n_i − n_j| − |d|/r` is small only when the normals
+/// agree. Such balls are nearly half-spaces: a point at depth `δ` adds only `≈ 4δ/r` to γ
+/// (DESIGN §2a), so the literal kernel keeps them although no local radius reaches that far.
+/// On the demo hands they carry 2–3% of the mass at n = 3000.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PartnerRule {
+    /// `kernel.local_factor`.
+    pub factor: f64,
+    /// The huge-ball radius `L` (absolute).
+    pub huge: f64,
+    /// Least `n_i·n_j` of a huge-ball pair.
+    pub cos: f64,
+}
+
+impl PartnerRule {
+    /// The rule for `factor` and a largest soft ball `max_ball`.
+    pub fn new(factor: f64, max_ball: f64) -> PartnerRule {
+        PartnerRule {
+            factor,
+            huge: HUGE_BALL * max_ball,
+            cos: HUGE_COS,
+        }
+    }
+
+    /// True when the near bound admits the pair (`d2 = |p_i − p_j|²`).
+    #[inline]
+    pub fn near(&self, d2: f64, ri: f64, rj: f64) -> bool {
+        let lim = 2.0 * self.factor * ri.min(rj);
+        d2 <= lim * lim
+    }
+
+    /// True when the huge-ball bound admits the pair. Symmetric in `i` and `j`.
+    #[inline]
+    pub fn huge_ball(&self, pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> bool {
+        let d = sub(pj, pi);
+        let slab = dot(d, d) / (2.0 * self.huge);
+        dot(ni, d).abs() < slab && dot(nj, d).abs() < slab && dot(ni, nj) >= self.cos
+    }
+
+    /// True when scale mode evaluates the pair.
+    pub fn admits(&self, pi: Vec3, ni: Vec3, ri: f64, pj: Vec3, nj: Vec3, rj: f64) -> bool {
+        let d = sub(pj, pi);
+        self.near(dot(d, d), ri, rj) || self.huge_ball(pi, ni, pj, nj)
+    }
+}
 
 /// The emptiness a soft ball may have.
 pub const SOFT_GAMMA: f64 = 1.0;

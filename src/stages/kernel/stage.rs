@@ -99,6 +99,18 @@ pub struct KernelReport {
     /// MPI ranks that evaluated the blocks (1 outside MPI).
     #[serde(default)]
     pub ranks: usize,
+    /// `"all"` (exact) or `"local"` (scale mode: only the pairs within the partner radii).
+    #[serde(default)]
+    pub pair_mode: String,
+    /// `Σφ` over every stored entry of the full symmetric kernel (the f32 values of the
+    /// chunks). In scale mode this is the mass kept; the exact kernel's mass is not known at
+    /// run time (benches/README.md compares the two).
+    #[serde(default)]
+    pub mass: f64,
+    /// Peak resident memory of the process when the stage ended (`VmHWM`, bytes; `None`
+    /// without /proc).
+    #[serde(default)]
+    pub peak_rss_bytes: Option<u64>,
 }
 
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
@@ -320,6 +332,7 @@ fn compute(
         block_rows,
         chunks: blocks.len(),
         ranks: ctx.comm().size(),
+        pair_mode: format!("{:?}", cfg.kernel.pairs).to_lowercase(),
         ..Default::default()
     };
 
@@ -476,7 +489,8 @@ fn compute(
         .map(|c| crate::data::chunk::read_chunk_header(c).map(|h| h.nnz))
         .sum::<Result<u64>>()?;
     report.density = report.nnz as f64 / (n as f64 * n as f64);
-    report.isolated_rows = count_isolated(&chunks)?;
+    (report.isolated_rows, report.mass) = isolated_and_mass(&chunks)?;
+    report.peak_rss_bytes = crate::pipeline::peak_rss_bytes();
     // The upper chunks and side files are removed by the runner once the stage is committed.
     files.splice(0..0, chunks.iter().cloned());
     Ok(Some(Computed {
@@ -570,14 +584,22 @@ fn to_row_block(blk: &UpperBlock, n: usize) -> RowBlock {
 
 /// Rows without any entry, over full-row chunks.
 pub fn count_isolated(chunks: &[PathBuf]) -> Result<usize> {
+    Ok(isolated_and_mass(chunks)?.0)
+}
+
+/// Rows without any entry and `Σφ` over all entries (summed in chunk order), over full-row
+/// chunks.
+fn isolated_and_mass(chunks: &[PathBuf]) -> Result<(usize, f64)> {
     let mut isolated = 0;
+    let mut mass = 0.0;
     for c in chunks {
         let (_, blk) = read_chunk(c)?;
         isolated += (0..blk.rows())
             .filter(|&r| blk.row_ptr[r] == blk.row_ptr[r + 1])
             .count();
+        mass += blk.vals.iter().map(|&v| v as f64).sum::<f64>();
     }
-    Ok(isolated)
+    Ok((isolated, mass))
 }
 
 fn write_dub_csv(path: &Path, balls: &[Option<(Vec3, f64)>], origin: Vec3) -> Result<()> {

@@ -530,14 +530,15 @@ fn local_mode_evaluates_exactly_the_partner_pairs() {
     let e = engine(&cloud, params);
     let radii = e.local_radii().unwrap().to_vec();
     let block = e.evaluate_upper_block(0..300);
-    let f = cfg.local_factor;
+    let rule = local::PartnerRule::new(cfg.local_factor, diag);
     let full = brute_force_kernel(&cloud.0, &cloud.1, &params);
+    let (p, q) = (&cloud.0, &cloud.1);
     let want: Vec<(u32, u32, f64)> = full
         .iter()
         .copied()
         .filter(|&(i, j, _)| {
-            let lim = 2.0 * f * radii[i as usize].min(radii[j as usize]);
-            dist2(cloud.0[i as usize], cloud.0[j as usize]) <= lim * lim
+            let (i, j) = (i as usize, j as usize);
+            rule.admits(p[i], q[i], radii[i], p[j], q[j], radii[j])
         })
         .collect();
     assert_same_kernel(&block.triplets(), &want, 1e-9, "local");
@@ -552,6 +553,85 @@ fn local_mode_evaluates_exactly_the_partner_pairs() {
     let kept: f64 = want.iter().map(|t| t.2).sum();
     let total: f64 = full.iter().map(|t| t.2).sum();
     assert!(kept > 0.9 * total, "{kept} of {total}");
+}
+
+/// Scale mode against the exact kernel on a flat, a curved and a random cloud: exactly the
+/// pairs the partner rule admits, whichever kind (near or huge-ball) admits them.
+#[test]
+fn local_mode_pattern_on_varied_clouds() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let plate: Cloud = (0..200)
+        .map(|k| {
+            let z = if k % 2 == 0 { 0.0 } else { 0.08 };
+            let n = if k % 2 == 0 {
+                [0.0, 0.0, -1.0]
+            } else {
+                [0.0, 0.0, 1.0]
+            };
+            let tilt = rng.random_range(-0.05..0.05);
+            (
+                [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), z],
+                unit(add(n, [tilt, 0.0, 0.0])),
+            )
+        })
+        .unzip();
+    let mut clouds = vec![
+        plate,
+        ellipsoid(250, [1.0, 0.5, 0.3], &mut rng),
+        random_cloud(150, &mut rng),
+    ];
+    clouds.push(torus(250, 1.0, 0.3, &mut rng));
+    for (k, cloud) in clouds.iter().enumerate() {
+        let diag = diagonal(&cloud.0);
+        let cfg = KernelConfig {
+            pairs: crate::config::PairMode::Local,
+            ..KernelConfig::default()
+        };
+        let params = KernelParams::from_config(&cfg, diag).unwrap();
+        let e = engine(cloud, params);
+        let radii = e.local_radii().unwrap().to_vec();
+        let rule = local::PartnerRule::new(cfg.local_factor, diag);
+        let (p, q) = (&cloud.0, &cloud.1);
+        let want: Vec<(u32, u32, f64)> = brute_force_kernel(p, q, &params)
+            .into_iter()
+            .filter(|&(i, j, _)| {
+                let (i, j) = (i as usize, j as usize);
+                rule.admits(p[i], q[i], radii[i], p[j], q[j], radii[j])
+            })
+            .collect();
+        let got = e.evaluate_upper_block(0..p.len() as u32);
+        assert_same_kernel(&got.triplets(), &want, 1e-9, &format!("local cloud {k}"));
+    }
+}
+
+/// Scale mode keeps ≥ 99% of the exact kernel's mass Σφ on the demo hands (issue 3; the
+/// near bound alone keeps ~98% there: the huge-ball pairs carry the rest).
+#[test]
+fn local_mode_keeps_99_percent_of_the_mass_on_the_demo_hands() {
+    for name in ["hand", "hand-missing"] {
+        let s = crate::demo::builtin(name, 1000, 1).unwrap();
+        let ps = PointSet::from_absolute(s.points, Some(s.normals));
+        let cloud: Cloud = (ps.positions.clone(), ps.normals.clone().unwrap());
+        let diag = diagonal(&cloud.0);
+        let mass = |pairs| {
+            let cfg = KernelConfig {
+                pairs,
+                ..KernelConfig::default()
+            };
+            let e = engine(&cloud, KernelParams::from_config(&cfg, diag).unwrap());
+            let b = e.evaluate_upper_block(0..cloud.0.len() as u32);
+            (b.vals.iter().sum::<f64>(), b.stats.evaluated)
+        };
+        let (exact, all) = mass(crate::config::PairMode::All);
+        let (local, some) = mass(crate::config::PairMode::Local);
+        assert!(local <= exact * (1.0 + 1e-12), "{name}: {local} > {exact}");
+        assert!(
+            local >= 0.99 * exact,
+            "{name}: kept {:.3}% of Σφ",
+            100.0 * local / exact
+        );
+        assert!(some < all / 3, "{name}: {some} of {all} pairs evaluated");
+    }
 }
 
 /// Process CPU time (user + system) in seconds, from /proc (Linux); 0 elsewhere.
