@@ -7,7 +7,9 @@
 //! `MS_KERNEL_NS` (exact sizes, default `5000,10000,20000,40000`), `MS_BRUTE_NS` (default
 //! `1000,1500`; add 3000 to time it directly), `MS_LOCAL_N` (100000), `MS_MASS_N` (4000),
 //! `MS_MASS_MAX` (data clouds larger than this are FPS-subsampled to it, default 10000),
-//! `MS_MASS_DATA=0` (mass on the demo shapes only),
+//! `MS_MASS_DATA=0` (mass on the demo shapes only), `MS_MASS_FILES=a.ply,b.ply` (only these
+//! data-set clouds), `MS_MASS_FACTORS` (local factors, default `1.25`), `bound` (not in the
+//! default set: partner bounds compared on kept mass and pairs admitted, `MS_MASS_N` 3000),
 //! `MS_BENCH_RUNS`.
 
 mod common;
@@ -158,40 +160,45 @@ fn local_config(factor: f64) -> KernelConfig {
 fn bench_local() {
     let n: usize = list("MS_LOCAL_N", "100000")[0];
     let ps = common::demo("hand", n, 1);
-    let p = params(&ps, &local_config(1.25));
+    let mut p = params(&ps, &local_config(1.25));
+    let cos: f64 = list_f64("MS_LOCAL_COS", "0.95")[0];
+    if let medial_stream::stages::kernel::PairSelection::Local { huge_cos, .. } = &mut p.pairs {
+        *huge_cos = cos;
+    }
     common::reset_peak_rss();
     let (t, e) = common::time(common::runs(1), || evaluate(&ps, p));
     println!(
-        "local: demo hand n={n}, factor 1.25 (engine build incl. partner radii): {}; pairs \
-         evaluated {} ({:.3}% of all), nnz {}, peak RSS {:.0} MiB",
+        "local: demo hand n={n}, factor 1.25, huge-ball cos {cos} (engine build incl. partner \
+         radii): {}; pairs evaluated {} ({:.3}% of all), nnz {}, peak RSS {:.0} MiB; {:?}",
         t.show(),
         e.stats.evaluated,
         100.0 * e.stats.evaluated as f64 / (n as f64 * (n - 1) as f64 / 2.0),
         e.nnz,
-        common::peak_rss_mib()
+        common::peak_rss_mib(),
+        e.stats
     );
 }
 
 fn mass_row(label: &str, ps: &PointSet) {
-    let capped = |mut c: KernelConfig| {
-        c.max_radius = Some(0.5);
-        c
-    };
     let exact = evaluate(ps, params(ps, &KernelConfig::default()));
-    let exact_capped = evaluate(ps, params(ps, &capped(KernelConfig::default())));
     let mut cells = vec![];
-    for f in [1.25, 2.0] {
+    for f in list_f64("MS_MASS_FACTORS", "1.25") {
         let loc = evaluate(ps, params(ps, &local_config(f)));
-        let loc_capped = evaluate(ps, params(ps, &capped(local_config(f))));
         cells.push(format!(
-            "factor {f}: {:.2}% of exact; with r <= diag/2 in both: {:.2}% ({:.1}% of pairs \
-             evaluated)",
+            "factor {f}: {:.2}% of exact Σφ ({:.1}% of the exact mode's pairs evaluated)",
             100.0 * loc.mass / exact.mass,
-            100.0 * loc_capped.mass / exact_capped.mass,
             100.0 * loc.stats.evaluated as f64 / exact.stats.evaluated as f64
         ));
     }
     println!("mass: {label} n={} | {}", ps.len(), cells.join(" | "));
+}
+
+fn list_f64(key: &str, default: &str) -> Vec<f64> {
+    std::env::var(key)
+        .unwrap_or_else(|_| default.into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect()
 }
 
 fn bench_mass() {
@@ -206,8 +213,12 @@ fn bench_mass() {
         return;
     };
     let max: usize = list("MS_MASS_MAX", "10000")[0];
+    let only = std::env::var("MS_MASS_FILES").unwrap_or_default();
     for path in common::data_clouds(&dir) {
         let name = path.file_name().unwrap().to_string_lossy().to_string();
+        if !only.is_empty() && !only.split(',').any(|f| f == name) {
+            continue;
+        }
         let ps = common::load(&path);
         if ps.len() > max {
             let sub = common::fps_subset(&ps, max);

@@ -49,6 +49,8 @@ pub enum PairSelection {
         factor: f64,
         /// Largest soft ball radius considered (absolute; the bbox diagonal).
         max_ball: f64,
+        /// Least `n_i·n_j` of a huge-ball pair ([`local::PartnerRule`]); above 1: none.
+        huge_cos: f64,
     },
 }
 
@@ -105,6 +107,7 @@ impl KernelParams {
                 PairMode::Local => PairSelection::Local {
                     factor: cfg.local_factor,
                     max_ball: diagonal,
+                    huge_cos: local::HUGE_COS,
                 },
             },
         };
@@ -128,7 +131,10 @@ impl KernelParams {
             pos("kernel.max_radius", r)?;
         }
         pos("kernel.dub_max_radius", self.dub_max_radius)?;
-        if let PairSelection::Local { factor, max_ball } = self.pairs {
+        if let PairSelection::Local {
+            factor, max_ball, ..
+        } = self.pairs
+        {
             pos("kernel.local_factor", factor)?;
             pos("kernel.local_factor", max_ball)?;
         }
@@ -804,8 +810,18 @@ impl<'a> KernelEngine<'a> {
             "rows {rows:?} outside 0..{n}"
         );
         let out: Vec<RowOut> = match (self.params.pairs, &self.local) {
-            (PairSelection::Local { factor, max_ball }, Some(radii)) => {
-                let rule = local::PartnerRule::new(factor, max_ball);
+            (
+                PairSelection::Local {
+                    factor,
+                    max_ball,
+                    huge_cos,
+                },
+                Some(radii),
+            ) => {
+                let rule = local::PartnerRule {
+                    cos: huge_cos,
+                    ..local::PartnerRule::new(factor, max_ball)
+                };
                 rows.clone()
                     .into_par_iter()
                     .map(|i| self.eval_row_local(i, radii, &rule))

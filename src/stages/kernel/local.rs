@@ -5,9 +5,15 @@
 //! (centre `p_i − R n_i`, radius `R`) whose own emptiness γ stays ≤ 1 — found by bisection on
 //! `R` with the moment tree's γ. Unlike the classic shrinking ball (first point inside), one
 //! noisy point cannot collapse it. `R_i` is the largest soft radius among the point's 16
-//! nearest neighbours (itself included). A pair is evaluated only when
-//! `|p_i − p_j| ≤ 2·local_factor·min(R_i, R_j)`; measured on 9 clouds this kept ≥ 99.7% of the
-//! mass of the kernel restricted to `r ≤ ½·diagonal` at factor 1.25.
+//! nearest neighbours (itself included). A pair is evaluated when [`PartnerRule`] admits it:
+//! it is *near*, `|p_i − p_j| ≤ 2·local_factor·min(R_i, R_j)`, or it is a *huge-ball* pair
+//! (its candidate ball may exceed half the diagonal and its normals agree), the nearly
+//! half-space balls that the literal kernel keeps but no local radius reaches.
+//!
+//! Measured (benches/README.md, `cargo bench --bench kernel -- bound mass`): at factor 1.25
+//! the near bound alone keeps 97.5–98.0% of the exact kernel's mass Σφ on the demo hands
+//! (≥ 99.3% elsewhere); with the huge-ball pairs ≥ 99.9% on every demo shape and data-set
+//! cloud tried, for about 1.5× the pairs of the near bound on the hands.
 
 use rayon::prelude::*;
 
