@@ -204,7 +204,9 @@ impl KernelInput<'_> {
 
 /// Counts of what happened to the evaluated pairs. Every evaluated pair lands in exactly one of
 /// `coincident`, `exterior`, `no_intersection`, `too_large`, `tau_rejected`, `early_exit`,
-/// `below_threshold`, `kept`.
+/// `below_threshold`, `kept`. In the exact mode the pairs of tree nodes skipped wholesale
+/// (wholly outside `p_i`'s tangent plane) count as evaluated and exterior, so `evaluated` is
+/// every pair; scale mode counts only the partner pairs it looks at.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct PairStats {
     /// Pairs looked at.
