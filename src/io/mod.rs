@@ -86,11 +86,14 @@ pub(crate) struct Loaded {
     pub format: String,
     pub properties: Vec<String>,
     pub header: Option<String>,
+    /// `Some(b)` when the reader has already recentred `positions` on the centre of `b`, the
+    /// bounding box of the absolute positions (the PLY fast path); `None`: absolute.
+    pub frame: Option<Aabb>,
 }
 
 impl Loaded {
     fn into_cloud(self) -> Cloud {
-        let bbox = par_bbox(&self.positions);
+        let bbox = self.frame.or_else(|| par_bbox(&self.positions));
         let info = CloudInfo {
             format: self.format,
             count: self.positions.len(),
@@ -99,8 +102,16 @@ impl Loaded {
             properties: self.properties,
             header: self.header,
         };
+        let points = match self.frame {
+            Some(b) => PointSet {
+                positions: self.positions,
+                normals: self.normals,
+                origin: b.centre(),
+            },
+            None => recentre(self.positions, self.normals, bbox),
+        };
         Cloud {
-            points: recentre(self.positions, self.normals, bbox),
+            points,
             viewpoints: self.viewpoints,
             point_view: self.point_view,
             scalars: self.scalars,
@@ -151,6 +162,34 @@ pub(crate) fn load(path: &Path) -> Result<FileBytes> {
     let mut bytes = Vec::new();
     file.read_to_end(&mut bytes).at(path)?;
     Ok(FileBytes::Owned(bytes))
+}
+
+/// Ask the kernel to back `v` with transparent huge pages (Linux, THP mode `madvise` or
+/// `always`), before it is first written. A fresh output array of a large read is otherwise
+/// faulted in 4 KiB at a time, and those faults (zeroing, memcg accounting) took ~40% of a
+/// 2M-point PLY read in a profile. Only the 2 MiB-aligned interior is advised; arrays below
+/// 4 MiB are left alone. A hint: no effect on the contents, and ignored where unsupported.
+pub(crate) fn advise_huge_pages<T>(v: &mut [T]) {
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let bytes = std::mem::size_of_val(v);
+        if bytes < 2 * HUGE {
+            return;
+        }
+        let start = v.as_mut_ptr() as usize;
+        let (lo, hi) = (start.next_multiple_of(HUGE), (start + bytes) / HUGE * HUGE);
+        if hi > lo {
+            // SAFETY: `[lo, hi)` lies inside the allocation of `v`, which we borrow mutably;
+            // MADV_HUGEPAGE changes only how the kernel backs those pages, never their
+            // contents or validity. The result is ignored: it is a hint.
+            unsafe {
+                libc::madvise(lo as *mut libc::c_void, hi - lo, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = v;
 }
 
 /// [`Aabb::of`] in parallel. Min and max are exact and order-independent, so the result is

@@ -36,7 +36,8 @@ use rayon::prelude::*;
 
 use super::{validate, Loaded};
 use crate::data::mesh::Mesh;
-use crate::data::Vec3;
+use crate::data::point_set::sub;
+use crate::data::{Aabb, Vec3};
 use crate::error::{Error, IoContext, Result};
 
 /// A PLY scalar type.
@@ -363,6 +364,9 @@ struct Plan {
     normals: Option<[usize; 3]>,
     /// The other scalar properties, in file order.
     extras: Vec<usize>,
+    /// Decode fixed-size binary vertices already validated and recentred (the cloud reader,
+    /// see [`decode_fixed_framed`]); the mesh reader keeps absolute positions.
+    framed: bool,
 }
 
 impl Plan {
@@ -422,6 +426,7 @@ impl Plan {
             xyz,
             normals,
             extras,
+            framed: false,
         })
     }
 }
@@ -432,6 +437,10 @@ struct Columns {
     positions: Vec<Vec3>,
     normals: Option<Vec<Vec3>>,
     extras: Vec<Vec<f32>>,
+    /// `Some(b)` when the positions are already recentred on the centre of `b`, the bounding
+    /// box of the absolute positions, and have been validated (finite coordinates; finite,
+    /// non-zero normals, normalised): [`decode_fixed_framed`].
+    frame: Option<Aabb>,
 }
 
 impl Columns {
@@ -444,6 +453,7 @@ impl Columns {
                 .iter()
                 .map(|_| Vec::with_capacity(cap))
                 .collect(),
+            frame: None,
         }
     }
 
@@ -493,16 +503,19 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
 fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
     let header = parse_header(path, bytes)?;
     let vertex = &header.elements[header.vertex];
-    let plan = Plan::new(path, vertex)?;
+    let mut plan = Plan::new(path, vertex)?;
+    plan.framed = true;
     let (mut cols, loc) = match header.encoding {
         Encoding::Ascii => decode_ascii(path, bytes, &header, &plan, None)?,
         Encoding::Le => decode_binary::<false>(path, bytes, &header, &plan, None)?,
         Encoding::Be => decode_binary::<true>(path, bytes, &header, &plan, None)?,
     };
     validate::non_empty(path, cols.positions.len(), "header", "element vertex 0")?;
-    validate::check_points(path, &cols.positions, cols.normals.as_deref_mut(), |i| {
-        loc.name(i)
-    })?;
+    if cols.frame.is_none() {
+        validate::check_points(path, &cols.positions, cols.normals.as_deref_mut(), |i| {
+            loc.name(i)
+        })?;
+    }
     let scalars = plan
         .extras
         .iter()
@@ -516,6 +529,7 @@ fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
         format: format!("PLY {}", header.encoding.name()),
         properties: vertex.props.iter().map(|p| p.name.clone()).collect(),
         header: Some(header.text),
+        frame: cols.frame,
         ..Default::default()
     })
 }
@@ -549,7 +563,14 @@ fn decode_binary<const BE: bool>(
         out = Some(match el.fixed_size() {
             Some(stride) => {
                 let len = fixed_span(path, bytes, pos, el, stride)?;
-                let cols = decode_fixed::<BE>(&bytes[pos..pos + len], stride, el, plan);
+                let body = &bytes[pos..pos + len];
+                let framed = plan
+                    .framed
+                    .then(|| decode_fixed_framed::<BE>(body, stride, el, plan));
+                let cols = match framed.flatten() {
+                    Some(cols) => cols,
+                    None => decode_fixed::<BE>(body, stride, el, plan),
+                };
                 let loc = VertexLoc::Byte { start: pos, stride };
                 pos += len;
                 (cols, loc)
@@ -767,8 +788,24 @@ fn decode_fixed<const BE: bool>(body: &[u8], stride: usize, el: &Element, plan: 
             Some(normals)
         }
     };
-    let extras = plan
-        .extras
+    let extras = decode_extras::<BE>(body, stride, el, plan);
+    Columns {
+        positions,
+        normals,
+        extras,
+        frame: None,
+    }
+}
+
+/// The extra columns of fixed-size records, one parallel pass each.
+fn decode_extras<const BE: bool>(
+    body: &[u8],
+    stride: usize,
+    el: &Element,
+    plan: &Plan,
+) -> Vec<Vec<f32>> {
+    let n = body.len() / stride;
+    plan.extras
         .iter()
         .map(|&k| {
             let (off, ty) = field(el, k);
@@ -782,12 +819,109 @@ fn decode_fixed<const BE: bool>(body: &[u8], stride: usize, el: &Element, plan: 
                 });
             col
         })
-        .collect();
-    Columns {
+        .collect()
+}
+
+/// Bounding box of one block of records and whether every coordinate in it is finite.
+#[inline(always)]
+fn block_box<const BE: bool>(b: &[u8], stride: usize, pf: &[(usize, Scalar); 3]) -> (Aabb, bool) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    let mut finite = true;
+    for r in b.chunks_exact(stride) {
+        let p = read3::<BE>(r, pf);
+        // Branch-free: `&` not `&&`, so the loop has no data-dependent exits.
+        finite &= p[0].is_finite() & p[1].is_finite() & p[2].is_finite();
+        for k in 0..3 {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (Aabb { min: lo, max: hi }, finite)
+}
+
+/// The cloud reader's fast path for fixed-size records: two parallel passes over the mapped
+/// body instead of decode, check, normalise, bounding box and recentre one after the other.
+///
+/// 1. The bounding box of the positions and whether all are finite (reads only the body).
+/// 2. Positions decoded straight into the recentred frame (`p − centre`, the same f64
+///    subtraction [`PointSet::from_absolute`](crate::data::PointSet::from_absolute) does) and
+///    normals checked and normalised as they are decoded, into output arrays advised to use
+///    huge pages ([`super::advise_huge_pages`]: the page faults of the fresh output were
+///    40% of the read).
+///
+/// Returns `None` when some coordinate or normal is bad: the caller then decodes the plain
+/// way and [`validate::check_points`] names the first bad vertex, exactly as before.
+fn decode_fixed_framed<const BE: bool>(
+    body: &[u8],
+    stride: usize,
+    el: &Element,
+    plan: &Plan,
+) -> Option<Columns> {
+    let n = body.len() / stride;
+    let pf = plan.xyz.map(|k| field(el, k));
+    let (bbox, finite) = body
+        .par_chunks(BLOCK * stride)
+        .map(|b| block_box::<BE>(b, stride, &pf))
+        .reduce_with(|(a, fa), (b, fb)| {
+            let min = std::array::from_fn(|k| a.min[k].min(b.min[k]));
+            let max = std::array::from_fn(|k| a.max[k].max(b.max[k]));
+            (Aabb { min, max }, fa & fb)
+        })?;
+    if !finite {
+        return None;
+    }
+    let origin = bbox.centre();
+    let mut positions = vec![[0.0; 3]; n];
+    super::advise_huge_pages(&mut positions);
+    let records = body.par_chunks(BLOCK * stride);
+    let normals = match plan.normals {
+        None => {
+            positions
+                .par_chunks_mut(BLOCK)
+                .zip(records)
+                .for_each(|(out, b)| {
+                    for (p, r) in out.iter_mut().zip(b.chunks_exact(stride)) {
+                        *p = sub(read3::<BE>(r, &pf), origin);
+                    }
+                });
+            None
+        }
+        Some(nk) => {
+            let nf = nk.map(|k| field(el, k));
+            let mut normals = vec![[0.0; 3]; n];
+            super::advise_huge_pages(&mut normals);
+            let good = positions
+                .par_chunks_mut(BLOCK)
+                .zip(normals.par_chunks_mut(BLOCK))
+                .zip(records)
+                .map(|((out, nout), b)| {
+                    let mut good = true;
+                    for ((p, q), r) in out
+                        .iter_mut()
+                        .zip(nout.iter_mut())
+                        .zip(b.chunks_exact(stride))
+                    {
+                        *p = sub(read3::<BE>(r, &pf), origin);
+                        let (unit, ok) = validate::unit_checked(read3::<BE>(r, &nf));
+                        *q = unit;
+                        good &= ok;
+                    }
+                    good
+                })
+                .reduce(|| true, |a, b| a & b);
+            if !good {
+                return None;
+            }
+            Some(normals)
+        }
+    };
+    Some(Columns {
         positions,
         normals,
-        extras,
-    }
+        extras: decode_extras::<BE>(body, stride, el, plan),
+        frame: Some(bbox),
+    })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1635,6 +1769,83 @@ mod tests {
             let (v, e) = vertices(&mut rng, n, Scalar::F32, true, false);
             let f = write_tmp(&dir, "big.ply", &encode(enc, &[v], false));
             check(&read_cloud(&f).unwrap(), &e, enc.name());
+        }
+    }
+
+    /// The framed fast path falls back to the plain check when a value is bad, so the error
+    /// names the lowest bad vertex (positions before normals) wherever it lies among blocks.
+    #[test]
+    fn bad_values_in_many_blocks_name_the_first_bad_vertex() {
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let n = 3 * BLOCK + 5;
+        let col = |v: &TElem, name: &str| {
+            v.props
+                .iter()
+                .position(|p| matches!(p, TProp::S(_, m) if *m == name))
+                .unwrap()
+        };
+        // (vertex, property, value) to plant; the expected vertex and reason.
+        let cases: [(&[(usize, &str, f64)], usize, &str); 5] = [
+            (
+                &[
+                    (5, "nx", 0.0),
+                    (5, "ny", 0.0),
+                    (5, "nz", 0.0),
+                    (2 * BLOCK + 3, "y", f64::NAN),
+                ],
+                2 * BLOCK + 3,
+                "coordinate y is NaN",
+            ),
+            (
+                &[
+                    (2 * BLOCK, "nz", f64::INFINITY),
+                    (BLOCK + 1, "nx", 0.0),
+                    (BLOCK + 1, "ny", 0.0),
+                    (BLOCK + 1, "nz", 0.0),
+                ],
+                BLOCK + 1,
+                "zero-length normal",
+            ),
+            (
+                &[(3 * BLOCK + 4, "nx", f64::NAN)],
+                3 * BLOCK + 4,
+                "normal nx is NaN",
+            ),
+            (
+                &[(10, "x", f64::NEG_INFINITY), (0, "x", f64::NEG_INFINITY)],
+                0,
+                "coordinate x is -inf",
+            ),
+            (
+                &[(n - 1, "z", f64::INFINITY)],
+                n - 1,
+                "coordinate z is +inf",
+            ),
+        ];
+        for enc in [Encoding::Le, Encoding::Be] {
+            for xyz in [Scalar::F32, Scalar::F64] {
+                for (plant, at, reason) in cases {
+                    let (mut v, _) = vertices(&mut rng, n, xyz, true, false);
+                    for &(i, name, value) in plant {
+                        let k = col(&v, name);
+                        v.rows[i][k] = vec![value];
+                    }
+                    let bytes = encode(enc, &[v], false);
+                    let body = bytes
+                        .windows(11)
+                        .position(|w| w == b"end_header\n")
+                        .unwrap()
+                        + 11;
+                    let stride = (bytes.len() - body) / n;
+                    let msg = err_of(&bytes);
+                    let want = format!(": vertex {at} (byte {}): {reason}", body + at * stride);
+                    assert!(
+                        msg.ends_with(&want),
+                        "{} {xyz:?}: {msg} (want {want})",
+                        enc.name()
+                    );
+                }
+            }
         }
     }
 

@@ -107,8 +107,18 @@ fn describe_bad(what: &str, prefix: &str, v: &Vec3) -> String {
     format!("{what} {prefix}{} is {value}", ["x", "y", "z"][k])
 }
 
+/// [`unit`] of `n`, and whether `n` is a valid normal (finite and non-zero), without
+/// branches: for the decoders that check and normalise in one pass and fall back to
+/// [`check_points`] for the error when some normal is bad (the unit is garbage then).
+#[inline(always)]
+pub(crate) fn unit_checked(n: Vec3) -> (Vec3, bool) {
+    let ok = n[0].is_finite() & n[1].is_finite() & n[2].is_finite() & (n != [0.0; 3]);
+    (unit(n), ok)
+}
+
 /// `n / |n|` for finite non-zero `n`, scaled first by the largest component so that neither
 /// tiny (subnormal) nor huge components overflow or underflow the squared length.
+#[inline(always)]
 fn unit(n: Vec3) -> Vec3 {
     let m = n[0].abs().max(n[1].abs()).max(n[2].abs());
     let s = [n[0] / m, n[1] / m, n[2] / m];
