@@ -822,14 +822,78 @@ fn decode_extras<const BE: bool>(
         .collect()
 }
 
+/// Three fields of a fixed-size record, read as f64. The framed fast path is generic over it
+/// so that the common all-`float` and all-`double` layouts decode without a match on the
+/// type of every value.
+trait Triple: Copy + Send + Sync {
+    fn get<const BE: bool>(&self, r: &[u8]) -> Vec3;
+}
+
+/// Any three scalar fields: `(offset, type)`.
+#[derive(Clone, Copy)]
+struct AnyTriple([(usize, Scalar); 3]);
+
+/// Three `float` fields at these offsets.
+#[derive(Clone, Copy)]
+struct F32Triple([usize; 3]);
+
+/// Three `double` fields at these offsets.
+#[derive(Clone, Copy)]
+struct F64Triple([usize; 3]);
+
+impl Triple for AnyTriple {
+    #[inline(always)]
+    fn get<const BE: bool>(&self, r: &[u8]) -> Vec3 {
+        read3::<BE>(r, &self.0)
+    }
+}
+
+macro_rules! typed_triple {
+    ($name:ident, $t:ty, $n:expr) => {
+        impl Triple for $name {
+            #[inline(always)]
+            fn get<const BE: bool>(&self, r: &[u8]) -> Vec3 {
+                self.0.map(|o| {
+                    let a: [u8; $n] = r[o..o + $n].try_into().expect("slice of exact length");
+                    if BE {
+                        <$t>::from_be_bytes(a) as f64
+                    } else {
+                        <$t>::from_le_bytes(a) as f64
+                    }
+                })
+            }
+        }
+    };
+}
+typed_triple!(F32Triple, f32, 4);
+typed_triple!(F64Triple, f64, 8);
+
+/// The reader for three fields: typed when they share `float` or `double`.
+enum Fields {
+    F32(F32Triple),
+    F64(F64Triple),
+    Any(AnyTriple),
+}
+
+impl Fields {
+    fn of(f: [(usize, Scalar); 3]) -> Fields {
+        let offsets = f.map(|(o, _)| o);
+        match f.map(|(_, s)| s) {
+            [Scalar::F32, Scalar::F32, Scalar::F32] => Fields::F32(F32Triple(offsets)),
+            [Scalar::F64, Scalar::F64, Scalar::F64] => Fields::F64(F64Triple(offsets)),
+            _ => Fields::Any(AnyTriple(f)),
+        }
+    }
+}
+
 /// Bounding box of one block of records and whether every coordinate in it is finite.
 #[inline(always)]
-fn block_box<const BE: bool>(b: &[u8], stride: usize, pf: &[(usize, Scalar); 3]) -> (Aabb, bool) {
+fn block_box<const BE: bool, P: Triple>(b: &[u8], stride: usize, pf: P) -> (Aabb, bool) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     let mut finite = true;
     for r in b.chunks_exact(stride) {
-        let p = read3::<BE>(r, pf);
+        let p = pf.get::<BE>(r);
         // Branch-free: `&` not `&&`, so the loop has no data-dependent exits.
         finite &= p[0].is_finite() & p[1].is_finite() & p[2].is_finite();
         for k in 0..3 {
@@ -858,11 +922,44 @@ fn decode_fixed_framed<const BE: bool>(
     el: &Element,
     plan: &Plan,
 ) -> Option<Columns> {
+    let pf = Fields::of(plan.xyz.map(|k| field(el, k)));
+    let nf = plan.normals.map(|nk| Fields::of(nk.map(|k| field(el, k))));
+    macro_rules! with_normals {
+        ($p:expr) => {
+            match nf {
+                None => framed::<BE, _, AnyTriple>(body, stride, $p, None),
+                Some(Fields::F32(n)) => framed::<BE, _, _>(body, stride, $p, Some(n)),
+                Some(Fields::F64(n)) => framed::<BE, _, _>(body, stride, $p, Some(n)),
+                Some(Fields::Any(n)) => framed::<BE, _, _>(body, stride, $p, Some(n)),
+            }
+        };
+    }
+    let (positions, normals, bbox) = match pf {
+        Fields::F32(p) => with_normals!(p),
+        Fields::F64(p) => with_normals!(p),
+        Fields::Any(p) => with_normals!(p),
+    }?;
+    Some(Columns {
+        positions,
+        normals,
+        extras: decode_extras::<BE>(body, stride, el, plan),
+        frame: Some(bbox),
+    })
+}
+
+/// Decoded positions (recentred), normals (unit) and the absolute bounding box, or `None`
+/// when a value is bad: [`decode_fixed_framed`] for one pair of field readers.
+#[allow(clippy::type_complexity)]
+fn framed<const BE: bool, P: Triple, N: Triple>(
+    body: &[u8],
+    stride: usize,
+    pf: P,
+    nf: Option<N>,
+) -> Option<(Vec<Vec3>, Option<Vec<Vec3>>, Aabb)> {
     let n = body.len() / stride;
-    let pf = plan.xyz.map(|k| field(el, k));
     let (bbox, finite) = body
         .par_chunks(BLOCK * stride)
-        .map(|b| block_box::<BE>(b, stride, &pf))
+        .map(|b| block_box::<BE, P>(b, stride, pf))
         .reduce_with(|(a, fa), (b, fb)| {
             let min = std::array::from_fn(|k| a.min[k].min(b.min[k]));
             let max = std::array::from_fn(|k| a.max[k].max(b.max[k]));
@@ -875,53 +972,39 @@ fn decode_fixed_framed<const BE: bool>(
     let mut positions = vec![[0.0; 3]; n];
     super::advise_huge_pages(&mut positions);
     let records = body.par_chunks(BLOCK * stride);
-    let normals = match plan.normals {
-        None => {
-            positions
-                .par_chunks_mut(BLOCK)
-                .zip(records)
-                .for_each(|(out, b)| {
-                    for (p, r) in out.iter_mut().zip(b.chunks_exact(stride)) {
-                        *p = sub(read3::<BE>(r, &pf), origin);
-                    }
-                });
-            None
-        }
-        Some(nk) => {
-            let nf = nk.map(|k| field(el, k));
-            let mut normals = vec![[0.0; 3]; n];
-            super::advise_huge_pages(&mut normals);
-            let good = positions
-                .par_chunks_mut(BLOCK)
-                .zip(normals.par_chunks_mut(BLOCK))
-                .zip(records)
-                .map(|((out, nout), b)| {
-                    let mut good = true;
-                    for ((p, q), r) in out
-                        .iter_mut()
-                        .zip(nout.iter_mut())
-                        .zip(b.chunks_exact(stride))
-                    {
-                        *p = sub(read3::<BE>(r, &pf), origin);
-                        let (unit, ok) = validate::unit_checked(read3::<BE>(r, &nf));
-                        *q = unit;
-                        good &= ok;
-                    }
-                    good
-                })
-                .reduce(|| true, |a, b| a & b);
-            if !good {
-                return None;
-            }
-            Some(normals)
-        }
+    let Some(nf) = nf else {
+        positions
+            .par_chunks_mut(BLOCK)
+            .zip(records)
+            .for_each(|(out, b)| {
+                for (p, r) in out.iter_mut().zip(b.chunks_exact(stride)) {
+                    *p = sub(pf.get::<BE>(r), origin);
+                }
+            });
+        return Some((positions, None, bbox));
     };
-    Some(Columns {
-        positions,
-        normals,
-        extras: decode_extras::<BE>(body, stride, el, plan),
-        frame: Some(bbox),
-    })
+    let mut normals = vec![[0.0; 3]; n];
+    super::advise_huge_pages(&mut normals);
+    let good = positions
+        .par_chunks_mut(BLOCK)
+        .zip(normals.par_chunks_mut(BLOCK))
+        .zip(records)
+        .map(|((out, nout), b)| {
+            let mut good = true;
+            for ((p, q), r) in out
+                .iter_mut()
+                .zip(nout.iter_mut())
+                .zip(b.chunks_exact(stride))
+            {
+                *p = sub(pf.get::<BE>(r), origin);
+                let (unit, ok) = validate::unit_checked(nf.get::<BE>(r));
+                *q = unit;
+                good &= ok;
+            }
+            good
+        })
+        .reduce(|| true, |a, b| a & b);
+    good.then_some((positions, Some(normals), bbox))
 }
 
 // ---------------------------------------------------------------------------------------

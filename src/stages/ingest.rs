@@ -126,6 +126,17 @@ pub fn run(
     Ok((ing, report))
 }
 
+/// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
+/// runner to refuse a job whose memory budget is smaller: the cloud in memory, `24n` for the
+/// f64 positions and `24n` more for normals when the input has them, plus the duplicate
+/// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
+/// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
+/// kernel can drop, not anonymous memory.
+pub fn min_bytes(n: usize, has_normals: bool) -> u64 {
+    let n = n as u64;
+    24 * n + if has_normals { 24 * n } else { 0 } + 4 * n
+}
+
 /// Remove the later copy of every duplicate pair from every per-point array.
 fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
     let mut keep = vec![true; ing.points.len()];
@@ -148,5 +159,25 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
     }
     for (_, s) in ing.scalars.iter_mut() {
         retain(s, &keep);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn min_bytes_covers_the_cloud_and_the_duplicate_search() {
+        let cfg = IngestConfig {
+            builtin_points: 3000,
+            ..IngestConfig::default()
+        };
+        let (ing, _) = run("builtin:hand", None, &cfg, 1).unwrap();
+        let n = ing.points.len();
+        let cloud = std::mem::size_of_val(&ing.points.positions[..])
+            + ing.points.normals.as_deref().map_or(0, std::mem::size_of_val);
+        let order = n * std::mem::size_of::<u32>();
+        assert!(min_bytes(n, true) >= (cloud + order) as u64);
+        assert!(min_bytes(n, false) >= (cloud / 2 + order) as u64);
     }
 }

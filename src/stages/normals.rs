@@ -445,6 +445,41 @@ impl UnionFind {
     }
 }
 
+/// Bytes per point of a [`KnnIndex`]: its own copy of the points (24) plus kiddo's leaf
+/// coordinates (24), item indices (8) and construction scratch, rounded up.
+pub(crate) const KNN_INDEX_BYTES_PER_POINT: u64 = 64;
+
+/// A lower bound on the peak memory of [`run`] when it estimates normals for `n` points
+/// (bytes), input included, for the runner to refuse a job whose memory budget is smaller.
+///
+/// With `k = min(cfg.knn, n − 1)`, every term the size of an array the stage holds:
+///
+/// * the input cloud: positions and the given normals, `48·n` (kept for the disagreement
+///   count);
+/// * then the largest of its phases:
+///   * neighbours: the k-d tree ([`KNN_INDEX_BYTES_PER_POINT`]` · n`) and the `n × k` u32
+///     neighbour array, `(64 + 4k)·n`;
+///   * MST orientation (`orient = "mst"`, or `"auto"` without viewpoints): the neighbour
+///     array, the estimated normals (24n), the sort keys of the k-NN edges (at most `n·k`
+///     u64), a union-find (8n) and the forest's edges (8n): `(12k + 40)·n`;
+///   * viewpoint orientation: the neighbour array and the normals, `(4k + 24)·n`, below the
+///     neighbour phase.
+///
+/// When the stage keeps the input's normals (`recompute = false` and the input has them)
+/// it allocates nothing and this bound does not apply.
+pub fn min_bytes(n: usize, cfg: &NormalsConfig) -> u64 {
+    let n = n as u64;
+    let k = (cfg.knn as u64).min(n.saturating_sub(1));
+    let input = 48 * n;
+    let neighbours = (KNN_INDEX_BYTES_PER_POINT + 4 * k) * n;
+    let mst = match cfg.orient {
+        Orientation::Viewpoints => 0,
+        // `auto` may fall back to MST when no viewpoint is known: count it.
+        Orientation::Mst | Orientation::Auto => (12 * k + 40) * n,
+    };
+    input + neighbours.max(mst)
+}
+
 /// What the `normals` stage did, for the run report.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct NormalsReport {
@@ -556,6 +591,42 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The bound covers the arrays the stage actually builds on a small cloud: the k-NN
+    /// array, the normals, the MST's edge keys (at most one per neighbour slot), its
+    /// union-find and forest, and the input.
+    #[test]
+    fn min_bytes_covers_the_main_allocations() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let pts = sphere(&mut rng, 2000, [0.0; 3], 1.0);
+        for orient in [Orientation::Mst, Orientation::Auto, Orientation::Viewpoints] {
+            for knn in [4, 16] {
+                let cfg = NormalsConfig {
+                    knn,
+                    orient,
+                    ..NormalsConfig::default()
+                };
+                let n = pts.len();
+                let nbrs = KnnIndex::build(&pts).knn_all(knn);
+                let normals = estimate_pca(&pts, knn);
+                let size = |bytes: usize| bytes as u64;
+                let input = size(std::mem::size_of_val(&pts[..])) * 2;
+                let index = size(std::mem::size_of_val(&pts[..])) * 2 + 8 * n as u64;
+                let nb = size(std::mem::size_of_val(&nbrs[..]));
+                let nor = size(std::mem::size_of_val(&normals[..]));
+                let mut need = input + index + nb;
+                if orient != Orientation::Viewpoints {
+                    let keys = 8 * nbrs.len() as u64;
+                    let forest = 8 * (n as u64 - 1) + 8 * n as u64;
+                    need = need.max(input + nb + nor + keys + forest);
+                }
+                let got = min_bytes(n, &cfg);
+                assert!(got >= need, "{orient:?} k={knn}: {got} < {need}");
+                // and not wildly above: within 2× of the arrays counted
+                assert!(got <= 2 * need, "{orient:?} k={knn}: {got} > 2 × {need}");
+            }
+        }
+    }
     use crate::data::point_set::{cross, norm};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;

@@ -312,6 +312,46 @@ pub fn run(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
     }
 }
 
+/// Peak bytes of [`farthest_point_sample`] on `n` points, `m` picks: the k-d tree, the
+/// distances (8n), the tournament (two 16-byte entries per leaf, leaves = n rounded up to a
+/// power of two) and the order and radii (12m).
+fn fps_bytes(n: u64, m: u64) -> u64 {
+    crate::stages::normals::KNN_INDEX_BYTES_PER_POINT * n
+        + 8 * n
+        + 32 * n.next_power_of_two()
+        + 12 * m
+}
+
+/// A lower bound on the peak memory of [`run`] on `n` points (bytes), input positions
+/// included, for the runner to refuse a job whose memory budget is smaller. With
+/// `m = min(max(cfg.size, 1), n)`:
+///
+/// * input positions `24n`, plus the largest phase:
+/// * `m = n`: the identity working set and map, `8n`;
+/// * exact FPS: [`farthest_point_sample`] on the n points (`fps_bytes`:
+///   `72n + 32·pow2(n) + 12m`);
+/// * pre-binned (`n > cfg.prebin_above`): the voxel keys (24 bytes per point) with the
+///   representatives, then FPS on `r` representatives and their copy (28r), where `r` is
+///   taken as `min(n, 9m)` (the binning aims at `8m` within 10%; the count it reaches is
+///   known only after binning, so this term is an estimate);
+/// * then the carry-back: the working points (24m), their k-d tree, and the map (4n).
+pub fn min_bytes(n: usize, cfg: &SampleConfig) -> u64 {
+    let n = n as u64;
+    let m = (cfg.size.max(1) as u64).min(n);
+    let input = 24 * n;
+    if m == n {
+        return input + 8 * n + 24 * n;
+    }
+    let picks = if n > cfg.prebin_above as u64 {
+        let r = n.min(9 * m);
+        (24 * n + 4 * r).max(28 * r + fps_bytes(r, m))
+    } else {
+        fps_bytes(n, m)
+    };
+    let carry = 4 * m + 24 * m + crate::stages::normals::KNN_INDEX_BYTES_PER_POINT * m + 4 * n;
+    input + picks.max(carry)
+}
+
 /// Exact FPS of `m` points of the whole cloud from a seeded start.
 fn exact_picks(points: &[Vec3], m: usize, rng: &mut ChaCha8Rng) -> Vec<u32> {
     let start = rng.random_range(0..points.len() as u64) as u32;
@@ -443,6 +483,47 @@ mod tests {
                 [w * u.cos(), w * u.sin(), 0.3 * v.sin()]
             })
             .collect()
+    }
+
+    /// The bound covers the arrays the stage builds on small clouds: FPS's distances and
+    /// tournament, the pre-binning keys, and the representatives, whose count the bound
+    /// assumes to be at most 9m.
+    #[test]
+    fn min_bytes_covers_the_main_allocations() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let pts = torus(&mut rng, 5000);
+        let n = pts.len() as u64;
+        let input = 24 * n;
+        let tournament = Tournament::new(&vec![0.0; pts.len()]);
+        let tour = std::mem::size_of_val(&tournament.nodes[..]) as u64;
+        let dist = 8 * n;
+        let exact = SampleConfig {
+            size: 300,
+            prebin_above: usize::MAX,
+            ..SampleConfig::default()
+        };
+        let got = min_bytes(pts.len(), &exact);
+        assert!(got >= input + tour + dist, "{got}");
+        assert!(got <= 3 * (input + tour + dist), "{got}");
+
+        let binned = SampleConfig {
+            size: 100,
+            prebin_above: 1000,
+            ..SampleConfig::default()
+        };
+        let reps = voxel_representatives(&pts, 8 * binned.size).len() as u64;
+        assert!(reps <= 9 * binned.size as u64, "{reps} representatives");
+        let keyed = std::mem::size_of::<(u64, f64, u32)>() as u64 * n;
+        let got = min_bytes(pts.len(), &binned);
+        assert!(got >= input + keyed + 4 * reps, "{got}");
+        let rep_tour = 32 * reps.next_power_of_two();
+        assert!(got >= input + 28 * reps + rep_tour + 8 * reps, "{got}");
+
+        let all = SampleConfig {
+            size: 10_000,
+            ..SampleConfig::default()
+        };
+        assert!(min_bytes(pts.len(), &all) >= input + 8 * n);
     }
 
     fn point_strategy() -> impl Strategy<Value = Vec<Vec3>> {
