@@ -3,7 +3,9 @@
 //!
 //! `cargo bench --bench ingest [-- POINTS [KEEP_PATH]]`: the file is written into a temporary
 //! directory (or to KEEP_PATH, left there, for command-level measurements), read once to warm
-//! the cache, then timed `MS_BENCH_RUNS` (default 5) times.
+//! the cache, then timed `MS_BENCH_RUNS` (default 5) times. Then the other layouts of the same
+//! points, one line each: positions only, `double` positions and normals, and big-endian
+//! `float` (the little-endian file byte-swapped).
 
 mod common;
 
@@ -47,14 +49,17 @@ fn main() {
         .get(1)
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| tmp.path().join("cloud.ply"));
-    {
-        let (p, nr) = cloud(n, 7);
-        let data = PlyData {
-            normals: Some(&nr),
-            ..PlyData::new(&p)
-        };
-        write_ply(&path, &data).expect("write PLY");
-    }
+    let (p, nr) = cloud(n, 7);
+    let data = PlyData {
+        normals: Some(&nr),
+        ..PlyData::new(&p)
+    };
+    write_ply(&path, &data).expect("write PLY");
+    let variants = [
+        ("xyz only", false, false, false),
+        ("double xyz + normals", true, true, false),
+        ("big-endian float xyz + normals", true, false, true),
+    ];
     let bytes = std::fs::metadata(&path).expect("stat").len() as f64;
     let warm = read_cloud(&path).expect("read");
     assert_eq!(warm.points.len(), n);
@@ -79,4 +84,50 @@ fn main() {
          peak counter reset: {reset}); the Cloud holds {:.0} MiB of f64 positions + normals",
         (cloud.points.len() * 48) as f64 / (1024.0 * 1024.0)
     );
+    drop(cloud);
+    for (name, normals, double, big_endian) in variants {
+        let f = tmp.path().join("variant.ply");
+        let data = PlyData {
+            normals: normals.then_some(&nr[..]),
+            double,
+            ..PlyData::new(&p)
+        };
+        write_ply(&f, &data).expect("write PLY");
+        if big_endian {
+            swap_to_big_endian(&f);
+        }
+        let bytes = std::fs::metadata(&f).expect("stat").len() as f64;
+        drop(read_cloud(&f).expect("read"));
+        let (t, c) = common::time(runs, || read_cloud(&f).expect("read"));
+        assert_eq!(c.points.len(), n);
+        drop(c);
+        println!(
+            "ingest ({name}): {:.1} MB file, {}; throughput {:.0} MB/s (min time) / {:.0} MB/s \
+             (median time)",
+            bytes / 1e6,
+            t.show(),
+            bytes / 1e6 / t.min(),
+            bytes / 1e6 / t.median()
+        );
+    }
+}
+
+/// Rewrite a `binary_little_endian` PLY of 4-byte values only as `binary_big_endian`.
+fn swap_to_big_endian(f: &std::path::Path) {
+    let mut b = std::fs::read(f).expect("read back");
+    let end = b
+        .windows(11)
+        .position(|w| w == b"end_header\n")
+        .expect("header")
+        + 11;
+    let header = String::from_utf8(b[..end].to_vec()).expect("ascii header");
+    assert!(!header.contains("double") && !header.contains("uchar"));
+    for v in b[end..].chunks_exact_mut(4) {
+        v.reverse();
+    }
+    let header = header.replace("binary_little_endian", "binary_big_endian");
+    let mut out = header.into_bytes();
+    out.extend_from_slice(&b[end..]);
+    b = out;
+    std::fs::write(f, b).expect("write");
 }
