@@ -175,7 +175,11 @@ mod tests {
         let (ing, _) = run("builtin:hand", None, &cfg, 1).unwrap();
         let n = ing.points.len();
         let cloud = std::mem::size_of_val(&ing.points.positions[..])
-            + ing.points.normals.as_deref().map_or(0, std::mem::size_of_val);
+            + ing
+                .points
+                .normals
+                .as_deref()
+                .map_or(0, std::mem::size_of_val);
         let order = n * std::mem::size_of::<u32>();
         assert!(min_bytes(n, true) >= (cloud + order) as u64);
         assert!(min_bytes(n, false) >= (cloud / 2 + order) as u64);
