@@ -457,8 +457,8 @@ pub(crate) const KNN_INDEX_BYTES_PER_POINT: u64 = 64;
 /// * the input cloud: positions and the given normals, `48·n` (kept for the disagreement
 ///   count);
 /// * then the largest of its phases:
-///   * neighbours: the k-d tree (`64·n`: points copy, kiddo leaves and items, build scratch) and the `n × k` u32
-///     neighbour array, `(64 + 4k)·n`;
+///   * neighbours: the k-d tree (`64·n`: the points' copy, kiddo's leaves and items, build
+///     scratch) and the `n × k` u32 neighbour array, `(64 + 4k)·n`;
 ///   * MST orientation (`orient = "mst"`, or `"auto"` without viewpoints): the neighbour
 ///     array, the estimated normals (24n), the sort keys of the k-NN edges (at most `n·k`
 ///     u64), a union-find (8n) and the forest's edges (8n): `(12k + 40)·n`;
