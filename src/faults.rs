@@ -24,10 +24,15 @@ use std::sync::OnceLock;
 pub const KILL_AT_VAR: &str = "MEDIAL_STREAM_KILL_AT";
 /// Environment variable: print every checkpoint on stderr when set to `1`.
 pub const TRACE_VAR: &str = "MEDIAL_STREAM_CHECKPOINTS";
+/// Environment variable `RANK:N`: panic at checkpoint `N` on MPI rank `RANK` only (the other
+/// ranks go on, into a collective the panicking rank never reaches): what the `MPI_Abort`
+/// panic hook of [`crate::cluster`] is for, tested by `.ci/cluster`.
+pub const PANIC_AT_VAR: &str = "MEDIAL_STREAM_PANIC_AT";
 
 #[derive(Debug, Clone, Copy)]
 struct Plan {
     kill_at: Option<u64>,
+    panic_at: Option<(usize, u64)>,
     trace: bool,
 }
 
@@ -41,7 +46,15 @@ fn plan() -> Option<Plan> {
             .and_then(|v| v.trim().parse::<u64>().ok())
             .filter(|&n| n > 0);
         let trace = std::env::var(TRACE_VAR).is_ok_and(|v| v == "1");
-        (kill_at.is_some() || trace).then_some(Plan { kill_at, trace })
+        let panic_at = std::env::var(PANIC_AT_VAR).ok().and_then(|v| {
+            let (rank, n) = v.trim().split_once(':')?;
+            Some((rank.parse().ok()?, n.parse().ok()?))
+        });
+        (kill_at.is_some() || panic_at.is_some() || trace).then_some(Plan {
+            kill_at,
+            panic_at,
+            trace,
+        })
     })
 }
 
@@ -74,6 +87,11 @@ fn hit(p: Plan, label: &str) {
             eprintln!("checkpoint {n}: killing the process");
         }
         kill_self();
+    }
+    if let Some((rank, at)) = p.panic_at {
+        if at == n && crate::cluster::world().rank() == rank {
+            panic!("fault injection: rank {rank} panics at checkpoint {n} ({label})");
+        }
     }
 }
 

@@ -278,6 +278,12 @@ struct Working {
     points: PointSet,
 }
 
+/// The mesh by parts and its report (the reconstruct stage's value on every rank).
+struct Rebuilt {
+    mesh: reconstruct::PartMesh,
+    report: reconstruct::ReconstructReport,
+}
+
 /// The diffusion map and the source points of the job's distance fields.
 struct Diffused {
     map: diffusion::DiffusionMap,
@@ -296,6 +302,28 @@ impl Job<'_> {
         let dir = graph::spec(name).dir;
         self.runner
             .stage(name, dir, self.fps.get(name), reuse, compute)
+    }
+
+    /// [`Runner::stage_collective`] for stage `name`: every rank computes (splitting the work
+    /// with `ctx.comm()`); `write` then runs on rank 0 alone and gives the files and report.
+    fn stage_collective<T>(
+        &self,
+        name: &str,
+        reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
+        compute: impl FnOnce(&super::StageCtx) -> Result<T>,
+        write: impl FnOnce(&super::StageCtx, &T) -> Result<StageOutput>,
+    ) -> Result<T> {
+        let dir = graph::spec(name).dir;
+        self.runner
+            .stage_collective(name, dir, self.fps.get(name), reuse, |ctx| {
+                let value = compute(ctx)?;
+                let out = if ctx.is_root() {
+                    write(ctx, &value)?
+                } else {
+                    StageOutput::default()
+                };
+                Ok(Some((value, out)))
+            })
     }
 
     /// 01-ingest: the validated, recentred cloud.
@@ -321,6 +349,10 @@ impl Job<'_> {
     /// 02-normals: the full cloud with oriented normals.
     fn normals(&self, ing: &ingest::Ingested) -> Result<PointSet> {
         let cfg = self.cfg;
+        if cfg.normals.recompute || ing.points.normals.is_none() {
+            let need = normals::min_bytes(ing.points.len(), &cfg.normals);
+            self.runner.plan_memory("normals", need);
+        }
         self.stage(
             "normals",
             |run, _| {
@@ -353,6 +385,8 @@ impl Job<'_> {
     /// 03-sample: the working set, the carry-back map and the working cloud as PLY.
     fn sample(&self, ing: &ingest::Ingested, points: &PointSet) -> Result<Working> {
         let cfg = self.cfg;
+        self.runner
+            .plan_memory("sample", sample::min_bytes(points.len(), &cfg.sample));
         let set = self.stage(
             "sample",
             |run, _| load_working_set(run),
@@ -461,10 +495,10 @@ impl Job<'_> {
     ) -> Result<segment::Clustering> {
         let cfg = self.cfg;
         let map = &d.map;
-        // The normalised copy of the map, and the labels and distances of k-means.
-        self.runner
-            .plan_memory("segment", (map.rows * (map.cols * 8 + 16)) as u64);
-        self.stage(
+        let normalized = cfg.segment.normalize != crate::config::Normalize::None;
+        let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts, normalized);
+        self.runner.plan_memory("segment", need);
+        self.stage_collective(
             "segment",
             |run, _| {
                 blob::read_bincode(
@@ -473,17 +507,20 @@ impl Job<'_> {
                     STAGE_DATA_VERSION,
                 )
             },
+            // The k-means restarts are split over the ranks.
             |ctx| {
-                let points = load_oriented_cloud(ctx.run_dir())?;
-                let mut data = map.data.clone();
-                segment::normalize(&mut data, map.cols, cfg.segment.normalize);
-                let c = segment::kmeans(
-                    &data,
+                Ok(segment::cluster_map_on(
+                    ctx.comm().as_ref(),
+                    &map.data,
                     map.cols,
                     cfg.segment.parts,
+                    cfg.segment.normalize,
                     cfg.segment.restarts,
                     cfg.job.seed,
-                );
+                ))
+            },
+            |ctx, c| {
+                let points = load_oriented_cloud(ctx.run_dir())?;
                 let full: Vec<i32> = diffusion::carry_back(&c.labels, &w.set.assign)
                     .iter()
                     .map(|&l| l as i32)
@@ -493,7 +530,7 @@ impl Job<'_> {
                     .map(|&l| segment::part_colour(l as u32))
                     .collect();
                 let f = ctx.dir.join("labels.bin");
-                blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, &c)?;
+                blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, c)?;
                 let img = render::points_sheet(
                     &w.points.positions,
                     w.points.normals.as_deref(),
@@ -520,7 +557,7 @@ impl Job<'_> {
                     "iterations": c.iterations,
                     "ari_vs_truth": ari,
                 });
-                Ok((c, outputs(vec![f, ply, png], report)))
+                Ok(outputs(vec![f, ply, png], report))
             },
         )
     }
@@ -568,9 +605,21 @@ impl Job<'_> {
     ) -> Result<()> {
         let cfg = self.cfg;
         let origin = w.points.origin;
-        self.stage(
+        let ranks = self.runner.comm().size();
+        let need = reconstruct::min_bytes(
+            w.points.len(),
+            d.map.cols,
+            cfg.reconstruct.parts,
+            cfg.reconstruct.padding,
+            reconstruct::estimate_vertices(cfg.reconstruct.voxel),
+            ranks,
+            cfg.segment.normalize != crate::config::Normalize::None,
+        );
+        self.runner.plan_memory("reconstruct", need);
+        self.stage_collective(
             "reconstruct",
-            |_, _| Ok(()),
+            |_, _| Ok(None),
+            // The parts' k-means restarts, padding, DUB and projections are split over ranks.
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
                 let settings = reconstruct::PartSettings {
@@ -579,14 +628,20 @@ impl Job<'_> {
                     seed: cfg.job.seed,
                     dub_t: cfg.dub.t,
                 };
-                let (mesh, report) = reconstruct::reconstruct_by_parts(
+                reconstruct::reconstruct_by_parts_on(
+                    ctx.comm().as_ref(),
                     &cfg.reconstruct,
                     &settings,
                     &w.points,
                     &d.map,
                     &matrix,
                     &k.balls,
-                )?;
+                )
+                .map(|(mesh, report)| Some(Rebuilt { mesh, report }))
+            },
+            |ctx, rebuilt| {
+                let rebuilt = rebuilt.as_ref().expect("a computed stage has its mesh");
+                let (mesh, report) = (&rebuilt.mesh, &rebuilt.report);
                 if report.components > 1 {
                     tracing::warn!(
                         "reconstruct: the mesh has {} components{}",
@@ -638,9 +693,10 @@ impl Job<'_> {
                 );
                 let png = ctx.dir.join("preview.png");
                 render::write_png(&png, &img)?;
-                Ok(((), outputs(vec![ply, png], to_json(&report))))
+                Ok(outputs(vec![ply, png], to_json(report)))
             },
         )
+        .map(|_| ())
     }
 
     /// 10-medialize: the job's `dub.medialize` fields through the medial basis.

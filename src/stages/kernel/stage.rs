@@ -62,7 +62,9 @@ struct BlockSide {
     dub_partners: Vec<(u32, DubTerm)>,
 }
 
-/// What the kernel stage reports.
+/// What the kernel stage reports (in the manifest and `report.json`). Its peak memory is
+/// `report.json`'s `timings[kernel].peak_rss_bytes`: it is measured, not computed, so it is
+/// kept out of the stage report, which must be the same bytes in every run.
 #[derive(Debug, Default, Serialize, Deserialize)]
 pub struct KernelReport {
     /// `"medial"` or `"heat"`.
@@ -107,10 +109,6 @@ pub struct KernelReport {
     /// run time (benches/README.md compares the two).
     #[serde(default)]
     pub mass: f64,
-    /// Peak resident memory of the process when the stage ended (`VmHWM`, bytes; `None`
-    /// without /proc).
-    #[serde(default)]
-    pub peak_rss_bytes: Option<u64>,
 }
 
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
@@ -279,6 +277,70 @@ impl Layout {
     }
 }
 
+/// Evaluate blocks `todo` (in order) and write each as an upper chunk and a DUB side file,
+/// committed one by one; returns how many were written.
+///
+/// The evaluation runs in the rayon pool and hands each finished block over a crossbeam
+/// rendezvous channel to one writer thread, which compresses, writes, commits it and reports
+/// progress while the pool evaluates the next block: zstd and the disk no longer leave the
+/// cores idle between blocks. At most two blocks are alive (the one evaluated, the one being
+/// written), within the four blocks [`min_bytes`] allows. A single writer keeps the commits
+/// (and the fault-injection checkpoints) in block order.
+fn evaluate_and_write(
+    ctx: &crate::pipeline::StageCtx,
+    engine: &Engine,
+    layout: &Layout,
+    blocks: &[Range<u32>],
+    todo: &[usize],
+    n: usize,
+    start: Instant,
+) -> Result<usize> {
+    let prog = crate::pipeline::progress::current();
+    let pairs = |r: &Range<u32>| (r.start..r.end).map(|i| (n - 1 - i as usize) as u64).sum();
+    std::thread::scope(|scope| {
+        let (tx, rx) = crossbeam::channel::bounded::<(usize, UpperBlock)>(0);
+        let writer = scope.spawn(|| -> Result<usize> {
+            let mut written = 0;
+            for (b, blk) in rx {
+                let rows = &blocks[b];
+                let (up, side) = (layout.upper(b), layout.side(b));
+                write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
+                let s = BlockSide {
+                    stats: blk.stats,
+                    dub_rows: blk.dub_rows,
+                    dub_partners: blk.dub_partners,
+                };
+                blob::write_bincode(&side, SIDE_MAGIC, SIDE_VERSION, &s)?;
+                ctx.commit_partial(&up)?;
+                ctx.commit_partial(&side)?;
+                written += 1;
+                crate::faults::checkpoint("kernel: block committed");
+                tracing::info!(
+                    "kernel: block {}/{} (rows {}..{}) done, {:.1} s",
+                    b + 1,
+                    blocks.len(),
+                    rows.start,
+                    rows.end,
+                    start.elapsed().as_secs_f64()
+                );
+                prog.inc(pairs(rows));
+            }
+            Ok(written)
+        });
+        for &b in todo {
+            let blk = engine.evaluate(blocks[b].clone());
+            // A closed channel means the writer failed: its error is the result.
+            if tx.send((b, blk)).is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        writer
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    })
+}
+
 /// Compute the stage, reusing every verified output of an earlier attempt
 /// (`ctx.resumable`): upper chunks and DUB side files of an interrupted run, and full chunks
 /// and the DUB balls of a finished run of which some file is damaged or missing.
@@ -354,47 +416,26 @@ fn compute(
     // Counted in pairs: the first rows of the upper triangle hold the most.
     let pairs = |r: &Range<u32>| (r.start..r.end).map(|i| (n - 1 - i as usize) as u64).sum();
     prog.set_total((n as u64 * n.saturating_sub(1) as u64) / 2, "pairs");
+    let mut todo = vec![];
     for (b, rows) in blocks.iter().enumerate() {
         let need_upper = !kept[b];
+        let have = |p: PathBuf| ctx.resumable.contains(&p);
         if !need_upper && !need_side {
             prog.inc(pairs(rows));
-            continue;
-        }
-        let have = |p: PathBuf| ctx.resumable.contains(&p);
-        if (!need_upper || have(layout.upper(b))) && (!need_side || have(layout.side(b))) {
+        } else if (!need_upper || have(layout.upper(b))) && (!need_side || have(layout.side(b))) {
             report.blocks_reused += 1;
             prog.inc(pairs(rows));
-            continue;
-        }
-        if crate::cluster::owner(b, comm.size()) != comm.rank() {
+        } else if crate::cluster::owner(b, comm.size()) != comm.rank() {
             others.push(b);
             prog.inc(pairs(rows));
-            continue;
+        } else {
+            todo.push(b);
         }
-        std::fs::create_dir_all(&layout.upper_dir).at(&layout.upper_dir)?;
-        let blk = engine.evaluate(rows.clone());
-        let (up, side) = (layout.upper(b), layout.side(b));
-        write_chunk(&up, ChunkKind::Upper, &to_row_block(&blk, n))?;
-        let s = BlockSide {
-            stats: blk.stats,
-            dub_rows: blk.dub_rows,
-            dub_partners: blk.dub_partners,
-        };
-        blob::write_bincode(&side, SIDE_MAGIC, SIDE_VERSION, &s)?;
-        ctx.commit_partial(&up)?;
-        ctx.commit_partial(&side)?;
-        report.blocks_computed += 1;
-        crate::faults::checkpoint("kernel: block committed");
-        tracing::info!(
-            "kernel: block {}/{} (rows {}..{}) done, {:.1} s",
-            b + 1,
-            blocks.len(),
-            rows.start,
-            rows.end,
-            start.elapsed().as_secs_f64()
-        );
-        prog.inc(pairs(rows));
     }
+    if !todo.is_empty() {
+        std::fs::create_dir_all(&layout.upper_dir).at(&layout.upper_dir)?;
+    }
+    report.blocks_computed += evaluate_and_write(ctx, &engine, &layout, &blocks, &todo, n, start)?;
     if comm.size() > 1 {
         // Every rank's blocks are on disk after this; rank 0 alone goes on.
         comm.barrier();
@@ -486,7 +527,6 @@ fn compute(
         .sum::<Result<u64>>()?;
     report.density = report.nnz as f64 / (n as f64 * n as f64);
     (report.isolated_rows, report.mass) = isolated_and_mass(&chunks)?;
-    report.peak_rss_bytes = crate::pipeline::peak_rss_bytes();
     // The upper chunks and side files are removed by the runner once the stage is committed.
     files.splice(0..0, chunks.iter().cloned());
     Ok(Some(Computed {
