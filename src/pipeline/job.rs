@@ -143,12 +143,19 @@ pub fn run_reporting(
             let medialize = async {
                 if graph::enabled("medialize", cfg) {
                     let inputs = async {
-                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
-                        let (k, e) = (kern.clone().get().await?, eig.clone().get().await?);
-                        Some((i, w, k, e, map.clone().get().await?))
+                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
+                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
+                        Some((
+                            i,
+                            p,
+                            w,
+                            k,
+                            eig.clone().get().await?,
+                            map.clone().get().await?,
+                        ))
                     };
-                    d.actor("medialize", inputs, med_out, |(i, w, k, e, m)| {
-                        job.medialize(&i, &w, &k, &e, &m)
+                    d.actor("medialize", inputs, med_out, |(i, p, w, k, e, m)| {
+                        job.medialize(&i, &p, &w, &k, &e, &m)
                     })
                     .await;
                 } else {
@@ -168,18 +175,21 @@ pub fn run_reporting(
                 d.actor("eigen", kern.clone().get(), eig_out, |k| job.eigen(&k)),
                 d.actor(
                     "diffusion",
-                    async { Some((work.clone().get().await?, eig.clone().get().await?)) },
+                    async {
+                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
+                        Some((p, w, eig.clone().get().await?))
+                    },
                     map_out,
-                    |(w, e)| job.diffusion(&w, &e)
+                    |(p, w, e)| job.diffusion(&p, &w, &e)
                 ),
                 d.actor(
                     "segment",
                     async {
-                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
-                        Some((i, w, map.clone().get().await?))
+                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
+                        Some((i, p, work.clone().get().await?, map.clone().get().await?))
                     },
                     seg_out,
-                    |(i, w, m)| job.segment(&i, &w, &m)
+                    |(i, p, w, m)| job.segment(&i, &p, &w, &m)
                 ),
                 d.actor(
                     "dub",
@@ -438,10 +448,14 @@ impl Job<'_> {
 
     /// 06-diffusion: the diffusion map, the distance fields from the job's sources carried
     /// to the full cloud, and their picture.
-    fn diffusion(&self, w: &Working, spectrum: &eigen::stage::Spectrum) -> Result<Diffused> {
+    fn diffusion(
+        &self,
+        points: &PointSet,
+        w: &Working,
+        spectrum: &eigen::stage::Spectrum,
+    ) -> Result<Diffused> {
         let cfg = self.cfg;
-        let points = load_oriented_cloud(self.runner.run_dir())?;
-        let sources = resolve_sources(cfg, &points)?;
+        let sources = resolve_sources(cfg, points)?;
         let cols = spectrum.values.len();
         self.runner
             .plan_memory("diffusion", 2 * (w.points.len() * cols * 8) as u64);
@@ -463,7 +477,7 @@ impl Job<'_> {
                 for &s in &sources {
                     let full = map_to_full(&map.distances_from(w.set.assign[s] as usize), &w.set);
                     let ply = ctx.dir.join(format!("distance-{s}.ply"));
-                    write_full_ply(&ply, &points, vec![("scalar_distance", &full)], vec![], None)?;
+                    write_full_ply(&ply, points, vec![("scalar_distance", &full)], vec![], None)?;
                     files.push(ply);
                 }
                 if let Some(&first) = sources.first() {
@@ -490,6 +504,7 @@ impl Job<'_> {
     fn segment(
         &self,
         ing: &ingest::Ingested,
+        points: &PointSet,
         w: &Working,
         d: &Diffused,
     ) -> Result<segment::Clustering> {
@@ -520,7 +535,6 @@ impl Job<'_> {
                 ))
             },
             |ctx, c| {
-                let points = load_oriented_cloud(ctx.run_dir())?;
                 let full: Vec<i32> = diffusion::carry_back(&c.labels, &w.set.assign)
                     .iter()
                     .map(|&l| l as i32)
@@ -703,6 +717,7 @@ impl Job<'_> {
     fn medialize(
         &self,
         ing: &ingest::Ingested,
+        points: &PointSet,
         w: &Working,
         k: &kernel::stage::KernelArtifacts,
         spectrum: &eigen::stage::Spectrum,
@@ -717,10 +732,9 @@ impl Job<'_> {
             "medialize",
             |_, _| Ok(()),
             |ctx| {
-                let points = load_oriented_cloud(ctx.run_dir())?;
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
                 let ply = medialize(
-                    ctx, self.cfg, ing, &points, &w.set, &matrix, spectrum, &d.map, &d.sources,
+                    ctx, self.cfg, ing, points, &w.set, &matrix, spectrum, &d.map, &d.sources,
                 )?;
                 let report =
                     serde_json::json!({"t": self.cfg.dub.t, "fields": self.cfg.dub.medialize});

@@ -748,6 +748,50 @@ mod tests {
         }
     }
 
+    /// On a sphere, a neighbourhood that is symmetric about the radius (rings of equally
+    /// spaced points around a pole) makes the radius an exact principal axis: PCA then gives
+    /// the radial normal to rounding, far below 1e-6. (With random sampling the fitted plane
+    /// tilts with the neighbourhood's asymmetry — a property of PCA, bounded in the test
+    /// above.) Random radii, centres, poles, ring counts and cap sizes.
+    #[test]
+    fn pca_is_radial_on_a_sphere_around_a_symmetric_neighbourhood() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for _ in 0..200 {
+            let r: f64 = rng.random_range(0.5..5.0);
+            let centre = scale(gaussian3(&mut rng), 10.0);
+            let d = unit(gaussian3(&mut rng));
+            let u = unit(cross(d, unit(gaussian3(&mut rng))));
+            let v = cross(d, u);
+            let rings = rng.random_range(1..4usize);
+            let per_ring = rng.random_range(3..9usize);
+            let cap: f64 = rng.random_range(0.01..0.3);
+            let on_sphere = |theta: f64, phi: f64| {
+                let (st, ct) = theta.sin_cos();
+                let (sp, cp) = phi.sin_cos();
+                let dir = [
+                    ct * d[0] + st * (cp * u[0] + sp * v[0]),
+                    ct * d[1] + st * (cp * u[1] + sp * v[1]),
+                    ct * d[2] + st * (cp * u[2] + sp * v[2]),
+                ];
+                [
+                    centre[0] + r * dir[0],
+                    centre[1] + r * dir[1],
+                    centre[2] + r * dir[2],
+                ]
+            };
+            let mut pts = vec![on_sphere(0.0, 0.0)];
+            for j in 1..=rings {
+                let offset: f64 = rng.random_range(0.0..1.0);
+                for i in 0..per_ring {
+                    let phi = std::f64::consts::TAU * (i as f64 + offset) / per_ring as f64;
+                    pts.push(on_sphere(cap * j as f64 / rings as f64, phi));
+                }
+            }
+            let n = estimate_pca(&pts, pts.len() - 1)[0];
+            assert!(line_angle(n, d) < 1e-6, "angle {}", line_angle(n, d));
+        }
+    }
+
     fn outward_fraction(normals: &[Vec3], outward: impl Fn(usize) -> Vec3) -> f64 {
         let good = normals
             .iter()
