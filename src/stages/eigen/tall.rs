@@ -358,6 +358,19 @@ impl Dist {
     /// Columns `c0..c0 + w` of the whole matrix, on every rank.
     pub(crate) fn gather(&self, t: &Tall, c0: usize, w: usize) -> Mat<f64> {
         let blocks = &self.split.blocks;
+        if self.per_rank.len() == 1 {
+            // One rank holds every block: copy straight into the result, without the two
+            // `n × w` staging buffers of the collective (the gathered Ritz vectors are the
+            // largest transient of the solver).
+            let mut out = Mat::<f64>::zeros(self.n(), w);
+            for (m, &b) in t.parts.iter().zip(&self.own) {
+                let r = blocks.range(b);
+                out.as_mut()
+                    .subrows_mut(r.start, r.len())
+                    .copy_from(m.as_ref().subcols(c0, w));
+            }
+            return out;
+        }
         let mut mine = Vec::with_capacity(self.own_rows() * w);
         for m in &t.parts {
             for j in 0..w {
@@ -370,6 +383,7 @@ impl Dist {
             .map(|bs| bs.iter().map(|&b| blocks.range(b).len() * w).sum())
             .collect();
         let all = self.split.comm.allgatherv_f64(&mine, &counts);
+        drop(mine);
         let mut out = Mat::<f64>::zeros(self.n(), w);
         let mut at = 0;
         for bs in &self.per_rank {
