@@ -17,7 +17,6 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use faer::reborrow::ReborrowMut;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
@@ -363,28 +362,51 @@ impl BlockOperator for SplitOperator {
         }
     }
 
-    // `apply_own` is the default: all of `S x` (gathered), then the own blocks. The blocks
-    // of the basis are fixed-size row ranges, not the chunks, so that the solver's sums over
-    // rows — and so every output bit — do not depend on how the kernel was cut into chunks
-    // (the block size follows from the memory budget). The price is one more gather of the
-    // `n × b` product per pass.
+    /// All of `S x` (gathered), then the own blocks. The blocks of the basis are fixed-size
+    /// row ranges, not the chunks, so that the solver's sums over rows — and so every output
+    /// bit — do not depend on how the kernel was cut into chunks (the block size follows from
+    /// the memory budget). The price is one more gather of the `n × b` product per pass. The
+    /// gathered rows go straight into the own blocks: no `n × b` staging matrix, and on one
+    /// rank no gathered copy either (the solver's true-residual check applies `S` to all `k`
+    /// Ritz vectors at once, where each `n × k` copy counts).
+    fn apply_own(&self, x: MatRef<'_, f64>, y: &mut [MatMut<'_, f64>]) -> Result<()> {
+        let b = x.ncols();
+        let size = self.comm.size();
+        let split = self.rows();
+        let mut slot = vec![usize::MAX; self.blocks.count()];
+        for (i, blk) in split.own_blocks().into_iter().enumerate() {
+            slot[blk] = i;
+        }
+        debug_assert_eq!(
+            y.len(),
+            split.own_blocks().len(),
+            "one output per own block"
+        );
+        let mine = self.own_products(x)?;
+        let all = if size == 1 {
+            mine
+        } else {
+            let counts: Vec<usize> = self.counts.iter().map(|c| c * b).collect();
+            self.comm.allgatherv_f64(&mine, &counts)
+        };
+        for (r, &p) in self.all_rows.iter().enumerate() {
+            let p = p as usize;
+            let blk = p / DEFAULT_BLOCK_ROWS;
+            let i = slot[blk];
+            if i == usize::MAX {
+                continue;
+            }
+            let row = p - self.blocks.range(blk).start;
+            for k in 0..b {
+                y[i][(row, k)] = all[r * b + k];
+            }
+        }
+        Ok(())
+    }
 
     fn apply(&self, x: MatRef<'_, f64>, mut y: MatMut<'_, f64>) -> Result<()> {
         let b = x.ncols();
-        let mine = match &self.local {
-            LocalPart::Memory(rows) => {
-                debug_assert_eq!(rows.rows, self.own);
-                rows.apply(x)
-            }
-            LocalPart::Disk(op) => {
-                op.apply(x, y.rb_mut())?;
-                let mut mine = Vec::with_capacity(self.own.len() * b);
-                for &p in &self.own {
-                    mine.extend((0..b).map(|k| y[(p as usize, k)]));
-                }
-                mine
-            }
-        };
+        let mine = self.own_products(x)?;
         let counts: Vec<usize> = self.counts.iter().map(|c| c * b).collect();
         let all = self.comm.allgatherv_f64(&mine, &counts);
         for (r, &p) in self.all_rows.iter().enumerate() {
@@ -393,6 +415,24 @@ impl BlockOperator for SplitOperator {
             }
         }
         Ok(())
+    }
+}
+
+impl SplitOperator {
+    /// This rank's rows of `S x` (its chunks' connected rows, in order), row-major `rows × b`.
+    fn own_products(&self, x: MatRef<'_, f64>) -> Result<Vec<f64>> {
+        match &self.local {
+            LocalPart::Memory(rows) => {
+                debug_assert_eq!(rows.rows, self.own);
+                Ok(rows.apply(x))
+            }
+            LocalPart::Disk(op) => {
+                let mut mine = Vec::with_capacity(self.own.len() * x.ncols());
+                op.for_each_row(x, |_, acc| mine.extend_from_slice(acc))?;
+                debug_assert_eq!(mine.len(), self.own.len() * x.ncols());
+                Ok(mine)
+            }
+        }
     }
 }
 

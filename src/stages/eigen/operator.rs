@@ -392,13 +392,33 @@ impl BlockOperator for CsrOperator {
             y.ncols(),
             "CsrOperator::apply: x and y widths differ"
         );
+        self.apply_rows(x, 0, y);
+        Ok(())
+    }
+
+    /// Each block straight into its output: no `n × b` staging matrix (the solver applies
+    /// `S` to all `k` Ritz vectors at once in its true-residual check).
+    fn apply_own(&self, x: MatRef<'_, f64>, y: &mut [MatMut<'_, f64>]) -> Result<()> {
+        let split = self.rows();
+        for (part, b) in y.iter_mut().zip(split.own_blocks()) {
+            let r = split.blocks.range(b);
+            self.apply_rows(x, r.start, part.as_mut());
+        }
+        Ok(())
+    }
+}
+
+impl CsrOperator {
+    /// Rows `first..first + y.nrows()` of `S x` into `y` (each row summed in column order, so
+    /// a row's bits do not depend on which call computes it).
+    fn apply_rows(&self, x: MatRef<'_, f64>, first: usize, y: MatMut<'_, f64>) {
         let b = x.ncols();
         y.par_row_chunks_mut(APPLY_ROWS)
             .enumerate()
             .for_each(|(chunk, mut yc)| {
                 let mut acc = vec![0.0f64; b];
                 for r in 0..yc.nrows() {
-                    let i = chunk * APPLY_ROWS + r;
+                    let i = first + chunk * APPLY_ROWS + r;
                     acc.iter_mut().for_each(|a| *a = 0.0);
                     let (cols, vals) = self.row(i);
                     for (&j, &v) in cols.iter().zip(vals) {
@@ -412,6 +432,5 @@ impl BlockOperator for CsrOperator {
                     }
                 }
             });
-        Ok(())
     }
 }
