@@ -717,14 +717,7 @@ impl<'a> KernelEngine<'a> {
                     }
                 }
             } else {
-                let (near, far) = if p[node.axis as usize] < node.split {
-                    (node.left, node.right)
-                } else {
-                    (node.right, node.left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                node.push_children(p, &mut stack, &mut top);
             }
         }
         Self::finish_row(out)
@@ -786,14 +779,7 @@ impl<'a> KernelEngine<'a> {
                     }
                 }
             } else {
-                let (near, far) = if p[node.axis as usize] < node.split {
-                    (node.left, node.right)
-                } else {
-                    (node.right, node.left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                node.push_children(p, &mut stack, &mut top);
             }
         }
         Self::finish_row(out)

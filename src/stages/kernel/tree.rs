@@ -147,6 +147,20 @@ impl Node {
         self.left == NO_NODE
     }
 
+    /// Push this inner node's children onto a traversal stack (`stack[..top]` in use), the
+    /// child on `c`'s side of the split last, so that it is popped first.
+    #[inline]
+    pub fn push_children(&self, c: Vec3, stack: &mut [u32], top: &mut usize) {
+        let (near, far) = if c[self.axis as usize] < self.split {
+            (self.left, self.right)
+        } else {
+            (self.right, self.left)
+        };
+        stack[*top] = far;
+        stack[*top + 1] = near;
+        *top += 2;
+    }
+
     /// Squared distance from `c` to the nearest point of the box.
     #[inline]
     pub fn min_dist2(&self, c: Vec3) -> f64 {
@@ -408,14 +422,7 @@ impl KdTree {
                 )
             } else {
                 // Nearer child last, so it is popped first: deep points come early.
-                let (near, far) = if c[node.axis as usize] < node.split {
-                    (node.left, node.right)
-                } else {
-                    (node.right, node.left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                node.push_children(c, &mut stack, &mut top);
                 continue;
             };
             g += add;
@@ -489,14 +496,7 @@ impl KdTree {
                     }
                 }
             } else {
-                let (near, far) = if q[node.axis as usize] < node.split {
-                    (node.left, node.right)
-                } else {
-                    (node.right, node.left)
-                };
-                stack[top] = far;
-                stack[top + 1] = near;
-                top += 2;
+                node.push_children(q, &mut stack, &mut top);
             }
         }
         best
