@@ -51,6 +51,12 @@ impl Normalisation {
                 degree[blk.row_start as usize + r] = vals.iter().map(|&v| v as f64).sum();
             }
         }
+        Ok(Normalisation::from_degree(degree))
+    }
+
+    /// The connected rows (degree > 0) and their positions, from the row sums.
+    fn from_degree(degree: Vec<f64>) -> Normalisation {
+        let n = degree.len();
         let connected: Vec<u32> = (0..n as u32)
             .filter(|&i| degree[i as usize] > 0.0)
             .collect();
@@ -58,11 +64,11 @@ impl Normalisation {
         for (c, &i) in connected.iter().enumerate() {
             position[i as usize] = c as u32;
         }
-        Ok(Normalisation {
+        Normalisation {
             degree,
             connected,
             position,
-        })
+        }
     }
 
     /// [`Normalisation::compute`] with the chunks split over the ranks of `comm`: each rank
@@ -83,18 +89,7 @@ impl Normalisation {
             .collect();
         let mut degree = Normalisation::compute(&own, n)?.degree;
         comm.allreduce_sum_f64(&mut degree);
-        let connected: Vec<u32> = (0..n as u32)
-            .filter(|&i| degree[i as usize] > 0.0)
-            .collect();
-        let mut position = vec![u32::MAX; n];
-        for (c, &i) in connected.iter().enumerate() {
-            position[i as usize] = c as u32;
-        }
-        Ok(Normalisation {
-            degree,
-            connected,
-            position,
-        })
+        Ok(Normalisation::from_degree(degree))
     }
 
     /// `1/√d` per working index (0 for isolated rows).
