@@ -10,6 +10,13 @@
 //! `benches/arpack_compare.py` (it needs `MS_EIGEN_CACHE`).
 
 mod common;
+#[path = "../tests/support/counting.rs"]
+mod counting;
+
+/// Counts the heap, to set the solver's peak beside its estimate (an atomic add per
+/// allocation: nothing the timings can see).
+#[global_allocator]
+static GLOBAL: counting::Counting = counting::Counting;
 
 use std::path::{Path, PathBuf};
 
@@ -90,12 +97,14 @@ fn lanczos(label: &str, op: &dyn BlockOperator, out: Option<&Path>) {
     };
     common::reset_peak_rss();
     let base = common::rss_mib();
-    let (t, r) = common::time(common::runs(1), || block_lanczos(op, &params).unwrap());
+    let (heap, (t, r)) = counting::peak_of(|| {
+        common::time(common::runs(1), || block_lanczos(op, &params).unwrap())
+    });
     println!(
         "lanczos ({label}): dim {}, 300 pairs, block 8, tol 1e-8: {}; passes {} ({:.3} s per \
          pass incl. orthogonalisation), restarts {}, converged {}, max residual {:.1e}, \
-         lambda_1 {:.9} lambda_300 {:.6}; peak RSS {:.0} MiB (before {base:.0} MiB; estimate \
-         {:.0} MiB)",
+         lambda_1 {:.9} lambda_300 {:.6}; peak RSS {:.0} MiB (before {base:.0} MiB); peak heap of \
+         the solver {:.0} MiB, estimate {:.0} MiB",
         op.dim(),
         t.show(),
         r.applications,
@@ -106,6 +115,7 @@ fn lanczos(label: &str, op: &dyn BlockOperator, out: Option<&Path>) {
         r.values[0],
         r.values[r.values.len() - 1],
         common::peak_rss_mib(),
+        heap as f64 / 1048576.0,
         medial_stream::stages::eigen::estimate_bytes(op.dim(), &params) as f64 / 1048576.0
     );
     if let Some(dir) = out {

@@ -29,7 +29,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
-use serde::de::DeserializeOwned;
+use serde::de::{DeserializeOwned, DeserializeSeed};
 use serde::Serialize;
 
 use crate::error::{Error, IoContext, Result};
@@ -271,12 +271,36 @@ pub fn read_bincode<T: DeserializeOwned>(
     magic: [u8; 4],
     max_version: u16,
 ) -> Result<T> {
-    let bytes = std::fs::read(path).at(path)?;
-    let c = check_blob(&bytes, path, magic, max_version)?;
+    read_bincode_seed(path, magic, max_version, std::marker::PhantomData::<T>)
+}
+
+/// [`read_bincode`] through a serde [`DeserializeSeed`]: for readers that decode a large
+/// value into a layout of their own (or keep only part of it) as it streams by.
+///
+/// The file is memory-mapped, not read: its pages are the kernel's page cache, so a blob
+/// as large as the value costs no anonymous memory beside the decoded value.
+///
+/// # Errors
+/// As [`read_bincode`]; the seed's own errors are reported as "payload does not decode".
+pub fn read_bincode_seed<V, S>(path: &Path, magic: [u8; 4], max_version: u16, seed: S) -> Result<V>
+where
+    S: for<'de> DeserializeSeed<'de, Value = V>,
+{
+    let file = File::open(path).at(path)?;
+    // SAFETY: blobs are written under a temporary name and renamed into place, never
+    // modified in place, so the mapped file does not change while it is read.
+    let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
+    let bytes: &[u8] = &map;
+    let c = check_blob(bytes, path, magic, max_version)?;
     let dec = zstd::stream::read::Decoder::new(&bytes[c.packed])
         .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?;
     let mut counted = CountRead { inner: dec, len: 0 };
-    let value: T = bincode::serde::decode_from_std_read(&mut counted, bincode::config::standard())
+    let mut decoder = bincode::serde::OwnedSerdeDecoder::from_reader(
+        ReadAll(&mut counted),
+        bincode::config::standard(),
+    );
+    let value = seed
+        .deserialize(decoder.as_deserializer())
         .map_err(|e| Error::corrupt(path, format!("payload does not decode: {e}")))?;
     if counted.len != c.raw_len {
         return Err(Error::corrupt(
@@ -288,6 +312,21 @@ pub fn read_bincode<T: DeserializeOwned>(
         ));
     }
     Ok(value)
+}
+
+/// A `std::io::Read` as bincode's [`bincode::de::read::Reader`] (bincode's own adapter is
+/// private to it).
+struct ReadAll<R>(R);
+
+impl<R: std::io::Read> bincode::de::read::Reader for ReadAll<R> {
+    fn read(&mut self, bytes: &mut [u8]) -> std::result::Result<(), bincode::error::DecodeError> {
+        self.0
+            .read_exact(bytes)
+            .map_err(|inner| bincode::error::DecodeError::Io {
+                inner,
+                additional: bytes.len(),
+            })
+    }
 }
 
 /// A reader that counts the bytes read through it.

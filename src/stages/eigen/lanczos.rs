@@ -76,8 +76,9 @@
 //! ([`RestartState::gather_columns`]; every rank takes part, the solver completes the gather
 //! where the callback did not ask for it), and rank 0 alone streams them into one file, the
 //! same bytes as one process writes. The file does not depend on `R`, so a run may resume on
-//! any number of ranks: each rank reads the file and keeps its rows ([`Resume`] holds all
-//! rows, a transient of the whole basis at resume time).
+//! any number of ranks: each rank streams the file and keeps only its row blocks, already
+//! laid out as the solver's basis, which the solver takes over ([`Resume`]), so resuming
+//! costs no more memory than running.
 //!
 //! # Small problems
 //!
@@ -293,8 +294,8 @@ impl<'a> RestartState<'a> {
         self.columns.gather(sink)
     }
 
-    /// The state as a [`Resume`], gathering the whole basis on every rank (for tests and
-    /// small problems).
+    /// The state as a [`Resume`] of every row block, gathering the whole basis on every rank
+    /// (for tests and small problems).
     pub fn to_resume(&self) -> Resume {
         let (n, width) = self.shape();
         let mut columns = Mat::<f64>::zeros(n, width);
@@ -305,20 +306,51 @@ impl<'a> RestartState<'a> {
             Ok(())
         })
         .expect("copying cannot fail");
+        let blocks = &self.columns.dist.split().blocks;
         Resume {
             header: self.header.clone(),
-            columns,
+            blocks: (0..blocks.count()).collect(),
+            parts: (0..blocks.count())
+                .map(|b| {
+                    let r = blocks.range(b);
+                    columns.as_ref().subrows(r.start, r.len()).to_owned()
+                })
+                .collect(),
         }
     }
 }
 
-/// A saved [`RestartState`] to start [`block_lanczos_resumable`] from.
+/// A saved [`RestartState`] to start [`block_lanczos_resumable`] from: the header and the
+/// basis columns `0..cur + b` of some of the operator's row blocks ([`BlockOperator::rows`]),
+/// at least those of the resuming rank. A reader keeps only the blocks of its rank (see the
+/// eigen stage), so that no rank ever holds the whole basis.
 #[derive(Debug, Clone)]
 pub struct Resume {
     /// Everything but the basis.
     pub header: RestartHeader,
-    /// `n × (cur + b)` basis columns.
-    pub columns: Mat<f64>,
+    /// The row blocks held, ascending.
+    pub blocks: Vec<usize>,
+    /// `parts[i]`: the rows of block `blocks[i]` of the basis columns `0..cur + b`. A part
+    /// may be wider: with `basis + b` columns (the solver's own layout) the solver takes the
+    /// parts over as its basis without copying them.
+    pub parts: Vec<Mat<f64>>,
+}
+
+/// The parts (of the ascending `blocks`) of the blocks `own`, if all of them are there with
+/// the block's rows and at least `width` columns each.
+fn own_parts<'p>(
+    dist: &Dist,
+    blocks: &[usize],
+    parts: &'p [Mat<f64>],
+    width: usize,
+) -> Option<Vec<&'p Mat<f64>>> {
+    dist.own()
+        .iter()
+        .map(|&b| {
+            let m = &parts[blocks.binary_search(&b).ok()?];
+            (m.nrows() == dist.block_rows(b) && m.ncols() >= width).then_some(m)
+        })
+        .collect()
 }
 
 /// How a problem of dimension `n` will be solved.
@@ -397,11 +429,20 @@ pub fn estimate_bytes(n: usize, params: &LanczosParams) -> u64 {
 }
 
 /// Bytes [`block_lanczos`] allocates on one rank that holds `own_rows` of the `n` rows, split
-/// in `blocks` row blocks in all: its rows of the basis `own_rows × (m + b)` and of `S X` in
-/// the true-residual check (`own_rows × k`), the Ritz vectors gathered for that check and
-/// returned (`n × k`, on every rank), one gathered block (`n b`), the
-/// projected problem (`3 m²`), the gathered per-block partial inner products (`blocks · m · b`)
-/// and the rotation temporaries. For the dense fallback, about four `n × n` matrices.
+/// in `blocks` row blocks in all (the operator's own memory not included), in 8-byte words:
+///
+/// * throughout: its rows of the basis, `own_rows · (m + b)`; the `k` Ritz vectors of the
+///   last true-residual check (`n · k` on every rank: they are the result); the projected
+///   problem and its eigenvectors, `3 m²`; the per-block partial inner products and their
+///   gathered copy, `2 · blocks · m · b`;
+/// * plus the largest transient of the three phases, which never overlap: a gathered block
+///   (`n · b`, twice with several ranks: the collective's buffer and the result), the
+///   rotation's `ROW_CHUNK × m` temporary per thread, or the residual check's `S X` (the
+///   previous vectors are freed first; with one rank `own_rows = n` rows of `S X`, with
+///   several the collectives' staging copies besides, see below).
+///
+/// `tests/heap.rs` measures the solver's peak heap against this. For the dense fallback,
+/// about four `n × n` matrices.
 pub fn estimate_rank_bytes(
     n: usize,
     own_rows: usize,
@@ -417,11 +458,18 @@ pub fn estimate_rank_bytes(
         Plan::Lanczos { basis, .. } => {
             let (m, own) = (basis as u64, own_rows as u64);
             let threads = rayon::current_num_threads() as u64;
-            own * (m + b + k)
-                + n64 * (k + b)
-                + 3 * m * m
-                + blocks as u64 * m * b
-                + threads * ROW_CHUNK as u64 * m
+            let resident = own * (m + b) + n64 * k + 3 * m * m + 2 * blocks as u64 * m * b;
+            let gathered_block = 2 * n64 * b;
+            let rotation = threads * ROW_CHUNK as u64 * m;
+            // One rank: `S X` (`own = n` rows). Several: the gathered vectors' staging copy
+            // (`n · k`) and, applying the split operator, this rank's products, `S X` and the
+            // products gathered from all ranks (`2 · own · k + n · k`).
+            let residual_check = if own < n64 {
+                n64 * k + 2 * own * k
+            } else {
+                own * k
+            };
+            resident + gathered_block.max(rotation).max(residual_check)
         }
     };
     words.saturating_mul(8)
@@ -633,7 +681,6 @@ impl<'a> Solver<'a> {
             op.dim(),
             "the operator's row blocks cover its rows"
         );
-        let v = dist.zeros(basis + p.block_size);
         Solver {
             op,
             dist,
@@ -645,7 +692,8 @@ impl<'a> Solver<'a> {
             keep,
             rng: ChaCha8Rng::seed_from_u64(p.seed),
             seed: p.seed,
-            v,
+            // Allocated by `run`: fresh, or taken over from the state resumed from.
+            v: Tall { parts: Vec::new() },
             h: Mat::zeros(basis, basis),
             cur: 0,
             r_last: Mat::zeros(p.block_size, p.block_size),
@@ -664,14 +712,18 @@ impl<'a> Solver<'a> {
         let mut verified: Option<Vec<f64>> = None;
         match resume {
             Some(r) if self.accepts(&r) => {
-                let cur = r.header.cur;
-                self.dist.scatter(r.columns.as_ref(), &mut self.v, 0);
-                self.reset_h(&r.header.theta);
-                self.cur = cur;
-                self.rng.set_word_pos(r.header.rng_word_pos);
-                self.applications = r.header.applications;
-                self.restarts = r.header.restarts;
-                verified = r.header.verified;
+                let Resume {
+                    header,
+                    blocks,
+                    parts,
+                } = r;
+                self.v = self.take_basis(&blocks, parts, header.cur + b);
+                self.reset_h(&header.theta);
+                self.cur = header.cur;
+                self.rng.set_word_pos(header.rng_word_pos);
+                self.applications = header.applications;
+                self.restarts = header.restarts;
+                verified = header.verified;
             }
             other => {
                 if other.is_some() {
@@ -679,6 +731,7 @@ impl<'a> Solver<'a> {
                         "eigen: the saved Lanczos state is of another problem; starting over"
                     );
                 }
+                self.v = self.dist.zeros(self.basis + b);
                 fill_random_split(&self.dist, &mut self.v, 0, b, &mut self.rng);
                 orthonormalize_block(&self.dist, &mut self.v, 0, b, &mut self.rng)?;
             }
@@ -766,9 +819,28 @@ impl<'a> Solver<'a> {
             && h.theta.len() == h.cur
             && h.cur >= self.k.min(self.keep)
             && h.cur + self.b <= self.basis
-            && r.columns.nrows() == h.n
-            && r.columns.ncols() == h.cur + self.b
+            && r.blocks.len() == r.parts.len()
+            && r.blocks.windows(2).all(|w| w[0] < w[1])
+            && own_parts(&self.dist, &r.blocks, &r.parts, h.cur + self.b).is_some()
             && h.verified.as_ref().is_none_or(|v| v.len() == self.k)
+    }
+
+    /// The basis from the accepted state's `parts` (columns `0..width` valid): taken over
+    /// when the parts are exactly this rank's blocks in the solver's layout, else copied.
+    fn take_basis(&self, blocks: &[usize], parts: Vec<Mat<f64>>, width: usize) -> Tall {
+        let full = self.basis + self.b;
+        if blocks == self.dist.own() && parts.iter().all(|m| m.ncols() == full) {
+            return Tall { parts };
+        }
+        let mut v = self.dist.zeros(full);
+        let from = own_parts(&self.dist, blocks, &parts, width)
+            .expect("accepted states hold this rank's blocks");
+        for (to, from) in v.parts.iter_mut().zip(from) {
+            to.as_mut()
+                .subcols_mut(0, width)
+                .copy_from(from.as_ref().subcols(0, width));
+        }
+        v
     }
 
     /// `S` on columns `c0..c0 + w` of the basis, into columns `t..t + w` (this rank's rows);
@@ -824,6 +896,9 @@ impl<'a> Solver<'a> {
     /// Apply `S` to the first `k` (rotated) Ritz vectors and return their true residuals.
     fn true_residuals(&mut self, theta: &[f64]) -> Result<Vec<f64>> {
         let k = self.k;
+        // The Ritz vectors of the previous check are superseded: free them before gathering
+        // the new ones, so at most one `n × k` copy is alive (as `estimate_rank_bytes` counts).
+        self.out = None;
         let x = self.dist.gather(&self.v, 0, k);
         let mut sx = self.dist.zeros(k);
         self.op.apply_own(x.as_ref(), &mut sx.cols_mut(0, k))?;

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::disk::{in_memory_bytes, Normalisation, SplitOperator};
 use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
-use super::operator::DEFAULT_BLOCK_ROWS;
+use super::operator::{RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{
     estimate_bytes, estimate_op_bytes, estimate_rank_bytes, BlockOperator, EigenResult,
     LanczosParams,
@@ -390,7 +390,7 @@ fn solve(
     }
     let path = ctx.dir.join(format!("restart-k{k:05}.bin"));
     let resume = if ctx.resumable.contains(&path) {
-        match read_restart(&path) {
+        match read_restart(&path, &op.rows()) {
             Ok(r) => Some(r),
             Err(e) => {
                 tracing::warn!("eigen: saved Lanczos state unusable ({e}); starting over");
@@ -424,13 +424,6 @@ fn solve(
 struct RestartOut<'a> {
     header: &'a RestartHeader,
     columns: Columns<'a, 'a>,
-}
-
-/// The same, read back.
-#[derive(Deserialize)]
-struct RestartIn {
-    header: RestartHeader,
-    columns: Vec<f64>,
 }
 
 /// Basis columns serialised as one sequence, streamed as they are gathered (no copy of the
@@ -470,23 +463,130 @@ fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
     blob::write_bincode(path, RESTART_MAGIC, RESTART_VERSION, &out)
 }
 
-fn read_restart(path: &std::path::Path) -> Result<Resume> {
-    let r: RestartIn = blob::read_bincode(path, RESTART_MAGIC, RESTART_VERSION)?;
-    let (n, cols) = (r.header.n, r.header.cur + r.header.block_size);
-    if r.columns.len() != n * cols {
-        return Err(Error::corrupt(
-            path,
-            format!(
-                "{} basis values, the header says {n} × {cols}",
-                r.columns.len()
-            ),
-        ));
+/// Read a restart file keeping only this rank's row blocks of the basis (`rows`), streamed
+/// value by value into the solver's own layout (`basis + b` columns, which it then takes
+/// over): resuming costs no more memory than running.
+fn read_restart(path: &std::path::Path, rows: &RowSplit) -> Result<Resume> {
+    blob::read_bincode_seed(path, RESTART_MAGIC, RESTART_VERSION, RestartSeed { rows })
+}
+
+/// Decodes a [`RestartOut`]: the header, then its columns into this rank's blocks.
+struct RestartSeed<'r> {
+    rows: &'r RowSplit,
+}
+
+impl<'de> serde::de::DeserializeSeed<'de> for RestartSeed<'_> {
+    type Value = Resume;
+    fn deserialize<D: serde::Deserializer<'de>>(
+        self,
+        d: D,
+    ) -> std::result::Result<Resume, D::Error> {
+        d.deserialize_struct("RestartOut", &["header", "columns"], self)
     }
-    let columns = faer::Mat::from_fn(n, cols, |i, j| r.columns[j * n + i]);
-    Ok(Resume {
-        header: r.header,
-        columns,
-    })
+}
+
+impl<'de> serde::de::Visitor<'de> for RestartSeed<'_> {
+    type Value = Resume;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a Lanczos restart state")
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(
+        self,
+        mut seq: A,
+    ) -> std::result::Result<Resume, A::Error> {
+        use serde::de::Error as _;
+        let header: RestartHeader = seq
+            .next_element()?
+            .ok_or_else(|| A::Error::custom("the header is missing"))?;
+        let n = self.rows.blocks.rows();
+        if header.n != n || header.cur > header.basis || header.basis > n {
+            return Err(A::Error::custom(format!(
+                "a state of dimension {} with {} of {} basis vectors, not of this problem \
+                 (dimension {n})",
+                header.n, header.cur, header.basis
+            )));
+        }
+        let own = self.rows.own_blocks();
+        let columns = ColumnsSeed {
+            rows: self.rows,
+            own: &own,
+            width: header.cur + header.block_size,
+            full: header.basis + header.block_size,
+        };
+        let parts = seq
+            .next_element_seed(columns)?
+            .ok_or_else(|| A::Error::custom("the basis columns are missing"))?;
+        Ok(Resume {
+            header,
+            blocks: own,
+            parts,
+        })
+    }
+}
+
+/// Decodes the column-major `n × width` basis values into the blocks `own`, `full` columns
+/// wide, skipping the other ranks' rows.
+struct ColumnsSeed<'r> {
+    rows: &'r RowSplit,
+    own: &'r [usize],
+    width: usize,
+    full: usize,
+}
+
+impl<'de> serde::de::DeserializeSeed<'de> for ColumnsSeed<'_> {
+    type Value = Vec<faer::Mat<f64>>;
+    fn deserialize<D: serde::Deserializer<'de>>(
+        self,
+        d: D,
+    ) -> std::result::Result<Self::Value, D::Error> {
+        d.deserialize_seq(self)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for ColumnsSeed<'_> {
+    type Value = Vec<faer::Mat<f64>>;
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(f, "{} basis values", self.rows.blocks.rows() * self.width)
+    }
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(
+        self,
+        mut seq: A,
+    ) -> std::result::Result<Self::Value, A::Error> {
+        use serde::de::Error as _;
+        let blocks = &self.rows.blocks;
+        let (n, width) = (blocks.rows(), self.width);
+        let short = |at: usize| {
+            A::Error::custom(format!("{at} basis values, the header says {n} × {width}"))
+        };
+        let mut parts: Vec<faer::Mat<f64>> = self
+            .own
+            .iter()
+            .map(|&b| faer::Mat::zeros(blocks.range(b).len(), self.full))
+            .collect();
+        let mut at = 0;
+        for j in 0..width {
+            let mut mine = self.own.iter().zip(parts.iter_mut()).peekable();
+            for b in 0..blocks.count() {
+                let mut part = match mine.peek() {
+                    Some(&(&o, _)) if o == b => mine.next().map(|(_, p)| p),
+                    _ => None,
+                };
+                for i in 0..blocks.range(b).len() {
+                    let x: f64 = seq.next_element()?.ok_or_else(|| short(at))?;
+                    at += 1;
+                    if let Some(p) = part.as_deref_mut() {
+                        p[(i, j)] = x;
+                    }
+                }
+            }
+        }
+        if seq.next_element::<f64>()?.is_some() {
+            return Err(A::Error::custom(format!(
+                "more basis values than the header's {n} × {width}"
+            )));
+        }
+        Ok(parts)
+    }
 }
 
 /// `eigen.count = "auto"`: grow k (32, 64, …) until `(λ_k/λ_2)^t < eigen.auto_cut`, i.e. the
@@ -526,5 +626,105 @@ fn solve_auto(
             return Ok(r);
         }
         k = (2 * k).min(m);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::cluster::threads::ThreadComm;
+    use crate::cluster::Comm;
+    use crate::stages::eigen::CsrOperator;
+
+    /// `S` of a connected random graph of `n` points (a ring plus random edges).
+    fn operator(n: usize) -> CsrOperator {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut t = Vec::new();
+        for i in 0..n as u32 {
+            let j = (i + 1) % n as u32;
+            let w: f64 = rng.random();
+            t.extend([(i, j, w), (j, i, w)]);
+            let j = rng.random_range(0..n as u32);
+            if j != i {
+                t.extend([(i, j, 0.5), (j, i, 0.5)]);
+            }
+        }
+        CsrOperator::from_triplets(n, &t)
+            .unwrap()
+            .normalized()
+            .unwrap()
+    }
+
+    /// A restart file read for one rank keeps exactly that rank's row blocks, in the solver's
+    /// full-width layout, with the values one process reads; resuming from it gives the
+    /// uninterrupted result bit for bit; a damaged file is an error naming it.
+    #[test]
+    fn restart_files_are_read_into_the_blocks_of_one_rank() {
+        let op = operator(2500); // three row blocks: 1024, 1024, 452
+        let params = LanczosParams {
+            count: 6,
+            block_size: 2,
+            tolerance: 1e-9,
+            max_basis: Some(20),
+            seed: 3,
+            ..Default::default()
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("restart.bin");
+        let mut written = 0;
+        let full = block_lanczos_resumable(&op, &params, None, &mut |s| {
+            written += 1;
+            if written == 2 {
+                write_restart(&path, &s)?;
+            }
+            Ok(())
+        })
+        .unwrap();
+        assert!(written > 2, "{written} restarts");
+
+        let whole = read_restart(&path, &op.rows()).unwrap();
+        assert_eq!(whole.blocks, vec![0, 1, 2]);
+        let width = whole.header.basis + whole.header.block_size;
+        assert!(whole.parts.iter().all(|m| m.ncols() == width));
+        let blocks = op.rows().blocks;
+        for comm in ThreadComm::group(2) {
+            let rank = comm.rank();
+            let split = RowSplit {
+                blocks: blocks.clone(),
+                comm: Arc::new(comm),
+            };
+            let mine = read_restart(&path, &split).unwrap();
+            assert_eq!(mine.blocks, split.own_blocks(), "rank {rank}");
+            for (&b, part) in mine.blocks.iter().zip(&mine.parts) {
+                assert!(
+                    part.as_ref() == whole.parts[b].as_ref(),
+                    "rank {rank}, block {b}"
+                );
+            }
+        }
+
+        let resumed = block_lanczos_resumable(&op, &params, Some(whole), &mut |_| Ok(())).unwrap();
+        let bits = |r: &EigenResult| {
+            let v = &r.vectors;
+            (0..v.ncols())
+                .flat_map(|j| (0..v.nrows()).map(move |i| v[(i, j)].to_bits()))
+                .chain(r.values.iter().map(|x| x.to_bits()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&resumed), bits(&full));
+        assert_eq!(resumed.applications, full.applications);
+
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+        let err = read_restart(&path, &op.rows()).unwrap_err().to_string();
+        assert!(
+            err.contains("restart.bin") && err.contains("truncated"),
+            "{err}"
+        );
     }
 }

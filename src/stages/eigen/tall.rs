@@ -252,6 +252,21 @@ impl Dist {
         self.split.blocks.rows()
     }
 
+    /// The row blocks held here, ascending.
+    pub(crate) fn own(&self) -> &[usize] {
+        &self.own
+    }
+
+    /// The row split.
+    pub(crate) fn split(&self) -> &RowSplit {
+        &self.split
+    }
+
+    /// Rows of block `b`.
+    pub(crate) fn block_rows(&self, b: usize) -> usize {
+        self.split.blocks.range(b).len()
+    }
+
     /// Rows held here.
     pub(crate) fn own_rows(&self) -> usize {
         self.own

@@ -577,11 +577,11 @@ fn estimate_covers_the_basis() {
     // Three ranks: a third of the rows of the basis each, the gathered vectors whole.
     let blocks = n.div_ceil(1000);
     let third = estimate_rank_bytes(n, n.div_ceil(3), blocks, &p);
-    assert!(third >= basis_bytes / 3 + ritz + ritz / 3, "{third}");
-    assert!(
-        third < basis_bytes / 3 + ritz + ritz / 3 + basis_bytes / 10,
-        "{third}"
-    );
+    // Beside the result, the residual check stages the gathered vectors and the split
+    // operator's products (this rank's, S X, all ranks'): 2 + 2/3 n × k in all.
+    let held = basis_bytes / 3 + 2 * ritz + 2 * ritz / 3;
+    assert!(third >= held, "{third}");
+    assert!(third < held + basis_bytes / 10, "{third}");
 }
 
 // ---------------------------------------------------------------- heavy, release only
@@ -674,7 +674,9 @@ fn basis_split_over_ranks_is_bit_identical_to_one_process() {
             let mut states = 0;
             let resumed = block_lanczos_resumable(&s, &p, Some(mid.clone()), &mut |st| {
                 if rank == 0 {
-                    assert_eq!(st.to_resume().columns.nrows(), 550);
+                    let whole = st.to_resume();
+                    let rows: usize = whole.parts.iter().map(|m| m.nrows()).sum();
+                    assert_eq!((whole.blocks.len(), rows), (6, 550));
                     states += 1;
                 }
                 Ok(())
