@@ -97,9 +97,8 @@ fn lanczos(label: &str, op: &dyn BlockOperator, out: Option<&Path>) {
     };
     common::reset_peak_rss();
     let base = common::rss_mib();
-    let (heap, (t, r)) = counting::peak_of(|| {
-        common::time(common::runs(1), || block_lanczos(op, &params).unwrap())
-    });
+    let (heap, (t, r)) =
+        counting::peak_of(|| common::time(common::runs(1), || block_lanczos(op, &params).unwrap()));
     println!(
         "lanczos ({label}): dim {}, 300 pairs, block 8, tol 1e-8: {}; passes {} ({:.3} s per \
          pass incl. orthogonalisation), restarts {}, converged {}, max residual {:.1e}, \

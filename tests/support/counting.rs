@@ -69,4 +69,3 @@ fn touch_gemm() {
         faer::Par::Seq,
     );
 }
-

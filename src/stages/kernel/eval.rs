@@ -378,7 +378,7 @@ impl UpperBlock {
 /// True when every point `q` of `node` has `|n·(q − p)| ≥ |q − p|²/(2L)`, with margin: no
 /// pair with `p` is a huge-ball pair of [`local::PartnerRule`].
 #[inline]
-fn outside_slab(p: Vec3, n: Vec3, node: &super::tree::Node, huge: f64) -> bool {
+fn outside_slab(p: Vec3, n: Vec3, node: &super::tree::Node, inv_two_l: f64) -> bool {
     let (mut lo, mut hi) = (0.0, 0.0);
     for k in 0..3 {
         let (a, b) = (n[k] * (node.lo[k] - p[k]), n[k] * (node.hi[k] - p[k]));
@@ -386,7 +386,7 @@ fn outside_slab(p: Vec3, n: Vec3, node: &super::tree::Node, huge: f64) -> bool {
         hi += a.max(b);
     }
     let max_d2 = node.max_dist2(p);
-    let slab = max_d2 / (2.0 * huge) * (1.0 + 1e-9) + 1e-12 * max_d2.sqrt();
+    let slab = max_d2 * inv_two_l * (1.0 + 1e-9) + 1e-12 * max_d2.sqrt();
     lo > slab || hi < -slab
 }
 
@@ -495,8 +495,21 @@ pub struct KernelEngine<'a> {
     tree: KdTree,
     scale: DubScale,
     log_budget: f64,
-    /// Scale mode: the partner radius `R_i` of every point.
+    /// The normals in tree order (`tree.index()[t]`'s at `t`): the walks over partners read
+    /// them sequentially, not scattered over the input order.
+    normals: Vec<Vec3>,
+    /// Scale mode: the partner radius `R_i` of every point, in tree order.
     local: Option<Vec<f64>>,
+}
+
+/// The partner `j` of a pair as the walks meet it: original index, tree rank, position and
+/// normal.
+#[derive(Debug, Clone, Copy)]
+struct Partner {
+    j: u32,
+    rank: u32,
+    p: Vec3,
+    n: Vec3,
 }
 
 impl<'a> KernelEngine<'a> {
@@ -510,14 +523,15 @@ impl<'a> KernelEngine<'a> {
         input.validate()?;
         params.validate()?;
         let tree = KdTree::build(input.points);
+        let in_tree_order =
+            |v: &[Vec3]| -> Vec<Vec3> { tree.index().iter().map(|&j| v[j as usize]).collect() };
+        let normals = in_tree_order(input.normals);
         let local = match params.pairs {
             PairSelection::All => None,
-            PairSelection::Local { max_ball, .. } => Some(local::partner_radii(
-                &tree,
-                input.points,
-                input.normals,
-                max_ball,
-            )),
+            PairSelection::Local { max_ball, .. } => {
+                let radii = local::partner_radii(&tree, input.points, input.normals, max_ball);
+                Some(tree.index().iter().map(|&j| radii[j as usize]).collect())
+            }
         };
         Ok(KernelEngine {
             input,
@@ -525,6 +539,7 @@ impl<'a> KernelEngine<'a> {
             tree,
             scale: DubScale::new(input.max_abs_coord(), params.dub_max_radius),
             log_budget: params.log_budget(),
+            normals,
             local,
         })
     }
@@ -554,9 +569,27 @@ impl<'a> KernelEngine<'a> {
         self.scale
     }
 
-    /// Scale mode: every point's partner radius `R_i`; `None` when every pair is evaluated.
-    pub fn local_radii(&self) -> Option<&[f64]> {
-        self.local.as_deref()
+    /// Scale mode: every point's partner radius `R_i` (in input order); `None` when every
+    /// pair is evaluated.
+    pub fn local_radii(&self) -> Option<Vec<f64>> {
+        self.local.as_ref().map(|tree_order| {
+            let mut radii = vec![0.0; tree_order.len()];
+            for (&j, &r) in self.tree.index().iter().zip(tree_order) {
+                radii[j as usize] = r;
+            }
+            radii
+        })
+    }
+
+    /// Original point `j` as a partner.
+    fn partner(&self, j: u32) -> Partner {
+        let rank = self.tree.rank(j);
+        Partner {
+            j,
+            rank,
+            p: self.input.points[j as usize],
+            n: self.normals[rank as usize],
+        }
     }
 
     /// Evaluate one pair (in either order; it is evaluated as `(min, max)`, as the blocks do),
@@ -568,20 +601,18 @@ impl<'a> KernelEngine<'a> {
         let (i, j) = (i.min(j), i.max(j));
         let mut witness = Witnesses::default();
         let mut stats = PairStats::default();
-        self.eval_pair(i, j, &mut witness, &mut stats)
+        self.eval_pair(self.partner(i), self.partner(j), &mut witness, &mut stats)
     }
 
     #[inline]
     fn eval_pair(
         &self,
-        i: u32,
-        j: u32,
+        a: Partner,
+        b: Partner,
         witness: &mut Witnesses,
         stats: &mut PairStats,
     ) -> PairOutcome {
-        let (pts, nrm) = (self.input.points, self.input.normals);
-        let (iu, ju) = (i as usize, j as usize);
-        let ball = match candidate_ball(pts[iu], nrm[iu], pts[ju], nrm[ju]) {
+        let ball = match candidate_ball(a.p, a.n, b.p, b.n) {
             BallOutcome::Ball(b) => b,
             BallOutcome::Exterior => return PairOutcome::Exterior,
             BallOutcome::NoIntersection => return PairOutcome::NoIntersection,
@@ -598,7 +629,7 @@ impl<'a> KernelEngine<'a> {
             return PairOutcome::TauRejected(ball);
         }
         let budget = self.params.sigma_e * (self.log_budget - et).sqrt() * (1.0 + EXIT_MARGIN);
-        let ranks = [self.tree.rank(i), self.tree.rank(j)];
+        let ranks = [a.rank, b.rank];
         let mut lower = 0.0;
         for &w in witness.nodes() {
             let s = self.tree.gamma(w, ball.c, ball.r, ranks, budget - lower);
@@ -638,12 +669,13 @@ impl<'a> KernelEngine<'a> {
         }
     }
 
-    /// Evaluate one partner `j` of row `i` into the row's results.
+    /// Evaluate one partner `b` of row `a` into the row's results.
     #[inline]
-    fn visit(&self, i: u32, j: u32, witness: &mut Witnesses, out: &mut RowOut) {
-        let o = self.eval_pair(i, j, witness, &mut out.stats);
+    fn visit(&self, a: Partner, b: Partner, witness: &mut Witnesses, out: &mut RowOut) {
+        let o = self.eval_pair(a, b, witness, &mut out.stats);
         out.stats.count(&o);
         if let PairOutcome::Kept { ball, phi, .. } = o {
+            let j = b.j;
             out.cols.push(j);
             out.vals.push(phi);
             if ball.r <= self.params.dub_max_radius {
@@ -687,10 +719,8 @@ impl<'a> KernelEngine<'a> {
         if nodes.is_empty() {
             return out;
         }
-        let (p, nrm) = (
-            self.input.points[i as usize],
-            self.input.normals[i as usize],
-        );
+        let row = self.partner(i);
+        let (p, nrm) = (row.p, row.n);
         let mut stack = [0u32; super::tree::STACK];
         let mut top = 1;
         while top > 0 {
@@ -713,7 +743,13 @@ impl<'a> KernelEngine<'a> {
                     let j = index[t];
                     if j > i {
                         debug_assert_eq!(pos[t], self.input.points[j as usize]);
-                        self.visit(i, j, &mut witness, &mut out);
+                        let b = Partner {
+                            j,
+                            rank: t as u32,
+                            p: pos[t],
+                            n: self.normals[t],
+                        };
+                        self.visit(row, b, &mut witness, &mut out);
                     }
                 }
             } else {
@@ -750,10 +786,11 @@ impl<'a> KernelEngine<'a> {
         if nodes.is_empty() {
             return out;
         }
-        let iu = i as usize;
-        let (p, nrm, ri) = (self.input.points[iu], self.input.normals[iu], radii[iu]);
+        let row = self.partner(i);
+        let (p, nrm, ri) = (row.p, row.n, radii[row.rank as usize]);
         let reach = 2.0 * rule.factor * ri;
         let reach2 = reach * reach;
+        let inv_two_l = 1.0 / (2.0 * rule.huge);
         let mut stack = [0u32; super::tree::STACK];
         let mut top = 1;
         while top > 0 {
@@ -762,7 +799,7 @@ impl<'a> KernelEngine<'a> {
             if node.max_index <= i || self.outside_tangent_plane(p, nrm, node) {
                 continue;
             }
-            if node.min_dist2(p) > reach2 && outside_slab(p, nrm, node, rule.huge) {
+            if node.min_dist2(p) > reach2 && outside_slab(p, nrm, node, inv_two_l) {
                 continue;
             }
             if node.is_leaf() {
@@ -771,11 +808,16 @@ impl<'a> KernelEngine<'a> {
                     if j <= i {
                         continue;
                     }
-                    let q = pos[t];
-                    let nj = self.input.normals[j as usize];
+                    let (q, nj) = (pos[t], self.normals[t]);
                     let d2 = crate::data::point_set::dist2(p, q);
-                    if rule.near(d2, ri, radii[j as usize]) || rule.huge_ball(p, nrm, q, nj) {
-                        self.visit(i, j, &mut witness, &mut out);
+                    if rule.near(d2, ri, radii[t]) || rule.huge_ball(p, nrm, q, nj) {
+                        let b = Partner {
+                            j,
+                            rank: t as u32,
+                            p: q,
+                            n: nj,
+                        };
+                        self.visit(row, b, &mut witness, &mut out);
                     }
                 }
             } else {

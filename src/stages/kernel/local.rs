@@ -67,9 +67,14 @@ impl PartnerRule {
     /// True when the huge-ball bound admits the pair. Symmetric in `i` and `j`.
     #[inline]
     pub fn huge_ball(&self, pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> bool {
+        // Division-free (`|n·d| < |d|²/(2L)` as `2L·|n·d| < |d|²`), normals first: most pairs
+        // the walks test are far apart with disagreeing normals.
+        if dot(ni, nj) < self.cos {
+            return false;
+        }
         let d = sub(pj, pi);
-        let slab = dot(d, d) / (2.0 * self.huge);
-        dot(ni, d).abs() < slab && dot(nj, d).abs() < slab && dot(ni, nj) >= self.cos
+        let (two_l, d2) = (2.0 * self.huge, dot(d, d));
+        two_l * dot(ni, d).abs() < d2 && two_l * dot(nj, d).abs() < d2
     }
 
     /// True when scale mode evaluates the pair.

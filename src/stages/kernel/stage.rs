@@ -126,8 +126,10 @@ fn block_row_bytes(n: usize) -> f64 {
     0.06 * n as f64 * 12.0 + 2.0 * 84.0
 }
 
-/// Estimated bytes per working point that the stage holds throughout: positions and normals,
-/// the kd-tree with its node moments, the DUB sums and balls.
+/// Estimated bytes per working point that the stage holds throughout: positions and normals
+/// (48), the kd-tree (positions twice, in tree order and by coordinate, 48; index and rank,
+/// 8; nodes and their moments, about 55), the engine's tree-ordered normals and partner radii
+/// (32), the DUB sums and balls.
 const RESIDENT_BYTES_PER_POINT: u64 = 256;
 
 /// The least memory budget the kernel stage runs in with `n` working points and blocks of

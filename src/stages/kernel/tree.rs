@@ -212,6 +212,9 @@ pub struct KdTree {
     moments: Vec<Moments>,
     /// Points in tree order.
     pos: Vec<Vec3>,
+    /// The same, one array per coordinate: the leaf sums of [`KdTree::gamma`] run over them
+    /// two points per SIMD instruction.
+    soa: [Vec<f64>; 3],
     /// Tree order → original index.
     index: Vec<u32>,
     /// Original index → tree order.
@@ -319,15 +322,17 @@ impl KdTree {
         let mut nodes = vec![Node::default(); count];
         let mut moments = vec![Moments::default(); count];
         build_rec(points, &mut index, 0, &mut nodes, &mut moments, 0);
-        let pos = index.iter().map(|&i| points[i as usize]).collect();
+        let pos: Vec<Vec3> = index.iter().map(|&i| points[i as usize]).collect();
         let mut rank = vec![0u32; n];
         for (r, &i) in index.iter().enumerate() {
             rank[i as usize] = r as u32;
         }
+        let soa = std::array::from_fn(|k| index.iter().map(|&i| points[i as usize][k]).collect());
         KdTree {
             nodes,
             moments,
             pos,
+            soa,
             index,
             rank,
         }
@@ -414,8 +419,13 @@ impl KdTree {
             {
                 self.moments[k as usize].inside_gamma(c, inv_r4)
             } else if node.is_leaf() {
+                let r = node.start as usize..node.end as usize;
                 leaf_gamma(
-                    &self.pos[node.start as usize..node.end as usize],
+                    [
+                        &self.soa[0][r.clone()],
+                        &self.soa[1][r.clone()],
+                        &self.soa[2][r],
+                    ],
                     c,
                     r2,
                     inv_r2,
@@ -505,16 +515,30 @@ impl KdTree {
 
 /// `Σ μ` over the points of a leaf.
 #[inline]
-fn leaf_gamma(pos: &[Vec3], c: Vec3, r2: f64, inv_r2: f64) -> f64 {
-    let mut g = 0.0;
-    for p in pos {
-        let d2 = dist2(*p, c);
-        if d2 < r2 {
+fn leaf_gamma(xyz: [&[f64]; 3], c: Vec3, r2: f64, inv_r2: f64) -> f64 {
+    // Four running sums (added in a fixed order at the end), so the loop vectorises; the
+    // select keeps it branch-free.
+    const LANES: usize = 4;
+    let [xs, ys, zs] = xyz;
+    let mut acc = [0.0f64; LANES];
+    let len = xs.len();
+    let mut k = 0;
+    while k + LANES <= len {
+        for l in 0..LANES {
+            let (dx, dy, dz) = (xs[k + l] - c[0], ys[k + l] - c[1], zs[k + l] - c[2]);
+            let d2 = dx * dx + dy * dy + dz * dz;
             let t = d2 * inv_r2;
-            g += 1.0 - t * t;
+            acc[l] += if d2 < r2 { 1.0 - t * t } else { 0.0 };
         }
+        k += LANES;
     }
-    g
+    for t in k..len {
+        let (dx, dy, dz) = (xs[t] - c[0], ys[t] - c[1], zs[t] - c[2]);
+        let d2 = dx * dx + dy * dy + dz * dz;
+        let u = d2 * inv_r2;
+        acc[t - k] += if d2 < r2 { 1.0 - u * u } else { 0.0 };
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3])
 }
 
 #[cfg(test)]
