@@ -81,10 +81,13 @@ fn kernel_chunks(dir: &Path, n: usize) -> Vec<PathBuf> {
 
 fn matvec(op: &dyn BlockOperator, b: usize, runs: usize) -> common::Timings {
     let m = op.dim();
-    let x = faer::Mat::from_fn(m, b, |i, k| ((i * 7 + k * 3) % 11) as f64 - 5.0);
+    // Stored row by row, as the solver gathers its blocks (`tall::Gathered`): a `b × m`
+    // matrix seen transposed.
+    let xt = faer::Mat::from_fn(b, m, |k, i| ((i * 7 + k * 3) % 11) as f64 - 5.0);
+    let x = xt.as_ref().transpose();
     let mut y = faer::Mat::zeros(m, b);
-    op.apply(x.as_ref(), y.as_mut()).unwrap(); // warm (page cache, allocator)
-    common::time(runs, || op.apply(x.as_ref(), y.as_mut()).unwrap()).0
+    op.apply(x, y.as_mut()).unwrap(); // warm (page cache, allocator)
+    common::time(runs, || op.apply(x, y.as_mut()).unwrap()).0
 }
 
 fn lanczos(label: &str, op: &dyn BlockOperator, out: Option<&Path>) {

@@ -20,7 +20,7 @@ use std::sync::Arc;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
-use super::operator::{RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
+use super::operator::{add_scaled_row, RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{BlockOperator, CsrOperator};
 use crate::cluster::{owner, Comm};
 use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
@@ -134,9 +134,7 @@ impl ChunkOperator {
                     continue;
                 }
                 let s = v as f64 * self.inv_sqrt[i] * self.inv_sqrt[j as usize];
-                for (k, a) in acc.iter_mut().enumerate().take(b) {
-                    *a += s * x[(pj as usize, k)];
-                }
+                add_scaled_row(&mut acc[..b], s, x, pj as usize);
             }
         });
     }
@@ -205,10 +203,7 @@ impl LocalRows {
         out.par_chunks_mut(b).enumerate().for_each(|(r, acc)| {
             let e = self.row_ptr[r]..self.row_ptr[r + 1];
             for (&j, &v) in self.cols[e.clone()].iter().zip(&self.vals[e]) {
-                let xr = x.row(j as usize);
-                for (c, a) in acc.iter_mut().enumerate() {
-                    *a += v * xr[c];
-                }
+                add_scaled_row(acc, v, x, j as usize);
             }
         });
         out

@@ -98,7 +98,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::operator::BlockOperator;
-use super::tall::{eigh_desc, residual_norms, Dist, Tall, ROW_CHUNK};
+use super::tall::{eigh_desc, residual_norms, Dist, Gathered, Tall, ROW_CHUNK};
 use crate::error::{Error, Result};
 
 /// A column whose remainder after orthogonalisation is below this fraction of its original
@@ -251,7 +251,7 @@ impl Columns<'_> {
             let w = self.group.min(self.width - c0);
             let g = self.dist.gather(self.v, c0, w);
             if first_err.is_none() {
-                first_err = sink(g.as_ref()).err();
+                first_err = sink(g.view()).err();
             }
             c0 += w;
         }
@@ -603,10 +603,27 @@ fn orthonormalize_block(
     }
     let mut coeffs = Mat::<f64>::zeros(c, b);
     if c > 0 {
+        // The recurrence couples the new block mostly to the last two blocks: projecting
+        // them out first (cheap: 2b columns) leaves the full passes only the slow loss of
+        // orthogonality, so one full pass usually passes the DGKS test and the second — a
+        // whole read and write of the basis, the solver's main memory traffic — is skipped.
+        let lo = c.saturating_sub(2 * b);
+        let g = d.gram(v, lo, c - lo, c, b);
+        v.sub_mul(c, lo, g.as_ref());
+        coeffs
+            .as_mut()
+            .submatrix_mut(lo, 0, c - lo, b)
+            .copy_from(&g);
+        let mut before = d.col_norms(v, c, b);
         for _ in 0..2 {
             let g = d.gram(v, 0, c, c, b);
             v.sub_mul(c, 0, g.as_ref());
             coeffs += &g;
+            let after = d.col_norms(v, c, b);
+            if after.iter().zip(&before).all(|(a, b)| *a >= REORTH * b) {
+                break;
+            }
+            before = after;
         }
     }
     let mut r = Mat::<f64>::zeros(b, b);
@@ -668,7 +685,7 @@ struct Solver<'a> {
     /// `R` of the last applied block, for the residual estimates.
     r_last: Mat<f64>,
     /// `n × k`, every row: the Ritz vectors of the last true-residual check (the result).
-    out: Option<Mat<f64>>,
+    out: Option<Gathered>,
     applications: usize,
     restarts: usize,
 }
@@ -845,10 +862,10 @@ impl<'a> Solver<'a> {
 
     /// `S` on columns `c0..c0 + w` of the basis, into columns `t..t + w` (this rank's rows);
     /// returns the gathered input (`n × w`).
-    fn apply(&mut self, c0: usize, w: usize, t: usize) -> Result<Mat<f64>> {
+    fn apply(&mut self, c0: usize, w: usize, t: usize) -> Result<Gathered> {
         let x = self.dist.gather(&self.v, c0, w);
         let mut out = self.v.cols_mut(t, w);
-        self.op.apply_own(x.as_ref(), &mut out)?;
+        self.op.apply_own(x.view(), &mut out)?;
         self.applications += 1;
         Ok(x)
     }
@@ -901,7 +918,7 @@ impl<'a> Solver<'a> {
         self.out = None;
         let x = self.dist.gather(&self.v, 0, k);
         let mut sx = self.dist.zeros(k);
-        self.op.apply_own(x.as_ref(), &mut sx.cols_mut(0, k))?;
+        self.op.apply_own(x.view(), &mut sx.cols_mut(0, k))?;
         self.applications += 1;
         self.out = Some(x);
         Ok(self.dist.residual_norms(&sx, &self.v, theta))
@@ -943,7 +960,13 @@ impl<'a> Solver<'a> {
     }
 
     fn finish(mut self, theta: &[f64], residuals: Vec<f64>, converged: bool) -> EigenResult {
-        let vectors = self.out.take().expect("true residuals were computed");
+        // The result's column-major copy: `S X` of the check is gone by now, so the two
+        // `n × k` matrices fit where the check's peak was.
+        let vectors = self
+            .out
+            .take()
+            .expect("true residuals were computed")
+            .to_col_major();
         EigenResult {
             values: theta.to_vec(),
             vectors,

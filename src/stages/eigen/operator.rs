@@ -408,6 +408,26 @@ impl BlockOperator for CsrOperator {
     }
 }
 
+/// `acc += s · x[j, ..]`: the inner step of every sparse product. A row of a block the
+/// solver gathered ([`super::tall::Gathered`]) is contiguous and is read as one slice; any
+/// other layout is read entry by entry. Either way the same operations in the same order.
+#[inline]
+pub(crate) fn add_scaled_row(acc: &mut [f64], s: f64, x: MatRef<'_, f64>, j: usize) {
+    let row = x.row(j);
+    match row.transpose().try_as_col_major() {
+        Some(r) => {
+            for (a, &v) in acc.iter_mut().zip(r.as_slice()) {
+                *a += s * v;
+            }
+        }
+        None => {
+            for (c, a) in acc.iter_mut().enumerate() {
+                *a += s * row[c];
+            }
+        }
+    }
+}
+
 impl CsrOperator {
     /// Rows `first..first + y.nrows()` of `S x` into `y` (each row summed in column order, so
     /// a row's bits do not depend on which call computes it).
@@ -422,10 +442,7 @@ impl CsrOperator {
                     acc.iter_mut().for_each(|a| *a = 0.0);
                     let (cols, vals) = self.row(i);
                     for (&j, &v) in cols.iter().zip(vals) {
-                        let xr = x.row(j as usize);
-                        for (c, a) in acc.iter_mut().enumerate() {
-                            *a += v * xr[c];
-                        }
+                        add_scaled_row(&mut acc, v, x, j as usize);
                     }
                     for (c, &a) in acc.iter().enumerate() {
                         yc[(r, c)] = a;

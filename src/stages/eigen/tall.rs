@@ -226,6 +226,29 @@ impl Tall {
     }
 }
 
+/// An `n × w` matrix gathered whole, stored row by row (a `w × n` column-major matrix seen
+/// transposed): the sparse products read one row of it per non-zero, so a row is one
+/// contiguous run of `w` values instead of `w` values a column apart — the difference between
+/// one cache line and `w` of them per non-zero, which made the products memory-bound.
+pub(crate) struct Gathered(Mat<f64>);
+
+impl Gathered {
+    /// The `n × w` matrix.
+    pub(crate) fn view(&self) -> MatRef<'_, f64> {
+        self.0.as_ref().transpose()
+    }
+
+    /// Rows `r0..r0 + len` of the `n × w` matrix.
+    fn rows_mut(&mut self, r0: usize, len: usize) -> MatMut<'_, f64> {
+        self.0.as_mut().transpose_mut().subrows_mut(r0, len)
+    }
+
+    /// The `n × w` matrix, column-major.
+    pub(crate) fn to_col_major(&self) -> Mat<f64> {
+        self.view().to_owned()
+    }
+}
+
 /// The ranks' view of a row-split basis: which blocks are here, and the block-ordered
 /// reductions and gathers over all ranks (collectives: every rank calls them in the same
 /// order).
@@ -370,18 +393,18 @@ impl Dist {
         self.reduce(&parts, q).into_iter().map(f64::sqrt).collect()
     }
 
-    /// Columns `c0..c0 + w` of the whole matrix, on every rank.
-    pub(crate) fn gather(&self, t: &Tall, c0: usize, w: usize) -> Mat<f64> {
+    /// Columns `c0..c0 + w` of the whole matrix, on every rank, stored row by row
+    /// ([`Gathered`]).
+    pub(crate) fn gather(&self, t: &Tall, c0: usize, w: usize) -> Gathered {
         let blocks = &self.split.blocks;
+        let mut out = Gathered(Mat::<f64>::zeros(w, self.n()));
         if self.per_rank.len() == 1 {
             // One rank holds every block: copy straight into the result, without the two
             // `n × w` staging buffers of the collective (the gathered Ritz vectors are the
             // largest transient of the solver).
-            let mut out = Mat::<f64>::zeros(self.n(), w);
             for (m, &b) in t.parts.iter().zip(&self.own) {
                 let r = blocks.range(b);
-                out.as_mut()
-                    .subrows_mut(r.start, r.len())
+                out.rows_mut(r.start, r.len())
                     .copy_from(m.as_ref().subcols(c0, w));
             }
             return out;
@@ -399,14 +422,14 @@ impl Dist {
             .collect();
         let all = self.split.comm.allgatherv_f64(&mine, &counts);
         drop(mine);
-        let mut out = Mat::<f64>::zeros(self.n(), w);
         let mut at = 0;
         for bs in &self.per_rank {
             for &b in bs {
                 let r = blocks.range(b);
+                let mut rows = out.rows_mut(r.start, r.len());
                 for j in 0..w {
-                    for i in r.clone() {
-                        out[(i, j)] = all[at];
+                    for i in 0..r.len() {
+                        rows[(i, j)] = all[at];
                         at += 1;
                     }
                 }
