@@ -23,7 +23,9 @@ use std::path::{Path, PathBuf};
 use medial_stream::config::KernelConfig;
 use medial_stream::data::chunk::{read_chunk_header, write_chunk, ChunkKind, RowBlock};
 use medial_stream::data::matrix::{assemble_full, write_matrix_market, ChunkEntry, ChunkedMatrix};
-use medial_stream::stages::eigen::disk::{load_in_memory, ChunkOperator, Normalisation};
+use medial_stream::stages::eigen::disk::{
+    load_in_memory, ChunkOperator, Normalisation, Residence, SplitOperator,
+};
 use medial_stream::stages::eigen::{block_lanczos, BlockOperator, LanczosParams};
 use medial_stream::stages::kernel::{KernelEngine, KernelInput, KernelParams};
 
@@ -173,18 +175,32 @@ fn main() {
             norm.clone(),
             2 * rayon::current_num_threads(),
         );
+        let scratch = tempfile::tempdir().unwrap();
+        let mapped = SplitOperator::new(
+            &chunks,
+            &norm,
+            Residence::Mapped(scratch.path().to_path_buf()),
+            std::sync::Arc::new(medial_stream::cluster::Local),
+        )
+        .unwrap();
         let mem = load_in_memory(&chunks, &norm).unwrap();
         for b in [1, 8] {
             let td = matvec(&disk, b, common::runs(5));
+            let tp = matvec(&mapped, b, common::runs(5));
             let tm = matvec(&mem, b, common::runs(5));
+            let rate = |t: &common::Timings| (nnz * b as u64) as f64 / t.median() / 1e6;
             println!(
-                "matvec b={b}: disk {} | memory {} | disk/memory throughput {:.2}x (median); \
-                 memory {:.0} M nnz.vec/s, disk {:.0} M nnz.vec/s",
+                "matvec b={b}: chunks streamed {} | mapped scratch {} | memory {} | \
+                 throughput vs memory (median): streamed {:.2}x, mapped {:.2}x; M nnz.vec/s: \
+                 memory {:.0}, mapped {:.0}, streamed {:.0}",
                 td.show(),
+                tp.show(),
                 tm.show(),
                 tm.median() / td.median(),
-                (nnz * b as u64) as f64 / tm.median() / 1e6,
-                (nnz * b as u64) as f64 / td.median() / 1e6
+                tm.median() / tp.median(),
+                rate(&tm),
+                rate(&tp),
+                rate(&td)
             );
         }
     }

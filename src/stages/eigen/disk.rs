@@ -7,6 +7,14 @@
 //! for bit whatever the thread count. [`load_in_memory`] builds the same operator as an
 //! in-memory [`CsrOperator`] when it fits the budget (one read instead of one per pass).
 //!
+//! When the normalised kernel does not fit the budget, [`SplitOperator`] writes it once,
+//! uncompressed, into scratch files of the stage directory and memory-maps them
+//! ([`Residence::Mapped`]): every pass then reads the page cache (or the disk, when memory
+//! is short, the kernel paging it in and dropping it again) at the speed of an in-memory
+//! product instead of decoding every chunk again — the chunks' zstd decoding costs several
+//! times the product itself (benches/README.md). The pages are file-backed, not anonymous
+//! memory: the budget does not hold them.
+//!
 //! Under MPI ([`crate::cluster`]) [`SplitOperator`] splits the rows: each rank multiplies the
 //! connected rows of the chunks it owns ([`BlockOperator::apply_own`]; the Lanczos basis is
 //! split the same way), each row summed exactly as above, whatever the number of ranks.
@@ -14,7 +22,8 @@
 //! ([`BlockOperator::rows`]), so the eigensolver's reductions are the same on one process and
 //! on any number of ranks.
 
-use std::path::PathBuf;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use faer::{MatMut, MatRef};
@@ -24,7 +33,7 @@ use super::operator::{add_scaled_row, RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{BlockOperator, CsrOperator};
 use crate::cluster::{owner, Comm};
 use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
-use crate::error::Result;
+use crate::error::{IoContext, Result};
 
 /// Degrees and the connected-row map of a kernel.
 #[derive(Debug, Clone, PartialEq)]
@@ -195,23 +204,124 @@ impl LocalRows {
     /// `(S x)[rows]`, row-major (`rows.len() × b`), each entry summed in storage order as
     /// [`CsrOperator::apply`] does.
     fn apply(&self, x: MatRef<'_, f64>) -> Vec<f64> {
-        let b = x.ncols();
-        let mut out = vec![0.0; self.rows.len() * b];
-        if b == 0 {
-            return out;
-        }
-        out.par_chunks_mut(b).enumerate().for_each(|(r, acc)| {
-            let e = self.row_ptr[r]..self.row_ptr[r + 1];
-            for (&j, &v) in self.cols[e.clone()].iter().zip(&self.vals[e]) {
-                add_scaled_row(acc, v, x, j as usize);
-            }
-        });
-        out
+        csr_rows_apply(&self.row_ptr, &self.cols, &self.vals, x)
     }
+}
+
+/// `(S x)` of CSR rows, row-major (`rows × b`), each entry summed in storage order.
+fn csr_rows_apply(row_ptr: &[usize], cols: &[u32], vals: &[f64], x: MatRef<'_, f64>) -> Vec<f64> {
+    let b = x.ncols();
+    let rows = row_ptr.len().saturating_sub(1);
+    let mut out = vec![0.0; rows * b];
+    if b == 0 {
+        return out;
+    }
+    out.par_chunks_mut(b).enumerate().for_each(|(r, acc)| {
+        let e = row_ptr[r]..row_ptr[r + 1];
+        for (&j, &v) in cols[e.clone()].iter().zip(&vals[e]) {
+            add_scaled_row(acc, v, x, j as usize);
+        }
+    });
+    out
+}
+
+/// [`LocalRows`] in memory-mapped scratch files (`NAME.rowptr`, `.cols`, `.vals`: the CSR
+/// arrays in native byte order — a cache of this process, never read by another machine),
+/// removed when dropped.
+struct MappedRows {
+    row_ptr: memmap2::Mmap,
+    cols: memmap2::Mmap,
+    vals: memmap2::Mmap,
+    paths: Vec<PathBuf>,
+}
+
+impl MappedRows {
+    /// Write the connected rows of `chunks` normalised (as [`normalised_csr`]) into scratch
+    /// files `dir/NAME.*`, streaming, and map them.
+    fn build(
+        chunks: &[PathBuf],
+        norm: &Normalisation,
+        dir: &Path,
+        name: &str,
+    ) -> Result<MappedRows> {
+        let paths: Vec<PathBuf> = ["rowptr", "cols", "vals"]
+            .iter()
+            .map(|e| dir.join(format!("{name}.{e}")))
+            .collect();
+        let create = |p: &Path| -> Result<BufWriter<std::fs::File>> {
+            // Read access too: the file is mapped once written.
+            let f = std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(true)
+                .open(p)
+                .at(p)?;
+            Ok(BufWriter::new(f))
+        };
+        let (mut rp, mut cs, mut vs) = (create(&paths[0])?, create(&paths[1])?, create(&paths[2])?);
+        let mut nnz = 0usize;
+        rp.write_all(bytemuck::bytes_of(&nnz)).at(&paths[0])?;
+        each_normalised_row(chunks, norm, |_, cols, vals| {
+            cs.write_all(bytemuck::cast_slice(cols)).at(&paths[1])?;
+            vs.write_all(bytemuck::cast_slice(vals)).at(&paths[2])?;
+            nnz += cols.len();
+            rp.write_all(bytemuck::bytes_of(&nnz)).at(&paths[0])
+        })?;
+        let map = |mut w: BufWriter<std::fs::File>, p: &Path| -> Result<memmap2::Mmap> {
+            w.flush().at(p)?;
+            let f = w.into_inner().map_err(|e| e.into_error()).at(p)?;
+            // SAFETY: the scratch file is this operator's own, written above and never
+            // modified while mapped; it is removed only when the operator is dropped.
+            unsafe { memmap2::Mmap::map(&f) }.at(p)
+        };
+        Ok(MappedRows {
+            row_ptr: map(rp, &paths[0])?,
+            cols: map(cs, &paths[1])?,
+            vals: map(vs, &paths[2])?,
+            paths,
+        })
+    }
+
+    fn apply(&self, x: MatRef<'_, f64>) -> Vec<f64> {
+        // Maps are page-aligned, so the casts cannot fail; an empty map has no rows to read.
+        let cols: &[u32] = if self.cols.is_empty() {
+            &[]
+        } else {
+            bytemuck::cast_slice(&self.cols[..])
+        };
+        let vals: &[f64] = if self.vals.is_empty() {
+            &[]
+        } else {
+            bytemuck::cast_slice(&self.vals[..])
+        };
+        csr_rows_apply(bytemuck::cast_slice(&self.row_ptr[..]), cols, vals, x)
+    }
+}
+
+impl Drop for MappedRows {
+    fn drop(&mut self) {
+        for p in &self.paths {
+            // A scratch file left behind (an I/O error here) is recreated by the next run.
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+/// Where a [`SplitOperator`] keeps its rows of `S`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Residence {
+    /// Decoded once into memory.
+    Memory,
+    /// Written once, uncompressed, into scratch files in this directory and memory-mapped.
+    Mapped(PathBuf),
+    /// Decoded from the chunks on every pass, at most this many at once.
+    Streamed(usize),
 }
 
 enum LocalPart {
     Memory(LocalRows),
+    Mapped(MappedRows),
     Disk(ChunkOperator),
 }
 
@@ -237,16 +347,15 @@ pub struct SplitOperator {
 }
 
 impl SplitOperator {
-    /// This rank's share of `S` over `chunks` (full rows, in row order): held in memory when
-    /// `in_memory`, else streamed from its chunks with at most `max_in_flight` decoded at once.
+    /// This rank's share of `S` over `chunks` (full rows, in row order), kept as `residence`
+    /// says.
     ///
     /// # Errors
-    /// Chunk read errors, naming the file.
+    /// Chunk read errors, naming the file; scratch file errors.
     pub fn new(
         chunks: &[PathBuf],
         norm: &Normalisation,
-        in_memory: bool,
-        max_in_flight: usize,
+        residence: Residence,
         comm: Arc<dyn Comm>,
     ) -> Result<SplitOperator> {
         let (rank, size) = (comm.rank(), comm.size());
@@ -268,10 +377,15 @@ impl SplitOperator {
             .filter(|(c, _)| owner(*c, size) == rank)
             .map(|(_, p)| p.clone())
             .collect();
-        let local = if in_memory {
-            LocalPart::Memory(load_rows(&own_chunks, norm, &per_rank[rank])?)
-        } else {
-            LocalPart::Disk(ChunkOperator::new(own_chunks, norm.clone(), max_in_flight))
+        let local = match residence {
+            Residence::Memory => LocalPart::Memory(load_rows(&own_chunks, norm, &per_rank[rank])?),
+            Residence::Mapped(dir) => {
+                let name = format!("operator-r{rank:03}");
+                LocalPart::Mapped(MappedRows::build(&own_chunks, norm, &dir, &name)?)
+            }
+            Residence::Streamed(in_flight) => {
+                LocalPart::Disk(ChunkOperator::new(own_chunks, norm.clone(), in_flight))
+            }
         };
         Ok(SplitOperator {
             comm,
@@ -296,19 +410,45 @@ fn normalised_csr(
     norm: &Normalisation,
     rows_hint: usize,
 ) -> Result<NormalisedCsr> {
-    let inv_sqrt = norm.inv_sqrt();
     let mut row_ptr = Vec::with_capacity(rows_hint + 1);
     row_ptr.push(0usize);
-    let (mut cols, mut vals) = (Vec::new(), Vec::new());
-    let mut sizes = Vec::with_capacity(chunks.len());
+    // Reserved from the chunk headers (an upper bound: isolated columns are dropped), so
+    // that the arrays never grow by doubling — up to twice the operator, transiently.
+    let mut nnz = 0usize;
     for c in chunks {
-        let (_, blk) = read_chunk(c)?;
-        let before = row_ptr.len();
+        nnz += read_chunk_header(c)?.nnz as usize;
+    }
+    let (mut cols, mut vals) = (Vec::with_capacity(nnz), Vec::with_capacity(nnz));
+    let mut sizes = vec![0; chunks.len()];
+    each_normalised_row(chunks, norm, |c, cs, vs| {
+        cols.extend_from_slice(cs);
+        vals.extend_from_slice(vs);
+        row_ptr.push(cols.len());
+        sizes[c] += 1;
+        Ok(())
+    })?;
+    Ok((row_ptr, cols, vals, sizes))
+}
+
+/// Call `row(chunk, cols, vals)` for every connected row of `chunks` in order, with its
+/// entries normalised (`d_i^{-1/2} m_ij d_j^{-1/2}`, isolated columns dropped, columns
+/// renumbered to eigen-rows).
+fn each_normalised_row(
+    chunks: &[PathBuf],
+    norm: &Normalisation,
+    mut row: impl FnMut(usize, &[u32], &[f64]) -> Result<()>,
+) -> Result<()> {
+    let inv_sqrt = norm.inv_sqrt();
+    let (mut cols, mut vals) = (Vec::new(), Vec::new());
+    for (c, path) in chunks.iter().enumerate() {
+        let (_, blk) = read_chunk(path)?;
         for r in 0..blk.rows() {
             let i = blk.row_start as usize + r;
             if norm.position[i] == u32::MAX {
                 continue;
             }
+            cols.clear();
+            vals.clear();
             let (cs, vs) = blk.row(r);
             for (&j, &v) in cs.iter().zip(vs) {
                 let pj = norm.position[j as usize];
@@ -317,11 +457,10 @@ fn normalised_csr(
                     vals.push(v as f64 * inv_sqrt[i] * inv_sqrt[j as usize]);
                 }
             }
-            row_ptr.push(cols.len());
+            row(c, &cols, &vals)?;
         }
-        sizes.push(row_ptr.len() - before);
     }
-    Ok((row_ptr, cols, vals, sizes))
+    Ok(())
 }
 
 /// The connected rows of `chunks` as [`LocalRows`] (`rows` are their eigen-rows, in order).
@@ -416,6 +555,7 @@ impl SplitOperator {
                 debug_assert_eq!(rows.rows, self.own);
                 Ok(rows.apply(x))
             }
+            LocalPart::Mapped(rows) => Ok(rows.apply(x)),
             LocalPart::Disk(op) => {
                 let mut mine = Vec::with_capacity(self.own.len() * x.ncols());
                 op.for_each_row(x, |_, acc| mine.extend_from_slice(acc))?;
@@ -485,7 +625,7 @@ mod tests {
             .collect()
     }
 
-    /// R = 1, 2, 3 ranks (threads), in memory and streamed: the same degrees, the same
+    /// R = 1, 2, 3 ranks (threads), in memory, mapped and streamed: the same degrees, the same
     /// products and the same Lanczos eigenpairs as one process, bit for bit.
     #[test]
     fn split_operator_is_bit_identical_to_one_process_for_any_rank_count() {
@@ -508,18 +648,25 @@ mod tests {
         };
         let eig = block_lanczos(&single, &params).unwrap();
         assert!(eig.converged && !eig.dense_fallback);
+        let scratch = dir.path().join("scratch");
+        std::fs::create_dir(&scratch).unwrap();
+        let residences = [
+            Residence::Memory,
+            Residence::Mapped(scratch.clone()),
+            Residence::Streamed(2),
+        ];
         for ranks in 1..=3 {
-            for in_memory in [true, false] {
+            for residence in &residences {
                 let out = run_ranks(ranks, |c| {
                     let nm = Normalisation::compute_split(&chunks, n, c.as_ref()).unwrap();
-                    let op = SplitOperator::new(&chunks, &nm, in_memory, 2, c).unwrap();
+                    let op = SplitOperator::new(&chunks, &nm, residence.clone(), c).unwrap();
                     let mut y = faer::Mat::zeros(m, 3);
                     op.apply(x.as_ref(), y.as_mut()).unwrap();
                     let e = block_lanczos(&op, &params).unwrap();
                     (nm, y, e)
                 });
                 for (rank, (nm, y, e)) in out.iter().enumerate() {
-                    let what = format!("{ranks} ranks, rank {rank}, in memory {in_memory}");
+                    let what = format!("{ranks} ranks, rank {rank}, {residence:?}");
                     assert_eq!(nm, &norm, "{what}: degrees");
                     assert_eq!(bits(y.as_ref()), bits(want.as_ref()), "{what}: S x");
                     assert_eq!(e.values, eig.values, "{what}: eigenvalues");
@@ -530,6 +677,11 @@ mod tests {
                     );
                     assert_eq!(e.applications, eig.applications, "{what}");
                 }
+                let left = std::fs::read_dir(&scratch).unwrap().count();
+                assert_eq!(
+                    left, 0,
+                    "{ranks} ranks: scratch files removed with the operator"
+                );
             }
         }
     }

@@ -19,7 +19,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
-use super::disk::{in_memory_bytes, Normalisation, SplitOperator};
+use super::disk::{in_memory_bytes, Normalisation, Residence, SplitOperator};
 use super::lanczos::{block_lanczos_resumable, RestartHeader, RestartState, Resume};
 use super::operator::{RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{
@@ -83,7 +83,7 @@ pub struct EigenReport {
     pub passes: usize,
     /// Restarts.
     pub restarts: usize,
-    /// `"memory"` or `"disk"`.
+    /// `"memory"` or `"mapped"` (scratch files, memory-mapped).
     pub operator: String,
     /// Whether all residuals reached the tolerance.
     pub converged: bool,
@@ -281,13 +281,16 @@ fn compute(
     let in_memory = memory.in_memory;
     // One process runs the very code of R ranks (with `Local`): the same row blocks, the
     // same reductions, the same bits.
-    let op: Box<dyn BlockOperator> = Box::new(SplitOperator::new(
-        chunks,
-        &norm,
-        in_memory,
-        memory.chunks_in_flight.max(1),
-        comm,
-    )?);
+    // A kernel that does not fit is written once, uncompressed, into scratch files of the
+    // stage directory and memory-mapped (removed with the operator): each pass then costs a
+    // read of the page cache, not a decoding of every chunk (see `disk`). Building it holds
+    // one decoded chunk at a time.
+    let residence = if in_memory {
+        Residence::Memory
+    } else {
+        Residence::Mapped(ctx.dir.clone())
+    };
+    let op: Box<dyn BlockOperator> = Box::new(SplitOperator::new(chunks, &norm, residence, comm)?);
     let counted = Counted {
         op: op.as_ref(),
         progress: crate::pipeline::progress::current(),
@@ -320,7 +323,7 @@ fn compute(
         residuals: result.residuals.clone(),
         passes: result.applications,
         restarts: result.restarts,
-        operator: if in_memory { "memory" } else { "disk" }.into(),
+        operator: if in_memory { "memory" } else { "mapped" }.into(),
         converged: result.converged,
         resumed_at_restart,
     };

@@ -112,12 +112,14 @@ pub struct KernelReport {
 }
 
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
-/// its DUB partials (84 bytes per touched row) must fit in a quarter of the budget, assuming
-/// the densest kernels measured (6% of a row in the upper triangle, DESIGN §2a); capped at
-/// 8192 rows so that a killed run loses little work.
+/// its DUB partials (84 bytes per touched row) must fit in a quarter of what the budget
+/// leaves beside the stage's resident data, assuming the densest kernels measured (6% of a
+/// row in the upper triangle, DESIGN §2a), so that [`min_bytes`] of the result fits the
+/// budget; capped at 8192 rows so that a killed run loses little work.
 pub fn block_rows_for(budget_bytes: u64, n: usize) -> usize {
     let per_row = block_row_bytes(n);
-    let rows = (budget_bytes as f64 / 4.0 / per_row) as usize;
+    let free = budget_bytes.saturating_sub(RESIDENT_BYTES_PER_POINT * n as u64);
+    let rows = (free as f64 / 4.0 / per_row) as usize;
     rows.clamp(64, 8192).min(n.max(1))
 }
 

@@ -691,3 +691,22 @@ fn speed() {
         );
     }
 }
+
+/// The block size derived from a budget leaves the stage within that budget: `min_bytes` of
+/// the derived blocks fits, unless the budget cannot even hold the smallest block (then the
+/// stage refuses the job before it starts).
+#[test]
+fn blocks_derived_from_a_budget_fit_that_budget() {
+    use super::stage::{block_rows_for, min_bytes};
+    for budget_mib in [64u64, 96, 256, 1024, 4096] {
+        let budget = budget_mib << 20;
+        for n in [4_000usize, 20_000, 100_000, 1_000_000] {
+            let rows = block_rows_for(budget, n);
+            let need = min_bytes(n, rows);
+            assert!(
+                need <= budget || rows == 64,
+                "budget {budget_mib} MiB, n {n}: {rows} rows need {need} bytes"
+            );
+        }
+    }
+}
