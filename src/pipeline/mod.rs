@@ -177,6 +177,8 @@ impl MemoryBudget {
                 available: self.total,
             });
         }
+        // What earlier stages freed is given back before this one counts on its share.
+        return_freed_memory();
         let mut used = self.used.lock().unwrap_or_else(PoisonError::into_inner);
         while *used + bytes > self.total {
             used = self
@@ -201,6 +203,19 @@ impl Drop for Reservation<'_> {
             .unwrap_or_else(PoisonError::into_inner);
         *used -= self.bytes;
         self.budget.freed.notify_all();
+    }
+}
+
+/// Hand the memory that finished stages freed back to the system. glibc keeps freed blocks
+/// in its per-thread arenas (the rayon workers each have one), so without this the resident
+/// set after a stage can stay near that stage's peak, under the next stage's reservation,
+/// and the budget would bound the reservations but not the process.
+fn return_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `malloc_trim` only releases free memory of the allocator's arenas; it has no
+    // preconditions.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 
