@@ -583,12 +583,17 @@ impl<'a> KernelEngine<'a> {
 
     /// Original point `j` as a partner.
     fn partner(&self, j: u32) -> Partner {
-        let rank = self.tree.rank(j);
+        self.partner_at(self.tree.rank(j) as usize)
+    }
+
+    /// The point at tree position `t` as a partner (what the walks meet in a leaf).
+    #[inline]
+    fn partner_at(&self, t: usize) -> Partner {
         Partner {
-            j,
-            rank,
-            p: self.input.points[j as usize],
-            n: self.normals[rank as usize],
+            j: self.tree.index()[t],
+            rank: t as u32,
+            p: self.tree.pos()[t],
+            n: self.normals[t],
         }
     }
 
@@ -743,13 +748,7 @@ impl<'a> KernelEngine<'a> {
                     let j = index[t];
                     if j > i {
                         debug_assert_eq!(pos[t], self.input.points[j as usize]);
-                        let b = Partner {
-                            j,
-                            rank: t as u32,
-                            p: pos[t],
-                            n: self.normals[t],
-                        };
-                        self.visit(row, b, &mut witness, &mut out);
+                        self.visit(row, self.partner_at(t), &mut witness, &mut out);
                     }
                 }
             } else {
@@ -782,7 +781,7 @@ impl<'a> KernelEngine<'a> {
         let mut out = RowOut::default();
         let mut witness = Witnesses::default();
         let tree = &self.tree;
-        let (nodes, pos, index) = (tree.nodes(), tree.pos(), tree.index());
+        let (nodes, index) = (tree.nodes(), tree.index());
         if nodes.is_empty() {
             return out;
         }
@@ -808,15 +807,9 @@ impl<'a> KernelEngine<'a> {
                     if j <= i {
                         continue;
                     }
-                    let (q, nj) = (pos[t], self.normals[t]);
-                    let d2 = crate::data::point_set::dist2(p, q);
-                    if rule.near(d2, ri, radii[t]) || rule.huge_ball(p, nrm, q, nj) {
-                        let b = Partner {
-                            j,
-                            rank: t as u32,
-                            p: q,
-                            n: nj,
-                        };
+                    let b = self.partner_at(t);
+                    let d2 = crate::data::point_set::dist2(p, b.p);
+                    if rule.near(d2, ri, radii[t]) || rule.huge_ball(p, nrm, b.p, b.n) {
                         self.visit(row, b, &mut witness, &mut out);
                     }
                 }
