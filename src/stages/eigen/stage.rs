@@ -167,20 +167,19 @@ pub fn run_stage(
 }
 
 /// How the eigen stage shares the budget: the Lanczos basis at most half, the kernel operator
-/// (in memory, or the chunks decoded at once when streamed) at most a quarter; the rest is
-/// for the degrees and the process itself.
+/// (in memory, or one decoded chunk at a time while the mapped scratch files are written) at
+/// most a quarter; the rest is for the degrees and the process itself.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MemoryPlan {
-    /// Hold the normalised kernel in memory (else stream the chunks on every pass).
+    /// Hold the normalised kernel in memory (else in memory-mapped scratch files).
     pub in_memory: bool,
-    /// Chunks decoded at once by the streamed operator.
-    pub chunks_in_flight: usize,
     /// Estimated bytes of the Lanczos basis and workspace for the first solve.
     pub lanczos_bytes: u64,
 }
 
-/// Bytes one decoded chunk takes while the streamed operator applies it to `b` vectors: the
-/// file, the decompressed payload, the decoded rows and the per-row accumulators.
+/// Bytes one decoded chunk takes while the operator is built from it (or, streamed, applied
+/// to `b` vectors): the file, the decompressed payload, the decoded rows and the per-row
+/// accumulators.
 fn decoded_chunk_bytes(meta: &crate::data::chunk::ChunkMeta, b: usize) -> u64 {
     let rows = meta.row_count as u64;
     let csr = meta.nnz * 8 + (rows + 1) * 8;
@@ -240,21 +239,15 @@ pub fn memory_plan(
         .map(|m| decoded_chunk_bytes(m, params.block_size))
         .max()
         .unwrap_or(0);
-    let chunks_in_flight = if in_memory {
-        0
-    } else if largest > budget / 4 {
+    if !in_memory && largest > budget / 4 {
         return Err(Error::Budget {
             stage: "eigen".into(),
             requested: largest,
             available: budget / 4,
         });
-    } else {
-        let fit = (budget / 4 / largest.max(1)) as usize;
-        fit.clamp(1, 2 * rayon::current_num_threads())
-    };
+    }
     Ok(MemoryPlan {
         in_memory,
-        chunks_in_flight,
         lanczos_bytes,
     })
 }
