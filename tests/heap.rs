@@ -7,6 +7,8 @@
 
 use std::sync::Mutex;
 
+use medial_stream::config::JobConfig;
+use medial_stream::pipeline::{job, process_share, RunOptions};
 use medial_stream::stages::eigen::{
     block_lanczos, estimate_bytes, BlockOperator, CsrOperator, LanczosParams,
 };
@@ -77,4 +79,56 @@ fn block_lanczos_allocates_within_its_estimate() {
             "k {count}, b {block_size}: the solver allocated {peak} bytes, far below its estimate {estimate}"
         );
     }
+}
+
+/// A whole job in this process, on the minimum budget, with the kernel's blocks and the
+/// eigen operator's share following from it: the heap never exceeds the budget less the
+/// share it keeps for the process itself (`pipeline::process_share`: the heap before the
+/// job, thread stacks, the allocator's free lists).
+#[test]
+fn a_job_allocates_within_its_memory_budget() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let budget: u64 = 64 << 20;
+    let dir = tempfile::tempdir().unwrap();
+    let sets: Vec<String> = vec![
+        format!(
+            "job.run_dir={:?}",
+            dir.path().join("run").display().to_string()
+        ),
+        "job.input=\"builtin:hand-missing\"".into(),
+        format!("job.memory_budget={budget}"),
+        "job.threads=2".into(),
+        "ingest.builtin_points=12000".into(),
+        // The kernel plans its blocks for the largest working set the job allows.
+        "sample.size=12000".into(),
+        "eigen.count=40".into(),
+        "diffusion.sources=[0]".into(),
+        "reconstruct.enabled=false".into(),
+    ];
+    let (cfg, source) = JobConfig::load(None, &sets).unwrap();
+    let packing = counting::learn_packing_buffer();
+    let base = counting::reset_peak();
+    let opts = RunOptions {
+        quiet: true,
+        ..Default::default()
+    };
+    job::run(&cfg, &source, &opts).unwrap();
+    let peak = (counting::peak() - base) as u64;
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("run/report.json")).unwrap())
+            .unwrap();
+    let chunks = report["stages"]["kernel"]["chunks"].as_u64().unwrap();
+    assert!(
+        chunks >= 3,
+        "the kernel should spill several chunks, got {chunks}"
+    );
+    let limit = budget - process_share(budget);
+    assert!(
+        peak <= limit,
+        "the job allocated {:.1} MiB at its peak, over the {:.1} MiB the 64 MiB budget gives stages \
+         and values (faer packing buffers of {packing} bytes left out: {})",
+        peak as f64 / 1048576.0,
+        limit as f64 / 1048576.0,
+        counting::packing_buffers()
+    );
 }

@@ -14,7 +14,8 @@
 //!   inputs instead of cloning everything into `'static` closures.
 //! - Memory: each stage reserves its estimated peak from the job's budget before it
 //!   computes ([`super::Runner::plan_memory`]); a stage whose reservation does not fit next
-//!   to the running ones waits, one that cannot fit at all fails before it starts.
+//!   to the running ones waits, one that cannot fit at all (beside what the runner holds,
+//!   [`super::Runner::hold`]) fails before it starts.
 //!
 //! Results never depend on the schedule: a stage's value depends on its inputs only, and
 //! the manifest is a map saved whole under a lock, so concurrent commits give the same file.

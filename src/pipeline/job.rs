@@ -163,16 +163,24 @@ pub fn run_reporting(
                 }
             };
             tokio::join!(
-                d.actor("ingest", async { Some(()) }, ing_out, |()| job.ingest()),
-                d.actor("normals", ing.clone().get(), pts_out, |i| job.normals(&i)),
+                d.actor("ingest", async { Some(()) }, ing_out, |()| job
+                    .ingest()
+                    .map(|v| job.keep("ingest", v))),
+                d.actor("normals", ing.clone().get(), pts_out, |i| job
+                    .normals(&i)
+                    .map(|v| job.keep("normals", v))),
                 d.actor(
                     "sample",
                     async { Some((ing.clone().get().await?, pts.clone().get().await?)) },
                     work_out,
-                    |(i, p)| job.sample(&i, &p)
+                    |(i, p)| job.sample(&i, &p).map(|v| job.keep("sample", v))
                 ),
-                d.actor("kernel", work.clone().get(), kern_out, |w| job.kernel(&w)),
-                d.actor("eigen", kern.clone().get(), eig_out, |k| job.eigen(&k)),
+                d.actor("kernel", work.clone().get(), kern_out, |w| job
+                    .kernel(&w)
+                    .map(|v| job.keep("kernel", v))),
+                d.actor("eigen", kern.clone().get(), eig_out, |k| job
+                    .eigen(&k)
+                    .map(|v| job.keep("eigen", v))),
                 d.actor(
                     "diffusion",
                     async {
@@ -180,7 +188,7 @@ pub fn run_reporting(
                         Some((p, w, eig.clone().get().await?))
                     },
                     map_out,
-                    |(p, w, e)| job.diffusion(&p, &w, &e)
+                    |(p, w, e)| job.diffusion(&p, &w, &e).map(|v| job.keep("diffusion", v))
                 ),
                 d.actor(
                     "segment",
@@ -189,7 +197,7 @@ pub fn run_reporting(
                         Some((i, p, work.clone().get().await?, map.clone().get().await?))
                     },
                     seg_out,
-                    |(i, p, w, m)| job.segment(&i, &p, &w, &m)
+                    |(i, p, w, m)| job.segment(&i, &p, &w, &m).map(|v| job.keep("segment", v))
                 ),
                 d.actor(
                     "dub",
@@ -300,7 +308,83 @@ struct Diffused {
     sources: Vec<usize>,
 }
 
+/// Heap bytes of a stage value the runner keeps for later stages ([`Runner::hold`]).
+trait Held {
+    fn held_bytes(&self) -> u64;
+}
+
+/// Heap bytes of a vector's allocation.
+fn vec_bytes<T>(v: &[T]) -> u64 {
+    std::mem::size_of_val(v) as u64
+}
+
+impl Held for PointSet {
+    fn held_bytes(&self) -> u64 {
+        vec_bytes(&self.positions) + self.normals.as_deref().map_or(0, vec_bytes)
+    }
+}
+
+impl Held for ingest::Ingested {
+    fn held_bytes(&self) -> u64 {
+        self.points.held_bytes()
+            + vec_bytes(&self.viewpoints)
+            + self.point_view.as_deref().map_or(0, vec_bytes)
+            + self.truth.as_deref().map_or(0, vec_bytes)
+            + self
+                .scalars
+                .iter()
+                .map(|(name, v)| (name.len() as u64) + vec_bytes(v))
+                .sum::<u64>()
+    }
+}
+
+impl Held for Working {
+    fn held_bytes(&self) -> u64 {
+        self.points.held_bytes() + vec_bytes(&self.set.indices) + vec_bytes(&self.set.assign)
+    }
+}
+
+impl Held for kernel::stage::KernelArtifacts {
+    fn held_bytes(&self) -> u64 {
+        vec_bytes(&self.balls)
+            + self
+                .chunks
+                .iter()
+                .map(|c| c.as_os_str().len() as u64)
+                .sum::<u64>()
+    }
+}
+
+impl Held for eigen::stage::Spectrum {
+    fn held_bytes(&self) -> u64 {
+        vec_bytes(&self.values)
+            + vec_bytes(&self.vectors)
+            + vec_bytes(&self.degree)
+            + vec_bytes(&self.connected)
+    }
+}
+
+impl Held for Diffused {
+    fn held_bytes(&self) -> u64 {
+        vec_bytes(&self.map.data) + vec_bytes(&self.sources)
+    }
+}
+
+impl Held for segment::Clustering {
+    fn held_bytes(&self) -> u64 {
+        vec_bytes(&self.labels)
+    }
+}
+
 impl Job<'_> {
+    /// Count `value` of stage `name` against the budget for as long as the runner keeps it
+    /// (until the run ends: every value is kept for the final summary and for any later
+    /// stage that reads it).
+    fn keep<T: Held>(&self, name: &str, value: T) -> T {
+        self.runner.hold(name, value.held_bytes());
+        value
+    }
+
     /// [`Runner::stage`] for stage `name` of the graph, in its directory, with its
     /// fingerprint.
     fn stage<T>(

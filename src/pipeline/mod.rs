@@ -154,11 +154,27 @@ pub struct Runner {
     needs: Mutex<BTreeMap<String, u64>>,
 }
 
-/// The job's memory budget, shared by the stages that compute at the same time.
+/// The job's memory budget, shared by the stages that compute at the same time and the
+/// values the runner keeps for later stages.
+///
+/// The budget is split three ways ([`plan_share`], [`process_share`]): budget-derived plans
+/// (the kernel's blocks; the eigen stage's basis and operator) take at most three quarters;
+/// an eighth is held throughout for the process itself (its heap before the job, the stage
+/// threads' stacks, the allocator's free lists: 15 MiB beside a 79 MiB heap at 128 MiB); the
+/// last eighth is room for the stage values the runner holds ([`Runner::hold`]).
 struct MemoryBudget {
     total: u64,
-    used: Mutex<u64>,
+    usage: Mutex<Usage>,
     freed: Condvar,
+}
+
+/// Bytes of a [`MemoryBudget`] in use.
+#[derive(Debug, Default)]
+struct Usage {
+    /// Reserved by the stages computing now.
+    computing: u64,
+    /// Held until the run ends: the process's share and the values kept for later stages.
+    held: u64,
 }
 
 /// Bytes of a [`MemoryBudget`] held by a computing stage, given back on drop.
@@ -167,41 +183,73 @@ struct Reservation<'a> {
     bytes: u64,
 }
 
+/// What a budget-derived plan may take of a budget of `total` bytes (see [`MemoryBudget`]).
+pub fn plan_share(total: u64) -> u64 {
+    total / 4 * 3
+}
+
+/// What the budget keeps for the process outside any stage (see [`MemoryBudget`]).
+pub fn process_share(total: u64) -> u64 {
+    total / 8
+}
+
 impl MemoryBudget {
-    /// Reserve `bytes` for `stage`, waiting while the stages computing now hold too much.
-    fn reserve(&self, stage: &str, bytes: u64) -> Result<Reservation<'_>> {
-        if bytes > self.total {
-            return Err(Error::Budget {
-                stage: stage.into(),
-                requested: bytes,
-                available: self.total,
-            });
+    fn new(total: u64) -> MemoryBudget {
+        MemoryBudget {
+            total,
+            usage: Mutex::new(Usage {
+                computing: 0,
+                held: process_share(total),
+            }),
+            freed: Condvar::new(),
         }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Usage> {
+        self.usage.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Reserve `bytes` for `stage`, waiting while the stages computing now hold too much;
+    /// an error when the budget, less what is held until the end, cannot give them at all.
+    fn reserve(&self, stage: &str, bytes: u64) -> Result<Reservation<'_>> {
         // What earlier stages freed is given back before this one counts on its share.
         return_freed_memory();
-        let mut used = self.used.lock().unwrap_or_else(PoisonError::into_inner);
-        while *used + bytes > self.total {
-            used = self
+        let mut usage = self.lock();
+        loop {
+            let available = self.total.saturating_sub(usage.held);
+            if bytes > available {
+                return Err(Error::Budget {
+                    stage: stage.into(),
+                    requested: bytes,
+                    available,
+                });
+            }
+            if usage.computing + bytes <= available {
+                break;
+            }
+            usage = self
                 .freed
-                .wait(used)
+                .wait(usage)
                 .unwrap_or_else(PoisonError::into_inner);
         }
-        *used += bytes;
+        usage.computing += bytes;
         Ok(Reservation {
             budget: self,
             bytes,
         })
     }
+
+    /// Count `bytes` as held until the run ends.
+    fn hold(&self, bytes: u64) {
+        self.lock().held += bytes;
+        // A waiting stage may now never fit: wake it to find out.
+        self.freed.notify_all();
+    }
 }
 
 impl Drop for Reservation<'_> {
     fn drop(&mut self) {
-        let mut used = self
-            .budget
-            .used
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner);
-        *used -= self.bytes;
+        self.budget.lock().computing -= self.bytes;
         self.budget.freed.notify_all();
     }
 }
@@ -216,6 +264,28 @@ fn return_freed_memory() {
     // preconditions.
     unsafe {
         libc::malloc_trim(0);
+    }
+}
+
+/// Make glibc give large blocks back to the system when they are freed, process-wide.
+///
+/// glibc serves a block of 128 KiB or more with its own `mmap`, unmapped on `free`; but once
+/// such a block is freed it raises that threshold to the block's size (up to 32 MiB) and its
+/// trim threshold to twice that, so the stages' row-block buffers are served from the arenas
+/// from then on and stay resident after they are freed, where `malloc_trim` cannot always
+/// reach them (fragmentation). Setting the threshold explicitly turns that adjustment off.
+/// Fixing it also keeps the trim threshold at its 128 KiB default, so freed memory at the top
+/// of an arena goes back too. At 20k points and a 128 MiB budget the process's peak anonymous
+/// memory fell from 117 to 93 MiB, for a live heap peak of 79 MiB (`benches/README.md`).
+/// 4 MiB rather than the 128 KiB default keeps the smaller buffers of the kernel blocks and
+/// the Lanczos row chunks off `mmap`, whose fresh pages fault in again on every use: system
+/// time in that 16 s run went from 0.46 s to 1.8 s at 1 MiB, to 0.86 s at 4 MiB (same peak).
+fn return_large_blocks_on_free() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only changes the allocator's tuning; M_MMAP_THRESHOLD accepts any value
+    // up to 32 MiB.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
     }
 }
 
@@ -340,11 +410,25 @@ impl Runner {
     /// Bound the memory of the stages that compute at the same time by `bytes` (the job's
     /// `memory_budget`); without it, stages reserve nothing.
     pub fn set_memory_budget(&mut self, bytes: u64) {
-        self.budget = Some(MemoryBudget {
-            total: bytes,
-            used: Mutex::new(0),
-            freed: Condvar::new(),
-        });
+        return_large_blocks_on_free();
+        self.budget = Some(MemoryBudget::new(bytes));
+    }
+
+    /// What the budget leaves a stage now, beside what is held until the run ends (`None`
+    /// without a budget).
+    pub fn available_bytes(&self) -> Option<u64> {
+        self.budget
+            .as_ref()
+            .map(|b| b.total.saturating_sub(b.lock().held))
+    }
+
+    /// Stage `name` produced a value of `bytes` that the runner keeps for later stages until
+    /// the run ends: it counts against the budget from now on.
+    pub fn hold(&self, name: &str, bytes: u64) {
+        if let Some(budget) = &self.budget {
+            tracing::debug!("{name}: holding {bytes} bytes for later stages");
+            budget.hold(bytes);
+        }
     }
 
     /// Stage `name` needs `bytes` at its peak when it computes (not when it is reused): it
@@ -738,4 +822,60 @@ fn clear_stage_dirs(run_dir: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod budget_tests {
+    use super::*;
+
+    #[test]
+    fn a_reservation_gets_the_budget_less_what_is_held() {
+        let budget = MemoryBudget::new(800);
+        // The process's share (an eighth) is held from the start.
+        let err = budget
+            .reserve("kernel", 701)
+            .err()
+            .expect("over the budget");
+        assert!(
+            matches!(
+                err,
+                Error::Budget {
+                    requested: 701,
+                    available: 700,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        drop(budget.reserve("kernel", 700).expect("fits"));
+        budget.hold(200);
+        let err = budget.reserve("eigen", 501).err().expect("over the budget");
+        assert!(matches!(err, Error::Budget { available: 500, .. }), "{err}");
+        drop(budget.reserve("eigen", 500).expect("fits"));
+    }
+
+    #[test]
+    fn a_waiting_stage_fails_once_what_is_held_leaves_it_no_room() {
+        let budget = MemoryBudget::new(800);
+        let first = budget.reserve("kernel", 400).unwrap();
+        std::thread::scope(|s| {
+            // 400 + 550 > 700: it waits for the kernel, if it starts before the hold.
+            let waiting = s.spawn(|| budget.reserve("eigen", 550).map(|r| r.bytes));
+            budget.hold(200);
+            drop(first);
+            let got = waiting.join().unwrap();
+            assert!(
+                matches!(
+                    got,
+                    Err(Error::Budget {
+                        requested: 550,
+                        available: 500,
+                        ..
+                    })
+                ),
+                "{got:?}"
+            );
+        });
+        assert_eq!(budget.lock().computing, 0);
+    }
 }

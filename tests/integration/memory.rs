@@ -11,7 +11,8 @@ const MIB: u64 = 1 << 20;
 
 /// The demo hand at 4000 points, no mesh. `sample.size` bounds the working set the kernel
 /// plans its blocks for (the block size follows from the job alone): at 20000 points and a
-/// 64 MiB budget a block holds 1151 rows, so the 4000-row kernel spills 4 chunks.
+/// 64 MiB budget a block holds 775 rows (planned in three quarters of it), so the 4000-row
+/// kernel spills 6 chunks.
 fn job(budget: &str) -> Vec<String> {
     [
         "job.input=builtin:hand-missing",
@@ -117,7 +118,8 @@ fn budget_error(dir: &Path, args: &[&str]) -> String {
 
 #[test]
 fn a_kernel_that_cannot_fit_fails_before_it_starts() {
-    // 400k working points: even 64-row blocks need more than a quarter of 64 MiB.
+    // 150k working points: even 64-row blocks need more than the 64 MiB budget leaves beside
+    // the process's share and the cloud, normals and working set the run holds.
     let dir = tempfile::tempdir().unwrap();
     let e = budget_error(
         dir.path(),
@@ -125,25 +127,24 @@ fn a_kernel_that_cannot_fit_fails_before_it_starts() {
             "--set",
             "job.input=builtin:hand-missing",
             "--set",
-            "ingest.builtin_points=400000",
+            "ingest.builtin_points=150000",
             "--set",
-            "sample.size=400000",
+            "sample.size=150000",
             "--set",
             "job.memory_budget=\"64MiB\"",
             "--quiet",
         ],
     );
-    assert!(
-        e.contains("kernel: needs at least") && e.contains("64.0 MiB"),
-        "{e}"
-    );
-    let need: f64 = e
-        .split("needs at least ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no amount in {e}"));
-    assert!(need > 64.0, "{e}");
+    assert!(e.contains("kernel: needs at least"), "{e}");
+    let amount = |after: &str| -> f64 {
+        e.split(after)
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no amount after `{after}` in {e}"))
+    };
+    let (need, left) = (amount("needs at least "), amount("leaves it "));
+    assert!(need > left && left < 64.0 * 7.0 / 8.0, "{e}");
     assert!(
         !dir.path().join("run/04-kernel").exists(),
         "the kernel stage must not have started"

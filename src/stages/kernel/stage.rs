@@ -142,14 +142,18 @@ pub fn min_bytes(n: usize, block_rows: usize) -> u64 {
     RESIDENT_BYTES_PER_POINT * n as u64 + 4 * block
 }
 
-/// Rows per block for the job: `kernel.block_rows`, or derived from the budget for the
-/// largest working set the job can have (`sample.size`), so that it follows from the job
-/// alone; the stage uses at most the working-set size of rows.
+/// Rows per block for the job: `kernel.block_rows`, or derived from the budget's share for
+/// plans ([`crate::pipeline::plan_share`]: the rest is for the process and the values the
+/// runner holds) for the largest working set the job can have (`sample.size`), so that it
+/// follows from the job alone; the stage uses at most the working-set size of rows.
 pub fn planned_block_rows(cfg: &JobConfig) -> usize {
     if cfg.kernel.block_rows > 0 {
         cfg.kernel.block_rows
     } else {
-        block_rows_for(cfg.job.memory_budget.0, cfg.sample.size.max(1))
+        block_rows_for(
+            crate::pipeline::plan_share(cfg.job.memory_budget.0),
+            cfg.sample.size.max(1),
+        )
     }
 }
 
@@ -199,11 +203,12 @@ pub fn run_stage(
     // Before the stage starts: fail now if its minimum does not fit the budget.
     if runner.valid_entry("kernel", &fp).is_none() {
         let need = min_bytes(n, block_rows);
-        if need > cfg.job.memory_budget.0 {
+        let available = runner.available_bytes().unwrap_or(cfg.job.memory_budget.0);
+        if need > available {
             return Err(Error::Budget {
                 stage: "kernel".into(),
                 requested: need,
-                available: cfg.job.memory_budget.0,
+                available,
             });
         }
     }
