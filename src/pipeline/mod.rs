@@ -267,25 +267,24 @@ fn return_freed_memory() {
     }
 }
 
-/// Make glibc give large blocks back to the system when they are freed, process-wide.
+/// Make glibc give freed memory back to the system promptly, process-wide.
 ///
-/// glibc serves a block of 128 KiB or more with its own `mmap`, unmapped on `free`; but once
-/// such a block is freed it raises that threshold to the block's size (up to 32 MiB) and its
-/// trim threshold to twice that, so the stages' row-block buffers are served from the arenas
-/// from then on and stay resident after they are freed, where `malloc_trim` cannot always
-/// reach them (fragmentation). Setting the threshold explicitly turns that adjustment off.
-/// Fixing it also keeps the trim threshold at its 128 KiB default, so freed memory at the top
-/// of an arena goes back too. At 20k points and a 128 MiB budget the process's peak anonymous
-/// memory fell from 117 to 93 MiB, for a live heap peak of 79 MiB (`benches/README.md`).
-/// 4 MiB rather than the 128 KiB default keeps the smaller buffers of the kernel blocks and
-/// the Lanczos row chunks off `mmap`, whose fresh pages fault in again on every use: system
-/// time in that 16 s run went from 0.46 s to 1.8 s at 1 MiB, to 0.86 s at 4 MiB (same peak).
+/// Left alone, glibc raises its mmap threshold to the size of each large block freed (up to
+/// 32 MiB) and its trim threshold to twice that (64 MiB), so after the first few row-block
+/// buffers come and go, freed memory stays resident in the arenas under the next stage's
+/// reservation. Setting the mmap threshold explicitly turns that adjustment off and keeps
+/// the trim threshold at its 128 KiB default. 32 MiB, the most the adjustment would reach,
+/// keeps the blocks below it in the arenas, where fresh `mmap`s would fault their pages in
+/// again on every use (at 1 MiB that tripled the system time). Measured at 20k points and a
+/// 128 MiB budget: peak anonymous memory 117 -> 93 MiB for a live heap peak of 79 MiB, wall
+/// ratio 1.01; 2M points, 4 GiB: peak RSS 394 -> 378 MiB, wall ratio 0.98
+/// (`benches/README.md`).
 fn return_large_blocks_on_free() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: `mallopt` only changes the allocator's tuning; M_MMAP_THRESHOLD accepts any value
     // up to 32 MiB.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
     }
 }
 
