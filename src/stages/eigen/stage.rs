@@ -629,39 +629,17 @@ fn solve_auto(
 mod tests {
     use std::sync::Arc;
 
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
     use super::*;
     use crate::cluster::threads::ThreadComm;
     use crate::cluster::Comm;
-    use crate::stages::eigen::CsrOperator;
-
-    /// `S` of a connected random graph of `n` points (a ring plus random edges).
-    fn operator(n: usize) -> CsrOperator {
-        let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let mut t = Vec::new();
-        for i in 0..n as u32 {
-            let j = (i + 1) % n as u32;
-            let w: f64 = rng.random();
-            t.extend([(i, j, w), (j, i, w)]);
-            let j = rng.random_range(0..n as u32);
-            if j != i {
-                t.extend([(i, j, 0.5), (j, i, 0.5)]);
-            }
-        }
-        CsrOperator::from_triplets(n, &t)
-            .unwrap()
-            .normalized()
-            .unwrap()
-    }
 
     /// A restart file read for one rank keeps exactly that rank's row blocks, in the solver's
     /// full-width layout, with the values one process reads; resuming from it gives the
     /// uninterrupted result bit for bit; a damaged file is an error naming it.
     #[test]
     fn restart_files_are_read_into_the_blocks_of_one_rank() {
-        let op = operator(2500); // three row blocks: 1024, 1024, 452
+        // Three row blocks: 1024, 1024, 452.
+        let op = crate::stages::eigen::tests::normalized_graph(&[2500], 1, 5);
         let params = LanczosParams {
             count: 6,
             block_size: 2,

@@ -57,7 +57,7 @@ fn graph_weights(sizes: &[usize], per_row: usize, seed: u64) -> (usize, Vec<(u32
 }
 
 /// `S = D^{-1/2} W D^{-1/2}` of a random graph with the given component sizes.
-fn normalized_graph(sizes: &[usize], per_row: usize, seed: u64) -> CsrOperator {
+pub(super) fn normalized_graph(sizes: &[usize], per_row: usize, seed: u64) -> CsrOperator {
     let (n, t) = graph_weights(sizes, per_row, seed);
     CsrOperator::from_triplets(n, &t)
         .unwrap()
