@@ -163,24 +163,16 @@ pub fn run_reporting(
                 }
             };
             tokio::join!(
-                d.actor("ingest", async { Some(()) }, ing_out, |()| job
-                    .ingest()
-                    .map(|v| job.keep("ingest", v))),
-                d.actor("normals", ing.clone().get(), pts_out, |i| job
-                    .normals(&i)
-                    .map(|v| job.keep("normals", v))),
+                d.actor("ingest", async { Some(()) }, ing_out, |()| job.ingest()),
+                d.actor("normals", ing.clone().get(), pts_out, |i| job.normals(&i)),
                 d.actor(
                     "sample",
                     async { Some((ing.clone().get().await?, pts.clone().get().await?)) },
                     work_out,
-                    |(i, p)| job.sample(&i, &p).map(|v| job.keep("sample", v))
+                    |(i, p)| job.sample(&i, &p)
                 ),
-                d.actor("kernel", work.clone().get(), kern_out, |w| job
-                    .kernel(&w)
-                    .map(|v| job.keep("kernel", v))),
-                d.actor("eigen", kern.clone().get(), eig_out, |k| job
-                    .eigen(&k)
-                    .map(|v| job.keep("eigen", v))),
+                d.actor("kernel", work.clone().get(), kern_out, |w| job.kernel(&w)),
+                d.actor("eigen", kern.clone().get(), eig_out, |k| job.eigen(&k)),
                 d.actor(
                     "diffusion",
                     async {
@@ -188,7 +180,7 @@ pub fn run_reporting(
                         Some((p, w, eig.clone().get().await?))
                     },
                     map_out,
-                    |(p, w, e)| job.diffusion(&p, &w, &e).map(|v| job.keep("diffusion", v))
+                    |(p, w, e)| job.diffusion(&p, &w, &e)
                 ),
                 d.actor(
                     "segment",
@@ -197,7 +189,7 @@ pub fn run_reporting(
                         Some((i, p, work.clone().get().await?, map.clone().get().await?))
                     },
                     seg_out,
-                    |(i, p, w, m)| job.segment(&i, &p, &w, &m).map(|v| job.keep("segment", v))
+                    |(i, p, w, m)| job.segment(&i, &p, &w, &m)
                 ),
                 d.actor(
                     "dub",
@@ -423,7 +415,7 @@ impl Job<'_> {
     /// 01-ingest: the validated, recentred cloud.
     fn ingest(&self) -> Result<ingest::Ingested> {
         let cfg = self.cfg;
-        self.stage(
+        let ing = self.stage(
             "ingest",
             |run, _| load_ingested(run),
             |ctx| {
@@ -437,7 +429,8 @@ impl Job<'_> {
                 blob::write_bincode(&f, CLOUD_MAGIC, STAGE_DATA_VERSION, &ing)?;
                 Ok((ing, outputs(vec![f], to_json(&report))))
             },
-        )
+        )?;
+        Ok(self.keep("ingest", ing))
     }
 
     /// 02-normals: the full cloud with oriented normals.
@@ -447,7 +440,7 @@ impl Job<'_> {
             let need = normals::min_bytes(ing.points.len(), &cfg.normals);
             self.runner.plan_memory("normals", need);
         }
-        self.stage(
+        let points = self.stage(
             "normals",
             |run, _| {
                 Ok(PointSet {
@@ -473,7 +466,8 @@ impl Job<'_> {
                 blob::write_bincode(&f, NORMALS_MAGIC, STAGE_DATA_VERSION, n)?;
                 Ok((points, outputs(vec![f], to_json(&report))))
             },
-        )
+        )?;
+        Ok(self.keep("normals", points))
     }
 
     /// 03-sample: the working set, the carry-back map and the working cloud as PLY.
@@ -494,10 +488,11 @@ impl Job<'_> {
                 Ok((ws, outputs(vec![f, ply], report)))
             },
         )?;
-        Ok(Working {
+        let working = Working {
             points: points.select(&set.indices),
             set,
-        })
+        };
+        Ok(self.keep("sample", working))
     }
 
     /// 04-kernel: the kernel chunks and the initial DUB balls.
@@ -508,7 +503,7 @@ impl Job<'_> {
             .plan_memory("kernel", kernel::stage::min_bytes(n, rows));
         let k = kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.get("sample"))?;
         debug_assert_eq!(k.fingerprint, self.fps.get("kernel"));
-        Ok(k)
+        Ok(self.keep("kernel", k))
     }
 
     /// 05-eigen: the eigenpairs of the normalised kernel.
@@ -527,7 +522,7 @@ impl Job<'_> {
         }
         let (spectrum, fp) = eigen::stage::run_stage(self.runner, self.cfg, k)?;
         debug_assert_eq!(fp, self.fps.get("eigen"));
-        Ok(spectrum)
+        Ok(self.keep("eigen", spectrum))
     }
 
     /// 06-diffusion: the diffusion map, the distance fields from the job's sources carried
@@ -581,7 +576,7 @@ impl Job<'_> {
                 Ok((map, outputs(files, report)))
             },
         )?;
-        Ok(Diffused { map, sources })
+        Ok(self.keep("diffusion", Diffused { map, sources }))
     }
 
     /// 07-segment: k-means of the diffusion map, carried to the full cloud, with its picture.
@@ -597,7 +592,7 @@ impl Job<'_> {
         let normalized = cfg.segment.normalize != crate::config::Normalize::None;
         let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts, normalized);
         self.runner.plan_memory("segment", need);
-        self.stage_collective(
+        let labels = self.stage_collective(
             "segment",
             |run, _| {
                 blob::read_bincode(
@@ -657,7 +652,8 @@ impl Job<'_> {
                 });
                 Ok(outputs(vec![f, ply, png], report))
             },
-        )
+        )?;
+        Ok(self.keep("segment", labels))
     }
 
     /// 08-dub: the diffused union of balls (centres and radii).
