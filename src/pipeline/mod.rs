@@ -276,7 +276,7 @@ fn return_freed_memory() {
 /// the trim threshold at its 128 KiB default. 32 MiB, the most the adjustment would reach,
 /// keeps the blocks below it in the arenas, where fresh `mmap`s would fault their pages in
 /// again on every use (at 1 MiB that tripled the system time). Measured at 20k points and a
-/// 128 MiB budget: peak anonymous memory 117 -> 93 MiB for a live heap peak of 79 MiB, wall
+/// 128 MiB budget: peak anonymous memory 117 -> 94 MiB for a live heap peak of 79 MiB, wall
 /// ratio 1.01; 2M points, 4 GiB: peak RSS 394 -> 378 MiB, wall ratio 0.98
 /// (`benches/README.md`).
 fn return_large_blocks_on_free() {
