@@ -29,7 +29,7 @@ fn job(run_dir: &Path) -> JobConfig {
 fn cloud() -> PointSet {
     let (positions, normals) = crate::demo::sample_surface("torus", 400, 3);
     PointSet {
-        positions,
+        positions: positions.into(),
         normals: Some(normals),
         origin: [0.0; 3],
     }

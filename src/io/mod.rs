@@ -28,6 +28,7 @@ use std::fs::File;
 use std::io::Read;
 use std::ops::Deref;
 use std::path::Path;
+use std::sync::Arc;
 
 use memmap2::Mmap;
 use rayon::prelude::*;
@@ -104,7 +105,7 @@ impl Loaded {
         };
         let points = match self.frame {
             Some(b) => PointSet {
-                positions: self.positions,
+                positions: Arc::new(self.positions),
                 normals: self.normals,
                 origin: b.centre(),
             },
@@ -211,7 +212,7 @@ fn recentre(mut positions: Vec<Vec3>, normals: Option<Vec<Vec3>>, bbox: Option<A
     let origin = bbox.map(|b| b.centre()).unwrap_or([0.0; 3]);
     positions.par_iter_mut().for_each(|p| *p = sub(*p, origin));
     PointSet {
-        positions,
+        positions: Arc::new(positions),
         normals,
         origin,
     }

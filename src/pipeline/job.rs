@@ -467,7 +467,14 @@ impl Job<'_> {
                 Ok((points, outputs(vec![f], to_json(&report))))
             },
         )?;
-        Ok(self.keep("normals", points))
+        // Its positions are the ingested cloud's (shared), already held.
+        let own = if std::sync::Arc::ptr_eq(&points.positions, &ing.points.positions) {
+            points.held_bytes() - vec_bytes(&points.positions)
+        } else {
+            points.held_bytes()
+        };
+        self.runner.hold("normals", own);
+        Ok(points)
     }
 
     /// 03-sample: the working set, the carry-back map and the working cloud as PLY.

@@ -5,6 +5,7 @@
 //! frame) when the input carries them, and the ground-truth part labels of demo shapes.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
@@ -147,7 +148,7 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
         let mut k = keep.iter();
         v.retain(|_| *k.next().unwrap());
     }
-    retain(&mut ing.points.positions, &keep);
+    retain(Arc::make_mut(&mut ing.points.positions), &keep);
     if let Some(n) = ing.points.normals.as_mut() {
         retain(n, &keep);
     }

@@ -977,7 +977,7 @@ mod tests {
         let pts = sphere(&mut rng, n, [0.0; 3], 1.0);
         PointSet {
             normals: with_normals.then(|| pts.clone()),
-            positions: pts,
+            positions: pts.into(),
             origin: [0.0; 3],
         }
     }
@@ -1001,7 +1001,7 @@ mod tests {
         }
         let wrong = given
             .iter()
-            .zip(&ps.positions)
+            .zip(ps.positions.iter())
             .filter(|(n, p)| dot(**n, **p) < 0.0)
             .count();
         let cfg = NormalsConfig {
@@ -1015,7 +1015,7 @@ mod tests {
         let normals = ps.normals.as_ref().unwrap();
         assert!(normals
             .iter()
-            .zip(&ps.positions)
+            .zip(ps.positions.iter())
             .all(|(n, p)| dot(*n, *p) > 0.0));
 
         // Auto with a viewpoint inside the sphere: every normal faces the centre, and the
@@ -1027,14 +1027,14 @@ mod tests {
         assert_eq!(r.disagree_with_input, None);
         let inward = pca
             .iter()
-            .zip(&ps.positions)
+            .zip(ps.positions.iter())
             .filter(|(n, p)| dot(**n, **p) > 0.0)
             .count();
         assert_eq!(r.flipped, inward);
         let normals = ps.normals.as_ref().unwrap();
         assert!(normals
             .iter()
-            .zip(&ps.positions)
+            .zip(ps.positions.iter())
             .all(|(n, p)| dot(*n, *p) < 0.0));
     }
 
@@ -1091,7 +1091,7 @@ mod tests {
             rayon::current_num_threads()
         );
         let mut ps = PointSet {
-            positions: pts,
+            positions: pts.into(),
             normals: None,
             origin: [0.0; 3],
         };

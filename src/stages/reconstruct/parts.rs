@@ -1074,7 +1074,7 @@ mod tests {
             .map(|(p, m)| Some((std::array::from_fn(|d| p[d] - 0.2 * m[d]), 0.2)))
             .collect();
         let points = PointSet {
-            positions: pos,
+            positions: pos.into(),
             normals: Some(nor),
             origin: [0.0; 3],
         };
