@@ -106,14 +106,13 @@ fn a_job_allocates_within_its_memory_budget() {
         "reconstruct.enabled=false".into(),
     ];
     let (cfg, source) = JobConfig::load(None, &sets).unwrap();
-    let packing = counting::learn_packing_buffer();
-    let base = counting::reset_peak();
     let opts = RunOptions {
         quiet: true,
         ..Default::default()
     };
-    job::run(&cfg, &source, &opts).unwrap();
-    let peak = (counting::peak() - base) as u64;
+    let (peak, run) = peak_of(|| job::run(&cfg, &source, &opts));
+    run.unwrap();
+    let peak = peak as u64;
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.path().join("run/report.json")).unwrap())
             .unwrap();
@@ -126,7 +125,7 @@ fn a_job_allocates_within_its_memory_budget() {
     assert!(
         peak <= limit,
         "the job allocated {:.1} MiB at its peak, over the {:.1} MiB the 64 MiB budget gives stages \
-         and values (faer packing buffers of {packing} bytes left out: {})",
+         and values (faer packing buffers left out: {})",
         peak as f64 / 1048576.0,
         limit as f64 / 1048576.0,
         counting::packing_buffers()

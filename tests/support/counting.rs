@@ -22,8 +22,7 @@ static PACKING_COUNT: AtomicUsize = AtomicUsize::new(0);
 
 /// Learn the size of faer's per-thread packing buffer on this machine (it follows the L3
 /// size): a fresh thread makes one, and it is the largest block made meanwhile.
-#[allow(dead_code)]
-pub fn learn_packing_buffer() -> usize {
+fn learn_packing_buffer() -> usize {
     LARGEST.store(0, Ordering::Relaxed);
     std::thread::spawn(touch_gemm).join().unwrap();
     let size = LARGEST.load(Ordering::Relaxed);
@@ -39,16 +38,14 @@ pub fn packing_buffers() -> usize {
 }
 
 /// Start a new heap high-water mark from the bytes alive now; returns them.
-#[allow(dead_code)]
-pub fn reset_peak() -> usize {
+fn reset_peak() -> usize {
     let base = LIVE.load(Ordering::Relaxed);
     PEAK.store(base, Ordering::Relaxed);
     base
 }
 
 /// The heap high-water mark since the last [`reset_peak`].
-#[allow(dead_code)]
-pub fn peak() -> usize {
+fn peak() -> usize {
     PEAK.load(Ordering::Relaxed)
 }
 
@@ -103,14 +100,12 @@ unsafe impl GlobalAlloc for Counting {
 /// faer's matrix products (private-gemm) reserve, once per thread, a packing buffer sized
 /// from the L3 cache (twice the L3 size: ~1 GiB on a VM that reports 480 MiB of L3). It is
 /// virtual memory, touched only as far as the packed panels reach, and it is not ours to
-/// budget; so every thread that may run a product makes one first, outside the measurement.
+/// budget; so it is left out ([`learn_packing_buffer`]), on whichever threads `f` runs.
 pub fn peak_of<T>(f: impl FnOnce() -> T) -> (usize, T) {
-    rayon::broadcast(|_| touch_gemm());
-    touch_gemm();
-    let base = LIVE.load(Ordering::Relaxed);
-    PEAK.store(base, Ordering::Relaxed);
+    learn_packing_buffer();
+    let base = reset_peak();
     let out = f();
-    (PEAK.load(Ordering::Relaxed) - base, out)
+    (peak() - base, out)
 }
 
 /// A product large enough to go through private-gemm (not faer's small-matrix kernels).
