@@ -192,7 +192,9 @@ pub struct KernelConfig {
     /// Entries below this are zero (paper: 1e-7).
     pub threshold: f64,
     /// Drop balls with radius above this fraction of the bbox diagonal from the kernel
-    /// itself; absent means the literal kernel.
+    /// itself (default 0.5: an interior ball cannot be bigger than the shape); `"none"` (or
+    /// `None`) is the literal kernel of the paper.
+    #[serde(with = "optional_bound")]
     pub max_radius: Option<f64>,
     /// Leave balls above this fraction of the diagonal out of the DUB averages (DESIGN §2a).
     pub dub_max_radius: f64,
@@ -215,7 +217,7 @@ impl Default for KernelConfig {
             sigma_e: 2.0,
             sigma_t: 0.7,
             threshold: 1e-7,
-            max_radius: None,
+            max_radius: Some(0.5),
             dub_max_radius: 0.5,
             pairs: PairMode::All,
             local_factor: 1.25,
@@ -348,6 +350,11 @@ pub struct SegmentConfig {
     pub restarts: usize,
     /// `"none"`, `"unit"` or `"standardize"` (DESIGN §2a; raw coordinates measured best).
     pub normalize: Normalize,
+    /// Smallest part as a fraction of the mean part size (points / parts): smaller k-means
+    /// clusters (specks of nearly disconnected points) are left out, clustered again and
+    /// given their nearest part ([`crate::stages::segment::cluster_map_on`]); also for the
+    /// reconstruction's parts. 0 gives plain k-means.
+    pub min_part: f64,
 }
 
 impl Default for SegmentConfig {
@@ -356,6 +363,7 @@ impl Default for SegmentConfig {
             parts: 6,
             restarts: 10,
             normalize: Normalize::None,
+            min_part: 0.15,
         }
     }
 }
@@ -396,6 +404,26 @@ pub struct ReconstructConfig {
     pub refine_iterations: usize,
     /// Weight w of the positional term in the least-squares mesh step.
     pub refine_weight: f64,
+    /// A vertex is projected only when its projection lands within this many sample spacings
+    /// of an input point (and moves at most `refine_max_move`, and faces the way that point
+    /// does); 0 projects every vertex, as the paper does.
+    pub refine_support: f64,
+    /// Farthest a projection may move a vertex, as a fraction of the bbox diagonal.
+    pub refine_max_move: f64,
+    /// Weight holding an unsupported vertex where it is, in the least-squares step.
+    pub refine_free_weight: f64,
+    /// Fraction of its shape (Laplacian coordinate) an unsupported vertex keeps each round: 1
+    /// carries the union of balls along with the projected vertices unchanged, 0 fairs it.
+    pub refine_free_detail: f64,
+    /// Pieces of the isosurface enclosing less than this fraction of the largest piece's
+    /// volume are dropped (inner cavities always are).
+    pub min_component: f64,
+    /// Smallest reconstruction part as a fraction of the mean part size (as
+    /// `segment.min_part`; lower, since a small part does no harm here, a speck does).
+    pub min_part: f64,
+    /// Make the union's balls empty: drop balls centred outside the data, cap every radius
+    /// at the distance to the nearest working point. `false`: the union as DUB made it.
+    pub empty_balls: bool,
 }
 
 impl Default for ReconstructConfig {
@@ -407,6 +435,13 @@ impl Default for ReconstructConfig {
             voxel: 0.005,
             refine_iterations: 3,
             refine_weight: 1.0,
+            refine_support: 2.0,
+            refine_max_move: 0.1,
+            refine_free_weight: 0.1,
+            refine_free_detail: 0.5,
+            min_component: 0.01,
+            min_part: 0.05,
+            empty_balls: true,
         }
     }
 }
@@ -596,6 +631,13 @@ impl JobConfig {
         pos("diffusion.t", self.diffusion.t)?;
         at_least("segment.parts", self.segment.parts, 1)?;
         at_least("segment.restarts", self.segment.restarts, 1)?;
+        let m = self.segment.min_part;
+        if !(m.is_finite() && (0.0..=1.0).contains(&m)) {
+            return Err(Error::config(
+                "segment.min_part",
+                format!("must be between 0 and 1 (a fraction of the mean part size), got {m}"),
+            ));
+        }
         at_least("reconstruct.parts", self.reconstruct.parts, 1)?;
         pos("reconstruct.voxel", self.reconstruct.voxel)?;
         if self.reconstruct.voxel > 0.25 {
@@ -605,6 +647,39 @@ impl JobConfig {
             ));
         }
         pos("reconstruct.refine_weight", self.reconstruct.refine_weight)?;
+        let r = &self.reconstruct;
+        if !(r.refine_support.is_finite() && r.refine_support >= 0.0) {
+            return Err(Error::config(
+                "reconstruct.refine_support",
+                format!(
+                    "must be 0 (project every vertex) or a positive number of spacings, got {}",
+                    r.refine_support
+                ),
+            ));
+        }
+        pos("reconstruct.refine_max_move", r.refine_max_move)?;
+        pos("reconstruct.refine_free_weight", r.refine_free_weight)?;
+        if !(0.0..=1.0).contains(&r.refine_free_detail) {
+            return Err(Error::config(
+                "reconstruct.refine_free_detail",
+                format!("must be between 0 and 1, got {}", r.refine_free_detail),
+            ));
+        }
+        if !(r.min_part.is_finite() && (0.0..=1.0).contains(&r.min_part)) {
+            return Err(Error::config(
+                "reconstruct.min_part",
+                format!(
+                    "must be between 0 and 1 (a fraction of the mean part size), got {}",
+                    r.min_part
+                ),
+            ));
+        }
+        if !(r.min_component.is_finite() && (0.0..=1.0).contains(&r.min_component)) {
+            return Err(Error::config(
+                "reconstruct.min_component",
+                format!("must be between 0 and 1, got {}", r.min_component),
+            ));
+        }
         Ok(())
     }
 
@@ -712,6 +787,38 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
     Ok(())
 }
 
+/// `kernel.max_radius`: a number, or the string `"none"` for no bound (`None`).
+mod optional_bound {
+    use serde::de::Error as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &Option<f64>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(x) => s.serialize_f64(*x),
+            None => s.serialize_str("none"),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Word(String),
+        }
+        match Raw::deserialize(d) {
+            Ok(Raw::Number(x)) => Ok(Some(x)),
+            Ok(Raw::Word(w)) if w == "none" => Ok(None),
+            Ok(Raw::Word(w)) => Err(D::Error::custom(format!(
+                "expected a fraction of the diagonal or \"none\", got \"{w}\""
+            ))),
+            Err(_) => Err(D::Error::custom(
+                "expected a fraction of the diagonal or \"none\"",
+            )),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -778,6 +885,40 @@ mod tests {
             e.contains("kernel.sigma_e") && e.contains("positive"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn max_radius_is_a_fraction_or_none_and_the_new_keys_are_range_checked() {
+        let base = "[job]\ninput = \"x.ply\"\n";
+        assert_eq!(load_str(base, &[]).unwrap().kernel.max_radius, Some(0.5));
+        let c = load_str(base, &["kernel.max_radius=none"]).unwrap();
+        assert_eq!(c.kernel.max_radius, None);
+        let c = load_str(&format!("{base}[kernel]\nmax_radius = 1\n"), &[]).unwrap();
+        assert_eq!(c.kernel.max_radius, Some(1.0));
+        let e = load_str(base, &["kernel.max_radius=\"huge\""])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("kernel.max_radius") && e.contains("none"), "{e}");
+        for (set, key) in [
+            ("segment.min_part=1.5", "segment.min_part"),
+            ("reconstruct.min_part=-0.1", "reconstruct.min_part"),
+            (
+                "reconstruct.refine_support=-1",
+                "reconstruct.refine_support",
+            ),
+            (
+                "reconstruct.refine_free_detail=2",
+                "reconstruct.refine_free_detail",
+            ),
+            (
+                "reconstruct.refine_free_weight=0",
+                "reconstruct.refine_free_weight",
+            ),
+            ("reconstruct.min_component=3", "reconstruct.min_component"),
+        ] {
+            let e = load_str(base, &[set]).unwrap_err().to_string();
+            assert!(e.contains(key), "{set}: {e}");
+        }
     }
 
     #[test]

@@ -188,7 +188,15 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             &[diffusion::MAP_FORMAT_VERSION, STAGE_DATA_VERSION as u32],
             up,
         ),
-        "segment" => fingerprint(name, &(&cfg.segment, seed), &v, up),
+        "segment" => fingerprint(
+            name,
+            &(&cfg.segment, seed),
+            &[
+                STAGE_DATA_VERSION as u32,
+                crate::stages::segment::METHOD_VERSION,
+            ],
+            up,
+        ),
         "dub" => fingerprint(name, &cfg.dub.t, &v, up),
         "medialize" => fingerprint(name, &(&cfg.dub.medialize, cfg.dub.t), &v, up),
         "reconstruct" => fingerprint(

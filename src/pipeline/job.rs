@@ -610,14 +610,18 @@ impl Job<'_> {
             },
             // The k-means restarts are split over the ranks.
             |ctx| {
+                let spec = segment::ClusterSpec {
+                    parts: cfg.segment.parts,
+                    normalize: cfg.segment.normalize,
+                    restarts: cfg.segment.restarts,
+                    seed: cfg.job.seed,
+                    min_part: cfg.segment.min_part,
+                };
                 Ok(segment::cluster_map_on(
                     ctx.comm().as_ref(),
                     &map.data,
                     map.cols,
-                    cfg.segment.parts,
-                    cfg.segment.normalize,
-                    cfg.segment.restarts,
-                    cfg.job.seed,
+                    &spec,
                 ))
             },
             |ctx, c| {
@@ -651,8 +655,35 @@ impl Job<'_> {
                     let t_work: Vec<u32> = w.set.indices.iter().map(|&i| t[i as usize]).collect();
                     segment::adjusted_rand_index(&c.labels, &t_work)
                 });
+                // Part sizes over the working set and over the full cloud: what a user checks
+                // first, and the smallest part is named when it is tiny.
+                let count = c.labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+                let mut sizes = vec![0usize; count];
+                c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+                let mut full_sizes = vec![0usize; count];
+                full.iter().for_each(|&l| full_sizes[l as usize] += 1);
+                if count < cfg.segment.parts {
+                    tracing::warn!(
+                        "segment: {count} parts instead of {}: the others were too small \
+                         (segment.min_part = {})",
+                        cfg.segment.parts,
+                        cfg.segment.min_part
+                    );
+                }
+                let smallest = sizes.iter().copied().min().unwrap_or(0);
+                if smallest * 50 < c.labels.len() {
+                    tracing::warn!(
+                        "segment: the smallest part holds {smallest} of {} working points \
+                         (below 2%)",
+                        c.labels.len()
+                    );
+                }
                 let report = serde_json::json!({
-                    "parts": cfg.segment.parts,
+                    "parts": count,
+                    "parts_requested": cfg.segment.parts,
+                    "part_sizes": sizes,
+                    "part_sizes_full": full_sizes,
+                    "trimmed": c.trimmed,
                     "objective": c.objective,
                     "iterations": c.iterations,
                     "ari_vs_truth": ari,
@@ -727,6 +758,7 @@ impl Job<'_> {
                     normalize: cfg.segment.normalize,
                     restarts: cfg.segment.restarts,
                     seed: cfg.job.seed,
+                    min_part: cfg.reconstruct.min_part,
                     dub_t: cfg.dub.t,
                 };
                 reconstruct::reconstruct_by_parts_on(
@@ -749,7 +781,7 @@ impl Job<'_> {
                         report.components,
                         if cfg.kernel.max_radius.is_none() {
                             "; on scans with missing data, huge nearly-empty balls can pull \
-                             parts apart: try kernel.max_radius = 0.5"
+                             parts apart: try kernel.max_radius = 0.5 (the default)"
                         } else {
                             ""
                         }

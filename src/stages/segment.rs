@@ -24,6 +24,9 @@ pub struct Clustering {
     pub objective: f64,
     /// Lloyd iterations of the winning restart.
     pub iterations: usize,
+    /// Rows left out of the last k-means (members of parts too small to keep) and given the
+    /// nearest kept part afterwards ([`cluster_map_on`]).
+    pub trimmed: usize,
 }
 
 /// Normalise `rows × cols` row-major `data` in place.
@@ -59,26 +62,73 @@ pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
     }
 }
 
-/// k-means of a diffusion map (`rows × cols` row-major `data`) into `parts` clusters: the
-/// coordinates normalised as `normalize` says (on a copy), then [`kmeans`] with `restarts`
-/// restarts from `seed`. The one clustering of the segment stage and of the reconstruction's
-/// parts ([`crate::stages::reconstruct::parts::cluster_parts`]).
-///
-/// # Panics
-/// When `parts == 0`, `cols == 0` or `data` is empty.
-pub fn cluster_map(
-    data: &[f64],
-    cols: usize,
-    parts: usize,
-    normalize: Normalize,
-    restarts: usize,
-    seed: u64,
-) -> Clustering {
-    cluster_map_on(&Local, data, cols, parts, normalize, restarts, seed)
+/// Version of the segmentation method, part of the stage's fingerprint: a run directory made
+/// by another method recomputes its labels. 2: parts below [`ClusterSpec::min_part`] are
+/// left out and re-clustered (1 was plain k-means).
+pub const METHOD_VERSION: u32 = 2;
+
+/// Rounds of [`cluster_map_on`]'s trimming at most: each round is one full k-means.
+pub const MAX_TRIM_ROUNDS: usize = 6;
+
+/// Rows [`cluster_map_on`] may leave out of k-means at most, as a fraction of all rows: past
+/// it the small parts are merged into the others instead (fewer parts than asked).
+pub const MAX_TRIM_FRACTION: f64 = 0.1;
+
+/// How a diffusion map is clustered into parts: the settings of the segment stage, and of the
+/// reconstruction's parts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClusterSpec {
+    /// Parts asked for.
+    pub parts: usize,
+    /// Normalisation of the coordinates before k-means.
+    pub normalize: Normalize,
+    /// k-means restarts.
+    pub restarts: usize,
+    /// Seed of the k-means++ draws.
+    pub seed: u64,
+    /// Smallest part, as a fraction of the mean part size `rows / parts`; 0 gives plain
+    /// k-means.
+    pub min_part: f64,
 }
 
-/// [`cluster_map`] with the restarts split over the ranks of `comm` ([`kmeans_on`]): the
-/// same clustering on every rank, equal to [`cluster_map`]'s. Every rank must call it.
+impl ClusterSpec {
+    /// The smallest part in rows for `rows` rows: `⌈min_part · rows / parts⌉`.
+    pub fn min_size(&self, rows: usize) -> usize {
+        let k = self.parts.min(rows).max(1);
+        (self.min_part * rows as f64 / k as f64).ceil() as usize
+    }
+}
+
+/// k-means of a diffusion map (`rows × cols` row-major `data`) into `spec.parts` parts, in one
+/// process: [`cluster_map_on`] with [`Local`].
+///
+/// # Panics
+/// When `spec.parts == 0`, `cols == 0` or `data` is empty.
+pub fn cluster_map(data: &[f64], cols: usize, spec: &ClusterSpec) -> Clustering {
+    cluster_map_on(&Local, data, cols, spec)
+}
+
+/// The one clustering of the segment stage and of the reconstruction's parts
+/// ([`crate::stages::reconstruct::parts::cluster_parts`]): the coordinates normalised as
+/// `spec.normalize` says (on a copy), then k-means ([`kmeans_on`], restarts split over the
+/// ranks of `comm`) with **trimming**.
+///
+/// Why trimming: a handful of points tied to the rest by a few weak kernel entries is a
+/// nearly disconnected piece of the graph. Its eigenvalue is within 1e-7 of 1, so at t = 160
+/// it keeps its whole weight, and its eigenvector lives on those few points, scaled by
+/// `D^{-1/2}` of their small degrees: in diffusion coordinates they lie far from every other
+/// point, and k-means spends a part on each such speck (on real single-view scans, parts of
+/// 2–13 points out of 10 000). So after each k-means, the rows of every part smaller than
+/// [`ClusterSpec::min_size`] are left out and k-means runs again on the rest, for at most
+/// [`MAX_TRIM_ROUNDS`] rounds and [`MAX_TRIM_FRACTION`] of the rows; parts still small then
+/// are dissolved. Every left-out row finally joins the nearest centre of a kept part: a
+/// speck's own coordinate adds the same amount to its distance from every centre, so the
+/// nearest one is decided by the coordinates it shares with the rest.
+///
+/// Without a small part the result is [`kmeans_on`]'s, bit for bit. Labels are
+/// `0..parts` with the k-means order of the kept parts; there may be fewer parts than asked
+/// (when small parts had to be dissolved). The same clustering on every rank, equal to the
+/// one-process result. Every rank must call it.
 ///
 /// # Panics
 /// As [`cluster_map`].
@@ -86,28 +136,170 @@ pub fn cluster_map_on(
     comm: &dyn Comm,
     data: &[f64],
     cols: usize,
-    parts: usize,
-    normalize: Normalize,
-    restarts: usize,
-    seed: u64,
+    spec: &ClusterSpec,
 ) -> Clustering {
-    if normalize == Normalize::None {
-        return kmeans_on(comm, data, cols, parts, restarts, seed);
+    let normalized;
+    let data = if spec.normalize == Normalize::None {
+        data
+    } else {
+        let mut copy = data.to_vec();
+        self::normalize(&mut copy, cols, spec.normalize);
+        normalized = copy;
+        &normalized[..]
+    };
+    assert!(spec.parts > 0 && cols > 0 && !data.is_empty());
+    let rows = data.len() / cols;
+    let k = spec.parts.min(rows);
+    let min_size = spec.min_size(rows);
+    let max_left_out = (MAX_TRIM_FRACTION * rows as f64).floor() as usize;
+    // Rows k-means sees this round, ascending.
+    let mut active: Vec<usize> = (0..rows).collect();
+    let mut round = 0;
+    loop {
+        round += 1;
+        let c = if active.len() == rows {
+            kmeans_on(comm, data, cols, k, spec.restarts, spec.seed)
+        } else {
+            let sub: Vec<f64> = active
+                .iter()
+                .flat_map(|&i| data[i * cols..(i + 1) * cols].iter().copied())
+                .collect();
+            kmeans_on(comm, &sub, cols, k, spec.restarts, spec.seed)
+        };
+        let mut sizes = vec![0usize; k];
+        for &l in &c.labels {
+            sizes[l as usize] += 1;
+        }
+        let small: Vec<bool> = sizes.iter().map(|&s| s < min_size).collect();
+        if active.len() == rows && !small.iter().any(|&s| s) {
+            return c;
+        }
+        let in_small: usize = sizes
+            .iter()
+            .zip(&small)
+            .filter(|p| *p.1)
+            .map(|p| *p.0)
+            .sum();
+        let left_out = rows - active.len();
+        if in_small == 0 || round == MAX_TRIM_ROUNDS || left_out + in_small > max_left_out {
+            return finish(data, cols, &active, &c, &small);
+        }
+        let keep: Vec<usize> = active
+            .iter()
+            .zip(&c.labels)
+            .filter(|(_, &l)| !small[l as usize])
+            .map(|(&i, _)| i)
+            .collect();
+        active = keep;
     }
-    let mut copy = data.to_vec();
-    self::normalize(&mut copy, cols, normalize);
-    kmeans_on(comm, &copy, cols, parts, restarts, seed)
+}
+
+/// The end of [`cluster_map_on`]: the parts of `c` (a k-means of the `active` rows) that are
+/// not `small` keep their members and are numbered in order; every other row joins the
+/// nearest of their centres (ties: the lower part). The objective is recomputed over all
+/// rows, in row order.
+fn finish(
+    data: &[f64],
+    cols: usize,
+    active: &[usize],
+    c: &Clustering,
+    small: &[bool],
+) -> Clustering {
+    let rows = data.len() / cols;
+    let k = small.len();
+    // A part must survive: with every part small, the largest (lowest on ties) stays.
+    let mut kept: Vec<bool> = small.iter().map(|&s| !s).collect();
+    if !kept.iter().any(|&x| x) {
+        let mut sizes = vec![0usize; k];
+        for &l in &c.labels {
+            sizes[l as usize] += 1;
+        }
+        let big = (0..k).max_by(|&a, &b| sizes[a].cmp(&sizes[b]).then(b.cmp(&a)));
+        kept[big.expect("k > 0")] = true;
+    }
+    let mut new_id = vec![u32::MAX; k];
+    let mut next = 0u32;
+    for p in 0..k {
+        if kept[p] {
+            new_id[p] = next;
+            next += 1;
+        }
+    }
+    let parts = next as usize;
+    let mut labels = vec![u32::MAX; rows];
+    let mut sums = vec![0.0; parts * cols];
+    let mut counts = vec![0usize; parts];
+    for (&i, &l) in active.iter().zip(&c.labels) {
+        let id = new_id[l as usize];
+        if id != u32::MAX {
+            labels[i] = id;
+            counts[id as usize] += 1;
+            for j in 0..cols {
+                sums[id as usize * cols + j] += data[i * cols + j];
+            }
+        }
+    }
+    for p in 0..parts {
+        for j in 0..cols {
+            sums[p * cols + j] /= counts[p] as f64;
+        }
+    }
+    let centre = |p: usize| &sums[p * cols..(p + 1) * cols];
+    let trimmed = labels.iter().filter(|&&l| l == u32::MAX).count();
+    labels.par_iter_mut().enumerate().for_each(|(i, l)| {
+        if *l == u32::MAX {
+            let r = &data[i * cols..(i + 1) * cols];
+            let mut best = (0u32, d2(r, centre(0)));
+            for p in 1..parts {
+                let d = d2_within(r, centre(p), best.1);
+                if d < best.1 {
+                    best = (p as u32, d);
+                }
+            }
+            *l = best.0;
+        }
+    });
+    // The objective of the final partition: its parts' means over all their rows.
+    let mut means = vec![0.0; parts * cols];
+    let mut counts = vec![0usize; parts];
+    for (i, &l) in labels.iter().enumerate() {
+        counts[l as usize] += 1;
+        for j in 0..cols {
+            means[l as usize * cols + j] += data[i * cols + j];
+        }
+    }
+    for p in 0..parts {
+        for j in 0..cols {
+            means[p * cols + j] /= counts[p] as f64;
+        }
+    }
+    let objective = (0..rows)
+        .map(|i| {
+            let l = labels[i] as usize;
+            d2(
+                &data[i * cols..(i + 1) * cols],
+                &means[l * cols..(l + 1) * cols],
+            )
+        })
+        .sum();
+    Clustering {
+        labels,
+        objective,
+        iterations: c.iterations,
+        trimmed,
+    }
 }
 
 /// Minimum bytes [`cluster_map`] needs for `rows × cols` coordinates into `parts` clusters,
 /// beyond the input itself: the normalised copy (`8·rows·cols`, only when `normalized`), the
-/// assignment buffer (`16·rows`), the labels of the current and the best restart
-/// (`2 · 4·rows`), the k-means++ distances (`8·rows`) and the centres and sums
+/// copy of the rows a trimming round keeps (at most `8·rows·cols`), the active row list
+/// (`8·rows`), the assignment buffer (`16·rows`), the labels of the current and the best
+/// restart (`2 · 4·rows`), the k-means++ distances (`8·rows`) and the centres and sums
 /// (`2 · 8·parts·cols`).
 pub fn min_bytes(rows: usize, cols: usize, parts: usize, normalized: bool) -> u64 {
     let (r, c, k) = (rows as u64, cols as u64, parts.min(rows) as u64);
     let copy = if normalized { 8 * r * c } else { 0 };
-    copy + 16 * r + 8 * r + 8 * r + 16 * k * c
+    copy + 8 * r * c + 8 * r + 16 * r + 8 * r + 8 * r + 16 * k * c
 }
 
 fn d2(a: &[f64], b: &[f64]) -> f64 {
@@ -206,6 +398,7 @@ pub fn kmeans_on(
             .collect(),
         objective: summaries[winner][0],
         iterations: summaries[winner][1] as usize,
+        trimmed: 0,
     }
 }
 
@@ -283,6 +476,7 @@ fn lloyd(data: &[f64], cols: usize, mut centres: Vec<f64>) -> Clustering {
                 labels,
                 objective,
                 iterations,
+                trimmed: 0,
             };
         }
         let mut sums = vec![0.0; k * cols];
@@ -418,6 +612,7 @@ pub(crate) mod tests_support {
                         labels,
                         objective: new.iter().map(|n| n.1).sum(),
                         iterations,
+                        trimmed: 0,
                     };
                 }
                 let mut sums = vec![0.0; k * cols];
@@ -531,7 +726,7 @@ mod tests {
     #[test]
     fn min_bytes_counts_the_copy_and_the_per_row_buffers() {
         let raw = min_bytes(10_000, 60, 24, false);
-        assert!(raw >= 10_000 * (16 + 8 + 8));
+        assert!(raw >= 10_000 * (16 + 8 + 8) + 8 * 10_000 * 60);
         assert_eq!(min_bytes(10_000, 60, 24, true), raw + 8 * 10_000 * 60);
     }
 
@@ -542,7 +737,14 @@ mod tests {
             let want = kmeans(&data, 7, 6, restarts, 21);
             for size in 1..=3 {
                 let runs = crate::cluster::threads::run_ranks(size, |c| {
-                    cluster_map_on(c.as_ref(), &data, 7, 6, Normalize::None, restarts, 21)
+                    let spec = ClusterSpec {
+                        parts: 6,
+                        normalize: Normalize::None,
+                        restarts,
+                        seed: 21,
+                        min_part: 0.0,
+                    };
+                    cluster_map_on(c.as_ref(), &data, 7, &spec)
                 });
                 for got in runs {
                     assert_eq!(got.labels, want.labels);
@@ -559,10 +761,14 @@ mod tests {
         for how in [Normalize::None, Normalize::Unit, Normalize::Standardize] {
             let mut copy = data.clone();
             normalize(&mut copy, 6, how);
-            assert_eq!(
-                cluster_map(&data, 6, 5, how, 3, 9),
-                kmeans(&copy, 6, 5, 3, 9)
-            );
+            let spec = ClusterSpec {
+                parts: 5,
+                normalize: how,
+                restarts: 3,
+                seed: 9,
+                min_part: 0.0,
+            };
+            assert_eq!(cluster_map(&data, 6, &spec), kmeans(&copy, 6, 5, 3, 9));
         }
     }
 
@@ -591,6 +797,119 @@ mod tests {
         let many = kmeans(&data, 2, 5, 8, 11);
         assert!(many.objective <= one.objective + 1e-12);
         assert_eq!(kmeans(&data, 2, 5, 8, 11), many);
+    }
+
+    /// `blobs` plus `specks` groups of `speck` rows each, far from everything and from each
+    /// other, as nearly disconnected rows lie in diffusion space.
+    fn blobs_with_specks(seed: u64, specks: usize, speck: usize) -> (Vec<f64>, Vec<u32>, usize) {
+        let (data, truth) = blobs(
+            seed,
+            60,
+            &[[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]],
+            1.0,
+        );
+        let blob_rows = truth.len();
+        // Each speck sits off in a coordinate of its own, so it is equally far from every
+        // blob; in the two shared coordinates it lies next to blob `s % 4`.
+        let cols = 2 + specks;
+        let mut out = vec![];
+        for r in 0..blob_rows {
+            out.extend_from_slice(&data[2 * r..2 * r + 2]);
+            out.extend(std::iter::repeat_n(0.0, specks));
+        }
+        let mut truth = truth;
+        let near = [[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]];
+        for s in 0..specks {
+            for j in 0..speck {
+                let c = near[s % 4];
+                out.push(c[0] + 0.01 * j as f64);
+                out.push(c[1]);
+                out.extend((0..specks).map(|t| if t == s { 40.0 } else { 0.0 }));
+                truth.push((s % 4) as u32);
+            }
+        }
+        (out, truth, cols)
+    }
+
+    #[test]
+    fn specks_get_no_part_of_their_own_and_join_their_nearest_part() {
+        let (data, truth, cols) = blobs_with_specks(3, 2, 3);
+        let rows = truth.len();
+        let plain = ClusterSpec {
+            parts: 4,
+            normalize: Normalize::None,
+            restarts: 5,
+            seed: 7,
+            min_part: 0.0,
+        };
+        // Plain k-means spends two of its four parts on the specks.
+        let c = cluster_map(&data, cols, &plain);
+        let mut sizes = vec![0; 4];
+        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        assert!(sizes.contains(&3), "sizes {sizes:?}");
+        let trimmed = ClusterSpec {
+            min_part: 0.25,
+            ..plain
+        };
+        let t = cluster_map(&data, cols, &trimmed);
+        assert_eq!(t.trimmed, 6);
+        assert_eq!(adjusted_rand_index(&t.labels, &truth), 1.0);
+        let mut sizes = vec![0; 4];
+        t.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        assert!(
+            sizes.iter().all(|&s| s >= trimmed.min_size(rows)),
+            "{sizes:?}"
+        );
+        // The objective is that of the labels, over every row.
+        assert!((t.objective - objective(&data, cols, &t.labels, 4)).abs() < 1e-9 * t.objective);
+        // Same on several ranks.
+        for size in 2..=3 {
+            for got in crate::cluster::threads::run_ranks(size, |c| {
+                cluster_map_on(c.as_ref(), &data, cols, &trimmed)
+            }) {
+                assert_eq!(got, t);
+            }
+        }
+    }
+
+    #[test]
+    fn without_small_parts_trimming_changes_nothing() {
+        let (data, _) = blobs(
+            5,
+            40,
+            &[[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0]],
+            1.0,
+        );
+        let spec = ClusterSpec {
+            parts: 4,
+            normalize: Normalize::None,
+            restarts: 4,
+            seed: 2,
+            min_part: 0.5,
+        };
+        assert_eq!(cluster_map(&data, 2, &spec), kmeans(&data, 2, 4, 4, 2));
+    }
+
+    #[test]
+    fn parts_too_small_past_the_trim_limit_are_merged_away() {
+        // Twelve specks of 3 rows in 276: leaving all out would exceed MAX_TRIM_FRACTION
+        // (36 > 27), so small parts are dissolved: fewer parts, none small.
+        let (data, _, cols) = blobs_with_specks(9, 12, 3);
+        let rows = data.len() / cols;
+        let spec = ClusterSpec {
+            parts: 8,
+            normalize: Normalize::None,
+            restarts: 3,
+            seed: 4,
+            min_part: 0.5,
+        };
+        let c = cluster_map(&data, cols, &spec);
+        let parts = c.labels.iter().max().unwrap() + 1;
+        let mut sizes = vec![0; parts as usize];
+        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        assert!(parts >= 1 && parts <= 8);
+        assert!(sizes.iter().all(|&s| s >= spec.min_size(rows)), "{sizes:?}");
+        assert!(c.trimmed <= rows);
     }
 
     #[test]

@@ -122,6 +122,73 @@ fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_trut
     );
 }
 
+/// Symmetric Chamfer distance from `mesh` to the demo hand's true solid (mesh → truth by the
+/// solid's signed distance, truth → mesh from samples of the complete hand) and the hand's
+/// bounding-box diagonal.
+fn chamfer_to_hand(mesh: &Mesh) -> (f64, f64) {
+    let (truth, _) = demo::sample_surface("hand", 20_000, 3);
+    let lo = truth.iter().fold([f64::MAX; 3], |m, p| {
+        std::array::from_fn(|a| m[a].min(p[a]))
+    });
+    let hi = truth.iter().fold([f64::MIN; 3], |m, p| {
+        std::array::from_fn(|a| m[a].max(p[a]))
+    });
+    let on_mesh = eval::sample_mesh(mesh, 20_000, 5);
+    let mesh_to_truth = on_mesh
+        .iter()
+        .map(|&p| demo::signed_distance("hand", p).abs())
+        .sum::<f64>()
+        / on_mesh.len() as f64;
+    let d = eval::point_to_mesh_distances(&truth, mesh);
+    (
+        mesh_to_truth + d.iter().sum::<f64>() / d.len() as f64,
+        dist2(lo, hi).sqrt(),
+    )
+}
+
+/// Refinement must never make the mesh worse (issue 13): on the hand with its undersides
+/// missing, the refined mesh is closer to the true solid than the union of balls it starts
+/// from, and its area is within a few percent of the true surface's (a fine isosurface of the
+/// solid's signed distance).
+#[test]
+fn refinement_brings_the_mesh_closer_and_keeps_the_area() {
+    let dir = tempfile::tempdir().unwrap();
+    let area_and_chamfer = |extra: &[&str]| {
+        let mut sets = HAND.to_vec();
+        sets.extend_from_slice(extra);
+        let run = run(dir.path(), &sets);
+        let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
+        (mesh.area(), chamfer_to_hand(&mesh).0)
+    };
+    let (refined_area, refined) = area_and_chamfer(&[]);
+    let (union_area, union) = area_and_chamfer(&["reconstruct.refine_iterations=0"]);
+    let (samples, _) = demo::sample_surface("hand", 20_000, 3);
+    let lo = samples.iter().fold([f64::MAX; 3], |m, p| {
+        std::array::from_fn(|a| m[a].min(p[a] - 0.03))
+    });
+    let hi = samples.iter().fold([f64::MIN; 3], |m, p| {
+        std::array::from_fn(|a| m[a].max(p[a] + 0.03))
+    });
+    let truth = medial_stream::stages::reconstruct::isosurface::extract(
+        &|p: Vec3| demo::signed_distance("hand", p),
+        lo,
+        hi,
+        0.01,
+        16,
+    )
+    .unwrap();
+    let truth_area = truth.area();
+    assert!(
+        refined < union,
+        "refined Chamfer {refined:.5} not below the union's {union:.5}"
+    );
+    let ratio = refined_area / truth_area;
+    assert!(
+        (0.9..=1.1).contains(&ratio),
+        "refined area {refined_area:.4} vs true {truth_area:.4} (union {union_area:.4})"
+    );
+}
+
 /// The same job on the heat kernel of Öztireli et al. runs through every stage, and shows
 /// why the medial kernel exists: its parts leak across the finger gap and the mesh bridges
 /// the fingers (which also shows the bridge check can fail).

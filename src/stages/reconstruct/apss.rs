@@ -176,6 +176,79 @@ pub fn project_with(
     x
 }
 
+/// When a projection counts as supported by the data ([`project_supported`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SupportGate {
+    /// The projected point must lie within `support × spacing` of its nearest input point,
+    /// where `spacing` is that point's own sample spacing. `f64::INFINITY` accepts every
+    /// projection (the paper's refinement).
+    pub support: f64,
+    /// The projection may move the vertex at most this far (absolute).
+    pub max_move: f64,
+    /// The nearest input point's normal and the vertex's normal must agree at least this much
+    /// (cosine): a vertex on the unseen side must not be pulled onto the seen side's sheet.
+    pub min_cos: f64,
+}
+
+impl SupportGate {
+    /// A gate that accepts every projection.
+    pub const OPEN: SupportGate = SupportGate {
+        support: f64::INFINITY,
+        max_move: f64::INFINITY,
+        min_cos: -1.0,
+    };
+}
+
+/// The APSS projection of vertex `q` (outward unit normal `q_normal`) when the data supports
+/// it, else `None` (see [`SupportGate`]). `spacing[i]` is point `i`'s sample spacing.
+///
+/// Why a gate: APSS fits a sphere to the nearest points whatever their distance, so a vertex
+/// where the scan saw nothing is projected onto an extrapolation of some far sheet: on the
+/// unseen side of a scan that makes flaps and needles (mesh areas 4–7 times the truth). Where
+/// the data is, the projection lands on it; elsewhere the union of balls is the only evidence
+/// and the vertex should keep it.
+#[allow(clippy::too_many_arguments)]
+pub fn project_supported(
+    points: &[Vec3],
+    normals: &[Vec3],
+    index: &KnnIndex,
+    spacing: &[f64],
+    q: Vec3,
+    q_normal: Vec3,
+    params: &ApssParams,
+    gate: &SupportGate,
+) -> Option<Vec3> {
+    assert_eq!(spacing.len(), points.len(), "one spacing per point");
+    if points.is_empty() {
+        return None;
+    }
+    let p = project_with(points, normals, index, q, params);
+    if norm(sub(p, q)) > gate.max_move {
+        return None;
+    }
+    let (j, d2) = index.nearest(p);
+    let j = j as usize;
+    if d2.sqrt() > gate.support * spacing[j] {
+        return None;
+    }
+    (dot(normals[j], q_normal) >= gate.min_cos).then_some(p)
+}
+
+/// Each point's sample spacing: the distance to its `k`-th nearest other point (0 with
+/// fewer than two points).
+pub fn spacing(points: &[Vec3], index: &KnnIndex, k: usize) -> Vec<f64> {
+    points
+        .par_iter()
+        .map(|&p| {
+            // k + 1: the point itself comes first.
+            let nbrs = index.knn(p, k + 1);
+            nbrs.last()
+                .filter(|_| nbrs.len() > 1)
+                .map_or(0.0, |&(_, d2)| d2.sqrt())
+        })
+        .collect()
+}
+
 /// [`project_with`] for many queries, in parallel; `out[i]` is the projection of
 /// `queries[i]`.
 pub fn project_all(
@@ -228,6 +301,100 @@ mod tests {
             // Along the normal: the projection keeps the direction from the centre.
             assert!(dot(sub(p, c), dir) > 0.999 * r);
         }
+    }
+
+    #[test]
+    fn the_gate_accepts_projections_onto_the_data_only() {
+        // The upper half of a unit sphere: a vertex above it is supported, one below the
+        // missing half is not (its projection lands a radius away from any point), nor one
+        // whose normal faces the other way, nor one that would move too far.
+        let (all, all_n) = sphere_samples(4000, [0.0; 3], 1.0);
+        let (pts, nrm): (Vec<Vec3>, Vec<Vec3>) = all
+            .iter()
+            .zip(&all_n)
+            .filter(|(p, _)| p[2] > 0.0)
+            .map(|(p, n)| (*p, *n))
+            .unzip();
+        let index = KnnIndex::build(&pts);
+        let sp = spacing(&pts, &index, 6);
+        // Against a brute force: the 6th nearest other point.
+        for i in [0, 17, pts.len() - 1] {
+            let mut d: Vec<f64> = (0..pts.len())
+                .filter(|&j| j != i)
+                .map(|j| norm(sub(pts[i], pts[j])))
+                .collect();
+            d.sort_by(f64::total_cmp);
+            assert_eq!(sp[i], d[5]);
+        }
+        let params = ApssParams::default();
+        let gate = SupportGate {
+            support: 2.0,
+            max_move: 0.5,
+            min_cos: 0.5,
+        };
+        let up = [0.0, 0.6, 0.7];
+        let up_n = scale(up, 1.0 / norm(up));
+        let p = project_supported(
+            &pts,
+            &nrm,
+            &index,
+            &sp,
+            scale(up_n, 0.9),
+            up_n,
+            &params,
+            &gate,
+        );
+        let p = p.expect("supported");
+        assert!((norm(p) - 1.0).abs() < 1e-3);
+        let down = [0.0, 0.0, -0.85];
+        let down_n = [0.0, 0.0, -1.0];
+        assert_eq!(
+            project_supported(&pts, &nrm, &index, &sp, down, down_n, &params, &gate),
+            None
+        );
+        // The open gate takes it anyway.
+        assert!(project_supported(
+            &pts,
+            &nrm,
+            &index,
+            &sp,
+            down,
+            down_n,
+            &params,
+            &SupportGate::OPEN
+        )
+        .is_some());
+        let flipped = scale(up_n, -1.0);
+        assert_eq!(
+            project_supported(
+                &pts,
+                &nrm,
+                &index,
+                &sp,
+                scale(up_n, 0.9),
+                flipped,
+                &params,
+                &gate
+            ),
+            None
+        );
+        let short = SupportGate {
+            max_move: 0.05,
+            ..gate
+        };
+        assert_eq!(
+            project_supported(
+                &pts,
+                &nrm,
+                &index,
+                &sp,
+                scale(up_n, 0.9),
+                up_n,
+                &params,
+                &short
+            ),
+            None
+        );
     }
 
     #[test]

@@ -1,9 +1,16 @@
 //! The least-squares mesh step of reconstruction by parts (paper §5.3; Sorkine & Cohen-Or
-//! 2004): given projected vertex positions `x_proj`, find the positions `x` minimising
-//! `‖L x‖² + w² ‖x − x_proj‖²` per coordinate, with `L` the uniform (umbrella) Laplacian of the
-//! mesh, `(L x)_i = x_i − (1/deg i) Σ_{j ∈ N(i)} x_j`. The normal equations
-//! `(LᵀL + w² I) x = w² x_proj` are symmetric positive definite (eigenvalues ≥ w²) and solved
-//! matrix-free by conjugate gradients from `x_proj`, one coordinate at a time.
+//! 2004): given target vertex positions `x_proj`, find the positions `x` minimising
+//! `‖L x‖² + Σ_i w_i² |x_i − x_proj,i|²` per coordinate, with `L` the uniform (umbrella)
+//! Laplacian of the mesh, `(L x)_i = x_i − (1/deg i) Σ_{j ∈ N(i)} x_j`. The normal equations
+//! `(LᵀL + W²) x = W² x_proj` are symmetric positive definite (eigenvalues ≥ min w_i²) and
+//! solved matrix-free by conjugate gradients from `x_proj`, one coordinate at a time. One
+//! weight for every vertex is Sorkine & Cohen-Or's step ([`solve`]). [`solve_weighted`]
+//! takes a weight per vertex and target Laplacian coordinates `δ` (minimising
+//! `‖L x − δ‖² + Σ_i w_i² |x_i − x_proj,i|²`, normal equations `(LᵀL + W²) x = Lᵀδ + W² x_proj`):
+//! with `δ = L x₀` at a vertex, the step keeps the shape of the surface `x₀` there and moves
+//! it only as its neighbours move (Sorkine et al. 2004's Laplacian editing), with `δ = 0` it
+//! fairs it. That lets the refinement pull the vertices the data supports onto the data and
+//! carry the others along smoothly.
 //!
 //! Determinism: `L` and `Lᵀ` are applied row by row (each output independent), and every dot
 //! product sums fixed-size chunks in order, so the result does not depend on the thread count.
@@ -142,10 +149,35 @@ impl UmbrellaLaplacian {
 }
 
 /// Solve the least-squares mesh step: the positions minimising
-/// `‖L x‖² + w² ‖x − x_proj‖²`, with `L` the umbrella Laplacian of `mesh`.
+/// `‖L x‖² + w² ‖x − x_proj‖²`, with `L` the umbrella Laplacian of `mesh` and
+/// `w = params.weight`.
 pub fn solve(
     mesh: &Mesh,
     x_proj: &[Vec3],
+    params: &LsMeshParams,
+) -> Result<(Vec<Vec3>, LsMeshReport)> {
+    let w = params.weight;
+    if !(w.is_finite() && w > 0.0) {
+        return Err(Error::config(
+            "reconstruct.lsmesh.weight",
+            format!("must be > 0, got {w}"),
+        ));
+    }
+    solve_weighted(mesh, x_proj, &vec![w; x_proj.len()], None, params)
+}
+
+/// The least-squares mesh step with a weight per vertex and target Laplacian coordinates:
+/// the positions minimising `‖L x − δ‖² + Σ_i weights_i² |x_i − x_proj,i|²`, `δ = detail`
+/// (0 when `None`); `params.weight` is not used.
+///
+/// # Errors
+/// [`Error::Config`] when the lengths disagree or a weight is not a positive finite number;
+/// [`Error::Numerical`] when conjugate gradients miss the tolerance.
+pub fn solve_weighted(
+    mesh: &Mesh,
+    x_proj: &[Vec3],
+    weights: &[f64],
+    detail: Option<&[Vec3]>,
     params: &LsMeshParams,
 ) -> Result<(Vec<Vec3>, LsMeshReport)> {
     mesh.validate()?;
@@ -159,13 +191,24 @@ pub fn solve(
             ),
         ));
     }
-    let w = params.weight;
-    if !(w.is_finite() && w > 0.0) {
+    if weights.len() != x_proj.len() || detail.is_some_and(|d| d.len() != x_proj.len()) {
+        return Err(Error::config(
+            "reconstruct.lsmesh",
+            format!(
+                "{} weights and {} Laplacian targets for {} vertices",
+                weights.len(),
+                detail.map_or(0, |d| d.len()),
+                x_proj.len()
+            ),
+        ));
+    }
+    if let Some(w) = weights.iter().find(|w| !(w.is_finite() && **w > 0.0)) {
         return Err(Error::config(
             "reconstruct.lsmesh.weight",
             format!("must be > 0, got {w}"),
         ));
     }
+    let w2: Vec<f64> = weights.iter().map(|w| w * w).collect();
     let lap = UmbrellaLaplacian::new(mesh);
     let mut out = x_proj.to_vec();
     let mut report = LsMeshReport {
@@ -174,7 +217,14 @@ pub fn solve(
     };
     for d in 0..3 {
         let target: Vec<f64> = x_proj.iter().map(|p| p[d]).collect();
-        let (x, iterations, residual) = solve_coordinate(&lap, &target, w * w, params);
+        let mut b: Vec<f64> = target.iter().zip(&w2).map(|(t, w2)| w2 * t).collect();
+        if let Some(detail) = detail {
+            let delta: Vec<f64> = detail.iter().map(|p| p[d]).collect();
+            let mut lt = vec![0.0; delta.len()];
+            lap.apply_transpose(&delta, &mut lt);
+            b.iter_mut().zip(&lt).for_each(|(b, l)| *b += l);
+        }
+        let (x, iterations, residual) = solve_coordinate(&lap, &target, &b, &w2, params);
         if residual.is_nan() || residual > params.tolerance {
             return Err(Error::Numerical {
                 stage: "reconstruct".into(),
@@ -194,23 +244,26 @@ pub fn solve(
     Ok((out, report))
 }
 
-/// `y = (LᵀL + w2 I) x`, using `tmp` for `L x`.
-fn apply_normal(lap: &UmbrellaLaplacian, w2: f64, x: &[f64], tmp: &mut [f64], y: &mut [f64]) {
+/// `y = (LᵀL + diag(w2)) x`, using `tmp` for `L x`.
+fn apply_normal(lap: &UmbrellaLaplacian, w2: &[f64], x: &[f64], tmp: &mut [f64], y: &mut [f64]) {
     lap.apply(x, tmp);
     lap.apply_transpose(tmp, y);
-    y.par_iter_mut().zip(x).for_each(|(y, x)| *y += w2 * x);
+    y.par_iter_mut()
+        .zip(x)
+        .zip(w2)
+        .for_each(|((y, x), w2)| *y += w2 * x);
 }
 
-/// CG on `(LᵀL + w2 I) x = w2 t` from `x = t`; returns `(x, iterations, true relative
+/// CG on `(LᵀL + diag(w2)) x = b` from `x = t`; returns `(x, iterations, true relative
 /// residual)`.
 fn solve_coordinate(
     lap: &UmbrellaLaplacian,
     target: &[f64],
-    w2: f64,
+    b: &[f64],
+    w2: &[f64],
     params: &LsMeshParams,
 ) -> (Vec<f64>, usize, f64) {
     let n = target.len();
-    let b: Vec<f64> = target.iter().map(|t| w2 * t).collect();
     let b_norm = ordered_dot(&b, &b).sqrt();
     let mut x = target.to_vec();
     if b_norm == 0.0 {
@@ -335,6 +388,70 @@ mod tests {
             }
             assert!(report.relative_residual[d] <= 1e-12);
         }
+    }
+
+    #[test]
+    fn weighted_matches_a_dense_solve() {
+        let (m, x_proj) = noisy_sphere(0.35, 0.05, 8);
+        let n = m.vertices.len();
+        let lap = UmbrellaLaplacian::new(&m);
+        let mut l = vec![vec![0.0; n]; n];
+        let (mut e, mut col) = (vec![0.0; n], vec![0.0; n]);
+        for j in 0..n {
+            e[j] = 1.0;
+            lap.apply(&e, &mut col);
+            e[j] = 0.0;
+            for i in 0..n {
+                l[i][j] = col[i];
+            }
+        }
+        // Some vertices held firmly, the others barely: the refinement's pattern.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let w: Vec<f64> = (0..n)
+            .map(|_| if rng.random_bool(0.5) { 1.0 } else { 0.05 })
+            .collect();
+        let params = LsMeshParams {
+            tolerance: 1e-12,
+            max_iterations: 5000,
+            ..Default::default()
+        };
+        let delta: Vec<Vec3> = (0..n)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-0.01..0.01)))
+            .collect();
+        let (x, _) = solve_weighted(&m, &x_proj, &w, Some(&delta), &params).unwrap();
+        for d in 0..3 {
+            let mut a = vec![vec![0.0; n + 1]; n];
+            for i in 0..n {
+                for j in 0..n {
+                    a[i][j] = (0..n).map(|k| l[k][i] * l[k][j]).sum::<f64>();
+                }
+                a[i][i] += w[i] * w[i];
+                // Lᵀδ: column i of L against δ.
+                let lt_delta: f64 = (0..n).map(|k| l[k][i] * delta[k][d]).sum();
+                a[i][n] = w[i] * w[i] * x_proj[i][d] + lt_delta;
+            }
+            let dense = gauss_solve(a);
+            for i in 0..n {
+                assert!(
+                    (dense[i] - x[i][d]).abs() < 1e-8,
+                    "vertex {i} coordinate {d}"
+                );
+            }
+        }
+        // One weight for all is `solve`, bit for bit.
+        let one = LsMeshParams {
+            weight: 0.7,
+            ..params
+        };
+        assert_eq!(
+            solve(&m, &x_proj, &one).unwrap(),
+            solve_weighted(&m, &x_proj, &vec![0.7; n], None, &one).unwrap()
+        );
+        assert!(solve_weighted(&m, &x_proj, &w[1..], None, &params).is_err());
+        assert!(solve_weighted(&m, &x_proj, &w, Some(&delta[1..]), &params).is_err());
+        let mut bad = w.clone();
+        bad[3] = 0.0;
+        assert!(solve_weighted(&m, &x_proj, &bad, None, &params).is_err());
     }
 
     #[allow(clippy::needless_range_loop)]

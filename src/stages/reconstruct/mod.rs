@@ -5,14 +5,16 @@
 //! ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
 
 pub mod apss;
+pub mod cleanup;
 pub mod isosurface;
 pub mod lsmesh;
 pub mod parts;
 pub mod union;
 
 /// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
-/// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud).
-pub const METHOD_VERSION: u32 = 2;
+/// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud). 3:
+/// cavities and small pieces dropped, projection only where the data supports it.
+pub const METHOD_VERSION: u32 = 3;
 
 pub use parts::{
     reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,
@@ -91,17 +93,39 @@ pub fn min_bytes(
 pub struct RefineReport {
     /// The least-squares step's report of every round.
     pub rounds: Vec<lsmesh::LsMeshReport>,
+    /// Vertices whose projection the data supported, every round.
+    pub supported: Vec<usize>,
 }
 
-/// `rounds` times: project every vertex (`project(vertex index, position)`, e.g. APSS onto the
-/// points of the vertex's own part), then pull the projections together with the
-/// least-squares mesh step. The connectivity is kept; the result ends on a least-squares step,
-/// so it is smooth and close to, not exactly on, the projected surface.
-pub fn refine<P: Fn(usize, Vec3) -> Vec3 + Sync>(
+/// The refinement's weights.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineParams {
+    /// The least-squares step; its `weight` holds a supported vertex to its projection.
+    pub ls: lsmesh::LsMeshParams,
+    /// The weight that holds an unsupported vertex to where it is: well below `ls.weight`,
+    /// so that it follows its projected neighbours rather than staying behind as a spike.
+    pub free_weight: f64,
+    /// How much of its shape an unsupported vertex keeps each round: its target Laplacian
+    /// coordinate is this fraction of its current one. 1 keeps the union of balls' shape and
+    /// only carries it along with the projected vertices; 0 fairs it fully (its lumps go,
+    /// and with them some volume).
+    pub free_detail: f64,
+}
+
+/// `rounds` times: project every vertex (`project(vertex index, position, unit normal)`, e.g.
+/// APSS onto the points of the vertex's own part; `None` where the data does not support a
+/// projection), then pull the projections together with the least-squares mesh step
+/// ([`lsmesh::solve_weighted`]): a projected vertex is held to its projection with weight
+/// `ls.weight` and faired (target Laplacian 0, the paper's step); any other is held to its
+/// own position with `free_weight` and keeps `free_detail` of its Laplacian coordinate, so it
+/// moves along with its projected neighbours instead of being left behind. The connectivity
+/// is kept; the result ends on a least-squares step, so it is smooth and close to, not
+/// exactly on, the projected surface.
+pub fn refine<P: Fn(usize, Vec3, Vec3) -> Option<Vec3> + Sync>(
     mesh: &Mesh,
     project: &P,
     rounds: usize,
-    params: &lsmesh::LsMeshParams,
+    params: &RefineParams,
 ) -> Result<(Mesh, RefineReport)> {
     refine_on(&Local, mesh, project, rounds, params)
 }
@@ -115,27 +139,63 @@ pub const SPLIT_BLOCK: usize = if cfg!(test) { 64 } else { 1024 };
 /// [`SPLIT_BLOCK`] vertices and gathered to every rank (each projection is one rank's, so the
 /// result is the same bit for bit for any number of ranks); every rank runs the
 /// least-squares step and returns the same mesh. Every rank must call it.
-pub fn refine_on<P: Fn(usize, Vec3) -> Vec3 + Sync>(
+pub fn refine_on<P: Fn(usize, Vec3, Vec3) -> Option<Vec3> + Sync>(
     comm: &dyn Comm,
     mesh: &Mesh,
     project: &P,
     rounds: usize,
-    params: &lsmesh::LsMeshParams,
+    params: &RefineParams,
 ) -> Result<(Mesh, RefineReport)> {
     let mut out = mesh.clone();
-    let mut report = RefineReport { rounds: Vec::new() };
+    let mut report = RefineReport {
+        rounds: Vec::new(),
+        supported: Vec::new(),
+    };
     for _ in 0..rounds {
-        let projected: Vec<Vec3> = {
+        let normals = out.vertex_normals();
+        // Four values a vertex: 1 and the projection, or 0 and the vertex itself.
+        let flat = {
             let vertices = &out.vertices;
-            let flat = split_rows(comm, vertices.len(), 3, |range| {
+            split_rows(comm, vertices.len(), 4, |range| {
                 range
                     .into_par_iter()
-                    .flat_map_iter(|i| project(i, vertices[i]))
+                    .flat_map_iter(|i| match project(i, vertices[i], normals[i]) {
+                        Some(p) => [1.0, p[0], p[1], p[2]],
+                        None => [0.0, vertices[i][0], vertices[i][1], vertices[i][2]],
+                    })
                     .collect()
-            });
-            flat.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+            })
         };
-        let (x, r) = lsmesh::solve(&out, &projected, params)?;
+        let (targets, weights): (Vec<Vec3>, Vec<f64>) = flat
+            .chunks_exact(4)
+            .map(|c| {
+                let w = if c[0] == 1.0 {
+                    params.ls.weight
+                } else {
+                    params.free_weight
+                };
+                ([c[1], c[2], c[3]], w)
+            })
+            .unzip();
+        let supported = flat.chunks_exact(4).filter(|c| c[0] == 1.0).count();
+        report.supported.push(supported);
+        let detail = (supported < targets.len() && params.free_detail > 0.0).then(|| {
+            let lap = lsmesh::UmbrellaLaplacian::new(&out);
+            let mut delta = vec![[0.0; 3]; targets.len()];
+            let mut lx = vec![0.0; targets.len()];
+            for d in 0..3 {
+                let x: Vec<f64> = out.vertices.iter().map(|p| p[d]).collect();
+                lap.apply(&x, &mut lx);
+                for (i, c) in flat.chunks_exact(4).enumerate() {
+                    if c[0] != 1.0 {
+                        delta[i][d] = params.free_detail * lx[i];
+                    }
+                }
+            }
+            delta
+        });
+        let (x, r) =
+            lsmesh::solve_weighted(&out, &targets, &weights, detail.as_deref(), &params.ls)?;
         out.vertices = x;
         report.rounds.push(r);
         crate::faults::checkpoint("reconstruct: refine round");
@@ -279,13 +339,19 @@ mod tests {
             8,
         )
         .unwrap();
-        let params = lsmesh::LsMeshParams {
-            weight: 2.0,
-            ..Default::default()
+        let params = RefineParams {
+            ls: lsmesh::LsMeshParams {
+                weight: 2.0,
+                ..Default::default()
+            },
+            free_weight: 2.0,
+            free_detail: 0.0,
         };
-        let project = |_: usize, x: Vec3| apss::project(&points, &normals, &index, x, 16);
+        let project =
+            |_: usize, x: Vec3, _: Vec3| Some(apss::project(&points, &normals, &index, x, 16));
         let (refined, report) = refine(&mesh, &project, 3, &params).unwrap();
         assert_eq!(report.rounds.len(), 3);
+        assert_eq!(report.supported, vec![mesh.vertices.len(); 3]);
         assert_eq!(refined.faces, mesh.faces);
         assert!(refined.edge_manifold_report().is_closed_oriented_manifold());
         let mean =

@@ -27,11 +27,12 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::apss::{project_with, ApssParams};
+use super::apss::{project_supported, spacing, ApssParams, SupportGate};
+use super::cleanup::{drop_small_components, CleanupReport};
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
 use super::union::BallUnion;
-use super::{gather_owned, refine_on, split_rows};
+use super::{gather_owned, refine_on, split_rows, RefineParams};
 use crate::cluster::{owner, Comm};
 use crate::config::{Normalize, ReconstructConfig};
 use crate::data::matrix::ChunkedMatrix;
@@ -51,6 +52,8 @@ pub struct PartSettings {
     pub restarts: usize,
     /// The job's seed.
     pub seed: u64,
+    /// Smallest part as a fraction of the mean part size ([`segment::ClusterSpec::min_part`]).
+    pub min_part: f64,
     /// DUB diffusion time.
     pub dub_t: usize,
 }
@@ -79,6 +82,12 @@ pub struct ReconstructReport {
     pub balls: usize,
     /// Grid spacing (absolute).
     pub h: f64,
+    /// What making the balls empty did (`reconstruct.empty_balls`).
+    pub ball_filter: BallFilter,
+    /// What the topology clean-up of the isosurface removed.
+    pub cleanup: CleanupReport,
+    /// Fraction of the vertices the data supported (projected), every refinement round.
+    pub refine_supported: Vec<f64>,
     /// Vertices of the final mesh.
     pub vertices: usize,
     /// Faces.
@@ -121,6 +130,20 @@ pub fn diffusion_knn(map: &DiffusionMap, k: usize) -> Vec<u32> {
 
 /// Points per k-d tree leaf.
 const LEAF: usize = 16;
+
+/// A part's points for the projection: positions, normals, their k-d tree, their spacings.
+type PartPoints = (Vec<Vec3>, Vec<Vec3>, KnnIndex, Vec<f64>);
+
+/// Relative residual of the refinement's least-squares solves.
+const REFINE_TOLERANCE: f64 = 1e-8;
+
+/// The neighbour whose distance is a working point's sample spacing.
+const SPACING_NEIGHBOURS: usize = 6;
+
+/// Least cosine between a vertex's normal and the normal of the input point its projection
+/// lands next to (60°): a vertex facing away from the data it would be pulled onto is on
+/// the other side of the shape.
+const SUPPORT_MIN_COS: f64 = 0.5;
 
 /// Leading (highest-variance) columns the k-d tree splits on: the diffusion coordinates are
 /// `λ_k^t ψ_k` and decay fast, so the first few hold nearly all the spread.
@@ -537,6 +560,74 @@ pub fn split_diffuse_in_parts(
         .collect())
 }
 
+/// What [`empty_balls`] did to the union's balls.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct BallFilter {
+    /// Balls dropped because their centre lies outside the data (on the outer side of the
+    /// nearest point's tangent plane).
+    pub outside: usize,
+    /// Balls shrunk so that no point lies inside them.
+    pub clipped: usize,
+}
+
+/// Make the union's balls empty balls of the inside: a ball whose centre lies on the outer
+/// side of its nearest point `p_j` (`(c − p_j)·n_j > 0`) is dropped, and every other ball's
+/// radius is capped at the distance from its centre to that point plus the point's sample
+/// spacing `spacing[j]` (the slack keeps neighbouring balls overlapping where the union is
+/// thin, so the cap opens no tunnel; the refinement takes the rest back onto the data).
+/// `owners` follows the balls. The order of the kept balls is kept.
+///
+/// Why: a medial ball is empty and centred inside the shape, but DUB averages balls, and the
+/// kernel scores a huge ball that holds a handful of points of a thin part as nearly empty
+/// (γ counts points, DESIGN §2a): such balls hang off a camel's tail or a finger as a blob
+/// that no projection can take back. Capping each ball at its nearest sample keeps the union
+/// inside the data wherever there is data, and leaves it free where there is none (the
+/// unseen side of a scan, where the balls are the only evidence).
+pub fn empty_balls(
+    centres: &mut Vec<Vec3>,
+    radii: &mut Vec<f64>,
+    owners: &mut Vec<(u32, u32)>,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    spacing: &[f64],
+    index: &KnnIndex,
+) -> BallFilter {
+    let verdicts: Vec<Option<f64>> = centres
+        .par_iter()
+        .zip(radii.par_iter())
+        .map(|(&c, &r)| {
+            let (j, d2) = index.nearest(c);
+            let j = j as usize;
+            let out = crate::data::point_set::dot(
+                crate::data::point_set::sub(c, positions[j]),
+                normals[j],
+            );
+            let d = d2.sqrt();
+            (out <= 0.0 && d > 0.0).then_some(r.min(d + spacing[j]))
+        })
+        .collect();
+    let mut filter = BallFilter::default();
+    let mut k = 0;
+    for (b, v) in verdicts.iter().enumerate() {
+        match *v {
+            None => filter.outside += 1,
+            Some(r) => {
+                if r < radii[b] {
+                    filter.clipped += 1;
+                }
+                centres[k] = centres[b];
+                radii[k] = r;
+                owners[k] = owners[b];
+                k += 1;
+            }
+        }
+    }
+    centres.truncate(k);
+    radii.truncate(k);
+    owners.truncate(k);
+    filter
+}
+
 /// Seconds since the previous lap.
 struct Lap(std::time::Instant);
 
@@ -560,16 +651,14 @@ pub fn cluster_parts_on(
     parts: usize,
     settings: &PartSettings,
 ) -> Vec<u32> {
-    segment::cluster_map_on(
-        comm,
-        &map.data,
-        map.cols,
+    let spec = segment::ClusterSpec {
         parts,
-        settings.normalize,
-        settings.restarts,
-        settings.seed,
-    )
-    .labels
+        normalize: settings.normalize,
+        restarts: settings.restarts,
+        seed: settings.seed,
+        min_part: settings.min_part,
+    };
+    segment::cluster_map_on(comm, &map.data, map.cols, &spec).labels
 }
 
 /// Reconstruct by parts (module docs) from the working `points` (oriented), their diffusion
@@ -667,6 +756,33 @@ pub fn reconstruct_by_parts_on(
             reason: "no DUB ball to reconstruct from".into(),
         });
     }
+    let normals = points
+        .normals
+        .as_deref()
+        .expect("working points are oriented");
+    // Sample spacing of every working point: the distance to its sixth nearest neighbour in
+    // the whole working set (a part's own points would overstate it at the part's border).
+    let all_index = KnnIndex::build(&points.positions);
+    let spacing_all = spacing(&points.positions, &all_index, SPACING_NEIGHBOURS);
+    let filter = if cfg.empty_balls {
+        empty_balls(
+            &mut centres,
+            &mut radii,
+            &mut owners,
+            &points.positions,
+            normals,
+            &spacing_all,
+            &all_index,
+        )
+    } else {
+        BallFilter::default()
+    };
+    if owners.is_empty() {
+        return Err(Error::Numerical {
+            stage: "reconstruct".into(),
+            reason: "no DUB ball is inside the data (reconstruct.empty_balls)".into(),
+        });
+    }
     let diag = points.bbox().map(|b| b.diagonal()).unwrap_or(1.0);
     let h = cfg.voxel * diag;
     let union = BallUnion::new(&centres, &radii, 2.0 * h)?;
@@ -678,6 +794,7 @@ pub fn reconstruct_by_parts_on(
         h,
         DEFAULT_TILE_CELLS,
     )?;
+    let (mesh, cleanup) = drop_small_components(&mesh, cfg.min_component);
     seconds.isosurface = clock.lap();
     prog.inc(1);
     let owner_of = |v: Vec3| {
@@ -692,31 +809,50 @@ pub fn reconstruct_by_parts_on(
     let (vertex_part, vertex_owner): (Vec<u32>, Vec<u32>) =
         mesh.vertices.iter().map(|&v| owner_of(v)).unzip();
 
-    let normals = points
-        .normals
-        .as_deref()
-        .expect("working points are oriented");
-    let part_points: Vec<(Vec<Vec3>, Vec<Vec3>, KnnIndex)> = members
+    drop(all_index);
+    let part_points: Vec<PartPoints> = members
         .par_iter()
         .map(|m| {
             let pos: Vec<Vec3> = m.iter().map(|&i| points.positions[i as usize]).collect();
             let nor: Vec<Vec3> = m.iter().map(|&i| normals[i as usize]).collect();
+            let spacing = m.iter().map(|&i| spacing_all[i as usize]).collect();
             let index = KnnIndex::build(&pos);
-            (pos, nor, index)
+            (pos, nor, index, spacing)
         })
         .collect();
     let apss = ApssParams::default();
-    let project = |vi: usize, x: Vec3| {
-        let (pos, nor, index) = &part_points[vertex_part[vi] as usize];
-        project_with(pos, nor, index, x, &apss)
+    let gate = if cfg.refine_support == 0.0 {
+        SupportGate::OPEN
+    } else {
+        SupportGate {
+            support: cfg.refine_support,
+            max_move: cfg.refine_max_move * diag,
+            min_cos: SUPPORT_MIN_COS,
+        }
     };
-    let params = LsMeshParams {
-        weight: cfg.refine_weight,
-        ..Default::default()
+    let project = |vi: usize, x: Vec3, n: Vec3| {
+        let (pos, nor, index, spacing) = &part_points[vertex_part[vi] as usize];
+        project_supported(pos, nor, index, spacing, x, n, &apss, &gate)
     };
-    let (mesh, _) = refine_on(comm, &mesh, &project, cfg.refine_iterations, &params)?;
+    let params = RefineParams {
+        ls: LsMeshParams {
+            weight: cfg.refine_weight,
+            // Positions to 1e-8 of their scale are plenty for a mesh, and the weak weights of
+            // unsupported vertices make tighter solves slow.
+            tolerance: REFINE_TOLERANCE,
+            ..Default::default()
+        },
+        free_weight: if cfg.refine_support == 0.0 {
+            cfg.refine_weight
+        } else {
+            cfg.refine_free_weight
+        },
+        free_detail: cfg.refine_free_detail,
+    };
+    let (mesh, refined) = refine_on(comm, &mesh, &project, cfg.refine_iterations, &params)?;
     seconds.refine = clock.lap();
     prog.inc(cfg.refine_iterations as u64);
+    let vertices = mesh.vertices.len().max(1) as f64;
 
     let edges = mesh.edge_manifold_report();
     let report = ReconstructReport {
@@ -727,6 +863,13 @@ pub fn reconstruct_by_parts_on(
         padded_sizes: members.iter().map(Vec::len).collect(),
         balls: owners.len(),
         h,
+        ball_filter: filter,
+        cleanup,
+        refine_supported: refined
+            .supported
+            .iter()
+            .map(|&c| c as f64 / vertices)
+            .collect(),
         vertices: mesh.vertices.len(),
         faces: mesh.faces.len(),
         components: mesh.components().count,
@@ -870,6 +1013,59 @@ mod tests {
             let got = diffusion_knn(&map, k);
             prop_assert_eq!(&got, &knn_early_exit(&map, k));
             prop_assert_eq!(&got, &knn_brute(&map, k));
+        }
+    }
+
+    #[test]
+    fn empty_balls_equal_a_plain_nearest_point_rule() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let pts: Vec<Vec3> = (0..300)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+            .collect();
+        let nrm: Vec<Vec3> = pts
+            .iter()
+            .map(|p| {
+                let l = crate::data::point_set::norm(*p);
+                p.map(|x| x / l)
+            })
+            .collect();
+        let sp: Vec<f64> = (0..300).map(|_| rng.random_range(0.0..0.05)).collect();
+        let mut centres: Vec<Vec3> = (0..500)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.2..1.2)))
+            .collect();
+        let mut radii: Vec<f64> = (0..500).map(|_| rng.random_range(0.0..0.5)).collect();
+        let mut owners: Vec<(u32, u32)> = (0..500).map(|b| (b % 7, b)).collect();
+        let want: Vec<(Vec3, f64, (u32, u32))> = (0..500)
+            .filter_map(|b| {
+                let c = centres[b];
+                let j = (0..300)
+                    .min_by(|&x, &y| {
+                        crate::data::point_set::dist2(c, pts[x])
+                            .total_cmp(&crate::data::point_set::dist2(c, pts[y]))
+                    })
+                    .unwrap();
+                let out =
+                    crate::data::point_set::dot(crate::data::point_set::sub(c, pts[j]), nrm[j]);
+                let d = crate::data::point_set::dist2(c, pts[j]).sqrt();
+                (out <= 0.0).then(|| (c, radii[b].min(d + sp[j]), owners[b]))
+            })
+            .collect();
+        let index = KnnIndex::build(&pts);
+        let f = empty_balls(
+            &mut centres,
+            &mut radii,
+            &mut owners,
+            &pts,
+            &nrm,
+            &sp,
+            &index,
+        );
+        assert_eq!(f.outside, 500 - want.len());
+        assert!(f.outside > 0 && f.clipped > 0);
+        assert_eq!(centres.len(), want.len());
+        for (k, (c, r, o)) in want.iter().enumerate() {
+            assert_eq!((centres[k], owners[k]), (*c, *o));
+            assert_eq!(radii[k], *r);
         }
     }
 
@@ -1097,6 +1293,7 @@ mod tests {
             normalize: Normalize::None,
             restarts: 2,
             seed: 3,
+            min_part: 0.15,
             dub_t: 3,
         };
         let key = |(m, r): (PartMesh, ReconstructReport)| {
