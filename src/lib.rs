@@ -25,7 +25,7 @@
 //! | [`render`] | PNG previews of a run: point splats, meshes, colormaps |
 //! | [`spatial`] | k-nearest-neighbour queries (kiddo) |
 //! | [`faults`] | fault injection for the crash tests (`MEDIAL_STREAM_KILL_AT`) |
-//! | [`eval`] | surface comparison: mesh sampling, point-to-mesh distance, Chamfer / Hausdorff |
+//! | [`eval`] | surface comparison: mesh sampling, point-to-mesh distance, Chamfer / Hausdorff, F-score, normal consistency, self-intersections |
 #![warn(missing_docs)]
 
 pub mod cluster;
