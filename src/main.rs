@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use medial_stream::cluster::{self, submit};
 use medial_stream::config::JobConfig;
+use medial_stream::eval::DEFAULT_FSCORE_THRESHOLD;
 use medial_stream::pipeline::progress::{self, Display, Progress};
 use medial_stream::pipeline::{self, inspect, RunOptions};
 use medial_stream::Error;
@@ -97,8 +98,9 @@ enum Command {
         output: Option<PathBuf>,
     },
     /// Compare a mesh with a reference mesh: size and topology of both, sampled symmetric
-    /// Chamfer and Hausdorff distances, absolute and in % of the reference's bounding-box
-    /// diagonal (definitions: the library's `eval` module).
+    /// Chamfer and Hausdorff distances (absolute and in % of the reference's bounding-box
+    /// diagonal), F-score, normal consistency, area ratio, and the mesh's self-intersections
+    /// (definitions: the library's `eval` module).
     Compare {
         /// The mesh to measure (PLY with a `face` element).
         mesh: PathBuf,
@@ -110,11 +112,35 @@ enum Command {
         /// Seed of the sampling.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// The F-score's distance threshold as a fraction of the reference's bounding-box
+        /// diagonal.
+        #[arg(long, value_name = "FRACTION", default_value_t = DEFAULT_FSCORE_THRESHOLD)]
+        fscore_threshold: f64,
+        /// Count the mesh's self-intersecting face pairs: `auto` does for meshes of fewer than
+        /// 2,000,000 faces.
+        #[arg(long, value_name = "WHEN", value_enum, default_value_t = Check::Auto)]
+        self_intersections: Check,
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },
 }
+
+/// When `compare` runs an optional check.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum Check {
+    /// When the mesh is small enough for it to take seconds.
+    Auto,
+    /// Always.
+    Always,
+    /// Never.
+    Never,
+}
+
+/// `--self-intersections auto` checks meshes below this many faces. Measured on 2 cores: the
+/// check adds about 1 s to `compare` at 500k faces and 5 s at 1.8M (with 0.5 GB resident for
+/// the whole comparison); well beyond, it is more than a quick report should spend unasked.
+const SELF_INTERSECTION_AUTO_FACES: usize = 2_000_000;
 
 /// `medial-stream submit`: the job and the Slurm resources.
 #[derive(Args, Debug)]
@@ -210,8 +236,20 @@ fn main() -> ExitCode {
             reference,
             samples,
             seed,
+            fscore_threshold,
+            self_intersections,
             json,
-        }) => compare_meshes(&mesh, &reference, samples, seed, json),
+        }) => compare_meshes(
+            &mesh,
+            &reference,
+            &CompareOptions {
+                samples,
+                seed,
+                fscore_threshold,
+                self_intersections,
+                json,
+            },
+        ),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -425,16 +463,29 @@ fn info(file: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `medial-stream compare`'s options.
+struct CompareOptions {
+    samples: usize,
+    seed: u64,
+    fscore_threshold: f64,
+    self_intersections: Check,
+    json: bool,
+}
+
 fn compare_meshes(
     mesh: &std::path::Path,
     reference: &std::path::Path,
-    samples: usize,
-    seed: u64,
-    json: bool,
+    o: &CompareOptions,
 ) -> anyhow::Result<()> {
     use medial_stream::eval::{self, MeshSummary};
-    if samples == 0 {
+    if o.samples == 0 {
         anyhow::bail!(Error::config("--samples", "must be at least 1"));
+    }
+    if !(o.fscore_threshold > 0.0 && o.fscore_threshold.is_finite()) {
+        anyhow::bail!(Error::config(
+            "--fscore-threshold",
+            "must be a positive fraction of the reference's diagonal"
+        ));
     }
     let read =
         |path: &std::path::Path| -> anyhow::Result<(medial_stream::data::mesh::Mesh, MeshSummary)> {
@@ -451,18 +502,44 @@ fn compare_meshes(
         };
     let (a, sa) = read(mesh)?;
     let (b, sb) = read(reference)?;
-    let d = eval::compare(&a, &b, samples, seed);
+    let check_self = match o.self_intersections {
+        Check::Always => true,
+        Check::Never => false,
+        Check::Auto => a.faces.len() < SELF_INTERSECTION_AUTO_FACES,
+    };
+    let params = eval::QualityParams {
+        samples: o.samples,
+        seed: o.seed,
+        fscore_threshold: o.fscore_threshold,
+        self_intersections: check_self,
+    };
+    let q = eval::evaluate(&a, &b, &params);
+    let d = &q.distance;
     let diag = sb.diagonal();
     let pct = |v: f64| 100.0 * v / diag;
-    if json {
+    if o.json {
+        // The headline figures at the top level so that scripts read them directly; the
+        // details in `distance` and `normals`.
+        let si = q.self_intersections;
         let out = serde_json::json!({
             "mesh": { "path": mesh, "summary": sa },
             "reference": { "path": reference, "summary": sb },
-            "seed": seed,
+            "seed": o.seed,
             "reference_diagonal": diag,
             "distance": d,
             "chamfer_percent": pct(d.chamfer),
             "hausdorff_percent": pct(d.hausdorff),
+            "fscore": q.fscore.fscore,
+            "precision": q.fscore.precision,
+            "recall": q.fscore.recall,
+            "fscore_threshold": q.fscore.threshold,
+            "fscore_threshold_fraction": q.fscore.threshold_fraction,
+            "normal_consistency": q.normals.consistency,
+            "normal_consistency_signed": q.normals.signed,
+            "normals": q.normals,
+            "area_ratio": q.area_ratio,
+            "self_intersections": si.map(|s| s.pairs),
+            "self_intersecting_faces": si.map(|s| s.faces),
         });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
@@ -503,7 +580,7 @@ fn compare_meshes(
             s.diagonal()
         );
     }
-    println!("samples:   {samples} per surface (seed {seed})");
+    println!("samples:   {} per surface (seed {})", o.samples, o.seed);
     println!(
         "chamfer:   {:.6e} ({:.4} % of the reference diagonal; mean mesh->reference {:.6e}, \
          reference->mesh {:.6e})",
@@ -520,5 +597,38 @@ fn compare_meshes(
         d.max_a_to_b,
         d.max_b_to_a
     );
+    let f = &q.fscore;
+    println!(
+        "fscore:    {:.6} (threshold {:.6e}, {} % of the reference diagonal; precision {:.6}, \
+         recall {:.6})",
+        f.fscore,
+        f.threshold,
+        100.0 * f.threshold_fraction,
+        f.precision,
+        f.recall
+    );
+    let n = &q.normals;
+    println!(
+        "normals:   {:.6} (mean |cos| mesh->reference {:.6}, reference->mesh {:.6}; signed \
+         {:.6})",
+        n.consistency, n.abs_a_to_b, n.abs_b_to_a, n.signed
+    );
+    println!(
+        "area:      ratio {:.6} (mesh {:.6}, reference {:.6})",
+        q.area_ratio, sa.area, sb.area
+    );
+    match q.self_intersections {
+        Some(s) => println!(
+            "self-intersections: {} pairs of faces sharing no vertex ({} faces)",
+            s.pairs, s.faces
+        ),
+        None if o.self_intersections == Check::Never => {
+            println!("self-intersections: not checked (--self-intersections never)")
+        }
+        None => println!(
+            "self-intersections: not checked ({} faces; --self-intersections always checks)",
+            sa.faces
+        ),
+    }
     Ok(())
 }
