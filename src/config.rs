@@ -192,8 +192,9 @@ pub struct KernelConfig {
     /// Entries below this are zero (paper: 1e-7).
     pub threshold: f64,
     /// Drop balls with radius above this fraction of the bbox diagonal from the kernel
-    /// itself (default 0.5: an interior ball cannot be bigger than the shape); `"none"` (or
-    /// `None`) is the literal kernel of the paper.
+    /// itself; `"none"` (`None`, the default) is the literal kernel of the paper. 0.5 helped
+    /// on most scans measured and doubled the error on one (docs/reconstruction.md), so the
+    /// default is still open.
     #[serde(with = "optional_bound")]
     pub max_radius: Option<f64>,
     /// Leave balls above this fraction of the diagonal out of the DUB averages (DESIGN §2a).
@@ -217,7 +218,7 @@ impl Default for KernelConfig {
             sigma_e: 2.0,
             sigma_t: 0.7,
             threshold: 1e-7,
-            max_radius: Some(0.5),
+            max_radius: None,
             dub_max_radius: 0.5,
             pairs: PairMode::All,
             local_factor: 1.25,
@@ -890,8 +891,8 @@ mod tests {
     #[test]
     fn max_radius_is_a_fraction_or_none_and_the_new_keys_are_range_checked() {
         let base = "[job]\ninput = \"x.ply\"\n";
-        assert_eq!(load_str(base, &[]).unwrap().kernel.max_radius, Some(0.5));
-        let c = load_str(base, &["kernel.max_radius=none"]).unwrap();
+        assert_eq!(load_str(base, &[]).unwrap().kernel.max_radius, None);
+        let c = load_str(base, &["kernel.max_radius=0.5", "kernel.max_radius=none"]).unwrap();
         assert_eq!(c.kernel.max_radius, None);
         let c = load_str(&format!("{base}[kernel]\nmax_radius = 1\n"), &[]).unwrap();
         assert_eq!(c.kernel.max_radius, Some(1.0));

@@ -781,7 +781,7 @@ impl Job<'_> {
                         report.components,
                         if cfg.kernel.max_radius.is_none() {
                             "; on scans with missing data, huge nearly-empty balls can pull \
-                             parts apart: try kernel.max_radius = 0.5 (the default)"
+                             parts apart: try kernel.max_radius = 0.5"
                         } else {
                             ""
                         }

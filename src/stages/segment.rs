@@ -71,7 +71,7 @@ pub const METHOD_VERSION: u32 = 2;
 pub const MAX_TRIM_ROUNDS: usize = 6;
 
 /// Rows [`cluster_map_on`] may leave out of k-means at most, as a fraction of all rows: past
-/// it the small parts are merged into the others instead (fewer parts than asked).
+/// it the last k-means keeps all its parts, small ones included.
 pub const MAX_TRIM_FRACTION: f64 = 0.1;
 
 /// How a diffusion map is clustered into parts: the settings of the segment stage, and of the
@@ -120,14 +120,16 @@ pub fn cluster_map(data: &[f64], cols: usize, spec: &ClusterSpec) -> Clustering 
 /// point, and k-means spends a part on each such speck (on real single-view scans, parts of
 /// 2–13 points out of 10 000). So after each k-means, the rows of every part smaller than
 /// [`ClusterSpec::min_size`] are left out and k-means runs again on the rest, for at most
-/// [`MAX_TRIM_ROUNDS`] rounds and [`MAX_TRIM_FRACTION`] of the rows; parts still small then
-/// are dissolved. Every left-out row finally joins the nearest centre of a kept part: a
+/// [`MAX_TRIM_ROUNDS`] rounds and [`MAX_TRIM_FRACTION`] of the rows; past those limits the
+/// last k-means keeps all its parts, small ones included (a kernel graph in more pieces than
+/// parts asked: merging them away collapsed a hand scan into one part). Every left-out row
+/// finally joins the nearest centre of a kept part: a
 /// speck's own coordinate adds the same amount to its distance from every centre, so the
 /// nearest one is decided by the coordinates it shares with the rest.
 ///
 /// Without a small part the result is [`kmeans_on`]'s, bit for bit. Labels are
-/// `0..parts` with the k-means order of the kept parts; there may be fewer parts than asked
-/// (when small parts had to be dissolved). The same clustering on every rank, equal to the
+/// `0..parts` with the k-means order of the kept parts; there are fewer parts than asked
+/// only when k-means itself left one empty. The same clustering on every rank, equal to the
 /// one-process result. Every rank must call it.
 ///
 /// # Panics
@@ -181,8 +183,14 @@ pub fn cluster_map_on(
             .map(|p| *p.0)
             .sum();
         let left_out = rows - active.len();
-        if in_small == 0 || round == MAX_TRIM_ROUNDS || left_out + in_small > max_left_out {
+        if in_small == 0 {
             return finish(data, cols, &active, &c, &small);
+        }
+        if round == MAX_TRIM_ROUNDS || left_out + in_small > max_left_out {
+            // Out of budget: more specks than trimming may take (a graph in many pieces).
+            // Keep every part rather than merge them away, so there are never fewer parts
+            // than plain k-means gives; the stage warns about the small ones.
+            return finish(data, cols, &active, &c, &vec![false; k]);
         }
         let keep: Vec<usize> = active
             .iter()
@@ -207,13 +215,14 @@ fn finish(
 ) -> Clustering {
     let rows = data.len() / cols;
     let k = small.len();
-    // A part must survive: with every part small, the largest (lowest on ties) stays.
-    let mut kept: Vec<bool> = small.iter().map(|&s| !s).collect();
+    let mut sizes = vec![0usize; k];
+    for &l in &c.labels {
+        sizes[l as usize] += 1;
+    }
+    // Empty parts have no centre. A part must survive: with every part small, the largest
+    // (lowest on ties) stays.
+    let mut kept: Vec<bool> = (0..k).map(|p| !small[p] && sizes[p] > 0).collect();
     if !kept.iter().any(|&x| x) {
-        let mut sizes = vec![0usize; k];
-        for &l in &c.labels {
-            sizes[l as usize] += 1;
-        }
         let big = (0..k).max_by(|&a, &b| sizes[a].cmp(&sizes[b]).then(b.cmp(&a)));
         kept[big.expect("k > 0")] = true;
     }
@@ -891,9 +900,10 @@ mod tests {
     }
 
     #[test]
-    fn parts_too_small_past_the_trim_limit_are_merged_away() {
+    fn past_the_trim_limit_every_part_is_kept() {
         // Twelve specks of 3 rows in 276: leaving all out would exceed MAX_TRIM_FRACTION
-        // (36 > 27), so small parts are dissolved: fewer parts, none small.
+        // (36 > 27), so the last k-means keeps its parts, small ones too: never fewer parts
+        // than plain k-means.
         let (data, _, cols) = blobs_with_specks(9, 12, 3);
         let rows = data.len() / cols;
         let spec = ClusterSpec {
@@ -904,12 +914,21 @@ mod tests {
             min_part: 0.5,
         };
         let c = cluster_map(&data, cols, &spec);
-        let parts = c.labels.iter().max().unwrap() + 1;
-        let mut sizes = vec![0; parts as usize];
+        let plain = cluster_map(
+            &data,
+            cols,
+            &ClusterSpec {
+                min_part: 0.0,
+                ..spec
+            },
+        );
+        let count = |l: &[u32]| l.iter().collect::<std::collections::BTreeSet<_>>().len();
+        assert_eq!(count(&c.labels), count(&plain.labels));
+        assert_eq!(count(&c.labels), 8);
+        assert!(c.trimmed as f64 <= MAX_TRIM_FRACTION * rows as f64);
+        let mut sizes = vec![0; 8];
         c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
-        assert!(parts >= 1 && parts <= 8);
-        assert!(sizes.iter().all(|&s| s >= spec.min_size(rows)), "{sizes:?}");
-        assert!(c.trimmed <= rows);
+        assert!(sizes.iter().any(|&s| s < spec.min_size(rows)), "{sizes:?}");
     }
 
     #[test]
