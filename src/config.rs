@@ -341,6 +341,17 @@ pub enum Normalize {
     Standardize,
 }
 
+/// How the reconstruct stage makes its surface (`reconstruct.surface`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Surface {
+    /// Screened Poisson fitted to the oriented working points, the union of the parts' balls
+    /// as a prior on the inside where the data are missing.
+    Poisson,
+    /// The union of the parts' balls isosurfaced, then refined onto the points (paper §5.3).
+    Balls,
+}
+
 /// `[segment]`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -395,6 +406,22 @@ impl Default for DubConfig {
 pub struct ReconstructConfig {
     /// Build the mesh at all.
     pub enabled: bool,
+    /// How the surface is made from the parts' balls and the points.
+    pub surface: Surface,
+    /// `surface = "poisson"`: weight pulling the indicator's level through the points, per
+    /// cell face of points (Kazhdan & Hoppe's point weight).
+    pub poisson_screening: f64,
+    /// `surface = "poisson"`: length in grid cells over which the indicator relaxes to the
+    /// union of balls away from the data; 0 = no prior (plain screened Poisson).
+    pub poisson_prior: f64,
+    /// `surface = "poisson"`: a ball is trusted as inside when its contacts with the points
+    /// are spread this evenly or better (the length of their mean direction, 0 = all round,
+    /// 1 = one side only; 1 trusts every ball).
+    pub poisson_trust: f64,
+    /// `surface = "poisson"`: balls with a radius above this fraction of the bbox diagonal
+    /// are not trusted as inside (`"none"`: no bound).
+    #[serde(with = "optional_bound")]
+    pub poisson_reach: Option<f64>,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -431,6 +458,11 @@ impl Default for ReconstructConfig {
     fn default() -> Self {
         ReconstructConfig {
             enabled: true,
+            surface: Surface::Poisson,
+            poisson_screening: 4.0,
+            poisson_prior: 4.0,
+            poisson_trust: 0.95,
+            poisson_reach: None,
             parts: 24,
             padding: 25,
             voxel: 0.005,
@@ -673,6 +705,26 @@ impl JobConfig {
                     "must be between 0 and 1 (a fraction of the mean part size), got {}",
                     r.min_part
                 ),
+            ));
+        }
+        for (key, v) in [
+            ("reconstruct.poisson_screening", r.poisson_screening),
+            ("reconstruct.poisson_prior", r.poisson_prior),
+        ] {
+            if !(v.is_finite() && (0.0..=1e6).contains(&v)) {
+                return Err(Error::config(
+                    key,
+                    format!("must be a number between 0 and 1e6, got {v}"),
+                ));
+            }
+        }
+        if let Some(f) = r.poisson_reach {
+            pos("reconstruct.poisson_reach", f)?;
+        }
+        if !(r.poisson_trust.is_finite() && (0.0..=1.0).contains(&r.poisson_trust)) {
+            return Err(Error::config(
+                "reconstruct.poisson_trust",
+                format!("must be between 0 and 1, got {}", r.poisson_trust),
             ));
         }
         if !(r.min_component.is_finite() && (0.0..=1.0).contains(&r.min_component)) {

@@ -747,6 +747,17 @@ impl Job<'_> {
             ranks,
             cfg.segment.normalize != crate::config::Normalize::None,
         );
+        // The Poisson surface replaces the refinement's peak with the grid's.
+        let need = match cfg.reconstruct.surface {
+            crate::config::Surface::Poisson => need.max(
+                4 * w.points.len() as u64
+                    + reconstruct::poisson_min_bytes(
+                        reconstruct::estimate_poisson_nodes(cfg.reconstruct.voxel),
+                        w.points.len(),
+                    ),
+            ),
+            crate::config::Surface::Balls => need,
+        };
         self.runner.plan_memory("reconstruct", need);
         self.stage_collective(
             "reconstruct",

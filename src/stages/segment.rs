@@ -236,24 +236,20 @@ fn finish(
     }
     let parts = next as usize;
     let mut labels = vec![u32::MAX; rows];
-    let mut sums = vec![0.0; parts * cols];
-    let mut counts = vec![0usize; parts];
     for (&i, &l) in active.iter().zip(&c.labels) {
-        let id = new_id[l as usize];
-        if id != u32::MAX {
-            labels[i] = id;
-            counts[id as usize] += 1;
-            for j in 0..cols {
-                sums[id as usize * cols + j] += data[i * cols + j];
-            }
-        }
+        labels[i] = new_id[l as usize];
     }
-    for p in 0..parts {
-        for j in 0..cols {
-            sums[p * cols + j] /= counts[p] as f64;
-        }
-    }
-    let centre = |p: usize| &sums[p * cols..(p + 1) * cols];
+    let (centres, _) = part_means(
+        data,
+        cols,
+        parts,
+        labels
+            .iter()
+            .enumerate()
+            .filter(|(_, &l)| l != u32::MAX)
+            .map(|(i, &l)| (i, l)),
+    );
+    let centre = |p: usize| &centres[p * cols..(p + 1) * cols];
     let trimmed = labels.iter().filter(|&&l| l == u32::MAX).count();
     labels.par_iter_mut().enumerate().for_each(|(i, l)| {
         if *l == u32::MAX {
@@ -269,19 +265,7 @@ fn finish(
         }
     });
     // The objective of the final partition: its parts' means over all their rows.
-    let mut means = vec![0.0; parts * cols];
-    let mut counts = vec![0usize; parts];
-    for (i, &l) in labels.iter().enumerate() {
-        counts[l as usize] += 1;
-        for j in 0..cols {
-            means[l as usize * cols + j] += data[i * cols + j];
-        }
-    }
-    for p in 0..parts {
-        for j in 0..cols {
-            means[p * cols + j] /= counts[p] as f64;
-        }
-    }
+    let (means, _) = part_means(data, cols, parts, labels.iter().copied().enumerate());
     let objective = (0..rows)
         .map(|i| {
             let l = labels[i] as usize;
@@ -488,22 +472,38 @@ fn lloyd(data: &[f64], cols: usize, mut centres: Vec<f64>) -> Clustering {
                 trimmed: 0,
             };
         }
-        let mut sums = vec![0.0; k * cols];
-        let mut counts = vec![0usize; k];
-        for (i, &l) in labels.iter().enumerate() {
-            counts[l as usize] += 1;
-            for c in 0..cols {
-                sums[l as usize * cols + c] += data[i * cols + c];
-            }
-        }
+        // An emptied part keeps its centre.
+        let (means, counts) = part_means(data, cols, k, labels.iter().copied().enumerate());
         for c in 0..k {
             if counts[c] > 0 {
-                for j in 0..cols {
-                    centres[c * cols + j] = sums[c * cols + j] / counts[c] as f64;
-                }
+                centres[c * cols..(c + 1) * cols].copy_from_slice(&means[c * cols..(c + 1) * cols]);
             }
         }
     }
+}
+
+/// The mean of each of `k` parts over the `(row, part)` pairs given, summed in the order
+/// given, and the parts' sizes; an empty part's mean is NaN.
+fn part_means(
+    data: &[f64],
+    cols: usize,
+    k: usize,
+    members: impl Iterator<Item = (usize, u32)>,
+) -> (Vec<f64>, Vec<usize>) {
+    let mut sums = vec![0.0; k * cols];
+    let mut counts = vec![0usize; k];
+    for (i, l) in members {
+        counts[l as usize] += 1;
+        for j in 0..cols {
+            sums[l as usize * cols + j] += data[i * cols + j];
+        }
+    }
+    for p in 0..k {
+        for j in 0..cols {
+            sums[p * cols + j] /= counts[p] as f64;
+        }
+    }
+    (sums, counts)
 }
 
 /// Adjusted Rand index of two labelings (Hubert & Arabie 1985): 1 for identical partitions,

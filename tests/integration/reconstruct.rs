@@ -147,14 +147,15 @@ fn chamfer_to_hand(mesh: &Mesh) -> (f64, f64) {
 }
 
 /// Refinement must never make the mesh worse (issue 13): on the hand with its undersides
-/// missing, the refined mesh is closer to the true solid than the union of balls it starts
-/// from, and its area is within a few percent of the true surface's (a fine isosurface of the
-/// solid's signed distance).
+/// missing, the refined mesh of `surface = "balls"` is closer to the true solid than the union
+/// of balls it starts from, and its area is within a few percent of the true surface's (a
+/// fine isosurface of the solid's signed distance).
 #[test]
 fn refinement_brings_the_mesh_closer_and_keeps_the_area() {
     let dir = tempfile::tempdir().unwrap();
     let area_and_chamfer = |extra: &[&str]| {
         let mut sets = HAND.to_vec();
+        sets.push("reconstruct.surface=\"balls\"");
         sets.extend_from_slice(extra);
         let run = run(dir.path(), &sets);
         let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
@@ -190,13 +191,15 @@ fn refinement_brings_the_mesh_closer_and_keeps_the_area() {
 }
 
 /// The same job on the heat kernel of Öztireli et al. runs through every stage, and shows
-/// why the medial kernel exists: its parts leak across the finger gap and the mesh bridges
-/// the fingers (which also shows the bridge check can fail).
+/// why the medial kernel exists: its parts leak across the finger gap and the union of their
+/// balls (`surface = "balls"`) bridges the fingers (which also shows the bridge check can
+/// fail).
 #[test]
 fn the_whole_chain_runs_on_the_heat_kernel_and_bridges_the_fingers() {
     let dir = tempfile::tempdir().unwrap();
     let mut sets = HAND.to_vec();
     sets.push("kernel.kind=heat");
+    sets.push("reconstruct.surface=\"balls\"");
     let run = run(dir.path(), &sets);
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();

@@ -334,67 +334,22 @@ mod tests {
         };
         let up = [0.0, 0.6, 0.7];
         let up_n = scale(up, 1.0 / norm(up));
-        let p = project_supported(
-            &pts,
-            &nrm,
-            &index,
-            &sp,
-            scale(up_n, 0.9),
-            up_n,
-            &params,
-            &gate,
-        );
-        let p = p.expect("supported");
+        let at = |x: Vec3, n: Vec3, gate: &SupportGate| {
+            project_supported(&pts, &nrm, &index, &sp, x, n, &params, gate)
+        };
+        let p = at(scale(up_n, 0.9), up_n, &gate).expect("supported");
         assert!((norm(p) - 1.0).abs() < 1e-3);
-        let down = [0.0, 0.0, -0.85];
-        let down_n = [0.0, 0.0, -1.0];
-        assert_eq!(
-            project_supported(&pts, &nrm, &index, &sp, down, down_n, &params, &gate),
-            None
-        );
+        let (down, down_n) = ([0.0, 0.0, -0.85], [0.0, 0.0, -1.0]);
+        assert_eq!(at(down, down_n, &gate), None);
         // The open gate takes it anyway.
-        assert!(project_supported(
-            &pts,
-            &nrm,
-            &index,
-            &sp,
-            down,
-            down_n,
-            &params,
-            &SupportGate::OPEN
-        )
-        .is_some());
-        let flipped = scale(up_n, -1.0);
-        assert_eq!(
-            project_supported(
-                &pts,
-                &nrm,
-                &index,
-                &sp,
-                scale(up_n, 0.9),
-                flipped,
-                &params,
-                &gate
-            ),
-            None
-        );
+        assert!(at(down, down_n, &SupportGate::OPEN).is_some());
+        // A vertex facing away from the data, or one that would move too far, is not.
+        assert_eq!(at(scale(up_n, 0.9), scale(up_n, -1.0), &gate), None);
         let short = SupportGate {
             max_move: 0.05,
             ..gate
         };
-        assert_eq!(
-            project_supported(
-                &pts,
-                &nrm,
-                &index,
-                &sp,
-                scale(up_n, 0.9),
-                up_n,
-                &params,
-                &short
-            ),
-            None
-        );
+        assert_eq!(at(scale(up_n, 0.9), up_n, &short), None);
     }
 
     #[test]

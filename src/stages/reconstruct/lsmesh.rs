@@ -296,7 +296,7 @@ fn solve_coordinate(
 }
 
 /// `Σ a_i b_i`, summed in fixed chunks in a fixed order (independent of the thread count).
-fn ordered_dot(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn ordered_dot(a: &[f64], b: &[f64]) -> f64 {
     let partial: Vec<f64> = a
         .par_chunks(DOT_CHUNK)
         .zip(b.par_chunks(DOT_CHUNK))
@@ -343,13 +343,10 @@ mod tests {
         assert!((a - b).abs() < 1e-12 * a.abs().max(1.0), "{a} vs {b}");
     }
 
-    #[test]
-    fn matches_a_dense_solve() {
-        let (m, x_proj) = noisy_sphere(0.35, 0.05, 3);
+    /// The umbrella Laplacian of `m` as a dense matrix, column by column from `apply`.
+    fn dense_laplacian(m: &Mesh) -> Vec<Vec<f64>> {
         let n = m.vertices.len();
-        assert!(n > 50 && n < 600, "{n} vertices");
-        let lap = UmbrellaLaplacian::new(&m);
-        // Dense L, column by column, then A = LᵀL + w² I.
+        let lap = UmbrellaLaplacian::new(m);
         let mut l = vec![vec![0.0; n]; n];
         let (mut e, mut col) = (vec![0.0; n], vec![0.0; n]);
         for j in 0..n {
@@ -360,6 +357,16 @@ mod tests {
                 l[i][j] = col[i];
             }
         }
+        l
+    }
+
+    #[test]
+    fn matches_a_dense_solve() {
+        let (m, x_proj) = noisy_sphere(0.35, 0.05, 3);
+        let n = m.vertices.len();
+        assert!(n > 50 && n < 600, "{n} vertices");
+        // Dense L, then A = LᵀL + w² I.
+        let l = dense_laplacian(&m);
         let w: f64 = 0.5;
         let params = LsMeshParams {
             weight: w,
@@ -394,17 +401,7 @@ mod tests {
     fn weighted_matches_a_dense_solve() {
         let (m, x_proj) = noisy_sphere(0.35, 0.05, 8);
         let n = m.vertices.len();
-        let lap = UmbrellaLaplacian::new(&m);
-        let mut l = vec![vec![0.0; n]; n];
-        let (mut e, mut col) = (vec![0.0; n], vec![0.0; n]);
-        for j in 0..n {
-            e[j] = 1.0;
-            lap.apply(&e, &mut col);
-            e[j] = 0.0;
-            for i in 0..n {
-                l[i][j] = col[i];
-            }
-        }
+        let l = dense_laplacian(&m);
         // Some vertices held firmly, the others barely: the refinement's pattern.
         let mut rng = ChaCha8Rng::seed_from_u64(9);
         let w: Vec<f64> = (0..n)

@@ -1,20 +1,25 @@
-//! Reconstruction by parts (paper §5.3, DESIGN.md §2): the geometric core. The union of the
-//! DUB balls of all parts is one implicit function ([`union::BallUnion`]), isosurfaced into a
-//! closed mesh ([`isosurface`]), then refined by interleaving an APSS projection onto the
-//! input points of each vertex's own part ([`apss`]) with a least-squares mesh step
-//! ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
+//! Reconstruction by parts (paper §5.3, DESIGN.md §2): the geometric core. The parts' DUB
+//! balls form one union ([`union::BallUnion`]). The default surface (`reconstruct.surface =
+//! "poisson"`) is a screened Poisson fit to the oriented working points with the union's
+//! trusted balls as a prior on the inside ([`poisson`]); the paper's surface (`"balls"`) is
+//! the union isosurfaced into a closed mesh ([`isosurface`]), then refined by interleaving
+//! an APSS projection onto the input points of each vertex's own part ([`apss`]) with a
+//! least-squares mesh step ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
+//! docs/reconstruction.md says why the default is not the paper's.
 
 pub mod apss;
 pub mod cleanup;
 pub mod isosurface;
 pub mod lsmesh;
 pub mod parts;
+pub mod poisson;
 pub mod union;
 
 /// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
 /// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud). 3:
-/// cavities and small pieces dropped, projection only where the data supports it.
-pub const METHOD_VERSION: u32 = 3;
+/// cavities and small pieces dropped, projection only where the data supports it. 4: the
+/// surface by screened Poisson with the union of balls as prior (`reconstruct.surface`).
+pub const METHOD_VERSION: u32 = 4;
 
 pub use parts::{
     reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,
@@ -41,6 +46,24 @@ pub fn estimate_vertices(voxel: f64) -> usize {
         return 0;
     }
     (VERTICES_PER_INVERSE_VOXEL2 / (voxel * voxel)).ceil() as usize
+}
+
+/// Nodes of the Poisson grid ([`poisson`]) at spacing `voxel` (a fraction of the diagonal) for
+/// points whose box is a cube, the largest box a diagonal allows, grown by the Dirichlet
+/// margin (a tenth of the side) and the isosurface's margin cells.
+pub fn estimate_poisson_nodes(voxel: f64) -> usize {
+    if !(voxel.is_finite() && voxel > 0.0) {
+        return 0;
+    }
+    let per_axis = 1.1 / (3f64.sqrt() * voxel) + 2.0 * (isosurface::MARGIN_CELLS as f64 + 3.0);
+    per_axis.powi(3).ceil() as usize
+}
+
+/// The bytes the Poisson surface step holds at its peak besides the working points, for a grid
+/// of `nodes` nodes and `n` points: nine node vectors (the solve's six, the diagonal, the
+/// prior's weight and target), each point's splat and interpolation stencils `136·n`.
+pub fn poisson_min_bytes(nodes: usize, n: usize) -> u64 {
+    72 * nodes as u64 + 136 * n as u64
 }
 
 /// An honest lower estimate of the bytes the reconstruct stage holds at its peak, besides its

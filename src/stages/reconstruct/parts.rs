@@ -14,12 +14,16 @@
 //!    per-pair centres"), and the paper restricts the *diffusion*, which is where dissimilar
 //!    balls contaminate each other. All parts diffuse together in one streamed pass over the
 //!    chunks per step, so DUB by parts costs `t` passes, as the whole-cloud DUB does.
-//! 4. **One implicit function.** The union of all balls of all parts, isosurfaced tile by tile
-//!    ([`super::isosurface`]), each vertex owned by the part of the ball that attains the
-//!    union's minimum there.
-//! 5. **Refinement** restricted to parts: each vertex projects (APSS) onto the points of its
-//!    own padded part only ("restricting the projection step to the individual clusters"),
-//!    interleaved with the least-squares mesh step ([`super::refine`]).
+//! 4. **The surface**, `reconstruct.surface`:
+//!    - `"poisson"` (default): screened Poisson on the oriented working points, the union of
+//!      the balls whose contacts surround them as the inside's prior where the data are
+//!      missing ([`super::poisson`]); each vertex owned by its nearest working point.
+//!    - `"balls"` (the paper): the union of all balls of all parts isosurfaced tile by tile
+//!      ([`super::isosurface`]), each vertex owned by the part of the ball that attains the
+//!      union's minimum there; then **refinement** restricted to parts: each vertex projects
+//!      (APSS) onto the points of its own padded part only ("restricting the projection step
+//!      to the individual clusters"), interleaved with the least-squares mesh step
+//!      ([`super::refine`]).
 //!
 //! With one part this is DUB on the whole cloud followed by projection: the paper's Figure 8
 //! "mid-left" baseline, kept for comparison (`reconstruct.parts = 1`).
@@ -31,10 +35,11 @@ use super::apss::{project_supported, spacing, ApssParams, SupportGate};
 use super::cleanup::{drop_small_components, CleanupReport};
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
+use super::poisson::{self, PoissonParams};
 use super::union::BallUnion;
 use super::{gather_owned, refine_on, split_rows, RefineParams};
 use crate::cluster::{owner, Comm};
-use crate::config::{Normalize, ReconstructConfig};
+use crate::config::{Normalize, ReconstructConfig, Surface};
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
 use crate::data::{PointSet, Vec3};
@@ -65,7 +70,8 @@ pub struct PartMesh {
     pub mesh: Mesh,
     /// Reconstruction part of every vertex.
     pub vertex_part: Vec<u32>,
-    /// Working point whose (diffused) ball attains the union's minimum at every vertex.
+    /// Working point that owns every vertex: the nearest one (Poisson surface) or the one
+    /// whose diffused ball attains the union's minimum there (union of balls).
     pub vertex_owner: Vec<u32>,
 }
 
@@ -88,6 +94,8 @@ pub struct ReconstructReport {
     pub cleanup: CleanupReport,
     /// Fraction of the vertices the data supported (projected), every refinement round.
     pub refine_supported: Vec<f64>,
+    /// The Poisson solve (`null` for `surface = "balls"`).
+    pub poisson: Option<PoissonReport>,
     /// Vertices of the final mesh.
     pub vertices: usize,
     /// Faces.
@@ -722,7 +730,11 @@ pub fn reconstruct_by_parts_on(
     let mut clock = Lap(std::time::Instant::now());
     // Progress in steps: parts, padding, DUB, isosurface, then one per refinement round.
     let prog = crate::pipeline::progress::current();
-    prog.set_total(4 + cfg.refine_iterations as u64, "steps");
+    let rounds = match cfg.surface {
+        Surface::Poisson => 0,
+        Surface::Balls => cfg.refine_iterations as u64,
+    };
+    prog.set_total(4 + rounds, "steps");
     let labels = cluster_parts_on(comm, map, cfg.parts, settings);
     seconds.parts = clock.lap();
     prog.inc(1);
@@ -786,6 +798,228 @@ pub fn reconstruct_by_parts_on(
     let diag = points.bbox().map(|b| b.diagonal()).unwrap_or(1.0);
     let h = cfg.voxel * diag;
     let union = BallUnion::new(&centres, &radii, 2.0 * h)?;
+    let surface = match cfg.surface {
+        Surface::Poisson => poisson_surface(
+            cfg,
+            points,
+            normals,
+            &spacing_all,
+            &all_index,
+            &union,
+            (&centres, &radii, &owners),
+            &labels,
+            (diag, h),
+        )
+        .inspect(|_| prog.inc(1))?,
+        Surface::Balls => balls_surface(
+            comm,
+            cfg,
+            points,
+            normals,
+            &spacing_all,
+            all_index,
+            &union,
+            &owners,
+            &members,
+            diag,
+            h,
+            &prog,
+        )?,
+    };
+    let BuiltSurface {
+        mesh,
+        vertex_part,
+        vertex_owner,
+        cleanup,
+        supported,
+        refine_seconds,
+        poisson,
+    } = surface;
+    seconds.isosurface = clock.lap() - refine_seconds;
+    seconds.refine = refine_seconds;
+    let vertices = mesh.vertices.len().max(1) as f64;
+
+    let edges = mesh.edge_manifold_report();
+    let report = ReconstructReport {
+        parts: count,
+        part_sizes: (0..count)
+            .map(|p| labels.iter().filter(|&&l| l as usize == p).count())
+            .collect(),
+        padded_sizes: members.iter().map(Vec::len).collect(),
+        balls: owners.len(),
+        h,
+        ball_filter: filter,
+        cleanup,
+        refine_supported: supported.iter().map(|&c| c as f64 / vertices).collect(),
+        poisson,
+        vertices: mesh.vertices.len(),
+        faces: mesh.faces.len(),
+        components: mesh.components().count,
+        genus: mesh.genus(),
+        closed_manifold: edges.is_closed_oriented_manifold(),
+        volume: mesh.volume(),
+        area: mesh.area(),
+        step_seconds: seconds,
+    };
+    Ok((
+        PartMesh {
+            mesh,
+            vertex_part,
+            vertex_owner,
+        },
+        report,
+    ))
+}
+
+/// A surface with each vertex's part and owner, and what making it reported.
+struct BuiltSurface {
+    mesh: Mesh,
+    vertex_part: Vec<u32>,
+    vertex_owner: Vec<u32>,
+    cleanup: CleanupReport,
+    /// Supported vertices every refinement round (none for Poisson).
+    supported: Vec<usize>,
+    refine_seconds: f64,
+    poisson: Option<PoissonReport>,
+}
+
+/// What the Poisson solve did (`surface = "poisson"`).
+#[derive(Debug, Clone, Serialize)]
+pub struct PoissonReport {
+    /// Grid cells per axis.
+    pub cells: [usize; 3],
+    /// Conjugate-gradient iterations.
+    pub iterations: usize,
+    /// True relative residual reached.
+    pub relative_residual: f64,
+    /// The indicator's level the surface was extracted at.
+    pub level: f64,
+    /// Balls trusted as inside (of `balls`).
+    pub trusted_balls: usize,
+}
+
+/// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
+/// balls as the inside's prior ([`super::poisson`]). Each vertex belongs to its nearest working
+/// point (its owner) and that point's part.
+#[allow(clippy::too_many_arguments)]
+fn poisson_surface(
+    cfg: &ReconstructConfig,
+    points: &PointSet,
+    normals: &[Vec3],
+    spacing_all: &[f64],
+    all_index: &KnnIndex,
+    union: &BallUnion,
+    (centres, radii, owners): (&[Vec3], &[f64], &[(u32, u32)]),
+    labels: &[u32],
+    (diag, h): (f64, f64),
+) -> Result<BuiltSurface> {
+    let params = PoissonParams {
+        screening: cfg.poisson_screening,
+        prior_cells: cfg.poisson_prior,
+        max_balance: cfg.poisson_trust,
+        ..Default::default()
+    };
+    let (plo, phi) = match points.bbox() {
+        Some(b) => (b.min, b.max),
+        None => {
+            return Err(Error::Numerical {
+                stage: "reconstruct".into(),
+                reason: "no working points".into(),
+            })
+        }
+    };
+    // Trusted balls: those whose contacts are not all on one side, and (with
+    // `poisson_reach`) not bigger than the bound: nothing but the data could say how deep the
+    // shape goes behind a ball that only touches one side of the scan.
+    let trusted = if params.prior_cells > 0.0 {
+        let eps: Vec<f64> = owners.iter().map(|o| spacing_all[o.1 as usize]).collect();
+        let balance = poisson::contact_balance(centres, radii, &eps, all_index);
+        let bound = cfg.poisson_reach.map_or(f64::INFINITY, |f| f * diag);
+        let (tc, tr): (Vec<Vec3>, Vec<f64>) = centres
+            .iter()
+            .zip(radii)
+            .zip(&balance)
+            .filter(|((_, r), b)| **b <= params.max_balance && **r <= bound)
+            .map(|((c, r), _)| (*c, *r))
+            .unzip();
+        Some(BallUnion::new(&tc, &tr, union.reach())?)
+    } else {
+        None
+    };
+    // The box holds the points and the trusted balls; the Dirichlet layer sits a twentieth
+    // of the points' largest extent beyond it (PoissonRecon's 1.1 box scale).
+    let (mut lo, mut hi) = (plo, phi);
+    if let Some((ulo, uhi)) = trusted.as_ref().and_then(|t| t.bounds()) {
+        for a in 0..3 {
+            lo[a] = lo[a].min(ulo[a]);
+            hi[a] = hi[a].max(uhi[a]);
+        }
+    }
+    let extent = (0..3).map(|a| phi[a] - plo[a]).fold(0.0, f64::max);
+    let grid = poisson::grid_around(lo, hi, h, 0.05 * extent + 2.0 * h)?;
+    // The area a point stands for: its spacing is the radius of the disc holding its
+    // SPACING_NEIGHBOURS nearest neighbours.
+    let areas: Vec<f64> = spacing_all
+        .iter()
+        .map(|s| std::f64::consts::PI * s * s / SPACING_NEIGHBOURS as f64)
+        .collect();
+    let prior = trusted
+        .as_ref()
+        .map(|t| poisson::ball_prior(&grid, t, &points.positions, spacing_all, &params));
+    let indicator = poisson::solve(
+        &grid,
+        &points.positions,
+        normals,
+        &areas,
+        spacing_all,
+        prior.as_ref(),
+        &params,
+    )?;
+    drop(prior);
+    let report = PoissonReport {
+        cells: grid.cells,
+        iterations: indicator.iterations,
+        relative_residual: indicator.residual,
+        level: indicator.iso,
+        trusted_balls: trusted.as_ref().map_or(0, |t| t.len()),
+    };
+    let mesh = poisson::extract(&indicator)?;
+    drop(indicator);
+    let (mesh, cleanup) = drop_small_components(&mesh, cfg.min_component);
+    let vertex_owner: Vec<u32> = mesh
+        .vertices
+        .par_iter()
+        .map(|&v| all_index.nearest(v).0)
+        .collect();
+    let vertex_part = vertex_owner.iter().map(|&i| labels[i as usize]).collect();
+    Ok(BuiltSurface {
+        mesh,
+        vertex_part,
+        vertex_owner,
+        cleanup,
+        supported: vec![],
+        refine_seconds: 0.0,
+        poisson: Some(report),
+    })
+}
+
+/// `surface = "balls"`: the union of balls isosurfaced, cleaned, then refined onto each
+/// vertex's own padded part (paper §5.3 with the support gate).
+#[allow(clippy::too_many_arguments)]
+fn balls_surface(
+    comm: &dyn Comm,
+    cfg: &ReconstructConfig,
+    points: &PointSet,
+    normals: &[Vec3],
+    spacing_all: &[f64],
+    all_index: KnnIndex,
+    union: &BallUnion,
+    owners: &[(u32, u32)],
+    members: &[Vec<u32>],
+    diag: f64,
+    h: f64,
+    prog: &crate::pipeline::progress::StageProgress,
+) -> Result<BuiltSurface> {
     let (lo, hi) = union.bounds().expect("non-empty union");
     let mesh = extract_batched(
         &|xs: &[Vec3], out: &mut [f64]| union.values(xs, out),
@@ -795,8 +1029,8 @@ pub fn reconstruct_by_parts_on(
         DEFAULT_TILE_CELLS,
     )?;
     let (mesh, cleanup) = drop_small_components(&mesh, cfg.min_component);
-    seconds.isosurface = clock.lap();
     prog.inc(1);
+    let clock = std::time::Instant::now();
     let owner_of = |v: Vec3| {
         union
             .value_and_ball(v)
@@ -850,43 +1084,16 @@ pub fn reconstruct_by_parts_on(
         free_detail: cfg.refine_free_detail,
     };
     let (mesh, refined) = refine_on(comm, &mesh, &project, cfg.refine_iterations, &params)?;
-    seconds.refine = clock.lap();
     prog.inc(cfg.refine_iterations as u64);
-    let vertices = mesh.vertices.len().max(1) as f64;
-
-    let edges = mesh.edge_manifold_report();
-    let report = ReconstructReport {
-        parts: count,
-        part_sizes: (0..count)
-            .map(|p| labels.iter().filter(|&&l| l as usize == p).count())
-            .collect(),
-        padded_sizes: members.iter().map(Vec::len).collect(),
-        balls: owners.len(),
-        h,
-        ball_filter: filter,
+    Ok(BuiltSurface {
+        mesh,
+        vertex_part,
+        vertex_owner,
         cleanup,
-        refine_supported: refined
-            .supported
-            .iter()
-            .map(|&c| c as f64 / vertices)
-            .collect(),
-        vertices: mesh.vertices.len(),
-        faces: mesh.faces.len(),
-        components: mesh.components().count,
-        genus: mesh.genus(),
-        closed_manifold: edges.is_closed_oriented_manifold(),
-        volume: mesh.volume(),
-        area: mesh.area(),
-        step_seconds: seconds,
-    };
-    Ok((
-        PartMesh {
-            mesh,
-            vertex_part,
-            vertex_owner,
-        },
-        report,
-    ))
+        supported: refined.supported,
+        refine_seconds: clock.elapsed().as_secs_f64(),
+        poisson: None,
+    })
 }
 
 #[cfg(test)]
