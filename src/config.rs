@@ -412,7 +412,9 @@ pub struct ReconstructConfig {
     /// cell face of points (Kazhdan & Hoppe's point weight).
     pub poisson_screening: f64,
     /// `surface = "poisson"`: length in grid cells over which the indicator relaxes to the
-    /// union of balls away from the data; 0 = no prior (plain screened Poisson).
+    /// trusted balls away from the data; 0 = no prior (plain screened Poisson, the default:
+    /// the prior halves the error on single views of bulky shapes and balloons thin ones,
+    /// docs/reconstruction.md).
     pub poisson_prior: f64,
     /// `surface = "poisson"`: a ball is trusted as inside when its contacts with the points
     /// are spread this evenly or better (the length of their mean direction, 0 = all round,
@@ -460,7 +462,7 @@ impl Default for ReconstructConfig {
             enabled: true,
             surface: Surface::Poisson,
             poisson_screening: 4.0,
-            poisson_prior: 4.0,
+            poisson_prior: 0.0,
             poisson_trust: 0.95,
             poisson_reach: None,
             parts: 24,

@@ -79,6 +79,28 @@ fn points_between_fingers(mesh: &Mesh) -> usize {
 fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let run = run(dir.path(), HAND);
+    assert_watertight_hand_close_to_the_truth(&run);
+}
+
+/// The same with the trusted balls as the Poisson solve's prior (`reconstruct.poisson_prior`):
+/// the demo hand's balls sit inside its fingers, so the prior must complete the undersides as
+/// well as the plain solve does, and the report must say it trusted balls.
+#[test]
+fn the_ball_prior_also_gives_a_watertight_hand_close_to_the_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut sets = HAND.to_vec();
+    sets.push("reconstruct.poisson_prior=4");
+    let run = run(dir.path(), &sets);
+    assert_watertight_hand_close_to_the_truth(&run);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let poisson = &report["stages"]["reconstruct"]["poisson"];
+    assert!(poisson["trusted_balls"].as_u64().unwrap() > 0, "{poisson}");
+}
+
+/// One closed genus-0 piece, fingers apart, within 1 % of the diagonal of the true solid, with
+/// the `part` and `segment` vertex properties.
+fn assert_watertight_hand_close_to_the_truth(run: &Path) {
     let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
     assert!(
         mesh.edge_manifold_report().is_closed_oriented_manifold(),
@@ -88,32 +110,11 @@ fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_trut
     assert_eq!(mesh.components().count, 1, "components");
     assert_eq!(mesh.genus(), vec![Some(0)], "genus");
     assert_eq!(points_between_fingers(&mesh), 0, "mesh bridges two fingers");
-
-    // Symmetric Chamfer distance to the true solid: mesh → truth exactly by the solid's
-    // signed distance, truth → mesh from samples of the complete hand (undersides included).
-    let (truth, _) = demo::sample_surface("hand", 20_000, 3);
-    let lo = truth.iter().fold([f64::MAX; 3], |m, p| {
-        std::array::from_fn(|a| m[a].min(p[a]))
-    });
-    let hi = truth.iter().fold([f64::MIN; 3], |m, p| {
-        std::array::from_fn(|a| m[a].max(p[a]))
-    });
-    let diag = dist2(lo, hi).sqrt();
-    let on_mesh = eval::sample_mesh(&mesh, 20_000, 5);
-    let mesh_to_truth = on_mesh
-        .iter()
-        .map(|&p| demo::signed_distance("hand", p).abs())
-        .sum::<f64>()
-        / on_mesh.len() as f64;
-    let d = eval::point_to_mesh_distances(&truth, &mesh);
-    let truth_to_mesh = d.iter().sum::<f64>() / d.len() as f64;
-    let chamfer = mesh_to_truth + truth_to_mesh;
+    let (chamfer, diag) = chamfer_to_hand(&mesh);
     assert!(
         chamfer <= 0.01 * diag,
-        "Chamfer {chamfer:.5} = {mesh_to_truth:.5} + {truth_to_mesh:.5} > 1% of diagonal {diag:.3}"
+        "Chamfer {chamfer:.5} > 1% of diagonal {diag:.3}"
     );
-
-    // The mesh's `part` and `segment` vertex properties are there for every vertex.
     let cloud = medial_stream::io::read_cloud(&run.join("09-reconstruct/mesh.ply")).unwrap();
     let names: Vec<&str> = cloud.scalars.iter().map(|(n, _)| n.as_str()).collect();
     assert!(
