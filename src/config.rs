@@ -15,6 +15,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
+/// `job.threads` may ask for at most this many threads per core of the machine: beyond, a
+/// run spends its time switching between threads (100,000 threads on 2 cores never finished).
+pub const MAX_THREADS_PER_CORE: usize = 8;
+
+/// The largest `ingest.builtin_points`: a demo shape is for trying the tool, and its points
+/// are generated in memory (about 100 bytes each with the stages' copies).
+pub const MAX_BUILTIN_POINTS: usize = 50_000_000;
+
 /// A whole job, as written in `job.toml`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -512,7 +520,14 @@ impl ByteSize {
                 ))
             }
         };
-        Ok(ByteSize((value * mult).round() as u64))
+        let bytes = (value * mult).round();
+        // 2^64 is the first f64 that does not fit; `as` would saturate silently.
+        if !(bytes < 18_446_744_073_709_551_616.0) {
+            return Err(format!(
+                "\"{s}\" is more bytes than a 64-bit count holds (16 EiB)"
+            ));
+        }
+        Ok(ByteSize(bytes as u64))
     }
 }
 
@@ -566,6 +581,32 @@ pub struct Source {
     pub path: Option<PathBuf>,
     /// Its text.
     pub text: String,
+    /// The `--set` overrides as given, in order (`section.key`, the whole argument).
+    pub overrides: Vec<(String, String)>,
+    /// Every `section.key` the job file or an override sets (the others are defaults).
+    pub explicit: std::collections::BTreeSet<String>,
+}
+
+impl Source {
+    /// Whether the job set `key` (`section.key`) itself, in the file or with `--set`, rather
+    /// than leaving it to its default: a default that does not fit the data is adapted with
+    /// a warning, a value the user chose is an error.
+    pub fn is_explicit(&self, key: &str) -> bool {
+        self.explicit.contains(key)
+    }
+
+    /// Where the value of `key` came from, for an error about it: the last `--set` argument
+    /// that set it (or a key under it), else its line in the job file.
+    pub fn origin_of(&self, key: &str) -> String {
+        // The key itself, or a table holding it, set on the command line.
+        let set = self.overrides.iter().rev().find(|(k, _)| {
+            k == key || key.starts_with(&format!("{k}.")) || key.starts_with(&format!("{k}["))
+        });
+        match set {
+            Some((_, arg)) => format!(" (from --set {arg})"),
+            None => where_(self, locate_key(&self.text, key)),
+        }
+    }
 }
 
 impl JobConfig {
@@ -578,10 +619,26 @@ impl JobConfig {
         let source = match path {
             Some(p) => Source {
                 path: Some(p.to_path_buf()),
-                text: std::fs::read_to_string(p).map_err(|e| Error::io(p, e))?,
+                // A job file that cannot be read is a usage error (exit 2), like a bad one.
+                text: std::fs::read_to_string(p).map_err(|e| {
+                    let why = match e.kind() {
+                        std::io::ErrorKind::NotFound => "does not exist".to_string(),
+                        _ => e.to_string(),
+                    };
+                    Error::config("--config", format!("{}: {why}", p.display()))
+                })?,
+                ..Source::default()
             },
             None => Source::default(),
         };
+        JobConfig::parse(source, overrides)
+    }
+
+    /// [`JobConfig::load`] of a job whose text is at hand (`source.path` names it in errors).
+    ///
+    /// # Errors
+    /// As [`JobConfig::load`], I/O aside.
+    pub fn parse(mut source: Source, overrides: &[String]) -> Result<(JobConfig, Source)> {
         let mut table: toml::Table = source.text.parse().map_err(|e: toml::de::Error| {
             let line = e.span().map(|s| line_of(&source.text, s.start));
             Error::config(
@@ -590,18 +647,41 @@ impl JobConfig {
             )
         })?;
         for o in overrides {
-            apply_override(&mut table, o)?;
+            let key = apply_override(&mut table, o)?;
+            source.overrides.push((key, o.clone()));
         }
+        source.explicit = leaf_keys(&table);
         let cfg: JobConfig =
             serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
-                let key = e.path().to_string();
-                let line = locate_key(&source.text, &key);
-                Error::config(
-                    key,
-                    format!("{}{}", e.inner().message().trim(), where_(&source, line)),
-                )
+                let mut key = e.path().to_string();
+                // An unknown key's error is about its table; name the key itself, so that
+                // its origin (file line or `--set`) is found.
+                let msg = e.inner().message();
+                if let Some(field) = msg
+                    .strip_prefix("unknown field `")
+                    .and_then(|r| r.split('`').next())
+                {
+                    if !key.ends_with(field) {
+                        key = if key == "." || key.is_empty() {
+                            field.to_string()
+                        } else {
+                            format!("{key}.{field}")
+                        };
+                    }
+                }
+                let origin = source.origin_of(&key);
+                Error::config(key, format!("{}{origin}", e.inner().message().trim()))
             })?;
-        cfg.validate()?;
+        cfg.validate().map_err(|e| match e {
+            Error::Config { key, reason } => {
+                let origin = source.origin_of(&key);
+                Error::Config {
+                    reason: format!("{reason}{origin}"),
+                    key,
+                }
+            }
+            other => other,
+        })?;
         Ok((cfg, source))
     }
 
@@ -611,6 +691,16 @@ impl JobConfig {
     /// [`Error::Config`] naming the first offending key.
     pub fn validate(&self) -> Result<()> {
         let pos = require_positive;
+        fn at_most(key: &str, v: usize, max: usize) -> Result<()> {
+            if v <= max {
+                Ok(())
+            } else {
+                Err(Error::config(
+                    key,
+                    format!("must be at most {max}, got {v}"),
+                ))
+            }
+        }
         fn at_least(key: &str, v: usize, min: usize) -> Result<()> {
             if v >= min {
                 Ok(())
@@ -627,6 +717,22 @@ impl JobConfig {
                 "missing: give a cloud file or builtin:hand (in the job file or with --set job.input=...)",
             ));
         }
+        if self.job.run_dir.as_os_str().is_empty() {
+            return Err(Error::config(
+                "job.run_dir",
+                "is empty: name a directory for the run's outputs",
+            ));
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        if self.job.threads > MAX_THREADS_PER_CORE * cores {
+            return Err(Error::config(
+                "job.threads",
+                format!(
+                    "{} is more than {MAX_THREADS_PER_CORE} per core of this machine's {cores}                      (0 starts one per core)",
+                    self.job.threads
+                ),
+            ));
+        }
         if self.job.memory_budget.0 < 64 << 20 {
             return Err(Error::config(
                 "job.memory_budget",
@@ -634,6 +740,12 @@ impl JobConfig {
             ));
         }
         at_least("ingest.builtin_points", self.ingest.builtin_points, 16)?;
+        at_most(
+            "ingest.builtin_points",
+            self.ingest.builtin_points,
+            MAX_BUILTIN_POINTS,
+        )?;
+        at_most("normals.knn", self.normals.knn, 256)?;
         at_least("normals.knn", self.normals.knn, 3)?;
         for (i, v) in self.normals.viewpoints.iter().enumerate() {
             if v.iter().any(|c| !c.is_finite()) {
@@ -662,10 +774,39 @@ impl JobConfig {
         }
         pos("eigen.tolerance", self.eigen.tolerance)?;
         at_least("eigen.block_size", self.eigen.block_size, 1)?;
+        at_most("eigen.block_size", self.eigen.block_size, 256)?;
+        at_most("eigen.max_restarts", self.eigen.max_restarts, 100_000)?;
         pos("eigen.auto_cut", self.eigen.auto_cut)?;
         pos("diffusion.t", self.diffusion.t)?;
         at_least("segment.parts", self.segment.parts, 1)?;
         at_least("segment.restarts", self.segment.restarts, 1)?;
+        at_most("segment.restarts", self.segment.restarts, 10_000)?;
+        at_most("dub.t", self.dub.t, 1_000)?;
+        // Counts of the working set cannot exceed it (the cloud's own size is checked when
+        // the working set is known, `crate::pipeline::job`).
+        let size = self.sample.size;
+        let fixed = match self.eigen.count {
+            EigenCount::Fixed(k) => Some(k),
+            EigenCount::Auto => None,
+        };
+        for (key, v) in [
+            ("eigen.count", fixed),
+            ("segment.parts", Some(self.segment.parts)),
+            ("reconstruct.parts", Some(self.reconstruct.parts)),
+            ("reconstruct.padding", Some(self.reconstruct.padding)),
+        ] {
+            if let Some(v) = v.filter(|&v| v > size) {
+                return Err(Error::config(
+                    key,
+                    format!("{v} is more than the {size} working points (sample.size)"),
+                ));
+            }
+        }
+        at_most(
+            "reconstruct.refine_iterations",
+            self.reconstruct.refine_iterations,
+            100,
+        )?;
         let m = self.segment.min_part;
         if !(m.is_finite() && (0.0..=1.0).contains(&m)) {
             return Err(Error::config(
@@ -771,7 +912,7 @@ fn where_(source: &Source, line: Option<usize>) -> String {
     match (&source.path, line) {
         (Some(p), Some(l)) => format!(" ({} line {l})", p.display()),
         (Some(p), None) => format!(" ({})", p.display()),
-        (None, _) => " (from --set)".to_string(),
+        (None, _) => String::new(),
     }
 }
 
@@ -810,9 +951,32 @@ fn locate_key(text: &str, path: &str) -> Option<usize> {
     section_line
 }
 
-/// Merge `section.key=value` into `table`. The value is read as TOML; a bare word that is not
-/// valid TOML is taken as a string, so `--set job.input=scan.ply` works without quotes.
-fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
+/// The dotted names of the keys of `table` that hold values (`section.key`), tables walked.
+fn leaf_keys(table: &toml::Table) -> std::collections::BTreeSet<String> {
+    fn walk(prefix: &str, t: &toml::Table, out: &mut std::collections::BTreeSet<String>) {
+        for (k, v) in t {
+            let name = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            match v {
+                toml::Value::Table(inner) => walk(&name, inner, out),
+                _ => {
+                    out.insert(name);
+                }
+            }
+        }
+    }
+    let mut out = std::collections::BTreeSet::new();
+    walk("", table, &mut out);
+    out
+}
+
+/// Merge `section.key=value` into `table` and give back `section.key`. The value is read as
+/// TOML; a bare word that is not valid TOML is taken as a string, so `--set
+/// job.input=scan.ply` works without quotes.
+fn apply_override(table: &mut toml::Table, spec: &str) -> Result<String> {
     let (key, value) = spec
         .split_once('=')
         .ok_or_else(|| Error::config(spec, "--set needs section.key=value"))?;
@@ -839,7 +1003,7 @@ fn apply_override(table: &mut toml::Table, spec: &str) -> Result<()> {
             .ok_or_else(|| Error::config(key, format!("`{part}` is not a table")))?;
     }
     node.insert(path[path.len() - 1].to_string(), parsed);
-    Ok(())
+    Ok(key.to_string())
 }
 
 /// `kernel.max_radius`: a number, or the string `"none"` for no bound (`None`).
@@ -1007,6 +1171,81 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cuont") && e.contains("--set"), "{e}");
+    }
+
+    #[test]
+    fn errors_say_whether_the_value_came_from_the_file_or_a_set() {
+        let file = "[job]\ninput = \"x\"\n[eigen]\ncount = 10.5\n";
+        let e = load_str(file, &["eigen.tolerance=1e-6"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 4") && !e.contains("--set"), "{e}");
+        let e = load_str("[job]\ninput = \"x\"\n", &["eigen.count=10.5"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("--set eigen.count=10.5") && !e.contains("line"),
+            "{e}"
+        );
+        // An unknown key: in the file beside a valid --set of the same section, and on
+        // the command line beside a valid file.
+        let file = "[job]\ninput = \"x\"\n[eigen]\ncuont = 5\n";
+        let e = load_str(file, &["eigen.count=5"]).unwrap_err().to_string();
+        assert!(e.contains("cuont") && !e.contains("--set"), "{e}");
+        let file = "[job]\ninput = \"x\"\n[eigen]\ncount = 5\n";
+        let e = load_str(file, &["eigen.cuont=5"]).unwrap_err().to_string();
+        assert!(
+            e.contains("cuont") && e.contains("--set eigen.cuont=5"),
+            "{e}"
+        );
+        // A range error found after loading names its origin too.
+        let e = load_str("[job]\ninput = \"x\"\n", &["kernel.sigma_e=-1"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--set kernel.sigma_e=-1"), "{e}");
+        let e = load_str("[job]\ninput = \"x\"\n\n[kernel]\nsigma_e = -1\n", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("line 5"), "{e}");
+    }
+
+    #[test]
+    fn ceilings_and_overflowing_sizes_are_errors() {
+        let base = "[job]\ninput = \"x\"\n";
+        for (set, key) in [
+            ("job.threads=100000", "job.threads"),
+            (
+                "ingest.builtin_points=1000000000000",
+                "ingest.builtin_points",
+            ),
+            ("segment.restarts=1000000000", "segment.restarts"),
+            ("dub.t=1000000000", "dub.t"),
+            ("segment.parts=20000", "segment.parts"),
+            ("eigen.count=20000", "eigen.count"),
+            (
+                "job.memory_budget=\"99999999999999999999\"",
+                "job.memory_budget",
+            ),
+            ("job.run_dir=\"\"", "job.run_dir"),
+        ] {
+            let e = load_str(base, &[set]).unwrap_err().to_string();
+            assert!(e.contains(key), "{set}: {e}");
+        }
+        assert!(ByteSize::parse("20000000TiB")
+            .unwrap_err()
+            .contains("64-bit"));
+        assert_eq!(
+            ByteSize::parse("15.9GiB").unwrap().0,
+            (15.9 * (1u64 << 30) as f64).round() as u64
+        );
+    }
+
+    #[test]
+    fn explicit_keys_are_told_from_defaults() {
+        let (_, source) =
+            JobConfig::load(None, &["job.input=x".into(), "eigen.count=5".into()]).unwrap();
+        assert!(source.is_explicit("eigen.count") && source.is_explicit("job.input"));
+        assert!(!source.is_explicit("segment.parts"));
     }
 
     #[test]

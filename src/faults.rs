@@ -29,9 +29,15 @@ pub const TRACE_VAR: &str = "MEDIAL_STREAM_CHECKPOINTS";
 /// panic hook of [`crate::cluster`] is for, tested by `.ci/cluster`.
 pub const PANIC_AT_VAR: &str = "MEDIAL_STREAM_PANIC_AT";
 
+/// Environment variable: stop the process with SIGSTOP at this checkpoint number, so that a
+/// test can act while a run is part-way (and holds its run directory's lock), then let it go
+/// on with SIGCONT.
+pub const STOP_AT_VAR: &str = "MEDIAL_STREAM_STOP_AT";
+
 #[derive(Debug, Clone, Copy)]
 struct Plan {
     kill_at: Option<u64>,
+    stop_at: Option<u64>,
     panic_at: Option<(usize, u64)>,
     trace: bool,
 }
@@ -41,17 +47,21 @@ static COUNT: AtomicU64 = AtomicU64::new(0);
 
 fn plan() -> Option<Plan> {
     *PLAN.get_or_init(|| {
-        let kill_at = std::env::var(KILL_AT_VAR)
-            .ok()
-            .and_then(|v| v.trim().parse::<u64>().ok())
-            .filter(|&n| n > 0);
+        let number = |var: &str| {
+            std::env::var(var)
+                .ok()
+                .and_then(|v| v.trim().parse::<u64>().ok())
+                .filter(|&n| n > 0)
+        };
+        let (kill_at, stop_at) = (number(KILL_AT_VAR), number(STOP_AT_VAR));
         let trace = std::env::var(TRACE_VAR).is_ok_and(|v| v == "1");
         let panic_at = std::env::var(PANIC_AT_VAR).ok().and_then(|v| {
             let (rank, n) = v.trim().split_once(':')?;
             Some((rank.parse().ok()?, n.parse().ok()?))
         });
-        (kill_at.is_some() || panic_at.is_some() || trace).then_some(Plan {
+        (kill_at.is_some() || stop_at.is_some() || panic_at.is_some() || trace).then_some(Plan {
             kill_at,
+            stop_at,
             panic_at,
             trace,
         })
@@ -88,6 +98,9 @@ fn hit(p: Plan, label: &str) {
         }
         kill_self();
     }
+    if p.stop_at == Some(n) {
+        stop_self();
+    }
     if let Some((rank, at)) = p.panic_at {
         if at == n && crate::cluster::world().rank() == rank {
             panic!("fault injection: rank {rank} panics at checkpoint {n} ({label})");
@@ -121,6 +134,17 @@ fn kill_self() -> ! {
 fn kill_self() -> ! {
     std::process::abort()
 }
+
+#[cfg(unix)]
+fn stop_self() {
+    // SAFETY: as in `kill_self`; SIGSTOP suspends the process until a SIGCONT.
+    unsafe {
+        libc::kill(libc::getpid(), libc::SIGSTOP);
+    }
+}
+
+#[cfg(not(unix))]
+fn stop_self() {}
 
 #[cfg(test)]
 mod tests {

@@ -61,7 +61,8 @@ enum Command {
     Run(JobArgs),
     /// Print a cloud's header, point count, bounding box and whether it has normals.
     Info {
-        /// A .ply, .xyz/.pts/.txt, .las/.laz or .e57 file.
+        /// A .ply, .xyz/.pts/.txt, .las/.laz or .e57 file, or a built-in demo shape such as
+        /// `builtin:hand-missing` (at the default `ingest.builtin_points`).
         file: PathBuf,
     },
     /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
@@ -437,21 +438,32 @@ fn plan(j: &JobArgs) -> anyhow::Result<()> {
 }
 
 fn info(file: &std::path::Path) -> anyhow::Result<()> {
-    let info = medial_stream::io::inspect(file)?;
+    let defaults = medial_stream::config::JobConfig::default();
+    let info =
+        medial_stream::io::inspect_input(file, defaults.ingest.builtin_points, defaults.job.seed)?;
     println!("file:     {}", file.display());
     println!("format:   {}", info.format);
     println!("points:   {}", info.count);
     println!("normals:  {}", if info.has_normals { "yes" } else { "no" });
     if let Some(b) = info.bbox {
+        // Six decimals for the sizes of real scans; scientific beyond, where fixed notation
+        // would print hundreds of digits.
+        let c = |v: f64| {
+            if v.abs() < 1e9 {
+                format!("{v:.6}")
+            } else {
+                format!("{v:.6e}")
+            }
+        };
         println!(
-            "bbox:     [{:.6}, {:.6}, {:.6}] .. [{:.6}, {:.6}, {:.6}]  (diagonal {:.6})",
-            b.min[0],
-            b.min[1],
-            b.min[2],
-            b.max[0],
-            b.max[1],
-            b.max[2],
-            b.diagonal()
+            "bbox:     [{}, {}, {}] .. [{}, {}, {}]  (diagonal {})",
+            c(b.min[0]),
+            c(b.min[1]),
+            c(b.min[2]),
+            c(b.max[0]),
+            c(b.max[1]),
+            c(b.max[2]),
+            c(b.diagonal())
         );
     }
     if !info.properties.is_empty() {

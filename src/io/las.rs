@@ -16,6 +16,18 @@ use crate::error::{Error, IoContext, Result};
 const BATCH: u64 = 1 << 20;
 
 /// Read a LAS or LAZ file.
+/// The point count a LAS/LAZ header declares (capped at what an uncompressed file's size can
+/// hold), and `false`: LAS carries no normals. `None` when the header does not parse.
+pub(crate) fn declared_points(path: &Path) -> Option<(u64, bool)> {
+    let file = File::open(path).ok()?;
+    let len = file.metadata().ok()?.len();
+    let reader = ::las::Reader::new(BufReader::new(file)).ok()?;
+    let header = reader.header();
+    let n = header.number_of_points();
+    let compressed = header.point_format().is_compressed;
+    Some((if compressed { n } else { n.min(len / 20 + 1) }, false))
+}
+
 pub(crate) fn read(path: &Path) -> Result<Loaded> {
     let file = File::open(path).at(path)?;
     let file_len = file.metadata().at(path)?.len();

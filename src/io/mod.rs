@@ -24,6 +24,9 @@ pub mod ply;
 pub mod text;
 pub mod validate;
 
+#[cfg(test)]
+mod fuzz;
+
 use std::fs::File;
 use std::io::Read;
 use std::ops::Deref;
@@ -272,6 +275,46 @@ pub fn read_cloud(path: &Path) -> Result<Cloud> {
 /// As [`read_cloud`].
 pub fn inspect(path: &Path) -> Result<CloudInfo> {
     read_cloud(path).map(|c| c.info)
+}
+
+/// The number of points a cloud file declares and whether it has normals, read from its
+/// header alone (PLY, LAS/LAZ), for the memory plan before the body is read; `None` when the
+/// format declares no count up front (text, E57) or the header does not parse (the reader
+/// then says why). The count is capped by what the file's size can hold, so a lying header
+/// does not make a plan refuse a small file.
+pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
+    let len = std::fs::metadata(path).ok()?.len();
+    match kind_of(path).ok()? {
+        Kind::Ply => ply::declared_vertices(path)
+            .map(|(n, normals, min_record)| (n.min(len / min_record.max(1) as u64), normals)),
+        Kind::Las => las::declared_points(path),
+        Kind::Text | Kind::E57 => None,
+    }
+}
+
+/// Describe a job input: a file as [`inspect`] does, or a `builtin:` demo shape generated as
+/// a run with `ingest.builtin_points = builtin_points` and `seed` would make it.
+///
+/// # Errors
+/// As [`inspect`]; [`Error::Config`] for an unknown shape.
+pub fn inspect_input(input: &Path, builtin_points: usize, seed: u64) -> Result<CloudInfo> {
+    let text = input.to_string_lossy();
+    let Some(name) = text.strip_prefix("builtin:") else {
+        return inspect(input);
+    };
+    let shape = crate::demo::builtin(name, builtin_points, seed)?;
+    Ok(CloudInfo {
+        format: format!(
+            "built-in shape `{name}` ({} parts: {})",
+            shape.part_names.len(),
+            shape.part_names.join(", ")
+        ),
+        count: shape.points.len(),
+        has_normals: true,
+        bbox: Aabb::of(&shape.points),
+        properties: ["x", "y", "z", "nx", "ny", "nz"].map(String::from).to_vec(),
+        header: None,
+    })
 }
 
 #[cfg(test)]

@@ -81,6 +81,43 @@ impl Scalar {
         !matches!(self, Scalar::F32 | Scalar::F64)
     }
 
+    /// Why an ascii value `v` cannot be stored in this type, if it cannot: an integer type
+    /// takes whole numbers in its range, `float` finite values up to `f32::MAX` (a larger one
+    /// would become infinity). NaN and infinities written as such pass here; the cloud's
+    /// validation rejects them where they matter.
+    fn misfit(self, v: f64) -> Option<String> {
+        let (lo, hi) = match self {
+            Scalar::I8 => (i8::MIN as f64, i8::MAX as f64),
+            Scalar::U8 => (0.0, u8::MAX as f64),
+            Scalar::I16 => (i16::MIN as f64, i16::MAX as f64),
+            Scalar::U16 => (0.0, u16::MAX as f64),
+            Scalar::I32 => (i32::MIN as f64, i32::MAX as f64),
+            Scalar::U32 => (0.0, u32::MAX as f64),
+            Scalar::F32 if v.is_finite() && v.abs() > f32::MAX as f64 => {
+                return Some(format!("is beyond the range of `float` (±{:e})", f32::MAX));
+            }
+            Scalar::F32 | Scalar::F64 => return None,
+        };
+        if v.fract() != 0.0 || !v.is_finite() {
+            return Some(format!("is not a whole number, as `{}` needs", self.name()));
+        }
+        (v < lo || v > hi)
+            .then(|| format!("is outside the range of `{}` ({lo}..={hi})", self.name()))
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Scalar::I8 => "char",
+            Scalar::U8 => "uchar",
+            Scalar::I16 => "short",
+            Scalar::U16 => "ushort",
+            Scalar::I32 => "int",
+            Scalar::U32 => "uint",
+            Scalar::F32 => "float",
+            Scalar::F64 => "double",
+        }
+    }
+
     /// The value at the start of `b`, which holds at least `self.size()` bytes (the callers
     /// check record bounds before decoding).
     #[inline(always)]
@@ -499,8 +536,37 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
     parse(path, &bytes)
 }
 
+/// The vertex count a PLY file's header declares, whether the vertices have normals, and the
+/// fewest bytes one vertex record can take (its scalars' sizes in binary, `0 0 0\n` in
+/// ascii); from the first 1 MiB of the file, `None` when the header does not parse there.
+pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize)> {
+    use std::io::Read;
+    let mut head = Vec::new();
+    std::fs::File::open(path)
+        .ok()?
+        .take(1 << 20)
+        .read_to_end(&mut head)
+        .ok()?;
+    let header = parse_header(path, &head).ok()?;
+    let vertex = &header.elements[header.vertex];
+    let has = |n: &str| vertex.props.iter().any(|p| p.name == n);
+    let normals = has("nx") && has("ny") && has("nz");
+    let min_record = match header.encoding {
+        Encoding::Ascii => 2 * vertex.props.len().max(3),
+        Encoding::Le | Encoding::Be => vertex
+            .props
+            .iter()
+            .map(|p| match p.kind {
+                Kind::Scalar(s) => s.size(),
+                Kind::List(c, _) => c.size(),
+            })
+            .sum(),
+    };
+    Some((vertex.count, normals, min_record))
+}
+
 /// Decode a PLY file held in `bytes`; `path` names it in errors.
-fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
+pub(crate) fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
     let header = parse_header(path, bytes)?;
     let vertex = &header.elements[header.vertex];
     let mut plan = Plan::new(path, vertex)?;
@@ -965,7 +1031,10 @@ fn framed<const BE: bool, P: Triple, N: Triple>(
             let max = std::array::from_fn(|k| a.max[k].max(b.max[k]));
             (Aabb { min, max }, fa & fb)
         })?;
-    if !finite {
+    // A bad value (or one beyond the largest coordinate) falls back to the plain decoding,
+    // whose check names the vertex.
+    let inside = |v: &Vec3| v.iter().all(|c| c.abs() <= validate::MAX_COORDINATE);
+    if !finite || !inside(&bbox.min) || !inside(&bbox.max) {
         return None;
     }
     let origin = bbox.centre();
@@ -1125,24 +1194,30 @@ fn parse_ascii_record(
         toks.next()
             .ok_or_else(|| err(format!("too few values (property `{prop}` is missing)")))
     };
-    let number = |t: &[u8], prop: &str| -> Result<f64> {
-        std::str::from_utf8(t)
+    let number = |t: &[u8], prop: &str, ty: Scalar| -> Result<f64> {
+        let v = std::str::from_utf8(t)
             .ok()
             .and_then(|s| s.parse::<f64>().ok())
-            .ok_or_else(|| err(format!("`{}` is not a number (property `{prop}`)", show(t))))
+            .ok_or_else(|| err(format!("`{}` is not a number (property `{prop}`)", show(t))))?;
+        match ty.misfit(v) {
+            None => Ok(v),
+            Some(why) => Err(err(format!("`{}` {why} (property `{prop}`)", show(t)))),
+        }
     };
     for (k, p) in el.props.iter().enumerate() {
         match p.kind {
-            Kind::Scalar(_) => row[k] = number(next(&p.name)?, &p.name)?,
-            Kind::List(..) => {
+            Kind::Scalar(ty) => row[k] = number(next(&p.name)?, &p.name, ty)?,
+            Kind::List(count_ty, item_ty) => {
                 let t = next(&p.name)?;
                 let n = std::str::from_utf8(t)
                     .ok()
                     .and_then(|s| s.parse::<u64>().ok())
+                    .filter(|&n| count_ty.misfit(n as f64).is_none())
                     .ok_or_else(|| {
                         err(format!(
-                            "list length `{}` is not a count (property `{}`)",
+                            "list length `{}` is not a count of type `{}` (property `{}`)",
                             show(t),
+                            count_ty.name(),
                             p.name
                         ))
                     })?;
@@ -1151,7 +1226,7 @@ fn parse_ascii_record(
                     items.clear();
                 }
                 for _ in 0..n {
-                    let v = number(next(&p.name)?, &p.name)?;
+                    let v = number(next(&p.name)?, &p.name, item_ty)?;
                     if let Some((_, items)) = items.as_mut() {
                         items.push(v);
                     }
@@ -1187,16 +1262,21 @@ fn parse_ascii_record(
 /// error of [`read_cloud`](super::read_cloud)'s PLY reader.
 pub fn read_mesh(path: &Path) -> Result<Mesh> {
     let bytes = super::load(path)?;
-    let header = parse_header(path, &bytes)?;
+    parse_mesh(path, &bytes)
+}
+
+/// [`read_mesh`] of a file held in `bytes`; `path` names it in errors.
+pub(crate) fn parse_mesh(path: &Path, bytes: &[u8]) -> Result<Mesh> {
+    let header = parse_header(path, bytes)?;
     let mut plan = Plan::new(path, &header.elements[header.vertex])?;
     // A mesh keeps only positions: no normals to validate, no extra columns to decode.
     plan.normals = None;
     plan.extras.clear();
     let mut sink = FaceSink::new(path, &header, bytes.len())?;
     let (cols, loc) = match header.encoding {
-        Encoding::Ascii => decode_ascii(path, &bytes, &header, &plan, Some(&mut sink))?,
-        Encoding::Le => decode_binary::<false>(path, &bytes, &header, &plan, Some(&mut sink))?,
-        Encoding::Be => decode_binary::<true>(path, &bytes, &header, &plan, Some(&mut sink))?,
+        Encoding::Ascii => decode_ascii(path, bytes, &header, &plan, Some(&mut sink))?,
+        Encoding::Le => decode_binary::<false>(path, bytes, &header, &plan, Some(&mut sink))?,
+        Encoding::Be => decode_binary::<true>(path, bytes, &header, &plan, Some(&mut sink))?,
     };
     validate::check_points(path, &cols.positions, None, |i| loc.name(i))?;
     Ok(Mesh {
@@ -2580,7 +2660,7 @@ mod tests {
                     end_header\n0 0 0\n1 0 0\n1 1 0\n3 0 1.5 2\n";
         let msg = mesh_err(text.as_bytes());
         assert!(
-            msg.contains(": line 13: `face` 0: vertex index `1.5` is not an integer"),
+            msg.contains(": line 13: `face` 0: `1.5` is not a whole number, as `int` needs"),
             "{msg}"
         );
     }

@@ -100,7 +100,7 @@ fn columns_error(path: &Path, line: usize, columns: usize, pts: bool) -> Error {
 }
 
 /// Parse a text cloud from `bytes`; `pts` enables the `.pts` column conventions.
-fn parse(path: &Path, bytes: &[u8], pts: bool) -> Result<Loaded> {
+pub(crate) fn parse(path: &Path, bytes: &[u8], pts: bool) -> Result<Loaded> {
     let mut positions: Vec<Vec3> = Vec::new();
     let mut normals: Vec<Vec3> = Vec::new();
     let mut intensity: Vec<f32> = Vec::new();

@@ -48,6 +48,20 @@ where
             describe_bad("coordinate", "", &positions[i]),
         ));
     }
+    if let Some(i) = first_bad(positions, |p| p.iter().any(|c| c.abs() > MAX_COORDINATE)) {
+        let p = &positions[i];
+        let k = p.iter().position(|c| c.abs() > MAX_COORDINATE).unwrap_or(0);
+        return Err(Error::input(
+            path,
+            locate(i),
+            format!(
+                "coordinate {} is {:e}, beyond ±{MAX_COORDINATE:e}, the largest this tool takes \
+                 (the kernel squares distances; rescale the cloud)",
+                ["x", "y", "z"][k],
+                p[k]
+            ),
+        ));
+    }
     let Some(normals) = normals else {
         return Ok(());
     };
@@ -78,6 +92,11 @@ where
     }
     Ok(())
 }
+
+/// The largest coordinate magnitude accepted: squared distances and the bounding box's
+/// diagonal of coordinates up to 1e15 stay far inside f64 (1e300 overflowed the diagonal to
+/// infinity), and no scan in any unit comes near it.
+pub const MAX_COORDINATE: f64 = 1e15;
 
 /// Elements per parallel work item: per-element rayon adaptors cost more than the checks.
 const BLOCK: usize = 1 << 14;

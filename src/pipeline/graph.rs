@@ -297,13 +297,29 @@ pub fn plan(cfg: &JobConfig, source: &Source) -> Result<Plan> {
     let input_fp = super::job::input_fingerprint(cfg, source)?;
     let fps = fingerprints(cfg, &input_fp);
     let mut refusal = None;
-    let manifest = match Manifest::load(&run_dir)? {
+    // What a run would find: a damaged or missing manifest is rebuilt from the stage records.
+    let found = match manifest::load_or_rebuild(&run_dir) {
+        Ok(found) => found,
+        Err(e @ crate::Error::Corrupt { .. }) => {
+            refusal = Some(format!(
+                "{e}, and no stage record is left to rebuild it from: a run refuses \
+                 (--force starts over and runs every stage)"
+            ));
+            None
+        }
+        Err(e) => return Err(e),
+    };
+    let manifest = match found.map(manifest::Found::into_manifest) {
         Some(m) if m.input_fingerprint == input_fp => Some(m),
         Some(m) => {
+            let what = if m.input == cfg.job.input {
+                format!("from `{}` before its content changed", m.input)
+            } else {
+                format!("from input `{}`, not `{}`", m.input, cfg.job.input)
+            };
             refusal = Some(format!(
-                "the run directory was made from input `{}`, not `{}`: a run refuses \
-                 (--force starts over and runs every stage)",
-                m.input, cfg.job.input
+                "the run directory was made {what}: a run refuses (--force starts over and \
+                 runs every stage)"
             ));
             None
         }
@@ -405,7 +421,8 @@ fn kernel_blocks(
 }
 
 fn has_entries(dir: &Path) -> bool {
-    std::fs::read_dir(dir).is_ok_and(|mut it| it.next().is_some())
+    std::fs::read_dir(dir)
+        .is_ok_and(|mut it| it.any(|e| e.is_ok_and(|e| e.file_name() != super::lock::LOCK_FILE)))
 }
 
 impl Plan {

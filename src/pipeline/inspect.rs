@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use super::job;
-use super::manifest::{Manifest, StageEntry};
+use super::manifest::StageEntry;
 use crate::data::chunk::{read_chunk_header, ChunkKind};
 use crate::data::matrix::{write_matrix_market, ChunkEntry, ChunkedMatrix};
 use crate::data::Vec3;
@@ -14,10 +14,14 @@ use crate::stages::diffusion::{carry_back, DiffusionMap};
 
 /// The verified entry of `stage` in the run directory `run`.
 fn finished_stage(run: &Path, stage: &str) -> Result<StageEntry> {
-    let manifest = Manifest::load(run)?.ok_or_else(|| Error::RunDir {
-        path: run.to_path_buf(),
-        reason: "no manifest.json: not a medial-stream run directory".into(),
-    })?;
+    // A damaged manifest is rebuilt (in memory: this command writes nothing) from the
+    // stage records.
+    let manifest = super::manifest::load_or_rebuild(run)?
+        .map(super::manifest::Found::into_manifest)
+        .ok_or_else(|| Error::RunDir {
+            path: run.to_path_buf(),
+            reason: "no manifest.json: not a medial-stream run directory".into(),
+        })?;
     let entry = manifest
         .stages
         .get(stage)

@@ -106,6 +106,7 @@ pub fn run_reporting(
     runner.set_memory_budget(cfg.job.memory_budget.0);
     let job = Job {
         cfg,
+        source,
         input_path: cfg.input_path(source),
         fps: graph::fingerprints(cfg, &input_fp),
         runner: &runner,
@@ -277,6 +278,7 @@ fn output_list(
 /// One job in its run directory: what every stage's computation needs besides its inputs.
 struct Job<'a> {
     cfg: &'a JobConfig,
+    source: &'a Source,
     input_path: Option<PathBuf>,
     fps: Fingerprints,
     runner: &'a Runner,
@@ -415,6 +417,18 @@ impl Job<'_> {
     /// 01-ingest: the validated, recentred cloud.
     fn ingest(&self) -> Result<ingest::Ingested> {
         let cfg = self.cfg;
+        // The point count is known before a point is read: a demo shape's from the job, a
+        // file's from its header. So a cloud the budget cannot hold is refused here, not by
+        // the allocator halfway through reading it.
+        let count = match self.input_path.as_deref() {
+            None => Some((cfg.ingest.builtin_points as u64, true)),
+            Some(p) => crate::io::declared_points(p),
+        };
+        if let Some((n, normals)) = count {
+            let n = usize::try_from(n).unwrap_or(usize::MAX);
+            self.runner
+                .plan_memory("ingest", ingest::min_bytes(n, normals));
+        }
         let ing = self.stage(
             "ingest",
             |run, _| load_ingested(run),
@@ -495,11 +509,53 @@ impl Job<'_> {
                 Ok((ws, outputs(vec![f, ply], report)))
             },
         )?;
+        self.check_counts(set.indices.len())?;
         let working = Working {
             points: points.select(&set.indices),
             set,
         };
         Ok(self.keep("sample", working))
+    }
+
+    /// The counts the later stages take from the working set, against its size `n` (known
+    /// only now: a cloud may be smaller than `sample.size`). A count the job chose itself that
+    /// the cloud cannot give is an error; a default that does not fit a small cloud is
+    /// lowered to `n` with a warning, so the default job still runs on any cloud.
+    fn check_counts(&self, n: usize) -> Result<()> {
+        let cfg = self.cfg;
+        let eigen = match cfg.eigen.count {
+            crate::config::EigenCount::Fixed(k) => Some(k),
+            crate::config::EigenCount::Auto => None,
+        };
+        let rec = graph::enabled("reconstruct", cfg);
+        let counts = [
+            ("eigen.count", eigen),
+            ("segment.parts", Some(cfg.segment.parts)),
+            ("reconstruct.parts", rec.then_some(cfg.reconstruct.parts)),
+            (
+                "reconstruct.padding",
+                rec.then_some(cfg.reconstruct.padding),
+            ),
+        ];
+        for (key, v) in counts {
+            let Some(v) = v.filter(|&v| v > n) else {
+                continue;
+            };
+            if self.source.is_explicit(key) {
+                return Err(Error::config(
+                    key,
+                    format!(
+                        "{v} is more than the {n} working points of this cloud{}",
+                        self.source.origin_of(key)
+                    ),
+                ));
+            }
+            tracing::warn!(
+                "{key}: the default {v} is more than the {n} working points of this cloud; \
+                 using {n}"
+            );
+        }
+        Ok(())
     }
 
     /// 04-kernel: the kernel chunks and the initial DUB balls.
@@ -557,6 +613,7 @@ impl Job<'_> {
                     spectrum.vectors(),
                     cfg.diffusion.t,
                 );
+                map.check()?;
                 let f = ctx.dir.join("map.f64");
                 map.write(&f)?;
                 let mut files = vec![f];
@@ -752,7 +809,12 @@ impl Job<'_> {
             crate::config::Surface::Poisson => need.max(
                 4 * w.points.len() as u64
                     + reconstruct::poisson_min_bytes(
-                        reconstruct::estimate_poisson_nodes(cfg.reconstruct.voxel),
+                        reconstruct::estimate_poisson_nodes(
+                            cfg.reconstruct.voxel,
+                            w.points
+                                .bbox()
+                                .map_or([0.0; 3], |b| crate::data::point_set::sub(b.max, b.min)),
+                        ),
                         w.points.len(),
                     ),
             ),

@@ -5,6 +5,13 @@
 //! and its report. A stage counts as done only when the manifest says so *and* its outputs
 //! still verify; the manifest is rewritten atomically after each stage, so a crash at any
 //! moment leaves either the old or the new manifest, never a torn one.
+//!
+//! Each stage directory also keeps its own record, `NN-name/stage.json`: the stage's entry
+//! and the input it was made from, written when the stage commits, just before the manifest.
+//! A manifest that is damaged or deleted from outside (a crash cannot tear it) is rebuilt from
+//! these records after a verification pass over their outputs ([`load_or_rebuild`]): it costs
+//! the hashing of the outputs, not the run. The records are not listed in the manifest (they
+//! hold the reports, timings included) and are never removed as unlisted files.
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -20,6 +27,176 @@ pub const MANIFEST_FORMAT_VERSION: u32 = 1;
 
 /// File name of the manifest inside a run directory.
 pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// File name of a stage's own record inside its directory.
+pub const STAGE_RECORD_FILE: &str = "stage.json";
+
+/// A stage directory's own record of its committed entry.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct StageRecord {
+    /// [`MANIFEST_FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// The stage's name.
+    pub stage: String,
+    /// The input the run directory was made from, as the manifest names it.
+    pub input: String,
+    /// Its fingerprint.
+    pub input_fingerprint: String,
+    /// The stage's entry, as the manifest holds it.
+    pub entry: StageEntry,
+}
+
+/// Write `stage_dir/stage.json` for the entry of `stage` in `manifest` (atomically).
+///
+/// # Errors
+/// [`Error::Io`].
+pub fn write_stage_record(stage_dir: &Path, stage: &str, manifest: &Manifest) -> Result<()> {
+    let Some(entry) = manifest.stages.get(stage) else {
+        return Ok(());
+    };
+    let record = StageRecord {
+        format_version: MANIFEST_FORMAT_VERSION,
+        stage: stage.to_string(),
+        input: manifest.input.clone(),
+        input_fingerprint: manifest.input_fingerprint.clone(),
+        entry: entry.clone(),
+    };
+    let mut text = serde_json::to_string_pretty(&record).expect("record serialises");
+    text.push('\n');
+    write_bytes_atomic(&stage_dir.join(STAGE_RECORD_FILE), text.as_bytes())
+}
+
+/// How [`load_or_rebuild`] found the manifest.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Found {
+    /// `manifest.json` read as it is.
+    Read(Manifest),
+    /// `manifest.json` missing or damaged (`why`), rebuilt from the stage records: `stages`
+    /// of them verified, `dropped` had outputs that no longer do (their stages rerun).
+    Rebuilt {
+        /// The manifest made from the records.
+        manifest: Manifest,
+        /// What was wrong with `manifest.json`.
+        why: String,
+        /// Records whose outputs all verified.
+        stages: usize,
+        /// Records left out because an output is missing or differs.
+        dropped: usize,
+    },
+}
+
+impl Found {
+    /// The manifest, however it was found.
+    pub fn manifest(&self) -> &Manifest {
+        match self {
+            Found::Read(m) | Found::Rebuilt { manifest: m, .. } => m,
+        }
+    }
+
+    /// The manifest, however it was found.
+    pub fn into_manifest(self) -> Manifest {
+        match self {
+            Found::Read(m) | Found::Rebuilt { manifest: m, .. } => m,
+        }
+    }
+}
+
+/// The run directory's manifest: `manifest.json`, or when that is missing or does not parse,
+/// one rebuilt from the stage directories' records whose outputs all still verify. `Ok(None)`
+/// when there is neither (not a run directory, or a new one).
+///
+/// # Errors
+/// [`Error::Corrupt`] when `manifest.json` is damaged and no stage record is left to rebuild
+/// it from; [`Error::IncompatibleFormat`] for a newer manifest; [`Error::Io`].
+pub fn load_or_rebuild(run_dir: &Path) -> Result<Option<Found>> {
+    let why = match Manifest::load(run_dir) {
+        Ok(Some(m)) => return Ok(Some(Found::Read(m))),
+        Ok(None) => format!("{MANIFEST_FILE} is missing"),
+        Err(Error::Corrupt { path, reason }) => {
+            let records = stage_records(run_dir)?;
+            if records.is_empty() {
+                return Err(Error::Corrupt { path, reason });
+            }
+            reason
+        }
+        Err(e) => return Err(e),
+    };
+    let records = stage_records(run_dir)?;
+    let Some(first) = records.first() else {
+        return Ok(None);
+    };
+    // Records of one run directory share its input (another input clears the directory);
+    // should they not, the most recent commit's input wins and the rest are dropped.
+    let latest = records
+        .iter()
+        .max_by_key(|(t, _)| *t)
+        .map_or(&first.1, |(_, r)| r);
+    let mut manifest = Manifest::new(&latest.input, &latest.input_fingerprint);
+    let mut dropped = 0;
+    for (_, r) in &records {
+        let fits = r.input_fingerprint == manifest.input_fingerprint
+            && r.entry.complete
+            && r.entry
+                .outputs
+                .iter()
+                .all(|a| verify_artifact(run_dir, a).is_ok());
+        if fits {
+            manifest.stages.insert(r.stage.clone(), r.entry.clone());
+        } else {
+            dropped += 1;
+        }
+    }
+    let stages = manifest.stages.len();
+    Ok(Some(Found::Rebuilt {
+        manifest,
+        why,
+        stages,
+        dropped,
+    }))
+}
+
+/// The stage records that parse, with their modification times, in directory order.
+fn stage_records(run_dir: &Path) -> Result<Vec<(std::time::SystemTime, StageRecord)>> {
+    let entries = match std::fs::read_dir(run_dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(Error::io(run_dir, e)),
+    };
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.is_dir() && is_stage_dir_name(&p.file_name().unwrap_or_default().to_string_lossy())
+        })
+        .collect();
+    dirs.sort();
+    let mut out = vec![];
+    for d in dirs {
+        let path = d.join(STAGE_RECORD_FILE);
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            continue;
+        };
+        let Ok(record) = serde_json::from_str::<StageRecord>(&text) else {
+            tracing::warn!("{}: stage record does not parse; ignored", path.display());
+            continue;
+        };
+        if record.format_version > MANIFEST_FORMAT_VERSION {
+            continue;
+        }
+        let when = std::fs::metadata(&path)
+            .and_then(|m| m.modified())
+            .unwrap_or(std::time::UNIX_EPOCH);
+        out.push((when, record));
+    }
+    Ok(out)
+}
+
+/// Whether a directory name has the shape of a stage directory, `NN-name`.
+pub fn is_stage_dir_name(name: &str) -> bool {
+    name.len() > 3
+        && name.as_bytes()[..2].iter().all(u8::is_ascii_digit)
+        && name.as_bytes()[2] == b'-'
+}
 
 /// One output file of a stage.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
@@ -240,10 +417,7 @@ pub fn remove_unlisted(
     for entry in entries {
         let entry = entry.at(run_dir)?;
         let name = entry.file_name().to_string_lossy().into_owned();
-        let is_stage_dir = entry.file_type().at(entry.path())?.is_dir()
-            && name.len() > 3
-            && name.as_bytes()[..2].iter().all(u8::is_ascii_digit)
-            && name.as_bytes()[2] == b'-';
+        let is_stage_dir = entry.file_type().at(entry.path())?.is_dir() && is_stage_dir_name(&name);
         if is_stage_dir && !keep_dirs.contains(&name.as_str()) {
             remove_unlisted_in(run_dir, &entry.path(), &listed, &mut removed)?;
         } else if name.starts_with('.') && name.ends_with(".tmp") {
@@ -294,7 +468,10 @@ fn remove_unlisted_in(
             .unwrap_or(&path)
             .to_string_lossy()
             .replace('\\', "/");
-        if !listed.contains(rel.as_str()) {
+        // A stage directory's record sits at its top and outlives the manifest's listing.
+        let record = path.file_name().is_some_and(|n| n == STAGE_RECORD_FILE)
+            && path.parent().and_then(Path::parent) == Some(run_dir);
+        if !listed.contains(rel.as_str()) && !record {
             std::fs::remove_file(&path).at(&path)?;
             removed.push(path);
         }

@@ -20,6 +20,7 @@ pub mod dag;
 pub mod graph;
 pub mod inspect;
 pub mod job;
+pub mod lock;
 pub mod manifest;
 pub mod progress;
 
@@ -152,6 +153,8 @@ pub struct Runner {
     budget: Option<MemoryBudget>,
     /// Each stage's estimated peak, reserved from the budget while it computes.
     needs: Mutex<BTreeMap<String, u64>>,
+    /// The run directory's lock, held by rank 0 until the run ends.
+    _lock: Option<lock::RunLock>,
 }
 
 /// The job's memory budget, shared by the stages that compute at the same time and the
@@ -316,8 +319,12 @@ impl Runner {
         opts: &RunOptions,
         comm: Arc<dyn Comm>,
     ) -> Result<Runner> {
+        let mut lock = None;
         let opened = if comm.rank() == 0 {
-            Runner::open_root(run_dir, input, input_fingerprint, opts)
+            Runner::open_root(run_dir, input, input_fingerprint, opts).map(|(m, held)| {
+                lock = Some(held);
+                m
+            })
         } else {
             Ok(Manifest::new(input, input_fingerprint))
         };
@@ -336,17 +343,70 @@ impl Runner {
             comm,
             budget: None,
             needs: Mutex::new(BTreeMap::new()),
+            _lock: lock,
         })
     }
 
+    /// Rank 0's opening: take the directory's lock, find its manifest (rebuilding a damaged
+    /// or deleted one from the stage records), check that it was made from this input, clean
+    /// up what a crash left, and save the manifest.
     fn open_root(
         run_dir: &Path,
         input: &str,
         input_fingerprint: &str,
         opts: &RunOptions,
-    ) -> Result<Manifest> {
-        let existing = Manifest::load(run_dir)?;
-        let manifest = match existing {
+    ) -> Result<(Manifest, lock::RunLock)> {
+        // A non-empty directory that is not a run directory is refused before anything (the
+        // lock file included) is written into it.
+        let is_run_dir = run_dir.join(MANIFEST_FILE).exists() || has_stage_records(run_dir);
+        if !is_run_dir && dir_has_entries(run_dir)? {
+            return Err(Error::RunDir {
+                path: run_dir.to_path_buf(),
+                reason: format!(
+                    "exists, is not empty and has no {MANIFEST_FILE}: not a medial-stream \
+                     run directory (choose another job.run_dir)"
+                ),
+            });
+        }
+        std::fs::create_dir_all(run_dir).at(run_dir)?;
+        let held = lock::RunLock::acquire(run_dir)?;
+        let found = match manifest::load_or_rebuild(run_dir) {
+            Ok(found) => found,
+            Err(e @ Error::Corrupt { .. }) if !opts.force => {
+                return Err(Error::RunDir {
+                    path: run_dir.to_path_buf(),
+                    reason: format!(
+                        "{e}, and no stage record is left to rebuild it from (use --force to \
+                         start over)"
+                    ),
+                })
+            }
+            Err(Error::Corrupt { .. }) => {
+                tracing::warn!("{}: starting over (damaged manifest)", run_dir.display());
+                clear_stage_dirs(run_dir)?;
+                None
+            }
+            Err(e) => return Err(e),
+        };
+        if let Some(manifest::Found::Rebuilt {
+            why,
+            stages,
+            dropped,
+            ..
+        }) = &found
+        {
+            tracing::warn!(
+                "{}: {why}; rebuilt it from the stage directories' records ({stages} stages \
+                 verified{})",
+                run_dir.display(),
+                if *dropped > 0 {
+                    format!(", {dropped} with damaged outputs to redo")
+                } else {
+                    String::new()
+                }
+            );
+        }
+        let manifest = match found.map(manifest::Found::into_manifest) {
             Some(m) if m.input_fingerprint == input_fingerprint => m,
             Some(m) if opts.force => {
                 tracing::warn!(
@@ -358,32 +418,29 @@ impl Runner {
                 Manifest::new(input, input_fingerprint)
             }
             Some(m) => {
+                let what = if m.input == input {
+                    format!(
+                        "was made from `{input}` as it was before: its content has changed \
+                         since (fingerprint {} then, {} now)",
+                        short(&m.input_fingerprint),
+                        short(input_fingerprint)
+                    )
+                } else {
+                    format!("was made from input `{}`, not `{input}`", m.input)
+                };
                 return Err(Error::RunDir {
                     path: run_dir.to_path_buf(),
                     reason: format!(
-                        "this run directory was made from input `{}`, not `{input}` \
-                         (use --force to start over, or choose another job.run_dir)",
-                        m.input
+                        "this run directory {what} (use --force to start over, or choose \
+                         another job.run_dir)"
                     ),
-                })
+                });
             }
-            None => {
-                if dir_has_entries(run_dir)? {
-                    return Err(Error::RunDir {
-                        path: run_dir.to_path_buf(),
-                        reason: format!(
-                            "exists, is not empty and has no {MANIFEST_FILE}: not a medial-stream \
-                             run directory (choose another job.run_dir)"
-                        ),
-                    });
-                }
-                Manifest::new(input, input_fingerprint)
-            }
+            None => Manifest::new(input, input_fingerprint),
         };
-        std::fs::create_dir_all(run_dir).at(run_dir)?;
         let _ = manifest::remove_unlisted(run_dir, &manifest, &[])?;
         manifest.save(run_dir)?;
-        Ok(manifest)
+        Ok((manifest, held))
     }
 
     /// Whether this is rank 0, the one that writes the manifest and the shared outputs.
@@ -691,6 +748,8 @@ impl Runner {
                     report: out.report,
                 },
             );
+            // The stage's own record first: a manifest damaged later is rebuilt from it.
+            manifest::write_stage_record(dir, name, &manifest)?;
             manifest.save(&self.run_dir)?;
             crate::faults::checkpoint_file("stage committed", Path::new(name));
             // Intermediate files of the stage (the kernel's upper chunks) are garbage now.
@@ -787,8 +846,26 @@ fn remote(run_dir: &Path, reason: String) -> Error {
     }
 }
 
+/// The first 12 characters of a fingerprint (after its `blake3:` prefix), for messages.
+fn short(fingerprint: &str) -> &str {
+    let f = fingerprint.strip_prefix("blake3:").unwrap_or(fingerprint);
+    &f[..f.len().min(12)]
+}
+
+/// Whether some stage directory of `run_dir` has its record (a run directory whose manifest
+/// was lost).
+fn has_stage_records(run_dir: &Path) -> bool {
+    std::fs::read_dir(run_dir).is_ok_and(|entries| {
+        entries.filter_map(|e| e.ok()).any(|e| {
+            manifest::is_stage_dir_name(&e.file_name().to_string_lossy())
+                && e.path().join(manifest::STAGE_RECORD_FILE).is_file()
+        })
+    })
+}
+
 /// Whether `dir` holds anything but the temporary manifest that a run killed while writing
-/// its first manifest leaves behind (that one is removed: the directory is then still new).
+/// its first manifest leaves behind (that one is removed: the directory is then still new)
+/// and the lock file of a run that ended before writing anything.
 fn dir_has_entries(dir: &Path) -> Result<bool> {
     let torn = crate::io::atomic::temp_path(&dir.join(MANIFEST_FILE));
     let entries = match std::fs::read_dir(dir) {
@@ -801,6 +878,7 @@ fn dir_has_entries(dir: &Path) -> Result<bool> {
         let path = entry.at(dir)?.path();
         if path == torn {
             std::fs::remove_file(&path).at(&path)?;
+        } else if path == lock::lock_path(dir) {
         } else {
             any = true;
         }

@@ -101,6 +101,44 @@ impl DiffusionMap {
         }
     }
 
+    /// Check that the map can give distances: every entry finite, and not every row the
+    /// same. A diffusion time so large that `λ^t` overflows (an eigenvalue a rounding above
+    /// 1) gives infinities and NaNs; one so large that every `λ_k^t` but the components'
+    /// `λ = 1` underflows gives a map in which every distance is 0. Both are errors naming
+    /// `diffusion.t`, not outputs.
+    ///
+    /// # Errors
+    /// [`Error::Numerical`] of stage `diffusion`.
+    pub fn check(&self) -> Result<()> {
+        let t = self.t;
+        if let Some(at) = self.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Numerical {
+                stage: "diffusion".into(),
+                reason: format!(
+                    "the diffusion map is not finite (row {}, column {}: {}): λ^t overflows at \
+                     diffusion.t = {t}; lower diffusion.t (the paper uses 160)",
+                    at / self.cols.max(1),
+                    at % self.cols.max(1),
+                    self.data[at]
+                ),
+            });
+        }
+        if self.rows > 1 {
+            let first = self.row(0);
+            let all_same = (1..self.rows).all(|i| self.row(i) == first);
+            if all_same {
+                return Err(Error::Numerical {
+                    stage: "diffusion".into(),
+                    reason: format!(
+                        "every diffusion distance is 0: at diffusion.t = {t} every λ_k^t \
+                         below 1 underflows; lower diffusion.t (the paper uses 160)"
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// Row `i`.
     pub fn row(&self, i: usize) -> &[f64] {
         &self.data[i * self.cols..(i + 1) * self.cols]

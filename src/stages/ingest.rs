@@ -135,7 +135,7 @@ pub fn run(
 /// kernel can drop, not anonymous memory.
 pub fn min_bytes(n: usize, has_normals: bool) -> u64 {
     let n = n as u64;
-    24 * n + if has_normals { 24 * n } else { 0 } + 4 * n
+    (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.

@@ -15,6 +15,13 @@ pub fn run_in(dir: &Path, args: &[&str]) -> Output {
         .expect("binary runs")
 }
 
+/// Whether a file of a run directory (path relative to it) records the run's history rather
+/// than its results: the manifest, the report and the stages' own records hold timings, the
+/// lock the process id. Tests comparing two runs' bytes leave them out.
+pub fn holds_history(rel: &str) -> bool {
+    matches!(rel, "manifest.json" | "report.json" | "lock") || rel.ends_with("/stage.json")
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

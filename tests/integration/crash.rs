@@ -151,8 +151,9 @@ fn first_incomplete(run: &Path) -> String {
         .map_or("none".into(), |s| s.to_string())
 }
 
-/// Every file of the run directory with its bytes, except the manifest and the report (which
-/// hold timings; they are compared by [`manifest_outputs`] and [`report_without_timings`]).
+/// Every file of the run directory with its bytes, except those that hold its history
+/// (timings, the pid; the manifest and report are compared by [`manifest_outputs`] and
+/// [`report_without_timings`]).
 fn files(run: &Path) -> BTreeMap<String, Vec<u8>> {
     fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
         for e in std::fs::read_dir(dir).unwrap() {
@@ -173,7 +174,7 @@ fn files(run: &Path) -> BTreeMap<String, Vec<u8>> {
             let bytes = std::fs::read(&p).unwrap();
             (rel, bytes)
         })
-        .filter(|(rel, _)| rel != "manifest.json" && rel != "report.json")
+        .filter(|(rel, _)| !crate::cli::holds_history(rel))
         .collect()
 }
 

@@ -54,7 +54,7 @@ fn results(run: &Path) -> Vec<(String, Vec<u8>)> {
             }
             let rel = p.strip_prefix(run).unwrap().to_string_lossy().into_owned();
             let chunk = rel.starts_with("04-kernel/chunk-");
-            if !chunk && rel != "manifest.json" && rel != "report.json" {
+            if !chunk && !crate::cli::holds_history(&rel) {
                 out.push((rel, std::fs::read(&p).unwrap()));
             }
         }
@@ -174,4 +174,56 @@ fn an_eigen_basis_that_cannot_fit_fails_before_the_stage_starts() {
         !dir.path().join("run/05-eigen").exists(),
         "the eigen stage must not have started"
     );
+}
+
+/// Issue 16, row 14: the demo job (mesh included) at 3000 points does not fit 64 MiB: its
+/// Poisson grid alone needs more. The run says so before the stage starts, naming the stage
+/// and both amounts, and keeps what it made; given the budget, the rerun reuses every stage
+/// before the mesh and stays within it.
+#[test]
+fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = concat!(env!("CARGO_MANIFEST_DIR"), "/config/demo.toml");
+    let args = |budget: &str| {
+        vec![
+            "--config".to_string(),
+            demo.to_string(),
+            "--set".into(),
+            "ingest.builtin_points=3000".into(),
+            "--set".into(),
+            format!("job.memory_budget=\"{budget}\""),
+            "--set".into(),
+            "job.run_dir=\"run\"".into(),
+        ]
+    };
+    let a = args("64MiB");
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    let e = budget_error(dir.path(), &a);
+    assert!(e.contains("reconstruct: needs at least"), "{e}");
+    let needs: f64 = e
+        .split("needs at least ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no amount in {e}"));
+    assert!(needs > 64.0 * 0.75, "{e}");
+    let budget = "160MiB";
+    let report = run(dir.path(), &args(budget));
+    let timings = report["timings"].as_array().unwrap();
+    for t in timings {
+        let stage = t["stage"].as_str().unwrap();
+        assert_eq!(
+            t["reused"].as_bool(),
+            Some(stage != "reconstruct"),
+            "{stage}: only the mesh is left to make"
+        );
+        let peak = t["peak_rss_bytes"]
+            .as_u64()
+            .expect("VmHWM is read on Linux");
+        assert!(
+            peak <= 160 * MIB,
+            "{stage}: peak RSS {:.1} MiB exceeds the {budget} budget",
+            peak as f64 / MIB as f64
+        );
+    }
 }

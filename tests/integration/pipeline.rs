@@ -60,7 +60,7 @@ const STAGES: [&str; 7] = [
     "segment",
 ];
 
-/// Every file of the run except the manifest and report (which hold timings).
+/// Every file of the run except those that hold its history (timings, the lock's pid).
 fn outputs(run: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v = vec![];
     for entry in walk(run) {
@@ -69,7 +69,7 @@ fn outputs(run: &Path) -> Vec<(String, Vec<u8>)> {
             .unwrap()
             .to_string_lossy()
             .into_owned();
-        if rel != "manifest.json" && rel != "report.json" {
+        if !crate::cli::holds_history(&rel) {
             v.push((rel, std::fs::read(&entry).unwrap()));
         }
     }
@@ -300,7 +300,9 @@ fn malformed_inputs_fail_with_one_line_and_leave_no_outputs() {
         let run = dir.path().join("run");
         let stray: Vec<_> = if run.exists() { walk(&run) } else { vec![] };
         assert!(
-            stray.iter().all(|p| p.ends_with("manifest.json")),
+            stray
+                .iter()
+                .all(|p| p.ends_with("manifest.json") || p.ends_with("lock")),
             "{file}: no stage output may be left: {stray:?}"
         );
     }

@@ -48,15 +48,25 @@ pub fn estimate_vertices(voxel: f64) -> usize {
     (VERTICES_PER_INVERSE_VOXEL2 / (voxel * voxel)).ceil() as usize
 }
 
-/// Nodes of the Poisson grid ([`poisson`]) at spacing `voxel` (a fraction of the diagonal) for
-/// points whose box is a cube, the largest box a diagonal allows, grown by the Dirichlet
-/// margin (a tenth of the side) and the isosurface's margin cells.
-pub fn estimate_poisson_nodes(voxel: f64) -> usize {
-    if !(voxel.is_finite() && voxel > 0.0) {
+/// Nodes of the Poisson grid ([`poisson`]) at spacing `voxel` (a fraction of the diagonal)
+/// around points whose bounding box has side lengths `extent`: the box grown by the Dirichlet
+/// margin (a twentieth of the largest side and two cells) and the isosurface's margin cells,
+/// as [`parts`] lays it out. Trusted balls may grow the box further, so this is a lower bound,
+/// and exact without the prior.
+pub fn estimate_poisson_nodes(voxel: f64, extent: Vec3) -> usize {
+    let diag = extent.iter().map(|e| e * e).sum::<f64>().sqrt();
+    let h = voxel * diag;
+    if !(h.is_finite() && h > 0.0) {
         return 0;
     }
-    let per_axis = 1.1 / (3f64.sqrt() * voxel) + 2.0 * (isosurface::MARGIN_CELLS as f64 + 3.0);
-    per_axis.powi(3).ceil() as usize
+    let largest = extent.iter().copied().fold(0.0, f64::max);
+    let margin = 0.05 * largest + 2.0 * h;
+    extent
+        .iter()
+        .map(|&e| {
+            ((e + 2.0 * margin) / h).ceil().max(1.0) as usize + 2 * isosurface::MARGIN_CELLS + 1
+        })
+        .product()
 }
 
 /// The bytes the Poisson surface step holds at its peak besides the working points, for a grid
