@@ -23,6 +23,9 @@ pub const MAX_THREADS_PER_CORE: usize = 8;
 /// are generated in memory (about 100 bytes each with the stages' copies).
 pub const MAX_BUILTIN_POINTS: usize = 50_000_000;
 
+/// The tightest `eigen.tolerance`: a few hundred roundings of a unit vector's entries.
+pub const MIN_EIGEN_TOLERANCE: f64 = 1e-14;
+
 /// A whole job, as written in `job.toml`.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -773,10 +776,38 @@ impl JobConfig {
             at_least("eigen.count", k, 1)?;
         }
         pos("eigen.tolerance", self.eigen.tolerance)?;
+        // Residuals of unit vectors of an operator of norm 1 do not go below rounding: a
+        // tighter tolerance would only spend every restart and warn.
+        if !(MIN_EIGEN_TOLERANCE..1.0).contains(&self.eigen.tolerance) {
+            return Err(Error::config(
+                "eigen.tolerance",
+                format!(
+                    "must be between {MIN_EIGEN_TOLERANCE:e} (rounding) and 1, got {:e}",
+                    self.eigen.tolerance
+                ),
+            ));
+        }
         at_least("eigen.block_size", self.eigen.block_size, 1)?;
         at_most("eigen.block_size", self.eigen.block_size, 256)?;
         at_most("eigen.max_restarts", self.eigen.max_restarts, 100_000)?;
         pos("eigen.auto_cut", self.eigen.auto_cut)?;
+        if self.eigen.auto_cut >= 1.0 {
+            return Err(Error::config(
+                "eigen.auto_cut",
+                format!(
+                    "must be below 1 (a fraction of λ_2^t), got {}",
+                    self.eigen.auto_cut
+                ),
+            ));
+        }
+        for (i, v) in self.diffusion.sources_near.iter().enumerate() {
+            if v.iter().any(|c| !c.is_finite()) {
+                return Err(Error::config(
+                    format!("diffusion.sources_near[{i}]"),
+                    "is not finite",
+                ));
+            }
+        }
         pos("diffusion.t", self.diffusion.t)?;
         at_least("segment.parts", self.segment.parts, 1)?;
         at_least("segment.restarts", self.segment.restarts, 1)?;
@@ -816,10 +847,14 @@ impl JobConfig {
         }
         at_least("reconstruct.parts", self.reconstruct.parts, 1)?;
         pos("reconstruct.voxel", self.reconstruct.voxel)?;
-        if self.reconstruct.voxel > 0.25 {
+        if !(1e-4..=0.25).contains(&self.reconstruct.voxel) {
             return Err(Error::config(
                 "reconstruct.voxel",
-                "must be at most 0.25 of the diagonal",
+                format!(
+                    "must be between 1e-4 (10,000 cells along the diagonal) and 0.25 of the \
+                     diagonal, got {}",
+                    self.reconstruct.voxel
+                ),
             ));
         }
         pos("reconstruct.refine_weight", self.reconstruct.refine_weight)?;
@@ -1227,6 +1262,13 @@ mod tests {
                 "job.memory_budget",
             ),
             ("job.run_dir=\"\"", "job.run_dir"),
+            ("eigen.tolerance=1e-300", "eigen.tolerance"),
+            ("eigen.auto_cut=5", "eigen.auto_cut"),
+            (
+                "diffusion.sources_near=[[nan, 0, 0]]",
+                "diffusion.sources_near[0]",
+            ),
+            ("reconstruct.voxel=1e-6", "reconstruct.voxel"),
         ] {
             let e = load_str(base, &[set]).unwrap_err().to_string();
             assert!(e.contains(key), "{set}: {e}");

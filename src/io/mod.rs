@@ -258,6 +258,13 @@ fn kind_of(path: &Path) -> Result<Kind> {
 /// the file cannot be read, [`Error::Input`] (naming the line, element or byte) when its
 /// content is malformed or fails validation.
 pub fn read_cloud(path: &Path) -> Result<Cloud> {
+    if path.is_dir() {
+        return Err(Error::input(
+            path,
+            "file",
+            "is a directory, not a cloud file",
+        ));
+    }
     let loaded = match kind_of(path)? {
         Kind::Ply => ply::read(path)?,
         Kind::Text => text::read(path)?,

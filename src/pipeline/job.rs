@@ -73,6 +73,10 @@ pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
             if !p.exists() {
                 return Err(Error::input(&p, "file", "does not exist"));
             }
+            // Hashing a directory fails and a device (`/dev/zero`) never ends.
+            if !p.is_file() {
+                return Err(Error::input(&p, "file", "is not a regular file"));
+            }
             Ok(format!("blake3:{}", hash_file(&p)?.1))
         }
     }

@@ -648,3 +648,52 @@ fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// Failpoints of the manifest (issue 16): a run killed around each write of a stage record or
+/// of the manifest, whose manifest is then lost as well (deleted, or truncated to half), comes
+/// back from the stage records to the bytes of an uninterrupted run: a record never claims a
+/// stage whose outputs are not all there, and one that the manifest never got is still whole.
+#[test]
+fn killed_around_a_commit_and_the_manifest_lost_too_still_gives_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let reference = reference();
+    // Every checkpoint of the commits of three stages (the record's and the manifest's
+    // writes), from the reference trace.
+    let ranges = stage_ranges(&reference.trace);
+    let points: Vec<u64> = ["normals", "kernel", "segment"]
+        .iter()
+        .flat_map(|s| {
+            let (_, committed) = ranges[*s];
+            reference
+                .trace
+                .iter()
+                .filter(move |(n, l)| {
+                    *n + 8 > committed
+                        && *n <= committed
+                        && (l.contains("stage.json") || l.contains("manifest"))
+                })
+                .map(|(n, _)| *n)
+        })
+        .collect();
+    assert!(points.len() >= 12, "commit checkpoints found: {points:?}");
+    for (i, &k) in points.iter().enumerate() {
+        let name = format!("fail{i}");
+        let run_dir = dir.path().join(&name);
+        let what = format!(
+            "killed at checkpoint {k} ({}), then the manifest {}",
+            reference.trace[k as usize - 1].1,
+            if i % 2 == 0 { "deleted" } else { "truncated" }
+        );
+        assert_killed(&run(dir.path(), &name, Some(k)), &what);
+        let manifest = run_dir.join("manifest.json");
+        if i % 2 == 0 {
+            let _ = std::fs::remove_file(&manifest);
+        } else if let Ok(text) = std::fs::read(&manifest) {
+            std::fs::write(&manifest, &text[..text.len() / 2]).unwrap();
+        }
+        let o = run_on(dir.path(), &name, None, 0);
+        assert_finished(&o, &what);
+        assert_same_as(reference, &run_dir, &what);
+        std::fs::remove_dir_all(&run_dir).unwrap();
+    }
+}

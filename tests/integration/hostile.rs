@@ -479,3 +479,30 @@ fn a_missing_job_file_and_endless_counts_are_usage_errors() {
         assert!(e.contains(key) && e.contains("at most"), "{e}");
     }
 }
+
+/// The next ones, found while closing the sixteen: a NaN source position panicked, a device
+/// as input was hashed for ever, unreachable tolerances and cuts ran every restart and a
+/// grid of a millionth of the diagonal was only refused by the memory plan.
+#[test]
+fn the_next_hostile_values_we_found_are_refused_in_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    for (set, key, code) in [
+        (
+            "diffusion.sources_near=[[nan, 0, 0]]",
+            "diffusion.sources_near[0]",
+            2,
+        ),
+        ("eigen.tolerance=1e-300", "eigen.tolerance", 2),
+        ("eigen.auto_cut=5", "eigen.auto_cut", 2),
+        ("reconstruct.voxel=1e-6", "reconstruct.voxel", 2),
+        ("job.input=/dev/zero", "regular file", 1),
+        ("job.input=.", "regular file", 1),
+    ] {
+        let a = small(&[set]);
+        let e = the_error(&run_args(dir.path(), &a), code);
+        assert!(e.contains(key), "{set}: {e}");
+    }
+    std::fs::create_dir(dir.path().join("cloud.ply")).unwrap();
+    let e = the_error(&run_in(dir.path(), &["info", "cloud.ply"]), 1);
+    assert!(e.contains("is a directory"), "{e}");
+}
