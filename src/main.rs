@@ -55,6 +55,16 @@ struct JobArgs {
     progress: Option<PathBuf>,
 }
 
+/// A job and how to print what is said about it.
+#[derive(Args, Debug, Clone)]
+struct ReportArgs {
+    #[command(flatten)]
+    job: JobArgs,
+    /// Print one JSON object instead of text, for scripts.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Run a job (the default when no subcommand is given).
@@ -64,12 +74,16 @@ enum Command {
         /// A .ply, .xyz/.pts/.txt, .las/.laz or .e57 file, or a built-in demo shape such as
         /// `builtin:hand-missing` (at the default `ingest.builtin_points`).
         file: PathBuf,
+        /// Print one JSON object instead of text.
+        #[arg(long)]
+        json: bool,
     },
-    /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included.
-    Check(JobArgs),
+    /// Check a job file (and `--set` overrides) and print it fully resolved, defaults included
+    /// (as TOML, or JSON with `--json`).
+    Check(ReportArgs),
     /// Print the stage graph with each stage's state in the run directory (done, stale,
     /// corrupt, partial, not started) and what a run would do. Writes nothing.
-    Plan(JobArgs),
+    Plan(ReportArgs),
     /// Write a Slurm batch script (`--requeue`) that runs the job on MPI ranks with
     /// `srun --mpi=pmix` (or `mpirun`); with `--now` submit it and print the job id.
     /// Running the script needs a build with `--features mpi`.
@@ -210,7 +224,8 @@ fn main() -> ExitCode {
     let _mpi = cluster::mpi::init();
     let world = cluster::world();
     let quiet = match &cli.command {
-        Some(Command::Run(j)) | Some(Command::Check(j)) | Some(Command::Plan(j)) => j.quiet,
+        Some(Command::Run(j)) => j.quiet,
+        Some(Command::Check(r)) | Some(Command::Plan(r)) => r.job.quiet,
         Some(Command::Submit(s)) => s.job.quiet,
         _ => cli.job.quiet,
     };
@@ -219,10 +234,10 @@ fn main() -> ExitCode {
     let result = match cli.command {
         None => run(&cli.job),
         Some(Command::Run(j)) => run(&j),
-        Some(Command::Check(j)) => check(&j),
-        Some(Command::Plan(j)) => plan(&j),
+        Some(Command::Check(r)) => check(&r),
+        Some(Command::Plan(r)) => plan(&r),
         Some(Command::Submit(s)) => submit_job(&s),
-        Some(Command::Info { file }) => info(&file),
+        Some(Command::Info { file, json }) => info(&file, json),
         Some(Command::Export(ExportWhat::Kernel { run, output, dub })) => {
             export_kernel(&run, &output, dub.as_deref())
         }
@@ -289,9 +304,13 @@ fn mib(bytes: u64) -> String {
     format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
 }
 
+/// The log filter: `RUST_LOG`, the convention (`RUST_LOG=debug`,
+/// `RUST_LOG=medial_stream=trace`), or `MEDIAL_LOG`, the older name, which wins when both are
+/// set (it can only have been meant for this program); else `info` (`warn` with `--quiet`).
 fn init_logging(quiet: bool) {
     let default = if quiet { "warn" } else { "info" };
     let filter = tracing_subscriber::EnvFilter::try_from_env("MEDIAL_LOG")
+        .or_else(|_| tracing_subscriber::EnvFilter::try_from_env("RUST_LOG"))
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
@@ -425,22 +444,47 @@ fn distance(
     Ok(())
 }
 
-fn check(j: &JobArgs) -> anyhow::Result<()> {
-    let (cfg, _) = load(j)?;
-    print!("{}", toml::to_string(&cfg)?);
+fn check(r: &ReportArgs) -> anyhow::Result<()> {
+    let (cfg, _) = load(&r.job)?;
+    if r.json {
+        println!("{}", serde_json::to_string_pretty(&cfg)?);
+    } else {
+        print!("{}", toml::to_string(&cfg)?);
+    }
     Ok(())
 }
 
-fn plan(j: &JobArgs) -> anyhow::Result<()> {
-    let (cfg, source) = load(j)?;
-    print!("{}", pipeline::graph::plan(&cfg, &source)?.render());
+fn plan(r: &ReportArgs) -> anyhow::Result<()> {
+    let (cfg, source) = load(&r.job)?;
+    let plan = pipeline::graph::plan(&cfg, &source)?;
+    if r.json {
+        println!("{}", serde_json::to_string_pretty(&plan.to_json())?);
+    } else {
+        print!("{}", plan.render());
+    }
     Ok(())
 }
 
-fn info(file: &std::path::Path) -> anyhow::Result<()> {
+fn info(file: &std::path::Path, json: bool) -> anyhow::Result<()> {
     let defaults = medial_stream::config::JobConfig::default();
     let info =
         medial_stream::io::inspect_input(file, defaults.ingest.builtin_points, defaults.job.seed)?;
+    if json {
+        let bbox = info
+            .bbox
+            .map(|b| serde_json::json!({"min": b.min, "max": b.max, "diagonal": b.diagonal()}));
+        let out = serde_json::json!({
+            "file": file,
+            "format": info.format,
+            "points": info.count,
+            "normals": info.has_normals,
+            "bbox": bbox,
+            "properties": info.properties,
+            "header": info.header,
+        });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
     println!("file:     {}", file.display());
     println!("format:   {}", info.format);
     println!("points:   {}", info.count);

@@ -426,6 +426,39 @@ fn has_entries(dir: &Path) -> bool {
 }
 
 impl Plan {
+    /// The plan as one JSON object, for scripts: the run directory, the refusal (or `null`),
+    /// and per stage (in run order) its name, directory, upstream stages, fingerprint,
+    /// status word, what a run would do, and the detail of a corrupt or partial stage.
+    pub fn to_json(&self) -> serde_json::Value {
+        let stages: Vec<serde_json::Value> = self
+            .stages
+            .iter()
+            .map(|s| {
+                let (reason, kept, total) = match &s.status {
+                    Status::Corrupt(why) => (Some(why.clone()), None, None),
+                    Status::Partial { kept, total } => (None, Some(*kept), *total),
+                    _ => (None, None, None),
+                };
+                serde_json::json!({
+                    "stage": s.spec.name,
+                    "dir": s.spec.dir,
+                    "upstream": s.spec.upstream,
+                    "fingerprint": s.fingerprint,
+                    "status": s.status.word(),
+                    "action": s.status.action(),
+                    "reason": reason,
+                    "blocks_kept": kept,
+                    "blocks_total": total,
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "run_dir": self.run_dir,
+            "refusal": self.refusal,
+            "stages": stages,
+        })
+    }
+
     /// The plan as text: the graph in run order, each stage with its upstream stages, its
     /// status and what a run would do, then a one-line summary.
     pub fn render(&self) -> String {

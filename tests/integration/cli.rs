@@ -289,3 +289,54 @@ fn progress_file_has_start_monotone_counts_and_finish_for_every_stage() {
     assert!(o.status.success(), "{}", stderr(&o));
     check(true);
 }
+
+#[test]
+fn info_plan_and_check_speak_json_for_scripts() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = |args: &[&str]| -> serde_json::Value {
+        let o = run_in(dir.path(), args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{args:?}: {e}"))
+    };
+    let info = json(&["info", "--json", "builtin:torus"]);
+    assert_eq!(info["points"], 6000);
+    assert_eq!(info["normals"], true);
+    assert!(info["bbox"]["diagonal"].as_f64().unwrap() > 0.0);
+    let plan = json(&with(&["plan", "--json"], PLAN_JOB));
+    let stages = plan["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 10);
+    assert_eq!(stages[0]["stage"], "ingest");
+    assert_eq!(stages[0]["status"], "not-started");
+    assert_eq!(
+        stages[8]["status"], "disabled",
+        "reconstruct is off in PLAN_JOB"
+    );
+    assert!(plan["refusal"].is_null());
+    let check = json(&with(&["check", "--json"], PLAN_JOB));
+    assert_eq!(check["ingest"]["builtin_points"], 1200);
+    assert_eq!(check["eigen"]["count"], 24);
+    assert_eq!(check["kernel"]["max_radius"], "none");
+}
+
+#[test]
+fn rust_log_sets_the_log_filter_and_medial_log_still_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |var: Option<(&str, &str)>| {
+        let mut cmd = bin();
+        cmd.current_dir(dir.path())
+            .args(PLAN_JOB)
+            .env_remove("RUST_LOG")
+            .env_remove("MEDIAL_LOG");
+        if let Some((k, v)) = var {
+            cmd.env(k, v);
+        }
+        let o = cmd.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        stderr(&o)
+    };
+    let logged = |s: &str| s.lines().any(|l| l.contains("INFO"));
+    assert!(logged(&run(None)), "info by default");
+    assert!(!logged(&run(Some(("RUST_LOG", "warn")))));
+    assert!(!logged(&run(Some(("MEDIAL_LOG", "warn")))));
+    assert!(run(Some(("RUST_LOG", "debug"))).contains("DEBUG"));
+}
