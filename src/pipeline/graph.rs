@@ -30,6 +30,11 @@ use crate::stages::{diffusion, eigen, kernel};
 /// their stages' fingerprints.
 pub const STAGE_DATA_VERSION: u16 = 1;
 
+/// Version of the NumPy outputs (`.npy`) of the sample, eigen, diffusion and segment stages,
+/// in their fingerprints: a run directory made before a stage wrote them redoes the stage
+/// once, so that every run directory holds the files the docs list.
+pub const NPY_OUTPUTS_VERSION: u32 = 1;
+
 /// One stage of the graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StageSpec {
@@ -179,13 +184,22 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
     match name {
         "ingest" => fingerprint(name, &(&cfg.ingest, input_fp, seed), &v, up),
         "normals" => fingerprint(name, &cfg.normals, &v, up),
-        "sample" => fingerprint(name, &(&cfg.sample, seed), &v, up),
+        "sample" => fingerprint(
+            name,
+            &(&cfg.sample, seed),
+            &[STAGE_DATA_VERSION as u32, NPY_OUTPUTS_VERSION],
+            up,
+        ),
         "kernel" => kernel::stage::stage_fingerprint(cfg, up[0]),
         "eigen" => eigen::stage::stage_fingerprint(cfg, up[0]),
         "diffusion" => fingerprint(
             name,
             &cfg.diffusion,
-            &[diffusion::MAP_FORMAT_VERSION, STAGE_DATA_VERSION as u32],
+            &[
+                diffusion::MAP_FORMAT_VERSION,
+                STAGE_DATA_VERSION as u32,
+                NPY_OUTPUTS_VERSION,
+            ],
             up,
         ),
         "segment" => fingerprint(
@@ -194,6 +208,7 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             &[
                 STAGE_DATA_VERSION as u32,
                 crate::stages::segment::METHOD_VERSION,
+                NPY_OUTPUTS_VERSION,
             ],
             up,
         ),

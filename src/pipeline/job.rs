@@ -16,6 +16,7 @@ use crate::config::{JobConfig, Source};
 use crate::data::blob;
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
+use crate::io::npy;
 use crate::io::ply::{write_ply, PlyData};
 use crate::render;
 use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, reconstruct, sample, segment};
@@ -242,6 +243,14 @@ fn output_list(
     )];
     out.extend(kernel.outputs.iter().cloned());
     out.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
+    out.push((
+        "spectrum (NumPy)".into(),
+        "05-eigen/{eigenvalues,eigenvectors,connected,degree}.npy".into(),
+    ));
+    out.push((
+        "diffusion map (NumPy)".into(),
+        "06-diffusion/map.npy".into(),
+    ));
     for &s in sources {
         out.push((
             format!("diffusion distance from {s}"),
@@ -257,6 +266,10 @@ fn output_list(
     out.push((
         "segmentation (label + colours)".into(),
         "07-segment/segments.ply".into(),
+    ));
+    out.push((
+        "labels per input point (NumPy)".into(),
+        "07-segment/labels.npy".into(),
     ));
     out.push(("pictures: segments".into(), "07-segment/preview.png".into()));
     out.push((
@@ -509,8 +522,14 @@ impl Job<'_> {
                 blob::write_bincode(&f, WORKING_MAGIC, STAGE_DATA_VERSION, &ws)?;
                 let ply = ctx.dir.join("working.ply");
                 write_working_ply(&ply, points, &ws, ing.truth.as_deref())?;
+                // For NumPy: each working point's input index, each input point's working
+                // point (the carry-back map).
+                let index = ctx.dir.join("input_index.npy");
+                npy::write(&index, &[ws.indices.len()], npy::Order::C, &ws.indices)?;
+                let nearest = ctx.dir.join("nearest_working.npy");
+                npy::write(&nearest, &[ws.assign.len()], npy::Order::C, &ws.assign)?;
                 let report = to_json(&ws.report);
-                Ok((ws, outputs(vec![f, ply], report)))
+                Ok((ws, outputs(vec![f, ply, index, nearest], report)))
             },
         )?;
         self.check_counts(set.indices.len())?;
@@ -620,12 +639,16 @@ impl Job<'_> {
                 map.check()?;
                 let f = ctx.dir.join("map.f64");
                 map.write(&f)?;
-                let mut files = vec![f];
+                let mapped = ctx.dir.join("map.npy");
+                npy::write(&mapped, &[map.rows, map.cols], npy::Order::C, &map.data)?;
+                let mut files = vec![f, mapped];
                 for &s in &sources {
                     let full = map_to_full(&map.distances_from(w.set.assign[s] as usize), &w.set);
                     let ply = ctx.dir.join(format!("distance-{s}.ply"));
                     write_full_ply(&ply, points, vec![("scalar_distance", &full)], vec![], None)?;
-                    files.push(ply);
+                    let field = ctx.dir.join(format!("distance-{s}.npy"));
+                    npy::write(&field, &[full.len()], npy::Order::C, &full)?;
+                    files.extend([ply, field]);
                 }
                 if let Some(&first) = sources.first() {
                     let d = map.distances_from(w.set.assign[first] as usize);
@@ -696,6 +719,10 @@ impl Job<'_> {
                     .collect();
                 let f = ctx.dir.join("labels.bin");
                 blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, c)?;
+                let labels_full = ctx.dir.join("labels.npy");
+                npy::write(&labels_full, &[full.len()], npy::Order::C, &full)?;
+                let labels_working = ctx.dir.join("labels_working.npy");
+                npy::write(&labels_working, &[c.labels.len()], npy::Order::C, &c.labels)?;
                 let img = render::points_sheet(
                     &w.points.positions,
                     w.points.normals.as_deref(),
@@ -749,7 +776,10 @@ impl Job<'_> {
                     "iterations": c.iterations,
                     "ari_vs_truth": ari,
                 });
-                Ok(outputs(vec![f, ply, png], report))
+                Ok(outputs(
+                    vec![f, ply, png, labels_full, labels_working],
+                    report,
+                ))
             },
         )?;
         Ok(self.keep("segment", labels))
@@ -987,6 +1017,9 @@ fn write_working_ply(
         faces: None,
         comments: vec!["medial-stream working set".to_string()],
     };
+    // Each working point's index in the input cloud, to join the map's rows to the scan.
+    let input_index: Vec<i32> = ws.indices.iter().map(|&i| i as i32).collect();
+    data.ints.push(("input_index", &input_index));
     if let Some(l) = labels.as_deref() {
         data.ints.push(("truth_part", l));
     }

@@ -336,3 +336,102 @@ fn distance_subcommand_writes_a_field_over_the_full_cloud() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("does not exist"));
 }
+
+/// Issue 18: the run's arrays as `.npy`, joined to the input cloud by index, equal to what
+/// the run's own files hold.
+#[test]
+fn numpy_outputs_hold_the_runs_arrays_joined_to_the_input_cloud() {
+    use medial_stream::io::npy::{read, Order};
+    let dir = tempfile::tempdir().unwrap();
+    ok(dir.path(), &args(&["--set", "reconstruct.enabled=false"]));
+    let run = dir.path().join("run");
+    let index = read::<u32>(&run.join("03-sample/input_index.npy")).unwrap();
+    let nearest = read::<u32>(&run.join("03-sample/nearest_working.npy")).unwrap();
+    let n_work = index.data.len();
+    assert_eq!(nearest.data.len(), 1200, "one entry per input point");
+    // A working point is its own nearest working point.
+    for (w, &i) in index.data.iter().enumerate() {
+        assert_eq!(nearest.data[i as usize] as usize, w);
+    }
+    let values = read::<f64>(&run.join("05-eigen/eigenvalues.npy")).unwrap();
+    let vectors = read::<f64>(&run.join("05-eigen/eigenvectors.npy")).unwrap();
+    let connected = read::<u32>(&run.join("05-eigen/connected.npy")).unwrap();
+    let k = values.data.len();
+    assert_eq!(k, 24);
+    assert_eq!(vectors.shape, vec![connected.data.len(), k]);
+    assert_eq!(vectors.order, Order::Fortran);
+    let text = std::fs::read_to_string(run.join("05-eigen/eigenvalues.txt")).unwrap();
+    let listed: Vec<f64> = text.lines().map(|l| l.parse().unwrap()).collect();
+    assert_eq!(listed, values.data);
+    // Unit eigenvectors.
+    for j in 0..k {
+        let col = &vectors.data[j * connected.data.len()..(j + 1) * connected.data.len()];
+        let norm: f64 = col.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-9, "column {j}: {norm}");
+    }
+    let map = read::<f64>(&run.join("06-diffusion/map.npy")).unwrap();
+    assert_eq!(map.shape, vec![n_work, k]);
+    let raw = std::fs::read(run.join("06-diffusion/map.f64")).unwrap();
+    let from_raw: Vec<f64> = raw[64..]
+        .chunks_exact(8)
+        .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    assert_eq!(map.data, from_raw);
+    let labels = read::<i32>(&run.join("07-segment/labels.npy")).unwrap();
+    let working = read::<u32>(&run.join("07-segment/labels_working.npy")).unwrap();
+    assert_eq!(labels.data.len(), 1200);
+    for (p, &l) in labels.data.iter().enumerate() {
+        assert_eq!(l as u32, working.data[nearest.data[p] as usize]);
+    }
+    let field = read::<f32>(&run.join("06-diffusion/distance-5.npy")).unwrap();
+    assert_eq!(field.data.len(), 1200);
+    assert_eq!(field.data[5], 0.0, "the source's distance to itself");
+}
+
+/// The README's Python snippet, run on a finished run with NumPy. Without a Python that has
+/// NumPy the test says so and passes, except in CI (`CI` set), where `.ci/run` provides one
+/// (`MEDIAL_TEST_PYTHON`) and its absence is a failure.
+#[test]
+fn the_readmes_python_snippet_loads_the_map_and_labels() {
+    let python = std::env::var("MEDIAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into());
+    let has_numpy = std::process::Command::new(&python)
+        .args(["-c", "import numpy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has_numpy {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI must provide a Python with NumPy (MEDIAL_TEST_PYTHON)"
+        );
+        eprintln!("skipped: no `{python}` with NumPy (set MEDIAL_TEST_PYTHON)");
+        return;
+    }
+    let readme = include_str!("../../README.md");
+    let snippet = readme
+        .split("```python\n")
+        .nth(1)
+        .and_then(|r| r.split("```").next())
+        .expect("the README has a ```python snippet");
+    let dir = tempfile::tempdir().unwrap();
+    ok(
+        dir.path(),
+        &args(&[
+            "--set",
+            "reconstruct.enabled=false",
+            "--set",
+            "job.run_dir=runs/demo",
+        ]),
+    );
+    let o = std::process::Command::new(&python)
+        .current_dir(dir.path())
+        .args(["-c", snippet])
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(out.contains("parts:") && out.contains("map:"), "{out}");
+}

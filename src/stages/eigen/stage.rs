@@ -96,7 +96,10 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
     fingerprint(
         "eigen",
         &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
-        &[VECTORS_VERSION as u32],
+        &[
+            VECTORS_VERSION as u32,
+            crate::pipeline::graph::NPY_OUTPUTS_VERSION,
+        ],
         &[kernel_fingerprint],
     )
 }
@@ -153,17 +156,34 @@ pub fn run_stage(
             crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
             let vectors = ctx.dir.join("vectors.bin");
             blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
+            let mut files = vec![values, vectors];
+            files.extend(write_npy(&ctx.dir, &spectrum)?);
             let report = serde_json::to_value(&report).expect("report serialises");
-            Ok(Some((
-                spectrum,
-                StageOutput {
-                    files: vec![values, vectors],
-                    report,
-                },
-            )))
+            Ok(Some((spectrum, StageOutput { files, report })))
         },
     )?;
     Ok((spectrum, fp))
+}
+
+/// The spectrum for NumPy: `eigenvalues.npy` (`k`, descending), `eigenvectors.npy` (`m × k`,
+/// Fortran order as held, column `j` the eigenvector of value `j`, row `r` for working point
+/// `connected[r]`), `connected.npy` (`m` working indices, `u32`) and `degree.npy` (every
+/// working point's kernel row sum): the right eigenvectors of `M̂` are `v / sqrt(degree)`.
+fn write_npy(dir: &std::path::Path, s: &Spectrum) -> Result<Vec<std::path::PathBuf>> {
+    use crate::io::npy::{write, Order};
+    let (m, k) = (s.connected.len(), s.values.len());
+    let files = [
+        "eigenvalues.npy",
+        "eigenvectors.npy",
+        "connected.npy",
+        "degree.npy",
+    ]
+    .map(|f| dir.join(f));
+    write(&files[0], &[k], Order::C, &s.values)?;
+    write(&files[1], &[m, k], Order::Fortran, &s.vectors)?;
+    write(&files[2], &[m], Order::C, &s.connected)?;
+    write(&files[3], &[s.degree.len()], Order::C, &s.degree)?;
+    Ok(files.to_vec())
 }
 
 /// How the eigen stage shares the budget: the Lanczos basis at most half, the kernel operator
