@@ -293,6 +293,26 @@ impl CsrOperator {
         self
     }
 
+    /// The matrix as a `sprs` CSR view over the same arrays, without copying, for code that
+    /// speaks sprs (the library's hand-out format; the eigensolver keeps its own block
+    /// multiply, docs/dependencies.md).
+    ///
+    /// # Errors
+    /// sprs's structure error when a row's columns are not sorted or repeat (this operator
+    /// allows both; sprs does not).
+    pub fn as_sprs(
+        &self,
+    ) -> std::result::Result<sprs::CsMatViewI<'_, f64, u32, usize>, sprs::errors::StructureError>
+    {
+        sprs::CsMatViewI::try_new(
+            (self.n, self.n),
+            &self.row_ptr[..],
+            &self.cols[..],
+            &self.vals[..],
+        )
+        .map_err(|(_, _, _, e)| e)
+    }
+
     /// Number of stored entries.
     pub fn nnz(&self) -> usize {
         self.vals.len()

@@ -835,3 +835,27 @@ fn heat_kernel_of_the_plates_converges_within_the_default_restarts() {
         before.applications, before.restarts, before.converged
     );
 }
+
+#[test]
+fn the_sprs_view_is_the_same_matrix_and_multiplies_the_same() {
+    let op = random_symmetric(300, 9, 11);
+    let view = op
+        .as_sprs()
+        .expect("from_triplets rows are sorted and merged");
+    assert_eq!(view.nnz(), op.nnz());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let x = Mat::<f64>::from_fn(300, 3, |_, _| rng.random::<f64>() - 0.5);
+    let mut y = Mat::<f64>::zeros(300, 3);
+    op.apply(x.as_ref(), y.as_mut()).unwrap();
+    for j in 0..3 {
+        let xj: Vec<f64> = (0..300).map(|i| x[(i, j)]).collect();
+        let mut yj = vec![0.0; 300];
+        sprs::prod::mul_acc_mat_vec_csr(view, &xj[..], &mut yj[..]);
+        for i in 0..300 {
+            assert!((yj[i] - y[(i, j)]).abs() <= 1e-12, "({i}, {j})");
+        }
+    }
+    // Unsorted rows are refused by sprs, not viewed wrongly.
+    let unsorted = CsrOperator::new(2, vec![0, 2, 2], vec![1, 0], vec![1.0, 2.0]).unwrap();
+    assert!(unsorted.as_sprs().is_err());
+}
