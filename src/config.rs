@@ -50,6 +50,8 @@ pub struct JobConfig {
     pub dub: DubConfig,
     /// `[reconstruct]`: reconstruction by parts.
     pub reconstruct: ReconstructConfig,
+    /// `[export]`: the full-resolution cloud with the results, in the formats of other tools.
+    pub export: ExportConfig,
 }
 
 /// `[job]`.
@@ -350,6 +352,53 @@ pub enum Normalize {
     Unit,
     /// Each coordinate scaled to zero mean and unit variance.
     Standardize,
+}
+
+/// When the export stage writes the cloud as LAS/LAZ (`export.las`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum LasExport {
+    /// When the input is LAS or LAZ: its records written back with the results.
+    Auto,
+    /// Always: a new LAS 1.4 file for inputs of other formats.
+    Always,
+    /// Never.
+    Never,
+}
+
+/// `[export]`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExportConfig {
+    /// `"auto"`, `"always"` or `"never"`: write `11-export/cloud.las` (`.laz` for a LAZ
+    /// input), every input point with its part as classification and extra bytes `segment`,
+    /// `input_classification`, `distance_N` and the normals.
+    pub las: LasExport,
+}
+
+impl Default for ExportConfig {
+    fn default() -> Self {
+        ExportConfig {
+            las: LasExport::Auto,
+        }
+    }
+}
+
+impl JobConfig {
+    /// Whether the input is a LAS or LAZ file (by its extension, as the readers decide).
+    pub fn input_is_las(&self) -> bool {
+        let lower = self.job.input.to_ascii_lowercase();
+        !lower.starts_with("builtin:") && (lower.ends_with(".las") || lower.ends_with(".laz"))
+    }
+
+    /// Whether the export stage writes a LAS/LAZ file for this job.
+    pub fn exports_las(&self) -> bool {
+        match self.export.las {
+            LasExport::Auto => self.input_is_las(),
+            LasExport::Always => true,
+            LasExport::Never => false,
+        }
+    }
 }
 
 /// How the reconstruct stage makes its surface (`reconstruct.surface`).

@@ -188,13 +188,14 @@ struct SubmitArgs {
 #[derive(Subcommand, Debug)]
 enum ExportWhat {
     /// The kernel as a MatrixMarket coordinate file (general, real, 1-based; scipy.io.mmread
-    /// and MATLAB read it), optionally the initial DUB balls as CSV.
+    /// and MATLAB read it) or, for `-o FILE.npz`, as SciPy's CSR archive
+    /// (scipy.sparse.load_npz), optionally the initial DUB balls as CSV.
     Kernel {
         /// The run directory.
         #[arg(long, value_name = "DIR")]
         run: PathBuf,
-        /// Output .mtx file.
-        #[arg(short, long, value_name = "FILE.mtx")]
+        /// Output file: `.mtx` (MatrixMarket) or `.npz` (SciPy CSR).
+        #[arg(short, long, value_name = "FILE.mtx|FILE.npz")]
         output: PathBuf,
         /// Also write the per-point DUB balls (index, centre, radius) as CSV here.
         #[arg(long, value_name = "FILE.csv")]

@@ -9,6 +9,8 @@ mod compare;
 mod crash;
 #[path = "integration/diffusion.rs"]
 mod diffusion;
+#[path = "integration/export.rs"]
+mod export;
 #[path = "integration/hostile.rs"]
 mod hostile;
 #[path = "integration/memory.rs"]

@@ -723,6 +723,29 @@ pub fn write_matrix_market(matrix: &ChunkedMatrix, path: &Path, symmetric: bool)
     })
 }
 
+/// The matrix row by row for [`crate::io::npz::write_csr`] (SciPy's `.npz`), one chunk in
+/// memory at a time.
+impl crate::io::npz::CsrRows for ChunkedMatrix {
+    fn n(&self) -> usize {
+        ChunkedMatrix::n(self) as usize
+    }
+
+    fn nnz(&self) -> u64 {
+        ChunkedMatrix::nnz(self)
+    }
+
+    fn for_each_row(&self, visit: &mut dyn FnMut(&[u32], &[f32])) -> Result<()> {
+        for block in self.row_blocks() {
+            let block = block?;
+            for r in 0..block.rows() {
+                let (c, v) = block.row(r);
+                visit(c, v);
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A full [`ChunkedMatrix`] in `dir` from a dense matrix, `rows_per_chunk` rows per chunk
 /// (tests of the stages that stream the kernel).
 #[cfg(test)]

@@ -27,14 +27,27 @@ pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
+    write_atomic_file(path, |file| {
+        let mut w = BufWriter::with_capacity(1 << 20, file);
+        fill(&mut w)?;
+        w.into_inner()
+            .map_err(|e| Error::io(temp_path(path), e.into_error()))
+    })
+}
+
+/// [`write_atomic`] for writers that must own their file (the `las` crate's): `fill` takes
+/// the temporary file and hands it back, flushed, when it is complete.
+///
+/// # Errors
+/// Whatever `fill` returns, or [`Error::Io`] naming the file.
+pub fn write_atomic_file<F>(path: &Path, fill: F) -> Result<()>
+where
+    F: FnOnce(File) -> Result<File>,
+{
     let tmp = temp_path(path);
     let result = (|| {
         let file = File::create(&tmp).at(&tmp)?;
-        let mut w = BufWriter::with_capacity(1 << 20, file);
-        fill(&mut w)?;
-        let file = w
-            .into_inner()
-            .map_err(|e| Error::io(&tmp, e.into_error()))?;
+        let file = fill(file)?;
         file.sync_all().at(&tmp)?;
         drop(file);
         crate::faults::checkpoint_file("write_atomic: before rename", path);

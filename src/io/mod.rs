@@ -21,6 +21,7 @@ pub mod atomic;
 pub mod e57;
 pub mod las;
 pub mod npy;
+pub mod npz;
 pub mod ply;
 pub mod text;
 pub mod validate;

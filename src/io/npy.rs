@@ -40,6 +40,7 @@ element!(f64, "<f8");
 element!(f32, "<f4");
 element!(i32, "<i4");
 element!(u32, "<u4");
+element!(i64, "<i8");
 
 /// Memory order of a 2-D array's elements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -54,7 +55,7 @@ const MAGIC: &[u8] = b"\x93NUMPY";
 
 /// The preamble and header of an array of `descr` with `shape`, padded so that the data
 /// start at a multiple of 64 bytes.
-fn header(descr: &str, shape: &[usize], order: Order) -> Vec<u8> {
+pub(crate) fn header(descr: &str, shape: &[usize], order: Order) -> Vec<u8> {
     let dims = match shape {
         [n] => format!("({n},)"),
         _ => format!(

@@ -3,12 +3,13 @@
 //! ([`super::job`]) and `medial-stream plan` ([`plan`]) both read it.
 //!
 //! ```text
-//!                                        ┌─► 08-dub
-//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─► 06-diffusion ─┬─► 07-segment ─► 09-reconstruct
+//!                                        ┌─► 08-dub                                   ┌─► 09-reconstruct
+//! 01-ingest ─► 02-normals ─► 03-sample ─► 04-kernel ─► 05-eigen ─► 06-diffusion ─┬─► 07-segment ─┴─► 11-export
 //!                                                                                └─► 10-medialize
 //! ```
 //!
-//! (`09-reconstruct` also reads the kernel, `10-medialize` the kernel and the eigenpairs.)
+//! (`09-reconstruct` also reads the kernel, `10-medialize` the kernel and the eigenpairs,
+//! `11-export` the normals and the diffusion map.)
 //! Stages on different branches run at the same time ([`super::dag`]); the directories are
 //! numbered in one topological order.
 //!
@@ -126,14 +127,27 @@ pub const STAGES: &[StageSpec] = &[
         produces: "medialized per-point fields",
         resumable: false,
     },
+    StageSpec {
+        name: "export",
+        dir: "11-export",
+        // The normals and the distance fields go into the file beside the parts.
+        upstream: &["normals", "diffusion", "segment"],
+        produces: "the full cloud with its parts and fields as LAS/LAZ",
+        resumable: false,
+    },
 ];
 
+/// Version of the export stage's LAS/LAZ layout (its extra-bytes fields), in its
+/// fingerprint.
+pub const LAS_EXPORT_VERSION: u32 = 1;
+
 /// Whether the job runs stage `name` at all (`reconstruct.enabled`; `medialize` when
-/// `dub.medialize` lists fields).
+/// `dub.medialize` lists fields; `export` when it writes LAS, [`JobConfig::exports_las`]).
 pub fn enabled(name: &str, cfg: &JobConfig) -> bool {
     match name {
         "reconstruct" => cfg.reconstruct.enabled,
         "medialize" => !cfg.dub.medialize.is_empty(),
+        "export" => cfg.exports_las(),
         _ => true,
     }
 }
@@ -222,6 +236,12 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
                 STAGE_DATA_VERSION as u32,
                 crate::stages::reconstruct::METHOD_VERSION,
             ],
+            up,
+        ),
+        "export" => fingerprint(
+            name,
+            &cfg.export,
+            &[STAGE_DATA_VERSION as u32, LAS_EXPORT_VERSION],
             up,
         ),
         other => panic!("no fingerprint rule for stage `{other}`"),
@@ -575,6 +595,7 @@ mod tests {
             ("segment.parts=3", "segment"),
             ("reconstruct.voxel=0.01", "reconstruct"),
             ("dub.medialize=[\"distance_3\"]", "medialize"),
+            ("export.las=\"always\"", "export"),
         ] {
             assert_eq!(changed(&base, &cfg(&[set])), descendants(stage), "{set}");
         }

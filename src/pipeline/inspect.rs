@@ -57,13 +57,21 @@ pub fn kernel_matrix(run: &Path) -> Result<ChunkedMatrix> {
 }
 
 /// `medial-stream export kernel`: the kernel as a MatrixMarket coordinate file (general,
-/// real, 1-based) and, optionally, the DUB balls as CSV.
+/// real, 1-based), or, when `mtx` ends in `.npz`, as SciPy's CSR archive
+/// (`scipy.sparse.load_npz`); optionally the DUB balls as CSV.
 ///
 /// # Errors
 /// As [`kernel_matrix`]; I/O errors.
 pub fn export_kernel(run: &Path, mtx: &Path, dub_csv: Option<&Path>) -> Result<u64> {
     let m = kernel_matrix(run)?;
-    write_matrix_market(&m, mtx, false)?;
+    let npz = mtx
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npz"));
+    if npz {
+        crate::io::npz::write_csr(mtx, &m)?;
+    } else {
+        write_matrix_market(&m, mtx, false)?;
+    }
     if let Some(csv) = dub_csv {
         let src = run.join("04-kernel/dub.csv");
         let bytes = std::fs::read(&src).map_err(|e| Error::io(&src, e))?;

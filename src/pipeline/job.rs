@@ -129,6 +129,7 @@ pub fn run_reporting(
     let (dub_out, _) = dag::port();
     let (rec_out, _) = dag::port();
     let (med_out, _) = dag::port();
+    let (exp_out, _) = dag::port();
     let job = &job;
     dag::run(&pool, serial, |d| {
         d.block_on(async {
@@ -168,6 +169,20 @@ pub fn run_reporting(
                     d.skip("medialize").await;
                 }
             };
+            let export = async {
+                if graph::enabled("export", cfg) {
+                    let inputs = async {
+                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
+                        Some((p, w, map.clone().get().await?, seg.clone().get().await?))
+                    };
+                    d.actor("export", inputs, exp_out, |(p, w, m, s)| {
+                        job.export(&p, &w, &m, &s)
+                    })
+                    .await;
+                } else {
+                    d.skip("export").await;
+                }
+            };
             tokio::join!(
                 d.actor("ingest", async { Some(()) }, ing_out, |()| job.ingest()),
                 d.actor("normals", ing.clone().get(), pts_out, |i| job.normals(&i)),
@@ -205,6 +220,7 @@ pub fn run_reporting(
                 ),
                 reconstruct,
                 medialize,
+                export,
             );
         })
     })?;
@@ -289,7 +305,22 @@ fn output_list(
             "10-medialize/medialized.ply".into(),
         ));
     }
+    if graph::enabled("export", cfg) {
+        out.push((
+            "cloud with parts and fields (LAS)".into(),
+            format!("11-export/{}", export_name(cfg)),
+        ));
+    }
     out
+}
+
+/// The export stage's file: `cloud.laz` for a LAZ input, else `cloud.las`.
+fn export_name(cfg: &JobConfig) -> &'static str {
+    if cfg.input_is_las() && cfg.job.input.to_ascii_lowercase().ends_with(".laz") {
+        "cloud.laz"
+    } else {
+        "cloud.las"
+    }
 }
 
 /// One job in its run directory: what every stage's computation needs besides its inputs.
@@ -965,6 +996,87 @@ impl Job<'_> {
                 let report =
                     serde_json::json!({"t": self.cfg.dub.t, "fields": self.cfg.dub.medialize});
                 Ok(((), outputs(vec![ply], report)))
+            },
+        )
+    }
+}
+
+impl Job<'_> {
+    /// 11-export: every input point with its part, its distance fields and its normal, as
+    /// LAS/LAZ ([`crate::io::las::write_back`] for LAS inputs, else
+    /// [`crate::io::las::write_new`]).
+    fn export(
+        &self,
+        points: &PointSet,
+        w: &Working,
+        d: &Diffused,
+        c: &segment::Clustering,
+    ) -> Result<()> {
+        use crate::io::las::{self, Field, Values};
+        let cfg = self.cfg;
+        let n = points.len() as u64;
+        // Per point: the part, each distance and the normal as 4-byte values, and the part
+        // index of the duplicates' stand-ins; one batch of records in and out on top.
+        let columns = 2 + d.sources.len() as u64 + 3;
+        self.runner.plan_memory(
+            "export",
+            n * 4 * columns + 2 * las::WRITE_BATCH * las::MAX_RECORD,
+        );
+        self.stage(
+            "export",
+            |_, _| Ok(()),
+            |ctx| {
+                let labels = diffusion::carry_back(&c.labels, &w.set.assign);
+                let distances: Vec<(usize, Vec<f32>)> = d
+                    .sources
+                    .iter()
+                    .map(|&s| {
+                        let field = d.map.distances_from(w.set.assign[s] as usize);
+                        (s, map_to_full(&field, &w.set))
+                    })
+                    .collect();
+                let normals: Option<[Vec<f32>; 3]> = points
+                    .normals
+                    .as_ref()
+                    .map(|nv| [0, 1, 2].map(|k| nv.iter().map(|v| v[k] as f32).collect()));
+                let mut fields: Vec<Field<'_>> = distances
+                    .iter()
+                    .map(|(s, v)| Field {
+                        name: format!("distance_{s}"),
+                        description: format!("diffusion distance from {s}"),
+                        values: Values::F32(v),
+                    })
+                    .collect();
+                if let Some(nv) = &normals {
+                    for (k, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
+                        fields.push(Field {
+                            name: name.into(),
+                            description: "oriented normal".into(),
+                            values: Values::F32(&nv[k]),
+                        });
+                    }
+                }
+                let file = ctx.dir.join(export_name(cfg));
+                let input = self.input_path.as_deref().filter(|_| cfg.input_is_las());
+                let written = match input {
+                    Some(input) => {
+                        // Points dropped as duplicates take the part of the point they repeat.
+                        let kept = match las::declared_points(input) {
+                            Some((m, _)) if m != n => Some(ingest::input_to_kept(input)?),
+                            _ => None,
+                        };
+                        las::write_back(input, &file, &labels, &fields, kept.as_deref())?
+                    }
+                    None => las::write_new(&file, points, &labels, &fields, false)?,
+                };
+                let report = serde_json::json!({
+                    "file": export_name(cfg),
+                    "written_back": input.is_some(),
+                    "points": written.points,
+                    "classification_is_segment": written.classification_is_segment,
+                    "extra_bytes": written.extra_bytes,
+                });
+                Ok(((), outputs(vec![file], report)))
             },
         )
     }

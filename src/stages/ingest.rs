@@ -139,6 +139,40 @@ pub fn min_bytes(n: usize, has_normals: bool) -> u64 {
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.
+/// For each point of the input file, the index of the ingested point that stands for it:
+/// the point itself, or, for a duplicate dropped under `ingest.duplicates = "drop"`, the
+/// first point at its position. Reads the input again (only needed when points were
+/// dropped); the same reader and duplicate search as [`run`] give the same answer.
+///
+/// # Errors
+/// Reader errors naming the file.
+pub fn input_to_kept(path: &Path) -> Result<Vec<u32>> {
+    let cloud = io::read_cloud(path)?;
+    let dups = io::validate::find_duplicates(&cloud.points.positions);
+    Ok(kept_index(cloud.points.len(), &dups))
+}
+
+/// [`input_to_kept`] from the duplicate pairs of [`io::validate::find_duplicates`].
+fn kept_index(n: usize, dups: &[(u32, u32)]) -> Vec<u32> {
+    let mut first_of: Vec<Option<u32>> = vec![None; n];
+    for &(first, dup) in dups {
+        first_of[dup as usize] = Some(first);
+    }
+    let mut out = vec![0u32; n];
+    let mut next = 0u32;
+    for i in 0..n {
+        out[i] = match first_of[i] {
+            // `first < i`: its entry is already set.
+            Some(f) => out[f as usize],
+            None => {
+                next += 1;
+                next - 1
+            }
+        };
+    }
+    out
+}
+
 fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
     let mut keep = vec![true; ing.points.len()];
     for &(_, d) in dups {
@@ -166,6 +200,46 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kept_index_maps_every_input_point_to_its_ingested_stand_in() {
+        // Random clouds on a coarse grid, so that many points coincide.
+        use rand::{Rng, SeedableRng};
+        for seed in 0..20 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let n = rng.random_range(2..300);
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| [0, 1, 2].map(|_| rng.random_range(0..4) as f64))
+                .collect();
+            let mut ing = Ingested {
+                points: PointSet::from_absolute(pts.clone(), None),
+                viewpoints: vec![],
+                point_view: None,
+                truth: None,
+                scalars: vec![],
+            };
+            let dups = io::validate::find_duplicates(&ing.points.positions);
+            drop_points(&mut ing, &dups);
+            let kept = kept_index(n, &dups);
+            for (i, p) in pts.iter().enumerate() {
+                assert_eq!(
+                    ing.points.absolute(kept[i] as usize),
+                    *p,
+                    "seed {seed} point {i}"
+                );
+            }
+            // The kept points map to themselves, in order.
+            let mut seen = 0;
+            for i in 0..n {
+                if kept[i] == seen {
+                    seen += 1;
+                } else {
+                    assert!(kept[i] < seen);
+                }
+            }
+            assert_eq!(seen as usize, ing.points.len());
+        }
+    }
 
     #[test]
     fn min_bytes_covers_the_cloud_and_the_duplicate_search() {

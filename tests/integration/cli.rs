@@ -147,9 +147,13 @@ fn status_of<'a>(plan: &'a [(String, String)], stage: &str) -> &'a str {
 fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
     let dir = tempfile::tempdir().unwrap();
     let fresh = plan_status(dir.path(), &[]);
-    assert_eq!(fresh.len(), 10, "{fresh:?}");
+    assert_eq!(
+        fresh.len(),
+        medial_stream::pipeline::graph::STAGES.len(),
+        "{fresh:?}"
+    );
     for (s, st) in &fresh {
-        let want = if s == "reconstruct" || s == "medialize" {
+        let want = if s == "reconstruct" || s == "medialize" || s == "export" {
             "disabled"
         } else {
             "not-started"
@@ -161,7 +165,7 @@ fn plan_shows_what_a_run_would_do_before_after_and_after_a_change() {
     let o = run_in(dir.path(), &with(PLAN_JOB, &["--quiet"]));
     assert!(o.status.success(), "{}", stderr(&o));
     for (s, st) in &plan_status(dir.path(), &[]) {
-        let want = if s == "reconstruct" || s == "medialize" {
+        let want = if s == "reconstruct" || s == "medialize" || s == "export" {
             "disabled"
         } else {
             "done"
@@ -304,7 +308,7 @@ fn info_plan_and_check_speak_json_for_scripts() {
     assert!(info["bbox"]["diagonal"].as_f64().unwrap() > 0.0);
     let plan = json(&with(&["plan", "--json"], PLAN_JOB));
     let stages = plan["stages"].as_array().unwrap();
-    assert_eq!(stages.len(), 10);
+    assert_eq!(stages.len(), medial_stream::pipeline::graph::STAGES.len());
     assert_eq!(stages[0]["stage"], "ingest");
     assert_eq!(stages[0]["status"], "not-started");
     assert_eq!(
