@@ -545,8 +545,8 @@ pub fn colormap(values: &[f32]) -> Vec<[u8; 3]> {
         .collect()
 }
 
-/// A categorical palette for part labels (Okabe–Ito's colour-blind-safe colours followed by
-/// a few more distinct ones); labels beyond its length cycle.
+/// A categorical palette for the first parts (Okabe–Ito's colour-blind-safe colours followed
+/// by a few more distinct ones); [`part_colour`] continues it.
 const PALETTE: [[u8; 3]; 12] = [
     [230, 159, 0],
     [86, 180, 233],
@@ -562,12 +562,32 @@ const PALETTE: [[u8; 3]; 12] = [
     [148, 103, 189],
 ];
 
-/// One distinct colour per label (the palette cycles after 12 labels).
+/// The colour of part `part`, the same in every output (pictures, `segments.ply`, the mesh):
+/// the [`PALETTE`] for the first 12 parts, then hues a golden angle apart with alternating
+/// lightness, distinct from each other and from the palette for as many parts as a job has.
+pub fn part_colour(part: u32) -> [u8; 3] {
+    if let Some(&c) = PALETTE.get(part as usize) {
+        return c;
+    }
+    let h = (part as f64 * 0.618_033_988_749_895).fract() * 6.0;
+    let (s, v) = (0.75, if part % 2 == 0 { 0.95 } else { 0.75 });
+    let c = v * s;
+    let x = c * (1.0 - ((h % 2.0) - 1.0).abs());
+    let (r, g, b) = match h as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = v - c;
+    [r, g, b].map(|u| ((u + m) * 255.0) as u8)
+}
+
+/// The colour of each label ([`part_colour`]).
 pub fn label_colors(labels: &[u32]) -> Vec<[u8; 3]> {
-    labels
-        .iter()
-        .map(|&l| PALETTE[l as usize % PALETTE.len()])
-        .collect()
+    labels.iter().map(|&l| part_colour(l)).collect()
 }
 
 /// Put `images` on a grid of `columns` columns (at least one), left to right then top to
@@ -1005,6 +1025,16 @@ mod tests {
         let err = write_png(&empty, &RgbImage::new(0, 0)).unwrap_err();
         assert!(err.to_string().contains("empty.png"), "{err}");
         assert!(!empty.exists());
+    }
+
+    #[test]
+    fn part_colours_are_distinct_for_a_hundred_parts_and_one_palette_serves_all() {
+        let cs: std::collections::HashSet<_> = (0..100).map(part_colour).collect();
+        assert_eq!(cs.len(), 100);
+        assert_eq!(part_colour(0), PALETTE[0]);
+        let labels = [3u32, 0, 17, 3];
+        let by_label: Vec<_> = labels.iter().map(|&l| part_colour(l)).collect();
+        assert_eq!(label_colors(&labels), by_label);
     }
 
     /// Renders the demo hand coloured by its parts into /tmp/hand_preview.png, by the

@@ -229,7 +229,37 @@ pub fn run<'env>(
 mod tests {
     use super::*;
     use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::sync::Barrier;
+    use std::sync::{Condvar, Mutex};
+    use std::time::Duration;
+
+    /// A meeting point for `n` threads that gives up after a timeout instead of hanging:
+    /// `arrive` is true when all `n` arrived in time.
+    struct Meeting {
+        n: usize,
+        arrived: Mutex<usize>,
+        all_here: Condvar,
+    }
+
+    impl Meeting {
+        fn new(n: usize) -> Self {
+            Meeting {
+                n,
+                arrived: Mutex::new(0),
+                all_here: Condvar::new(),
+            }
+        }
+
+        fn arrive(&self, timeout: Duration) -> bool {
+            let mut count = self.arrived.lock().unwrap();
+            *count += 1;
+            self.all_here.notify_all();
+            let (count, _) = self
+                .all_here
+                .wait_timeout_while(count, timeout, |c| *c < self.n)
+                .unwrap();
+            *count >= self.n
+        }
+    }
 
     fn pool() -> rayon::ThreadPool {
         rayon::ThreadPoolBuilder::new()
@@ -268,12 +298,14 @@ mod tests {
         assert_eq!(*seen.lock().unwrap(), Some(61));
     }
 
-    /// Two actors with the same input meet at a barrier: the test would hang (and fail by
-    /// the harness's timeout) if the graph ran them one after the other.
+    /// Two actors with the same input meet: each waits for the other, which can only
+    /// arrive if the graph runs them at the same time (one after the other, the first gives
+    /// up after the timeout and the test fails instead of hanging).
     #[test]
     fn independent_actors_run_at_the_same_time() {
         let pool = pool();
-        let barrier = Barrier::new(2);
+        let meeting = Meeting::new(2);
+        let met = Mutex::new(vec![]);
         run(&pool, false, |dag| {
             dag.block_on(async {
                 let (a_out, a) = port::<()>();
@@ -282,17 +314,24 @@ mod tests {
                 tokio::join!(
                     dag.actor("kernel", async { Some(()) }, a_out, |()| Ok(())),
                     dag.actor("eigen", a.clone().get(), b_out, |_| {
-                        barrier.wait();
+                        let on_time = meeting.arrive(Duration::from_secs(60));
+                        met.lock().unwrap().push(on_time);
                         Ok(())
                     }),
                     dag.actor("dub", a.get(), c_out, |_| {
-                        barrier.wait();
+                        let on_time = meeting.arrive(Duration::from_secs(60));
+                        met.lock().unwrap().push(on_time);
                         Ok(())
                     }),
                 );
             })
         })
         .unwrap();
+        assert_eq!(
+            *met.lock().unwrap(),
+            [true, true],
+            "the two actors never met"
+        );
     }
 
     #[test]

@@ -746,7 +746,7 @@ impl Job<'_> {
                     .collect();
                 let colours: Vec<[u8; 3]> = full
                     .iter()
-                    .map(|&l| segment::part_colour(l as u32))
+                    .map(|&l| render::part_colour(l as u32))
                     .collect();
                 let f = ctx.dir.join("labels.bin");
                 blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, c)?;
@@ -942,7 +942,7 @@ impl Job<'_> {
                     .collect();
                 let colours: Vec<[u8; 3]> = segments
                     .iter()
-                    .map(|&s| segment::part_colour(s as u32))
+                    .map(|&s| render::part_colour(s as u32))
                     .collect();
                 let ply = ctx.dir.join("mesh.ply");
                 let mut data = PlyData::new(&abs);

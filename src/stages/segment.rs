@@ -64,8 +64,9 @@ pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
 
 /// Version of the segmentation method, part of the stage's fingerprint: a run directory made
 /// by another method recomputes its labels. 2: parts below [`ClusterSpec::min_part`] are
-/// left out and re-clustered (1 was plain k-means).
-pub const METHOD_VERSION: u32 = 2;
+/// left out and re-clustered (1 was plain k-means). 3: `segments.ply` coloured with the
+/// pictures' palette ([`crate::render::part_colour`]).
+pub const METHOD_VERSION: u32 = 3;
 
 /// Rounds of [`cluster_map_on`]'s trimming at most: each round is one full k-means.
 pub const MAX_TRIM_ROUNDS: usize = 6;
@@ -531,28 +532,6 @@ pub fn adjusted_rand_index(a: &[u32], b: &[u32]) -> f64 {
     (index - expected) / (max - expected)
 }
 
-/// A distinct colour per part: evenly spaced hues, alternating lightness.
-pub fn part_colour(part: u32) -> [u8; 3] {
-    let h = (part as f64 * 0.618_033_988_749_895).fract() * 6.0;
-    let (s, v) = (0.75, if part % 2 == 0 { 0.95 } else { 0.75 });
-    let c = v * s;
-    let x = c * (1.0 - ((h % 2.0) - 1.0).abs());
-    let (r, g, b) = match h as u32 {
-        0 => (c, x, 0.0),
-        1 => (x, c, 0.0),
-        2 => (0.0, c, x),
-        3 => (0.0, x, c),
-        4 => (x, 0.0, c),
-        _ => (c, 0.0, x),
-    };
-    let m = v - c;
-    [
-        ((r + m) * 255.0) as u8,
-        ((g + m) * 255.0) as u8,
-        ((b + m) * 255.0) as u8,
-    ]
-}
-
 /// The plain reference k-means, shared by the tests of the modules that cluster.
 #[cfg(test)]
 pub(crate) mod tests_support {
@@ -948,11 +927,5 @@ mod tests {
         let mut d = vec![1.0, 5.0, 3.0, 5.0];
         normalize(&mut d, 2, Normalize::Standardize);
         assert_eq!(d, vec![-1.0, 0.0, 1.0, 0.0]);
-    }
-
-    #[test]
-    fn part_colours_are_distinct_for_thirty_parts() {
-        let cs: std::collections::HashSet<_> = (0..30).map(part_colour).collect();
-        assert_eq!(cs.len(), 30);
     }
 }

@@ -18,8 +18,9 @@ pub mod union;
 /// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
 /// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud). 3:
 /// cavities and small pieces dropped, projection only where the data supports it. 4: the
-/// surface by screened Poisson with the union of balls as prior (`reconstruct.surface`).
-pub const METHOD_VERSION: u32 = 4;
+/// surface by screened Poisson with the union of balls as prior (`reconstruct.surface`). 5:
+/// segment colours from the pictures' palette ([`crate::render::part_colour`]).
+pub const METHOD_VERSION: u32 = 5;
 
 pub use parts::{
     reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,
