@@ -210,7 +210,7 @@ pub struct KernelConfig {
     /// default is still open.
     #[serde(with = "optional_bound")]
     pub max_radius: Option<f64>,
-    /// Leave balls above this fraction of the diagonal out of the DUB averages (DESIGN §2a).
+    /// Leave balls above this fraction of the diagonal out of the DUB averages (docs/method.md §11.1).
     pub dub_max_radius: f64,
     /// `"all"` (exact) or `"local"` (scale mode).
     pub pairs: PairMode,
@@ -420,7 +420,7 @@ pub struct SegmentConfig {
     pub parts: usize,
     /// k-means restarts (k-means++ seeding each time); the lowest objective wins.
     pub restarts: usize,
-    /// `"none"`, `"unit"` or `"standardize"` (DESIGN §2a; raw coordinates measured best).
+    /// `"none"`, `"unit"` or `"standardize"` (docs/method.md §7; raw coordinates measured best).
     pub normalize: Normalize,
     /// Smallest part as a fraction of the mean part size (points / parts): smaller k-means
     /// clusters (specks of nearly disconnected points) are left out, clustered again and

@@ -1,4 +1,4 @@
-//! Fault injection for the crash tests (issue #6 "Must show"; DESIGN §3 run directories).
+//! Fault injection for the crash tests (issue #6 "Must show"; docs/method.md §12).
 //!
 //! The code calls [`checkpoint`] at the points where a crash matters: around the rename of
 //! every atomic write, around every manifest save, between stages, after each kernel block,

@@ -11,7 +11,7 @@
 //! (farthest point sampling does) see bit-identical numbers.
 //!
 //! The per-node moments the kernel's emptiness sum needs live in a kd-tree of the kernel stage;
-//! kiddo exposes no per-node data (see CRATES.md).
+//! kiddo exposes no per-node data (`docs/dependencies.md`).
 
 use std::num::NonZeroUsize;
 

@@ -1,5 +1,5 @@
 //! Running one job as several processes ("ranks") of an MPI job, launched by `mpirun` or by
-//! Slurm's `srun` (DESIGN §3–4, issue "Clusters: MPI, launched by Slurm").
+//! Slurm's `srun`.
 //!
 //! The pipeline talks to the other ranks only through the small [`Comm`] trait. Its default,
 //! [`Local`], is one process: every collective is a no-op and nothing here needs MPI. The

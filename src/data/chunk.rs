@@ -2,8 +2,8 @@
 //! kernel matrix `M` (paper §4.3: `φ_ij`, entries below `1e−7` are zero, so `M` is sparse).
 //!
 //! This module owns the byte format, its encoder, its decoder and its verifier. A chunk is the
-//! unit of parallel work, of resumption and of distribution (DESIGN.md §3 "Kernel
-//! row-blocks"): it is self-describing (row range, shape, nnz), versioned, and checksummed so
+//! unit of parallel work, of resumption and of distribution (docs/method.md
+//! §12): it is self-describing (row range, shape, nnz), versioned, and checksummed so
 //! that a resumed run can trust it without decompressing it ([`verify_chunk`]).
 //!
 //! Two kinds of chunk exist ([`ChunkKind`]): the kernel stage evaluates each unordered pair

@@ -1,5 +1,5 @@
 //! [`Mesh`]: an indexed triangle mesh, the output of reconstruction by parts (paper §5.3,
-//! DESIGN.md §2), with the measures its tests and the run report need: area, signed volume,
+//! docs/method.md §9), with the measures its tests and the run report need: area, signed volume,
 //! area-weighted vertex normals, an edge-manifold report, Euler characteristic, connected
 //! components and per-component genus.
 //!

@@ -5,5 +5,6 @@ pub mod chunk;
 pub mod matrix;
 pub mod mesh;
 pub mod point_set;
+pub mod transpose;
 
 pub use point_set::{Aabb, PointSet, Vec3};

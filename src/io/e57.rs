@@ -3,7 +3,7 @@
 //! An E57 file holds several scans, each in its own frame with a pose (rotation quaternion
 //! and translation) into the file's frame. All scans are transformed by their poses into
 //! that one frame; each scan's translation is its scanner position, which stage `normals`
-//! uses to orient normals toward the scanner (DESIGN §2): [`Cloud::viewpoints`] holds them
+//! uses to orient normals toward the scanner (docs/method.md §1): [`Cloud::viewpoints`] holds them
 //! and [`Cloud::point_view`] maps each point to its scan. A scan without a pose has the
 //! identity pose (scanner at the origin), as the E57 standard says. Spherical coordinates are
 //! converted to Cartesian; points with no valid Cartesian position (direction-only returns)

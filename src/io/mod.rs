@@ -1,5 +1,5 @@
 //! Point-cloud input and output: the readers that feed stage `ingest` and the PLY writer every
-//! stage uses for its outputs (DESIGN §4: results as PLY properties that CloudCompare and
+//! stage uses for its outputs (results as PLY properties that CloudCompare and
 //! MeshLab show).
 //!
 //! [`read_cloud`] picks a reader by file extension (case-insensitive):
@@ -20,6 +20,7 @@
 pub mod atomic;
 pub mod e57;
 pub mod las;
+pub mod mtx;
 pub mod npy;
 pub mod npz;
 pub mod ply;

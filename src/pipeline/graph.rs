@@ -1,6 +1,8 @@
-//! The stage graph, declared once: every stage's name, directory, upstream stages and what it
-//! produces ([`STAGES`]), and its fingerprint ([`fingerprints`]). The runner
-//! ([`super::job`]) and `medial-stream plan` ([`plan`]) both read it.
+//! The stage graph, declared once: the stages ([`Stage`]), each one's name, directory,
+//! upstream stages and what it produces ([`STAGES`]), and its fingerprint
+//! ([`fingerprints`]). The runner ([`super::job`]) and `medial-stream plan` ([`plan`]) both
+//! read it. Code elsewhere names a stage by its [`Stage`] and reaches its files through
+//! [`Stage::path`], so no stage directory is spelled out anywhere else.
 //!
 //! ```text
 //!                                        ┌─► 08-dub                                   ┌─► 09-reconstruct
@@ -14,7 +16,7 @@
 //! numbered in one topological order.
 //!
 //! A fingerprint is a hash of the stage's own parameters, the format versions it writes and
-//! its upstream stages' fingerprints (DESIGN §3), so it depends on the job and on the input's
+//! its upstream stages' fingerprints (docs/method.md §12), so it depends on the job and on the input's
 //! fingerprint only, never on data computed by a stage: a plan can compute every fingerprint
 //! without running anything, and changing a parameter changes the fingerprints of exactly
 //! that stage and its descendants.
@@ -36,16 +38,78 @@ pub const STAGE_DATA_VERSION: u16 = 1;
 /// once, so that every run directory holds the files the docs list.
 pub const NPY_OUTPUTS_VERSION: u32 = 1;
 
+/// The stages, in run order. This is the one place that names them. Everything else reaches a
+/// stage's name, directory and upstream stages through its [`StageSpec`] in [`STAGES`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Stage {
+    /// `01-ingest`.
+    Ingest,
+    /// `02-normals`.
+    Normals,
+    /// `03-sample`.
+    Sample,
+    /// `04-kernel`.
+    Kernel,
+    /// `05-eigen`.
+    Eigen,
+    /// `06-diffusion`.
+    Diffusion,
+    /// `07-segment`.
+    Segment,
+    /// `08-dub`.
+    Dub,
+    /// `09-reconstruct`.
+    Reconstruct,
+    /// `10-medialize`.
+    Medialize,
+    /// `11-export`.
+    Export,
+}
+
+impl Stage {
+    /// Its entry in [`STAGES`] (a test checks that the two orders agree).
+    pub fn spec(self) -> &'static StageSpec {
+        &STAGES[self as usize]
+    }
+
+    /// Its name: its manifest key, its job-file table where it has one.
+    pub fn name(self) -> &'static str {
+        self.spec().name
+    }
+
+    /// Its directory inside a run directory, `NN-name`.
+    pub fn dir(self) -> &'static str {
+        self.spec().dir
+    }
+
+    /// `file` in this stage's directory of the run directory `run`.
+    pub fn path(self, run: &Path, file: &str) -> PathBuf {
+        run.join(self.dir()).join(file)
+    }
+
+    /// `NN-name/file`, relative to the run directory (for listings).
+    pub fn rel(self, file: &str) -> String {
+        format!("{}/{file}", self.dir())
+    }
+
+    /// The stage called `name`, if there is one.
+    pub fn named(name: &str) -> Option<Stage> {
+        STAGES.iter().find(|s| s.name == name).map(|s| s.stage)
+    }
+}
+
 /// One stage of the graph.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StageSpec {
+    /// Which stage this is.
+    pub stage: Stage,
     /// The stage's name: its `[table]` in the job file, its module, its manifest key.
     pub name: &'static str,
     /// Its directory inside the run directory, `NN-name`.
     pub dir: &'static str,
     /// The stages whose fingerprints its fingerprint includes (what it reads directly; what
     /// they read comes with their fingerprints).
-    pub upstream: &'static [&'static str],
+    pub upstream: &'static [Stage],
     /// What it produces, for people.
     pub produces: &'static str,
     /// True when an interrupted run keeps its committed parts (the kernel, per row block).
@@ -55,6 +119,7 @@ pub struct StageSpec {
 /// The stage graph, in run order (every stage after its upstream stages).
 pub const STAGES: &[StageSpec] = &[
     StageSpec {
+        stage: Stage::Ingest,
         name: "ingest",
         dir: "01-ingest",
         upstream: &[],
@@ -62,76 +127,86 @@ pub const STAGES: &[StageSpec] = &[
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Normals,
         name: "normals",
         dir: "02-normals",
-        upstream: &["ingest"],
+        upstream: &[Stage::Ingest],
         produces: "oriented normals",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Sample,
         name: "sample",
         dir: "03-sample",
-        upstream: &["normals"],
+        upstream: &[Stage::Normals],
         produces: "the working set and the carry-back map",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Kernel,
         name: "kernel",
         dir: "04-kernel",
-        upstream: &["sample"],
+        upstream: &[Stage::Sample],
         produces: "kernel chunks and initial DUB balls",
         resumable: true,
     },
     StageSpec {
+        stage: Stage::Eigen,
         name: "eigen",
         dir: "05-eigen",
-        upstream: &["kernel"],
+        upstream: &[Stage::Kernel],
         produces: "eigenpairs of the normalised kernel",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Diffusion,
         name: "diffusion",
         dir: "06-diffusion",
-        upstream: &["eigen"],
+        upstream: &[Stage::Eigen],
         produces: "the diffusion map and distance fields",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Segment,
         name: "segment",
         dir: "07-segment",
-        upstream: &["diffusion"],
+        upstream: &[Stage::Diffusion],
         produces: "volumetric parts",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Dub,
         name: "dub",
         dir: "08-dub",
-        upstream: &["kernel"],
+        upstream: &[Stage::Kernel],
         produces: "the diffused union of balls",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Reconstruct,
         name: "reconstruct",
         dir: "09-reconstruct",
         // The kernel (per-part DUB), the diffusion map (parts, padding), the segments (colours).
-        upstream: &["kernel", "diffusion", "segment"],
+        upstream: &[Stage::Kernel, Stage::Diffusion, Stage::Segment],
         produces: "the reconstructed mesh",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Medialize,
         name: "medialize",
         dir: "10-medialize",
         // Its parameters are `dub.medialize` and `dub.t`; the diffusion stage gives the
         // distance fields (`distance_N`) and the eigenpairs the spectral path for large t.
-        upstream: &["kernel", "eigen", "diffusion"],
+        upstream: &[Stage::Kernel, Stage::Eigen, Stage::Diffusion],
         produces: "medialized per-point fields",
         resumable: false,
     },
     StageSpec {
+        stage: Stage::Export,
         name: "export",
         dir: "11-export",
         // The normals and the distance fields go into the file beside the parts.
-        upstream: &["normals", "diffusion", "segment"],
+        upstream: &[Stage::Normals, Stage::Diffusion, Stage::Segment],
         produces: "the full cloud with its parts and fields as LAS/LAZ",
         resumable: false,
     },
@@ -143,11 +218,11 @@ pub const LAS_EXPORT_VERSION: u32 = 1;
 
 /// Whether the job runs stage `name` at all (`reconstruct.enabled`; `medialize` when
 /// `dub.medialize` lists fields; `export` when it writes LAS, [`JobConfig::exports_las`]).
-pub fn enabled(name: &str, cfg: &JobConfig) -> bool {
-    match name {
-        "reconstruct" => cfg.reconstruct.enabled,
-        "medialize" => !cfg.dub.medialize.is_empty(),
-        "export" => cfg.exports_las(),
+pub fn enabled(stage: Stage, cfg: &JobConfig) -> bool {
+    match stage {
+        Stage::Reconstruct => cfg.reconstruct.enabled,
+        Stage::Medialize => !cfg.dub.medialize.is_empty(),
+        Stage::Export => cfg.exports_las(),
         _ => true,
     }
 }
@@ -168,6 +243,11 @@ pub fn spec(name: &str) -> &'static StageSpec {
 pub struct Fingerprints(BTreeMap<&'static str, String>);
 
 impl Fingerprints {
+    /// The fingerprint of `stage`.
+    pub fn of(&self, stage: Stage) -> &str {
+        self.get(stage.name())
+    }
+
     /// The fingerprint of stage `name`.
     ///
     /// # Panics
@@ -183,8 +263,8 @@ impl Fingerprints {
 pub fn fingerprints(cfg: &JobConfig, input_fingerprint: &str) -> Fingerprints {
     let mut fps = Fingerprints::default();
     for s in STAGES {
-        let up: Vec<&str> = s.upstream.iter().map(|u| fps.get(u)).collect();
-        let fp = own_fingerprint(s.name, cfg, input_fingerprint, &up);
+        let up: Vec<&str> = s.upstream.iter().map(|&u| fps.of(u)).collect();
+        let fp = own_fingerprint(s.stage, cfg, input_fingerprint, &up);
         fps.0.insert(s.name, fp);
     }
     fps
@@ -192,21 +272,22 @@ pub fn fingerprints(cfg: &JobConfig, input_fingerprint: &str) -> Fingerprints {
 
 /// One stage's fingerprint from its parameters and its upstream fingerprints (in the order
 /// of [`StageSpec::upstream`]).
-fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> String {
+fn own_fingerprint(stage: Stage, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> String {
     let v = [STAGE_DATA_VERSION as u32];
     let seed = cfg.job.seed;
-    match name {
-        "ingest" => fingerprint(name, &(&cfg.ingest, input_fp, seed), &v, up),
-        "normals" => fingerprint(name, &cfg.normals, &v, up),
-        "sample" => fingerprint(
+    let name = stage.name();
+    match stage {
+        Stage::Ingest => fingerprint(name, &(&cfg.ingest, input_fp, seed), &v, up),
+        Stage::Normals => fingerprint(name, &cfg.normals, &v, up),
+        Stage::Sample => fingerprint(
             name,
             &(&cfg.sample, seed),
             &[STAGE_DATA_VERSION as u32, NPY_OUTPUTS_VERSION],
             up,
         ),
-        "kernel" => kernel::stage::stage_fingerprint(cfg, up[0]),
-        "eigen" => eigen::stage::stage_fingerprint(cfg, up[0]),
-        "diffusion" => fingerprint(
+        Stage::Kernel => kernel::stage::stage_fingerprint(cfg, up[0]),
+        Stage::Eigen => eigen::stage::stage_fingerprint(cfg, up[0]),
+        Stage::Diffusion => fingerprint(
             name,
             &cfg.diffusion,
             &[
@@ -216,7 +297,7 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             ],
             up,
         ),
-        "segment" => fingerprint(
+        Stage::Segment => fingerprint(
             name,
             &(&cfg.segment, seed),
             &[
@@ -226,9 +307,9 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             ],
             up,
         ),
-        "dub" => fingerprint(name, &cfg.dub.t, &v, up),
-        "medialize" => fingerprint(name, &(&cfg.dub.medialize, cfg.dub.t), &v, up),
-        "reconstruct" => fingerprint(
+        Stage::Dub => fingerprint(name, &cfg.dub.t, &v, up),
+        Stage::Medialize => fingerprint(name, &(&cfg.dub.medialize, cfg.dub.t), &v, up),
+        Stage::Reconstruct => fingerprint(
             name,
             // dub.t: the per-part DUB runs for the job's DUB time.
             &(&cfg.reconstruct, cfg.dub.t),
@@ -238,13 +319,12 @@ fn own_fingerprint(name: &str, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> 
             ],
             up,
         ),
-        "export" => fingerprint(
+        Stage::Export => fingerprint(
             name,
             &cfg.export,
             &[STAGE_DATA_VERSION as u32, LAS_EXPORT_VERSION],
             up,
         ),
-        other => panic!("no fingerprint rule for stage `{other}`"),
     }
 }
 
@@ -373,7 +453,7 @@ pub fn plan(cfg: &JobConfig, source: &Source) -> Result<Plan> {
         .iter()
         .map(|s| {
             let fp = fps.get(s.name).to_string();
-            let status = if !enabled(s.name, cfg) {
+            let status = if !enabled(s.stage, cfg) {
                 Status::Disabled
             } else {
                 match manifest.as_ref().and_then(|m| m.stages.get(s.name)) {
@@ -413,7 +493,7 @@ fn status_of(
             .filter(|a| manifest::verify_artifact(run_dir, a).is_ok())
             .map(|a| a.path.as_str())
             .collect();
-        let (kept, total) = if spec.name == "kernel" {
+        let (kept, total) = if spec.stage == Stage::Kernel {
             kernel_blocks(cfg, manifest, &good)
         } else {
             (good.len(), None)
@@ -477,7 +557,7 @@ impl Plan {
                 serde_json::json!({
                     "stage": s.spec.name,
                     "dir": s.spec.dir,
-                    "upstream": s.spec.upstream,
+                    "upstream": s.spec.upstream.iter().map(|u| u.name()).collect::<Vec<_>>(),
                     "fingerprint": s.fingerprint,
                     "status": s.status.word(),
                     "action": s.status.action(),
@@ -509,7 +589,12 @@ impl Plan {
             let reads = if p.spec.upstream.is_empty() {
                 "(input)".to_string()
             } else {
-                p.spec.upstream.join(",")
+                p.spec
+                    .upstream
+                    .iter()
+                    .map(|u| u.name())
+                    .collect::<Vec<_>>()
+                    .join(",")
             };
             s += &format!(
                 "  {:<16} {:<18} {:<12} {:<34} {}\n",
@@ -548,9 +633,16 @@ mod tests {
     fn graph_is_in_run_order_with_numbered_directories() {
         for (i, s) in STAGES.iter().enumerate() {
             assert_eq!(s.dir, format!("{:02}-{}", i + 1, s.name));
-            for u in s.upstream {
-                let j = STAGES.iter().position(|t| t.name == *u).expect("known");
-                assert!(j < i, "{} reads {u}, which comes later", s.name);
+            // The enum and the table list the stages in the same order.
+            assert_eq!(s.stage as usize, i, "{}", s.name);
+            assert_eq!(Stage::named(s.name), Some(s.stage));
+            for &u in s.upstream {
+                assert!(
+                    (u as usize) < i,
+                    "{} reads {}, which comes later",
+                    s.name,
+                    u.name()
+                );
             }
         }
     }
@@ -575,7 +667,7 @@ mod tests {
     fn descendants(from: &str) -> Vec<&'static str> {
         let mut out: Vec<&'static str> = vec![];
         for s in STAGES {
-            if s.name == from || s.upstream.iter().any(|u| out.contains(u)) {
+            if s.name == from || s.upstream.iter().any(|u| out.contains(&u.name())) {
                 out.push(s.name);
             }
         }

@@ -2,6 +2,7 @@
 //! diffusion distance field from any point. They read only what the manifest lists as
 //! complete and verified, and refuse anything else with a message naming the stage.
 
+use crate::pipeline::graph::Stage;
 use std::path::{Path, PathBuf};
 
 use super::job;
@@ -73,7 +74,7 @@ pub fn export_kernel(run: &Path, mtx: &Path, dub_csv: Option<&Path>) -> Result<u
         write_matrix_market(&m, mtx, false)?;
     }
     if let Some(csv) = dub_csv {
-        let src = run.join("04-kernel/dub.csv");
+        let src = Stage::Kernel.path(run, "dub.csv");
         let bytes = std::fs::read(&src).map_err(|e| Error::io(&src, e))?;
         crate::io::atomic::write_bytes_atomic(csv, &bytes)?;
     }
@@ -104,7 +105,7 @@ pub fn distance_field(
     finished_stage(run, "diffusion")?;
     let points = job::load_oriented_cloud(run)?;
     let working = job::load_working_set(run)?;
-    let map = DiffusionMap::read(&run.join("06-diffusion/map.f64"))?;
+    let map = DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64"))?;
     let s = match source {
         SourcePoint::Index(i) if i < points.len() => i,
         SourcePoint::Index(i) => {

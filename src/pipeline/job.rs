@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::dag;
-use super::graph::{self, Fingerprints, STAGE_DATA_VERSION};
+use super::graph::{self, Fingerprints, Stage, STAGE_DATA_VERSION};
 use super::manifest::hash_file;
 use super::progress::Progress;
 use super::{RunOptions, Runner, StageOutput, StageTiming};
@@ -134,7 +134,7 @@ pub fn run_reporting(
     dag::run(&pool, serial, |d| {
         d.block_on(async {
             let reconstruct = async {
-                if graph::enabled("reconstruct", cfg) {
+                if graph::enabled(Stage::Reconstruct, cfg) {
                     let inputs = async {
                         let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
                         Some((w, k, map.clone().get().await?, seg.clone().get().await?))
@@ -148,7 +148,7 @@ pub fn run_reporting(
                 }
             };
             let medialize = async {
-                if graph::enabled("medialize", cfg) {
+                if graph::enabled(Stage::Medialize, cfg) {
                     let inputs = async {
                         let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
                         let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
@@ -170,7 +170,7 @@ pub fn run_reporting(
                 }
             };
             let export = async {
-                if graph::enabled("export", cfg) {
+                if graph::enabled(Stage::Export, cfg) {
                     let inputs = async {
                         let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
                         Some((p, w, map.clone().get().await?, seg.clone().get().await?))
@@ -255,60 +255,69 @@ fn output_list(
 ) -> Vec<(String, String)> {
     let mut out: Vec<(String, String)> = vec![(
         "oriented working cloud".into(),
-        "03-sample/working.ply".into(),
+        Stage::Sample.rel("working.ply"),
     )];
     out.extend(kernel.outputs.iter().cloned());
-    out.push(("spectrum (text)".into(), "05-eigen/eigenvalues.txt".into()));
+    out.push((
+        "spectrum (text)".into(),
+        Stage::Eigen.rel("eigenvalues.txt"),
+    ));
     out.push((
         "spectrum (NumPy)".into(),
-        "05-eigen/{eigenvalues,eigenvectors,connected,degree}.npy".into(),
+        Stage::Eigen.rel("{eigenvalues,eigenvectors,connected,degree}.npy"),
     ));
     out.push((
         "diffusion map (NumPy)".into(),
-        "06-diffusion/map.npy".into(),
+        Stage::Diffusion.rel("map.npy"),
     ));
     for &s in sources {
         out.push((
             format!("diffusion distance from {s}"),
-            format!("06-diffusion/distance-{s}.ply"),
+            Stage::Diffusion.rel(&format!("distance-{s}.ply")),
         ));
     }
     if !sources.is_empty() {
         out.push((
             "pictures: distance field".into(),
-            "06-diffusion/preview.png".into(),
+            Stage::Diffusion.rel("preview.png"),
         ));
     }
     out.push((
         "segmentation (label + colours)".into(),
-        "07-segment/segments.ply".into(),
+        Stage::Segment.rel("segments.ply"),
     ));
     out.push((
         "labels per input point (NumPy)".into(),
-        "07-segment/labels.npy".into(),
+        Stage::Segment.rel("labels.npy"),
     ));
-    out.push(("pictures: segments".into(), "07-segment/preview.png".into()));
+    out.push((
+        "pictures: segments".into(),
+        Stage::Segment.rel("preview.png"),
+    ));
     out.push((
         "union of balls (centres + radius)".into(),
-        "08-dub/balls.ply".into(),
+        Stage::Dub.rel("balls.ply"),
     ));
-    if graph::enabled("reconstruct", cfg) {
+    if graph::enabled(Stage::Reconstruct, cfg) {
         out.push((
             "reconstructed mesh".into(),
-            "09-reconstruct/mesh.ply".into(),
+            Stage::Reconstruct.rel("mesh.ply"),
         ));
-        out.push(("pictures: mesh".into(), "09-reconstruct/preview.png".into()));
+        out.push((
+            "pictures: mesh".into(),
+            Stage::Reconstruct.rel("preview.png"),
+        ));
     }
-    if graph::enabled("medialize", cfg) {
+    if graph::enabled(Stage::Medialize, cfg) {
         out.push((
             "medialized fields".into(),
-            "10-medialize/medialized.ply".into(),
+            Stage::Medialize.rel("medialized.ply"),
         ));
     }
-    if graph::enabled("export", cfg) {
+    if graph::enabled(Stage::Export, cfg) {
         out.push((
             "cloud with parts and fields (LAS)".into(),
-            format!("11-export/{}", export_name(cfg)),
+            Stage::Export.rel(&format!("{}", export_name(cfg))),
         ));
     }
     out
@@ -427,31 +436,37 @@ impl Job<'_> {
         value
     }
 
-    /// [`Runner::stage`] for stage `name` of the graph, in its directory, with its
-    /// fingerprint.
+    /// [`Runner::stage`] for `stage` of the graph, in its directory, with its fingerprint.
     fn stage<T>(
         &self,
-        name: &str,
+        stage: Stage,
         reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
         compute: impl FnOnce(&mut super::StageCtx) -> Result<(T, StageOutput)>,
     ) -> Result<T> {
-        let dir = graph::spec(name).dir;
-        self.runner
-            .stage(name, dir, self.fps.get(name), reuse, compute)
+        self.runner.stage(
+            stage.name(),
+            stage.dir(),
+            self.fps.of(stage),
+            reuse,
+            compute,
+        )
     }
 
-    /// [`Runner::stage_collective`] for stage `name`: every rank computes (splitting the work
+    /// [`Runner::stage_collective`] for `stage`: every rank computes (splitting the work
     /// with `ctx.comm()`); `write` then runs on rank 0 alone and gives the files and report.
     fn stage_collective<T>(
         &self,
-        name: &str,
+        stage: Stage,
         reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
         compute: impl FnOnce(&super::StageCtx) -> Result<T>,
         write: impl FnOnce(&super::StageCtx, &T) -> Result<StageOutput>,
     ) -> Result<T> {
-        let dir = graph::spec(name).dir;
-        self.runner
-            .stage_collective(name, dir, self.fps.get(name), reuse, |ctx| {
+        self.runner.stage_collective(
+            stage.name(),
+            stage.dir(),
+            self.fps.of(stage),
+            reuse,
+            |ctx| {
                 let value = compute(ctx)?;
                 let out = if ctx.is_root() {
                     write(ctx, &value)?
@@ -459,7 +474,8 @@ impl Job<'_> {
                     StageOutput::default()
                 };
                 Ok(Some((value, out)))
-            })
+            },
+        )
     }
 
     /// 01-ingest: the validated, recentred cloud.
@@ -478,7 +494,7 @@ impl Job<'_> {
                 .plan_memory("ingest", ingest::min_bytes(n, normals));
         }
         let ing = self.stage(
-            "ingest",
+            Stage::Ingest,
             |run, _| load_ingested(run),
             |ctx| {
                 let (ing, report) = ingest::run(
@@ -503,7 +519,7 @@ impl Job<'_> {
             self.runner.plan_memory("normals", need);
         }
         let points = self.stage(
-            "normals",
+            Stage::Normals,
             |run, _| {
                 Ok(PointSet {
                     normals: Some(load_normals(run)?),
@@ -545,7 +561,7 @@ impl Job<'_> {
         self.runner
             .plan_memory("sample", sample::min_bytes(points.len(), &cfg.sample));
         let set = self.stage(
-            "sample",
+            Stage::Sample,
             |run, _| load_working_set(run),
             |ctx| {
                 let ws = sample::run(&cfg.sample, &points.positions, cfg.job.seed);
@@ -581,7 +597,7 @@ impl Job<'_> {
             crate::config::EigenCount::Fixed(k) => Some(k),
             crate::config::EigenCount::Auto => None,
         };
-        let rec = graph::enabled("reconstruct", cfg);
+        let rec = graph::enabled(Stage::Reconstruct, cfg);
         let counts = [
             ("eigen.count", eigen),
             ("segment.parts", Some(cfg.segment.parts)),
@@ -618,8 +634,9 @@ impl Job<'_> {
         let rows = kernel::stage::planned_block_rows(self.cfg).min(n).max(1);
         self.runner
             .plan_memory("kernel", kernel::stage::min_bytes(n, rows));
-        let k = kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.get("sample"))?;
-        debug_assert_eq!(k.fingerprint, self.fps.get("kernel"));
+        let k =
+            kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.of(Stage::Sample))?;
+        debug_assert_eq!(k.fingerprint, self.fps.of(Stage::Kernel));
         Ok(self.keep("kernel", k))
     }
 
@@ -627,7 +644,7 @@ impl Job<'_> {
     fn eigen(&self, k: &kernel::stage::KernelArtifacts) -> Result<eigen::stage::Spectrum> {
         if self
             .runner
-            .valid_entry("eigen", self.fps.get("eigen"))
+            .valid_entry("eigen", self.fps.of(Stage::Eigen))
             .is_none()
         {
             // The Lanczos basis and workspace, and the operator's share (a quarter of the
@@ -638,7 +655,7 @@ impl Job<'_> {
             self.runner.plan_memory("eigen", need);
         }
         let (spectrum, fp) = eigen::stage::run_stage(self.runner, self.cfg, k)?;
-        debug_assert_eq!(fp, self.fps.get("eigen"));
+        debug_assert_eq!(fp, self.fps.of(Stage::Eigen));
         Ok(self.keep("eigen", spectrum))
     }
 
@@ -656,8 +673,8 @@ impl Job<'_> {
         self.runner
             .plan_memory("diffusion", 2 * (w.points.len() * cols * 8) as u64);
         let map = self.stage(
-            "diffusion",
-            |run, _| diffusion::DiffusionMap::read(&run.join("06-diffusion/map.f64")),
+            Stage::Diffusion,
+            |run, _| diffusion::DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64")),
             |ctx| {
                 let map = diffusion::DiffusionMap::build(
                     &w.points.positions,
@@ -715,10 +732,10 @@ impl Job<'_> {
         let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts, normalized);
         self.runner.plan_memory("segment", need);
         let labels = self.stage_collective(
-            "segment",
+            Stage::Segment,
             |run, _| {
                 blob::read_bincode(
-                    &run.join("07-segment/labels.bin"),
+                    &Stage::Segment.path(run, "labels.bin"),
                     SEGMENT_MAGIC,
                     STAGE_DATA_VERSION,
                 )
@@ -823,7 +840,7 @@ impl Job<'_> {
         self.runner
             .plan_memory("dub", streamed_need(&k.chunks, k.n, 4)?);
         self.stage(
-            "dub",
+            Stage::Dub,
             |_, _| Ok(()),
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
@@ -887,7 +904,7 @@ impl Job<'_> {
         };
         self.runner.plan_memory("reconstruct", need);
         self.stage_collective(
-            "reconstruct",
+            Stage::Reconstruct,
             |_, _| Ok(None),
             // The parts' k-means restarts, padding, DUB and projections are split over ranks.
             |ctx| {
@@ -986,7 +1003,7 @@ impl Job<'_> {
             streamed_need(&k.chunks, k.n, 1)? * fields as u64,
         );
         self.stage(
-            "medialize",
+            Stage::Medialize,
             |_, _| Ok(()),
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
@@ -1023,7 +1040,7 @@ impl Job<'_> {
             n * 4 * columns + 2 * las::WRITE_BATCH * las::MAX_RECORD,
         );
         self.stage(
-            "export",
+            Stage::Export,
             |_, _| Ok(()),
             |ctx| {
                 let labels = diffusion::carry_back(&c.labels, &w.set.assign);
@@ -1228,7 +1245,7 @@ fn medialize_input(
 /// Blob errors naming the file.
 pub fn load_ingested(run: &Path) -> Result<ingest::Ingested> {
     blob::read_bincode(
-        &run.join("01-ingest/cloud.bin"),
+        &Stage::Ingest.path(run, "cloud.bin"),
         CLOUD_MAGIC,
         STAGE_DATA_VERSION,
     )
@@ -1249,7 +1266,7 @@ pub fn load_oriented_cloud(run: &Path) -> Result<PointSet> {
 /// The oriented normals of a run (`02-normals`).
 fn load_normals(run: &Path) -> Result<Vec<crate::data::Vec3>> {
     blob::read_bincode(
-        &run.join("02-normals/normals.bin"),
+        &Stage::Normals.path(run, "normals.bin"),
         NORMALS_MAGIC,
         STAGE_DATA_VERSION,
     )
@@ -1261,7 +1278,7 @@ fn load_normals(run: &Path) -> Result<Vec<crate::data::Vec3>> {
 /// Blob errors naming the file.
 pub fn load_working_set(run: &Path) -> Result<sample::WorkingSet> {
     blob::read_bincode(
-        &run.join("03-sample/working.bin"),
+        &Stage::Sample.path(run, "working.bin"),
         WORKING_MAGIC,
         STAGE_DATA_VERSION,
     )

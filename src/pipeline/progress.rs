@@ -1,4 +1,4 @@
-//! Progress of the running stages (DESIGN §4): a bar per running stage on a terminal
+//! Progress of the running stages: a bar per running stage on a terminal
 //! (indicatif, with counts, rate and ETA), plain periodic log lines elsewhere (at most one
 //! every [`LOG_INTERVAL`]), nothing with `--quiet`, and with `--progress FILE`
 //! machine-readable JSON lines:

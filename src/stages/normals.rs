@@ -4,7 +4,7 @@
 //! input point set via PCA. If P is obtained from a scanner we use the individual scans to
 //! best orient N, otherwise [...] we propagate normal orientation via a minimal spanning tree
 //! approach"). This module owns that step, following Hoppe et al., "Surface reconstruction
-//! from unorganized points", SIGGRAPH 1992, and DESIGN §2 "Normals":
+//! from unorganized points", SIGGRAPH 1992, and docs/method.md §1:
 //!
 //! 1. **Estimation** ([`estimate_pca`]): for each point, the covariance of the point and its
 //!    `k` nearest neighbours, centred on their mean, in f64; the normal is the eigenvector of

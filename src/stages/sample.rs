@@ -2,7 +2,7 @@
 //!
 //! The kernel is quadratic in the number of points, so the paper downsamples its scans by
 //! farthest point sampling (paper §6: "downsampled through farthest point sampling"), and a
-//! job names the working-set size (DESIGN §2 "Working set"). Results computed on the working
+//! job names the working-set size (docs/method.md §2). Results computed on the working
 //! set are carried back to every input point through its nearest working point: this stage
 //! also computes that map ([`WorkingSet::assign`]).
 //!

@@ -2,9 +2,9 @@
 //!
 //! k-means++ seeding, Lloyd iterations to a fixed point, `restarts` independent restarts
 //! from one seeded stream, the lowest objective wins. Written by hand: the crates that offer
-//! k-means clash with `sprs` or need nightly (CRATES.md), and it is a hundred lines.
+//! k-means clash with `sprs` or need nightly (`docs/dependencies.md`), and it is a hundred lines.
 //!
-//! Coordinates are optionally normalised first (`segment.normalize`, DESIGN §2a: the paper
+//! Coordinates are optionally normalised first (`segment.normalize`, docs/method.md §7: the paper
 //! says "normalise" without saying how; raw coordinates measured best on the hand).
 
 use rand::{Rng, SeedableRng};

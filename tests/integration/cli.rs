@@ -267,6 +267,7 @@ fn progress_file_has_start_monotone_counts_and_finish_for_every_stage() {
         for s in stages {
             let spec = medial_stream::pipeline::graph::spec(s);
             for up in spec.upstream {
+                let up = up.name();
                 assert!(
                     at(up, "finish") < at(s, "start"),
                     "{s} started before {up} finished"

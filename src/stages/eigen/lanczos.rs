@@ -1,5 +1,5 @@
 //! Block Lanczos with thick restarts for the top-`k` largest-**algebraic** eigenpairs of a
-//! symmetric operator (DESIGN §2 "Diffusion", §2a "Largest algebraic, not largest magnitude";
+//! symmetric operator (docs/method.md §6, §11.2;
 //! paper §4.3).
 //!
 //! # Method

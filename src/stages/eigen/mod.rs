@@ -1,5 +1,5 @@
 //! Stage `eigen`: the top-`k` largest-algebraic eigenpairs of the normalised kernel
-//! `S = D^{-1/2} M D^{-1/2}` (DESIGN §2 "Diffusion", paper §4.3), by block Lanczos over an
+//! `S = D^{-1/2} M D^{-1/2}` (docs/method.md §6, paper §4.3), by block Lanczos over an
 //! operator that may stream the kernel from disk.
 //!
 //! | module | owns |
@@ -11,8 +11,8 @@
 //!
 //! Cost is counted in operator applications (passes over the kernel): blocks of `b` vectors
 //! per pass, thick restarts and one final true-residual pass keep them few. Largest
-//! *algebraic*: the kernel is nearly bipartite and its bottom eigenvalue is near −1 (DESIGN
-//! §2a), so a largest-magnitude solver would return the wrong end.
+//! *algebraic*: the kernel is nearly bipartite and its bottom eigenvalue is near −1
+//! (docs/method.md §6), so a largest-magnitude solver would return the wrong end.
 
 pub mod disk;
 pub mod lanczos;

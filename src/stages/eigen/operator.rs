@@ -1,6 +1,6 @@
 //! The operator the eigensolver sees: `y = S x` for a block of vectors at once.
 //!
-//! On the real problem `S = D^{-1/2} M D^{-1/2}` (DESIGN §2 "Diffusion", paper §4.3) lives on
+//! On the real problem `S = D^{-1/2} M D^{-1/2}` (docs/method.md §6, paper §4.3) lives on
 //! disk in row-block chunks, and every application streams it once. Applying `S` to `b`
 //! vectors in one pass is what makes block Lanczos cheap in passes, so the trait takes a block,
 //! and it is fallible because reading the disk is. faer's `LinOp` is infallible and works one
@@ -251,7 +251,7 @@ impl CsrOperator {
         CsrOperator::new(n, row_ptr, cols, vals)
     }
 
-    /// The symmetric normalisation `D^{-1/2} A D^{-1/2}`, `D = diag(row sums)` (DESIGN §2).
+    /// The symmetric normalisation `D^{-1/2} A D^{-1/2}`, `D = diag(row sums)` (docs/method.md §6).
     /// Fails on a row whose sum is not positive: such a point has no medial evidence and must
     /// be kept out of the eigenproblem by the caller.
     pub fn normalized(&self) -> Result<Self> {

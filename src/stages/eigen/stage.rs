@@ -15,6 +15,7 @@
 //! (see [`super::lanczos`], "Checkpoints at restarts"). The runner removes these files once the
 //! stage is committed.
 
+use crate::pipeline::graph::Stage;
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
@@ -128,12 +129,12 @@ pub fn run_stage(
         )?)
     };
     let spectrum = runner.stage_collective(
-        "eigen",
-        "05-eigen",
+        Stage::Eigen.name(),
+        Stage::Eigen.dir(),
         &fp,
         |run, _| {
             blob::read_bincode(
-                &run.join("05-eigen/vectors.bin"),
+                &Stage::Eigen.path(run, "vectors.bin"),
                 VECTORS_MAGIC,
                 VECTORS_VERSION,
             )

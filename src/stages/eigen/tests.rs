@@ -773,7 +773,7 @@ fn chunk_kernel_report() {
     }
 }
 
-/// Issue #4: the heat kernel (DESIGN §2 "Comparison kernel") of the demo plates has its top
+/// Issue #4: the heat kernel (docs/method.md §10) of the demo plates has its top
 /// eigenvalues clustered just below 1 (gaps down to ~1e-5); with the former default basis
 /// `k + 8b` the 32 pairs `eigen.count = "auto"` starts with needed more than the default 200
 /// restarts. The default basis converges within them, to the dense oracle. About 10 s in

@@ -1,4 +1,4 @@
-//! The candidate ball of a pair of oriented points (paper §4.1, DESIGN §2).
+//! The candidate ball of a pair of oriented points (paper §4.1, docs/method.md §3).
 //!
 //! Both normal lines `p + s·n` are intersected with the bisecting plane of the pair. A line
 //! whose intersection lies along `+n` would put the ball outside the shape: the pair is

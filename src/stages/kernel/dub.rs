@@ -1,7 +1,7 @@
 //! The DUB sums of paper eq. 9, accumulated while the kernel is built, exactly.
 //!
 //! Each point's initial ball is `c_i = Σ_j φ_ij c_ij / Σ_j φ_ij`, `r_i = Σ_j φ_ij r_ij / Σ_j
-//! φ_ij` over its kept pairs with `r_ij ≤ dub_max_radius` (DESIGN §2a: near-infinite balls
+//! φ_ij` over its kept pairs with `r_ij ≤ dub_max_radius` (docs/method.md §11.1: near-infinite balls
 //! would dominate the average). Per-pair centres are never stored: every pair adds its
 //! terms to both of its rows as it is evaluated.
 //!

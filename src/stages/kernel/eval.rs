@@ -1,4 +1,4 @@
-//! The medial kernel engine: every unordered pair once, in row blocks (paper §4, DESIGN §2).
+//! The medial kernel engine: every unordered pair once, in row blocks (paper §4, docs/method.md §5).
 //!
 //! [`KernelEngine`] builds the moment tree once; [`KernelEngine::evaluate_upper_block`] then
 //! evaluates, for each row `i` of a range, the pairs `(i, j)` with `j > i` — rows in parallel,
@@ -43,7 +43,7 @@ const PRUNE_EPS2: f64 = super::ball::PARALLEL_EPS * super::ball::PARALLEL_EPS;
 pub enum PairSelection {
     /// Every unordered pair: the exact kernel.
     All,
-    /// Scale mode (DESIGN §2a): only pairs with `|p_i − p_j| ≤ 2·factor·min(R_i, R_j)`.
+    /// Scale mode (docs/method.md §11.4): only pairs with `|p_i − p_j| ≤ 2·factor·min(R_i, R_j)`.
     Local {
         /// `kernel.local_factor`.
         factor: f64,

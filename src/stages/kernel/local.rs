@@ -1,4 +1,4 @@
-//! Scale mode (`kernel.pairs = "local"`, DESIGN §2a): a per-point partner radius so that only
+//! Scale mode (`kernel.pairs = "local"`, docs/method.md §11.4): a per-point partner radius so that only
 //! pairs that can plausibly share an interior ball are evaluated.
 //!
 //! For each point the *soft shrinking ball*: the largest ball tangent at `p_i` along `−n_i`
@@ -35,7 +35,7 @@ pub const HUGE_COS: f64 = 0.95;
 /// intersections it chooses between, `|d|²/(2|n·d|)`, so a ball larger than `L` needs both
 /// conditions on `n·d`; its tangency `τ ≥ |n_i − n_j| − |d|/r` is small only when the normals
 /// agree. Such balls are nearly half-spaces: a point at depth `δ` adds only `≈ 4δ/r` to γ
-/// (DESIGN §2a), so the literal kernel keeps them although no local radius reaches that far.
+/// (docs/method.md §11.4), so the literal kernel keeps them although no local radius reaches that far.
 /// On the demo hands they carry 2–3% of the mass at n = 3000.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PartnerRule {

@@ -1,7 +1,7 @@
 //! Plain brute-force references for the kernels, for tests and benchmarks.
 //!
 //! Nothing here shares code with the engine beyond the vector helpers: the candidate ball is
-//! computed literally as DESIGN §2 writes it (with `u`, `m` and divisions), every point of the
+//! computed literally as docs/method.md §3–4 writes it (with `u`, `m` and divisions), every point of the
 //! cloud is summed directly into γ, there is no early exit. `O(n)` per pair, `O(n³)` for a
 //! kernel: keep `n` to a few hundred in debug tests.
 

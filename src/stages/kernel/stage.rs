@@ -16,6 +16,7 @@
 //! other ranks' blocks, sums the sides and assembles the full rows. A block's bytes do not
 //! depend on which rank made it, so the outputs do not depend on `R`.
 
+use crate::pipeline::graph::Stage;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -114,7 +115,7 @@ pub struct KernelReport {
 /// Rows per block for a budget: a block's upper entries (12 bytes each while evaluated) and
 /// its DUB partials (84 bytes per touched row) must fit in a quarter of what the budget
 /// leaves beside the stage's resident data, assuming the densest kernels measured (6% of a
-/// row in the upper triangle, DESIGN §2a), so that [`min_bytes`] of the result fits the
+/// row in the upper triangle, docs/method.md §11.4), so that [`min_bytes`] of the result fits the
 /// budget; capped at 8192 rows so that a killed run loses little work.
 pub fn block_rows_for(budget_bytes: u64, n: usize) -> usize {
     let per_row = block_row_bytes(n);
@@ -213,8 +214,8 @@ pub fn run_stage(
         }
     }
     let artifacts = runner.stage_collective(
-        "kernel",
-        "04-kernel",
+        Stage::Kernel.name(),
+        Stage::Kernel.dir(),
         &fp,
         |run, entry| {
             let chunks: Vec<PathBuf> = entry
@@ -224,7 +225,7 @@ pub fn run_stage(
                 .map(|a| run.join(&a.path))
                 .collect();
             let balls: Vec<Option<(Vec3, f64)>> =
-                blob::read_bincode(&run.join("04-kernel/dub.bin"), DUB_MAGIC, SIDE_VERSION)?;
+                blob::read_bincode(&Stage::Kernel.path(run, "dub.bin"), DUB_MAGIC, SIDE_VERSION)?;
             Ok((chunks, balls))
         },
         |ctx| {
@@ -246,8 +247,11 @@ pub fn run_stage(
         chunks: artifacts.0,
         balls: artifacts.1,
         outputs: vec![
-            ("kernel chunks".into(), "04-kernel/chunk-*.msch".into()),
-            ("initial DUB balls (CSV)".into(), "04-kernel/dub.csv".into()),
+            ("kernel chunks".into(), Stage::Kernel.rel("chunk-*.msch")),
+            (
+                "initial DUB balls (CSV)".into(),
+                Stage::Kernel.rel("dub.csv"),
+            ),
         ],
         fingerprint: fp,
     })

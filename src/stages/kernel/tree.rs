@@ -1,5 +1,5 @@
 //! A kd-tree whose nodes carry the moments of their points: exact emptiness sums (paper §4.2,
-//! DESIGN §2 "Fast, exact emptiness").
+//! docs/method.md §5).
 //!
 //! kiddo (the crate's k-NN tree) exposes no per-node data — no payloads, no boxes — so the
 //! emptiness sum needs a tree of its own. This one is a median-split kd-tree over a permuted

@@ -1,6 +1,6 @@
 //! Tiled isosurfacing of an implicit function `f` (negative inside) into one closed,
 //! consistently oriented, crack-free [`Mesh`] — the step that turns the union of DUB balls of
-//! all parts into a surface (paper §5.3, DESIGN.md §2 "Reconstruction by parts").
+//! all parts into a surface (paper §5.3, docs/method.md §9).
 //!
 //! # Method: marching tetrahedra on the Kuhn split
 //! Every grid cube is split into the six Kuhn (Freudenthal) tetrahedra along its main diagonal

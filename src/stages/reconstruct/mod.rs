@@ -1,4 +1,4 @@
-//! Reconstruction by parts (paper §5.3, DESIGN.md §2): the geometric core. The parts' DUB
+//! Reconstruction by parts (paper §5.3, docs/method.md §9): the geometric core. The parts' DUB
 //! balls form one union ([`union::BallUnion`]). The default surface (`reconstruct.surface =
 //! "poisson"`) is a screened Poisson fit to the oriented working points with the union's
 //! trusted balls as a prior on the inside ([`poisson`]); the paper's surface (`"balls"`) is

@@ -1,4 +1,4 @@
-//! Reconstruction by parts (paper §5.3, DESIGN.md §2): the `reconstruct` stage's method.
+//! Reconstruction by parts (paper §5.3, docs/method.md §9): the `reconstruct` stage's method.
 //!
 //! 1. **Parts.** k-means on the diffusion map into `reconstruct.parts` parts (the segment
 //!    stage's normalisation, restarts and seed).
@@ -10,7 +10,7 @@
 //! 3. **DUB per part.** Inside each padded part the balls diffuse with the kernel restricted
 //!    to the part and re-normalised: `c^t = (D_P⁻¹ M_P)^t c`, likewise `r` (default t = 4). The
 //!    initial balls are the whole kernel's (eq. 9 from the per-row sums): the per-pair balls
-//!    that a restricted initial ball would need are never stored (DESIGN §2, "never store
+//!    that a restricted initial ball would need are never stored (docs/method.md §8, "never store
 //!    per-pair centres"), and the paper restricts the *diffusion*, which is where dissimilar
 //!    balls contaminate each other. All parts diffuse together in one streamed pass over the
 //!    chunks per step, so DUB by parts costs `t` passes, as the whole-cloud DUB does.
@@ -587,7 +587,7 @@ pub struct BallFilter {
 ///
 /// Why: a medial ball is empty and centred inside the shape, but DUB averages balls, and the
 /// kernel scores a huge ball that holds a handful of points of a thin part as nearly empty
-/// (γ counts points, DESIGN §2a): such balls hang off a camel's tail or a finger as a blob
+/// (γ counts points, docs/method.md §11.1): such balls hang off a camel's tail or a finger as a blob
 /// that no projection can take back. Capping each ball at its nearest sample keeps the union
 /// inside the data wherever there is data, and leaves it free where there is none (the
 /// unseen side of a scan, where the balls are the only evidence).

@@ -1,0 +1,175 @@
+//! The writer: binary little-endian, atomically, in the layout MeshLab and CloudCompare read.
+
+use super::*;
+
+/// What [`write_ply`] writes: per-vertex arrays, all of the same length as `positions`, and
+/// optional triangles.
+#[derive(Debug, Clone, Default)]
+pub struct PlyData<'a> {
+    /// Vertex positions in absolute coordinates.
+    pub positions: &'a [Vec3],
+    /// Write `x y z` as `double` instead of `float`. Georeferenced coordinates need it: an
+    /// `f32` at 10⁶ m resolves only ~6 cm.
+    pub double: bool,
+    /// Normals, written as `float nx ny nz`.
+    pub normals: Option<&'a [Vec3]>,
+    /// Per-vertex fields written as `property float NAME`, names verbatim (callers pass
+    /// `scalar_distance` etc., the prefix CloudCompare shows as a scalar field).
+    pub scalars: Vec<(&'a str, &'a [f32])>,
+    /// Per-vertex fields written as `property int NAME` (e.g. `label`).
+    pub ints: Vec<(&'a str, &'a [i32])>,
+    /// Per-vertex colours, `uchar red green blue`.
+    pub colors: Option<&'a [[u8; 3]]>,
+    /// Triangles as vertex indices: `element face` with `property list uchar int
+    /// vertex_indices`.
+    pub faces: Option<&'a [[u32; 3]]>,
+    /// `comment` lines (newlines in them are replaced by spaces).
+    pub comments: Vec<String>,
+}
+
+impl<'a> PlyData<'a> {
+    /// Just positions, as `float`.
+    pub fn new(positions: &'a [Vec3]) -> PlyData<'a> {
+        PlyData {
+            positions,
+            ..Default::default()
+        }
+    }
+
+    /// Assert the invariants of the arrays (a caller bug otherwise).
+    pub(super) fn check(&self) {
+        let n = self.positions.len();
+        assert!(
+            n <= i32::MAX as usize,
+            "PLY face indices are `int`: at most 2^31-1 vertices"
+        );
+        if let Some(v) = self.normals {
+            assert_eq!(v.len(), n, "one normal per vertex");
+        }
+        if let Some(v) = self.colors {
+            assert_eq!(v.len(), n, "one colour per vertex");
+        }
+        let names = self.scalars.iter().map(|(s, v)| (*s, v.len()));
+        for (name, len) in names.chain(self.ints.iter().map(|(s, v)| (*s, v.len()))) {
+            assert_eq!(len, n, "property `{name}`: one value per vertex");
+            assert!(
+                !name.is_empty() && !name.chars().any(char::is_whitespace),
+                "property name `{name}` must be one non-empty word"
+            );
+        }
+        if let Some(faces) = self.faces {
+            assert!(faces.len() <= u32::MAX as usize);
+            for f in faces {
+                assert!(
+                    f.iter().all(|&i| (i as usize) < n),
+                    "face {f:?} indexes past {n} vertices"
+                );
+            }
+        }
+    }
+
+    pub(super) fn header(&self) -> String {
+        let mut h = String::from("ply\nformat binary_little_endian 1.0\n");
+        for c in &self.comments {
+            h += &format!("comment {}\n", c.replace(['\n', '\r'], " "));
+        }
+        h += &format!("element vertex {}\n", self.positions.len());
+        let xyz = if self.double { "double" } else { "float" };
+        for c in ["x", "y", "z"] {
+            h += &format!("property {xyz} {c}\n");
+        }
+        if self.normals.is_some() {
+            h += "property float nx\nproperty float ny\nproperty float nz\n";
+        }
+        for (name, _) in &self.scalars {
+            h += &format!("property float {name}\n");
+        }
+        for (name, _) in &self.ints {
+            h += &format!("property int {name}\n");
+        }
+        if self.colors.is_some() {
+            h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
+        }
+        if let Some(f) = self.faces {
+            h += &format!(
+                "element face {}\nproperty list uchar int vertex_indices\n",
+                f.len()
+            );
+        }
+        h += "end_header\n";
+        h
+    }
+
+    /// Append the records of vertices `range` to `out`.
+    pub(super) fn encode_vertices(&self, range: Range<usize>, out: &mut Vec<u8>) {
+        for i in range {
+            for c in self.positions[i] {
+                if self.double {
+                    out.extend_from_slice(&c.to_le_bytes());
+                } else {
+                    out.extend_from_slice(&(c as f32).to_le_bytes());
+                }
+            }
+            if let Some(n) = self.normals {
+                for c in n[i] {
+                    out.extend_from_slice(&(c as f32).to_le_bytes());
+                }
+            }
+            for (_, v) in &self.scalars {
+                out.extend_from_slice(&v[i].to_le_bytes());
+            }
+            for (_, v) in &self.ints {
+                out.extend_from_slice(&v[i].to_le_bytes());
+            }
+            if let Some(c) = self.colors {
+                out.extend_from_slice(&c[i]);
+            }
+        }
+    }
+}
+
+/// Write `data` as a binary little-endian PLY file, atomically (temporary file, fsync,
+/// rename: see [`super::atomic`]).
+///
+/// # Panics
+/// When an array's length differs from `positions`', a face indexes past the vertices, or a
+/// property name is not one word: caller bugs, not input errors.
+///
+/// # Errors
+/// [`Error::Io`] naming the file.
+pub fn write_ply(path: &Path, data: &PlyData<'_>) -> Result<()> {
+    data.check();
+    let header = data.header();
+    let n = data.positions.len();
+    crate::io::atomic::write_atomic(path, |w| {
+        w.write_all(header.as_bytes()).at(path)?;
+        // Blocks are encoded in parallel and written in order, a wave at a time, so memory
+        // stays bounded and the bytes do not depend on the thread count.
+        let blocks: Vec<usize> = (0..n).step_by(BLOCK).collect();
+        let wave = 4 * rayon::current_num_threads();
+        for starts in blocks.chunks(wave) {
+            let encoded: Vec<Vec<u8>> = starts
+                .par_iter()
+                .map(|&s| {
+                    let mut buf = Vec::new();
+                    data.encode_vertices(s..(s + BLOCK).min(n), &mut buf);
+                    buf
+                })
+                .collect();
+            for b in &encoded {
+                w.write_all(b).at(path)?;
+            }
+        }
+        if let Some(faces) = data.faces {
+            let mut rec = [0u8; 13];
+            rec[0] = 3;
+            for f in faces {
+                for (k, &v) in f.iter().enumerate() {
+                    rec[1 + 4 * k..5 + 4 * k].copy_from_slice(&(v as i32).to_le_bytes());
+                }
+                w.write_all(&rec).at(path)?;
+            }
+        }
+        Ok(())
+    })
+}
