@@ -40,7 +40,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 
 use tokio::sync::{oneshot, watch};
 
-use super::graph::STAGES;
+use super::graph::{Stage, STAGES};
 use crate::error::{Error, Result};
 
 /// Where an actor publishes its value.
@@ -81,7 +81,7 @@ pub struct Dag<'scope, 'env> {
     scope: &'scope std::thread::Scope<'scope, 'env>,
     pool: &'env rayon::ThreadPool,
     serial: bool,
-    ended: BTreeMap<&'static str, watch::Sender<bool>>,
+    ended: BTreeMap<Stage, watch::Sender<bool>>,
     failure: Mutex<Option<Error>>,
 }
 
@@ -96,7 +96,7 @@ impl<'scope, 'env> Dag<'scope, 'env> {
     ) -> Self {
         let ended = STAGES
             .iter()
-            .map(|s| (s.name, watch::channel(false).0))
+            .map(|s| (s.stage, watch::channel(false).0))
             .collect();
         Dag {
             rt,
@@ -108,12 +108,12 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         }
     }
 
-    /// The actor of stage `name`: awaits `inputs` (`None` when an upstream actor failed),
+    /// The actor of `stage`: awaits `inputs` (`None` when an upstream actor failed),
     /// runs `work` on them (`None` from `work`'s caller's point of view means the stage is
     /// switched off), and publishes the value on `out`.
     pub async fn actor<I, T>(
         &self,
-        name: &'static str,
+        stage: Stage,
         inputs: impl Future<Output = Option<I>>,
         out: Port<T>,
         work: impl FnOnce(I) -> Result<T> + Send + 'scope,
@@ -121,7 +121,7 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         I: Send + 'scope,
         T: Send + Sync + 'scope,
     {
-        self.turn(name).await;
+        self.turn(stage).await;
         let inputs = inputs.await;
         if let Some(inputs) = inputs.filter(|_| !self.failed()) {
             let (tx, rx) = oneshot::channel();
@@ -136,13 +136,13 @@ impl<'scope, 'env> Dag<'scope, 'env> {
                 Ok(Err(e)) => self.fail(e),
                 // The thread panicked; the scope re-raises the panic when it joins.
                 Err(_) => self.fail(Error::Numerical {
-                    stage: name.into(),
+                    stage: stage.name().into(),
                     reason: "the stage panicked".into(),
                 }),
             }
         }
         drop(out);
-        self.ended[name].send_replace(true);
+        self.ended[&stage].send_replace(true);
     }
 
     /// Drive `actors` (the graph's actors, joined) to the end.
@@ -151,9 +151,9 @@ impl<'scope, 'env> Dag<'scope, 'env> {
     }
 
     /// A stage the job switches off: it only ends (so that a serial graph moves on).
-    pub async fn skip(&self, name: &'static str) {
-        self.turn(name).await;
-        self.ended[name].send_replace(true);
+    pub async fn skip(&self, stage: Stage) {
+        self.turn(stage).await;
+        self.ended[&stage].send_replace(true);
     }
 
     /// The run's outcome: the first failure, if any.
@@ -171,17 +171,13 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         }
     }
 
-    /// In a serial graph, wait until the stage before `name` in [`STAGES`] has ended.
-    async fn turn(&self, name: &'static str) {
+    /// In a serial graph, wait until the stage before `stage` in [`STAGES`] has ended.
+    async fn turn(&self, stage: Stage) {
         if !self.serial {
             return;
         }
-        let at = STAGES
-            .iter()
-            .position(|s| s.name == name)
-            .unwrap_or_else(|| panic!("`{name}` is not a stage of the graph"));
-        if let Some(before) = at.checked_sub(1) {
-            let mut ended = self.ended[STAGES[before].name].subscribe();
+        if let Some(before) = (stage as usize).checked_sub(1) {
+            let mut ended = self.ended[&STAGES[before].stage].subscribe();
             // The sender lives as long as the graph: `Err` cannot happen.
             let _ = ended.wait_for(|&e| e).await;
         }
@@ -279,11 +275,11 @@ mod tests {
                 let (c_out, c) = port::<u32>();
                 let (d_out, _) = port::<()>();
                 tokio::join!(
-                    dag.actor("ingest", async { Some(()) }, a_out, |()| Ok(20)),
-                    dag.actor("normals", a.clone().get(), b_out, |a| Ok(*a + 1)),
-                    dag.actor("sample", a.get(), c_out, |a| Ok(*a * 2)),
+                    dag.actor(Stage::Ingest, async { Some(()) }, a_out, |()| Ok(20)),
+                    dag.actor(Stage::Normals, a.clone().get(), b_out, |a| Ok(*a + 1)),
+                    dag.actor(Stage::Sample, a.get(), c_out, |a| Ok(*a * 2)),
                     dag.actor(
-                        "kernel",
+                        Stage::Kernel,
                         async { Some((b.get().await?, c.get().await?)) },
                         d_out,
                         |(b, c)| {
@@ -312,13 +308,13 @@ mod tests {
                 let (b_out, _) = port::<()>();
                 let (c_out, _) = port::<()>();
                 tokio::join!(
-                    dag.actor("kernel", async { Some(()) }, a_out, |()| Ok(())),
-                    dag.actor("eigen", a.clone().get(), b_out, |_| {
+                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, |()| Ok(())),
+                    dag.actor(Stage::Eigen, a.clone().get(), b_out, |_| {
                         let on_time = meeting.arrive(Duration::from_secs(60));
                         met.lock().unwrap().push(on_time);
                         Ok(())
                     }),
-                    dag.actor("dub", a.get(), c_out, |_| {
+                    dag.actor(Stage::Dub, a.get(), c_out, |_| {
                         let on_time = meeting.arrive(Duration::from_secs(60));
                         met.lock().unwrap().push(on_time);
                         Ok(())
@@ -350,14 +346,16 @@ mod tests {
                 // Declared out of order, both ready at once: the serial graph still runs dub
                 // after eigen, as STAGES lists them.
                 tokio::join!(
-                    dag.actor("dub", a.clone().get(), c_out, move |_| log("dub")),
-                    dag.actor("eigen", a.get(), b_out, move |_| log("eigen")),
-                    dag.actor("kernel", async { Some(()) }, a_out, move |()| log("kernel")),
-                    dag.skip("ingest"),
-                    dag.skip("normals"),
-                    dag.skip("sample"),
-                    dag.skip("diffusion"),
-                    dag.skip("segment"),
+                    dag.actor(Stage::Dub, a.clone().get(), c_out, move |_| log("dub")),
+                    dag.actor(Stage::Eigen, a.get(), b_out, move |_| log("eigen")),
+                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, move |()| log(
+                        "kernel"
+                    )),
+                    dag.skip(Stage::Ingest),
+                    dag.skip(Stage::Normals),
+                    dag.skip(Stage::Sample),
+                    dag.skip(Stage::Diffusion),
+                    dag.skip(Stage::Segment),
                 );
             })
         })
@@ -375,14 +373,14 @@ mod tests {
                 let (b_out, b) = port::<()>();
                 let (c_out, _) = port::<()>();
                 tokio::join!(
-                    dag.actor("kernel", async { Some(()) }, a_out, |()| {
+                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, |()| {
                         Err(Error::config("kernel.kind", "broken"))
                     }),
-                    dag.actor("eigen", a.get(), b_out, |_| {
+                    dag.actor(Stage::Eigen, a.get(), b_out, |_| {
                         ran.fetch_add(1, Ordering::SeqCst);
                         Ok(())
                     }),
-                    dag.actor("diffusion", b.get(), c_out, |_| {
+                    dag.actor(Stage::Diffusion, b.get(), c_out, |_| {
                         ran.fetch_add(1, Ordering::SeqCst);
                         Ok(())
                     }),

@@ -139,12 +139,12 @@ pub fn run_reporting(
                         let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
                         Some((w, k, map.clone().get().await?, seg.clone().get().await?))
                     };
-                    d.actor("reconstruct", inputs, rec_out, |(w, k, m, s)| {
+                    d.actor(Stage::Reconstruct, inputs, rec_out, |(w, k, m, s)| {
                         job.reconstruct(&w, &k, &m, &s)
                     })
                     .await;
                 } else {
-                    d.skip("reconstruct").await;
+                    d.skip(Stage::Reconstruct).await;
                 }
             };
             let medialize = async {
@@ -161,12 +161,12 @@ pub fn run_reporting(
                             map.clone().get().await?,
                         ))
                     };
-                    d.actor("medialize", inputs, med_out, |(i, p, w, k, e, m)| {
+                    d.actor(Stage::Medialize, inputs, med_out, |(i, p, w, k, e, m)| {
                         job.medialize(&i, &p, &w, &k, &e, &m)
                     })
                     .await;
                 } else {
-                    d.skip("medialize").await;
+                    d.skip(Stage::Medialize).await;
                 }
             };
             let export = async {
@@ -175,27 +175,30 @@ pub fn run_reporting(
                         let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
                         Some((p, w, map.clone().get().await?, seg.clone().get().await?))
                     };
-                    d.actor("export", inputs, exp_out, |(p, w, m, s)| {
+                    d.actor(Stage::Export, inputs, exp_out, |(p, w, m, s)| {
                         job.export(&p, &w, &m, &s)
                     })
                     .await;
                 } else {
-                    d.skip("export").await;
+                    d.skip(Stage::Export).await;
                 }
             };
             tokio::join!(
-                d.actor("ingest", async { Some(()) }, ing_out, |()| job.ingest()),
-                d.actor("normals", ing.clone().get(), pts_out, |i| job.normals(&i)),
+                d.actor(Stage::Ingest, async { Some(()) }, ing_out, |()| job
+                    .ingest()),
+                d.actor(Stage::Normals, ing.clone().get(), pts_out, |i| job
+                    .normals(&i)),
                 d.actor(
-                    "sample",
+                    Stage::Sample,
                     async { Some((ing.clone().get().await?, pts.clone().get().await?)) },
                     work_out,
                     |(i, p)| job.sample(&i, &p)
                 ),
-                d.actor("kernel", work.clone().get(), kern_out, |w| job.kernel(&w)),
-                d.actor("eigen", kern.clone().get(), eig_out, |k| job.eigen(&k)),
+                d.actor(Stage::Kernel, work.clone().get(), kern_out, |w| job
+                    .kernel(&w)),
+                d.actor(Stage::Eigen, kern.clone().get(), eig_out, |k| job.eigen(&k)),
                 d.actor(
-                    "diffusion",
+                    Stage::Diffusion,
                     async {
                         let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
                         Some((p, w, eig.clone().get().await?))
@@ -204,7 +207,7 @@ pub fn run_reporting(
                     |(p, w, e)| job.diffusion(&p, &w, &e)
                 ),
                 d.actor(
-                    "segment",
+                    Stage::Segment,
                     async {
                         let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
                         Some((i, p, work.clone().get().await?, map.clone().get().await?))
@@ -213,7 +216,7 @@ pub fn run_reporting(
                     |(i, p, w, m)| job.segment(&i, &p, &w, &m)
                 ),
                 d.actor(
-                    "dub",
+                    Stage::Dub,
                     async { Some((work.clone().get().await?, kern.clone().get().await?)) },
                     dub_out,
                     |(w, k)| job.dub(&w, &k)
@@ -242,8 +245,7 @@ pub fn run_reporting(
 
 /// The timings in the order of [`graph::STAGES`] (they end in the order the schedule gave).
 fn in_graph_order(mut timings: Vec<StageTiming>) -> Vec<StageTiming> {
-    let at = |name: &str| graph::STAGES.iter().position(|s| s.name == name);
-    timings.sort_by_key(|t| at(&t.stage));
+    timings.sort_by_key(|t| Stage::named(&t.stage));
     timings
 }
 
@@ -431,8 +433,8 @@ impl Job<'_> {
     /// Count `value` of stage `name` against the budget for as long as the runner keeps it
     /// (until the run ends: every value is kept for the final summary and for any later
     /// stage that reads it).
-    fn keep<T: Held>(&self, name: &str, value: T) -> T {
-        self.runner.hold(name, value.held_bytes());
+    fn keep<T: Held>(&self, stage: Stage, value: T) -> T {
+        self.runner.hold(stage.name(), value.held_bytes());
         value
     }
 
@@ -491,7 +493,7 @@ impl Job<'_> {
         if let Some((n, normals)) = count {
             let n = usize::try_from(n).unwrap_or(usize::MAX);
             self.runner
-                .plan_memory("ingest", ingest::min_bytes(n, normals));
+                .plan_memory(Stage::Ingest.name(), ingest::min_bytes(n, normals));
         }
         let ing = self.stage(
             Stage::Ingest,
@@ -508,7 +510,7 @@ impl Job<'_> {
                 Ok((ing, outputs(vec![f], to_json(&report))))
             },
         )?;
-        Ok(self.keep("ingest", ing))
+        Ok(self.keep(Stage::Ingest, ing))
     }
 
     /// 02-normals: the full cloud with oriented normals.
@@ -516,7 +518,7 @@ impl Job<'_> {
         let cfg = self.cfg;
         if cfg.normals.recompute || ing.points.normals.is_none() {
             let need = normals::min_bytes(ing.points.len(), &cfg.normals);
-            self.runner.plan_memory("normals", need);
+            self.runner.plan_memory(Stage::Normals.name(), need);
         }
         let points = self.stage(
             Stage::Normals,
@@ -551,15 +553,17 @@ impl Job<'_> {
         } else {
             points.held_bytes()
         };
-        self.runner.hold("normals", own);
+        self.runner.hold(Stage::Normals.name(), own);
         Ok(points)
     }
 
     /// 03-sample: the working set, the carry-back map and the working cloud as PLY.
     fn sample(&self, ing: &ingest::Ingested, points: &PointSet) -> Result<Working> {
         let cfg = self.cfg;
-        self.runner
-            .plan_memory("sample", sample::min_bytes(points.len(), &cfg.sample));
+        self.runner.plan_memory(
+            Stage::Sample.name(),
+            sample::min_bytes(points.len(), &cfg.sample),
+        );
         let set = self.stage(
             Stage::Sample,
             |run, _| load_working_set(run),
@@ -584,7 +588,7 @@ impl Job<'_> {
             points: points.select(&set.indices),
             set,
         };
-        Ok(self.keep("sample", working))
+        Ok(self.keep(Stage::Sample, working))
     }
 
     /// The counts the later stages take from the working set, against its size `n` (known
@@ -633,18 +637,18 @@ impl Job<'_> {
         let n = w.points.len();
         let rows = kernel::stage::planned_block_rows(self.cfg).min(n).max(1);
         self.runner
-            .plan_memory("kernel", kernel::stage::min_bytes(n, rows));
+            .plan_memory(Stage::Kernel.name(), kernel::stage::min_bytes(n, rows));
         let k =
             kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.of(Stage::Sample))?;
         debug_assert_eq!(k.fingerprint, self.fps.of(Stage::Kernel));
-        Ok(self.keep("kernel", k))
+        Ok(self.keep(Stage::Kernel, k))
     }
 
     /// 05-eigen: the eigenpairs of the normalised kernel.
     fn eigen(&self, k: &kernel::stage::KernelArtifacts) -> Result<eigen::stage::Spectrum> {
         if self
             .runner
-            .valid_entry("eigen", self.fps.of(Stage::Eigen))
+            .valid_entry(Stage::Eigen.name(), self.fps.of(Stage::Eigen))
             .is_none()
         {
             // The Lanczos basis and workspace, and the operator's share (a quarter of the
@@ -652,11 +656,11 @@ impl Job<'_> {
             let plan =
                 eigen::stage::memory_plan(self.cfg, &k.chunks, k.n, self.runner.comm().as_ref())?;
             let need = plan.lanczos_bytes + self.cfg.job.memory_budget.0 / 4;
-            self.runner.plan_memory("eigen", need);
+            self.runner.plan_memory(Stage::Eigen.name(), need);
         }
         let (spectrum, fp) = eigen::stage::run_stage(self.runner, self.cfg, k)?;
         debug_assert_eq!(fp, self.fps.of(Stage::Eigen));
-        Ok(self.keep("eigen", spectrum))
+        Ok(self.keep(Stage::Eigen, spectrum))
     }
 
     /// 06-diffusion: the diffusion map, the distance fields from the job's sources carried
@@ -670,8 +674,10 @@ impl Job<'_> {
         let cfg = self.cfg;
         let sources = resolve_sources(cfg, points)?;
         let cols = spectrum.values.len();
-        self.runner
-            .plan_memory("diffusion", 2 * (w.points.len() * cols * 8) as u64);
+        self.runner.plan_memory(
+            Stage::Diffusion.name(),
+            2 * (w.points.len() * cols * 8) as u64,
+        );
         let map = self.stage(
             Stage::Diffusion,
             |run, _| diffusion::DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64")),
@@ -715,7 +721,7 @@ impl Job<'_> {
                 Ok((map, outputs(files, report)))
             },
         )?;
-        Ok(self.keep("diffusion", Diffused { map, sources }))
+        Ok(self.keep(Stage::Diffusion, Diffused { map, sources }))
     }
 
     /// 07-segment: k-means of the diffusion map, carried to the full cloud, with its picture.
@@ -730,7 +736,7 @@ impl Job<'_> {
         let map = &d.map;
         let normalized = cfg.segment.normalize != crate::config::Normalize::None;
         let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts, normalized);
-        self.runner.plan_memory("segment", need);
+        self.runner.plan_memory(Stage::Segment.name(), need);
         let labels = self.stage_collective(
             Stage::Segment,
             |run, _| {
@@ -830,7 +836,7 @@ impl Job<'_> {
                 ))
             },
         )?;
-        Ok(self.keep("segment", labels))
+        Ok(self.keep(Stage::Segment, labels))
     }
 
     /// 08-dub: the diffused union of balls (centres and radii).
@@ -838,7 +844,7 @@ impl Job<'_> {
         let cfg = self.cfg;
         let origin = w.points.origin;
         self.runner
-            .plan_memory("dub", streamed_need(&k.chunks, k.n, 4)?);
+            .plan_memory(Stage::Dub.name(), streamed_need(&k.chunks, k.n, 4)?);
         self.stage(
             Stage::Dub,
             |_, _| Ok(()),
@@ -902,7 +908,7 @@ impl Job<'_> {
             ),
             crate::config::Surface::Balls => need,
         };
-        self.runner.plan_memory("reconstruct", need);
+        self.runner.plan_memory(Stage::Reconstruct.name(), need);
         self.stage_collective(
             Stage::Reconstruct,
             |_, _| Ok(None),
@@ -999,7 +1005,7 @@ impl Job<'_> {
     ) -> Result<()> {
         let fields = self.cfg.dub.medialize.len();
         self.runner.plan_memory(
-            "medialize",
+            Stage::Medialize.name(),
             streamed_need(&k.chunks, k.n, 1)? * fields as u64,
         );
         self.stage(
@@ -1036,7 +1042,7 @@ impl Job<'_> {
         // index of the duplicates' stand-ins; one batch of records in and out on top.
         let columns = 2 + d.sources.len() as u64 + 3;
         self.runner.plan_memory(
-            "export",
+            Stage::Export.name(),
             n * 4 * columns + 2 * las::WRITE_BATCH * las::MAX_RECORD,
         );
         self.stage(
