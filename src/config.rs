@@ -573,7 +573,9 @@ impl ByteSize {
             }
         };
         let bytes = (value * mult).round();
-        // 2^64 is the first f64 that does not fit; `as` would saturate silently.
+        // 2^64 is the first f64 that does not fit; `as` would saturate silently. Negated so
+        // that NaN fails too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(bytes < 18_446_744_073_709_551_616.0) {
             return Err(format!(
                 "\"{s}\" is more bytes than a 64-bit count holds (16 EiB)"

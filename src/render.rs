@@ -570,7 +570,7 @@ pub fn part_colour(part: u32) -> [u8; 3] {
         return c;
     }
     let h = (part as f64 * 0.618_033_988_749_895).fract() * 6.0;
-    let (s, v) = (0.75, if part % 2 == 0 { 0.95 } else { 0.75 });
+    let (s, v) = (0.75, if part.is_multiple_of(2) { 0.95 } else { 0.75 });
     let c = v * s;
     let x = c * (1.0 - ((h % 2.0) - 1.0).abs());
     let (r, g, b) = match h as u32 {

@@ -319,7 +319,7 @@ fn output_list(
     if graph::enabled(Stage::Export, cfg) {
         out.push((
             "cloud with parts and fields (LAS)".into(),
-            Stage::Export.rel(&format!("{}", export_name(cfg))),
+            Stage::Export.rel(export_name(cfg)),
         ));
     }
     out
@@ -786,13 +786,7 @@ impl Job<'_> {
                 let png = ctx.dir.join("preview.png");
                 render::write_png(&png, &img)?;
                 let ply = ctx.dir.join("segments.ply");
-                write_full_ply(
-                    &ply,
-                    &points,
-                    vec![],
-                    vec![("label", &full)],
-                    Some(&colours),
-                )?;
+                write_full_ply(&ply, points, vec![], vec![("label", &full)], Some(&colours))?;
                 let ari = ing.truth.as_ref().map(|t| {
                     let t_work: Vec<u32> = w.set.indices.iter().map(|&i| t[i as usize]).collect();
                     segment::adjusted_rand_index(&c.labels, &t_work)

@@ -102,10 +102,10 @@ impl DiffusionMap {
     }
 
     /// Check that the map can give distances: every entry finite, and not every row the
-    /// same. A diffusion time so large that `λ^t` overflows (an eigenvalue a rounding above
-    /// 1) gives infinities and NaNs; one so large that every `λ_k^t` but the components'
-    /// `λ = 1` underflows gives a map in which every distance is 0. Both are errors naming
-    /// `diffusion.t`, not outputs.
+    /// same. A diffusion time so large that `λ^t` overflows (an eigenvalue a rounding
+    /// above one) gives infinities and NaNs; one so large that every `λ_k^t` but the
+    /// components' `λ = 1` underflows gives a map in which every distance is 0. Both are
+    /// errors naming `diffusion.t`, not outputs.
     ///
     /// # Errors
     /// [`Error::Numerical`] of stage `diffusion`.

@@ -500,7 +500,6 @@ mod tests {
         let exact = SampleConfig {
             size: 300,
             prebin_above: usize::MAX,
-            ..SampleConfig::default()
         };
         let got = min_bytes(pts.len(), &exact);
         assert!(got >= input + tour + dist, "{got}");
@@ -509,7 +508,6 @@ mod tests {
         let binned = SampleConfig {
             size: 100,
             prebin_above: 1000,
-            ..SampleConfig::default()
         };
         let reps = voxel_representatives(&pts, 8 * binned.size).len() as u64;
         assert!(reps <= 9 * binned.size as u64, "{reps} representatives");

@@ -580,7 +580,7 @@ pub fn load_in_memory(chunks: &[PathBuf], norm: &Normalisation) -> Result<CsrOpe
     let m = norm.connected.len();
     let (row_ptr, cols, vals, _) = normalised_csr(chunks, norm, m)?;
     // The default fixed-size row blocks, as the split operator's: the same bits.
-    Ok(CsrOperator::new(m, row_ptr, cols, vals)?)
+    CsrOperator::new(m, row_ptr, cols, vals)
 }
 
 #[cfg(test)]

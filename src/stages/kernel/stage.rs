@@ -483,7 +483,7 @@ fn compute(
             let mut totals = dub_scale.map(|s| DubTotals::new(n, s));
             for b in 0..blocks.len() {
                 let s: BlockSide = blob::read_bincode(&layout.side(b), SIDE_MAGIC, SIDE_VERSION)?;
-                report.pairs = report.pairs + s.stats;
+                report.pairs += s.stats;
                 if let Some(t) = totals.as_mut() {
                     t.add_block(&s.dub_rows, &s.dub_partners);
                 }

@@ -264,7 +264,7 @@ fn solve_coordinate(
     params: &LsMeshParams,
 ) -> (Vec<f64>, usize, f64) {
     let n = target.len();
-    let b_norm = ordered_dot(&b, &b).sqrt();
+    let b_norm = ordered_dot(b, b).sqrt();
     let mut x = target.to_vec();
     if b_norm == 0.0 {
         return (vec![0.0; n], 0, 0.0);
