@@ -269,5 +269,3 @@ pub(crate) fn parse(path: &Path, bytes: &[u8]) -> Result<Loaded> {
 
 #[cfg(test)]
 mod tests;
-#[cfg(test)]
-mod throughput;

@@ -584,32 +584,6 @@ fn estimate_covers_the_basis() {
     assert!(third < held + basis_bytes / 10, "{third}");
 }
 
-// ---------------------------------------------------------------- heavy, release only
-
-/// `cargo test --release --lib stages::eigen -- --ignored --nocapture`: applications and time
-/// for k = 300 on a random normalised graph, block sizes 8 and 16.
-#[test]
-#[ignore]
-fn k300_n3000_report() {
-    let op = normalized_graph(&[3000], 4, 71);
-    for b in [8, 16] {
-        let t = std::time::Instant::now();
-        let res = block_lanczos(&op, &params(300, b, 1e-8)).unwrap();
-        let secs = t.elapsed().as_secs_f64();
-        println!(
-            "k=300 n=3000 b={b}: {} applications ({} vectors), {} restarts, {:.2} s, \
-             converged {}, max residual {:e}",
-            res.applications,
-            res.applications * b,
-            res.restarts,
-            secs,
-            res.converged,
-            res.residuals.iter().cloned().fold(0.0, f64::max)
-        );
-        check(&op, &res, 300, 1e-8, 1e-9);
-    }
-}
-
 // ---------------------------------------------------------------- basis split over ranks
 
 /// `op` with its rows in fixed `blocks` split over the ranks of a communicator; each rank
@@ -695,81 +669,6 @@ fn basis_split_over_ranks_is_bit_identical_to_one_process() {
                 assert!(*bytes < one_rank, "{what}: {bytes} >= {one_rank} bytes");
             }
         }
-    }
-}
-
-/// Issue #4 figures: `MS_EIGEN_CHUNKS=RUN/04-kernel MS_EIGEN_K=60 cargo test --lib
-/// stages::eigen::tests::chunk_kernel_report -- --ignored --nocapture` runs block Lanczos on a
-/// finished run's kernel for several basis sizes and prints passes, restarts and residuals.
-#[test]
-#[ignore]
-fn chunk_kernel_report() {
-    use super::disk::{load_in_memory, Normalisation};
-    let Some(dir) = std::env::var_os("MS_EIGEN_CHUNKS") else {
-        return;
-    };
-    let k: usize = std::env::var("MS_EIGEN_K").map_or(60, |v| v.parse().unwrap());
-    let mut chunks: Vec<_> = std::fs::read_dir(&dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "msch"))
-        .collect();
-    chunks.sort();
-    let n = chunks
-        .iter()
-        .map(|c| {
-            let h = crate::data::chunk::read_chunk_header(c).unwrap();
-            (h.row_start + h.row_count) as usize
-        })
-        .max()
-        .unwrap();
-    let norm = Normalisation::compute(&chunks, n).unwrap();
-    let op = load_in_memory(&chunks, &norm).unwrap();
-    let dense_top = {
-        let (ev, _) = oracle(&dense(&op));
-        ev
-    };
-    println!(
-        "n {} k {k}: λ_1..3 {:?}, λ_k {:.9} λ_k+1 {:.9} gap {:.3e}, λ_min {:.6}",
-        op.dim(),
-        &dense_top[..3],
-        dense_top[k - 1],
-        dense_top[k],
-        dense_top[k - 1] - dense_top[k],
-        dense_top.last().unwrap()
-    );
-    let factors: Vec<f64> = std::env::var("MS_EIGEN_BASIS")
-        .map_or("2,3,4".into(), |v| v)
-        .split(',')
-        .map(|f| f.parse().unwrap())
-        .collect();
-    for f in factors {
-        let m = ((f * k as f64) as usize).max(k + 8 * 8);
-        let p = LanczosParams {
-            count: k,
-            block_size: 8,
-            tolerance: 1e-8,
-            max_restarts: 2000,
-            max_basis: Some(m),
-            seed: 1,
-        };
-        let t = std::time::Instant::now();
-        let r = block_lanczos(&op, &p).unwrap();
-        let worst = r.residuals.iter().cloned().fold(0.0, f64::max);
-        let err = r
-            .values
-            .iter()
-            .zip(&dense_top)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
-        println!(
-            "basis {m}: passes {} restarts {} converged {} max residual {worst:.2e} max value \
-             error {err:.2e} ({:.1} s)",
-            r.applications,
-            r.restarts,
-            r.converged,
-            t.elapsed().as_secs_f64()
-        );
     }
 }
 

@@ -634,64 +634,6 @@ fn local_mode_keeps_99_percent_of_the_mass_on_the_demo_hands() {
     }
 }
 
-/// Process CPU time (user + system) in seconds, from /proc (Linux); 0 elsewhere.
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = after.split_whitespace().collect();
-    let ticks = |k: usize| f.get(k).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
-    (ticks(11) + ticks(12)) / 100.0
-}
-
-/// Release-mode speed check: `cargo test --release --lib kernel::tests::speed -- --ignored
-/// --nocapture`; `MS_SPEED=torus:10000,ellipsoid:20000` picks the clouds. (Exact spheres are
-/// the kernel's worst case: every pair of a sphere is kept and every point lies on its ball,
-/// so each pair sums the whole sphere — cubic, as the paper notes in §6.)
-#[test]
-#[ignore]
-fn speed() {
-    let spec = std::env::var("MS_SPEED")
-        .unwrap_or_else(|_| "torus:10000,ellipsoid:10000,torus:20000,ellipsoid:20000".into());
-    for item in spec.split(',') {
-        let (what, n) = item.split_once(':').unwrap();
-        let n: usize = n.parse().unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let cloud = match what {
-            "torus" => torus(n, 1.0, 0.3, &mut rng),
-            "ellipsoid" => ellipsoid(n, [1.0, 0.6, 0.35], &mut rng),
-            "spheres" => two_spheres(n, &mut rng),
-            _ => random_cloud(n, &mut rng),
-        };
-        let t0 = std::time::Instant::now();
-        let e = engine(&cloud, params_for(&cloud.0));
-        let build = t0.elapsed().as_secs_f64();
-        let t1 = std::time::Instant::now();
-        let c1 = cpu_seconds();
-        let mut stats = PairStats::default();
-        let mut nnz = 0;
-        for r in blocks_of(
-            n as u32,
-            &[(n / 4) as u32, (n / 2) as u32, (3 * n / 4) as u32],
-        ) {
-            let b = e.evaluate_upper_block(r);
-            stats += b.stats;
-            nnz += b.nnz();
-        }
-        let t = t1.elapsed().as_secs_f64();
-        let cpu = cpu_seconds() - c1;
-        println!(
-            "{what} n={n}: build {build:.3}s, kernel {t:.2}s wall, {cpu:.2}s cpu, \
-             {:.1}M pairs/s wall, {:.1}M pairs/s per cpu-second, nnz {nnz} ({:.2}%), \
-             visits/traversed pair {:.1}, {stats:?}",
-            stats.evaluated as f64 / t / 1e6,
-            stats.evaluated as f64 / cpu / 1e6,
-            100.0 * nnz as f64 / stats.evaluated as f64,
-            stats.node_visits as f64
-                / (stats.early_exit + stats.below_threshold + stats.kept) as f64,
-        );
-    }
-}
-
 /// The block size derived from a budget leaves the stage within that budget: `min_bytes` of
 /// the derived blocks fits, unless the budget cannot even hold the smallest block (then the
 /// stage refuses the job before it starts).
