@@ -23,8 +23,11 @@
 //! [`Comm::allreduce_sum_f64`] is only used where each element has at most one non-zero
 //! contribution (or integer values), where the sum is exact in any order.
 
+mod gather;
 pub mod submit;
 pub mod threads;
+
+pub use gather::{gather_owned, split_rows, SPLIT_BLOCK};
 
 #[cfg(feature = "mpi")]
 pub mod mpi;

@@ -19,7 +19,9 @@ use crate::error::{Error, IoContext, Result};
 use crate::io::npy;
 use crate::io::ply::{write_ply, PlyData};
 use crate::render;
-use crate::stages::{diffusion, dub, eigen, ingest, kernel, normals, reconstruct, sample, segment};
+use crate::stages::{
+    diffusion, dub, eigen, ingest, kernel, medialize, normals, reconstruct, sample, segment,
+};
 
 /// Magic of the stage blobs this module writes.
 const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
@@ -1007,9 +1009,22 @@ impl Job<'_> {
             |_, _| Ok(()),
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
-                let ply = medialize(
-                    ctx, self.cfg, ing, points, &w.set, &matrix, spectrum, &d.map, &d.sources,
-                )?;
+                let fields = medialize::medialize(&medialize::Inputs {
+                    names: &self.cfg.dub.medialize,
+                    t: self.cfg.dub.t,
+                    ing,
+                    working: &w.set,
+                    matrix: &matrix,
+                    spectrum,
+                    map: &d.map,
+                    sources: &d.sources,
+                })?;
+                let ply = ctx.dir.join("medialized.ply");
+                let scalars = fields
+                    .iter()
+                    .map(|(n, v)| (n.as_str(), v.as_slice()))
+                    .collect();
+                write_full_ply(&ply, points, scalars, vec![], None)?;
                 let report =
                     serde_json::json!({"t": self.cfg.dub.t, "fields": self.cfg.dub.medialize});
                 Ok(((), outputs(vec![ply], report)))
@@ -1153,90 +1168,6 @@ fn write_working_ply(
         data.ints.push(("truth_part", l));
     }
     write_ply(path, &data)
-}
-
-/// Medialize the job's `dub.medialize` input properties: `M̂^t f` on the working set
-/// (exactly by streamed products for `t ≤` [`dub::EXACT_T_MAX`], else through the eigenpairs),
-/// carried back to the full cloud as `scalar_<name>_medial`.
-fn medialize(
-    ctx: &super::StageCtx,
-    cfg: &JobConfig,
-    ing: &ingest::Ingested,
-    points: &PointSet,
-    working: &sample::WorkingSet,
-    matrix: &crate::data::matrix::ChunkedMatrix,
-    spectrum: &eigen::stage::Spectrum,
-    map: &diffusion::DiffusionMap,
-    sources: &[usize],
-) -> Result<PathBuf> {
-    let mut fields: Vec<(String, Vec<f32>)> = vec![];
-    for (k, name) in cfg.dub.medialize.iter().enumerate() {
-        let mut f = medialize_input(name, ing, working, map, sources).ok_or_else(|| {
-            let mut known: Vec<String> = ing.scalars.iter().map(|(n, _)| n.clone()).collect();
-            known.extend(sources.iter().map(|s| format!("distance_{s}")));
-            Error::config(
-                format!("dub.medialize[{k}]"),
-                format!(
-                    "no per-point property `{name}` (the input's properties and the run's \
-                     distance fields: {})",
-                    if known.is_empty() {
-                        "none".to_string()
-                    } else {
-                        known.join(", ")
-                    }
-                ),
-            )
-        })?;
-        if cfg.dub.t <= dub::EXACT_T_MAX {
-            let mut known = vec![true; f.len()];
-            dub::diffuse(matrix, &mut f, &mut known, 1, cfg.dub.t)?;
-        } else {
-            f = dub::medialize_spectral(
-                &f,
-                &spectrum.degree,
-                &spectrum.connected,
-                &spectrum.values,
-                spectrum.vectors(),
-                cfg.dub.t as f64,
-            );
-        }
-        let full = diffusion::carry_back(&f, &working.assign)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        fields.push((format!("scalar_{name}_medial"), full));
-    }
-    let ply = ctx.dir.join("medialized.ply");
-    let scalars = fields
-        .iter()
-        .map(|(n, v)| (n.as_str(), v.as_slice()))
-        .collect();
-    write_full_ply(&ply, points, scalars, vec![], None)?;
-    Ok(ply)
-}
-
-/// The working-set values of a field to medialize: an input property, or `distance_N`, the
-/// diffusion distance from source point `N` of `diffusion.sources`.
-fn medialize_input(
-    name: &str,
-    ing: &ingest::Ingested,
-    working: &sample::WorkingSet,
-    map: &diffusion::DiffusionMap,
-    sources: &[usize],
-) -> Option<Vec<f64>> {
-    if let Some((_, values)) = ing.scalars.iter().find(|(n, _)| n == name) {
-        return Some(
-            working
-                .indices
-                .iter()
-                .map(|&i| values[i as usize] as f64)
-                .collect(),
-        );
-    }
-    let source: usize = name.strip_prefix("distance_")?.parse().ok()?;
-    sources
-        .contains(&source)
-        .then(|| map.distances_from(working.assign[source] as usize))
 }
 
 /// The validated, recentred input of a run (`01-ingest`).

@@ -5,6 +5,7 @@ pub mod dub;
 pub mod eigen;
 pub mod ingest;
 pub mod kernel;
+pub mod medialize;
 pub mod normals;
 pub mod reconstruct;
 pub mod sample;

@@ -371,7 +371,7 @@ pub fn kmeans_on(
         .iter()
         .flat_map(|(_, c)| [c.objective, c.iterations as f64])
         .collect();
-    let summaries = crate::stages::reconstruct::gather_owned(comm, &vec![2; restarts], local);
+    let summaries = crate::cluster::gather_owned(comm, &vec![2; restarts], local);
     // The earliest restart of the lowest objective, as the sequential loop picks it.
     let mut winner = 0;
     for (r, s) in summaries.iter().enumerate() {

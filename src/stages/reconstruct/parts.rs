@@ -37,7 +37,8 @@ use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
 use super::poisson::{self, PoissonParams};
 use super::union::BallUnion;
-use super::{gather_owned, refine_on, split_rows, RefineParams};
+use super::{refine_on, RefineParams};
+use crate::cluster::{gather_owned, split_rows};
 use crate::cluster::{owner, Comm};
 use crate::config::{Normalize, ReconstructConfig, Surface};
 use crate::data::matrix::ChunkedMatrix;
@@ -505,7 +506,7 @@ pub fn diffuse_in_parts(
 }
 
 /// [`diffusion_knn`] with the query rows split over the ranks of `comm` (blocks of
-/// [`super::SPLIT_BLOCK`] rows) and gathered: the same `n × k` on every rank, for any number
+/// [`crate::cluster::SPLIT_BLOCK`] rows) and gathered: the same `n × k` on every rank, for any number
 /// of ranks (each row's neighbours are one rank's exact answer).
 pub fn split_knn(comm: &dyn Comm, map: &DiffusionMap, k: usize) -> Vec<u32> {
     let k = k.min(map.rows.saturating_sub(1));
@@ -1518,7 +1519,7 @@ mod tests {
             key(reconstruct_by_parts(&cfg, &settings, &points, &map, &matrix, &balls).unwrap());
         // Enough vertices and rows that every rank owns blocks.
         assert!(
-            one.0.len() > 3 * crate::stages::reconstruct::SPLIT_BLOCK,
+            one.0.len() > 3 * crate::cluster::SPLIT_BLOCK,
             "{}",
             one.0.len()
         );
