@@ -340,6 +340,51 @@ pub fn extra_byte_fields(header: &::las::Header) -> Vec<(String, u8, usize)> {
     out
 }
 
+/// The extra-bytes fields every written file gains, in record order: the part (`segment`,
+/// `u32`), the input's classification when the part replaces it (`u8`), then `fields`.
+fn our_descriptors(input_classification: bool, fields: &[Field<'_>]) -> Vec<(u8, String, String)> {
+    let mut ours = vec![(5u8, "segment".to_string(), "medial-stream part".to_string())];
+    if input_classification {
+        ours.push((
+            1,
+            "input_classification".into(),
+            "classification of the input".into(),
+        ));
+    }
+    ours.extend(
+        fields
+            .iter()
+            .map(|f| (f.values.data_type(), f.name.clone(), f.description.clone())),
+    );
+    ours
+}
+
+/// Records encoded for the writer's format (`bytes`, the first of them point `first`),
+/// written as one slab.
+fn write_slab(
+    w: &mut Writer<BufWriter<File>>,
+    bytes: Vec<u8>,
+    output: &Path,
+    first: usize,
+) -> Result<()> {
+    let slab = PointDataBuilder::new()
+        .for_header(w.header())
+        .build_from_bytes(bytes)
+        .map_err(|e| las_error(output, format!("point {first}"), e))?;
+    w.write_points(&slab)
+        .map_err(|e| las_error(output, format!("point {first}"), e))
+}
+
+/// Close the writer (header counts and bounds patched in) and hand back its file, flushed.
+fn finish(w: Writer<BufWriter<File>>, output: &Path) -> Result<File> {
+    let inner = w
+        .into_inner()
+        .map_err(|e| las_error(output, "end of file", e))?;
+    inner
+        .into_inner()
+        .map_err(|e| Error::io(output, e.into_error()))
+}
+
 /// Write `input`'s point records to `output` (atomically), each with the part and the fields
 /// of the ingested point that stands for it: record `i` is ingested point `kept[i]`, or `i`
 /// when `kept` is `None` (nothing was dropped). The output is LAZ when the input is.
@@ -384,19 +429,7 @@ pub fn write_back(
             format.to_u8().unwrap_or(0)
         );
     }
-    let mut ours = vec![(5u8, "segment".to_string(), "medial-stream part".to_string())];
-    if classify {
-        ours.push((
-            1,
-            "input_classification".into(),
-            "classification of the input".into(),
-        ));
-    }
-    ours.extend(
-        fields
-            .iter()
-            .map(|f| (f.values.data_type(), f.name.clone(), f.description.clone())),
-    );
+    let ours = our_descriptors(classify, fields);
     let added = 4 + usize::from(classify) + Values::SIZE * fields.len();
     let mut builder = Builder::from(header);
     let extra = format.extra_bytes as usize + added;
@@ -452,12 +485,7 @@ pub fn write_back(
                 }
                 g += 1;
             }
-            let slab = PointDataBuilder::new()
-                .for_header(w.header())
-                .build_from_bytes(bytes)
-                .map_err(|e| las_error(output, format!("point {g}"), e))?;
-            w.write_points(&slab)
-                .map_err(|e| las_error(output, format!("point {g}"), e))?;
+            write_slab(&mut w, bytes, output, g)?;
         }
         if (g as u64) < n {
             return Err(Error::input(
@@ -466,12 +494,7 @@ pub fn write_back(
                 format!("truncated: header declares {n} points but the file holds {g}"),
             ));
         }
-        let inner = w
-            .into_inner()
-            .map_err(|e| las_error(output, "end of file", e))?;
-        inner
-            .into_inner()
-            .map_err(|e| Error::io(output, e.into_error()))
+        finish(w, output)
     })?;
     Ok(Written {
         points: n,
@@ -505,12 +528,7 @@ pub fn write_new(
     let mut format = Format::new(6).expect("point format 6 exists");
     format.is_compressed = compressed;
     let classify = labels.iter().all(|&l| l <= 255);
-    let mut ours = vec![(5u8, "segment".to_string(), "medial-stream part".to_string())];
-    ours.extend(
-        fields
-            .iter()
-            .map(|f| (f.values.data_type(), f.name.clone(), f.description.clone())),
-    );
+    let ours = our_descriptors(false, fields);
     let added = 4 + Values::SIZE * fields.len();
     let names = extend_extra_bytes_vlr(&mut builder.vlrs, &mut builder.evlrs, 0, &ours);
     format.extra_bytes = added as u16;
@@ -561,19 +579,9 @@ pub fn write_new(
                     f.values.put(i, &mut bytes);
                 }
             }
-            let slab = PointDataBuilder::new()
-                .for_header(w.header())
-                .build_from_bytes(bytes)
-                .map_err(|e| las_error(output, format!("point {start}"), e))?;
-            w.write_points(&slab)
-                .map_err(|e| las_error(output, format!("point {start}"), e))?;
+            write_slab(&mut w, bytes, output, start)?;
         }
-        let inner = w
-            .into_inner()
-            .map_err(|e| las_error(output, "end of file", e))?;
-        inner
-            .into_inner()
-            .map_err(|e| Error::io(output, e.into_error()))
+        finish(w, output)
     })?;
     Ok(Written {
         points: n as u64,

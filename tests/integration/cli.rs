@@ -22,6 +22,38 @@ pub fn holds_history(rel: &str) -> bool {
     matches!(rel, "manifest.json" | "report.json" | "lock") || rel.ends_with("/stage.json")
 }
 
+/// The test Python (`MEDIAL_TEST_PYTHON`, else `python3`) when it can `import` all of
+/// `modules` (comma-separated, as Python writes them). Without one the caller skips its
+/// Python part, except in CI (`CI` set), where `.ci/run` provides one and its absence fails.
+pub fn python_with(modules: &str) -> Option<String> {
+    let python = std::env::var("MEDIAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&python)
+        .args(["-c", &format!("import {modules}")])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        return Some(python);
+    }
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "CI must provide a Python with {modules} (MEDIAL_TEST_PYTHON)"
+    );
+    eprintln!("skipped: no `{python}` with {modules} (set MEDIAL_TEST_PYTHON)");
+    None
+}
+
+/// Run `script` with `python` in `dir`; its stdout, after asserting that it succeeded.
+pub fn run_python(python: &str, dir: &Path, script: &str) -> String {
+    let o = Command::new(python)
+        .current_dir(dir)
+        .args(["-c", script])
+        .output()
+        .expect("python runs");
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "{stdout}{}", stderr(&o));
+    stdout
+}
+
 fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

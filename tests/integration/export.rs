@@ -6,7 +6,7 @@ use std::path::Path;
 
 use las::{point::Format, Builder, Point, Transform, Vector, Writer};
 
-use crate::cli::run_in;
+use crate::cli::{python_with, run_in, run_python};
 
 /// Extra records at the end repeating the first ones' positions (with other attributes).
 const DUPLICATES: usize = 10;
@@ -161,19 +161,9 @@ fn a_las_input_comes_back_with_its_attributes_and_parts() {
     );
 
     // laspy (PDAL's and QGIS's Python neighbour) reads the parts by name.
-    let python = std::env::var("MEDIAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_laspy = std::process::Command::new(&python)
-        .args(["-c", "import laspy, numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !has_laspy {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must provide a Python with laspy (MEDIAL_TEST_PYTHON)"
-        );
-        eprintln!("laspy check skipped: no `{python}` with laspy");
+    let Some(python) = python_with("laspy, numpy") else {
         return;
-    }
+    };
     let script = r#"
 import laspy, numpy as np
 las = laspy.read("run/11-export/cloud.las")
@@ -186,17 +176,8 @@ assert (np.asarray(las["input_classification"]) == 2).all()
 assert np.isfinite(np.asarray(las["distance_0"])).all()
 print("laspy ok", las.header.point_format.id, list(las.point_format.extra_dimension_names))
 "#;
-    let o = std::process::Command::new(&python)
-        .current_dir(dir.path())
-        .args(["-c", script])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success() && stdout.contains("laspy ok 3"),
-        "{stdout}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let stdout = run_python(&python, dir.path(), script);
+    assert!(stdout.contains("laspy ok 3"), "{stdout}");
 }
 
 #[test]
@@ -258,19 +239,9 @@ fn the_kernel_exports_as_a_scipy_csr_archive_equal_to_the_matrix_market_file() {
         let o = run_in(dir.path(), &["export", "kernel", "--run", "run", "-o", out]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     }
-    let python = std::env::var("MEDIAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_scipy = std::process::Command::new(&python)
-        .args(["-c", "import scipy.sparse"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !has_scipy {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must provide a Python with SciPy (MEDIAL_TEST_PYTHON)"
-        );
-        eprintln!("skipped: no `{python}` with SciPy");
+    let Some(python) = python_with("scipy.sparse") else {
         return;
-    }
+    };
     let script = r#"
 import numpy as np, scipy.io, scipy.sparse
 k = scipy.sparse.load_npz("k.npz")
@@ -280,15 +251,6 @@ assert k.nnz == m.nnz, (k.nnz, m.nnz)
 assert abs(k - m).max() <= 1e-7 * abs(m).max()
 print("scipy ok", k.shape[0], k.nnz)
 "#;
-    let o = std::process::Command::new(&python)
-        .current_dir(dir.path())
-        .args(["-c", script])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success() && stdout.contains("scipy ok 600"),
-        "{stdout}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let stdout = run_python(&python, dir.path(), script);
+    assert!(stdout.contains("scipy ok 600"), "{stdout}");
 }

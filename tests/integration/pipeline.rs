@@ -393,19 +393,9 @@ fn numpy_outputs_hold_the_runs_arrays_joined_to_the_input_cloud() {
 /// (`MEDIAL_TEST_PYTHON`) and its absence is a failure.
 #[test]
 fn the_readmes_python_snippet_loads_the_map_and_labels() {
-    let python = std::env::var("MEDIAL_TEST_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_numpy = std::process::Command::new(&python)
-        .args(["-c", "import numpy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !has_numpy {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI must provide a Python with NumPy (MEDIAL_TEST_PYTHON)"
-        );
-        eprintln!("skipped: no `{python}` with NumPy (set MEDIAL_TEST_PYTHON)");
+    let Some(python) = crate::cli::python_with("numpy") else {
         return;
-    }
+    };
     let readme = include_str!("../../README.md");
     let snippet = readme
         .split("```python\n")
@@ -422,16 +412,6 @@ fn the_readmes_python_snippet_loads_the_map_and_labels() {
             "job.run_dir=runs/demo",
         ]),
     );
-    let o = std::process::Command::new(&python)
-        .current_dir(dir.path())
-        .args(["-c", snippet])
-        .output()
-        .unwrap();
-    let out = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    let out = crate::cli::run_python(&python, dir.path(), snippet);
     assert!(out.contains("parts:") && out.contains("map:"), "{out}");
 }
