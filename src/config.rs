@@ -412,6 +412,19 @@ pub enum Surface {
     Balls,
 }
 
+/// Which balls the scanner's lines of sight may rule out as inside
+/// (`reconstruct.free_space`, [`crate::stages::reconstruct::freespace`]).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum FreeSpaceMode {
+    /// Views from the input's scanner positions and `normals.viewpoints`, else one view
+    /// estimated from normals that all face one way; a ball any view saw empty is not trusted,
+    /// and without any view the prior is not used (nothing could rule a ball out).
+    Auto,
+    /// No lines of sight: balls are trusted on their contacts alone.
+    Off,
+}
+
 /// `[segment]`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -472,9 +485,8 @@ pub struct ReconstructConfig {
     /// cell face of points (Kazhdan & Hoppe's point weight).
     pub poisson_screening: f64,
     /// `surface = "poisson"`: length in grid cells over which the indicator relaxes to the
-    /// trusted balls away from the data; 0 = no prior (plain screened Poisson, the default:
-    /// the prior halves the error on single views of bulky shapes and balloons thin ones,
-    /// docs/reconstruction.md).
+    /// trusted balls away from the data; 0 = no prior (plain screened Poisson). It applies
+    /// only where lines of sight can rule balls out (`free_space`, docs/reconstruction.md).
     pub poisson_prior: f64,
     /// `surface = "poisson"`: a ball is trusted as inside when its contacts with the points
     /// are spread this evenly or better (the length of their mean direction, 0 = all round,
@@ -484,6 +496,9 @@ pub struct ReconstructConfig {
     /// are not trusted as inside (`"none"`: no bound).
     #[serde(with = "optional_bound")]
     pub poisson_reach: Option<f64>,
+    /// `surface = "poisson"`: whether the scanner's lines of sight rule balls out of the prior
+    /// (`"auto"`) or not (`"off"`).
+    pub free_space: FreeSpaceMode,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -522,9 +537,10 @@ impl Default for ReconstructConfig {
             enabled: true,
             surface: Surface::Poisson,
             poisson_screening: 4.0,
-            poisson_prior: 0.0,
+            poisson_prior: 8.0,
             poisson_trust: 0.95,
             poisson_reach: None,
+            free_space: FreeSpaceMode::Auto,
             parts: 24,
             padding: 25,
             voxel: 0.005,

@@ -138,11 +138,12 @@ pub fn run_reporting(
             let reconstruct = async {
                 if graph::enabled(Stage::Reconstruct, cfg) {
                     let inputs = async {
-                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
-                        Some((w, k, map.clone().get().await?, seg.clone().get().await?))
+                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
+                        let k = kern.clone().get().await?;
+                        Some((i, w, k, map.clone().get().await?, seg.clone().get().await?))
                     };
-                    d.actor(Stage::Reconstruct, inputs, rec_out, |(w, k, m, s)| {
-                        job.reconstruct(&w, &k, &m, &s)
+                    d.actor(Stage::Reconstruct, inputs, rec_out, |(i, w, k, m, s)| {
+                        job.reconstruct(&i, &w, &k, &m, &s)
                     })
                     .await;
                 } else {
@@ -532,11 +533,7 @@ impl Job<'_> {
             },
             |ctx| {
                 let mut points = ing.points.clone();
-                let mut viewpoints = ing.viewpoints.clone();
-                let origin = points.origin;
-                for v in &cfg.normals.viewpoints {
-                    viewpoints.push(crate::data::point_set::sub(*v, origin));
-                }
+                let viewpoints = ing.scanner_positions(&cfg.normals.viewpoints);
                 let report = normals::run(
                     &cfg.normals,
                     &mut points,
@@ -871,6 +868,7 @@ impl Job<'_> {
     /// 09-reconstruct: the mesh by parts, coloured by segment, with its picture.
     fn reconstruct(
         &self,
+        ing: &ingest::Ingested,
         w: &Working,
         k: &kernel::stage::KernelArtifacts,
         d: &Diffused,
@@ -917,6 +915,7 @@ impl Job<'_> {
                     seed: cfg.job.seed,
                     min_part: cfg.reconstruct.min_part,
                     dub_t: cfg.dub.t,
+                    viewpoints: ing.scanner_positions(&cfg.normals.viewpoints),
                 };
                 reconstruct::reconstruct_by_parts_on(
                     ctx.comm().as_ref(),

@@ -30,6 +30,21 @@ pub struct Ingested {
     pub scalars: Vec<(String, Vec<f32>)>,
 }
 
+impl Ingested {
+    /// The scanner positions in the local frame: the input's own, then `extra` (given in the
+    /// input's coordinates, as `normals.viewpoints` is).
+    pub fn scanner_positions(&self, extra: &[[f64; 3]]) -> Vec<Vec3> {
+        let origin = self.points.origin;
+        let mut out = self.viewpoints.clone();
+        out.extend(
+            extra
+                .iter()
+                .map(|v| crate::data::point_set::sub(*v, origin)),
+        );
+        out
+    }
+}
+
 /// What `ingest` reports.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct IngestReport {

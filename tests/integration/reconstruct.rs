@@ -82,14 +82,16 @@ fn missing_data_hand_becomes_one_watertight_genus_zero_surface_close_to_the_trut
     assert_watertight_hand_close_to_the_truth(&run);
 }
 
-/// The same with the trusted balls as the Poisson solve's prior (`reconstruct.poisson_prior`):
-/// the demo hand's balls sit inside its fingers, so the prior must complete the undersides as
-/// well as the plain solve does, and the report must say it trusted balls.
+/// The same with the trusted balls as the Poisson solve's prior on their contacts alone
+/// (`reconstruct.free_space = "off"`; the demo hand has no scanner, and its normals face every
+/// way, so by default no line of sight vouches for the prior): the demo hand's balls sit
+/// inside its fingers, so the prior must complete the undersides as well as the plain solve
+/// does, and the report must say it trusted balls.
 #[test]
 fn the_ball_prior_also_gives_a_watertight_hand_close_to_the_truth() {
     let dir = tempfile::tempdir().unwrap();
     let mut sets = HAND.to_vec();
-    sets.push("reconstruct.poisson_prior=4");
+    sets.push("reconstruct.free_space=\"off\"");
     let run = run(dir.path(), &sets);
     assert_watertight_hand_close_to_the_truth(&run);
     let report: serde_json::Value =
@@ -212,5 +214,132 @@ fn the_whole_chain_runs_on_the_heat_kernel_and_bridges_the_fingers() {
     assert!(
         points_between_fingers(&mesh) > 0,
         "the heat kernel's mesh keeps the fingers apart"
+    );
+}
+
+/// A single view of the ellipsoid `x²/a² + y²/a² + z²/c² = 1` from far up the z axis: the
+/// points of an even lattice on it whose normal is within 80° of the line of sight (the
+/// simulated scans' grazing limit), with their outward normals, written as a binary PLY.
+/// Returns the path.
+fn write_one_view(dir: &Path, a: f64, c: f64, n: usize) -> PathBuf {
+    let eye = [0.0, 0.0, 100.0];
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    let (mut points, mut normals) = (vec![], vec![]);
+    for i in 0..n {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+        let s = (1.0 - z * z).sqrt();
+        let t = golden * i as f64;
+        let p = [a * s * t.cos(), a * s * t.sin(), c * z];
+        let g = [p[0] / (a * a), p[1] / (a * a), p[2] / (c * c)];
+        let nrm = scale(g, 1.0 / norm(g));
+        let sight = sub(eye, p);
+        if dot(nrm, sight) / norm(sight) > 80f64.to_radians().cos() {
+            points.push(p);
+            normals.push(nrm);
+        }
+    }
+    let path = dir.join("one_view.ply");
+    let mut data = medial_stream::io::ply::PlyData::new(&points);
+    data.normals = Some(&normals);
+    medial_stream::io::ply::write_ply(&path, &data).unwrap();
+    path
+}
+
+/// The ellipsoid's mesh error: the mean over the vertices of the first-order distance
+/// `|g(p)| / |∇g(p)|` to the surface `g = 0`, and the mesh's area over the true area.
+fn ellipsoid_error(mesh: &Mesh, a: f64, c: f64) -> (f64, f64) {
+    let distance: f64 = mesh
+        .vertices
+        .iter()
+        .map(|p| {
+            let g = (p[0] * p[0] + p[1] * p[1]) / (a * a) + p[2] * p[2] / (c * c) - 1.0;
+            let grad = [
+                2.0 * p[0] / (a * a),
+                2.0 * p[1] / (a * a),
+                2.0 * p[2] / (c * c),
+            ];
+            g.abs() / norm(grad)
+        })
+        .sum::<f64>()
+        / mesh.vertices.len() as f64;
+    // An oblate spheroid's area (c < a): 2πa² (1 + (1 − e²) atanh(e) / e), e² = 1 − c²/a².
+    let e = (1.0 - c * c / (a * a)).sqrt();
+    let area = 2.0 * std::f64::consts::PI * a * a * (1.0 + (1.0 - e * e) * e.atanh() / e);
+    (distance, mesh.area() / area)
+}
+
+const ONE_VIEW: &[&str] = &[
+    "eigen.count=40",
+    "segment.parts=4",
+    "reconstruct.parts=8",
+    "reconstruct.voxel=0.01",
+];
+
+/// Runs the default job (with `ONE_VIEW`'s smaller counts) on a single view of the ellipsoid,
+/// with `extra` settings; returns the mesh's error and area ratio and the Poisson report.
+fn one_view_run(dir: &Path, a: f64, c: f64, extra: &[&str]) -> (f64, f64, serde_json::Value) {
+    let input = write_one_view(dir, a, c, 5000);
+    let mut sets: Vec<String> = ONE_VIEW.iter().map(|s| s.to_string()).collect();
+    sets.push(format!("job.input=\"{}\"", input.display()));
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+    let run = run(dir, &sets);
+    let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
+    assert!(mesh.edge_manifold_report().is_closed_oriented_manifold());
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let (error, area) = ellipsoid_error(&mesh, a, c);
+    (
+        error,
+        area,
+        report["stages"]["reconstruct"]["poisson"].clone(),
+    )
+}
+
+/// Issue 13: the default job completes the unseen half of a bulky shape from its medial balls.
+/// On a single view of a round ellipsoid it estimates the view from the normals, trusts balls,
+/// and comes out closer to the truth and nearer its area than the plain solve
+/// (`poisson_prior = 0`), which flattens the unseen side.
+#[test]
+fn a_single_view_of_a_bulky_shape_is_completed_by_its_balls() {
+    let (a, c) = (1.0, 0.8);
+    let with = tempfile::tempdir().unwrap();
+    let (error, area, poisson) = one_view_run(with.path(), a, c, &[]);
+    assert_eq!(poisson["views"], "estimated", "{poisson}");
+    assert!(poisson["trusted_balls"].as_u64().unwrap() > 0, "{poisson}");
+    let without = tempfile::tempdir().unwrap();
+    let (plain_error, plain_area, plain) =
+        one_view_run(without.path(), a, c, &["reconstruct.poisson_prior=0"]);
+    assert_eq!(plain["trusted_balls"], 0, "{plain}");
+    assert!(
+        error < 0.5 * plain_error,
+        "error {error:.4} with the prior, {plain_error:.4} without"
+    );
+    assert!(
+        (area - 1.0).abs() < (plain_area - 1.0).abs() && (0.85..=1.15).contains(&area),
+        "area ratio {area:.3} with the prior, {plain_area:.3} without"
+    );
+}
+
+/// Issue 13: the lines of sight keep the prior from ballooning a thin shape. Seen from above,
+/// a disc's largest empty balls hang far below it; the view saw past the disc's rim, so they
+/// are not trusted, and the mesh keeps about the disc's area. With the balls trusted on their
+/// contacts alone (`free_space = "off"`) the same job balloons, which shows the test can fail.
+#[test]
+fn lines_of_sight_keep_the_prior_from_ballooning_a_thin_shape() {
+    let (a, c) = (1.0, 0.12);
+    let dir = tempfile::tempdir().unwrap();
+    let (_, area, poisson) = one_view_run(dir.path(), a, c, &[]);
+    assert_eq!(poisson["views"], "estimated", "{poisson}");
+    assert!(
+        poisson["balls_seen_empty"].as_u64().unwrap() > 0,
+        "{poisson}"
+    );
+    assert!((0.8..=1.25).contains(&area), "area ratio {area:.3}");
+    let off = tempfile::tempdir().unwrap();
+    let (_, off_area, _) = one_view_run(off.path(), a, c, &["reconstruct.free_space=\"off\""]);
+    assert!(
+        off_area > area + 0.1,
+        "area ratio {off_area:.3} without the lines of sight, {area:.3} with them"
     );
 }

@@ -9,6 +9,7 @@
 
 pub mod apss;
 pub mod cleanup;
+pub mod freespace;
 pub mod isosurface;
 pub mod lsmesh;
 pub mod parts;
@@ -19,8 +20,9 @@ pub mod union;
 /// by another method recomputes its mesh. 2: by parts (1 was DUB of the whole cloud). 3:
 /// cavities and small pieces dropped, projection only where the data supports it. 4: the
 /// surface by screened Poisson with the union of balls as prior (`reconstruct.surface`). 5:
-/// segment colours from the pictures' palette ([`crate::render::part_colour`]).
-pub const METHOD_VERSION: u32 = 5;
+/// segment colours from the pictures' palette ([`crate::render::part_colour`]). 6: the prior
+/// on by default, its balls checked against the scanner's lines of sight ([`freespace`]).
+pub const METHOD_VERSION: u32 = 6;
 
 pub use parts::{
     reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,

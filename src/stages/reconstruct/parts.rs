@@ -33,6 +33,7 @@ use serde::Serialize;
 
 use super::apss::{project_supported, spacing, ApssParams, SupportGate};
 use super::cleanup::{drop_small_components, CleanupReport};
+use super::freespace::FreeSpace;
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
 use super::poisson::{self, PoissonParams};
@@ -40,7 +41,7 @@ use super::union::BallUnion;
 use super::{refine_on, RefineParams};
 use crate::cluster::{gather_owned, split_rows};
 use crate::cluster::{owner, Comm};
-use crate::config::{Normalize, ReconstructConfig, Surface};
+use crate::config::{FreeSpaceMode, Normalize, ReconstructConfig, Surface};
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
 use crate::data::{PointSet, Vec3};
@@ -49,8 +50,9 @@ use crate::spatial::KnnIndex;
 use crate::stages::diffusion::DiffusionMap;
 use crate::stages::segment;
 
-/// How the parts are formed: the segment stage's clustering settings, reused.
-#[derive(Debug, Clone, Copy)]
+/// How the parts are formed (the segment stage's clustering settings, reused), and what the
+/// surface step knows of the scan besides its points.
+#[derive(Debug, Clone)]
 pub struct PartSettings {
     /// Normalisation of the diffusion coordinates before k-means.
     pub normalize: Normalize,
@@ -62,6 +64,9 @@ pub struct PartSettings {
     pub min_part: f64,
     /// DUB diffusion time.
     pub dub_t: usize,
+    /// Scanner positions in the points' frame (the input's poses and `normals.viewpoints`),
+    /// for the lines of sight ([`super::freespace`]).
+    pub viewpoints: Vec<Vec3>,
 }
 
 /// A reconstructed mesh with each vertex's part and the working point that owns it.
@@ -802,6 +807,7 @@ pub fn reconstruct_by_parts_on(
     let surface = match cfg.surface {
         Surface::Poisson => poisson_surface(
             cfg,
+            &settings.viewpoints,
             points,
             normals,
             &spacing_all,
@@ -897,6 +903,14 @@ pub struct PoissonReport {
     pub level: f64,
     /// Balls trusted as inside (of `balls`).
     pub trusted_balls: usize,
+    /// Lines of sight (`reconstruct.free_space`): `"given"` (scanner positions), `"estimated"`
+    /// (one view from the normals), `"none"` (no view known: the prior was not used), `"off"`
+    /// (balls trusted on their contacts) or `"unused"` (no prior).
+    pub views: &'static str,
+    /// Scanner positions the lines of sight came from.
+    pub view_count: usize,
+    /// Balls the contact test trusted that a view saw empty.
+    pub balls_seen_empty: usize,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -905,6 +919,7 @@ pub struct PoissonReport {
 #[allow(clippy::too_many_arguments)]
 fn poisson_surface(
     cfg: &ReconstructConfig,
+    viewpoints: &[Vec3],
     points: &PointSet,
     normals: &[Vec3],
     spacing_all: &[f64],
@@ -929,19 +944,52 @@ fn poisson_surface(
             })
         }
     };
+    // Lines of sight: a ball the scanner saw empty is not inside, whatever its contacts say;
+    // without any view nothing can rule a ball out, and the prior is not used
+    // (docs/reconstruction.md, "Lines of sight").
+    let sight = (params.prior_cells > 0.0 && cfg.free_space == FreeSpaceMode::Auto)
+        .then(|| FreeSpace::new(viewpoints, &points.positions, normals, spacing_all));
+    let views = match &sight {
+        None if params.prior_cells <= 0.0 => "unused",
+        None => "off",
+        Some(f) if f.views().is_empty() => "none",
+        Some(f) if f.estimated => "estimated",
+        Some(_) => "given",
+    };
+    if params.prior_cells > 0.0 && views == "none" {
+        tracing::info!(
+            "reconstruct: no scanner position is known and the normals face more than one \
+             way, so no line of sight can rule a ball out: the Poisson prior is not used \
+             (set normals.viewpoints, or reconstruct.free_space = \"off\")"
+        );
+    }
+    let mut balls_seen_empty = 0;
     // Trusted balls: those whose contacts are not all on one side, and (with
     // `poisson_reach`) not bigger than the bound: nothing but the data could say how deep the
     // shape goes behind a ball that only touches one side of the scan.
-    let trusted = if params.prior_cells > 0.0 {
+    let trusted = if params.prior_cells > 0.0 && views != "none" {
         let eps: Vec<f64> = owners.iter().map(|o| spacing_all[o.1 as usize]).collect();
         let balance = poisson::contact_balance(centres, radii, &eps, all_index);
         let bound = cfg.poisson_reach.map_or(f64::INFINITY, |f| f * diag);
+        let seen: Vec<bool> = match &sight {
+            Some(f) => centres
+                .par_iter()
+                .zip(radii)
+                .map(|(c, r)| f.ball_seen_empty(*c, *r))
+                .collect(),
+            None => vec![false; centres.len()],
+        };
         let (tc, tr): (Vec<Vec3>, Vec<f64>) = centres
             .iter()
             .zip(radii)
             .zip(&balance)
-            .filter(|((_, r), b)| **b <= params.max_balance && **r <= bound)
-            .map(|((c, r), _)| (*c, *r))
+            .zip(&seen)
+            .filter(|(((_, r), b), seen)| {
+                let contacts = **b <= params.max_balance && **r <= bound;
+                balls_seen_empty += (contacts && **seen) as usize;
+                contacts && !**seen
+            })
+            .map(|(((c, r), _), _)| (*c, *r))
             .unzip();
         Some(BallUnion::new(&tc, &tr, union.reach())?)
     } else {
@@ -983,6 +1031,9 @@ fn poisson_surface(
         relative_residual: indicator.residual,
         level: indicator.iso,
         trusted_balls: trusted.as_ref().map_or(0, |t| t.len()),
+        views,
+        view_count: sight.as_ref().map_or(0, |f| f.views().len()),
+        balls_seen_empty,
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);
@@ -1503,6 +1554,7 @@ mod tests {
             seed: 3,
             min_part: 0.15,
             dub_t: 3,
+            viewpoints: vec![],
         };
         let key = |(m, r): (PartMesh, ReconstructReport)| {
             let mut report = serde_json::to_value(&r).unwrap();
