@@ -733,8 +733,7 @@ impl Job<'_> {
     ) -> Result<segment::Clustering> {
         let cfg = self.cfg;
         let map = &d.map;
-        let normalized = cfg.segment.normalize != crate::config::Normalize::None;
-        let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts, normalized);
+        let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts);
         self.runner.plan_memory(Stage::Segment.name(), need);
         let labels = self.stage_collective(
             Stage::Segment,
@@ -884,7 +883,6 @@ impl Job<'_> {
             cfg.reconstruct.padding,
             reconstruct::estimate_vertices(cfg.reconstruct.voxel),
             ranks,
-            cfg.segment.normalize != crate::config::Normalize::None,
         );
         // The Poisson surface replaces the refinement's peak with the grid's.
         let need = match cfg.reconstruct.surface {

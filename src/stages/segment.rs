@@ -65,8 +65,9 @@ pub fn normalize(data: &mut [f64], cols: usize, how: Normalize) {
 /// Version of the segmentation method, part of the stage's fingerprint: a run directory made
 /// by another method recomputes its labels. 2: parts below [`ClusterSpec::min_part`] are
 /// left out and re-clustered (1 was plain k-means). 3: `segments.ply` coloured with the
-/// pictures' palette ([`crate::render::part_colour`]).
-pub const METHOD_VERSION: u32 = 3;
+/// pictures' palette ([`crate::render::part_colour`]). 4: columns that live on fewer rows
+/// than the smallest part are left out ([`spread_columns`]).
+pub const METHOD_VERSION: u32 = 4;
 
 /// Rounds of [`cluster_map_on`]'s trimming at most: each round is one full k-means.
 pub const MAX_TRIM_ROUNDS: usize = 6;
@@ -141,19 +142,28 @@ pub fn cluster_map_on(
     cols: usize,
     spec: &ClusterSpec,
 ) -> Clustering {
-    let normalized;
-    let data = if spec.normalize == Normalize::None {
-        data
-    } else {
-        let mut copy = data.to_vec();
-        self::normalize(&mut copy, cols, spec.normalize);
-        normalized = copy;
-        &normalized[..]
-    };
     assert!(spec.parts > 0 && cols > 0 && !data.is_empty());
     let rows = data.len() / cols;
-    let k = spec.parts.min(rows);
     let min_size = spec.min_size(rows);
+    // Coordinates that live on fewer rows than the smallest part can only separate a speck:
+    // they are left out (below), then the rest normalised, on one copy.
+    let spread = spread_columns(data, cols, min_size);
+    let copy;
+    let (data, cols) = if spread.len() == cols && spec.normalize == Normalize::None {
+        (data, cols)
+    } else {
+        let mut sub: Vec<f64> = if spread.len() == cols {
+            data.to_vec()
+        } else {
+            data.chunks_exact(cols)
+                .flat_map(|row| spread.iter().map(move |&c| row[c]))
+                .collect()
+        };
+        self::normalize(&mut sub, spread.len(), spec.normalize);
+        copy = sub;
+        (&copy[..], spread.len())
+    };
+    let k = spec.parts.min(rows);
     let max_left_out = (MAX_TRIM_FRACTION * rows as f64).floor() as usize;
     // Rows k-means sees this round, ascending.
     let mut active: Vec<usize> = (0..rows).collect();
@@ -200,6 +210,40 @@ pub fn cluster_map_on(
             .map(|(&i, _)| i)
             .collect();
         active = keep;
+    }
+}
+
+/// The columns of `rows × cols` `data` spread over at least `min_size` rows: a column's
+/// effective support `(Σ x²)² / Σ x⁴` (the number of rows it lives on: `m` for a column
+/// equal on `m` rows and 0 elsewhere) is at least `min_size`. Every column when none is (so
+/// that there is something to cluster) or when `min_size` ≤ 1.
+///
+/// Why: the eigenvectors of a nearly disconnected handful of points have eigenvalues within
+/// 1e-7 of 1 and keep their whole weight at any diffusion time, and on a scan whose kernel
+/// graph falls into more pieces than parts (the two-view hand: 323 pieces, 307 of them single
+/// points) they are most of the leading columns; in them each handful lies far from
+/// everything, and k-means spends a part on it. Left out, every row keeps the coordinates it
+/// shares with the rest.
+pub fn spread_columns(data: &[f64], cols: usize, min_size: usize) -> Vec<usize> {
+    if min_size <= 1 || cols == 0 {
+        return (0..cols).collect();
+    }
+    let mut s2 = vec![0.0; cols];
+    let mut s4 = vec![0.0; cols];
+    for row in data.chunks_exact(cols) {
+        for (c, &x) in row.iter().enumerate() {
+            let x2 = x * x;
+            s2[c] += x2;
+            s4[c] += x2 * x2;
+        }
+    }
+    let kept: Vec<usize> = (0..cols)
+        .filter(|&c| s4[c] > 0.0 && s2[c] * s2[c] / s4[c] >= min_size as f64)
+        .collect();
+    if kept.is_empty() {
+        (0..cols).collect()
+    } else {
+        kept
     }
 }
 
@@ -285,14 +329,15 @@ fn finish(
 }
 
 /// Minimum bytes [`cluster_map`] needs for `rows × cols` coordinates into `parts` clusters,
-/// beyond the input itself: the normalised copy (`8·rows·cols`, only when `normalized`), the
+/// beyond the input itself: the copy of the spread columns, normalised (`8·rows·cols`;
+/// needed when the map is normalised or a column is left out, which cannot be known before), the
 /// copy of the rows a trimming round keeps (at most `8·rows·cols`), the active row list
 /// (`8·rows`), the assignment buffer (`16·rows`), the labels of the current and the best
 /// restart (`2 · 4·rows`), the k-means++ distances (`8·rows`) and the centres and sums
 /// (`2 · 8·parts·cols`).
-pub fn min_bytes(rows: usize, cols: usize, parts: usize, normalized: bool) -> u64 {
+pub fn min_bytes(rows: usize, cols: usize, parts: usize) -> u64 {
     let (r, c, k) = (rows as u64, cols as u64, parts.min(rows) as u64);
-    let copy = if normalized { 8 * r * c } else { 0 };
+    let copy = 8 * r * c;
     copy + 8 * r * c + 8 * r + 16 * r + 8 * r + 8 * r + 16 * k * c
 }
 
@@ -713,9 +758,12 @@ mod tests {
 
     #[test]
     fn min_bytes_counts_the_copy_and_the_per_row_buffers() {
-        let raw = min_bytes(10_000, 60, 24, false);
+        let raw = min_bytes(10_000, 60, 24);
         assert!(raw >= 10_000 * (16 + 8 + 8) + 8 * 10_000 * 60);
-        assert_eq!(min_bytes(10_000, 60, 24, true), raw + 8 * 10_000 * 60);
+        assert!(
+            raw >= 2 * 8 * 10_000 * 60,
+            "the column copy and the trimming copy"
+        );
     }
 
     #[test]
@@ -789,30 +837,39 @@ mod tests {
 
     /// `blobs` plus `specks` groups of `speck` rows each, far from everything and from each
     /// other, as nearly disconnected rows lie in diffusion space.
-    fn blobs_with_specks(seed: u64, specks: usize, speck: usize) -> (Vec<f64>, Vec<u32>, usize) {
-        let (data, truth) = blobs(
-            seed,
-            60,
-            &[[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]],
-            1.0,
-        );
+    /// Four blobs of 60 rows in two coordinates and `specks` specks of `speck` rows, each
+    /// speck next to blob `s % 4`. With `own_columns` every speck sits off in a coordinate of
+    /// its own (as a nearly disconnected handful does in its eigenvector), equally far from
+    /// every blob; else it sits far out in the shared coordinates, beyond its blob.
+    fn blobs_with_specks(
+        seed: u64,
+        specks: usize,
+        speck: usize,
+        own_columns: bool,
+    ) -> (Vec<f64>, Vec<u32>, usize) {
+        let near = [[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]];
+        let (data, truth) = blobs(seed, 60, &near, 1.0);
         let blob_rows = truth.len();
-        // Each speck sits off in a coordinate of its own, so it is equally far from every
-        // blob; in the two shared coordinates it lies next to blob `s % 4`.
-        let cols = 2 + specks;
+        let extra = if own_columns { specks } else { 0 };
+        let cols = 2 + extra;
         let mut out = vec![];
         for r in 0..blob_rows {
             out.extend_from_slice(&data[2 * r..2 * r + 2]);
-            out.extend(std::iter::repeat_n(0.0, specks));
+            out.extend(std::iter::repeat_n(0.0, extra));
         }
         let mut truth = truth;
-        let near = [[0.0, 0.0], [6.0, 0.0], [0.0, 6.0], [6.0, 6.0]];
         for s in 0..specks {
+            let c = near[s % 4];
+            // Outward from the square's centre (3, 3), each speck at its own distance.
+            let reach = if own_columns {
+                0.0
+            } else {
+                (30.0 + 10.0 * (s / 4) as f64) / 18f64.sqrt()
+            };
             for j in 0..speck {
-                let c = near[s % 4];
-                out.push(c[0] + 0.01 * j as f64);
-                out.push(c[1]);
-                out.extend((0..specks).map(|t| if t == s { 40.0 } else { 0.0 }));
+                out.push(c[0] + (c[0] - 3.0) * reach + 0.01 * j as f64);
+                out.push(c[1] + (c[1] - 3.0) * reach);
+                out.extend((0..extra).map(|t| if t == s { 40.0 } else { 0.0 }));
                 truth.push((s % 4) as u32);
             }
         }
@@ -820,8 +877,77 @@ mod tests {
     }
 
     #[test]
+    fn columns_on_a_speck_alone_are_left_out_and_the_speck_joins_its_neighbours() {
+        let (data, truth, cols) = blobs_with_specks(3, 2, 3, true);
+        assert_eq!(spread_columns(&data, cols, 61), vec![0, 1]);
+        assert_eq!(spread_columns(&data, cols, 3), vec![0, 1, 2, 3]);
+        assert_eq!(spread_columns(&data, cols, 1), vec![0, 1, 2, 3]);
+        // Nothing spread that far: every column stays.
+        assert_eq!(spread_columns(&data, cols, 10_000), vec![0, 1, 2, 3]);
+        let plain = ClusterSpec {
+            parts: 4,
+            normalize: Normalize::None,
+            restarts: 5,
+            seed: 7,
+            min_part: 0.0,
+        };
+        // Plain k-means spends two of its four parts on the specks.
+        let c = cluster_map(&data, cols, &plain);
+        let mut sizes = vec![0; 4];
+        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        assert!(sizes.contains(&3), "sizes {sizes:?}");
+        // Without their own columns the specks lie by their blobs: nothing to trim.
+        let spec = ClusterSpec {
+            min_part: 0.25,
+            ..plain
+        };
+        let t = cluster_map(&data, cols, &spec);
+        assert_eq!(t.trimmed, 0);
+        assert_eq!(adjusted_rand_index(&t.labels, &truth), 1.0);
+        let shared: Vec<f64> = data.chunks_exact(cols).flat_map(|r| [r[0], r[1]]).collect();
+        assert_eq!(t, cluster_map(&shared, 2, &spec));
+    }
+
+    #[test]
+    fn spread_columns_equal_a_plain_support_count() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..50 {
+            let rows = rng.random_range(1..60);
+            let cols = rng.random_range(1..8);
+            // Columns that are 0 except on a random share of the rows.
+            let data: Vec<f64> = (0..rows * cols)
+                .map(|_| {
+                    if rng.random_bool(0.3) {
+                        rng.random_range(-2.0..2.0)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let min_size = rng.random_range(0..30);
+            let support = |c: usize| {
+                let col: Vec<f64> = (0..rows).map(|r| data[r * cols + c]).collect();
+                let s2: f64 = col.iter().map(|x| x * x).sum();
+                let s4: f64 = col.iter().map(|x| x.powi(4)).sum();
+                if s4 > 0.0 {
+                    s2 * s2 / s4
+                } else {
+                    0.0
+                }
+            };
+            let mut want: Vec<usize> = (0..cols)
+                .filter(|&c| min_size <= 1 || support(c) >= min_size as f64)
+                .collect();
+            if want.is_empty() {
+                want = (0..cols).collect();
+            }
+            assert_eq!(spread_columns(&data, cols, min_size), want);
+        }
+    }
+
+    #[test]
     fn specks_get_no_part_of_their_own_and_join_their_nearest_part() {
-        let (data, truth, cols) = blobs_with_specks(3, 2, 3);
+        let (data, truth, cols) = blobs_with_specks(3, 2, 3, false);
         let rows = truth.len();
         let plain = ClusterSpec {
             parts: 4,
@@ -883,7 +1009,7 @@ mod tests {
         // Twelve specks of 3 rows in 276: leaving all out would exceed MAX_TRIM_FRACTION
         // (36 > 27), so the last k-means keeps its parts, small ones too: never fewer parts
         // than plain k-means.
-        let (data, _, cols) = blobs_with_specks(9, 12, 3);
+        let (data, _, cols) = blobs_with_specks(9, 12, 3, false);
         let rows = data.len() / cols;
         let spec = ClusterSpec {
             parts: 8,

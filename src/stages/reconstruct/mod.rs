@@ -88,7 +88,7 @@ pub fn poisson_min_bytes(nodes: usize, n: usize) -> u64 {
 /// the largest of the steps, each with what lives through it (labels `4·n`, membership lists
 /// `4·m`, diffused balls `40·m`):
 ///
-/// - parts: [`crate::stages::segment::min_bytes`]`(n, cols, parts, normalized)`;
+/// - parts: [`crate::stages::segment::min_bytes`]`(n, cols, parts)`;
 /// - padding k-NN: the reordered map `8·n·cols`, the k-d tree `4·n + (16 + 16·min(cols,
 ///   12))·n/8`, the neighbours `4·n·k` (with several ranks `16·n·k` more of gather buffers),
 ///   the membership table `parts·n` bytes;
@@ -105,14 +105,13 @@ pub fn min_bytes(
     padding: usize,
     vertices: usize,
     ranks: usize,
-    normalized: bool,
 ) -> u64 {
     let (n64, c, p, v) = (n as u64, cols as u64, parts.min(n) as u64, vertices as u64);
     let k = padding.min(n.saturating_sub(1)) as u64;
     let m = n64;
     let split = ranks > 1;
     let labels = 4 * n64;
-    let clustering = crate::stages::segment::min_bytes(n, cols, parts, normalized);
+    let clustering = crate::stages::segment::min_bytes(n, cols, parts);
     let knn = 8 * n64 * c
         + 4 * n64
         + (16 + 16 * c.min(12)) * n64 / 8
@@ -242,18 +241,15 @@ mod tests {
 
     #[test]
     fn min_bytes_grows_with_every_size_and_covers_its_largest_buffers() {
-        let base = min_bytes(8000, 60, 24, 25, 160_000, 1, false);
-        assert!(min_bytes(16_000, 60, 24, 25, 160_000, 1, false) > base);
-        assert!(min_bytes(8000, 60, 24, 25, 320_000, 1, false) > base);
-        assert!(min_bytes(8000, 60, 24, 25, 160_000, 2, false) >= base);
-        assert!(
-            min_bytes(2_000_000, 60, 48, 25, 0, 1, false)
-                > min_bytes(2_000_000, 60, 24, 25, 0, 1, false)
-        );
+        let base = min_bytes(8000, 60, 24, 25, 160_000, 1);
+        assert!(min_bytes(16_000, 60, 24, 25, 160_000, 1) > base);
+        assert!(min_bytes(8000, 60, 24, 25, 320_000, 1) > base);
+        assert!(min_bytes(8000, 60, 24, 25, 160_000, 2) >= base);
+        assert!(min_bytes(2_000_000, 60, 48, 25, 0, 1) > min_bytes(2_000_000, 60, 24, 25, 0, 1));
         // At least the refinement's two meshes (24 B a vertex, two 12 B faces a vertex) and
         // the DUB's part index tables.
         assert!(base >= 2 * 48 * 160_000);
-        assert!(min_bytes(1_000_000, 60, 24, 25, 0, 1, false) >= 4 * 24 * 1_000_000);
+        assert!(min_bytes(1_000_000, 60, 24, 25, 0, 1) >= 4 * 24 * 1_000_000);
         assert_eq!(estimate_vertices(0.01), 40_000);
         assert_eq!(estimate_vertices(0.0), 0);
     }
