@@ -10,7 +10,8 @@
 //!                                                                                └─► 10-medialize
 //! ```
 //!
-//! (`09-reconstruct` also reads the kernel, `10-medialize` the kernel and the eigenpairs,
+//! (`09-reconstruct` also reads the kernel and the input's scanner positions, `10-medialize`
+//! the kernel and the eigenpairs,
 //! `11-export` the normals and the diffusion map.)
 //! Stages on different branches run at the same time ([`super::dag`]); the directories are
 //! numbered in one topological order.

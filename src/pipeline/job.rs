@@ -884,6 +884,15 @@ impl Job<'_> {
             reconstruct::estimate_vertices(cfg.reconstruct.voxel),
             ranks,
         );
+        // The lines of sight's depth maps: one per scanner position, or the one estimated.
+        let lines_of_sight = if cfg.reconstruct.poisson_prior > 0.0
+            && cfg.reconstruct.free_space == crate::config::FreeSpaceMode::Auto
+        {
+            let views = ing.viewpoints.len() + cfg.normals.viewpoints.len();
+            reconstruct::freespace::min_bytes(w.points.len(), views.max(1))
+        } else {
+            0
+        };
         // The Poisson surface replaces the refinement's peak with the grid's.
         let need = match cfg.reconstruct.surface {
             crate::config::Surface::Poisson => need.max(
@@ -896,7 +905,8 @@ impl Job<'_> {
                                 .map_or([0.0; 3], |b| crate::data::point_set::sub(b.max, b.min)),
                         ),
                         w.points.len(),
-                    ),
+                    )
+                    + lines_of_sight,
             ),
             crate::config::Surface::Balls => need,
         };

@@ -1,4 +1,30 @@
 //! One module per pipeline stage, in DAG order.
+//!
+//! A stage module owns its computation: plain functions over its inputs (an `Inputs` struct
+//! when there are several, as in [`medialize`]), its memory estimate (`min_bytes`), and the
+//! versions of what it writes. It does not read files of other stages, spawn tasks or touch
+//! the run directory; the job does that.
+//!
+//! # Adding a stage
+//! What it takes today (`medialize` was moved this way; the wiring in step 3 is the part
+//! that is still written by hand):
+//!
+//! 1. **The module**, `src/stages/<name>.rs`, with its config struct in `src/config.rs` (a
+//!    `[<name>]` table with `deny_unknown_fields`, its range checks in `JobConfig::validate`,
+//!    and every key in `config/example.toml`, which a test compares with the defaults).
+//! 2. **The registry**, `src/pipeline/graph.rs`: a [`crate::pipeline::graph::Stage`] variant, its
+//!    `StageSpec` line in `STAGES` (name, directory `NN-<name>`, upstream stages, outputs),
+//!    its arm in `enabled` (when it runs) and in `fingerprints` (its own parameters and
+//!    format versions). The directory is spelled nowhere else: code reaches its files
+//!    through `Stage::path`.
+//! 3. **The wiring**, `src/pipeline/job.rs`: a `Job::<name>` method that plans the stage's
+//!    memory from `min_bytes` and calls `Job::stage` with a *reuse* closure (load the
+//!    finished stage's value from its directory) and a *compute* closure (run the module,
+//!    write the outputs, return the value and its report); then, in `run`, a port for its
+//!    value and an actor that awaits its inputs' ports and calls the method (or skips the
+//!    stage when `enabled` says so).
+//! 4. **The docs**: the stage's row in the README's status table and, for a new method,
+//!    its reasoning in `docs/`.
 
 pub mod diffusion;
 pub mod dub;

@@ -1069,34 +1069,4 @@ mod tests {
         };
         assert_eq!(go(1), go(3));
     }
-
-    #[test]
-    #[ignore = "timing run, release mode: cargo test --release --lib normals -- --ignored --nocapture"]
-    fn time_one_million_points() {
-        let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let (pts, outward) = torus(&mut rng, 1_000_000);
-        let t = std::time::Instant::now();
-        let nbrs = KnnIndex::build(&pts).knn_all(16);
-        let t_knn = t.elapsed();
-        let t = std::time::Instant::now();
-        let mut normals = pca_from_graph(&pts, &nbrs, 16, &StageProgress::default());
-        let t_pca = t.elapsed();
-        let t = std::time::Instant::now();
-        let o = orient_mst_graph(&pts, &mut normals, &nbrs, 16);
-        let t_mst = t.elapsed();
-        let frac = outward_fraction(&normals, |i| outward[i]);
-        println!(
-            "1M torus, k=16, {} threads: k-NN {t_knn:.2?}, PCA {t_pca:.2?}, MST orientation \
-             {t_mst:.2?}, {o:?}, outward {frac}",
-            rayon::current_num_threads()
-        );
-        let mut ps = PointSet {
-            positions: pts.into(),
-            normals: None,
-            origin: [0.0; 3],
-        };
-        let t = std::time::Instant::now();
-        let r = run(&NormalsConfig::default(), &mut ps, &[], None).unwrap();
-        println!("run(): {:.2?}, {r:?}", t.elapsed());
-    }
 }

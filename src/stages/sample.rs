@@ -710,41 +710,4 @@ mod tests {
         };
         assert_eq!(go(1), go(3));
     }
-
-    #[test]
-    #[ignore = "timing run, release mode: cargo test --release --lib sample -- --ignored --nocapture"]
-    fn time_two_million_to_100k() {
-        let mut rng = ChaCha8Rng::seed_from_u64(8);
-        let points = torus(&mut rng, 2_000_000);
-        let t = std::time::Instant::now();
-        let fps = farthest_point_sample(&points, 100_000, 0);
-        println!(
-            "exact FPS 2M -> 100k, {} threads: {:.2?}, radius {:.5}",
-            rayon::current_num_threads(),
-            t.elapsed(),
-            fps.radii[99_999]
-        );
-        let t = std::time::Instant::now();
-        let cfg = SampleConfig {
-            size: 100_000,
-            prebin_above: 1_000_000,
-        };
-        let ws = run(&cfg, &points, 1);
-        println!(
-            "prebinned run() 2M -> 100k: {:.2?}, {:?}",
-            t.elapsed(),
-            ws.report
-        );
-        let t = std::time::Instant::now();
-        let cfg = SampleConfig {
-            size: 100_000,
-            prebin_above: usize::MAX,
-        };
-        let ws = run(&cfg, &points, 1);
-        println!(
-            "exact run() 2M -> 100k (incl. assign): {:.2?}, {:?}",
-            t.elapsed(),
-            ws.report
-        );
-    }
 }

@@ -62,8 +62,30 @@ pub const SAMPLE_RADIUS: f64 = 0.7;
 /// scanner positions to count as a single view.
 pub const ONE_VIEW_SHARE: f64 = 0.99;
 
-/// Largest side of a depth map in bins; a finer map is coarsened to it.
-const MAX_BINS: usize = 4096;
+/// Most bins of a depth map per point facing its eye (and at least [`MIN_BIN_CAP`]): a map
+/// finer than that (points spread thin over a wide field) is coarsened to it, so that the
+/// maps' memory follows the cloud's size ([`min_bytes`]).
+const BINS_PER_POINT: usize = 16;
+
+/// The bin cap of a map of few points.
+const MIN_BIN_CAP: usize = 1 << 16;
+
+/// The most bins a map of `n` points facing its eye holds.
+fn bin_cap(n: usize) -> usize {
+    (BINS_PER_POINT * n).max(MIN_BIN_CAP)
+}
+
+/// The bytes [`FreeSpace::new`] holds for `views` views of `n` points: each map's depths
+/// (8 bytes a bin), and while one is built its nearest depths, masks and the projected points.
+pub fn min_bytes(n: usize, views: usize) -> u64 {
+    let bins = bin_cap(n) as u64;
+    views as u64 * 8 * bins
+        + if views > 0 {
+            19 * bins + 56 * n as u64
+        } else {
+            0
+        }
+}
 
 /// Farthest a point may be from a view's axis, as tan of the angle (60°); a panoramic scan's
 /// points behind or beside its eye are left out of that view's map.
@@ -153,17 +175,26 @@ impl View {
         if !(bin.is_finite() && bin > 0.0) {
             bin = (side / 256.0).max(f64::MIN_POSITIVE);
         }
-        let pad = PAD_FRACTION * side + (CLOSE_BINS + 2) as f64 * bin;
-        let span = side + 2.0 * pad;
-        if span / bin > MAX_BINS as f64 {
-            bin = span / MAX_BINS as f64;
+        let facing = spacings.len();
+        let layout = |bin: f64| {
+            let pad = PAD_FRACTION * side + (CLOSE_BINS + 2) as f64 * bin;
+            let corner = [lo[0] - pad, lo[1] - pad];
+            let dims = [
+                (((hi[0] + pad - corner[0]) / bin).ceil().max(1.0)),
+                (((hi[1] + pad - corner[1]) / bin).ceil().max(1.0)),
+            ];
+            (corner, dims)
+        };
+        let (mut corner, mut dims) = layout(bin);
+        // Coarsen until the map fits its cap (the padding grows with the bin, so twice may
+        // not do).
+        while dims[0] * dims[1] > bin_cap(facing) as f64 {
+            bin *= (dims[0] * dims[1] / bin_cap(facing) as f64)
+                .sqrt()
+                .max(1.01);
+            (corner, dims) = layout(bin);
         }
-        let pad = PAD_FRACTION * side + (CLOSE_BINS + 2) as f64 * bin;
-        let corner = [lo[0] - pad, lo[1] - pad];
-        let dims = [
-            (((hi[0] + pad - corner[0]) / bin).ceil() as usize).clamp(1, MAX_BINS),
-            (((hi[1] + pad - corner[1]) / bin).ceil() as usize).clamp(1, MAX_BINS),
-        ];
+        let dims = dims.map(|d| d as usize);
         let mut view = View {
             eye,
             axes,
@@ -454,6 +485,36 @@ mod tests {
         assert!(!view.sees_empty([0.0, 0.0, 0.5]));
         assert!(!view.sees_empty([0.0, 0.0, -0.5]));
         assert!(!view.sees_empty([0.0, 0.0, 5.0]));
+    }
+
+    #[test]
+    fn a_dense_cluster_in_a_wide_field_is_coarsened_to_the_bin_cap() {
+        // A cap of 2000 points a thousandth across, and four points a unit away: the median
+        // spacing alone would ask for billions of bins.
+        let (mut p, n, mut s) = sphere(2000, |p| p[2] > 0.0);
+        p.iter_mut().for_each(|x| *x = scale(*x, 1e-3));
+        s.iter_mut().for_each(|x| *x *= 1e-3);
+        let mut n = n;
+        for c in [
+            [1.0, 0.0, 0.0],
+            [-1.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [0.0, -1.0, 0.0],
+        ] {
+            p.push(c);
+            n.push([0.0, 0.0, 1.0]);
+            s.push(1e-3);
+        }
+        let view = View::new(EYE, &p, &n, &s).unwrap();
+        assert!(
+            view.dims[0] * view.dims[1] <= bin_cap(p.len()),
+            "{:?}",
+            view.dims
+        );
+        assert!(view.sees_empty([0.5, 0.5, 0.0]), "between the far points");
+        assert!(min_bytes(p.len(), 1) >= 8 * (view.dims[0] * view.dims[1]) as u64);
+        assert_eq!(min_bytes(p.len(), 0), 0);
+        assert!(min_bytes(p.len(), 3) > min_bytes(p.len(), 1));
     }
 
     #[test]
