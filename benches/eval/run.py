@@ -3,13 +3,16 @@
 
     python benches/eval/run.py [--manifest /tmp/eval-set/manifest.json] [--out /tmp/eval-out]
                                [--only NAME,...] [--skip-peers] [--skip-ours] [--jobs 1]
-                               [--label ours] [--ours-set KEY=VALUE ...] [--fresh] [--binary PATH]
+                               [--label ours] [--ours-set KEY=VALUE ...] [--views] [--fresh]
+                               [--binary PATH]
 
 For each cloud of the manifest (written by make_scans.py):
   1. peers (peers.py) into OUT/clouds/<name>/peers/, unless --skip-peers (then the meshes and
      peers.json already there are reused);
   2. ours: `medial-stream --quiet --set job.input=CLOUD --set job.run_dir=OUT/clouds/<name>/<label>
-     [--set KEY=VALUE for each --ours-set]`; its mesh is <run>/09-reconstruct/mesh.ply. A rerun
+     [--set KEY=VALUE for each --ours-set]`, with --views also `--set normals.viewpoints=[...]`
+     from the manifest's cameras (simulated scans only; the others run without); its mesh is
+     <run>/09-reconstruct/mesh.ply. A rerun
      reuses every stage that medial-stream finds complete. Different overrides need a
      different --label (its own run directory), so variants sit side by side; --fresh deletes
      the run directory first. Our time is the wall time of the process (kept from the earlier
@@ -68,13 +71,16 @@ def write_json(path, value):
     os.replace(tmp, path)
 
 
-def run_ours(entry, run_dir, overrides, binary, fresh):
+def run_ours(entry, run_dir, overrides, binary, fresh, views=False):
     """Run (or resume) our default job; returns a dict with status, mesh, time and segmentation."""
     record_path = run_dir + ".run.json"
     if fresh:
         shutil.rmtree(run_dir, ignore_errors=True)
     previous = read_json(record_path, {})
     cmd = [binary, "--quiet", "--set", f"job.input={json.dumps(entry['cloud'])}", "--set", f"job.run_dir={json.dumps(run_dir)}"]
+    if views and entry.get("cameras"):
+        eyes = [c["position"] for c in entry["cameras"]]
+        cmd += ["--set", f"normals.viewpoints={json.dumps(eyes)}"]
     for kv in overrides:
         cmd += ["--set", kv]
     t0 = time.perf_counter()
@@ -199,7 +205,8 @@ def evaluate(entry, args, earlier):
                          "error": p.get("error"), "params": p.get("params")}
     if not args.skip_ours:
         log(f"{name}: ours ({args.label})")
-        methods[args.label] = run_ours(entry, os.path.join(base, args.label), args.ours_set, args.binary, args.fresh)
+        methods[args.label] = run_ours(entry, os.path.join(base, args.label), args.ours_set, args.binary, args.fresh,
+                                     args.views)
         if methods[args.label]["status"] != "ok":
             log(f"{name}: ours failed: {methods[args.label]['error'].splitlines()[-1]}")
     for method, m in methods.items():
@@ -302,13 +309,16 @@ def main():
     ap.add_argument("--label", default="ours", help="name of our variant: its run directory and table row")
     ap.add_argument("--ours-set", action="append", default=[], metavar="KEY=VALUE",
                     help="extra `--set` for our job (repeatable); give the variant its own --label")
+    ap.add_argument("--views", action="store_true",
+                    help="give our job the manifest's cameras as normals.viewpoints (its lines of sight); "
+                         "give the variant its own --label")
     ap.add_argument("--binary", default=DEFAULT_BINARY, help=f"medial-stream binary (default {DEFAULT_BINARY})")
     ap.add_argument("--jobs", type=int, default=1, help="clouds processed at once (default 1)")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per peer (default 1800)")
     args = ap.parse_args()
     args.out = os.path.abspath(args.out)
-    if args.ours_set and args.label == "ours":
-        ap.error("--ours-set changes the job: give the variant its own --label")
+    if (args.ours_set or args.views) and args.label == "ours":
+        ap.error("--ours-set and --views change the job: give the variant its own --label")
     if args.label in PEERS:
         ap.error(f"--label {args.label} is the name of a peer")
 
