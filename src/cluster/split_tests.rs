@@ -9,9 +9,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use super::threads::run_ranks;
 use crate::config::JobConfig;
 use crate::data::PointSet;
+use crate::pipeline::job;
 use crate::pipeline::manifest::Manifest;
 use crate::pipeline::{RunOptions, Runner, StageOutput};
-use crate::stages::{eigen, kernel};
+use crate::stages::eigen;
 
 fn job(run_dir: &Path) -> JobConfig {
     let sets = [
@@ -64,8 +65,8 @@ fn run_kernel_and_eigen(run_dir: &Path, ranks: usize) -> Vec<RankResult> {
     let points = cloud();
     run_ranks(ranks, |c| {
         let runner = Runner::open_with_comm(run_dir, "test", "input-fp", &opts(), c).unwrap();
-        let k = kernel::stage::run_stage(&runner, &cfg, &points, "upstream").unwrap();
-        let (spectrum, _) = eigen::stage::run_stage(&runner, &cfg, &k).unwrap();
+        let k = job::run_kernel(&runner, &cfg, &points, "upstream").unwrap();
+        let (spectrum, _) = job::run_eigen(&runner, &cfg, &k).unwrap();
         let reused = runner.timings().iter().map(|t| t.reused).collect();
         (k.balls, spectrum, reused)
     })

@@ -352,6 +352,73 @@ struct Working {
     points: PointSet,
 }
 
+/// Run (or reuse) the kernel stage on the working set `points`, whose stage's fingerprint is
+/// `upstream`: a job that cannot fit the stage's minimum fails before it starts, naming both
+/// amounts. A free function, so that the rank tests can drive it without a whole job.
+///
+/// # Errors
+/// [`crate::error::Error::Budget`]; as [`kernel::stage::run`].
+pub(crate) fn run_kernel(
+    runner: &Runner,
+    cfg: &JobConfig,
+    points: &PointSet,
+    upstream: &str,
+) -> Result<kernel::stage::KernelArtifacts> {
+    let n = points.len();
+    let block_rows = kernel::stage::planned_block_rows(cfg).min(n).max(1);
+    let fp = kernel::stage::stage_fingerprint(cfg, upstream);
+    if runner.valid_entry(Stage::Kernel.name(), &fp).is_none() {
+        let need = kernel::stage::min_bytes(n, block_rows);
+        let available = runner.available_bytes().unwrap_or(cfg.job.memory_budget.0);
+        if need > available {
+            return Err(Error::Budget {
+                stage: Stage::Kernel.name().into(),
+                requested: need,
+                available,
+            });
+        }
+    }
+    let value = runner.stage_collective(
+        Stage::Kernel.name(),
+        Stage::Kernel.dir(),
+        &fp,
+        kernel::stage::load,
+        |ctx| kernel::stage::run(ctx, cfg, points, block_rows),
+    )?;
+    Ok(kernel::stage::artifacts(n, value, fp))
+}
+
+/// Run (or reuse) the eigen stage on `kernel`; returns the spectrum and the stage's
+/// fingerprint. The memory plan (which reads the chunks) is made before the stage starts, so
+/// that a basis that cannot fit fails first, and not at all when the stage is reused.
+///
+/// # Errors
+/// As [`eigen::stage::memory_plan`] and [`eigen::stage::run`].
+pub(crate) fn run_eigen(
+    runner: &Runner,
+    cfg: &JobConfig,
+    kernel: &kernel::stage::KernelArtifacts,
+) -> Result<(eigen::stage::Spectrum, String)> {
+    let fp = eigen::stage::stage_fingerprint(cfg, &kernel.fingerprint);
+    let memory = match runner.valid_entry(Stage::Eigen.name(), &fp) {
+        Some(_) => None,
+        None => Some(eigen::stage::memory_plan(
+            cfg,
+            &kernel.chunks,
+            kernel.n,
+            runner.comm().as_ref(),
+        )?),
+    };
+    let spectrum = runner.stage_collective(
+        Stage::Eigen.name(),
+        Stage::Eigen.dir(),
+        &fp,
+        |run, _| eigen::stage::load(run),
+        |ctx| eigen::stage::run(ctx, cfg, kernel, memory),
+    )?;
+    Ok((spectrum, fp))
+}
+
 /// The mesh by parts and its report (the reconstruct stage's value on every rank).
 struct Rebuilt {
     mesh: reconstruct::PartMesh,
@@ -637,8 +704,7 @@ impl Job<'_> {
         let rows = kernel::stage::planned_block_rows(self.cfg).min(n).max(1);
         self.runner
             .plan_memory(Stage::Kernel.name(), kernel::stage::min_bytes(n, rows));
-        let k =
-            kernel::stage::run_stage(self.runner, self.cfg, &w.points, self.fps.of(Stage::Sample))?;
+        let k = run_kernel(self.runner, self.cfg, &w.points, self.fps.of(Stage::Sample))?;
         debug_assert_eq!(k.fingerprint, self.fps.of(Stage::Kernel));
         Ok(self.keep(Stage::Kernel, k))
     }
@@ -657,7 +723,7 @@ impl Job<'_> {
             let need = plan.lanczos_bytes + self.cfg.job.memory_budget.0 / 4;
             self.runner.plan_memory(Stage::Eigen.name(), need);
         }
-        let (spectrum, fp) = eigen::stage::run_stage(self.runner, self.cfg, k)?;
+        let (spectrum, fp) = run_eigen(self.runner, self.cfg, k)?;
         debug_assert_eq!(fp, self.fps.of(Stage::Eigen));
         Ok(self.keep(Stage::Eigen, spectrum))
     }

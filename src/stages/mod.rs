@@ -2,8 +2,11 @@
 //!
 //! A stage module owns its computation: plain functions over its inputs (an `Inputs` struct
 //! when there are several, as in [`medialize`]), its memory estimate (`min_bytes`), and the
-//! versions of what it writes. It does not read files of other stages, spawn tasks or touch
-//! the run directory; the job does that.
+//! versions of what it writes. It does not read files of other stages, spawn tasks, call the
+//! runner or choose its directory; [`crate::pipeline::job`] does that for every stage. A stage
+//! that commits its own files as it goes (the kernel's blocks, the eigen stage's restarts)
+//! gets them through the `StageCtx` it is handed, and exposes `load` (its value from a
+//! finished run directory) and `run` (compute in a context) for the job to call.
 //!
 //! # Adding a stage
 //! What it takes today (`medialize` was moved this way; the wiring in step 3 is the part

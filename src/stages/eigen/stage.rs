@@ -16,7 +16,7 @@
 //! stage is committed.
 
 use crate::pipeline::graph::Stage;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -31,7 +31,7 @@ use crate::config::{EigenCount, JobConfig};
 use crate::data::blob;
 use crate::error::{Error, Result};
 use crate::pipeline::manifest::fingerprint;
-use crate::pipeline::{Runner, StageCtx, StageOutput};
+use crate::pipeline::{StageCtx, StageOutput};
 use crate::stages::kernel::stage::KernelArtifacts;
 
 const VECTORS_MAGIC: [u8; 4] = *b"MSEV";
@@ -105,65 +105,52 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
     )
 }
 
-/// Run (or reuse) the eigen stage.
+/// The finished stage's value from its run directory.
+///
+/// # Errors
+/// I/O errors and a corrupt `vectors.bin`.
+pub fn load(run: &Path) -> Result<Spectrum> {
+    blob::read_bincode(
+        &Stage::Eigen.path(run, "vectors.bin"),
+        VECTORS_MAGIC,
+        VECTORS_VERSION,
+    )
+}
+
+/// Compute the stage in `ctx` (every rank takes part) from `kernel`, with its `memory` plan
+/// when the caller made it already (else it is made here, on `ctx`'s ranks): the spectrum and,
+/// on rank 0, the files and report.
 ///
 /// # Errors
 /// Chunk errors; [`Error::Numerical`] when no point is connected; [`Error::Budget`] when the
 /// Lanczos basis does not fit the memory budget.
-pub fn run_stage(
-    runner: &Runner,
+pub fn run(
+    ctx: &mut StageCtx,
     cfg: &JobConfig,
     kernel: &KernelArtifacts,
-) -> Result<(Spectrum, String)> {
-    let fp = stage_fingerprint(cfg, &kernel.fingerprint);
-    let reusable = runner.valid_entry("eigen", &fp).is_some();
-    // Before the stage starts: fail now if its minimum does not fit the budget.
-    let memory = if reusable {
-        None
-    } else {
-        Some(memory_plan(
-            cfg,
-            &kernel.chunks,
-            kernel.n,
-            runner.comm().as_ref(),
-        )?)
+    memory: Option<MemoryPlan>,
+) -> Result<Option<(Spectrum, StageOutput)>> {
+    let memory = match memory {
+        Some(m) => m,
+        None => memory_plan(cfg, &kernel.chunks, kernel.n, ctx.comm().as_ref())?,
     };
-    let spectrum = runner.stage_collective(
-        Stage::Eigen.name(),
-        Stage::Eigen.dir(),
-        &fp,
-        |run, _| {
-            blob::read_bincode(
-                &Stage::Eigen.path(run, "vectors.bin"),
-                VECTORS_MAGIC,
-                VECTORS_VERSION,
-            )
-        },
-        |ctx| {
-            let memory = match memory {
-                Some(m) => m,
-                None => memory_plan(cfg, &kernel.chunks, kernel.n, runner.comm().as_ref())?,
-            };
-            let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n, &memory)?;
-            if !ctx.is_root() {
-                return Ok(Some((spectrum, StageOutput::default())));
-            }
-            let values = ctx.dir.join("eigenvalues.txt");
-            let text: String = spectrum
-                .values
-                .iter()
-                .map(|v| format!("{v:.17e}\n"))
-                .collect();
-            crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
-            let vectors = ctx.dir.join("vectors.bin");
-            blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
-            let mut files = vec![values, vectors];
-            files.extend(write_npy(&ctx.dir, &spectrum)?);
-            let report = serde_json::to_value(&report).expect("report serialises");
-            Ok(Some((spectrum, StageOutput { files, report })))
-        },
-    )?;
-    Ok((spectrum, fp))
+    let (spectrum, report) = compute(ctx, cfg, &kernel.chunks, kernel.n, &memory)?;
+    if !ctx.is_root() {
+        return Ok(Some((spectrum, StageOutput::default())));
+    }
+    let values = ctx.dir.join("eigenvalues.txt");
+    let text: String = spectrum
+        .values
+        .iter()
+        .map(|v| format!("{v:.17e}\n"))
+        .collect();
+    crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
+    let vectors = ctx.dir.join("vectors.bin");
+    blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
+    let mut files = vec![values, vectors];
+    files.extend(write_npy(&ctx.dir, &spectrum)?);
+    let report = serde_json::to_value(&report).expect("report serialises");
+    Ok(Some((spectrum, StageOutput { files, report })))
 }
 
 /// The spectrum for NumPy: `eigenvalues.npy` (`k`, descending), `eigenvectors.npy` (`m × k`,

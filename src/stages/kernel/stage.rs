@@ -32,7 +32,8 @@ use crate::data::matrix::assemble_full;
 use crate::data::{PointSet, Vec3};
 use crate::error::{Error, IoContext, Result};
 use crate::pipeline::manifest::fingerprint;
-use crate::pipeline::{Runner, StageOutput};
+use crate::pipeline::manifest::StageEntry;
+use crate::pipeline::{StageCtx, StageOutput};
 
 const SIDE_MAGIC: [u8; 4] = *b"MSKS";
 const DUB_MAGIC: [u8; 4] = *b"MSDB";
@@ -188,64 +189,58 @@ impl Engine<'_> {
     }
 }
 
-/// Run (or reuse) the kernel stage on the working set `points`.
+/// The finished stage's value from its manifest entry: the full-row chunks (in row order) and
+/// the initial DUB balls.
+///
+/// # Errors
+/// I/O errors and a corrupt `dub.bin`.
+pub fn load(run: &Path, entry: &StageEntry) -> Result<(Vec<PathBuf>, Vec<Option<(Vec3, f64)>>)> {
+    let chunks: Vec<PathBuf> = entry
+        .outputs
+        .iter()
+        .filter(|a| a.path.ends_with(".msch"))
+        .map(|a| run.join(&a.path))
+        .collect();
+    let balls = blob::read_bincode(&Stage::Kernel.path(run, "dub.bin"), DUB_MAGIC, SIDE_VERSION)?;
+    Ok((chunks, balls))
+}
+
+/// Compute the stage in `ctx` on the working set `points` with `block_rows`-row blocks: the
+/// chunks and balls, with the files to commit and the report (`None` where the runner's
+/// protocol wants none: see [`crate::pipeline::Runner::stage_collective`]).
 ///
 /// # Errors
 /// Invalid parameters, I/O errors, corrupt chunks.
-pub fn run_stage(
-    runner: &Runner,
+#[allow(clippy::type_complexity)]
+pub fn run(
+    ctx: &mut StageCtx,
     cfg: &JobConfig,
     points: &PointSet,
-    upstream: &str,
-) -> Result<KernelArtifacts> {
-    let n = points.len();
-    let block_rows = planned_block_rows(cfg).min(n).max(1);
-    let fp = stage_fingerprint(cfg, upstream);
-    // Before the stage starts: fail now if its minimum does not fit the budget.
-    if runner.valid_entry("kernel", &fp).is_none() {
-        let need = min_bytes(n, block_rows);
-        let available = runner.available_bytes().unwrap_or(cfg.job.memory_budget.0);
-        if need > available {
-            return Err(Error::Budget {
-                stage: "kernel".into(),
-                requested: need,
-                available,
-            });
-        }
-    }
-    let artifacts = runner.stage_collective(
-        Stage::Kernel.name(),
-        Stage::Kernel.dir(),
-        &fp,
-        |run, entry| {
-            let chunks: Vec<PathBuf> = entry
-                .outputs
-                .iter()
-                .filter(|a| a.path.ends_with(".msch"))
-                .map(|a| run.join(&a.path))
-                .collect();
-            let balls: Vec<Option<(Vec3, f64)>> =
-                blob::read_bincode(&Stage::Kernel.path(run, "dub.bin"), DUB_MAGIC, SIDE_VERSION)?;
-            Ok((chunks, balls))
+    block_rows: usize,
+) -> Result<Option<((Vec<PathBuf>, Vec<Option<(Vec3, f64)>>), StageOutput)>> {
+    let Some(c) = compute(ctx, cfg, points, block_rows)? else {
+        return Ok(None);
+    };
+    let report = serde_json::to_value(&c.report).expect("report serialises");
+    Ok(Some((
+        (c.chunks, c.balls),
+        StageOutput {
+            files: c.files,
+            report,
         },
-        |ctx| {
-            let Some(c) = compute(ctx, cfg, points, block_rows)? else {
-                return Ok(None);
-            };
-            let report = serde_json::to_value(&c.report).expect("report serialises");
-            Ok(Some((
-                (c.chunks, c.balls),
-                StageOutput {
-                    files: c.files,
-                    report,
-                },
-            )))
-        },
-    )?;
-    Ok(KernelArtifacts {
+    )))
+}
+
+/// What the stage hands on for `n` working points, from its value and its fingerprint.
+pub fn artifacts(
+    n: usize,
+    (chunks, balls): (Vec<PathBuf>, Vec<Option<(Vec3, f64)>>),
+    fingerprint: String,
+) -> KernelArtifacts {
+    KernelArtifacts {
         n,
-        chunks: artifacts.0,
-        balls: artifacts.1,
+        chunks,
+        balls,
         outputs: vec![
             ("kernel chunks".into(), Stage::Kernel.rel("chunk-*.msch")),
             (
@@ -253,8 +248,8 @@ pub fn run_stage(
                 Stage::Kernel.rel("dub.csv"),
             ),
         ],
-        fingerprint: fp,
-    })
+        fingerprint,
+    }
 }
 
 /// What [`compute`] hands back: the full-row chunks in row order, the DUB balls, the files
@@ -366,7 +361,7 @@ fn evaluate_and_write(
 /// from their kept full chunks, whose entries right of the diagonal are exactly their upper
 /// rows — so a flipped byte in one chunk costs one block, not the kernel.
 fn compute(
-    ctx: &mut crate::pipeline::StageCtx,
+    ctx: &mut StageCtx,
     cfg: &JobConfig,
     points: &PointSet,
     block_rows: usize,
