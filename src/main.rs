@@ -363,7 +363,7 @@ fn submit_job(a: &SubmitArgs) -> anyhow::Result<()> {
     let (cfg, source) = load(j)?;
     // Open the run directory now: one made from another input is refused here, not hours
     // later in the queue; `--force` starts over now and is not repeated by a requeued job.
-    let input_fp = pipeline::job::input_fingerprint(&cfg, &source)?;
+    let input_fp = pipeline::graph::input_fingerprint(&cfg, &source)?;
     let opts = RunOptions {
         force: j.force,
         quiet: j.quiet,

@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 
 use super::manifest::{self, fingerprint, Manifest, StageEntry, MANIFEST_FILE};
 use crate::config::{JobConfig, Source};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::stages::{diffusion, eigen, kernel};
 
 /// Version of the stage blobs `job` writes (cloud, normals, working set, labels); part of
@@ -271,6 +271,26 @@ pub fn fingerprints(cfg: &JobConfig, input_fingerprint: &str) -> Fingerprints {
     fps
 }
 
+/// Fingerprint of the job's input: the content hash of a file, or the name of a demo shape.
+///
+/// # Errors
+/// [`Error::Io`] when the file cannot be read.
+pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
+    match cfg.input_path(source) {
+        None => Ok(cfg.job.input.clone()),
+        Some(p) => {
+            if !p.exists() {
+                return Err(Error::input(&p, "file", "does not exist"));
+            }
+            // Hashing a directory fails and a device (`/dev/zero`) never ends.
+            if !p.is_file() {
+                return Err(Error::input(&p, "file", "is not a regular file"));
+            }
+            Ok(format!("blake3:{}", manifest::hash_file(&p)?.1))
+        }
+    }
+}
+
 /// One stage's fingerprint from its parameters and its upstream fingerprints (in the order
 /// of [`StageSpec::upstream`]).
 fn own_fingerprint(stage: Stage, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> String {
@@ -410,7 +430,7 @@ pub struct Plan {
 /// [`crate::Error::Io`] reading the input or the run directory; a manifest that does not parse.
 pub fn plan(cfg: &JobConfig, source: &Source) -> Result<Plan> {
     let run_dir = cfg.job.run_dir.clone();
-    let input_fp = super::job::input_fingerprint(cfg, source)?;
+    let input_fp = input_fingerprint(cfg, source)?;
     let fps = fingerprints(cfg, &input_fp);
     let mut refusal = None;
     // What a run would find: a damaged or missing manifest is rebuilt from the stage records.

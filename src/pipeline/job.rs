@@ -9,7 +9,6 @@ use serde::Serialize;
 
 use super::dag;
 use super::graph::{self, Fingerprints, Stage, STAGE_DATA_VERSION};
-use super::manifest::hash_file;
 use super::progress::Progress;
 use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
@@ -65,26 +64,6 @@ impl RunSummary {
     }
 }
 
-/// Fingerprint of the job's input: the content hash of a file, or the name of a demo shape.
-///
-/// # Errors
-/// [`Error::Io`] when the file cannot be read.
-pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
-    match cfg.input_path(source) {
-        None => Ok(cfg.job.input.clone()),
-        Some(p) => {
-            if !p.exists() {
-                return Err(Error::input(&p, "file", "does not exist"));
-            }
-            // Hashing a directory fails and a device (`/dev/zero`) never ends.
-            if !p.is_file() {
-                return Err(Error::input(&p, "file", "is not a regular file"));
-            }
-            Ok(format!("blake3:{}", hash_file(&p)?.1))
-        }
-    }
-}
-
 /// Run the whole job.
 ///
 /// # Errors
@@ -107,7 +86,7 @@ pub fn run_reporting(
         .num_threads(cfg.job.threads)
         .build()
         .map_err(|e| Error::config("job.threads", e.to_string()))?;
-    let input_fp = input_fingerprint(cfg, source)?;
+    let input_fp = graph::input_fingerprint(cfg, source)?;
     let mut runner = Runner::open(&cfg.job.run_dir, &cfg.job.input, &input_fp, opts)?;
     runner.set_progress(progress.clone());
     runner.set_memory_budget(cfg.job.memory_budget.0);
