@@ -790,6 +790,32 @@ mod tests {
         assert!(p.render().contains("resume (1 of 5 blocks kept)"));
     }
 
+    /// Today's fingerprints of the default job on a demo shape, pinned: run directories made by
+    /// this version resume only while these stay. A stage whose method or outputs change on
+    /// purpose bumps its version constant, and its line here (and its descendants') changes
+    /// with it; a failure without such a change is an accident (a config field renamed,
+    /// reordered or added to a stage's table, a fingerprint input moved) that would make every
+    /// user's run directory recompute that stage.
+    #[test]
+    fn fingerprints_of_the_default_job_are_pinned() {
+        let fps = fingerprints(&cfg(&[]), "builtin:torus");
+        let got: Vec<(&str, &str)> = STAGES.iter().map(|s| (s.name, fps.get(s.name))).collect();
+        let want: &[(&str, &str)] = &[
+            ("ingest", "54539f79d71872211b4999729b5042ea"),
+            ("normals", "dbce6701d592608aef73fd04a8f67e53"),
+            ("sample", "000644464f55dfc1a5cd9a84c4d7552c"),
+            ("kernel", "bfc2497d8ffc5ca59689b390dc1de581"),
+            ("eigen", "1007cf6493722c0afddee3e9e5b077d2"),
+            ("diffusion", "b49e3c083489b45d28376fbe8a6c6848"),
+            ("segment", "47cc27926a4f06ce88d83e9ac419b824"),
+            ("dub", "d3131cc22dde2af0836148b1ec6fdc61"),
+            ("reconstruct", "5794ab93e3788df45b154745ebadc198"),
+            ("medialize", "d69050c20319d93e95966c9e0f905442"),
+            ("export", "84fd53d6adf3525b569b6e698d4b9ce1"),
+        ];
+        assert_eq!(got, want);
+    }
+
     #[test]
     fn input_fingerprint_moves_everything() {
         let c = cfg(&[]);
