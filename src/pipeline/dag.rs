@@ -150,6 +150,27 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         self.rt.block_on(actors)
     }
 
+    /// [`Dag::actor`] when `enabled` (the graph's [`super::graph::enabled`] for the job), else
+    /// [`Dag::skip`]: the one shape of an optional stage. `inputs` is not polled when the
+    /// stage is skipped.
+    pub async fn actor_if<I, T>(
+        &self,
+        enabled: bool,
+        stage: Stage,
+        inputs: impl Future<Output = Option<I>>,
+        out: Port<T>,
+        work: impl FnOnce(I) -> Result<T> + Send + 'scope,
+    ) where
+        I: Send + 'scope,
+        T: Send + Sync + 'scope,
+    {
+        if enabled {
+            self.actor(stage, inputs, out, work).await;
+        } else {
+            self.skip(stage).await;
+        }
+    }
+
     /// A stage the job switches off: it only ends (so that a serial graph moves on).
     pub async fn skip(&self, stage: Stage) {
         self.turn(stage).await;

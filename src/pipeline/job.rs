@@ -114,57 +114,6 @@ pub fn run_reporting(
     let job = &job;
     dag::run(&pool, serial, |d| {
         d.block_on(async {
-            let reconstruct = async {
-                if graph::enabled(Stage::Reconstruct, cfg) {
-                    let inputs = async {
-                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
-                        let k = kern.clone().get().await?;
-                        Some((i, w, k, map.clone().get().await?, seg.clone().get().await?))
-                    };
-                    d.actor(Stage::Reconstruct, inputs, rec_out, |(i, w, k, m, s)| {
-                        job.reconstruct(&i, &w, &k, &m, &s)
-                    })
-                    .await;
-                } else {
-                    d.skip(Stage::Reconstruct).await;
-                }
-            };
-            let medialize = async {
-                if graph::enabled(Stage::Medialize, cfg) {
-                    let inputs = async {
-                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
-                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
-                        Some((
-                            i,
-                            p,
-                            w,
-                            k,
-                            eig.clone().get().await?,
-                            map.clone().get().await?,
-                        ))
-                    };
-                    d.actor(Stage::Medialize, inputs, med_out, |(i, p, w, k, e, m)| {
-                        job.medialize(&i, &p, &w, &k, &e, &m)
-                    })
-                    .await;
-                } else {
-                    d.skip(Stage::Medialize).await;
-                }
-            };
-            let export = async {
-                if graph::enabled(Stage::Export, cfg) {
-                    let inputs = async {
-                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
-                        Some((p, w, map.clone().get().await?, seg.clone().get().await?))
-                    };
-                    d.actor(Stage::Export, inputs, exp_out, |(p, w, m, s)| {
-                        job.export(&p, &w, &m, &s)
-                    })
-                    .await;
-                } else {
-                    d.skip(Stage::Export).await;
-                }
-            };
             tokio::join!(
                 d.actor(Stage::Ingest, async { Some(()) }, ing_out, |()| job
                     .ingest()),
@@ -203,9 +152,39 @@ pub fn run_reporting(
                     dub_out,
                     |(w, k)| job.dub(&w, &k)
                 ),
-                reconstruct,
-                medialize,
-                export,
+                d.actor_if(
+                    graph::enabled(Stage::Reconstruct, cfg),
+                    Stage::Reconstruct,
+                    async {
+                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
+                        let k = kern.clone().get().await?;
+                        Some((i, w, k, map.clone().get().await?, seg.clone().get().await?))
+                    },
+                    rec_out,
+                    |(i, w, k, m, s)| job.reconstruct(&i, &w, &k, &m, &s)
+                ),
+                d.actor_if(
+                    graph::enabled(Stage::Medialize, cfg),
+                    Stage::Medialize,
+                    async {
+                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
+                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
+                        let (e, m) = (eig.clone().get().await?, map.clone().get().await?);
+                        Some((i, p, w, k, e, m))
+                    },
+                    med_out,
+                    |(i, p, w, k, e, m)| job.medialize(&i, &p, &w, &k, &e, &m)
+                ),
+                d.actor_if(
+                    graph::enabled(Stage::Export, cfg),
+                    Stage::Export,
+                    async {
+                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
+                        Some((p, w, map.clone().get().await?, seg.clone().get().await?))
+                    },
+                    exp_out,
+                    |(p, w, m, s)| job.export(&p, &w, &m, &s)
+                ),
             );
         })
     })?;

@@ -24,8 +24,8 @@
 //!    memory from `min_bytes` and calls `Job::stage` with a *reuse* closure (load the
 //!    finished stage's value from its directory) and a *compute* closure (run the module,
 //!    write the outputs, return the value and its report); then, in `run`, a port for its
-//!    value and an actor that awaits its inputs' ports and calls the method (or skips the
-//!    stage when `enabled` says so).
+//!    value and an actor that awaits its inputs' ports and calls the method (`Dag::actor`, or
+//!    `Dag::actor_if` with `graph::enabled` for a stage the job can switch off).
 //! 4. **The docs**: the stage's row in the README's status table and, for a new method,
 //!    its reasoning in `docs/`.
 
