@@ -114,6 +114,21 @@ pub fn builtin(name: &str, n: usize, seed: u64) -> Result<DemoShape> {
     Ok(out)
 }
 
+/// `n` points of the unit sphere spread evenly (a Fibonacci lattice: point `i` at height
+/// `z = 1 − (2i + 1)/n`, turned by the golden angle from the one before); each is also its
+/// own outward normal. Deterministic, so tests and benches share one even sphere.
+pub fn fibonacci_sphere(n: usize) -> Vec<Vec3> {
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let s = (1.0 - z * z).sqrt();
+            let a = golden * i as f64;
+            [s * a.cos(), s * a.sin(), z]
+        })
+        .collect()
+}
+
 /// The exact signed distance of the solid `name` at `p` (negative inside; see the module
 /// docs for the union). `hand-missing` is the hand's solid. An unknown name gives NaN.
 pub fn signed_distance(name: &str, p: Vec3) -> f64 {

@@ -912,7 +912,7 @@ impl Job<'_> {
         let lines_of_sight = if cfg.reconstruct.poisson_prior > 0.0
             && cfg.reconstruct.free_space == crate::config::FreeSpaceMode::Auto
         {
-            let views = ing.viewpoints.len() + cfg.normals.viewpoints.len();
+            let views = ing.scanner_positions(&cfg.normals.viewpoints).len();
             reconstruct::freespace::min_bytes(w.points.len(), views.max(1))
         } else {
             0

@@ -876,6 +876,29 @@ mod tests {
         (out, truth, cols)
     }
 
+    /// Rows per part of `labels` (parts `0..k`).
+    fn part_sizes(labels: &[u32], k: usize) -> Vec<usize> {
+        let mut sizes = vec![0; k];
+        labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        sizes
+    }
+
+    /// The speck tests' plain k-means into four parts (no trimming), checked to spend two of
+    /// them on the two 3-row specks of `data`; returns its spec.
+    fn plain_spends_parts_on_specks(data: &[f64], cols: usize) -> ClusterSpec {
+        let plain = ClusterSpec {
+            parts: 4,
+            normalize: Normalize::None,
+            restarts: 5,
+            seed: 7,
+            min_part: 0.0,
+        };
+        let c = cluster_map(data, cols, &plain);
+        let sizes = part_sizes(&c.labels, 4);
+        assert!(sizes.contains(&3), "sizes {sizes:?}");
+        plain
+    }
+
     #[test]
     fn columns_on_a_speck_alone_are_left_out_and_the_speck_joins_its_neighbours() {
         let (data, truth, cols) = blobs_with_specks(3, 2, 3, true);
@@ -884,18 +907,7 @@ mod tests {
         assert_eq!(spread_columns(&data, cols, 1), vec![0, 1, 2, 3]);
         // Nothing spread that far: every column stays.
         assert_eq!(spread_columns(&data, cols, 10_000), vec![0, 1, 2, 3]);
-        let plain = ClusterSpec {
-            parts: 4,
-            normalize: Normalize::None,
-            restarts: 5,
-            seed: 7,
-            min_part: 0.0,
-        };
-        // Plain k-means spends two of its four parts on the specks.
-        let c = cluster_map(&data, cols, &plain);
-        let mut sizes = vec![0; 4];
-        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
-        assert!(sizes.contains(&3), "sizes {sizes:?}");
+        let plain = plain_spends_parts_on_specks(&data, cols);
         // Without their own columns the specks lie by their blobs: nothing to trim.
         let spec = ClusterSpec {
             min_part: 0.25,
@@ -949,18 +961,7 @@ mod tests {
     fn specks_get_no_part_of_their_own_and_join_their_nearest_part() {
         let (data, truth, cols) = blobs_with_specks(3, 2, 3, false);
         let rows = truth.len();
-        let plain = ClusterSpec {
-            parts: 4,
-            normalize: Normalize::None,
-            restarts: 5,
-            seed: 7,
-            min_part: 0.0,
-        };
-        // Plain k-means spends two of its four parts on the specks.
-        let c = cluster_map(&data, cols, &plain);
-        let mut sizes = vec![0; 4];
-        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
-        assert!(sizes.contains(&3), "sizes {sizes:?}");
+        let plain = plain_spends_parts_on_specks(&data, cols);
         let trimmed = ClusterSpec {
             min_part: 0.25,
             ..plain
@@ -968,8 +969,7 @@ mod tests {
         let t = cluster_map(&data, cols, &trimmed);
         assert_eq!(t.trimmed, 6);
         assert_eq!(adjusted_rand_index(&t.labels, &truth), 1.0);
-        let mut sizes = vec![0; 4];
-        t.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        let sizes = part_sizes(&t.labels, 4);
         assert!(
             sizes.iter().all(|&s| s >= trimmed.min_size(rows)),
             "{sizes:?}"
@@ -1031,8 +1031,7 @@ mod tests {
         assert_eq!(count(&c.labels), count(&plain.labels));
         assert_eq!(count(&c.labels), 8);
         assert!(c.trimmed as f64 <= MAX_TRIM_FRACTION * rows as f64);
-        let mut sizes = vec![0; 8];
-        c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+        let sizes = part_sizes(&c.labels, 8);
         assert!(sizes.iter().any(|&s| s < spec.min_size(rows)), "{sizes:?}");
     }
 

@@ -223,13 +223,9 @@ fn the_whole_chain_runs_on_the_heat_kernel_and_bridges_the_fingers() {
 /// Returns the path.
 fn write_one_view(dir: &Path, a: f64, c: f64, n: usize) -> PathBuf {
     let eye = [0.0, 0.0, 100.0];
-    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
     let (mut points, mut normals) = (vec![], vec![]);
-    for i in 0..n {
-        let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-        let s = (1.0 - z * z).sqrt();
-        let t = golden * i as f64;
-        let p = [a * s * t.cos(), a * s * t.sin(), c * z];
+    for u in demo::fibonacci_sphere(n) {
+        let p = [a * u[0], a * u[1], c * u[2]];
         let g = [p[0] / (a * a), p[1] / (a * a), p[2] / (c * c)];
         let nrm = scale(g, 1.0 / norm(g));
         let sight = sub(eye, p);

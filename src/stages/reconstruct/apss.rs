@@ -272,15 +272,7 @@ mod tests {
 
     /// Fibonacci points on a sphere, with exact outward normals.
     fn sphere_samples(n: usize, c: Vec3, r: f64) -> (Vec<Vec3>, Vec<Vec3>) {
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-        let normals: Vec<Vec3> = (0..n)
-            .map(|i| {
-                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-                let s = (1.0 - z * z).sqrt();
-                let a = golden * i as f64;
-                [s * a.cos(), s * a.sin(), z]
-            })
-            .collect();
+        let normals = crate::demo::fibonacci_sphere(n);
         let points = normals.iter().map(|n| add(c, scale(*n, r))).collect();
         (points, normals)
     }

@@ -138,16 +138,11 @@ impl View {
             .par_iter()
             .zip(normals)
             .map(|(p, nrm)| {
-                let w = sub(*p, eye);
-                let z = dot(w, f);
-                if z <= 0.0 {
+                let (ab, z) = image(eye, &axes, *p)?;
+                if ab[0].abs() > MAX_SLOPE || ab[1].abs() > MAX_SLOPE {
                     return None;
                 }
-                let (a, b) = (dot(w, u) / z, dot(w, v) / z);
-                if a.abs() > MAX_SLOPE || b.abs() > MAX_SLOPE {
-                    return None;
-                }
-                Some(([a, b], z, dot(*nrm, w) < 0.0))
+                Some((ab, z, dot(*nrm, sub(*p, eye)) < 0.0))
             })
             .collect();
         let mut slopes: Vec<f64> = projected
@@ -247,19 +242,19 @@ impl View {
 
     /// Whether this view saw `x` empty.
     pub fn sees_empty(&self, x: Vec3) -> bool {
-        let w = sub(x, self.eye);
-        let z = dot(w, self.axes[2]);
-        if z <= 0.0 {
-            return false;
-        }
-        let ab = [dot(w, self.axes[0]) / z, dot(w, self.axes[1]) / z];
-        self.bin_of(ab).is_some_and(|b| z < self.free[b])
+        image(self.eye, &self.axes, x)
+            .and_then(|(ab, z)| self.bin_of(ab).map(|b| z < self.free[b]))
+            .unwrap_or(false)
     }
+}
 
-    /// The eye.
-    pub fn eye(&self) -> Vec3 {
-        self.eye
-    }
+/// Where `x` lands in the image of a view from `eye` with `axes` (`u`, `v`, viewing direction
+/// `f`): its slopes `(w·u / w·f, w·v / w·f)` and its depth `w·f`, `w = x − eye`; `None`
+/// behind the eye.
+fn image(eye: Vec3, axes: &[Vec3; 3], x: Vec3) -> Option<([f64; 2], f64)> {
+    let w = sub(x, eye);
+    let z = dot(w, axes[2]);
+    (z > 0.0).then(|| ([dot(w, axes[0]) / z, dot(w, axes[1]) / z], z))
 }
 
 /// Morphological closing (dilate, then erode) of a `dims` mask by a square of half-width `r`.
@@ -396,17 +391,11 @@ mod tests {
     use super::*;
     use crate::spatial::KnnIndex;
 
-    /// `n` points of the unit sphere spread evenly (a Fibonacci lattice), those with
+    /// Of `n` points of the unit sphere spread evenly ([`crate::demo::fibonacci_sphere`]), those with
     /// `keep(point)`, with their outward normals and their sample spacing.
     fn sphere(n: usize, keep: impl Fn(Vec3) -> bool) -> (Vec<Vec3>, Vec<Vec3>, Vec<f64>) {
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-        let points: Vec<Vec3> = (0..n)
-            .map(|i| {
-                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-                let s = (1.0 - z * z).sqrt();
-                let a = golden * i as f64;
-                [s * a.cos(), s * a.sin(), z]
-            })
+        let points: Vec<Vec3> = crate::demo::fibonacci_sphere(n)
+            .into_iter()
             .filter(|p| keep(*p))
             .collect();
         let index = KnnIndex::build(&points);

@@ -258,15 +258,7 @@ mod tests {
     fn refine_pulls_a_shrunken_ball_union_onto_the_points() {
         // Points of the unit sphere; the "union of balls" is one ball of radius 0.85.
         let n = 1500;
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-        let normals: Vec<Vec3> = (0..n)
-            .map(|i| {
-                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-                let s = (1.0 - z * z).sqrt();
-                let a = golden * i as f64;
-                [s * a.cos(), s * a.sin(), z]
-            })
-            .collect();
+        let normals = crate::demo::fibonacci_sphere(n);
         let points = normals.clone();
         let index = KnnIndex::build(&points);
         let balls = union::BallUnion::new(&[[0.0; 3]], &[0.85], 0.2).unwrap();

@@ -956,40 +956,43 @@ fn poisson_surface(
         Some(f) if f.estimated => "estimated",
         Some(_) => "given",
     };
-    if params.prior_cells > 0.0 && views == "none" {
+    // Without any view nothing could rule a ball out: no prior then (with `free_space = "off"`
+    // there is no sight, and the contacts alone decide).
+    let prior_on = params.prior_cells > 0.0 && sight.as_ref().is_none_or(|f| !f.views().is_empty());
+    if params.prior_cells > 0.0 && !prior_on {
         tracing::info!(
             "reconstruct: no scanner position is known and the normals face more than one \
              way, so no line of sight can rule a ball out: the Poisson prior is not used \
              (set normals.viewpoints, or reconstruct.free_space = \"off\")"
         );
     }
-    let mut balls_seen_empty = 0;
     // Trusted balls: those whose contacts are not all on one side, and (with
     // `poisson_reach`) not bigger than the bound: nothing but the data could say how deep the
-    // shape goes behind a ball that only touches one side of the scan.
-    let trusted = if params.prior_cells > 0.0 && views != "none" {
+    // shape goes behind a ball that only touches one side of the scan. Of those, a view must
+    // not have seen the ball empty.
+    let mut balls_seen_empty = 0;
+    let trusted = if prior_on {
         let eps: Vec<f64> = owners.iter().map(|o| spacing_all[o.1 as usize]).collect();
         let balance = poisson::contact_balance(centres, radii, &eps, all_index);
         let bound = cfg.poisson_reach.map_or(f64::INFINITY, |f| f * diag);
-        let seen: Vec<bool> = match &sight {
-            Some(f) => centres
-                .par_iter()
-                .zip(radii)
-                .map(|(c, r)| f.ball_seen_empty(*c, *r))
-                .collect(),
-            None => vec![false; centres.len()],
-        };
+        // Per ball: (trusted on its contacts, and if so seen empty by a view).
+        let verdicts: Vec<(bool, bool)> = centres
+            .par_iter()
+            .zip(radii)
+            .zip(&balance)
+            .map(|((c, r), b)| {
+                let contacts = *b <= params.max_balance && *r <= bound;
+                let seen = contacts && sight.as_ref().is_some_and(|f| f.ball_seen_empty(*c, *r));
+                (contacts, seen)
+            })
+            .collect();
+        balls_seen_empty = verdicts.iter().filter(|v| v.1).count();
         let (tc, tr): (Vec<Vec3>, Vec<f64>) = centres
             .iter()
             .zip(radii)
-            .zip(&balance)
-            .zip(&seen)
-            .filter(|(((_, r), b), seen)| {
-                let contacts = **b <= params.max_balance && **r <= bound;
-                balls_seen_empty += (contacts && **seen) as usize;
-                contacts && !**seen
-            })
-            .map(|(((c, r), _), _)| (*c, *r))
+            .zip(&verdicts)
+            .filter(|(_, &(contacts, seen))| contacts && !seen)
+            .map(|((c, r), _)| (*c, *r))
             .unzip();
         Some(BallUnion::new(&tc, &tr, union.reach())?)
     } else {
@@ -1478,13 +1481,8 @@ mod tests {
         Vec<Option<(Vec3, f64)>>,
     ) {
         let axes = [1.0, 0.6, 0.4];
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
         let (mut pos, mut nor) = (vec![], vec![]);
-        for i in 0..n {
-            let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
-            let s = (1.0 - z * z).sqrt();
-            let a = golden * i as f64;
-            let u = [s * a.cos(), s * a.sin(), z];
+        for u in crate::demo::fibonacci_sphere(n) {
             let p: Vec3 = std::array::from_fn(|d| axes[d] * u[d]);
             let g: Vec3 = std::array::from_fn(|d| u[d] / axes[d]);
             let l = crate::data::point_set::norm(g);

@@ -856,15 +856,11 @@ mod tests {
         r: f64,
         keep: impl Fn(Vec3) -> bool,
     ) -> (Vec<Vec3>, Vec<Vec3>, Vec<f64>) {
-        // A Fibonacci sphere: even spacing.
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        // A Fibonacci sphere (even spacing), its poles on the y axis.
         let area = 4.0 * std::f64::consts::PI * r * r / count as f64;
         let mut out = (vec![], vec![], vec![]);
-        for i in 0..count {
-            let y = 1.0 - 2.0 * (i as f64 + 0.5) / count as f64;
-            let s = (1.0 - y * y).sqrt();
-            let t = golden * i as f64;
-            let n = [s * t.cos(), y, s * t.sin()];
+        for u in crate::demo::fibonacci_sphere(count) {
+            let n = [u[0], u[2], u[1]];
             if keep(n) {
                 out.0.push(scale(n, r));
                 out.1.push(n);
