@@ -43,36 +43,138 @@ use tokio::sync::{oneshot, watch};
 use super::graph::{Stage, STAGES};
 use crate::error::{Error, Result};
 
-/// Where an actor publishes its value.
-pub struct Port<T>(watch::Sender<Option<Arc<T>>>);
+/// Where an actor publishes its value: the port of one stage.
+pub struct Port<T> {
+    stage: Stage,
+    tx: watch::Sender<Option<Arc<T>>>,
+}
 
-/// An actor's input: the value of an upstream actor, once it is published.
-pub struct Input<T>(watch::Receiver<Option<Arc<T>>>);
+/// An actor's input: the value of the upstream stage [`Input::stage`], once it is published.
+pub struct Input<T> {
+    stage: Stage,
+    rx: watch::Receiver<Option<Arc<T>>>,
+}
 
 impl<T> Clone for Input<T> {
     fn clone(&self) -> Self {
-        Input(self.0.clone())
+        Input {
+            stage: self.stage,
+            rx: self.rx.clone(),
+        }
     }
 }
 
-/// A new port and an input on it (clone the input for every actor that reads it).
-pub fn port<T>() -> (Port<T>, Input<T>) {
+/// The port of `stage` and an input on it (clone the input for every actor that reads it).
+pub fn port<T>(stage: Stage) -> (Port<T>, Input<T>) {
     let (tx, rx) = watch::channel(None);
-    (Port(tx), Input(rx))
+    (Port { stage, tx }, Input { stage, rx })
 }
 
 impl<T> Input<T> {
+    /// The stage whose value this is.
+    pub fn stage(&self) -> Stage {
+        self.stage
+    }
+
     /// The value, once published; `None` when the producer ended without one (it failed or
     /// a stage upstream of it did).
     pub async fn get(mut self) -> Option<Arc<T>> {
-        let value = self.0.wait_for(Option::is_some).await.ok()?;
+        let value = self.rx.wait_for(Option::is_some).await.ok()?;
         value.clone()
     }
 
     /// The value if it has been published (after the graph has run).
     pub fn peek(&self) -> Option<Arc<T>> {
-        self.0.borrow().clone()
+        self.rx.borrow().clone()
     }
+}
+
+/// What an actor reads: no input `()`, one [`Input`], or a tuple of them. The graph checks the
+/// stages they come from against the registry's [`super::graph::StageSpec::reads`] before the
+/// actor runs, so the wiring of [`super::job`] cannot drift from [`STAGES`].
+pub trait Inputs {
+    /// The values, in the order of the inputs.
+    type Values;
+
+    /// The stages the inputs come from, in order.
+    fn stages(&self) -> Vec<Stage>;
+
+    /// All the values, once published; `None` when one producer ended without one.
+    fn get(self) -> impl Future<Output = Option<Self::Values>>;
+}
+
+impl Inputs for () {
+    type Values = ();
+
+    fn stages(&self) -> Vec<Stage> {
+        vec![]
+    }
+
+    async fn get(self) -> Option<()> {
+        Some(())
+    }
+}
+
+impl<A> Inputs for Input<A> {
+    type Values = Arc<A>;
+
+    fn stages(&self) -> Vec<Stage> {
+        vec![self.stage]
+    }
+
+    fn get(self) -> impl Future<Output = Option<Arc<A>>> {
+        Input::get(self)
+    }
+}
+
+/// [`Inputs`] for tuples of [`Input`]s: the values in the same order, awaited one by one.
+macro_rules! tuple_inputs {
+    ($($t:ident $v:ident),+) => {
+        impl<$($t),+> Inputs for ($(Input<$t>,)+) {
+            type Values = ($(Arc<$t>,)+);
+
+            fn stages(&self) -> Vec<Stage> {
+                let ($($v,)+) = self;
+                vec![$($v.stage),+]
+            }
+
+            async fn get(self) -> Option<Self::Values> {
+                let ($($v,)+) = self;
+                Some(($($v.get().await?,)+))
+            }
+        }
+    };
+}
+
+tuple_inputs!(A a, B b);
+tuple_inputs!(A a, B b, C c);
+tuple_inputs!(A a, B b, C c, D d);
+tuple_inputs!(A a, B b, C c, D d, E e);
+tuple_inputs!(A a, B b, C c, D d, E e, F f);
+
+/// Whether an actor of `stage` that reads `reads` and publishes on the port of `publishes`
+/// follows the registry: an error naming the difference otherwise (a wiring mistake, caught
+/// by the first run of the job, which every integration test is).
+fn check_wiring(stage: Stage, reads: &[Stage], publishes: Stage) -> Result<()> {
+    let mut got = reads.to_vec();
+    got.sort();
+    got.dedup();
+    let mut want = stage.spec().reads.to_vec();
+    want.sort();
+    if publishes != stage || got.len() != reads.len() || got != want {
+        let names = |s: &[Stage]| s.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ");
+        return Err(Error::Numerical {
+            stage: stage.name().into(),
+            reason: format!(
+                "the job wires it to read [{}] and publish as `{}`; the stage registry says \
+                 it reads [{}]",
+                names(reads),
+                publishes.name(),
+                names(want.as_slice())
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// The running graph: where actors run their computations and record failures.
@@ -108,21 +210,29 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         }
     }
 
-    /// The actor of `stage`: awaits `inputs` (`None` when an upstream actor failed),
-    /// runs `work` on them (`None` from `work`'s caller's point of view means the stage is
-    /// switched off), and publishes the value on `out`.
+    /// The actor of `stage`: awaits `inputs` (the stages [`super::graph::StageSpec::reads`]
+    /// names; nothing runs when an upstream actor failed), runs `work` on their values, and
+    /// publishes the value on `out`, the stage's port.
     pub async fn actor<I, T>(
         &self,
         stage: Stage,
-        inputs: impl Future<Output = Option<I>>,
+        inputs: I,
         out: Port<T>,
-        work: impl FnOnce(I) -> Result<T> + Send + 'scope,
+        work: impl FnOnce(I::Values) -> Result<T> + Send + 'scope,
     ) where
-        I: Send + 'scope,
+        I: Inputs,
+        I::Values: Send + 'scope,
         T: Send + Sync + 'scope,
     {
         self.turn(stage).await;
-        let inputs = inputs.await;
+        if let Err(e) = check_wiring(stage, &inputs.stages(), out.stage) {
+            self.fail(e);
+        }
+        let inputs = if self.failed() {
+            None
+        } else {
+            inputs.get().await
+        };
         if let Some(inputs) = inputs.filter(|_| !self.failed()) {
             let (tx, rx) = oneshot::channel();
             let pool = self.pool;
@@ -131,7 +241,7 @@ impl<'scope, 'env> Dag<'scope, 'env> {
             });
             match rx.await {
                 Ok(Ok(value)) => {
-                    out.0.send_replace(Some(Arc::new(value)));
+                    out.tx.send_replace(Some(Arc::new(value)));
                 }
                 Ok(Err(e)) => self.fail(e),
                 // The thread panicked; the scope re-raises the panic when it joins.
@@ -151,22 +261,26 @@ impl<'scope, 'env> Dag<'scope, 'env> {
     }
 
     /// [`Dag::actor`] when `enabled` (the graph's [`super::graph::enabled`] for the job), else
-    /// [`Dag::skip`]: the one shape of an optional stage. `inputs` is not polled when the
-    /// stage is skipped.
+    /// [`Dag::skip`]: the one shape of an optional stage. The wiring is checked either way;
+    /// `inputs` is not awaited when the stage is skipped.
     pub async fn actor_if<I, T>(
         &self,
         enabled: bool,
         stage: Stage,
-        inputs: impl Future<Output = Option<I>>,
+        inputs: I,
         out: Port<T>,
-        work: impl FnOnce(I) -> Result<T> + Send + 'scope,
+        work: impl FnOnce(I::Values) -> Result<T> + Send + 'scope,
     ) where
-        I: Send + 'scope,
+        I: Inputs,
+        I::Values: Send + 'scope,
         T: Send + Sync + 'scope,
     {
         if enabled {
             self.actor(stage, inputs, out, work).await;
         } else {
+            if let Err(e) = check_wiring(stage, &inputs.stages(), out.stage) {
+                self.fail(e);
+            }
             self.skip(stage).await;
         }
     }
@@ -285,34 +399,94 @@ mod tests {
             .unwrap()
     }
 
+    /// An input of `stage` already holding `value`: a stage the test does not run.
+    fn ready<T>(stage: Stage, value: T) -> Input<T> {
+        let (out, input) = port(stage);
+        out.tx.send_replace(Some(Arc::new(value)));
+        input
+    }
+
     #[test]
     fn values_flow_along_the_edges() {
         let pool = pool();
         let seen = Mutex::new(None);
         run(&pool, false, |dag| {
             dag.block_on(async {
-                let (a_out, a) = port::<u32>();
-                let (b_out, b) = port::<u32>();
-                let (c_out, c) = port::<u32>();
-                let (d_out, _) = port::<()>();
+                let (a_out, a) = port::<u32>(Stage::Ingest);
+                let (b_out, b) = port::<u32>(Stage::Normals);
+                let (c_out, _) = port::<()>(Stage::Sample);
                 tokio::join!(
-                    dag.actor(Stage::Ingest, async { Some(()) }, a_out, |()| Ok(20)),
-                    dag.actor(Stage::Normals, a.clone().get(), b_out, |a| Ok(*a + 1)),
-                    dag.actor(Stage::Sample, a.get(), c_out, |a| Ok(*a * 2)),
-                    dag.actor(
-                        Stage::Kernel,
-                        async { Some((b.get().await?, c.get().await?)) },
-                        d_out,
-                        |(b, c)| {
-                            *seen.lock().unwrap() = Some(*b + *c);
-                            Ok(())
-                        }
-                    ),
+                    dag.actor(Stage::Ingest, (), a_out, |()| Ok(20)),
+                    dag.actor(Stage::Normals, a.clone(), b_out, |a| Ok(*a + 1)),
+                    dag.actor(Stage::Sample, (a, b), c_out, |(a, b)| {
+                        *seen.lock().unwrap() = Some(*a * 100 + *b);
+                        Ok(())
+                    }),
                 );
             })
         })
         .unwrap();
-        assert_eq!(*seen.lock().unwrap(), Some(61));
+        assert_eq!(*seen.lock().unwrap(), Some(2021));
+    }
+
+    /// An actor wired to read other stages than the registry's `reads` (or to publish on
+    /// another stage's port) fails the run before it computes, naming the difference.
+    #[test]
+    fn wiring_that_disagrees_with_the_registry_is_an_error() {
+        let pool = pool();
+        for case in 0..3 {
+            let ran = AtomicUsize::new(0);
+            let err = run(&pool, false, |dag| {
+                dag.block_on(async {
+                    let i = ready(Stage::Ingest, ());
+                    let n = ready(Stage::Normals, ());
+                    let ran = &ran;
+                    let work = move || {
+                        ran.fetch_add(1, Ordering::SeqCst);
+                        Ok(())
+                    };
+                    match case {
+                        // Sample reads the cloud and the normals; here only the cloud.
+                        0 => {
+                            let (out, _) = port(Stage::Sample);
+                            dag.actor(Stage::Sample, i, out, move |_| work()).await;
+                        }
+                        // The right inputs, another stage's port.
+                        1 => {
+                            let (out, _) = port(Stage::Kernel);
+                            dag.actor(Stage::Sample, (i, n), out, move |_| work()).await;
+                        }
+                        // One input twice stands in for another.
+                        _ => {
+                            let (out, _) = port(Stage::Sample);
+                            dag.actor(Stage::Sample, (i.clone(), i), out, move |_| work())
+                                .await;
+                        }
+                    }
+                })
+            })
+            .unwrap_err();
+            let msg = err.to_string();
+            assert!(msg.contains("sample") && msg.contains("registry"), "{msg}");
+            assert!(msg.contains("reads [ingest, normals]"), "{msg}");
+            assert_eq!(ran.load(Ordering::SeqCst), 0, "case {case} computed");
+        }
+    }
+
+    /// A skipped optional stage's wiring is checked too, so a job that switches it off
+    /// still proves it.
+    #[test]
+    fn a_skipped_stage_is_checked_as_well() {
+        let pool = pool();
+        let err = run(&pool, false, |dag| {
+            dag.block_on(async {
+                let (out, _) = port::<()>(Stage::Export);
+                let w = ready(Stage::Sample, ());
+                dag.actor_if(false, Stage::Export, w, out, |_| Ok(())).await;
+            })
+        })
+        .unwrap_err();
+        assert!(err.to_string().contains("export"), "{err}");
     }
 
     /// Two actors with the same input meet: each waits for the other, which can only
@@ -325,17 +499,18 @@ mod tests {
         let met = Mutex::new(vec![]);
         run(&pool, false, |dag| {
             dag.block_on(async {
-                let (a_out, a) = port::<()>();
-                let (b_out, _) = port::<()>();
-                let (c_out, _) = port::<()>();
+                let w = ready(Stage::Sample, ());
+                let (a_out, a) = port::<()>(Stage::Kernel);
+                let (b_out, _) = port::<()>(Stage::Eigen);
+                let (c_out, _) = port::<()>(Stage::Dub);
                 tokio::join!(
-                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, |()| Ok(())),
-                    dag.actor(Stage::Eigen, a.clone().get(), b_out, |_| {
+                    dag.actor(Stage::Kernel, w.clone(), a_out, |_| Ok(())),
+                    dag.actor(Stage::Eigen, a.clone(), b_out, |_| {
                         let on_time = meeting.arrive(Duration::from_secs(60));
                         met.lock().unwrap().push(on_time);
                         Ok(())
                     }),
-                    dag.actor(Stage::Dub, a.get(), c_out, |_| {
+                    dag.actor(Stage::Dub, (w, a), c_out, |_| {
                         let on_time = meeting.arrive(Duration::from_secs(60));
                         met.lock().unwrap().push(on_time);
                         Ok(())
@@ -361,17 +536,18 @@ mod tests {
         };
         run(&pool, true, |dag| {
             dag.block_on(async {
-                let (a_out, a) = port::<()>();
-                let (b_out, _) = port::<()>();
-                let (c_out, _) = port::<()>();
+                let w = ready(Stage::Sample, ());
+                let (a_out, a) = port::<()>(Stage::Kernel);
+                let (b_out, _) = port::<()>(Stage::Eigen);
+                let (c_out, _) = port::<()>(Stage::Dub);
                 // Declared out of order, both ready at once: the serial graph still runs dub
                 // after eigen, as STAGES lists them.
                 tokio::join!(
-                    dag.actor(Stage::Dub, a.clone().get(), c_out, move |_| log("dub")),
-                    dag.actor(Stage::Eigen, a.get(), b_out, move |_| log("eigen")),
-                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, move |()| log(
-                        "kernel"
+                    dag.actor(Stage::Dub, (w.clone(), a.clone()), c_out, move |_| log(
+                        "dub"
                     )),
+                    dag.actor(Stage::Eigen, a, b_out, move |_| log("eigen")),
+                    dag.actor(Stage::Kernel, w, a_out, move |_| log("kernel")),
                     dag.skip(Stage::Ingest),
                     dag.skip(Stage::Normals),
                     dag.skip(Stage::Sample),
@@ -390,18 +566,19 @@ mod tests {
         let ran = AtomicUsize::new(0);
         let err = run(&pool, false, |dag| {
             dag.block_on(async {
-                let (a_out, a) = port::<()>();
-                let (b_out, b) = port::<()>();
-                let (c_out, _) = port::<()>();
+                let (n, w) = (ready(Stage::Normals, ()), ready(Stage::Sample, ()));
+                let (a_out, a) = port::<()>(Stage::Kernel);
+                let (b_out, b) = port::<()>(Stage::Eigen);
+                let (c_out, _) = port::<()>(Stage::Diffusion);
                 tokio::join!(
-                    dag.actor(Stage::Kernel, async { Some(()) }, a_out, |()| {
+                    dag.actor(Stage::Kernel, w.clone(), a_out, |_| {
                         Err(Error::config("kernel.kind", "broken"))
                     }),
-                    dag.actor(Stage::Eigen, a.get(), b_out, |_| {
+                    dag.actor(Stage::Eigen, a, b_out, |_| {
                         ran.fetch_add(1, Ordering::SeqCst);
                         Ok(())
                     }),
-                    dag.actor(Stage::Diffusion, b.get(), c_out, |_| {
+                    dag.actor(Stage::Diffusion, (n, w, b), c_out, |_| {
                         ran.fetch_add(1, Ordering::SeqCst);
                         Ok(())
                     }),

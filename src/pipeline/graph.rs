@@ -108,9 +108,13 @@ pub struct StageSpec {
     pub name: &'static str,
     /// Its directory inside the run directory, `NN-name`.
     pub dir: &'static str,
-    /// The stages whose fingerprints its fingerprint includes (what it reads directly; what
-    /// they read comes with their fingerprints).
+    /// The stages whose fingerprints its fingerprint includes (what it depends on directly;
+    /// what they depend on comes with their fingerprints).
     pub upstream: &'static [Stage],
+    /// The stages whose values its actor reads: the graph's edges. The actor runtime checks
+    /// the job's wiring against it ([`super::dag::Inputs`]), and a test that everything read
+    /// is covered by the fingerprint through [`StageSpec::upstream`].
+    pub reads: &'static [Stage],
     /// What it produces, for people.
     pub produces: &'static str,
     /// True when an interrupted run keeps its committed parts (the kernel, per row block).
@@ -124,6 +128,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "ingest",
         dir: "01-ingest",
         upstream: &[],
+        reads: &[],
         produces: "the validated, recentred cloud",
         resumable: false,
     },
@@ -132,6 +137,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "normals",
         dir: "02-normals",
         upstream: &[Stage::Ingest],
+        reads: &[Stage::Ingest],
         produces: "oriented normals",
         resumable: false,
     },
@@ -140,6 +146,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "sample",
         dir: "03-sample",
         upstream: &[Stage::Normals],
+        reads: &[Stage::Ingest, Stage::Normals],
         produces: "the working set and the carry-back map",
         resumable: false,
     },
@@ -148,6 +155,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "kernel",
         dir: "04-kernel",
         upstream: &[Stage::Sample],
+        reads: &[Stage::Sample],
         produces: "kernel chunks and initial DUB balls",
         resumable: true,
     },
@@ -156,6 +164,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "eigen",
         dir: "05-eigen",
         upstream: &[Stage::Kernel],
+        reads: &[Stage::Kernel],
         produces: "eigenpairs of the normalised kernel",
         resumable: false,
     },
@@ -164,6 +173,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "diffusion",
         dir: "06-diffusion",
         upstream: &[Stage::Eigen],
+        reads: &[Stage::Normals, Stage::Sample, Stage::Eigen],
         produces: "the diffusion map and distance fields",
         resumable: false,
     },
@@ -172,6 +182,12 @@ pub const STAGES: &[StageSpec] = &[
         name: "segment",
         dir: "07-segment",
         upstream: &[Stage::Diffusion],
+        reads: &[
+            Stage::Ingest,
+            Stage::Normals,
+            Stage::Sample,
+            Stage::Diffusion,
+        ],
         produces: "volumetric parts",
         resumable: false,
     },
@@ -180,6 +196,7 @@ pub const STAGES: &[StageSpec] = &[
         name: "dub",
         dir: "08-dub",
         upstream: &[Stage::Kernel],
+        reads: &[Stage::Sample, Stage::Kernel],
         produces: "the diffused union of balls",
         resumable: false,
     },
@@ -189,6 +206,13 @@ pub const STAGES: &[StageSpec] = &[
         dir: "09-reconstruct",
         // The kernel (per-part DUB), the diffusion map (parts, padding), the segments (colours).
         upstream: &[Stage::Kernel, Stage::Diffusion, Stage::Segment],
+        reads: &[
+            Stage::Ingest,
+            Stage::Sample,
+            Stage::Kernel,
+            Stage::Diffusion,
+            Stage::Segment,
+        ],
         produces: "the reconstructed mesh",
         resumable: false,
     },
@@ -199,6 +223,14 @@ pub const STAGES: &[StageSpec] = &[
         // Its parameters are `dub.medialize` and `dub.t`; the diffusion stage gives the
         // distance fields (`distance_N`) and the eigenpairs the spectral path for large t.
         upstream: &[Stage::Kernel, Stage::Eigen, Stage::Diffusion],
+        reads: &[
+            Stage::Ingest,
+            Stage::Normals,
+            Stage::Sample,
+            Stage::Kernel,
+            Stage::Eigen,
+            Stage::Diffusion,
+        ],
         produces: "medialized per-point fields",
         resumable: false,
     },
@@ -208,6 +240,12 @@ pub const STAGES: &[StageSpec] = &[
         dir: "11-export",
         // The normals and the distance fields go into the file beside the parts.
         upstream: &[Stage::Normals, Stage::Diffusion, Stage::Segment],
+        reads: &[
+            Stage::Normals,
+            Stage::Sample,
+            Stage::Diffusion,
+            Stage::Segment,
+        ],
         produces: "the full cloud with its parts and fields as LAS/LAZ",
         resumable: false,
     },
@@ -661,6 +699,47 @@ mod tests {
                 assert!(
                     (u as usize) < i,
                     "{} reads {}, which comes later",
+                    s.name,
+                    u.name()
+                );
+            }
+        }
+    }
+
+    /// What a stage reads must be in its fingerprint: every stage in `reads` is one of its
+    /// `upstream` stages or upstream of one of them, and comes earlier in the graph. Otherwise
+    /// a changed input would leave the stage's committed output looking current.
+    #[test]
+    fn everything_a_stage_reads_is_in_its_fingerprint() {
+        fn covered(s: Stage) -> Vec<Stage> {
+            let mut out = vec![];
+            for &u in s.spec().upstream {
+                out.push(u);
+                out.extend(covered(u));
+            }
+            out
+        }
+        for s in STAGES {
+            let covers = covered(s.stage);
+            for &r in s.reads {
+                assert!(
+                    (r as usize) < s.stage as usize,
+                    "{} reads a later stage",
+                    s.name
+                );
+                assert!(
+                    covers.contains(&r),
+                    "{} reads {}, which its fingerprint does not cover",
+                    s.name,
+                    r.name()
+                );
+            }
+            // And the fingerprint depends on nothing the stage does not read, directly or
+            // through what it reads.
+            for &u in s.upstream {
+                assert!(
+                    s.reads.iter().any(|&r| r == u || covered(r).contains(&u)),
+                    "{} is fingerprinted on {}, which it never reads",
                     s.name,
                     u.name()
                 );

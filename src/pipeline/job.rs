@@ -100,88 +100,70 @@ pub fn run_reporting(
     // Serial under MPI (collectives in one order on every rank) and under fault injection
     // (reproducible checkpoint numbers); see `dag`.
     let serial = runner.comm().size() > 1 || crate::faults::active();
-    let (ing_out, ing) = dag::port();
-    let (pts_out, pts) = dag::port();
-    let (work_out, work) = dag::port();
-    let (kern_out, kern) = dag::port();
-    let (eig_out, eig) = dag::port();
-    let (map_out, map) = dag::port();
-    let (seg_out, seg) = dag::port();
-    let (dub_out, _) = dag::port();
-    let (rec_out, _) = dag::port();
-    let (med_out, _) = dag::port();
-    let (exp_out, _) = dag::port();
+    // One port per stage; each actor names the ports it reads, which the graph checks
+    // against the registry's `reads` before it runs.
+    let (ing_out, ing) = dag::port(Stage::Ingest);
+    let (pts_out, pts) = dag::port(Stage::Normals);
+    let (work_out, work) = dag::port(Stage::Sample);
+    let (kern_out, kern) = dag::port(Stage::Kernel);
+    let (eig_out, eig) = dag::port(Stage::Eigen);
+    let (map_out, map) = dag::port(Stage::Diffusion);
+    let (seg_out, seg) = dag::port(Stage::Segment);
+    let (dub_out, _) = dag::port(Stage::Dub);
+    let (rec_out, _) = dag::port(Stage::Reconstruct);
+    let (med_out, _) = dag::port(Stage::Medialize);
+    let (exp_out, _) = dag::port(Stage::Export);
     let job = &job;
+    let (i, p, w, k, e, m, s) = (&ing, &pts, &work, &kern, &eig, &map, &seg);
     dag::run(&pool, serial, |d| {
         d.block_on(async {
             tokio::join!(
-                d.actor(Stage::Ingest, async { Some(()) }, ing_out, |()| job
-                    .ingest()),
-                d.actor(Stage::Normals, ing.clone().get(), pts_out, |i| job
-                    .normals(&i)),
-                d.actor(
-                    Stage::Sample,
-                    async { Some((ing.clone().get().await?, pts.clone().get().await?)) },
-                    work_out,
-                    |(i, p)| job.sample(&i, &p)
-                ),
-                d.actor(Stage::Kernel, work.clone().get(), kern_out, |w| job
-                    .kernel(&w)),
-                d.actor(Stage::Eigen, kern.clone().get(), eig_out, |k| job.eigen(&k)),
+                d.actor(Stage::Ingest, (), ing_out, |()| job.ingest()),
+                d.actor(Stage::Normals, i.clone(), pts_out, |i| job.normals(&i)),
+                d.actor(Stage::Sample, (i.clone(), p.clone()), work_out, |(i, p)| {
+                    job.sample(&i, &p)
+                }),
+                d.actor(Stage::Kernel, w.clone(), kern_out, |w| job.kernel(&w)),
+                d.actor(Stage::Eigen, k.clone(), eig_out, |k| job.eigen(&k)),
                 d.actor(
                     Stage::Diffusion,
-                    async {
-                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
-                        Some((p, w, eig.clone().get().await?))
-                    },
+                    (p.clone(), w.clone(), e.clone()),
                     map_out,
                     |(p, w, e)| job.diffusion(&p, &w, &e)
                 ),
                 d.actor(
                     Stage::Segment,
-                    async {
-                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
-                        Some((i, p, work.clone().get().await?, map.clone().get().await?))
-                    },
+                    (i.clone(), p.clone(), w.clone(), m.clone()),
                     seg_out,
                     |(i, p, w, m)| job.segment(&i, &p, &w, &m)
                 ),
-                d.actor(
-                    Stage::Dub,
-                    async { Some((work.clone().get().await?, kern.clone().get().await?)) },
-                    dub_out,
-                    |(w, k)| job.dub(&w, &k)
-                ),
+                d.actor(Stage::Dub, (w.clone(), k.clone()), dub_out, |(w, k)| job
+                    .dub(&w, &k)),
                 d.actor_if(
                     graph::enabled(Stage::Reconstruct, cfg),
                     Stage::Reconstruct,
-                    async {
-                        let (i, w) = (ing.clone().get().await?, work.clone().get().await?);
-                        let k = kern.clone().get().await?;
-                        Some((i, w, k, map.clone().get().await?, seg.clone().get().await?))
-                    },
+                    (i.clone(), w.clone(), k.clone(), m.clone(), s.clone()),
                     rec_out,
                     |(i, w, k, m, s)| job.reconstruct(&i, &w, &k, &m, &s)
                 ),
                 d.actor_if(
                     graph::enabled(Stage::Medialize, cfg),
                     Stage::Medialize,
-                    async {
-                        let (i, p) = (ing.clone().get().await?, pts.clone().get().await?);
-                        let (w, k) = (work.clone().get().await?, kern.clone().get().await?);
-                        let (e, m) = (eig.clone().get().await?, map.clone().get().await?);
-                        Some((i, p, w, k, e, m))
-                    },
+                    (
+                        i.clone(),
+                        p.clone(),
+                        w.clone(),
+                        k.clone(),
+                        e.clone(),
+                        m.clone()
+                    ),
                     med_out,
                     |(i, p, w, k, e, m)| job.medialize(&i, &p, &w, &k, &e, &m)
                 ),
                 d.actor_if(
                     graph::enabled(Stage::Export, cfg),
                     Stage::Export,
-                    async {
-                        let (p, w) = (pts.clone().get().await?, work.clone().get().await?);
-                        Some((p, w, map.clone().get().await?, seg.clone().get().await?))
-                    },
+                    (p.clone(), w.clone(), m.clone(), s.clone()),
                     exp_out,
                     |(p, w, m, s)| job.export(&p, &w, &m, &s)
                 ),

@@ -9,23 +9,25 @@
 //! finished run directory) and `run` (compute in a context) for the job to call.
 //!
 //! # Adding a stage
-//! What it takes today (`medialize` was moved this way; the wiring in step 3 is the part
-//! that is still written by hand):
+//! What it takes (`medialize` was moved this way):
 //!
 //! 1. **The module**, `src/stages/<name>.rs`, with its config struct in `src/config.rs` (a
 //!    `[<name>]` table with `deny_unknown_fields`, its range checks in `JobConfig::validate`,
 //!    and every key in `config/example.toml`, which a test compares with the defaults).
 //! 2. **The registry**, `src/pipeline/graph.rs`: a [`crate::pipeline::graph::Stage`] variant, its
-//!    `StageSpec` line in `STAGES` (name, directory `NN-<name>`, upstream stages, outputs),
-//!    its arm in `enabled` (when it runs) and in `fingerprints` (its own parameters and
-//!    format versions). The directory is spelled nowhere else: code reaches its files
-//!    through `Stage::path`.
+//!    `StageSpec` line in `STAGES` (name, directory `NN-<name>`, the stages it `reads` and
+//!    the `upstream` stages its fingerprint includes, outputs), its arm in `enabled` (when
+//!    it runs) and in `fingerprints` (its own parameters and format versions). The
+//!    directory is spelled nowhere else: code reaches its files through `Stage::path`. A
+//!    test checks that everything a stage reads is covered by its fingerprint.
 //! 3. **The wiring**, `src/pipeline/job.rs`: a `Job::<name>` method that plans the stage's
 //!    memory from `min_bytes` and calls `Job::stage` with a *reuse* closure (load the
 //!    finished stage's value from its directory) and a *compute* closure (run the module,
-//!    write the outputs, return the value and its report); then, in `run`, a port for its
-//!    value and an actor that awaits its inputs' ports and calls the method (`Dag::actor`, or
-//!    `Dag::actor_if` with `graph::enabled` for a stage the job can switch off).
+//!    write the outputs, return the value and its report); then, in `run`, its port
+//!    (`dag::port(Stage::<Name>)`) and an actor given the ports it reads and the method
+//!    (`Dag::actor`, or `Dag::actor_if` with `graph::enabled` for a stage the job can switch
+//!    off). The graph checks those ports against the registry's `reads` before the actor
+//!    runs, so wiring that disagrees with step 2 fails the first run of the job.
 //! 4. **The docs**: the stage's row in the README's status table and, for a new method,
 //!    its reasoning in `docs/`.
 
