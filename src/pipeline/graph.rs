@@ -883,14 +883,14 @@ mod tests {
             ("ingest", "54539f79d71872211b4999729b5042ea"),
             ("normals", "dbce6701d592608aef73fd04a8f67e53"),
             ("sample", "000644464f55dfc1a5cd9a84c4d7552c"),
-            ("kernel", "bfc2497d8ffc5ca59689b390dc1de581"),
-            ("eigen", "1007cf6493722c0afddee3e9e5b077d2"),
-            ("diffusion", "b49e3c083489b45d28376fbe8a6c6848"),
-            ("segment", "47cc27926a4f06ce88d83e9ac419b824"),
-            ("dub", "d3131cc22dde2af0836148b1ec6fdc61"),
-            ("reconstruct", "5794ab93e3788df45b154745ebadc198"),
-            ("medialize", "d69050c20319d93e95966c9e0f905442"),
-            ("export", "84fd53d6adf3525b569b6e698d4b9ce1"),
+            ("kernel", "562a9996c6ac1ea71a22543b2ed5243a"),
+            ("eigen", "796bbc74daac097898acbcfeb2f1a4aa"),
+            ("diffusion", "b89004eccd323f19e83f40045ece7b3a"),
+            ("segment", "9e88557afbec9bdec59c1e452682e88c"),
+            ("dub", "5813f480ef4d4fb4cb52a4b04906b847"),
+            ("reconstruct", "2cf644cfb602d69c59ca7ca6f076bc46"),
+            ("medialize", "7edc1c7616deeaeab03be71f72a901af"),
+            ("export", "69caafb5bf2f0f824c5d41a30b8ff5ac"),
         ];
         assert_eq!(got, want);
     }

@@ -10,13 +10,14 @@
 //! `γ_max = σ_e·√(ln(1/threshold) − (τ/σ_t)²)`), then the emptiness traversal with early exit.
 //!
 //! **Witness cache.** Neighbouring partners of a row have similar balls, and a ball that is
-//! not empty is usually proven so by the same crowded nodes. Each row remembers up to two
-//! disjoint nodes that proved earlier balls non-empty (the node whose contribution passed the
-//! budget and the largest contributor); the next pair first sums those subtrees alone — a
-//! lower bound of `γ` since every `μ ≥ 0` — and when that already exceeds the budget the pair
-//! is zero without a full traversal (on a 6k ellipsoid: 86% of the rejections). Otherwise the
-//! full traversal runs from zero, so a kept pair's `γ` never depends on the cache. The cache
-//! is reset at every row, so blocks and threads see the same state.
+//! not empty is usually proven so by the same crowded nodes. Each row remembers the nodes
+//! that contributed to the last traversal that proved a ball non-empty (up to 16 disjoint
+//! nodes, [`Contributors`]); the next pair first sums those nodes alone, without descending
+//! into any ([`KdTree::lower_bound`]) — a lower bound of `γ` since every `μ ≥ 0` — and when
+//! that already exceeds the budget the pair is zero without a traversal (on the 10k-point
+//! real bunny scan: 63% of all pairs, 94% of the rejections). Otherwise the full traversal
+//! runs from zero, so a kept pair's `γ` never depends on the cache. The cache is reset at
+//! every row, so blocks and threads see the same state.
 
 use std::ops::{Add, AddAssign, Range};
 
@@ -25,7 +26,7 @@ use rayon::prelude::*;
 use super::ball::{candidate_ball, Ball, BallOutcome};
 use super::dub::{DubScale, DubSums, DubTerm};
 use super::local;
-use super::tree::{KdTree, NO_NODE};
+use super::tree::{Contributors, KdTree};
 use crate::config::{KernelConfig, PairMode};
 use crate::data::point_set::{dot, Vec3};
 use crate::error::{Error, Result};
@@ -441,51 +442,9 @@ pub(crate) fn assemble(row_start: u32, rows: Vec<RowOut>, scale: DubScale) -> Up
     }
 }
 
-/// How many witness nodes a row remembers.
-const WITNESSES: usize = 2;
-
-/// A row's witness cache: up to [`WITNESSES`] pairwise disjoint tree nodes that recently
-/// proved balls non-empty, most recent first. Disjoint, so their γ add up to a lower bound.
-#[derive(Debug, Clone, Copy)]
-struct Witnesses {
-    nodes: [u32; WITNESSES],
-    len: usize,
-}
-
-impl Default for Witnesses {
-    fn default() -> Self {
-        Witnesses {
-            nodes: [NO_NODE; WITNESSES],
-            len: 0,
-        }
-    }
-}
-
-impl Witnesses {
-    #[inline]
-    fn nodes(&self) -> &[u32] {
-        &self.nodes[..self.len]
-    }
-
-    /// Put `k` first, dropping any remembered node that overlaps it and the oldest.
-    #[inline]
-    fn remember(&mut self, tree: &KdTree, k: u32) {
-        let nk = &tree.nodes()[k as usize];
-        let mut kept = [NO_NODE; WITNESSES];
-        kept[0] = k;
-        let mut len = 1;
-        for &w in self.nodes() {
-            let nw = &tree.nodes()[w as usize];
-            let overlap = nw.start < nk.end && nk.start < nw.end;
-            if !overlap && len < WITNESSES {
-                kept[len] = w;
-                len += 1;
-            }
-        }
-        self.nodes = kept;
-        self.len = len;
-    }
-}
+/// A row's witness cache: the nodes that contributed to the last traversal that proved a
+/// ball non-empty ([`Contributors`]; disjoint, so their sums add up to a lower bound).
+type Witnesses = Contributors;
 
 /// The prepared medial kernel: input, parameters and the moment tree.
 #[derive(Debug)]
@@ -635,23 +594,23 @@ impl<'a> KernelEngine<'a> {
         }
         let budget = self.params.sigma_e * (self.log_budget - et).sqrt() * (1.0 + EXIT_MARGIN);
         let ranks = [a.rank, b.rank];
-        let mut lower = 0.0;
-        for &w in witness.nodes() {
-            let s = self.tree.gamma(w, ball.c, ball.r, ranks, budget - lower);
-            stats.node_visits += s.visits as u64;
-            lower += s.gamma;
-            if s.exceeded {
+        if !witness.nodes().is_empty() {
+            let (lower, proven, visits) =
+                self.tree
+                    .lower_bound(witness.nodes(), ball.c, ball.r, ranks, budget);
+            stats.node_visits += visits as u64;
+            if proven {
                 stats.witness_exits += 1;
                 return PairOutcome::EarlyExit { ball, gamma: lower };
             }
         }
-        let g = self.tree.gamma(0, ball.c, ball.r, ranks, budget);
+        let mut rec = Contributors::default();
+        let g = self
+            .tree
+            .gamma_recording(ball.c, ball.r, ranks, budget, &mut rec);
         stats.node_visits += g.visits as u64;
         if g.exceeded {
-            witness.remember(&self.tree, g.exit_node);
-            if g.best_node != g.exit_node && g.best_node != NO_NODE {
-                witness.remember(&self.tree, g.best_node);
-            }
+            *witness = rec;
             return PairOutcome::EarlyExit {
                 ball,
                 gamma: g.gamma,
@@ -678,6 +637,12 @@ impl<'a> KernelEngine<'a> {
     #[inline]
     fn visit(&self, a: Partner, b: Partner, witness: &mut Witnesses, out: &mut RowOut) {
         let o = self.eval_pair(a, b, witness, &mut out.stats);
+        self.record(b, o, out);
+    }
+
+    /// Count a pair's outcome and keep its entry and DUB term if it is kept.
+    #[inline]
+    fn record(&self, b: Partner, o: PairOutcome, out: &mut RowOut) {
         out.stats.count(&o);
         if let PairOutcome::Kept { ball, phi, .. } = o {
             let j = b.j;

@@ -159,6 +159,11 @@ pub fn planned_block_rows(cfg: &JobConfig) -> usize {
     }
 }
 
+/// Version of the kernel's arithmetic: what sets the last bits of its values and DUB sums
+/// (the tree's leaf size and the order its traversal adds nodes in). 2: leaves of 16–32
+/// points, both children tested at their parent.
+pub const METHOD_VERSION: u32 = 2;
+
 /// The kernel stage's fingerprint, from the job and the `sample` stage's fingerprint.
 ///
 /// The block size changes chunk boundaries, not the kernel: it is part of the fingerprint
@@ -170,6 +175,7 @@ pub fn stage_fingerprint(cfg: &JobConfig, upstream: &str) -> String {
         &[
             crate::data::chunk::CHUNK_FORMAT_VERSION as u32,
             SIDE_VERSION as u32,
+            METHOD_VERSION,
         ],
         &[upstream],
     )

@@ -20,8 +20,10 @@
 
 use crate::data::point_set::{dist2, dot, sub, Vec3};
 
-/// Largest number of points in a leaf. Nodes above it are split at the median.
-pub const LEAF_SIZE: usize = 16;
+/// Largest number of points in a leaf. Nodes above it are split at the median. With 32
+/// rather than 16 the emptiness traversals of a real scan test half as many nodes for about
+/// the same leaf work (the records in `benches/results/`).
+pub const LEAF_SIZE: usize = 32;
 
 /// Subtrees at least this large are built on two threads.
 const PARALLEL_BUILD: usize = 4096;
@@ -183,6 +185,20 @@ impl Node {
         s
     }
 
+    /// [`Node::min_dist2`] and [`Node::max_dist2`] in one pass over the axes.
+    #[inline]
+    pub fn dist2_range(&self, c: Vec3) -> (f64, f64) {
+        let (mut lo, mut hi) = (0.0, 0.0);
+        for k in 0..3 {
+            let (a, b) = (self.lo[k] - c[k], c[k] - self.hi[k]);
+            let e = a.max(0.0).max(b);
+            let f = a.abs().max(b.abs());
+            lo += e * e;
+            hi += f * f;
+        }
+        (lo, hi)
+    }
+
     /// True when the point at permuted position `rank` belongs to this node.
     #[inline]
     pub fn holds(&self, rank: u32) -> bool {
@@ -197,12 +213,50 @@ pub struct GammaSum {
     pub gamma: f64,
     /// True when the sum passed the budget and the traversal stopped early.
     pub exceeded: bool,
-    /// The node whose contribution passed the budget ([`NO_NODE`] otherwise).
-    pub exit_node: u32,
-    /// The node with the largest single contribution ([`NO_NODE`] when none contributed).
-    pub best_node: u32,
-    /// Nodes visited.
+    /// Nodes whose boxes were tested.
     pub visits: u32,
+}
+
+/// How many contributing nodes [`KdTree::gamma_recording`] remembers.
+pub const CONTRIBUTORS: usize = 16;
+
+/// A node contributing more than this to a traversal's `γ` is remembered: about a thirtieth
+/// of the smallest budget `σ_e·√(ln(1/threshold) − …)` of the paper's parameters, so a few
+/// of them prove a ball non-empty.
+const CONTRIBUTION: f64 = 0.25;
+
+/// Disjoint tree nodes that contributed to one traversal's `γ` (the first
+/// [`CONTRIBUTORS`] above a quarter point each): [`KdTree::lower_bound`] over them is a
+/// lower bound of any ball's `γ`, since every `μ ≥ 0`.
+#[derive(Debug, Clone, Copy)]
+pub struct Contributors {
+    ids: [u32; CONTRIBUTORS],
+    len: usize,
+}
+
+impl Default for Contributors {
+    fn default() -> Self {
+        Contributors {
+            ids: [NO_NODE; CONTRIBUTORS],
+            len: 0,
+        }
+    }
+}
+
+impl Contributors {
+    /// The nodes, in the order the traversal met them.
+    #[inline]
+    pub fn nodes(&self) -> &[u32] {
+        &self.ids[..self.len]
+    }
+
+    #[inline]
+    fn note(&mut self, k: u32, add: f64) {
+        if add > CONTRIBUTION && self.len < CONTRIBUTORS {
+            self.ids[self.len] = k;
+            self.len += 1;
+        }
+    }
 }
 
 /// The moment kd-tree.
@@ -387,11 +441,92 @@ impl KdTree {
     /// its sphere (rounding may put them a hair inside), so a node holding one is never
     /// summed by its moments.
     pub fn gamma(&self, root: u32, c: Vec3, r: f64, on_sphere: [u32; 2], budget: f64) -> GammaSum {
+        self.traverse::<false>(root, c, r, on_sphere, budget, &mut Contributors::default())
+    }
+
+    /// [`KdTree::gamma`] from the root, noting the nodes that contributed in `rec` (cleared
+    /// first).
+    pub fn gamma_recording(
+        &self,
+        c: Vec3,
+        r: f64,
+        on_sphere: [u32; 2],
+        budget: f64,
+        rec: &mut Contributors,
+    ) -> GammaSum {
+        rec.len = 0;
+        self.traverse::<true>(0, c, r, on_sphere, budget, rec)
+    }
+
+    /// Whether the ball `(c, r)` is proven non-empty beyond `budget` by the disjoint `nodes`
+    /// alone: each is summed whole (by its moments when it lies inside the ball, point by
+    /// point when it is a leaf) or, when it is an inner node the sphere cuts, left out. Every
+    /// `μ ≥ 0`, so the sum is a lower bound of `γ`. Returns the sum (as far as it went), the
+    /// verdict and the nodes tested.
+    #[inline]
+    pub fn lower_bound(
+        &self,
+        nodes: &[u32],
+        c: Vec3,
+        r: f64,
+        on_sphere: [u32; 2],
+        budget: f64,
+    ) -> (f64, bool, u32) {
+        let r2 = r * r;
+        let inv_r2 = 1.0 / r2;
+        let inv_r4 = inv_r2 * inv_r2;
+        let mut g = 0.0;
+        for (t, &k) in nodes.iter().enumerate() {
+            let node = &self.nodes[k as usize];
+            let (lo, hi) = node.dist2_range(c);
+            if lo >= r2 {
+                continue;
+            }
+            if hi <= r2 && !node.holds(on_sphere[0]) && !node.holds(on_sphere[1]) {
+                g += self.moments[k as usize].inside_gamma(c, inv_r4);
+            } else if node.is_leaf() {
+                g += self.leaf_sum(node, c, r2, inv_r2);
+            }
+            if g > budget {
+                return (g, true, t as u32 + 1);
+            }
+        }
+        (g, false, nodes.len() as u32)
+    }
+
+    /// `Σ μ` over the points of leaf `node`.
+    #[inline]
+    fn leaf_sum(&self, node: &Node, c: Vec3, r2: f64, inv_r2: f64) -> f64 {
+        let r = node.start as usize..node.end as usize;
+        leaf_gamma(
+            [
+                &self.soa[0][r.clone()],
+                &self.soa[1][r.clone()],
+                &self.soa[2][r],
+            ],
+            c,
+            r2,
+            inv_r2,
+        )
+    }
+
+    /// The traversal of [`KdTree::gamma`]. Both children of a node are tested at once: one
+    /// the sphere misses is dropped, one wholly inside is summed by its moments, and only
+    /// those the sphere cuts go on the stack, the nearer popped first so the crowded side
+    /// comes early. With `REC`, contributing nodes are noted in `rec`.
+    #[inline(always)]
+    fn traverse<const REC: bool>(
+        &self,
+        root: u32,
+        c: Vec3,
+        r: f64,
+        on_sphere: [u32; 2],
+        budget: f64,
+        rec: &mut Contributors,
+    ) -> GammaSum {
         let mut out = GammaSum {
             gamma: 0.0,
             exceeded: false,
-            exit_node: NO_NODE,
-            best_node: NO_NODE,
             visits: 0,
         };
         if self.nodes.is_empty() {
@@ -400,50 +535,75 @@ impl KdTree {
         let r2 = r * r;
         let inv_r2 = 1.0 / r2;
         let inv_r4 = inv_r2 * inv_r2;
-        let mut stack = [0u32; STACK];
-        stack[0] = root;
-        let mut top = 1;
+        let summable = |node: &Node| !node.holds(on_sphere[0]) && !node.holds(on_sphere[1]);
         let mut g = 0.0;
-        let mut best = 0.0;
+        let mut stack = [0u32; STACK];
+        let mut top = 0;
+        {
+            let node = &self.nodes[root as usize];
+            out.visits += 1;
+            let (lo, hi) = node.dist2_range(c);
+            if lo >= r2 {
+                return out;
+            }
+            if hi <= r2 && summable(node) {
+                g = self.moments[root as usize].inside_gamma(c, inv_r4);
+                if REC {
+                    rec.note(root, g);
+                }
+            } else {
+                stack[0] = root;
+                top = 1;
+            }
+        }
+        if g > budget {
+            out.gamma = g;
+            out.exceeded = true;
+            return out;
+        }
         while top > 0 {
             top -= 1;
             let k = stack[top];
             let node = &self.nodes[k as usize];
-            out.visits += 1;
-            if node.min_dist2(c) >= r2 {
-                continue;
-            }
-            let add = if node.max_dist2(c) <= r2
-                && !node.holds(on_sphere[0])
-                && !node.holds(on_sphere[1])
-            {
-                self.moments[k as usize].inside_gamma(c, inv_r4)
-            } else if node.is_leaf() {
-                let r = node.start as usize..node.end as usize;
-                leaf_gamma(
-                    [
-                        &self.soa[0][r.clone()],
-                        &self.soa[1][r.clone()],
-                        &self.soa[2][r],
-                    ],
-                    c,
-                    r2,
-                    inv_r2,
-                )
+            if node.is_leaf() {
+                let add = self.leaf_sum(node, c, r2, inv_r2);
+                g += add;
+                if REC {
+                    rec.note(k, add);
+                }
             } else {
-                // Nearer child last, so it is popped first: deep points come early.
-                node.push_children(c, &mut stack, &mut top);
-                continue;
-            };
-            g += add;
-            if add > best {
-                best = add;
-                out.best_node = k;
+                let mut cut = [(0u32, 0.0f64); 2];
+                let mut ncut = 0;
+                for ch in [node.left, node.right] {
+                    let child = &self.nodes[ch as usize];
+                    out.visits += 1;
+                    let (lo, hi) = child.dist2_range(c);
+                    if lo >= r2 {
+                        continue;
+                    }
+                    if hi <= r2 && summable(child) {
+                        let add = self.moments[ch as usize].inside_gamma(c, inv_r4);
+                        g += add;
+                        if REC {
+                            rec.note(ch, add);
+                        }
+                    } else {
+                        cut[ncut] = (ch, lo);
+                        ncut += 1;
+                    }
+                }
+                // The nearer cut child last, so that it is popped first (ties: the left).
+                if ncut == 2 && cut[1].1 < cut[0].1 {
+                    cut.swap(0, 1);
+                }
+                for t in (0..ncut).rev() {
+                    stack[top] = cut[t].0;
+                    top += 1;
+                }
             }
             if g > budget {
                 out.gamma = g;
                 out.exceeded = true;
-                out.exit_node = k;
                 return out;
             }
         }
@@ -573,6 +733,54 @@ mod tests {
                 }
             })
             .sum()
+    }
+
+    /// The witness path: the nodes one traversal notes are disjoint and contributed, and
+    /// their sum over any other ball is a lower bound of that ball's direct `γ`, so a ball
+    /// [`KdTree::lower_bound`] proves non-empty has a direct `γ` above the budget.
+    #[test]
+    fn noted_nodes_give_a_lower_bound_of_any_ball() {
+        let pts = cloud(3000, 8, 0.0);
+        let t = KdTree::build(&pts);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut ball = |rng: &mut ChaCha8Rng| -> (Vec3, f64) {
+            let c = [
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.5..0.5),
+            ];
+            (c, rng.random_range(0.05..0.6))
+        };
+        let (mut proven, mut noted) = (0, 0);
+        for _ in 0..300 {
+            let (c, r) = ball(&mut rng);
+            let mut rec = Contributors::default();
+            let g = t.gamma_recording(c, r, [NO_NODE; 2], 8.0, &mut rec);
+            let nodes = rec.nodes();
+            noted += nodes.len();
+            for (a, &x) in nodes.iter().enumerate() {
+                let nx = &t.nodes()[x as usize];
+                for &y in &nodes[a + 1..] {
+                    let ny = &t.nodes()[y as usize];
+                    assert!(nx.end <= ny.start || ny.end <= nx.start, "overlapping nodes");
+                }
+                let direct = direct_gamma(&t.pos()[nx.start as usize..nx.end as usize], c, r);
+                assert!(direct > CONTRIBUTION - 1e-9, "a node noted with {direct}");
+            }
+            assert!(g.exceeded || nodes.len() <= CONTRIBUTORS);
+            for _ in 0..10 {
+                let (c2, r2) = ball(&mut rng);
+                let truth = direct_gamma(&pts, c2, r2);
+                let budget = rng.random_range(0.5..12.0);
+                let (lower, yes, _) = t.lower_bound(nodes, c2, r2, [NO_NODE; 2], budget);
+                assert!(lower <= truth * (1.0 + 1e-12) + 1e-12, "{lower} > {truth}");
+                if yes {
+                    proven += 1;
+                    assert!(truth > budget * (1.0 - 1e-12), "{truth} ≤ {budget}");
+                }
+            }
+        }
+        assert!(proven > 100 && noted > 300, "{proven} proven, {noted} noted");
     }
 
     #[test]
