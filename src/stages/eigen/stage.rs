@@ -100,6 +100,7 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
         &[
             VECTORS_VERSION as u32,
             crate::pipeline::graph::NPY_OUTPUTS_VERSION,
+            super::lanczos::METHOD_VERSION,
         ],
         &[kernel_fingerprint],
     )

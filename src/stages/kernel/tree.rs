@@ -743,7 +743,7 @@ mod tests {
         let pts = cloud(3000, 8, 0.0);
         let t = KdTree::build(&pts);
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let mut ball = |rng: &mut ChaCha8Rng| -> (Vec3, f64) {
+        let ball = |rng: &mut ChaCha8Rng| -> (Vec3, f64) {
             let c = [
                 rng.random_range(-1.0..1.0),
                 rng.random_range(-1.0..1.0),
@@ -762,7 +762,10 @@ mod tests {
                 let nx = &t.nodes()[x as usize];
                 for &y in &nodes[a + 1..] {
                     let ny = &t.nodes()[y as usize];
-                    assert!(nx.end <= ny.start || ny.end <= nx.start, "overlapping nodes");
+                    assert!(
+                        nx.end <= ny.start || ny.end <= nx.start,
+                        "overlapping nodes"
+                    );
                 }
                 let direct = direct_gamma(&t.pos()[nx.start as usize..nx.end as usize], c, r);
                 assert!(direct > CONTRIBUTION - 1e-9, "a node noted with {direct}");
@@ -780,7 +783,10 @@ mod tests {
                 }
             }
         }
-        assert!(proven > 100 && noted > 300, "{proven} proven, {noted} noted");
+        assert!(
+            proven > 100 && noted > 300,
+            "{proven} proven, {noted} noted"
+        );
     }
 
     #[test]
