@@ -132,7 +132,7 @@ pub fn distance_field(
     let out = out
         .map(Path::to_path_buf)
         .unwrap_or_else(|| run.join(format!("distance-{s}.ply")));
-    job::write_full_ply(
+    crate::stages::files::write_full_ply(
         &out,
         &points,
         vec![("scalar_distance", &full)],

@@ -18,8 +18,9 @@ use crate::error::{Error, IoContext, Result};
 use crate::io::npy;
 use crate::io::ply::{write_ply, PlyData};
 use crate::render;
+use crate::stages::files::{needs_double, outputs, write_full_ply, PREVIEW_PIXELS};
 use crate::stages::{
-    diffusion, dub, eigen, ingest, kernel, medialize, normals, reconstruct, sample, segment,
+    diffusion, dub, eigen, export, ingest, kernel, medialize, normals, reconstruct, sample, segment,
 };
 
 /// Magic of the stage blobs this module writes.
@@ -27,8 +28,6 @@ const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
 const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
 const WORKING_MAGIC: [u8; 4] = *b"MSWS";
 const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
-/// Side of each of the three views of a preview picture.
-const PREVIEW_PIXELS: u32 = 360;
 
 /// What a finished run tells the user.
 #[derive(Debug, Serialize)]
@@ -268,13 +267,9 @@ fn output_list(
     out
 }
 
-/// The export stage's file: `cloud.laz` for a LAZ input, else `cloud.las`.
+/// The export stage's file for this job ([`export::file_name`]).
 fn export_name(cfg: &JobConfig) -> &'static str {
-    if cfg.input_is_las() && cfg.job.input.to_ascii_lowercase().ends_with(".laz") {
-        "cloud.laz"
-    } else {
-        "cloud.las"
-    }
+    export::file_name(cfg.input_is_las(), &cfg.job.input)
 }
 
 /// One job in its run directory: what every stage's computation needs besides its inputs.
@@ -676,54 +671,24 @@ impl Job<'_> {
         w: &Working,
         spectrum: &eigen::stage::Spectrum,
     ) -> Result<Diffused> {
-        let cfg = self.cfg;
-        let sources = resolve_sources(cfg, points)?;
-        let cols = spectrum.values.len();
-        self.runner.plan_memory(
-            Stage::Diffusion.name(),
-            2 * (w.points.len() * cols * 8) as u64,
-        );
+        let sources = resolve_sources(self.cfg, points)?;
+        let need = diffusion::min_bytes(w.points.len(), spectrum.values.len());
+        self.runner.plan_memory(Stage::Diffusion.name(), need);
         let map = self.stage(
             Stage::Diffusion,
-            |run, _| diffusion::DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64")),
+            |run, _| diffusion::load(run),
             |ctx| {
-                let map = diffusion::DiffusionMap::build(
-                    &w.points.positions,
-                    &spectrum.connected,
-                    &spectrum.degree,
-                    &spectrum.values,
-                    spectrum.vectors(),
-                    cfg.diffusion.t,
-                );
-                map.check()?;
-                let f = ctx.dir.join("map.f64");
-                map.write(&f)?;
-                let mapped = ctx.dir.join("map.npy");
-                npy::write(&mapped, &[map.rows, map.cols], npy::Order::C, &map.data)?;
-                let mut files = vec![f, mapped];
-                for &s in &sources {
-                    let full = map_to_full(&map.distances_from(w.set.assign[s] as usize), &w.set);
-                    let ply = ctx.dir.join(format!("distance-{s}.ply"));
-                    write_full_ply(&ply, points, vec![("scalar_distance", &full)], vec![], None)?;
-                    let field = ctx.dir.join(format!("distance-{s}.npy"));
-                    npy::write(&field, &[full.len()], npy::Order::C, &full)?;
-                    files.extend([ply, field]);
-                }
-                if let Some(&first) = sources.first() {
-                    let d = map.distances_from(w.set.assign[first] as usize);
-                    let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
-                    let img = render::points_sheet(
-                        &w.points.positions,
-                        w.points.normals.as_deref(),
-                        &render::colormap(&field),
-                        PREVIEW_PIXELS,
-                    );
-                    let png = ctx.dir.join("preview.png");
-                    render::write_png(&png, &img)?;
-                    files.push(png);
-                }
-                let report = serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": sources});
-                Ok((map, outputs(files, report)))
+                diffusion::run(
+                    ctx,
+                    &diffusion::Inputs {
+                        cloud: points,
+                        working: &w.set,
+                        working_points: &w.points,
+                        spectrum,
+                        t: self.cfg.diffusion.t,
+                        sources: &sources,
+                    },
+                )
             },
         )?;
         Ok(self.keep(Stage::Diffusion, Diffused { map, sources }))
@@ -839,35 +804,14 @@ impl Job<'_> {
 
     /// 08-dub: the diffused union of balls (centres and radii).
     fn dub(&self, w: &Working, k: &kernel::stage::KernelArtifacts) -> Result<()> {
-        let cfg = self.cfg;
-        let origin = w.points.origin;
         self.runner
-            .plan_memory(Stage::Dub.name(), streamed_need(&k.chunks, k.n, 4)?);
-        self.stage(
-            Stage::Dub,
-            |_, _| Ok(()),
-            |ctx| {
-                let matrix = kernel::stage::open_matrix(&k.chunks)?;
-                let balls = dub::diffuse_balls(&matrix, &k.balls, cfg.dub.t)?;
-                let kept: Vec<(crate::data::Vec3, f64)> = balls.iter().flatten().cloned().collect();
-                let centres: Vec<_> = kept
-                    .iter()
-                    .map(|(c, _)| crate::data::point_set::add(*c, origin))
-                    .collect();
-                let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
-                let ply = ctx.dir.join("balls.ply");
-                let mut data = PlyData::new(&centres);
-                data.double = needs_double(&w.points);
-                data.scalars.push(("radius", &radii));
-                data.comments.push(format!(
-                    "medial-stream union of balls, DUB t = {}",
-                    cfg.dub.t
-                ));
-                write_ply(&ply, &data)?;
-                let report = serde_json::json!({"t": cfg.dub.t, "balls": kept.len()});
-                Ok(((), outputs(vec![ply], report)))
-            },
-        )
+            .plan_memory(Stage::Dub.name(), dub::min_bytes(&k.chunks, k.n)?);
+        let x = dub::Inputs {
+            working_points: &w.points,
+            kernel: k,
+            t: self.cfg.dub.t,
+        };
+        self.stage(Stage::Dub, |_, _| Ok(()), |ctx| dub::run(ctx, &x))
     }
 
     /// 09-reconstruct: the mesh by parts, coloured by segment, with its picture.
@@ -1013,34 +957,27 @@ impl Job<'_> {
         d: &Diffused,
     ) -> Result<()> {
         let fields = self.cfg.dub.medialize.len();
-        self.runner.plan_memory(
-            Stage::Medialize.name(),
-            streamed_need(&k.chunks, k.n, 1)? * fields as u64,
-        );
+        let need = medialize::min_bytes(&k.chunks, k.n, fields)?;
+        self.runner.plan_memory(Stage::Medialize.name(), need);
         self.stage(
             Stage::Medialize,
             |_, _| Ok(()),
             |ctx| {
                 let matrix = kernel::stage::open_matrix(&k.chunks)?;
-                let fields = medialize::medialize(&medialize::Inputs {
-                    names: &self.cfg.dub.medialize,
-                    t: self.cfg.dub.t,
-                    ing,
-                    working: &w.set,
-                    matrix: &matrix,
-                    spectrum,
-                    map: &d.map,
-                    sources: &d.sources,
-                })?;
-                let ply = ctx.dir.join("medialized.ply");
-                let scalars = fields
-                    .iter()
-                    .map(|(n, v)| (n.as_str(), v.as_slice()))
-                    .collect();
-                write_full_ply(&ply, points, scalars, vec![], None)?;
-                let report =
-                    serde_json::json!({"t": self.cfg.dub.t, "fields": self.cfg.dub.medialize});
-                Ok(((), outputs(vec![ply], report)))
+                medialize::run(
+                    ctx,
+                    &medialize::Inputs {
+                        names: &self.cfg.dub.medialize,
+                        t: self.cfg.dub.t,
+                        ing,
+                        working: &w.set,
+                        matrix: &matrix,
+                        spectrum,
+                        map: &d.map,
+                        sources: &d.sources,
+                        cloud: points,
+                    },
+                )
             },
         )
     }
@@ -1057,100 +994,20 @@ impl Job<'_> {
         d: &Diffused,
         c: &segment::Clustering,
     ) -> Result<()> {
-        use crate::io::las::{self, Field, Values};
         let cfg = self.cfg;
-        let n = points.len() as u64;
-        // Per point: the part, each distance and the normal as 4-byte values, and the part
-        // index of the duplicates' stand-ins; one batch of records in and out on top.
-        let columns = 2 + d.sources.len() as u64 + 3;
-        self.runner.plan_memory(
-            Stage::Export.name(),
-            n * 4 * columns + 2 * las::WRITE_BATCH * las::MAX_RECORD,
-        );
-        self.stage(
-            Stage::Export,
-            |_, _| Ok(()),
-            |ctx| {
-                let labels = diffusion::carry_back(&c.labels, &w.set.assign);
-                let distances: Vec<(usize, Vec<f32>)> = d
-                    .sources
-                    .iter()
-                    .map(|&s| {
-                        let field = d.map.distances_from(w.set.assign[s] as usize);
-                        (s, map_to_full(&field, &w.set))
-                    })
-                    .collect();
-                let normals: Option<[Vec<f32>; 3]> = points
-                    .normals
-                    .as_ref()
-                    .map(|nv| [0, 1, 2].map(|k| nv.iter().map(|v| v[k] as f32).collect()));
-                let mut fields: Vec<Field<'_>> = distances
-                    .iter()
-                    .map(|(s, v)| Field {
-                        name: format!("distance_{s}"),
-                        description: format!("diffusion distance from {s}"),
-                        values: Values::F32(v),
-                    })
-                    .collect();
-                if let Some(nv) = &normals {
-                    for (k, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
-                        fields.push(Field {
-                            name: name.into(),
-                            description: "oriented normal".into(),
-                            values: Values::F32(&nv[k]),
-                        });
-                    }
-                }
-                let file = ctx.dir.join(export_name(cfg));
-                let input = self.input_path.as_deref().filter(|_| cfg.input_is_las());
-                let written = match input {
-                    Some(input) => {
-                        // Points dropped as duplicates take the part of the point they repeat.
-                        let kept = match las::declared_points(input) {
-                            Some((m, _)) if m != n => Some(ingest::input_to_kept(input)?),
-                            _ => None,
-                        };
-                        las::write_back(input, &file, &labels, &fields, kept.as_deref())?
-                    }
-                    None => las::write_new(&file, points, &labels, &fields, false)?,
-                };
-                let report = serde_json::json!({
-                    "file": export_name(cfg),
-                    "written_back": input.is_some(),
-                    "points": written.points,
-                    "classification_is_segment": written.classification_is_segment,
-                    "extra_bytes": written.extra_bytes,
-                });
-                Ok(((), outputs(vec![file], report)))
-            },
-        )
+        let need = export::min_bytes(points.len(), d.sources.len());
+        self.runner.plan_memory(Stage::Export.name(), need);
+        let x = export::Inputs {
+            file: export_name(cfg),
+            las_input: self.input_path.as_deref().filter(|_| cfg.input_is_las()),
+            cloud: points,
+            working: &w.set,
+            map: &d.map,
+            sources: &d.sources,
+            labels: &c.labels,
+        };
+        self.stage(Stage::Export, |_, _| Ok(()), |ctx| export::run(ctx, &x))
     }
-}
-
-/// A stage's files and report.
-fn outputs(files: Vec<PathBuf>, report: serde_json::Value) -> StageOutput {
-    StageOutput { files, report }
-}
-
-/// Working-set values carried to every point of the full cloud, as f32.
-fn map_to_full(values: &[f64], set: &sample::WorkingSet) -> Vec<f32> {
-    diffusion::carry_back(values, &set.assign)
-        .iter()
-        .map(|&v| v as f32)
-        .collect()
-}
-
-/// Peak bytes of a stage that streams the kernel over `width` values per working point
-/// ([`dub::diffuse`]): the values, their next step and the weights per row, and two decoded
-/// chunks in flight (the largest ones), each as file, payload and CSR rows.
-fn streamed_need(chunks: &[PathBuf], n: usize, width: usize) -> Result<u64> {
-    let mut largest = 0u64;
-    for c in chunks {
-        let m = crate::data::chunk::read_chunk_header(c)?;
-        let csr = m.nnz * 8 + (m.row_count as u64 + 1) * 8;
-        largest = largest.max(m.file_len_bytes + 2 * csr);
-    }
-    Ok(n as u64 * (3 * 8 * width as u64 + 16) + 2 * largest)
 }
 
 /// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.
@@ -1228,30 +1085,6 @@ pub fn load_working_set(run: &Path) -> Result<sample::WorkingSet> {
     )
 }
 
-/// The full-resolution cloud with per-point properties, in the input's point order.
-pub fn write_full_ply(
-    path: &Path,
-    points: &PointSet,
-    scalars: Vec<(&str, &[f32])>,
-    ints: Vec<(&str, &[i32])>,
-    colors: Option<&[[u8; 3]]>,
-) -> Result<()> {
-    let abs: Vec<_> = (0..points.len()).map(|i| points.absolute(i)).collect();
-    write_ply(
-        path,
-        &PlyData {
-            positions: &abs,
-            double: needs_double(points),
-            normals: points.normals.as_deref(),
-            scalars,
-            ints,
-            colors,
-            faces: None,
-            comments: vec!["medial-stream".to_string()],
-        },
-    )
-}
-
 /// Input-point indices of the job's distance sources (`diffusion.sources` and the points
 /// nearest to `diffusion.sources_near`), validated.
 fn resolve_sources(cfg: &JobConfig, points: &PointSet) -> Result<Vec<usize>> {
@@ -1276,11 +1109,6 @@ fn resolve_sources(cfg: &JobConfig, points: &PointSet) -> Result<Vec<usize>> {
         }
     }
     Ok(out)
-}
-
-/// Coordinates far from the origin lose precision in f32: write doubles then.
-pub fn needs_double(p: &PointSet) -> bool {
-    p.origin.iter().any(|c| c.abs() > 1e4)
 }
 
 fn write_report(runner: &Runner, summary: &RunSummary) -> Result<()> {

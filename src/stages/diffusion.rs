@@ -242,6 +242,101 @@ pub fn carry_back<T: Copy>(working_values: &[T], assign: &[u32]) -> Vec<T> {
     assign.iter().map(|&w| working_values[w as usize]).collect()
 }
 
+/// What the stage reads.
+pub struct Inputs<'a> {
+    /// The full cloud with its oriented normals (the distance fields are written on it).
+    pub cloud: &'a crate::data::PointSet,
+    /// The working set and its carry-back map.
+    pub working: &'a crate::stages::sample::WorkingSet,
+    /// The working points, in working order.
+    pub working_points: &'a crate::data::PointSet,
+    /// The eigenpairs.
+    pub spectrum: &'a crate::stages::eigen::stage::Spectrum,
+    /// The diffusion time (`diffusion.t`).
+    pub t: f64,
+    /// The distance sources, input-point indices (validated).
+    pub sources: &'a [usize],
+}
+
+/// Peak bytes of the stage over `rows` working points and `cols` eigenpairs: the map and the
+/// eigenvectors it is built from.
+pub fn min_bytes(rows: usize, cols: usize) -> u64 {
+    2 * (rows * cols * 8) as u64
+}
+
+/// The stage's value in a finished run directory.
+///
+/// # Errors
+/// I/O errors and a corrupt map file, naming it.
+pub fn load(run: &Path) -> Result<DiffusionMap> {
+    DiffusionMap::read(&crate::pipeline::graph::Stage::Diffusion.path(run, "map.f64"))
+}
+
+/// Build the map and write `map.f64`, `map.npy`, a PLY and an `.npy` per distance source and
+/// the first source's picture into the stage's directory.
+///
+/// # Errors
+/// [`Error::Numerical`] for a map that is not finite; I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> Result<(DiffusionMap, crate::pipeline::StageOutput)> {
+    use crate::stages::files;
+    let s = x.spectrum;
+    let map = DiffusionMap::build(
+        &x.working_points.positions,
+        &s.connected,
+        &s.degree,
+        &s.values,
+        s.vectors(),
+        x.t,
+    );
+    map.check()?;
+    let f = ctx.dir.join("map.f64");
+    map.write(&f)?;
+    let mapped = ctx.dir.join("map.npy");
+    crate::io::npy::write(
+        &mapped,
+        &[map.rows, map.cols],
+        crate::io::npy::Order::C,
+        &map.data,
+    )?;
+    let mut out = vec![f, mapped];
+    for &src in x.sources {
+        let full = files::to_full(
+            &map.distances_from(x.working.assign[src] as usize),
+            x.working,
+        );
+        let ply = ctx.dir.join(format!("distance-{src}.ply"));
+        files::write_full_ply(
+            &ply,
+            x.cloud,
+            vec![("scalar_distance", &full)],
+            vec![],
+            None,
+        )?;
+        let field = ctx.dir.join(format!("distance-{src}.npy"));
+        crate::io::npy::write(&field, &[full.len()], crate::io::npy::Order::C, &full)?;
+        out.extend([ply, field]);
+    }
+    if let Some(&first) = x.sources.first() {
+        let d = map.distances_from(x.working.assign[first] as usize);
+        let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+        let img = crate::render::points_sheet(
+            &x.working_points.positions,
+            x.working_points.normals.as_deref(),
+            &crate::render::colormap(&field),
+            files::PREVIEW_PIXELS,
+        );
+        let png = ctx.dir.join("preview.png");
+        crate::render::write_png(&png, &img)?;
+        out.push(png);
+    }
+    let report =
+        serde_json::json!({"rows": map.rows, "cols": map.cols, "t": map.t, "sources": x.sources});
+    Ok((map, files::outputs(out, report)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

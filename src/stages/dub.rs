@@ -137,6 +137,70 @@ pub fn medialize_spectral(
     out
 }
 
+/// Peak bytes of a stage that streams the kernel over `width` values per working point
+/// ([`diffuse`]): the values, their next step and the weights per row, and two decoded chunks
+/// in flight (the largest ones), each as file, payload and CSR rows.
+///
+/// # Errors
+/// A chunk whose header cannot be read, naming it.
+pub fn streamed_bytes(chunks: &[std::path::PathBuf], n: usize, width: usize) -> Result<u64> {
+    let mut largest = 0u64;
+    for c in chunks {
+        let m = crate::data::chunk::read_chunk_header(c)?;
+        let csr = m.nnz * 8 + (m.row_count as u64 + 1) * 8;
+        largest = largest.max(m.file_len_bytes + 2 * csr);
+    }
+    Ok(n as u64 * (3 * 8 * width as u64 + 16) + 2 * largest)
+}
+
+/// Peak bytes of the stage: the four columns (centre and radius) streamed over the kernel.
+///
+/// # Errors
+/// As [`streamed_bytes`].
+pub fn min_bytes(chunks: &[std::path::PathBuf], n: usize) -> Result<u64> {
+    streamed_bytes(chunks, n, 4)
+}
+
+/// What the stage reads.
+pub struct Inputs<'a> {
+    /// The working points (their frame and precision for the file).
+    pub working_points: &'a crate::data::PointSet,
+    /// The kernel's chunks and initial balls.
+    pub kernel: &'a crate::stages::kernel::stage::KernelArtifacts,
+    /// The diffusion time (`dub.t`).
+    pub t: usize,
+}
+
+/// Diffuse the union of balls and write it as `balls.ply` (absolute centres, `radius`).
+///
+/// # Errors
+/// Chunk and I/O errors, naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> Result<((), crate::pipeline::StageOutput)> {
+    use crate::io::ply::{write_ply, PlyData};
+    use crate::stages::files;
+    let matrix = crate::stages::kernel::stage::open_matrix(&x.kernel.chunks)?;
+    let balls = diffuse_balls(&matrix, &x.kernel.balls, x.t)?;
+    let kept: Vec<(Vec3, f64)> = balls.iter().flatten().cloned().collect();
+    let origin = x.working_points.origin;
+    let centres: Vec<_> = kept
+        .iter()
+        .map(|(c, _)| crate::data::point_set::add(*c, origin))
+        .collect();
+    let radii: Vec<f32> = kept.iter().map(|(_, r)| *r as f32).collect();
+    let ply = ctx.dir.join("balls.ply");
+    let mut data = PlyData::new(&centres);
+    data.double = files::needs_double(x.working_points);
+    data.scalars.push(("radius", &radii));
+    data.comments
+        .push(format!("medial-stream union of balls, DUB t = {}", x.t));
+    write_ply(&ply, &data)?;
+    let report = serde_json::json!({"t": x.t, "balls": kept.len()});
+    Ok(((), files::outputs(vec![ply], report)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -28,6 +28,8 @@ pub struct Inputs<'a> {
     pub map: &'a diffusion::DiffusionMap,
     /// The job's distance sources (input indices).
     pub sources: &'a [usize],
+    /// The full cloud with its oriented normals, which the fields are written on.
+    pub cloud: &'a crate::data::PointSet,
 }
 
 /// Each field of `input.names`, medialized and carried back to every input point, as
@@ -95,4 +97,31 @@ fn field(name: &str, input: &Inputs<'_>) -> Option<Vec<f64>> {
         .sources
         .contains(&source)
         .then(|| input.map.distances_from(working.assign[source] as usize))
+}
+
+/// Peak bytes of the stage: one column streamed over the kernel per field.
+///
+/// # Errors
+/// As [`dub::streamed_bytes`].
+pub fn min_bytes(chunks: &[std::path::PathBuf], n: usize, fields: usize) -> Result<u64> {
+    Ok(dub::streamed_bytes(chunks, n, 1)? * fields as u64)
+}
+
+/// Medialize the fields and write them on the full cloud as `medialized.ply`.
+///
+/// # Errors
+/// As [`medialize`]; I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> Result<((), crate::pipeline::StageOutput)> {
+    let fields = medialize(x)?;
+    let ply = ctx.dir.join("medialized.ply");
+    let scalars = fields
+        .iter()
+        .map(|(n, v)| (n.as_str(), v.as_slice()))
+        .collect();
+    crate::stages::files::write_full_ply(&ply, x.cloud, scalars, vec![], None)?;
+    let report = serde_json::json!({"t": x.t, "fields": x.names});
+    Ok(((), crate::stages::files::outputs(vec![ply], report)))
 }

@@ -1,13 +1,22 @@
 //! One module per pipeline stage, in DAG order.
 //!
-//! A stage module owns its computation: plain functions over its inputs (an `Inputs` struct
-//! when there are several, as in [`medialize`]), its memory estimate (`min_bytes`), and the
-//! versions of what it writes. It does not read files of other stages, spawn tasks, call the
-//! runner or choose its directory; [`crate::pipeline::job`] does that for every stage. A stage
-//! that commits its own files as it goes (the kernel's blocks, the eigen stage's restarts)
-//! gets them through the `StageCtx` it is handed, and exposes `load` (its value from a
-//! finished run directory) and `run` (compute in a context) for the job to call.
+//! A stage module owns its computation and what it writes. The shape, which `diffusion`,
+//! `dub`, `medialize`, `export`, `kernel` and `eigen` have:
 //!
+//! - `Inputs<'_>`: what it reads, borrowed from the values of the stages before it;
+//! - `min_bytes(..)`: its peak memory, which the job reserves from the budget before it runs;
+//! - `run(ctx, &Inputs) -> (value, StageOutput)`: compute in the [`crate::pipeline::StageCtx`]
+//!   it is handed (its directory; the earlier attempt's verified files for a resumable stage)
+//!   and write its files there;
+//! - `load(run_dir)`, when a later stage reads its value back from a finished run.
+//!
+//! A stage does not read files of other stages, spawn tasks, call the runner or choose its
+//! directory; [`crate::pipeline::job`] plans its memory, gives it its context and passes its
+//! value on. [`files`] holds what the stages share to write their files. `ingest`, `normals`,
+//! `sample`, `segment` and `reconstruct` expose their computation (`run` or named functions)
+//! and `min_bytes`, but the job still writes their files: moving those into the modules, with
+//! their loaders, is what remains of giving every stage this shape.
+
 //! # Adding a stage
 //! What it takes (`medialize` was moved this way):
 //!
@@ -34,6 +43,8 @@
 pub mod diffusion;
 pub mod dub;
 pub mod eigen;
+pub mod export;
+pub mod files;
 pub mod ingest;
 pub mod kernel;
 pub mod medialize;

@@ -1,0 +1,59 @@
+//! What the stages share to write their files the same way: full-cloud PLYs in the input's
+//! point order and coordinates, working-set values carried to every input point, the preview
+//! size, and a stage's list of files with its report ([`crate::pipeline::StageOutput`]).
+
+use std::path::{Path, PathBuf};
+
+use crate::data::PointSet;
+use crate::error::Result;
+use crate::io::ply::{write_ply, PlyData};
+use crate::pipeline::StageOutput;
+use crate::stages::{diffusion, sample};
+
+/// Side of each of the three views of a preview picture.
+pub const PREVIEW_PIXELS: u32 = 360;
+
+/// A stage's files and report.
+pub fn outputs(files: Vec<PathBuf>, report: serde_json::Value) -> StageOutput {
+    StageOutput { files, report }
+}
+
+/// Working-set values carried to every point of the full cloud, as f32.
+pub fn to_full(values: &[f64], set: &sample::WorkingSet) -> Vec<f32> {
+    diffusion::carry_back(values, &set.assign)
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
+}
+
+/// Coordinates far from the origin lose precision in f32: write doubles then.
+pub fn needs_double(p: &PointSet) -> bool {
+    p.origin.iter().any(|c| c.abs() > 1e4)
+}
+
+/// The full-resolution cloud with per-point properties, in the input's point order.
+///
+/// # Errors
+/// I/O errors naming the file.
+pub fn write_full_ply(
+    path: &Path,
+    points: &PointSet,
+    scalars: Vec<(&str, &[f32])>,
+    ints: Vec<(&str, &[i32])>,
+    colors: Option<&[[u8; 3]]>,
+) -> Result<()> {
+    let abs: Vec<_> = (0..points.len()).map(|i| points.absolute(i)).collect();
+    write_ply(
+        path,
+        &PlyData {
+            positions: &abs,
+            double: needs_double(points),
+            normals: points.normals.as_deref(),
+            scalars,
+            ints,
+            colors,
+            faces: None,
+            comments: vec!["medial-stream".to_string()],
+        },
+    )
+}
