@@ -1,6 +1,6 @@
 //! Normals and sampling (issue 2): PCA + MST orientation of 1 million points
-//! (`stages::normals::run`, recompute; target ≤ 30 s on 2 cores), farthest point sampling of
-//! 2 million points down to 100k (`stages::sample::run`), and the data-set check: every cloud
+//! (`stages::normals::estimate`, recompute; target ≤ 30 s on 2 cores), farthest point sampling of
+//! 2 million points down to 100k (`stages::sample::choose`), and the data-set check: every cloud
 //! of the developer data loads, and its re-estimated normals agree in orientation with the
 //! given ones for ≥ 98% of points.
 //!
@@ -35,7 +35,7 @@ fn bench_normals() {
     let base = common::rss_mib();
     let (t, rep) = common::time(common::runs(3), || {
         let mut p = cloud.clone();
-        normals::run(&cfg, &mut p, &[], None).expect("normals")
+        normals::estimate(&cfg, &mut p, &[], None).expect("normals")
     });
     let peak = common::peak_rss_mib();
     let dis = rep.disagree_with_input.unwrap_or(0);
@@ -62,7 +62,9 @@ fn bench_fps() {
         };
         common::reset_peak_rss();
         let base = common::rss_mib();
-        let (t, ws) = common::time(common::runs(3), || sample::run(&cfg, &cloud.positions, 1));
+        let (t, ws) = common::time(common::runs(3), || {
+            sample::choose(&cfg, &cloud.positions, 1)
+        });
         let peak = common::peak_rss_mib();
         println!(
             "fps: hand {n} -> {m} ({label}{}), incl. carry-back map: {}; covering radius {:.5} \
@@ -102,7 +104,7 @@ fn check_data() {
             continue;
         }
         let t0 = std::time::Instant::now();
-        match normals::run(&cfg, &mut p, &[], None) {
+        match normals::estimate(&cfg, &mut p, &[], None) {
             Ok(r) => {
                 let dis = r.disagree_with_input.unwrap_or(0);
                 let agree = 100.0 * (n - dis) as f64 / n as f64;

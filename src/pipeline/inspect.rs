@@ -104,7 +104,7 @@ pub fn distance_field(
 ) -> Result<(usize, PathBuf)> {
     finished_stage(run, "diffusion")?;
     let points = job::load_oriented_cloud(run)?;
-    let working = job::load_working_set(run)?;
+    let working = crate::stages::sample::load(run)?;
     let map = DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64"))?;
     let s = match source {
         SourcePoint::Index(i) if i < points.len() => i,

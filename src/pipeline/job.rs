@@ -24,9 +24,6 @@ use crate::stages::{
 };
 
 /// Magic of the stage blobs this module writes.
-const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
-const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
-const WORKING_MAGIC: [u8; 4] = *b"MSWS";
 const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
 
 /// What a finished run tells the user.
@@ -500,20 +497,16 @@ impl Job<'_> {
             self.runner
                 .plan_memory(Stage::Ingest.name(), ingest::min_bytes(n, normals));
         }
+        let x = ingest::Inputs {
+            input: &cfg.job.input,
+            path: self.input_path.as_deref(),
+            cfg: &cfg.ingest,
+            seed: cfg.job.seed,
+        };
         let ing = self.stage(
             Stage::Ingest,
-            |run, _| load_ingested(run),
-            |ctx| {
-                let (ing, report) = ingest::run(
-                    &cfg.job.input,
-                    self.input_path.as_deref(),
-                    &cfg.ingest,
-                    cfg.job.seed,
-                )?;
-                let f = ctx.dir.join("cloud.bin");
-                blob::write_bincode(&f, CLOUD_MAGIC, STAGE_DATA_VERSION, &ing)?;
-                Ok((ing, outputs(vec![f], to_json(&report))))
-            },
+            |run, _| ingest::load(run),
+            |ctx| ingest::run(ctx, &x),
         )?;
         Ok(self.keep(Stage::Ingest, ing))
     }
@@ -525,28 +518,14 @@ impl Job<'_> {
             let need = normals::min_bytes(ing.points.len(), &cfg.normals);
             self.runner.plan_memory(Stage::Normals.name(), need);
         }
+        let x = normals::Inputs {
+            ing,
+            cfg: &cfg.normals,
+        };
         let points = self.stage(
             Stage::Normals,
-            |run, _| {
-                Ok(PointSet {
-                    normals: Some(load_normals(run)?),
-                    ..ing.points.clone()
-                })
-            },
-            |ctx| {
-                let mut points = ing.points.clone();
-                let viewpoints = ing.scanner_positions(&cfg.normals.viewpoints);
-                let report = normals::run(
-                    &cfg.normals,
-                    &mut points,
-                    &viewpoints,
-                    ing.point_view.as_deref(),
-                )?;
-                let f = ctx.dir.join("normals.bin");
-                let n = points.normals.as_ref().expect("normals stage sets normals");
-                blob::write_bincode(&f, NORMALS_MAGIC, STAGE_DATA_VERSION, n)?;
-                Ok((points, outputs(vec![f], to_json(&report))))
-            },
+            |run, _| normals::load(run, ing),
+            |ctx| normals::run(ctx, &x),
         )?;
         // Its positions are the ingested cloud's (shared), already held.
         let own = if std::sync::Arc::ptr_eq(&points.positions, &ing.points.positions) {
@@ -565,24 +544,16 @@ impl Job<'_> {
             Stage::Sample.name(),
             sample::min_bytes(points.len(), &cfg.sample),
         );
+        let x = sample::Inputs {
+            cloud: points,
+            truth: ing.truth.as_deref(),
+            cfg: &cfg.sample,
+            seed: cfg.job.seed,
+        };
         let set = self.stage(
             Stage::Sample,
-            |run, _| load_working_set(run),
-            |ctx| {
-                let ws = sample::run(&cfg.sample, &points.positions, cfg.job.seed);
-                let f = ctx.dir.join("working.bin");
-                blob::write_bincode(&f, WORKING_MAGIC, STAGE_DATA_VERSION, &ws)?;
-                let ply = ctx.dir.join("working.ply");
-                write_working_ply(&ply, points, &ws, ing.truth.as_deref())?;
-                // For NumPy: each working point's input index, each input point's working
-                // point (the carry-back map).
-                let index = ctx.dir.join("input_index.npy");
-                npy::write(&index, &[ws.indices.len()], npy::Order::C, &ws.indices)?;
-                let nearest = ctx.dir.join("nearest_working.npy");
-                npy::write(&nearest, &[ws.assign.len()], npy::Order::C, &ws.assign)?;
-                let report = to_json(&ws.report);
-                Ok((ws, outputs(vec![f, ply, index, nearest], report)))
-            },
+            |run, _| sample::load(run),
+            |ctx| sample::run(ctx, &x),
         )?;
         self.check_counts(set.indices.len())?;
         let working = Working {
@@ -1010,79 +981,13 @@ impl Job<'_> {
     }
 }
 
-/// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.
-fn write_working_ply(
-    path: &Path,
-    points: &PointSet,
-    ws: &sample::WorkingSet,
-    truth: Option<&[u32]>,
-) -> Result<()> {
-    let sel = points.select(&ws.indices);
-    let abs: Vec<_> = (0..sel.len()).map(|i| sel.absolute(i)).collect();
-    let labels: Option<Vec<i32>> =
-        truth.map(|t| ws.indices.iter().map(|&i| t[i as usize] as i32).collect());
-    let mut data = PlyData {
-        positions: &abs,
-        double: needs_double(&sel),
-        normals: sel.normals.as_deref(),
-        scalars: vec![],
-        ints: vec![],
-        colors: None,
-        faces: None,
-        comments: vec!["medial-stream working set".to_string()],
-    };
-    // Each working point's index in the input cloud, to join the map's rows to the scan.
-    let input_index: Vec<i32> = ws.indices.iter().map(|&i| i as i32).collect();
-    data.ints.push(("input_index", &input_index));
-    if let Some(l) = labels.as_deref() {
-        data.ints.push(("truth_part", l));
-    }
-    write_ply(path, &data)
-}
-
-/// The validated, recentred input of a run (`01-ingest`).
-///
-/// # Errors
-/// Blob errors naming the file.
-pub fn load_ingested(run: &Path) -> Result<ingest::Ingested> {
-    blob::read_bincode(
-        &Stage::Ingest.path(run, "cloud.bin"),
-        CLOUD_MAGIC,
-        STAGE_DATA_VERSION,
-    )
-}
-
 /// The full-resolution cloud of a run with its oriented normals (`01-ingest` + `02-normals`).
 ///
 /// # Errors
 /// Blob errors naming the file.
 pub fn load_oriented_cloud(run: &Path) -> Result<PointSet> {
-    let ing = load_ingested(run)?;
-    Ok(PointSet {
-        normals: Some(load_normals(run)?),
-        ..ing.points
-    })
-}
-
-/// The oriented normals of a run (`02-normals`).
-fn load_normals(run: &Path) -> Result<Vec<crate::data::Vec3>> {
-    blob::read_bincode(
-        &Stage::Normals.path(run, "normals.bin"),
-        NORMALS_MAGIC,
-        STAGE_DATA_VERSION,
-    )
-}
-
-/// The working set of a run (`03-sample`).
-///
-/// # Errors
-/// Blob errors naming the file.
-pub fn load_working_set(run: &Path) -> Result<sample::WorkingSet> {
-    blob::read_bincode(
-        &Stage::Sample.path(run, "working.bin"),
-        WORKING_MAGIC,
-        STAGE_DATA_VERSION,
-    )
+    let ing = ingest::load(run)?;
+    normals::load(run, &ing)
 }
 
 /// Input-point indices of the job's distance sources (`diffusion.sources` and the points

@@ -71,7 +71,7 @@ pub struct IngestReport {
 /// # Errors
 /// Reader and validation errors naming the file and the element; duplicate points under the
 /// `error` policy.
-pub fn run(
+pub fn read(
     input: &str,
     path: Option<&Path>,
     cfg: &IngestConfig,
@@ -212,6 +212,53 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
     }
 }
 
+/// Magic of the stage's blob, `cloud.bin`.
+const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
+
+/// What the stage reads: the job's input.
+pub struct Inputs<'a> {
+    /// `job.input` as written (a file or `builtin:<shape>`).
+    pub input: &'a str,
+    /// The input file, `None` for a built-in shape.
+    pub path: Option<&'a Path>,
+    /// `[ingest]`.
+    pub cfg: &'a IngestConfig,
+    /// `job.seed`.
+    pub seed: u64,
+}
+
+/// [`read`] the input and write it as `cloud.bin`.
+///
+/// # Errors
+/// As [`read`]; I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> Result<(Ingested, crate::pipeline::StageOutput)> {
+    let (ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
+    let f = ctx.dir.join("cloud.bin");
+    crate::data::blob::write_bincode(
+        &f,
+        CLOUD_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+        &ing,
+    )?;
+    let report = serde_json::to_value(&report).expect("reports serialise");
+    Ok((ing, crate::stages::files::outputs(vec![f], report)))
+}
+
+/// The validated, recentred input of a finished run.
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load(run: &Path) -> Result<Ingested> {
+    crate::data::blob::read_bincode(
+        &crate::pipeline::graph::Stage::Ingest.path(run, "cloud.bin"),
+        CLOUD_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -262,7 +309,7 @@ mod tests {
             builtin_points: 3000,
             ..IngestConfig::default()
         };
-        let (ing, _) = run("builtin:hand", None, &cfg, 1).unwrap();
+        let (ing, _) = read("builtin:hand", None, &cfg, 1).unwrap();
         let n = ing.points.len();
         let cloud = std::mem::size_of_val(&ing.points.positions[..])
             + ing

@@ -509,7 +509,7 @@ pub struct NormalsReport {
 ///
 /// # Panics
 /// When `point_view` does not match the points or the viewpoints (see [`orient_toward`]).
-pub fn run(
+pub fn estimate(
     cfg: &NormalsConfig,
     points: &mut PointSet,
     viewpoints_local: &[Vec3],
@@ -585,6 +585,64 @@ pub fn run(
         flipped,
         components,
         disagree_with_input,
+    })
+}
+
+/// Magic of the stage's blob, `normals.bin`.
+const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
+
+/// What the stage reads.
+pub struct Inputs<'a> {
+    /// The ingested cloud (its normals, poses and per-point scanners, if any).
+    pub ing: &'a crate::stages::ingest::Ingested,
+    /// `[normals]`.
+    pub cfg: &'a NormalsConfig,
+}
+
+/// The cloud with its normals [`estimate`]d (or the input's kept), the normals written as
+/// `normals.bin`.
+///
+/// # Errors
+/// As [`estimate`]; I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> Result<(PointSet, crate::pipeline::StageOutput)> {
+    let mut points = x.ing.points.clone();
+    let viewpoints = x.ing.scanner_positions(&x.cfg.viewpoints);
+    let report = estimate(x.cfg, &mut points, &viewpoints, x.ing.point_view.as_deref())?;
+    let f = ctx.dir.join("normals.bin");
+    let n = points.normals.as_ref().expect("normals stage sets normals");
+    crate::data::blob::write_bincode(
+        &f,
+        NORMALS_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+        n,
+    )?;
+    let report = serde_json::to_value(&report).expect("reports serialise");
+    Ok((points, crate::stages::files::outputs(vec![f], report)))
+}
+
+/// The oriented normals of a finished run.
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load_normals(run: &std::path::Path) -> Result<Vec<Vec3>> {
+    crate::data::blob::read_bincode(
+        &crate::pipeline::graph::Stage::Normals.path(run, "normals.bin"),
+        NORMALS_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+    )
+}
+
+/// The stage's value in a finished run: the ingested cloud `ing` with the run's normals.
+///
+/// # Errors
+/// As [`load_normals`].
+pub fn load(run: &std::path::Path, ing: &crate::stages::ingest::Ingested) -> Result<PointSet> {
+    Ok(PointSet {
+        normals: Some(load_normals(run)?),
+        ..ing.points.clone()
     })
 }
 
@@ -988,7 +1046,7 @@ mod tests {
         // Given normals are kept.
         let mut ps = sphere_set(7, 500, true);
         let before = ps.clone();
-        let r = run(&cfg, &mut ps, &[], None).unwrap();
+        let r = estimate(&cfg, &mut ps, &[], None).unwrap();
         assert!(!r.estimated);
         assert_eq!(ps, before);
 
@@ -1008,7 +1066,7 @@ mod tests {
             recompute: true,
             ..NormalsConfig::default()
         };
-        let r = run(&cfg, &mut ps, &[], None).unwrap();
+        let r = estimate(&cfg, &mut ps, &[], None).unwrap();
         assert_eq!(r.method, "pca+mst");
         assert_eq!(r.components, 1);
         assert_eq!(r.disagree_with_input, Some(wrong));
@@ -1022,7 +1080,7 @@ mod tests {
         // flip count is measured against plain PCA.
         let mut ps = sphere_set(8, 800, false);
         let pca = estimate_pca(&ps.positions, cfg.knn);
-        let r = run(&cfg, &mut ps, &[[0.0; 3]], None).unwrap();
+        let r = estimate(&cfg, &mut ps, &[[0.0; 3]], None).unwrap();
         assert_eq!(r.method, "pca+viewpoints");
         assert_eq!(r.disagree_with_input, None);
         let inward = pca
@@ -1041,14 +1099,14 @@ mod tests {
     #[test]
     fn run_rejects_bad_settings() {
         let mut ps = sphere_set(9, 10, false);
-        let err = run(&NormalsConfig::default(), &mut ps, &[], None).unwrap_err();
+        let err = estimate(&NormalsConfig::default(), &mut ps, &[], None).unwrap_err();
         assert!(err.to_string().contains("normals.knn"), "{err}");
         let mut ps = sphere_set(9, 100, false);
         let cfg = NormalsConfig {
             orient: Orientation::Viewpoints,
             ..NormalsConfig::default()
         };
-        let err = run(&cfg, &mut ps, &[], None).unwrap_err();
+        let err = estimate(&cfg, &mut ps, &[], None).unwrap_err();
         assert!(err.to_string().contains("normals.orient"), "{err}");
     }
 

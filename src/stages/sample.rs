@@ -259,7 +259,7 @@ pub struct WorkingSet {
 /// Choose the working set of `cfg.size` points (every point when the cloud is no larger)
 /// by farthest point sampling from a start drawn from `seed`, pre-binning clouds above
 /// `cfg.prebin_above` points, and map every input point to its nearest working point.
-pub fn run(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
+pub fn choose(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
     let n = points.len();
     let m = cfg.size.max(1).min(n);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -461,6 +461,96 @@ fn voxel_size(points: &[Vec3], bbox: &Aabb, target: usize) -> f64 {
     best.0
 }
 
+/// Magic of the stage's blob, `working.bin`.
+const WORKING_MAGIC: [u8; 4] = *b"MSWS";
+
+/// What the stage reads.
+pub struct Inputs<'a> {
+    /// The full cloud with its oriented normals.
+    pub cloud: &'a crate::data::PointSet,
+    /// The ground-truth part of every input point, for built-in shapes.
+    pub truth: Option<&'a [u32]>,
+    /// `[sample]`.
+    pub cfg: &'a SampleConfig,
+    /// `job.seed`.
+    pub seed: u64,
+}
+
+/// [`choose`] the working set and write it: `working.bin`, the working cloud as
+/// `working.ply`, and for NumPy each working point's input index and each input point's
+/// working point (the carry-back map).
+///
+/// # Errors
+/// I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> crate::error::Result<(WorkingSet, crate::pipeline::StageOutput)> {
+    use crate::io::npy;
+    let ws = choose(x.cfg, &x.cloud.positions, x.seed);
+    let f = ctx.dir.join("working.bin");
+    crate::data::blob::write_bincode(
+        &f,
+        WORKING_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+        &ws,
+    )?;
+    let ply = ctx.dir.join("working.ply");
+    write_working_ply(&ply, x.cloud, &ws, x.truth)?;
+    let index = ctx.dir.join("input_index.npy");
+    npy::write(&index, &[ws.indices.len()], npy::Order::C, &ws.indices)?;
+    let nearest = ctx.dir.join("nearest_working.npy");
+    npy::write(&nearest, &[ws.assign.len()], npy::Order::C, &ws.assign)?;
+    let report = serde_json::to_value(&ws.report).expect("reports serialise");
+    Ok((
+        ws,
+        crate::stages::files::outputs(vec![f, ply, index, nearest], report),
+    ))
+}
+
+/// The working set of a finished run.
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load(run: &std::path::Path) -> crate::error::Result<WorkingSet> {
+    crate::data::blob::read_bincode(
+        &crate::pipeline::graph::Stage::Sample.path(run, "working.bin"),
+        WORKING_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+    )
+}
+
+/// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.
+fn write_working_ply(
+    path: &std::path::Path,
+    points: &crate::data::PointSet,
+    ws: &WorkingSet,
+    truth: Option<&[u32]>,
+) -> crate::error::Result<()> {
+    use crate::io::ply::{write_ply, PlyData};
+    let sel = points.select(&ws.indices);
+    let abs: Vec<_> = (0..sel.len()).map(|i| sel.absolute(i)).collect();
+    let labels: Option<Vec<i32>> =
+        truth.map(|t| ws.indices.iter().map(|&i| t[i as usize] as i32).collect());
+    let mut data = PlyData {
+        positions: &abs,
+        double: crate::stages::files::needs_double(&sel),
+        normals: sel.normals.as_deref(),
+        scalars: vec![],
+        ints: vec![],
+        colors: None,
+        faces: None,
+        comments: vec!["medial-stream working set".to_string()],
+    };
+    // Each working point's index in the input cloud, to join the map's rows to the scan.
+    let input_index: Vec<i32> = ws.indices.iter().map(|&i| i as i32).collect();
+    data.ints.push(("input_index", &input_index));
+    if let Some(l) = labels.as_deref() {
+        data.ints.push(("truth_part", l));
+    }
+    write_ply(path, &data)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -623,7 +713,7 @@ mod tests {
             size: 120,
             prebin_above: 1_000_000,
         };
-        let ws = run(&cfg, &points, 42);
+        let ws = choose(&cfg, &points, 42);
         check_working_set(&ws, &points, 120);
         assert_eq!(ws.report.prebinned, None);
         // The covering radius is the FPS one, from the seeded start.
@@ -634,18 +724,18 @@ mod tests {
         assert_eq!(ws.indices, order);
         assert_eq!(ws.report.covering_radius, fps.radii[119]);
         // Same seed, same set; another seed, another start.
-        assert_eq!(run(&cfg, &points, 42), ws);
-        assert_ne!(run(&cfg, &points, 43).indices, ws.indices);
+        assert_eq!(choose(&cfg, &points, 42), ws);
+        assert_ne!(choose(&cfg, &points, 43).indices, ws.indices);
     }
 
     #[test]
     fn run_takes_everything_when_small() {
         let points = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
-        let ws = run(&SampleConfig::default(), &points, 1);
+        let ws = choose(&SampleConfig::default(), &points, 1);
         assert_eq!(ws.indices, vec![0, 1, 2]);
         assert_eq!(ws.assign, vec![0, 1, 2]);
         assert_eq!(ws.report.covering_radius, 0.0);
-        let ws = run(&SampleConfig::default(), &[], 1);
+        let ws = choose(&SampleConfig::default(), &[], 1);
         assert!(ws.indices.is_empty() && ws.assign.is_empty());
     }
 
@@ -654,7 +744,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let points = torus(&mut rng, 30_000);
         let m = 300;
-        let binned = run(
+        let binned = choose(
             &SampleConfig {
                 size: m,
                 prebin_above: 10_000,
@@ -662,7 +752,7 @@ mod tests {
             &points,
             5,
         );
-        let exact = run(
+        let exact = choose(
             &SampleConfig {
                 size: m,
                 prebin_above: usize::MAX,
@@ -706,7 +796,7 @@ mod tests {
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            pool.install(|| run(&cfg, &points, 9))
+            pool.install(|| choose(&cfg, &points, 9))
         };
         assert_eq!(go(1), go(3));
     }

@@ -43,8 +43,8 @@ fn report(run: &Path) -> serde_json::Value {
 fn fingertip_is_nearer_to_its_own_finger_than_to_the_neighbouring_one() {
     let dir = tempfile::tempdir().unwrap();
     let run = run_demo(dir.path(), "hand-missing", &[]);
-    let ing = job::load_ingested(&run).unwrap();
-    let ws = job::load_working_set(&run).unwrap();
+    let ing = medial_stream::stages::ingest::load(&run).unwrap();
+    let ws = medial_stream::stages::sample::load(&run).unwrap();
     let map = DiffusionMap::read(&run.join("06-diffusion/map.f64")).unwrap();
     let truth = ing.truth.unwrap();
     let p = &ing.points.positions;
