@@ -8,23 +8,18 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::dag;
-use super::graph::{self, Fingerprints, Stage, STAGE_DATA_VERSION};
+use super::graph::{self, Fingerprints, Stage};
 use super::progress::Progress;
 use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
-use crate::data::blob;
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
-use crate::io::npy;
 use crate::io::ply::{write_ply, PlyData};
 use crate::render;
-use crate::stages::files::{needs_double, outputs, write_full_ply, PREVIEW_PIXELS};
+use crate::stages::files::{needs_double, outputs, PREVIEW_PIXELS};
 use crate::stages::{
     diffusion, dub, eigen, export, ingest, kernel, medialize, normals, reconstruct, sample, segment,
 };
-
-/// Magic of the stage blobs this module writes.
-const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
 
 /// What a finished run tells the user.
 #[derive(Debug, Serialize)]
@@ -677,98 +672,22 @@ impl Job<'_> {
         let map = &d.map;
         let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts);
         self.runner.plan_memory(Stage::Segment.name(), need);
-        let labels = self.stage_collective(
-            Stage::Segment,
-            |run, _| {
-                blob::read_bincode(
-                    &Stage::Segment.path(run, "labels.bin"),
-                    SEGMENT_MAGIC,
-                    STAGE_DATA_VERSION,
-                )
-            },
-            // The k-means restarts are split over the ranks.
-            |ctx| {
-                let spec = segment::ClusterSpec {
-                    parts: cfg.segment.parts,
-                    normalize: cfg.segment.normalize,
-                    restarts: cfg.segment.restarts,
-                    seed: cfg.job.seed,
-                    min_part: cfg.segment.min_part,
-                };
-                Ok(segment::cluster_map_on(
-                    ctx.comm().as_ref(),
-                    &map.data,
-                    map.cols,
-                    &spec,
-                ))
-            },
-            |ctx, c| {
-                let full: Vec<i32> = diffusion::carry_back(&c.labels, &w.set.assign)
-                    .iter()
-                    .map(|&l| l as i32)
-                    .collect();
-                let colours: Vec<[u8; 3]> = full
-                    .iter()
-                    .map(|&l| render::part_colour(l as u32))
-                    .collect();
-                let f = ctx.dir.join("labels.bin");
-                blob::write_bincode(&f, SEGMENT_MAGIC, STAGE_DATA_VERSION, c)?;
-                let labels_full = ctx.dir.join("labels.npy");
-                npy::write(&labels_full, &[full.len()], npy::Order::C, &full)?;
-                let labels_working = ctx.dir.join("labels_working.npy");
-                npy::write(&labels_working, &[c.labels.len()], npy::Order::C, &c.labels)?;
-                let img = render::points_sheet(
-                    &w.points.positions,
-                    w.points.normals.as_deref(),
-                    &render::label_colors(&c.labels),
-                    PREVIEW_PIXELS,
-                );
-                let png = ctx.dir.join("preview.png");
-                render::write_png(&png, &img)?;
-                let ply = ctx.dir.join("segments.ply");
-                write_full_ply(&ply, points, vec![], vec![("label", &full)], Some(&colours))?;
-                let ari = ing.truth.as_ref().map(|t| {
-                    let t_work: Vec<u32> = w.set.indices.iter().map(|&i| t[i as usize]).collect();
-                    segment::adjusted_rand_index(&c.labels, &t_work)
-                });
-                // Part sizes over the working set and over the full cloud: what a user checks
-                // first, and the smallest part is named when it is tiny.
-                let count = c.labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
-                let mut sizes = vec![0usize; count];
-                c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
-                let mut full_sizes = vec![0usize; count];
-                full.iter().for_each(|&l| full_sizes[l as usize] += 1);
-                if count < cfg.segment.parts {
-                    tracing::warn!(
-                        "segment: {count} parts instead of {}: the others were too small \
-                         (segment.min_part = {})",
-                        cfg.segment.parts,
-                        cfg.segment.min_part
-                    );
-                }
-                let smallest = sizes.iter().copied().min().unwrap_or(0);
-                if smallest * 50 < c.labels.len() {
-                    tracing::warn!(
-                        "segment: the smallest part holds {smallest} of {} working points \
-                         (below 2%)",
-                        c.labels.len()
-                    );
-                }
-                let report = serde_json::json!({
-                    "parts": count,
-                    "parts_requested": cfg.segment.parts,
-                    "part_sizes": sizes,
-                    "part_sizes_full": full_sizes,
-                    "trimmed": c.trimmed,
-                    "objective": c.objective,
-                    "iterations": c.iterations,
-                    "ari_vs_truth": ari,
-                });
-                Ok(outputs(
-                    vec![f, ply, png, labels_full, labels_working],
-                    report,
-                ))
-            },
+        let x = segment::Inputs {
+            ing,
+            cloud: points,
+            working: &w.set,
+            working_points: &w.points,
+            map,
+            cfg: &cfg.segment,
+            seed: cfg.job.seed,
+        };
+        // A collective: the k-means restarts are split over the ranks.
+        let labels = self.runner.stage_collective(
+            Stage::Segment.name(),
+            Stage::Segment.dir(),
+            self.fps.of(Stage::Segment),
+            |run, _| segment::load(run),
+            |ctx| segment::run(ctx, &x).map(Some),
         )?;
         Ok(self.keep(Stage::Segment, labels))
     }

@@ -1,7 +1,7 @@
 //! One module per pipeline stage, in DAG order.
 //!
 //! A stage module owns its computation and what it writes. The shape, which every stage but
-//! `segment` and `reconstruct` has:
+//! `reconstruct` has:
 //!
 //! - `Inputs<'_>`: what it reads, borrowed from the values of the stages before it;
 //! - `min_bytes(..)`: its peak memory, which the job reserves from the budget before it runs;
@@ -12,9 +12,10 @@
 //!
 //! A stage does not read files of other stages, spawn tasks, call the runner or choose its
 //! directory; [`crate::pipeline::job`] plans its memory, gives it its context and passes its
-//! value on. [`files`] holds what the stages share to write their files. `segment` and
-//! `reconstruct` expose their computation and `min_bytes`, but the job still writes their
-//! files (and runs their collectives under MPI): moving those into the modules is what
+//! value on. [`files`] holds what the stages share to write their files. A collective stage
+//! (`kernel`, `segment`: every MPI rank runs it, splitting the work over `ctx.comm()`) writes
+//! its files on the root rank alone (`ctx.is_root()`). `reconstruct` exposes its computation
+//! and `min_bytes`, but the job still writes its files: moving those into the module is what
 //! remains of giving every stage this shape.
 
 //! # Adding a stage

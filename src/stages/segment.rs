@@ -672,6 +672,153 @@ pub(crate) mod tests_support {
     }
 }
 
+/// Magic of the stage's blob, `labels.bin`.
+const SEGMENT_MAGIC: [u8; 4] = *b"MSSG";
+
+/// What the stage reads.
+pub struct Inputs<'a> {
+    /// The ingested cloud (its ground-truth parts, for built-in shapes).
+    pub ing: &'a crate::stages::ingest::Ingested,
+    /// The full cloud with its oriented normals.
+    pub cloud: &'a crate::data::PointSet,
+    /// The working set and its carry-back map.
+    pub working: &'a crate::stages::sample::WorkingSet,
+    /// The working points, in working order.
+    pub working_points: &'a crate::data::PointSet,
+    /// The diffusion map.
+    pub map: &'a crate::stages::diffusion::DiffusionMap,
+    /// `[segment]`.
+    pub cfg: &'a crate::config::SegmentConfig,
+    /// `job.seed`.
+    pub seed: u64,
+}
+
+/// The parts: k-means of the diffusion map with its restarts split over the ranks of the
+/// context (a collective: every rank calls it), then, on the root rank, the files: the labels
+/// (`labels.bin`, per input point `labels.npy`, per working point `labels_working.npy`), the
+/// cloud coloured by part (`segments.ply`) and its picture. The report gives the part sizes
+/// and warns when a part is tiny.
+///
+/// # Errors
+/// I/O errors naming the file.
+pub fn run(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+) -> crate::error::Result<(Clustering, crate::pipeline::StageOutput)> {
+    let spec = ClusterSpec {
+        parts: x.cfg.parts,
+        normalize: x.cfg.normalize,
+        restarts: x.cfg.restarts,
+        seed: x.seed,
+        min_part: x.cfg.min_part,
+    };
+    let c = cluster_map_on(ctx.comm().as_ref(), &x.map.data, x.map.cols, &spec);
+    let out = if ctx.is_root() {
+        write(ctx, x, &c)?
+    } else {
+        crate::pipeline::StageOutput::default()
+    };
+    Ok((c, out))
+}
+
+/// The root rank's files and report of [`run`].
+fn write(
+    ctx: &crate::pipeline::StageCtx,
+    x: &Inputs<'_>,
+    c: &Clustering,
+) -> crate::error::Result<crate::pipeline::StageOutput> {
+    use crate::io::npy;
+    use crate::render;
+    use crate::stages::files;
+    let full: Vec<i32> = crate::stages::diffusion::carry_back(&c.labels, &x.working.assign)
+        .iter()
+        .map(|&l| l as i32)
+        .collect();
+    let colours: Vec<[u8; 3]> = full
+        .iter()
+        .map(|&l| render::part_colour(l as u32))
+        .collect();
+    let f = ctx.dir.join("labels.bin");
+    crate::data::blob::write_bincode(
+        &f,
+        SEGMENT_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+        c,
+    )?;
+    let labels_full = ctx.dir.join("labels.npy");
+    npy::write(&labels_full, &[full.len()], npy::Order::C, &full)?;
+    let labels_working = ctx.dir.join("labels_working.npy");
+    npy::write(&labels_working, &[c.labels.len()], npy::Order::C, &c.labels)?;
+    let img = render::points_sheet(
+        &x.working_points.positions,
+        x.working_points.normals.as_deref(),
+        &render::label_colors(&c.labels),
+        files::PREVIEW_PIXELS,
+    );
+    let png = ctx.dir.join("preview.png");
+    render::write_png(&png, &img)?;
+    let ply = ctx.dir.join("segments.ply");
+    files::write_full_ply(
+        &ply,
+        x.cloud,
+        vec![],
+        vec![("label", &full)],
+        Some(&colours),
+    )?;
+    let ari = x.ing.truth.as_ref().map(|t| {
+        let t_work: Vec<u32> = x.working.indices.iter().map(|&i| t[i as usize]).collect();
+        adjusted_rand_index(&c.labels, &t_work)
+    });
+    // Part sizes over the working set and over the full cloud: what a user checks first, and
+    // the smallest part is named when it is tiny.
+    let count = c.labels.iter().map(|&l| l as usize + 1).max().unwrap_or(0);
+    let mut sizes = vec![0usize; count];
+    c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
+    let mut full_sizes = vec![0usize; count];
+    full.iter().for_each(|&l| full_sizes[l as usize] += 1);
+    if count < x.cfg.parts {
+        tracing::warn!(
+            "segment: {count} parts instead of {}: the others were too small \
+             (segment.min_part = {})",
+            x.cfg.parts,
+            x.cfg.min_part
+        );
+    }
+    let smallest = sizes.iter().copied().min().unwrap_or(0);
+    if smallest * 50 < c.labels.len() {
+        tracing::warn!(
+            "segment: the smallest part holds {smallest} of {} working points (below 2%)",
+            c.labels.len()
+        );
+    }
+    let report = serde_json::json!({
+        "parts": count,
+        "parts_requested": x.cfg.parts,
+        "part_sizes": sizes,
+        "part_sizes_full": full_sizes,
+        "trimmed": c.trimmed,
+        "objective": c.objective,
+        "iterations": c.iterations,
+        "ari_vs_truth": ari,
+    });
+    Ok(files::outputs(
+        vec![f, ply, png, labels_full, labels_working],
+        report,
+    ))
+}
+
+/// The parts of a finished run.
+///
+/// # Errors
+/// Blob errors naming the file.
+pub fn load(run: &std::path::Path) -> crate::error::Result<Clustering> {
+    crate::data::blob::read_bincode(
+        &crate::pipeline::graph::Stage::Segment.path(run, "labels.bin"),
+        SEGMENT_MAGIC,
+        crate::pipeline::graph::STAGE_DATA_VERSION,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::tests_support::kmeans_plain;
