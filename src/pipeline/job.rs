@@ -14,9 +14,6 @@ use super::{RunOptions, Runner, StageOutput, StageTiming};
 use crate::config::{JobConfig, Source};
 use crate::data::PointSet;
 use crate::error::{Error, IoContext, Result};
-use crate::io::ply::{write_ply, PlyData};
-use crate::render;
-use crate::stages::files::{needs_double, outputs, PREVIEW_PIXELS};
 use crate::stages::{
     diffusion, dub, eigen, export, ingest, kernel, medialize, normals, reconstruct, sample, segment,
 };
@@ -346,12 +343,6 @@ pub(crate) fn run_eigen(
     Ok((spectrum, fp))
 }
 
-/// The mesh by parts and its report (the reconstruct stage's value on every rank).
-struct Rebuilt {
-    mesh: reconstruct::PartMesh,
-    report: reconstruct::ReconstructReport,
-}
-
 /// The diffusion map and the source points of the job's distance fields.
 struct Diffused {
     map: diffusion::DiffusionMap,
@@ -452,28 +443,19 @@ impl Job<'_> {
     }
 
     /// [`Runner::stage_collective`] for `stage`: every rank computes (splitting the work
-    /// with `ctx.comm()`); `write` then runs on rank 0 alone and gives the files and report.
+    /// with `ctx.comm()`, writing the files on the root rank).
     fn stage_collective<T>(
         &self,
         stage: Stage,
         reuse: impl FnOnce(&Path, &super::manifest::StageEntry) -> Result<T>,
-        compute: impl FnOnce(&super::StageCtx) -> Result<T>,
-        write: impl FnOnce(&super::StageCtx, &T) -> Result<StageOutput>,
+        compute: impl FnOnce(&super::StageCtx) -> Result<(T, StageOutput)>,
     ) -> Result<T> {
         self.runner.stage_collective(
             stage.name(),
             stage.dir(),
             self.fps.of(stage),
             reuse,
-            |ctx| {
-                let value = compute(ctx)?;
-                let out = if ctx.is_root() {
-                    write(ctx, &value)?
-                } else {
-                    StageOutput::default()
-                };
-                Ok(Some((value, out)))
-            },
+            |ctx| compute(ctx).map(Some),
         )
     }
 
@@ -682,12 +664,10 @@ impl Job<'_> {
             seed: cfg.job.seed,
         };
         // A collective: the k-means restarts are split over the ranks.
-        let labels = self.runner.stage_collective(
-            Stage::Segment.name(),
-            Stage::Segment.dir(),
-            self.fps.of(Stage::Segment),
+        let labels = self.stage_collective(
+            Stage::Segment,
             |run, _| segment::load(run),
-            |ctx| segment::run(ctx, &x).map(Some),
+            |ctx| segment::run(ctx, &x),
         )?;
         Ok(self.keep(Stage::Segment, labels))
     }
@@ -713,127 +693,24 @@ impl Job<'_> {
         d: &Diffused,
         labels: &segment::Clustering,
     ) -> Result<()> {
-        let cfg = self.cfg;
-        let origin = w.points.origin;
-        let ranks = self.runner.comm().size();
-        let need = reconstruct::min_bytes(
-            w.points.len(),
-            d.map.cols,
-            cfg.reconstruct.parts,
-            cfg.reconstruct.padding,
-            reconstruct::estimate_vertices(cfg.reconstruct.voxel),
-            ranks,
-        );
-        // The lines of sight's depth maps: one per scanner position, or the one estimated.
-        let lines_of_sight = if cfg.reconstruct.poisson_prior > 0.0
-            && cfg.reconstruct.free_space == crate::config::FreeSpaceMode::Auto
-        {
-            let views = ing.scanner_positions(&cfg.normals.viewpoints).len();
-            reconstruct::freespace::min_bytes(w.points.len(), views.max(1))
-        } else {
-            0
+        let x = reconstruct::stage::Inputs {
+            cfg: self.cfg,
+            ing,
+            working_points: &w.points,
+            kernel: k,
+            map: &d.map,
+            segments: labels,
+            ranks: self.runner.comm().size(),
         };
-        // The Poisson surface replaces the refinement's peak with the grid's.
-        let need = match cfg.reconstruct.surface {
-            crate::config::Surface::Poisson => need.max(
-                4 * w.points.len() as u64
-                    + reconstruct::poisson_min_bytes(
-                        reconstruct::estimate_poisson_nodes(
-                            cfg.reconstruct.voxel,
-                            w.points
-                                .bbox()
-                                .map_or([0.0; 3], |b| crate::data::point_set::sub(b.max, b.min)),
-                        ),
-                        w.points.len(),
-                    )
-                    + lines_of_sight,
-            ),
-            crate::config::Surface::Balls => need,
-        };
+        let need = reconstruct::stage::min_bytes(&x);
         self.runner.plan_memory(Stage::Reconstruct.name(), need);
+        // A collective: the parts' k-means restarts, padding, DUB and projections are split
+        // over the ranks.
         self.stage_collective(
             Stage::Reconstruct,
-            |_, _| Ok(None),
-            // The parts' k-means restarts, padding, DUB and projections are split over ranks.
-            |ctx| {
-                let matrix = kernel::stage::open_matrix(&k.chunks)?;
-                let settings = reconstruct::PartSettings {
-                    normalize: cfg.segment.normalize,
-                    restarts: cfg.segment.restarts,
-                    seed: cfg.job.seed,
-                    min_part: cfg.reconstruct.min_part,
-                    dub_t: cfg.dub.t,
-                    viewpoints: ing.scanner_positions(&cfg.normals.viewpoints),
-                };
-                reconstruct::reconstruct_by_parts_on(
-                    ctx.comm().as_ref(),
-                    &cfg.reconstruct,
-                    &settings,
-                    &w.points,
-                    &d.map,
-                    &matrix,
-                    &k.balls,
-                )
-                .map(|(mesh, report)| Some(Rebuilt { mesh, report }))
-            },
-            |ctx, rebuilt| {
-                let rebuilt = rebuilt.as_ref().expect("a computed stage has its mesh");
-                let (mesh, report) = (&rebuilt.mesh, &rebuilt.report);
-                if report.components > 1 {
-                    tracing::warn!(
-                        "reconstruct: the mesh has {} components{}",
-                        report.components,
-                        if cfg.kernel.max_radius.is_none() {
-                            "; on scans with missing data, huge nearly-empty balls can pull \
-                             parts apart: try kernel.max_radius = 0.5"
-                        } else {
-                            ""
-                        }
-                    );
-                }
-                let abs: Vec<_> = mesh
-                    .mesh
-                    .vertices
-                    .iter()
-                    .map(|v| crate::data::point_set::add(*v, origin))
-                    .collect();
-                let normals = mesh.mesh.vertex_normals();
-                let parts: Vec<i32> = mesh.vertex_part.iter().map(|&p| p as i32).collect();
-                // Colour by the segmentation (what the user looks at); `part` is the
-                // reconstruction part (reconstruct.parts clusters).
-                let segments: Vec<i32> = mesh
-                    .vertex_owner
-                    .iter()
-                    .map(|&i| labels.labels[i as usize] as i32)
-                    .collect();
-                let colours: Vec<[u8; 3]> = segments
-                    .iter()
-                    .map(|&s| render::part_colour(s as u32))
-                    .collect();
-                let ply = ctx.dir.join("mesh.ply");
-                let mut data = PlyData::new(&abs);
-                data.double = needs_double(&w.points);
-                data.normals = Some(&normals);
-                data.ints.push(("part", &parts));
-                data.ints.push(("segment", &segments));
-                data.colors = Some(&colours);
-                data.faces = Some(&mesh.mesh.faces);
-                data.comments.push(
-                    "medial-stream reconstruction by parts (union of per-part DUB balls)".into(),
-                );
-                write_ply(&ply, &data)?;
-                let img = render::mesh_sheet(
-                    &mesh.mesh.vertices,
-                    &mesh.mesh.faces,
-                    Some(&colours),
-                    PREVIEW_PIXELS,
-                );
-                let png = ctx.dir.join("preview.png");
-                render::write_png(&png, &img)?;
-                Ok(outputs(vec![ply, png], to_json(report)))
-            },
+            |_, _| Ok(()),
+            |ctx| reconstruct::stage::run(ctx, &x),
         )
-        .map(|_| ())
     }
 
     /// 10-medialize: the job's `dub.medialize` fields through the medial basis.

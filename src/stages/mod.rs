@@ -1,7 +1,7 @@
 //! One module per pipeline stage, in DAG order.
 //!
-//! A stage module owns its computation and what it writes. The shape, which every stage but
-//! `reconstruct` has:
+//! A stage module owns its computation and what it writes, in one shape (`kernel` and `eigen`
+//! take their few inputs as arguments rather than as an `Inputs` struct):
 //!
 //! - `Inputs<'_>`: what it reads, borrowed from the values of the stages before it;
 //! - `min_bytes(..)`: its peak memory, which the job reserves from the budget before it runs;
@@ -13,11 +13,9 @@
 //! A stage does not read files of other stages, spawn tasks, call the runner or choose its
 //! directory; [`crate::pipeline::job`] plans its memory, gives it its context and passes its
 //! value on. [`files`] holds what the stages share to write their files. A collective stage
-//! (`kernel`, `segment`: every MPI rank runs it, splitting the work over `ctx.comm()`) writes
-//! its files on the root rank alone (`ctx.is_root()`). `reconstruct` exposes its computation
-//! and `min_bytes`, but the job still writes its files: moving those into the module is what
-//! remains of giving every stage this shape.
-
+//! (`kernel`, `segment`, `reconstruct`: every MPI rank runs it, splitting the work over
+//! `ctx.comm()`) writes its files on the root rank alone (`ctx.is_root()`).
+//!
 //! # Adding a stage
 //! What it takes (`medialize` was moved this way):
 //!
@@ -31,9 +29,9 @@
 //!    directory is spelled nowhere else: code reaches its files through `Stage::path`. A
 //!    test checks that everything a stage reads is covered by its fingerprint.
 //! 3. **The wiring**, `src/pipeline/job.rs`: a `Job::<name>` method that plans the stage's
-//!    memory from `min_bytes` and calls `Job::stage` with a *reuse* closure (load the
-//!    finished stage's value from its directory) and a *compute* closure (run the module,
-//!    write the outputs, return the value and its report); then, in `run`, its port
+//!    memory from the module's `min_bytes` and calls `Job::stage` (`Job::stage_collective`
+//!    for a collective stage) with the module's `load` as the *reuse* closure and its `run`
+//!    as the *compute* closure; then, in `run`, its port
 //!    (`dag::port(Stage::<Name>)`) and an actor given the ports it reads and the method
 //!    (`Dag::actor`, or `Dag::actor_if` with `graph::enabled` for a stage the job can switch
 //!    off). The graph checks those ports against the registry's `reads` before the actor

@@ -14,6 +14,7 @@ pub mod isosurface;
 pub mod lsmesh;
 pub mod parts;
 pub mod poisson;
+pub mod stage;
 pub mod union;
 
 /// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
