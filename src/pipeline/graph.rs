@@ -884,13 +884,13 @@ mod tests {
             ("normals", "dbce6701d592608aef73fd04a8f67e53"),
             ("sample", "000644464f55dfc1a5cd9a84c4d7552c"),
             ("kernel", "562a9996c6ac1ea71a22543b2ed5243a"),
-            ("eigen", "f9fa547632984d10e46cd4cf8fc80612"),
-            ("diffusion", "79ebc9b74d7eee6d8f9cd54b3689a405"),
-            ("segment", "8ea97be3c08bab59b4cb3df73195057c"),
+            ("eigen", "796bbc74daac097898acbcfeb2f1a4aa"),
+            ("diffusion", "b89004eccd323f19e83f40045ece7b3a"),
+            ("segment", "9e88557afbec9bdec59c1e452682e88c"),
             ("dub", "5813f480ef4d4fb4cb52a4b04906b847"),
-            ("reconstruct", "1c313a695ee8c11c54f43d415e42672a"),
-            ("medialize", "bd51d2e988b2a4b2e2bc98cebb4207a7"),
-            ("export", "a6f450bf7637203cb84c5e89889e9016"),
+            ("reconstruct", "2cf644cfb602d69c59ca7ca6f076bc46"),
+            ("medialize", "7edc1c7616deeaeab03be71f72a901af"),
+            ("export", "69caafb5bf2f0f824c5d41a30b8ff5ac"),
         ];
         assert_eq!(got, want);
     }

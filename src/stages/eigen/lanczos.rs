@@ -16,7 +16,7 @@
 //! seeded ChaCha8 stream, so the basis always keeps full rank.
 //!
 //! When `m` vectors have been applied the basis is restarted thickly: the `keep` Ritz vectors
-//! of the largest Ritz values (`keep = k + (m − k)/4`, at most `m − b`) are kept with
+//! of the largest Ritz values (`keep = k + (m − k)/2`, at most `m − b`) are kept with
 //! `H = diag(θ)`, and the last, not yet applied block (the residual directions) becomes the
 //! next block, so the Krylov–Schur relation `S V = V H + Q R Eᵀ` survives and
 //! `‖R · y_last‖` is the residual estimate of a Ritz vector `V y`. The smallest Ritz values
@@ -353,17 +353,6 @@ fn own_parts<'p>(
         .collect()
 }
 
-/// Version of the iteration (what sets the last bits of the pairs), in the stage's
-/// fingerprint. 2: a thick restart keeps `k + (m − k)/4` Ritz vectors (was `/2`).
-pub const METHOD_VERSION: u32 = 2;
-
-/// A thick restart keeps the `k` wanted Ritz vectors and this fraction (1/`KEEP_DIVISOR`) of
-/// the basis beyond them: more new directions per cycle for fewer restarts. Against half,
-/// measured on the real 4-view bunny scan's 10k kernel (block 8, default basis): 100 pairs
-/// 3.29 → 2.53 s, 300 pairs 6.68 → 5.41 s; on the demo plates' heat kernel (clustered
-/// eigenvalues): 32 pairs 2.88 → 2.15 s, 60 pairs 3.46 → 2.25 s, all converged.
-const KEEP_DIVISOR: usize = 4;
-
 /// How a problem of dimension `n` will be solved.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Plan {
@@ -392,7 +381,7 @@ fn plan(n: usize, p: &LanczosParams) -> Plan {
     if basis < k + b {
         return Plan::Dense;
     }
-    let keep = (k + (basis - k) / KEEP_DIVISOR).min(basis - b);
+    let keep = (k + (basis - k) / 2).min(basis - b);
     Plan::Lanczos { basis, keep }
 }
 

@@ -100,7 +100,6 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
         &[
             VECTORS_VERSION as u32,
             crate::pipeline::graph::NPY_OUTPUTS_VERSION,
-            super::lanczos::METHOD_VERSION,
         ],
         &[kernel_fingerprint],
     )

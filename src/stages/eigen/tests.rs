@@ -675,10 +675,11 @@ fn basis_split_over_ranks_is_bit_identical_to_one_process() {
 /// Issue #4: the heat kernel (docs/method.md §10) of the demo plates has its top
 /// eigenvalues clustered just below 1 (gaps down to ~1e-5); with the former default basis
 /// `k + 8b` the 32 pairs `eigen.count = "auto"` starts with needed more than the default 200
-/// restarts. The default basis converges within them, to the dense oracle. About 10 s in
-/// the debug profile, hence ignored: `cargo test --lib stages::eigen -- --ignored heat`.
+/// restarts. The default basis converges within them, to the dense oracle. A few seconds;
+/// it runs with every `cargo test`, because it is the case a change to the restart policy
+/// gets wrong: keeping `k + (m − k)/4` Ritz vectors instead of `/2` took it from about 450
+/// passes to 2258 (186 restarts) and past the orthonormality bound.
 #[test]
-#[ignore]
 fn heat_kernel_of_the_plates_converges_within_the_default_restarts() {
     use crate::stages::kernel::{HeatEngine, HeatParams, KernelInput};
     let n = 1500;
