@@ -563,7 +563,7 @@ const PALETTE: [[u8; 3]; 12] = [
 ];
 
 /// The colour of part `part`, the same in every output (pictures, `segments.ply`, the mesh):
-/// the [`PALETTE`] for the first 12 parts, then hues a golden angle apart with alternating
+/// the `PALETTE` for the first 12 parts, then hues a golden angle apart with alternating
 /// lightness, distinct from each other and from the palette for as many parts as a job has.
 pub fn part_colour(part: u32) -> [u8; 3] {
     if let Some(&c) = PALETTE.get(part as usize) {

@@ -7,7 +7,7 @@
 //! squared distance, then by point index, and a k-NN answer is the first `k` of that order
 //! over *all* indexed points, also when several points tie at the k-th distance (kiddo picks
 //! among tied points by tree layout). Distances are recomputed here with
-//! [`dist2`](crate::data::point_set::dist2), so that callers comparing them with their own `dist2` values
+//! [`dist2`], so that callers comparing them with their own `dist2` values
 //! (farthest point sampling does) see bit-identical numbers.
 //!
 //! The per-node moments the kernel's emptiness sum needs live in a kd-tree of the kernel stage;

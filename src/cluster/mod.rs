@@ -3,7 +3,7 @@
 //!
 //! The pipeline talks to the other ranks only through the small [`Comm`] trait. Its default,
 //! [`Local`], is one process: every collective is a no-op and nothing here needs MPI. The
-//! `mpi` cargo feature adds [`mpi::MpiComm`] (the `mpi` crate on the system's OpenMPI);
+//! `mpi` cargo feature adds `mpi::MpiComm` (the `mpi` crate on the system's OpenMPI);
 //! [`threads::ThreadComm`] runs ranks as threads of one process, for tests.
 //!
 //! How the work is split (the design SLEPc and Trilinos use for distributed Lanczos):

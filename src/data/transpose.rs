@@ -32,7 +32,7 @@ pub struct AssembleReport {
 }
 
 impl AssembleReport {
-    /// The chunk list of the assembled full matrix, for [`ChunkedMatrix::open`].
+    /// The chunk list of the assembled full matrix, for [`ChunkedMatrix::open`](crate::data::matrix::ChunkedMatrix::open).
     pub fn entries(&self) -> Vec<ChunkEntry> {
         self.chunks
             .iter()

@@ -44,12 +44,12 @@ pub(super) struct Reservation<'a> {
     bytes: u64,
 }
 
-/// What a budget-derived plan may take of a budget of `total` bytes (see [`MemoryBudget`]).
+/// What a budget-derived plan may take of a budget of `total` bytes (see `MemoryBudget`).
 pub fn plan_share(total: u64) -> u64 {
     total / 4 * 3
 }
 
-/// What the budget keeps for the process outside any stage (see [`MemoryBudget`]).
+/// What the budget keeps for the process outside any stage (see `MemoryBudget`).
 pub fn process_share(total: u64) -> u64 {
     total / 8
 }

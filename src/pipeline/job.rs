@@ -1,6 +1,6 @@
 //! Running a job: every stage of the graph ([`super::graph::STAGES`]) as an actor of
 //! [`super::dag`], each with the fingerprint [`super::graph::fingerprints`] gives it, through
-//! [`Runner::stage`]. One method of [`Job`] per stage: what it reads, what it computes, the
+//! [`Runner::stage`]. One method of `Job` per stage: what it reads, what it computes, the
 //! files it writes.
 
 use std::path::{Path, PathBuf};

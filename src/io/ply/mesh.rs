@@ -14,7 +14,7 @@ use super::*;
 /// [`Error::Input`] naming the file and where: no `face` element or no index list (header),
 /// a non-finite coordinate (vertex), a face with fewer than 3 vertices or an index outside
 /// the vertex element (face index, and byte offset or line), a truncated body; plus every
-/// error of [`read_cloud`](super::read_cloud)'s PLY reader.
+/// error of [`read_cloud`](crate::io::read_cloud)'s PLY reader.
 pub fn read_mesh(path: &Path) -> Result<Mesh> {
     let bytes = crate::io::load(path)?;
     parse_mesh(path, &bytes)

@@ -129,7 +129,7 @@ impl<'a> PlyData<'a> {
 }
 
 /// Write `data` as a binary little-endian PLY file, atomically (temporary file, fsync,
-/// rename: see [`super::atomic`]).
+/// rename: see [`crate::io::atomic`]).
 ///
 /// # Panics
 /// When an array's length differs from `positions`', a face indexes past the vertices, or a

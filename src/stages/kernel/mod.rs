@@ -9,7 +9,7 @@
 //! | [`dub`] | the DUB sums of eq. 9, exact in fixed point |
 //! | [`local`] | scale mode: per-point partner radii from soft shrinking balls |
 //! | [`heat`] | the heat kernel of Öztireli et al. 2010 (eq. 10) |
-//! | [`reference`] | plain O(n³) brute forces, the oracle of every test |
+//! | [`reference`](mod@reference) | plain O(n³) brute forces, the oracle of every test |
 //!
 //! The engine writes nothing: the chunk writer stores the blocks it returns.
 //!

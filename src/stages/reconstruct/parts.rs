@@ -168,7 +168,7 @@ const TREE_COLS: usize = 12;
 /// Squared distances are summed over the columns in order of decreasing variance (ties:
 /// lower index first), and a candidate is dropped as soon as its partial sum exceeds the
 /// current k-th best (partial sums of non-negative terms only grow, also in floating point).
-/// Candidates come from a k-d tree on the leading [`TREE_COLS`] columns: a node is skipped
+/// Candidates come from a k-d tree on the leading `TREE_COLS` columns: a node is skipped
 /// when the squared distance from the query to its bounding box over those columns, summed in
 /// the same column order, exceeds the k-th best. That sum is term by term at most the
 /// candidate's own partial sum (rounding is monotone), so it never exceeds any member's

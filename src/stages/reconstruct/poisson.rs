@@ -442,7 +442,7 @@ fn splat_edges(grid: &IsoGrid, a: usize, x: Vec3, radius: f64) -> Vec<(usize, f6
 
 /// Solve for the indicator of the oriented `points` (`normals` outward, unit) carrying
 /// `areas`, their normals splatted over `splat` (a radius, at least one cell: see
-/// [`splat_edges`]), on `grid`, with an optional `prior`.
+/// `splat_edges`), on `grid`, with an optional `prior`.
 ///
 /// # Errors
 /// [`Error::Config`] on mismatched lengths or bad parameters; [`Error::Numerical`] when the
