@@ -217,6 +217,17 @@ pub struct GammaSum {
     pub visits: u32,
 }
 
+/// How a ball meets a tree node ([`KdTree::gamma`]'s three cases).
+enum Meets {
+    /// The sphere misses the node's box.
+    Misses,
+    /// The box lies inside the ball: the node's `Σ μ`, by its moments.
+    Inside(f64),
+    /// The sphere cuts the box (or the node holds a point of the sphere): the box's least
+    /// squared distance to the centre.
+    Cuts(f64),
+}
+
 /// How many contributing nodes [`KdTree::gamma_recording`] remembers.
 pub const CONTRIBUTORS: usize = 16;
 
@@ -477,21 +488,37 @@ impl KdTree {
         let inv_r4 = inv_r2 * inv_r2;
         let mut g = 0.0;
         for (t, &k) in nodes.iter().enumerate() {
-            let node = &self.nodes[k as usize];
-            let (lo, hi) = node.dist2_range(c);
-            if lo >= r2 {
-                continue;
-            }
-            if hi <= r2 && !node.holds(on_sphere[0]) && !node.holds(on_sphere[1]) {
-                g += self.moments[k as usize].inside_gamma(c, inv_r4);
-            } else if node.is_leaf() {
-                g += self.leaf_sum(node, c, r2, inv_r2);
+            match self.meets(k, c, r2, inv_r4, on_sphere) {
+                Meets::Misses => {}
+                Meets::Inside(add) => g += add,
+                Meets::Cuts(_) => {
+                    let node = &self.nodes[k as usize];
+                    if node.is_leaf() {
+                        g += self.leaf_sum(node, c, r2, inv_r2);
+                    }
+                }
             }
             if g > budget {
                 return (g, true, t as u32 + 1);
             }
         }
         (g, false, nodes.len() as u32)
+    }
+
+    /// How the ball `(c, r)` (`r2 = r²`, `inv_r4 = 1/r⁴`) meets node `k`: it misses it, holds
+    /// it wholly (the node's `Σ μ` by its moments; never for a node holding one of the ball's
+    /// own points `on_sphere`), or cuts it (with the node's least squared distance to `c`).
+    #[inline(always)]
+    fn meets(&self, k: u32, c: Vec3, r2: f64, inv_r4: f64, on_sphere: [u32; 2]) -> Meets {
+        let node = &self.nodes[k as usize];
+        let (lo, hi) = node.dist2_range(c);
+        if lo >= r2 {
+            Meets::Misses
+        } else if hi <= r2 && !node.holds(on_sphere[0]) && !node.holds(on_sphere[1]) {
+            Meets::Inside(self.moments[k as usize].inside_gamma(c, inv_r4))
+        } else {
+            Meets::Cuts(lo)
+        }
     }
 
     /// `Σ μ` over the points of leaf `node`.
@@ -535,23 +562,19 @@ impl KdTree {
         let r2 = r * r;
         let inv_r2 = 1.0 / r2;
         let inv_r4 = inv_r2 * inv_r2;
-        let summable = |node: &Node| !node.holds(on_sphere[0]) && !node.holds(on_sphere[1]);
         let mut g = 0.0;
         let mut stack = [0u32; STACK];
         let mut top = 0;
-        {
-            let node = &self.nodes[root as usize];
-            out.visits += 1;
-            let (lo, hi) = node.dist2_range(c);
-            if lo >= r2 {
-                return out;
-            }
-            if hi <= r2 && summable(node) {
-                g = self.moments[root as usize].inside_gamma(c, inv_r4);
+        out.visits += 1;
+        match self.meets(root, c, r2, inv_r4, on_sphere) {
+            Meets::Misses => return out,
+            Meets::Inside(add) => {
+                g = add;
                 if REC {
                     rec.note(root, g);
                 }
-            } else {
+            }
+            Meets::Cuts(_) => {
                 stack[0] = root;
                 top = 1;
             }
@@ -575,21 +598,19 @@ impl KdTree {
                 let mut cut = [(0u32, 0.0f64); 2];
                 let mut ncut = 0;
                 for ch in [node.left, node.right] {
-                    let child = &self.nodes[ch as usize];
                     out.visits += 1;
-                    let (lo, hi) = child.dist2_range(c);
-                    if lo >= r2 {
-                        continue;
-                    }
-                    if hi <= r2 && summable(child) {
-                        let add = self.moments[ch as usize].inside_gamma(c, inv_r4);
-                        g += add;
-                        if REC {
-                            rec.note(ch, add);
+                    match self.meets(ch, c, r2, inv_r4, on_sphere) {
+                        Meets::Misses => {}
+                        Meets::Inside(add) => {
+                            g += add;
+                            if REC {
+                                rec.note(ch, add);
+                            }
                         }
-                    } else {
-                        cut[ncut] = (ch, lo);
-                        ncut += 1;
+                        Meets::Cuts(lo) => {
+                            cut[ncut] = (ch, lo);
+                            ncut += 1;
+                        }
                     }
                 }
                 // The nearer cut child last, so that it is popped first (ties: the left).
