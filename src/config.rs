@@ -425,6 +425,29 @@ pub enum FreeSpaceMode {
     Off,
 }
 
+/// What holds the Poisson indicator at the edge of its grid (`reconstruct.poisson_boundary`,
+/// [`crate::stages::reconstruct::poisson::Boundary`]).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PoissonBoundary {
+    /// The indicator falls to 0 at infinity: holes close as in an unbounded domain.
+    Far,
+    /// The grid's outer layer is held at 0 (PoissonRecon's Dirichlet boundary), a twentieth
+    /// of the extent beyond the data.
+    Box,
+}
+
+/// Which oriented points the Poisson solve fits (`reconstruct.poisson_points`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PoissonPoints {
+    /// Every input point, merged per half grid cell (the cloud's own resolution, bounded by
+    /// the grid's).
+    Full,
+    /// The working set only (`sample.size` points).
+    Working,
+}
+
 /// `[segment]`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -499,6 +522,12 @@ pub struct ReconstructConfig {
     /// `surface = "poisson"`: whether the scanner's lines of sight rule balls out of the prior
     /// (`"auto"`) or not (`"off"`).
     pub free_space: FreeSpaceMode,
+    /// `surface = "poisson"`: the indicator falls to 0 at infinity (`"far"`) or at the grid's
+    /// box, a twentieth of the extent beyond the data (`"box"`, PoissonRecon's Dirichlet).
+    pub poisson_boundary: PoissonBoundary,
+    /// `surface = "poisson"`: fit every input point, merged per half grid cell (`"full"`), or
+    /// the working set only (`"working"`).
+    pub poisson_points: PoissonPoints,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -541,6 +570,8 @@ impl Default for ReconstructConfig {
             poisson_trust: 0.95,
             poisson_reach: None,
             free_space: FreeSpaceMode::Auto,
+            poisson_boundary: PoissonBoundary::Box,
+            poisson_points: PoissonPoints::Working,
             parts: 24,
             padding: 25,
             voxel: 0.005,
@@ -1309,6 +1340,29 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("line 5"), "{e}");
+    }
+
+    #[test]
+    fn poisson_boundary_and_points_take_their_names_only() {
+        let base = "[job]\ninput = \"x\"\n";
+        let c = load_str(
+            base,
+            &[
+                "reconstruct.poisson_boundary=\"far\"",
+                "reconstruct.poisson_points=\"full\"",
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.reconstruct.poisson_boundary, PoissonBoundary::Far);
+        assert_eq!(c.reconstruct.poisson_points, PoissonPoints::Full);
+        for set in [
+            "reconstruct.poisson_boundary=\"round\"",
+            "reconstruct.poisson_points=\"all\"",
+        ] {
+            let e = load_str(base, &[set]).unwrap_err().to_string();
+            let key = set.split('=').next().unwrap().rsplit('.').next().unwrap();
+            assert!(e.contains(key), "{set}: {e}");
+        }
     }
 
     #[test]

@@ -130,9 +130,16 @@ pub fn run_reporting(
                 d.actor_if(
                     graph::enabled(Stage::Reconstruct, cfg),
                     Stage::Reconstruct,
-                    (i.clone(), w.clone(), k.clone(), m.clone(), s.clone()),
+                    (
+                        i.clone(),
+                        p.clone(),
+                        w.clone(),
+                        k.clone(),
+                        m.clone(),
+                        s.clone()
+                    ),
                     rec_out,
-                    |(i, w, k, m, s)| job.reconstruct(&i, &w, &k, &m, &s)
+                    |(i, p, w, k, m, s)| job.reconstruct(&i, &p, &w, &k, &m, &s)
                 ),
                 d.actor_if(
                     graph::enabled(Stage::Medialize, cfg),
@@ -688,6 +695,7 @@ impl Job<'_> {
     fn reconstruct(
         &self,
         ing: &ingest::Ingested,
+        cloud: &PointSet,
         w: &Working,
         k: &kernel::stage::KernelArtifacts,
         d: &Diffused,
@@ -697,6 +705,7 @@ impl Job<'_> {
             cfg: self.cfg,
             ing,
             working_points: &w.points,
+            cloud,
             kernel: k,
             map: &d.map,
             segments: labels,

@@ -339,3 +339,73 @@ fn lines_of_sight_keep_the_prior_from_ballooning_a_thin_shape() {
         "area ratio {off_area:.3} without the lines of sight, {area:.3} with them"
     );
 }
+
+/// A complete ellipsoid `x²/a² + y²/a² + z²/c² = 1` of `n` points, each moved along its
+/// normal by Gaussian noise of deviation `sigma` (seeded), with the true normals, written as a
+/// binary PLY. Returns the path.
+fn write_noisy_ellipsoid(dir: &Path, a: f64, c: f64, n: usize, sigma: f64) -> PathBuf {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let (mut points, mut normals) = (vec![], vec![]);
+    for u in demo::fibonacci_sphere(n) {
+        let p = [a * u[0], a * u[1], c * u[2]];
+        let g = [p[0] / (a * a), p[1] / (a * a), p[2] / (c * c)];
+        let nrm = scale(g, 1.0 / norm(g));
+        // Box–Muller.
+        let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random_range(0.0..1.0));
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        points.push(add(p, scale(nrm, sigma * z)));
+        normals.push(nrm);
+    }
+    let path = dir.join("noisy.ply");
+    let mut data = medial_stream::io::ply::PlyData::new(&points);
+    data.normals = Some(&normals);
+    medial_stream::io::ply::write_ply(&path, &data).unwrap();
+    path
+}
+
+/// Issue 13, item 5: the Poisson solve fits the whole cloud, not only the working set. A
+/// noisy ellipsoid of 20 000 points is reduced to a working set of 2 000; fitted on every
+/// point (merged per half cell), the surface averages the noise over ten times as many points
+/// and comes out closer to the truth than fitted on the working set alone
+/// (`reconstruct.poisson_points = "working"`), which shows the test can fail.
+#[test]
+fn the_solve_fits_the_whole_cloud_not_only_the_working_set() {
+    let (a, c) = (1.0, 0.7);
+    let mut errors = vec![];
+    for (points, want) in [("full", "full"), ("working", "working")] {
+        let dir = tempfile::tempdir().unwrap();
+        let input = write_noisy_ellipsoid(dir.path(), a, c, 20_000, 0.01);
+        let mut sets: Vec<String> = ONE_VIEW.iter().map(|s| s.to_string()).collect();
+        sets.push(format!("job.input=\"{}\"", input.display()));
+        sets.push("sample.size=2000".into());
+        sets.push(format!("reconstruct.poisson_points=\"{points}\""));
+        let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+        let run = run(dir.path(), &sets);
+        let mesh = read_mesh(&run.join("09-reconstruct/mesh.ply")).unwrap();
+        assert!(mesh.edge_manifold_report().is_closed_oriented_manifold());
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+        let poisson = &report["stages"]["reconstruct"]["poisson"];
+        assert_eq!(poisson["fitted"], want, "{poisson}");
+        let fitted = poisson["fitted_points"].as_u64().unwrap();
+        if want == "full" {
+            assert!(fitted > 10_000, "{poisson}");
+        } else {
+            assert_eq!(fitted, 2000, "{poisson}");
+        }
+        let (error, area) = ellipsoid_error(&mesh, a, c);
+        // Noise roughens either surface a little (it is fitted, not smoothed away).
+        assert!(
+            (0.97..=1.06).contains(&area),
+            "{points}: area ratio {area:.3}"
+        );
+        errors.push(error);
+    }
+    assert!(
+        errors[0] < 0.75 * errors[1],
+        "error {:.5} fitting the cloud, {:.5} fitting the working set",
+        errors[0],
+        errors[1]
+    );
+}

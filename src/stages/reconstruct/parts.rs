@@ -36,12 +36,14 @@ use super::cleanup::{drop_small_components, CleanupReport};
 use super::freespace::FreeSpace;
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::lsmesh::LsMeshParams;
-use super::poisson::{self, PoissonParams};
+use super::poisson::{self, Boundary, PoissonParams};
 use super::union::BallUnion;
 use super::{refine_on, RefineParams};
 use crate::cluster::{gather_owned, split_rows};
 use crate::cluster::{owner, Comm};
-use crate::config::{FreeSpaceMode, Normalize, ReconstructConfig, Surface};
+use crate::config::{
+    FreeSpaceMode, Normalize, PoissonBoundary, PoissonPoints, ReconstructConfig, Surface,
+};
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
 use crate::data::{PointSet, Vec3};
@@ -53,7 +55,7 @@ use crate::stages::segment;
 /// How the parts are formed (the segment stage's clustering settings, reused), and what the
 /// surface step knows of the scan besides its points.
 #[derive(Debug, Clone)]
-pub struct PartSettings {
+pub struct PartSettings<'a> {
     /// Normalisation of the diffusion coordinates before k-means.
     pub normalize: Normalize,
     /// k-means restarts.
@@ -67,6 +69,9 @@ pub struct PartSettings {
     /// Scanner positions in the points' frame (the input's poses and `normals.viewpoints`),
     /// for the lines of sight ([`super::freespace`]).
     pub viewpoints: Vec<Vec3>,
+    /// The whole oriented input cloud, in the working points' frame, for the Poisson solve
+    /// (`reconstruct.poisson_points = "full"`); `None` fits the working points.
+    pub cloud: Option<&'a PointSet>,
 }
 
 /// A reconstructed mesh with each vertex's part and the working point that owns it.
@@ -808,6 +813,7 @@ pub fn reconstruct_by_parts_on(
         Surface::Poisson => poisson_surface(
             cfg,
             &settings.viewpoints,
+            settings.cloud,
             points,
             normals,
             &spacing_all,
@@ -911,6 +917,13 @@ pub struct PoissonReport {
     pub view_count: usize,
     /// Balls the contact test trusted that a view saw empty.
     pub balls_seen_empty: usize,
+    /// Oriented points the solve fitted: `"full"` (the input cloud, merged per half cell) or
+    /// `"working"`.
+    pub fitted: &'static str,
+    /// How many (after merging).
+    pub fitted_points: usize,
+    /// `"far"` or `"box"` (`reconstruct.poisson_boundary`).
+    pub boundary: &'static str,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -920,6 +933,7 @@ pub struct PoissonReport {
 fn poisson_surface(
     cfg: &ReconstructConfig,
     viewpoints: &[Vec3],
+    cloud: Option<&PointSet>,
     points: &PointSet,
     normals: &[Vec3],
     spacing_all: &[f64],
@@ -929,13 +943,33 @@ fn poisson_surface(
     labels: &[u32],
     (diag, h): (f64, f64),
 ) -> Result<BuiltSurface> {
-    let params = PoissonParams {
-        screening: cfg.poisson_screening,
-        prior_cells: cfg.poisson_prior,
-        max_balance: cfg.poisson_trust,
-        ..Default::default()
+    // The points the solve fits: the whole cloud merged per half cell (its own detail, and
+    // the noise averaged over all its points), or the working set.
+    let full = match (cfg.poisson_points, cloud) {
+        (PoissonPoints::Full, Some(c)) => {
+            let cn = c.normals.as_deref().ok_or_else(|| Error::Numerical {
+                stage: "reconstruct".into(),
+                reason: "the input cloud has no normals".into(),
+            })?;
+            if c.origin != points.origin {
+                return Err(Error::Numerical {
+                    stage: "reconstruct".into(),
+                    reason: "the cloud and the working points are in different frames".into(),
+                });
+            }
+            let anchor = points.bbox().map_or([0.0; 3], |b| b.min);
+            let (bp, bn) = poisson::bin_oriented(&c.positions, cn, anchor, 0.5 * h);
+            let index = KnnIndex::build(&bp);
+            let sp = spacing(&bp, &index, SPACING_NEIGHBOURS);
+            Some((bp, bn, sp))
+        }
+        _ => None,
     };
-    let (plo, phi) = match points.bbox() {
+    let (fit_points, fit_normals, fit_spacing): (&[Vec3], &[Vec3], &[f64]) = match &full {
+        Some((p, n, s)) => (p, n, s),
+        None => (&points.positions[..], normals, spacing_all),
+    };
+    let (plo, phi) = match crate::data::point_set::Aabb::of(fit_points) {
         Some(b) => (b.min, b.max),
         None => {
             return Err(Error::Numerical {
@@ -943,6 +977,18 @@ fn poisson_surface(
                 reason: "no working points".into(),
             })
         }
+    };
+    let params = PoissonParams {
+        screening: cfg.poisson_screening,
+        prior_cells: cfg.poisson_prior,
+        max_balance: cfg.poisson_trust,
+        boundary: match cfg.poisson_boundary {
+            PoissonBoundary::Far => Boundary::Far {
+                centre: std::array::from_fn(|a| 0.5 * (plo[a] + phi[a])),
+            },
+            PoissonBoundary::Box => Boundary::Box,
+        },
+        ..Default::default()
     };
     // Lines of sight: a ball the scanner saw empty is not inside, whatever its contacts say;
     // without any view nothing can rule a ball out, and the prior is not used
@@ -1011,7 +1057,7 @@ fn poisson_surface(
     let grid = poisson::grid_around(lo, hi, h, 0.05 * extent + 2.0 * h)?;
     // The area a point stands for: its spacing is the radius of the disc holding its
     // SPACING_NEIGHBOURS nearest neighbours.
-    let areas: Vec<f64> = spacing_all
+    let areas: Vec<f64> = fit_spacing
         .iter()
         .map(|s| std::f64::consts::PI * s * s / SPACING_NEIGHBOURS as f64)
         .collect();
@@ -1020,13 +1066,16 @@ fn poisson_surface(
         .map(|t| poisson::ball_prior(&grid, t, &points.positions, spacing_all, &params));
     let indicator = poisson::solve(
         &grid,
-        &points.positions,
-        normals,
+        fit_points,
+        fit_normals,
         &areas,
-        spacing_all,
+        fit_spacing,
         prior.as_ref(),
         &params,
     )?;
+    let fitted = if full.is_some() { "full" } else { "working" };
+    let fitted_points = fit_points.len();
+    drop(full);
     drop(prior);
     let report = PoissonReport {
         cells: grid.cells,
@@ -1037,6 +1086,12 @@ fn poisson_surface(
         views,
         view_count: sight.as_ref().map_or(0, |f| f.views().len()),
         balls_seen_empty,
+        fitted,
+        fitted_points,
+        boundary: match params.boundary {
+            Boundary::Far { .. } => "far",
+            Boundary::Box => "box",
+        },
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);
@@ -1553,6 +1608,7 @@ mod tests {
             min_part: 0.15,
             dub_t: 3,
             viewpoints: vec![],
+            cloud: None,
         };
         let key = |(m, r): (PartMesh, ReconstructReport)| {
             let mut report = serde_json::to_value(&r).unwrap();

@@ -51,6 +51,23 @@ use crate::data::mesh::Mesh;
 use crate::data::point_set::Vec3;
 use crate::error::{Error, Result};
 
+/// What holds the indicator at the edge of the grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Boundary {
+    /// The outermost node layer is held at 0 (PoissonRecon's Dirichlet boundary). With the
+    /// box close around the data it pulls the surface in wherever the scan has a hole.
+    Box,
+    /// The indicator falls to 0 at infinity, not at the box: the outer layer is free and
+    /// carries the energy of the space beyond it. The normal field has no net source (it is
+    /// the gradient of an indicator), so far away the solution is a dipole decaying as `1/r²`
+    /// from `centre`, and the layer's condition is that field's, `∂f/∂n = −2 (r̂·n) f / r`. A
+    /// hole closes as it would in an unbounded domain.
+    Far {
+        /// Where the far field is centred: the middle of the data.
+        centre: Vec3,
+    },
+}
+
 /// Parameters of the solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoissonParams {
@@ -68,6 +85,8 @@ pub struct PoissonParams {
     pub tolerance: f64,
     /// Most conjugate-gradient iterations.
     pub max_iterations: usize,
+    /// The condition at the grid's edge.
+    pub boundary: Boundary,
 }
 
 impl Default for PoissonParams {
@@ -78,6 +97,7 @@ impl Default for PoissonParams {
             clear_cells: 2.0,
             max_balance: 1.0,
             tolerance: 1e-6,
+            boundary: Boundary::Box,
             max_iterations: 4000,
         }
     }
@@ -122,6 +142,53 @@ pub fn grid_around(lo: Vec3, hi: Vec3, h: f64, margin: f64) -> Result<IsoGrid> {
     Ok(grid)
 }
 
+/// The oriented points `(positions, normals)` merged per bin: bins are cubes of side `bin`
+/// on the lattice through `origin`, split by the normal's dominant axis and sign (so the two
+/// sides of a sheet thinner than a bin stay apart). Each bin gives the mean position of its
+/// points and their mean normal, normalised; bins come in the order their first point does.
+///
+/// A dense cloud puts many points in one grid cell, where the solve could not tell them apart
+/// anyway; merged at half a cell, the full cloud's detail and noise averaging reach the solve
+/// at a cost bounded by the surface's area in cells, not by the point count.
+pub fn bin_oriented(
+    positions: &[Vec3],
+    normals: &[Vec3],
+    origin: Vec3,
+    bin: f64,
+) -> (Vec<Vec3>, Vec<Vec3>) {
+    let mut slot: std::collections::HashMap<[i64; 4], usize> = Default::default();
+    let mut sums: Vec<(Vec3, Vec3, usize)> = vec![];
+    for (p, n) in positions.iter().zip(normals) {
+        let axis = (0..3)
+            .max_by(|&a, &b| n[a].abs().total_cmp(&n[b].abs()))
+            .expect("three axes");
+        let side = 2 * axis as i64 + i64::from(n[axis] < 0.0);
+        let key = [
+            ((p[0] - origin[0]) / bin).floor() as i64,
+            ((p[1] - origin[1]) / bin).floor() as i64,
+            ((p[2] - origin[2]) / bin).floor() as i64,
+            side,
+        ];
+        let at = *slot.entry(key).or_insert_with(|| {
+            sums.push(([0.0; 3], [0.0; 3], 0));
+            sums.len() - 1
+        });
+        let (sp, sn, c) = &mut sums[at];
+        for a in 0..3 {
+            sp[a] += p[a];
+            sn[a] += n[a];
+        }
+        *c += 1;
+    }
+    // Normals sharing a dominant axis and sign sum to at least `c/√3` along it: never 0.
+    sums.into_iter()
+        .map(|(sp, sn, c)| {
+            let len = (sn[0] * sn[0] + sn[1] * sn[1] + sn[2] * sn[2]).sqrt();
+            (sp.map(|v| v / c as f64), sn.map(|v| v / len))
+        })
+        .unzip()
+}
+
 /// Node count of `grid`.
 fn node_count(grid: &IsoGrid) -> usize {
     let n = grid.nodes();
@@ -130,6 +197,44 @@ fn node_count(grid: &IsoGrid) -> usize {
 
 fn is_boundary(grid: &IsoGrid, i: usize, j: usize, k: usize) -> bool {
     i == 0 || j == 0 || k == 0 || i == grid.cells[0] || j == grid.cells[1] || k == grid.cells[2]
+}
+
+impl Boundary {
+    /// Whether node `(i, j, k)` is held at 0 rather than solved for.
+    fn fixed(&self, grid: &IsoGrid, i: usize, j: usize, k: usize) -> bool {
+        matches!(self, Boundary::Box) && is_boundary(grid, i, j, k)
+    }
+
+    /// The far-field weight `c` of node `(i, j, k)` (its energy term is `c f²`, in cell
+    /// units): for each face of the box the node lies on, `2 max(0, r̂·n) / r` with `r` the
+    /// node's distance from the centre in cells. Outside the box a field `f ∝ 1/r²` has the
+    /// energy `∫|∇f|² = −∮ f ∂f/∂n dA = ∮ 2 (r̂·n)/r f² dA`; one cell of area per node and
+    /// face. 0 off the outer layer and for [`Boundary::Box`].
+    fn far_weight(&self, grid: &IsoGrid, i: usize, j: usize, k: usize) -> f64 {
+        let Boundary::Far { centre } = self else {
+            return 0.0;
+        };
+        if !is_boundary(grid, i, j, k) {
+            return 0.0;
+        }
+        let x = grid.node_position(i, j, k);
+        let r: Vec3 = std::array::from_fn(|a| (x[a] - centre[a]) / grid.h);
+        let len = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        if len == 0.0 {
+            return 0.0;
+        }
+        let idx = [i, j, k];
+        let mut c = 0.0;
+        for a in 0..3 {
+            if idx[a] == 0 {
+                c += (-r[a] / len).max(0.0);
+            }
+            if idx[a] == grid.cells[a] {
+                c += (r[a] / len).max(0.0);
+            }
+        }
+        2.0 * c / len
+    }
 }
 
 /// Trilinear stencil of `x` on the lattice `origin + h·(i + shift)`, `i ∈ [0, nodes)` per
@@ -267,6 +372,7 @@ struct System<'a> {
     alpha: Vec<f64>,
     prior: Option<&'a NodePrior>,
     diag: Vec<f64>,
+    boundary: Boundary,
 }
 
 impl System<'_> {
@@ -275,11 +381,28 @@ impl System<'_> {
         let grid = self.grid;
         let n = grid.nodes();
         let layer = n[0] * n[1];
+        let far = matches!(self.boundary, Boundary::Far { .. });
         y.par_chunks_mut(layer).enumerate().for_each(|(k, out)| {
             for j in 0..n[1] {
                 for i in 0..n[0] {
                     let at = i + n[0] * j;
                     let g = at + layer * k;
+                    if far {
+                        // Every node is free: its edges to the neighbours it has, and the
+                        // outer layer's far-field term.
+                        let mut s = self.boundary.far_weight(grid, i, j, k) * x[g];
+                        for (d, stride) in [(0, 1), (1, n[0]), (2, layer)] {
+                            let idx = [i, j, k][d];
+                            if idx > 0 {
+                                s += x[g] - x[g - stride];
+                            }
+                            if idx < grid.cells[d] {
+                                s += x[g] - x[g + stride];
+                            }
+                        }
+                        out[at] = s;
+                        continue;
+                    }
                     if is_boundary(grid, i, j, k) {
                         out[at] = x[g];
                         continue;
@@ -319,12 +442,12 @@ impl System<'_> {
     }
 }
 
-/// Drop the boundary nodes from a stencil (their weight goes nowhere: they hold 0).
-fn interior_only(grid: &IsoGrid, st: [(usize, f64); 8]) -> [(usize, f64); 8] {
+/// Drop the fixed nodes from a stencil (their weight goes nowhere: they hold 0).
+fn free_only(grid: &IsoGrid, boundary: Boundary, st: [(usize, f64); 8]) -> [(usize, f64); 8] {
     let n = grid.nodes();
     st.map(|(g, w)| {
         let (i, j, k) = (g % n[0], (g / n[0]) % n[1], g / (n[0] * n[1]));
-        if is_boundary(grid, i, j, k) {
+        if boundary.fixed(grid, i, j, k) {
             (g, 0.0)
         } else {
             (g, w)
@@ -332,7 +455,7 @@ fn interior_only(grid: &IsoGrid, st: [(usize, f64); 8]) -> [(usize, f64); 8] {
     })
 }
 
-/// The right-hand side `Dᵀg + ½ Σ α_p w_p + β u` (interior rows; boundary rows 0).
+/// The right-hand side `Dᵀg + ½ Σ α_p w_p + β u` (free rows; fixed rows 0).
 #[allow(clippy::too_many_arguments)]
 fn right_side(
     grid: &IsoGrid,
@@ -343,6 +466,7 @@ fn right_side(
     stencils: &[[(usize, f64); 8]],
     alpha: &[f64],
     prior: Option<&NodePrior>,
+    boundary: Boundary,
 ) -> Vec<f64> {
     let n = grid.nodes();
     let stride = [1, n[0], n[0] * n[1]];
@@ -357,12 +481,12 @@ fn right_side(
             for (g, w) in splat_edges(grid, a, *p, r.max(grid.h)) {
                 let ge = w * g_total;
                 let (i, j, k) = (g % n[0], (g / n[0]) % n[1], g / (n[0] * n[1]));
-                if !is_boundary(grid, i, j, k) {
+                if !boundary.fixed(grid, i, j, k) {
                     b[g] -= ge;
                 }
                 let h = g + stride[a];
                 let (i, j, k) = (h % n[0], (h / n[0]) % n[1], h / (n[0] * n[1]));
-                if !is_boundary(grid, i, j, k) {
+                if !boundary.fixed(grid, i, j, k) {
                     b[h] += ge;
                 }
             }
@@ -381,7 +505,7 @@ fn right_side(
         for k in 0..n[2] {
             for j in 0..n[1] {
                 for i in 0..n[0] {
-                    if is_boundary(grid, i, j, k) {
+                    if boundary.fixed(grid, i, j, k) {
                         b[i + n[0] * (j + n[1] * k)] = 0.0;
                     }
                 }
@@ -496,11 +620,19 @@ pub fn solve(
     let h2 = grid.h * grid.h;
     let stencils: Vec<[(usize, f64); 8]> = points
         .par_iter()
-        .map(|&p| interior_only(grid, trilinear(grid, [0.0; 3], p)))
+        .map(|&p| free_only(grid, params.boundary, trilinear(grid, [0.0; 3], p)))
         .collect();
     let alpha: Vec<f64> = areas.iter().map(|a| params.screening * a / h2).collect();
     let b = right_side(
-        grid, points, normals, areas, splat, &stencils, &alpha, prior,
+        grid,
+        points,
+        normals,
+        areas,
+        splat,
+        &stencils,
+        &alpha,
+        prior,
+        params.boundary,
     );
     let n = grid.nodes();
     let mut diag = vec![0.0; count];
@@ -509,7 +641,17 @@ pub fn solve(
         .for_each(|(row, out)| {
             let (j, k) = (row % n[1], row / n[1]);
             for (i, d) in out.iter_mut().enumerate() {
-                *d = if is_boundary(grid, i, j, k) { 1.0 } else { 6.0 };
+                *d = match params.boundary {
+                    Boundary::Box if is_boundary(grid, i, j, k) => 1.0,
+                    Boundary::Box => 6.0,
+                    Boundary::Far { .. } => {
+                        let idx = [i, j, k];
+                        let edges = (0..3)
+                            .map(|a| usize::from(idx[a] > 0) + usize::from(idx[a] < grid.cells[a]))
+                            .sum::<usize>();
+                        edges as f64 + params.boundary.far_weight(grid, i, j, k)
+                    }
+                };
             }
         });
     for (st, a) in stencils.iter().zip(&alpha) {
@@ -528,14 +670,15 @@ pub fn solve(
         alpha,
         prior,
         diag,
+        boundary: params.boundary,
     };
-    // Start from the prior's target where it has one (interior nodes), else from 0.
+    // Start from the prior's target where it has one (free nodes), else from 0.
     let mut x = vec![0.0; count];
     if let Some(prior) = prior {
         x.par_chunks_mut(n[0]).enumerate().for_each(|(row, out)| {
             let (j, k) = (row % n[1], row / n[1]);
             for (i, x) in out.iter_mut().enumerate() {
-                if !is_boundary(grid, i, j, k) {
+                if !params.boundary.fixed(grid, i, j, k) {
                     *x = prior.target[i + n[0] * row];
                 }
             }
@@ -649,7 +792,7 @@ pub fn extract(indicator: &Indicator) -> Result<Mesh> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::point_set::{dist2, norm, scale};
+    use crate::data::point_set::{dist2, norm, scale, sub};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -661,7 +804,9 @@ mod tests {
     }
 
     /// The energy's normal equations assembled densely from their definition, solved by
-    /// Gaussian elimination over the interior nodes.
+    /// Gaussian elimination over the free nodes (the interior ones for [`Boundary::Box`],
+    /// all for [`Boundary::Far`], whose outer layer also carries `c f²` with `c` written out
+    /// from its definition here).
     fn dense_solve(
         grid: &IsoGrid,
         points: &[Vec3],
@@ -670,13 +815,25 @@ mod tests {
         splat: &[f64],
         prior: Option<&NodePrior>,
         alpha0: f64,
+        boundary: Boundary,
     ) -> Vec<f64> {
         let nn = grid.nodes();
         let count = nn[0] * nn[1] * nn[2];
-        let pos =
-            |g: usize| grid.node_position(g % nn[0], (g / nn[0]) % nn[1], g / (nn[0] * nn[1]));
+        let ijk = |g: usize| (g % nn[0], (g / nn[0]) % nn[1], g / (nn[0] * nn[1]));
+        let pos = |g: usize| {
+            let (i, j, k) = ijk(g);
+            grid.node_position(i, j, k)
+        };
+        let on_box = |g: usize| {
+            let (i, j, k) = ijk(g);
+            is_boundary(grid, i, j, k)
+        };
+        let far = match boundary {
+            Boundary::Far { centre } => Some(centre),
+            Boundary::Box => None,
+        };
         let interior: Vec<usize> = (0..count)
-            .filter(|&g| !is_boundary(grid, g % nn[0], (g / nn[0]) % nn[1], g / (nn[0] * nn[1])))
+            .filter(|&g| far.is_some() || !on_box(g))
             .collect();
         let col = |g: usize| interior.iter().position(|&x| x == g);
         let m = interior.len();
@@ -731,6 +888,25 @@ mod tests {
                 add(&[(g, 1.0)], prior.target[g], prior.weight[g]);
             }
         }
+        if let Some(centre) = far {
+            // Per face of the box: twice the outward face normal's cosine with the direction
+            // from the centre, over the distance in cells.
+            for g in (0..count).filter(|&g| on_box(g)) {
+                let (i, j, k) = ijk(g);
+                let d = sub(pos(g), centre);
+                let r = norm(d);
+                let mut c = 0.0;
+                for (a, idx) in [i, j, k].into_iter().enumerate() {
+                    if idx == 0 {
+                        c += 2.0 * (-d[a] / r).max(0.0) / (r / h);
+                    }
+                    if idx == grid.cells[a] {
+                        c += 2.0 * (d[a] / r).max(0.0) / (r / h);
+                    }
+                }
+                add(&[(g, 1.0)], 0.0, c);
+            }
+        }
         // Gaussian elimination with partial pivoting.
         for c in 0..m {
             let piv = (c..m)
@@ -771,7 +947,7 @@ mod tests {
     #[test]
     fn the_solve_matches_a_dense_solve_of_the_energy() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for trial in 0..6 {
+        for trial in 0..9 {
             let h = rng.random_range(0.2..0.5);
             let grid = IsoGrid {
                 origin: [rng.random_range(-1.0..0.0), -0.3, 0.1],
@@ -815,9 +991,20 @@ mod tests {
                     .collect(),
                 target: (0..nodes).map(|_| rng.random_range(0..2) as f64).collect(),
             });
+            // Two trials in three with the far-field boundary, centred anywhere near the box.
+            let boundary = if trial % 3 == 0 {
+                Boundary::Box
+            } else {
+                Boundary::Far {
+                    centre: std::array::from_fn(|a| {
+                        rng.random_range(grid.origin[a]..hi[a] + 0.5 * h)
+                    }),
+                }
+            };
             let params = PoissonParams {
                 screening: rng.random_range(0.5..8.0),
                 tolerance: 1e-12,
+                boundary,
                 ..Default::default()
             };
             let got = solve(
@@ -838,6 +1025,7 @@ mod tests {
                 &splat,
                 prior.as_ref(),
                 params.screening,
+                params.boundary,
             );
             let scale = want.iter().fold(1e-3f64, |m, v| m.max(v.abs()));
             for (g, (a, b)) in got.values.iter().zip(&want).enumerate() {
@@ -961,6 +1149,116 @@ mod tests {
             "with the prior the unseen half is off by {with}"
         );
         assert!(with < 0.5 * without, "prior {with} vs none {without}");
+    }
+
+    /// Mean distance from the true unit sphere's samples with `keep` to the mesh's vertices.
+    fn sphere_error(mesh: &Mesh, keep: impl Fn(Vec3) -> bool) -> f64 {
+        let (truth, _, _) = sphere_samples(600, 1.0, keep);
+        let d: f64 = truth
+            .iter()
+            .map(|t| {
+                mesh.vertices
+                    .iter()
+                    .map(|v| dist2(*v, *t))
+                    .fold(f64::INFINITY, f64::min)
+                    .sqrt()
+            })
+            .sum();
+        d / truth.len() as f64
+    }
+
+    #[test]
+    fn the_far_boundary_closes_a_hole_rounder_than_a_tight_box() {
+        // A unit sphere with its top cap (y > 0.4) unseen, in a box a tenth beyond it, as the
+        // stage builds it. Held at 0 on the box, the indicator is pulled down across the hole
+        // and the cap comes out flattened; falling to 0 at infinity, it is rounder.
+        let (p, n, a) = sphere_samples(4000, 1.0, |x| x[1] < 0.4);
+        let h = 0.05;
+        let grid = grid_around([-1.0; 3], [1.0; 3], h, 0.1 + 2.0 * h).unwrap();
+        let cap = |boundary| {
+            let params = PoissonParams {
+                boundary,
+                ..Default::default()
+            };
+            let splat = vec![0.0; p.len()];
+            let ind = solve(&grid, &p, &n, &a, &splat, None, &params).unwrap();
+            let mesh = extract(&ind).unwrap();
+            assert_eq!(mesh.components().count, 1);
+            assert!(mesh.edge_manifold_report().is_closed_oriented_manifold());
+            // The seen part stays where it is either way.
+            let seen = sphere_error(&mesh, |x| x[1] < 0.2);
+            assert!(seen < 0.5 * h, "seen part off by {seen}");
+            sphere_error(&mesh, |x| x[1] > 0.6)
+        };
+        let boxed = cap(Boundary::Box);
+        let far = cap(Boundary::Far { centre: [0.0; 3] });
+        assert!(far < 0.85 * boxed, "cap off by {far} (far), {boxed} (box)");
+        // The far condition is the box taken away to infinity: a box twenty times as far
+        // away comes out the same, to a tenth of what moving the box gains.
+        let distant = {
+            let grid = grid_around([-1.0; 3], [1.0; 3], h, 2.0).unwrap();
+            let splat = vec![0.0; p.len()];
+            let params = PoissonParams::default();
+            let ind = solve(&grid, &p, &n, &a, &splat, None, &params).unwrap();
+            sphere_error(&extract(&ind).unwrap(), |x| x[1] > 0.6)
+        };
+        assert!(
+            (far - distant).abs() < 0.1 * (boxed - distant),
+            "cap off by {far} (far), {distant} (distant box), {boxed} (box)"
+        );
+    }
+
+    #[test]
+    fn binning_matches_a_plain_group_by() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = 3000;
+        let positions: Vec<Vec3> = (0..n)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+            .collect();
+        let normals: Vec<Vec3> = (0..n).map(|_| random_unit(&mut rng)).collect();
+        let (origin, bin) = ([-1.1, -0.9, -1.3], 0.3);
+        let (bp, bn) = bin_oriented(&positions, &normals, origin, bin);
+        // The plain version: every point's bin and side written out, grouped by first sight.
+        let mut groups: Vec<(Vec<i64>, Vec<usize>)> = vec![];
+        for (i, (p, nor)) in positions.iter().zip(&normals).enumerate() {
+            let mut key: Vec<i64> = (0..3)
+                .map(|a| ((p[a] - origin[a]) / bin).floor() as i64)
+                .collect();
+            let (mut axis, mut best) = (0, -1.0);
+            for a in 0..3 {
+                if nor[a].abs() > best {
+                    (axis, best) = (a, nor[a].abs());
+                }
+            }
+            key.push(2 * axis as i64 + i64::from(nor[axis] < 0.0));
+            match groups.iter_mut().find(|g| g.0 == key) {
+                Some(g) => g.1.push(i),
+                None => groups.push((key, vec![i])),
+            }
+        }
+        assert_eq!(bp.len(), groups.len());
+        assert!(groups.len() < n, "some bins hold several points");
+        for (g, (members, (p, nor))) in groups
+            .iter()
+            .map(|g| &g.1)
+            .zip(bp.iter().zip(&bn))
+            .enumerate()
+        {
+            let c = members.len() as f64;
+            let mut mean = [0.0; 3];
+            let mut sum = [0.0; 3];
+            for &i in members {
+                for a in 0..3 {
+                    mean[a] += positions[i][a] / c;
+                    sum[a] += normals[i][a];
+                }
+            }
+            let unit = scale(sum, 1.0 / norm(sum));
+            for a in 0..3 {
+                assert!((p[a] - mean[a]).abs() < 1e-12, "bin {g} position");
+                assert!((nor[a] - unit[a]).abs() < 1e-12, "bin {g} normal");
+            }
+        }
     }
 
     #[test]

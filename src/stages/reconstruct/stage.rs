@@ -2,7 +2,7 @@
 //! meshes the parts (a collective: the parts' k-means restarts, padding, DUB and projections
 //! are split over the ranks) and writes `mesh.ply` and its picture on the root rank.
 
-use crate::config::{FreeSpaceMode, JobConfig, Surface};
+use crate::config::{FreeSpaceMode, JobConfig, PoissonPoints, Surface};
 use crate::data::point_set::{add, sub};
 use crate::data::PointSet;
 use crate::error::Result;
@@ -19,6 +19,8 @@ pub struct Inputs<'a> {
     pub ing: &'a ingest::Ingested,
     /// The working points, in working order.
     pub working_points: &'a PointSet,
+    /// The whole oriented cloud (the normals stage's), which the Poisson solve fits.
+    pub cloud: &'a PointSet,
     /// The kernel's chunks and initial balls.
     pub kernel: &'a kernel::stage::KernelArtifacts,
     /// The diffusion map.
@@ -47,6 +49,21 @@ pub fn min_bytes(x: &Inputs<'_>) -> u64 {
     } else {
         0
     };
+    // The points the solve fits: the cloud merged per half cell is at most the cloud, and at
+    // most about four bins per mesh vertex (a vertex per cell the surface crosses, eight half
+    // cells per cell, half of them on the surface); each bin's position, normal and spacing.
+    let fitted = match cfg.poisson_points {
+        PoissonPoints::Full => x
+            .cloud
+            .len()
+            .min(4 * super::estimate_vertices(cfg.voxel))
+            .max(1),
+        PoissonPoints::Working => w.len(),
+    };
+    let merged = match cfg.poisson_points {
+        PoissonPoints::Full => 56 * fitted as u64,
+        PoissonPoints::Working => 0,
+    };
     // The Poisson surface replaces the refinement's peak with the grid's.
     match cfg.surface {
         Surface::Poisson => need.max(
@@ -56,8 +73,9 @@ pub fn min_bytes(x: &Inputs<'_>) -> u64 {
                         cfg.voxel,
                         w.bbox().map_or([0.0; 3], |b| sub(b.max, b.min)),
                     ),
-                    w.len(),
+                    fitted,
                 )
+                + merged
                 + lines_of_sight,
         ),
         Surface::Balls => need,
@@ -78,6 +96,7 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
         min_part: cfg.reconstruct.min_part,
         dub_t: cfg.dub.t,
         viewpoints: x.ing.scanner_positions(&cfg.normals.viewpoints),
+        cloud: Some(x.cloud),
     };
     let (mesh, report) = super::reconstruct_by_parts_on(
         ctx.comm().as_ref(),
