@@ -437,6 +437,18 @@ pub enum PoissonBoundary {
     Box,
 }
 
+/// What the Poisson prior says about space outside the trusted balls that no view saw
+/// (`reconstruct.poisson_shadow`).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum PoissonShadow {
+    /// Nothing: only space a view saw empty is pulled outside; in the scan's shadow the fit
+    /// decides.
+    Free,
+    /// Outside, as everywhere off the trusted balls.
+    Outside,
+}
+
 /// Which oriented points the Poisson solve fits (`reconstruct.poisson_points`).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -528,6 +540,9 @@ pub struct ReconstructConfig {
     /// `surface = "poisson"`: fit every input point, merged per half grid cell (`"full"`), or
     /// the working set only (`"working"`).
     pub poisson_points: PoissonPoints,
+    /// `surface = "poisson"`, with lines of sight: space outside the trusted balls that no
+    /// view saw is left to the fit (`"free"`) or pulled outside (`"outside"`).
+    pub poisson_shadow: PoissonShadow,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -572,6 +587,7 @@ impl Default for ReconstructConfig {
             free_space: FreeSpaceMode::Auto,
             poisson_boundary: PoissonBoundary::Box,
             poisson_points: PoissonPoints::Working,
+            poisson_shadow: PoissonShadow::Free,
             parts: 24,
             padding: 25,
             voxel: 0.005,

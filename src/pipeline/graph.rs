@@ -889,7 +889,7 @@ mod tests {
             ("diffusion", "b89004eccd323f19e83f40045ece7b3a"),
             ("segment", "9e88557afbec9bdec59c1e452682e88c"),
             ("dub", "5813f480ef4d4fb4cb52a4b04906b847"),
-            ("reconstruct", "1dff6741ea4c3f9eda341f0f94150d2e"),
+            ("reconstruct", "2beb6da670c65d17b3085a79cd873f9f"),
             ("medialize", "7edc1c7616deeaeab03be71f72a901af"),
             ("export", "69caafb5bf2f0f824c5d41a30b8ff5ac"),
         ];

@@ -409,3 +409,31 @@ fn the_solve_fits_the_whole_cloud_not_only_the_working_set() {
         errors[1]
     );
 }
+
+/// Issue 13: in the scan's shadow nothing is known, so the prior pulls the surface in only
+/// through space a view saw empty (`poisson_shadow = "free"`, the default), and the shadow
+/// off the trusted balls is left to the fit. On a single view of a round ellipsoid that frees
+/// more than three times the nodes of `"outside"` (pulled in everywhere off the trusted balls)
+/// and still completes the shape. Here the balls fill the ellipsoid exactly, so `"outside"` is
+/// closer still (0.014 against 0.026); on real single views, whose balls miss thin parts, the
+/// free shadow is the better guess (docs/reconstruction.md).
+#[test]
+fn the_shadow_of_a_single_view_is_left_to_the_fit() {
+    let (a, c) = (1.0, 0.8);
+    let free = tempfile::tempdir().unwrap();
+    let (error, area, poisson) = one_view_run(free.path(), a, c, &[]);
+    let outside = tempfile::tempdir().unwrap();
+    let (_, _, out) = one_view_run(
+        outside.path(),
+        a,
+        c,
+        &["reconstruct.poisson_shadow=\"outside\""],
+    );
+    let (freed, pulled) = (
+        poisson["unpulled_nodes"].as_u64().unwrap(),
+        out["unpulled_nodes"].as_u64().unwrap(),
+    );
+    assert!(freed > 3 * pulled, "{poisson} / {out}");
+    assert!(error < 0.04, "error {error:.4}");
+    assert!((0.95..=1.08).contains(&area), "area ratio {area:.3}");
+}

@@ -42,7 +42,8 @@ use super::{refine_on, RefineParams};
 use crate::cluster::{gather_owned, split_rows};
 use crate::cluster::{owner, Comm};
 use crate::config::{
-    FreeSpaceMode, Normalize, PoissonBoundary, PoissonPoints, ReconstructConfig, Surface,
+    FreeSpaceMode, Normalize, PoissonBoundary, PoissonPoints, PoissonShadow, ReconstructConfig,
+    Surface,
 };
 use crate::data::matrix::ChunkedMatrix;
 use crate::data::mesh::Mesh;
@@ -924,6 +925,9 @@ pub struct PoissonReport {
     pub fitted_points: usize,
     /// `"far"` or `"box"` (`reconstruct.poisson_boundary`).
     pub boundary: &'static str,
+    /// Grid nodes outside the trusted balls left to the fit: near the data, and with
+    /// `poisson_shadow = "free"` in the scan's shadow.
+    pub unpulled_nodes: usize,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -1061,9 +1065,29 @@ fn poisson_surface(
         .iter()
         .map(|s| std::f64::consts::PI * s * s / SPACING_NEIGHBOURS as f64)
         .collect();
-    let prior = trusted
-        .as_ref()
-        .map(|t| poisson::ball_prior(&grid, t, &points.positions, spacing_all, &params));
+    // Outside the trusted balls, only space a view saw empty is known to be outside; the
+    // scan's shadow is left to the fit (`poisson_shadow`, docs/reconstruction.md).
+    let seen = |x: Vec3| sight.as_ref().is_some_and(|f| f.sees_empty(x));
+    let shadow_free = cfg.poisson_shadow == PoissonShadow::Free
+        && sight.as_ref().is_some_and(|f| !f.views().is_empty());
+    let seen_empty: Option<&(dyn Fn(Vec3) -> bool + Sync)> = shadow_free.then_some(&seen);
+    let prior = trusted.as_ref().map(|t| {
+        poisson::ball_prior(
+            &grid,
+            t,
+            &points.positions,
+            spacing_all,
+            &params,
+            seen_empty,
+        )
+    });
+    let shadow_nodes = prior.as_ref().map_or(0, |p| {
+        p.weight
+            .iter()
+            .zip(&p.target)
+            .filter(|(w, t)| **w == 0.0 && **t == 0.0)
+            .count()
+    });
     let indicator = poisson::solve(
         &grid,
         fit_points,
@@ -1092,6 +1116,7 @@ fn poisson_surface(
             Boundary::Far { .. } => "far",
             Boundary::Box => "box",
         },
+        unpulled_nodes: shadow_nodes,
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);

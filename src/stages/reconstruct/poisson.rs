@@ -306,12 +306,17 @@ pub fn contact_balance(
 /// elsewhere, weight `1/ℓ²` except near the data (`params.clear_cells·h` plus the point's
 /// `spacing`), where the fit alone decides. An untrusted ball counts as outside: where the
 /// data do not say otherwise the indicator falls to 0 there, as it would without a prior.
+///
+/// With `seen_empty` (the lines of sight), the pull to 0 is kept only at nodes a view saw
+/// empty: outside the trusted balls and in the shadow of the scan nothing is known, and the
+/// fit decides there too (weight 0).
 pub fn ball_prior(
     grid: &IsoGrid,
     trusted: &BallUnion,
     points: &[Vec3],
     spacing: &[f64],
     params: &PoissonParams,
+    seen_empty: Option<&(dyn Fn(Vec3) -> bool + Sync)>,
 ) -> NodePrior {
     let n = grid.nodes();
     let count = node_count(grid);
@@ -324,14 +329,18 @@ pub fn ball_prior(
     let mut weight = vec![beta; count];
     target
         .par_chunks_mut(n[0])
+        .zip(weight.par_chunks_mut(n[0]))
         .enumerate()
-        .for_each(|(row, target)| {
+        .for_each(|(row, (target, weight))| {
             let (j, k) = (row % n[1], row / n[1]);
             let xs: Vec<Vec3> = (0..n[0]).map(|i| grid.node_position(i, j, k)).collect();
             let mut v = vec![0.0; n[0]];
             trusted.values(&xs, &mut v);
-            for (t, v) in target.iter_mut().zip(v) {
+            for (((t, w), v), x) in target.iter_mut().zip(weight).zip(v).zip(&xs) {
                 *t = if v < 0.0 { 1.0 } else { 0.0 };
+                if *t == 0.0 && seen_empty.is_some_and(|seen| !seen(*x)) {
+                    *w = 0.0;
+                }
             }
         });
     if beta > 0.0 {
@@ -1142,7 +1151,7 @@ mod tests {
             d / truth.len() as f64
         };
         let without = bottom_error(None);
-        let prior = ball_prior(&grid, &union, &p, &spacing, &params);
+        let prior = ball_prior(&grid, &union, &p, &spacing, &params, None);
         let with = bottom_error(Some(&prior));
         assert!(
             with < 2.0 * h,
@@ -1262,12 +1271,47 @@ mod tests {
     }
 
     #[test]
+    fn with_lines_of_sight_only_seen_space_is_pulled_outside() {
+        let grid = grid_around([-1.0; 3], [1.0; 3], 0.1, 0.2).unwrap();
+        let union = BallUnion::new(&[[0.0; 3]], &[0.5], 0.2).unwrap();
+        let points = vec![[0.9, 0.0, 0.0]];
+        let params = PoissonParams::default();
+        // A view that saw the half-space x < -0.3 empty.
+        let seen = |x: Vec3| x[0] < -0.3;
+        let prior = ball_prior(&grid, &union, &points, &[0.05], &params, Some(&seen));
+        let plain = ball_prior(&grid, &union, &points, &[0.05], &params, None);
+        assert_eq!(prior.target, plain.target);
+        let n = grid.nodes();
+        let (mut freed, mut kept) = (0, 0);
+        for k in 0..n[2] {
+            for j in 0..n[1] {
+                for i in 0..n[0] {
+                    let g = i + n[0] * (j + n[1] * k);
+                    let x = grid.node_position(i, j, k);
+                    let want = if plain.target[g] == 0.0 && !seen(x) {
+                        0.0
+                    } else {
+                        plain.weight[g]
+                    };
+                    assert_eq!(prior.weight[g], want, "node {x:?}");
+                    if want == 0.0 && plain.weight[g] > 0.0 {
+                        freed += 1;
+                    } else if plain.target[g] == 0.0 && want > 0.0 {
+                        kept += 1;
+                    }
+                }
+            }
+        }
+        assert!(freed > 0 && kept > 0, "freed {freed}, kept {kept}");
+    }
+
+    #[test]
     fn the_prior_is_cleared_near_the_data_only() {
         let grid = grid_around([-1.0; 3], [1.0; 3], 0.1, 0.2).unwrap();
         let union = BallUnion::new(&[[0.0; 3]], &[0.5], 0.2).unwrap();
         let points = vec![[0.9, 0.0, 0.0]];
         let params = PoissonParams::default();
-        let prior = ball_prior(&grid, &union, &points, &[0.05], &params);
+        let prior = ball_prior(&grid, &union, &points, &[0.05], &params, None);
         let n = grid.nodes();
         let r = params.clear_cells * grid.h + 0.05;
         for k in 0..n[2] {
