@@ -234,11 +234,15 @@ fn write_one_view(dir: &Path, a: f64, c: f64, n: usize) -> PathBuf {
             normals.push(nrm);
         }
     }
-    let path = dir.join("one_view.ply");
-    let mut data = medial_stream::io::ply::PlyData::new(&points);
-    data.normals = Some(&normals);
-    medial_stream::io::ply::write_ply(&path, &data).unwrap();
-    path
+    write_oriented(&dir.join("one_view.ply"), &points, &normals)
+}
+
+/// `points` with `normals` written as a binary PLY at `path`; returns the path.
+fn write_oriented(path: &Path, points: &[Vec3], normals: &[Vec3]) -> PathBuf {
+    let mut data = medial_stream::io::ply::PlyData::new(points);
+    data.normals = Some(normals);
+    medial_stream::io::ply::write_ply(path, &data).unwrap();
+    path.to_path_buf()
 }
 
 /// The ellipsoid's mesh error: the mean over the vertices of the first-order distance
@@ -357,11 +361,7 @@ fn write_noisy_ellipsoid(dir: &Path, a: f64, c: f64, n: usize, sigma: f64) -> Pa
         points.push(add(p, scale(nrm, sigma * z)));
         normals.push(nrm);
     }
-    let path = dir.join("noisy.ply");
-    let mut data = medial_stream::io::ply::PlyData::new(&points);
-    data.normals = Some(&normals);
-    medial_stream::io::ply::write_ply(&path, &data).unwrap();
-    path
+    write_oriented(&dir.join("noisy.ply"), &points, &normals)
 }
 
 /// Issue 13, item 5: the Poisson solve fits the whole cloud, not only the working set. A

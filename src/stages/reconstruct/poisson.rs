@@ -1137,18 +1137,7 @@ mod tests {
             let mesh = extract(&solve(&grid, &p, &n, &a, &splat, prior, &params).unwrap()).unwrap();
             assert_eq!(mesh.components().count, 1);
             // Mean distance from the unseen lower half of the true sphere to the mesh.
-            let (truth, _, _) = sphere_samples(600, 1.0, |x| x[1] < -0.2);
-            let d: f64 = truth
-                .iter()
-                .map(|t| {
-                    mesh.vertices
-                        .iter()
-                        .map(|v| dist2(*v, *t))
-                        .fold(f64::INFINITY, f64::min)
-                        .sqrt()
-                })
-                .sum();
-            d / truth.len() as f64
+            sphere_error(&mesh, |x| x[1] < -0.2)
         };
         let without = bottom_error(None);
         let prior = ball_prior(&grid, &union, &p, &spacing, &params, None);

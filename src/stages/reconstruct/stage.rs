@@ -52,17 +52,16 @@ pub fn min_bytes(x: &Inputs<'_>) -> u64 {
     // The points the solve fits: the cloud merged per half cell is at most the cloud, and at
     // most about four bins per mesh vertex (a vertex per cell the surface crosses, eight half
     // cells per cell, half of them on the surface); each bin's position, normal and spacing.
-    let fitted = match cfg.poisson_points {
-        PoissonPoints::Full => x
-            .cloud
-            .len()
-            .min(4 * super::estimate_vertices(cfg.voxel))
-            .max(1),
-        PoissonPoints::Working => w.len(),
-    };
-    let merged = match cfg.poisson_points {
-        PoissonPoints::Full => 56 * fitted as u64,
-        PoissonPoints::Working => 0,
+    let (fitted, merged) = match cfg.poisson_points {
+        PoissonPoints::Full => {
+            let bins = x
+                .cloud
+                .len()
+                .min(4 * super::estimate_vertices(cfg.voxel))
+                .max(1);
+            (bins, 56 * bins as u64)
+        }
+        PoissonPoints::Working => (w.len(), 0),
     };
     // The Poisson surface replaces the refinement's peak with the grid's.
     match cfg.surface {
