@@ -12,9 +12,9 @@
 //! |---------|------|--------------------|---------|
 //! | 0       | 4    | magic              | chosen by the artefact, e.g. `b"MSDM"` |
 //! | 4       | 2    | version            | u16, the artefact's own format version (≥ 1) |
-//! | 6       | 1    | codec              | u8: 1 = zstd |
+//! | 6       | 1    | codec              | u8: 1 = zstd, 0 = stored (the payload as is) |
 //! | 7       | 1    | reserved           | zero |
-//! | 8       | c    | payload            | zstd frame(s), level [`BLOB_ZSTD_LEVEL`] |
+//! | 8       | c    | payload            | zstd frame(s), level [`BLOB_ZSTD_LEVEL`]; or the raw bytes |
 //! | 8 + c   | 8    | `uncompressed_len` | u64 |
 //! | 16 + c  | 8    | `compressed_len`   | u64, `c` |
 //! | 24 + c  | 4    | crc32              | crc32 of bytes `[0, 24 + c)` |
@@ -33,7 +33,7 @@ use serde::de::{DeserializeOwned, DeserializeSeed};
 use serde::Serialize;
 
 use crate::error::{Error, IoContext, Result};
-use crate::io::atomic::write_atomic;
+use crate::io::atomic::{write_atomic_as, Durability};
 
 /// Last four bytes of every blob.
 pub const BLOB_END_MAGIC: [u8; 4] = *b"MSBL";
@@ -42,6 +42,18 @@ pub const BLOB_ZSTD_LEVEL: i32 = 3;
 const HEADER_LEN: usize = 8;
 const FOOTER_LEN: usize = 24;
 const CODEC_ZSTD: u8 = 1;
+const CODEC_STORED: u8 = 0;
+
+/// How a blob's payload is written. Most artefacts compress well (indices, labels, sums of
+/// few distinct values); dense floating-point arrays (eigenvectors, a Lanczos basis) do not:
+/// zstd saves ~3 % on them at the cost of the whole write, so they are stored as they are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Codec {
+    /// zstd at [`BLOB_ZSTD_LEVEL`].
+    Zstd,
+    /// The payload bytes as they are.
+    Stored,
+}
 
 /// A writer that counts and checksums what goes through it.
 struct Tally<W: Write> {
@@ -81,12 +93,19 @@ impl<W: Write> Write for Count<W> {
 
 /// Write a blob at `path` atomically; `fill` writes the uncompressed payload into the
 /// compressor.
-fn write_blob_with<F>(path: &Path, magic: [u8; 4], version: u16, fill: F) -> Result<()>
+fn write_blob_with<F>(
+    path: &Path,
+    magic: [u8; 4],
+    version: u16,
+    codec: Codec,
+    durability: Durability,
+    fill: F,
+) -> Result<()>
 where
     F: FnOnce(&mut dyn Write) -> Result<()>,
 {
     assert!(version >= 1, "blob versions start at 1");
-    write_atomic(path, |w: &mut BufWriter<File>| {
+    write_atomic_as(path, durability, |w: &mut BufWriter<File>| {
         let mut t = Tally {
             inner: w,
             crc: crc32fast::Hasher::new(),
@@ -94,12 +113,28 @@ where
         };
         t.write_all(&magic).at(path)?;
         t.write_all(&version.to_le_bytes()).at(path)?;
-        t.write_all(&[CODEC_ZSTD, 0]).at(path)?;
-        let enc = zstd::stream::write::Encoder::new(&mut t, BLOB_ZSTD_LEVEL).at(path)?;
-        let mut counted = Count { inner: enc, len: 0 };
-        fill(&mut counted)?;
-        let raw_len = counted.len;
-        counted.inner.finish().at(path)?;
+        let raw_len = match codec {
+            Codec::Zstd => {
+                t.write_all(&[CODEC_ZSTD, 0]).at(path)?;
+                let enc = zstd::stream::write::Encoder::new(&mut t, BLOB_ZSTD_LEVEL).at(path)?;
+                let mut counted = Count { inner: enc, len: 0 };
+                fill(&mut counted)?;
+                counted.inner.finish().at(path)?;
+                counted.len
+            }
+            Codec::Stored => {
+                t.write_all(&[CODEC_STORED, 0]).at(path)?;
+                // Buffered before the checksum: encoders write a few bytes at a time, and the
+                // crc runs at its speed only on long slices (zstd buffers for itself).
+                let mut counted = Count {
+                    inner: BufWriter::with_capacity(1 << 16, &mut t),
+                    len: 0,
+                };
+                fill(&mut counted)?;
+                counted.inner.flush().at(path)?;
+                counted.len
+            }
+        };
         let packed_len = t.len - HEADER_LEN as u64;
         t.write_all(&raw_len.to_le_bytes()).at(path)?;
         t.write_all(&packed_len.to_le_bytes()).at(path)?;
@@ -118,12 +153,38 @@ where
 /// # Panics
 /// If `version == 0` (versions start at 1).
 pub fn write_blob(path: &Path, magic: [u8; 4], version: u16, payload: &[u8]) -> Result<()> {
-    write_blob_with(path, magic, version, |w| w.write_all(payload).at(path))
+    write_blob_with(path, magic, version, Codec::Zstd, Durability::Synced, |w| {
+        w.write_all(payload).at(path)
+    })
+}
+
+/// Write a blob at `path` atomically, its payload written by `fill` (through `codec`) as it
+/// goes: for writers that stream a value too large to encode in memory first, such as
+/// checkpoints (with [`Durability::Cache`]).
+///
+/// # Errors
+/// [`Error::Io`] naming the file; whatever `fill` returns.
+///
+/// # Panics
+/// If `version == 0`.
+pub fn write_stream<F>(
+    path: &Path,
+    magic: [u8; 4],
+    version: u16,
+    codec: Codec,
+    durability: Durability,
+    fill: F,
+) -> Result<()>
+where
+    F: FnOnce(&mut dyn Write) -> Result<()>,
+{
+    write_blob_with(path, magic, version, codec, durability, fill)
 }
 
 /// A checked blob: its version and where its compressed payload lies in the file bytes.
 struct Checked {
     version: u16,
+    codec: Codec,
     packed: std::ops::Range<usize>,
     raw_len: u64,
 }
@@ -170,12 +231,16 @@ fn check_blob(bytes: &[u8], path: &Path, magic: [u8; 4], max_version: u16) -> Re
             supported: format!("1..={max_version}"),
         });
     }
-    if bytes[6] != CODEC_ZSTD || bytes[7] != 0 {
-        return Err(Error::corrupt(
-            path,
-            format!("unknown codec {} / reserved byte {}", bytes[6], bytes[7]),
-        ));
-    }
+    let codec = match (bytes[6], bytes[7]) {
+        (CODEC_ZSTD, 0) => Codec::Zstd,
+        (CODEC_STORED, 0) => Codec::Stored,
+        _ => {
+            return Err(Error::corrupt(
+                path,
+                format!("unknown codec {} / reserved byte {}", bytes[6], bytes[7]),
+            ))
+        }
+    };
     let raw_len = word(len - FOOTER_LEN);
     let packed_len = word(len - FOOTER_LEN + 8);
     if packed_len != (len - min) as u64 {
@@ -187,8 +252,15 @@ fn check_blob(bytes: &[u8], path: &Path, magic: [u8; 4], max_version: u16) -> Re
             ),
         ));
     }
+    if codec == Codec::Stored && raw_len != packed_len {
+        return Err(Error::corrupt(
+            path,
+            format!("a stored payload of {packed_len} bytes, its footer says {raw_len}"),
+        ));
+    }
     Ok(Checked {
         version,
+        codec,
         packed: HEADER_LEN..len - FOOTER_LEN,
         raw_len,
     })
@@ -227,8 +299,11 @@ fn decode_blob(
     let c = check_blob(bytes, path, magic, max_version)?;
     let cap = usize::try_from(c.raw_len)
         .map_err(|_| Error::corrupt(path, "payload does not fit in memory"))?;
-    let raw = zstd::bulk::decompress(&bytes[c.packed], cap)
-        .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?;
+    let raw = match c.codec {
+        Codec::Zstd => zstd::bulk::decompress(&bytes[c.packed], cap)
+            .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?,
+        Codec::Stored => bytes[c.packed].to_vec(),
+    };
     if raw.len() != cap {
         return Err(Error::corrupt(
             path,
@@ -254,7 +329,25 @@ pub fn write_bincode<T: Serialize>(
     version: u16,
     value: &T,
 ) -> Result<()> {
-    write_blob_with(path, magic, version, |w| {
+    write_bincode_as(path, magic, version, Codec::Zstd, value)
+}
+
+/// [`write_bincode`] with the payload written by `codec` ([`Codec::Stored`] for values that
+/// are mostly dense floating point); [`read_bincode`] reads either.
+///
+/// # Errors
+/// As [`write_bincode`].
+///
+/// # Panics
+/// If `version == 0`.
+pub fn write_bincode_as<T: Serialize>(
+    path: &Path,
+    magic: [u8; 4],
+    version: u16,
+    codec: Codec,
+    value: &T,
+) -> Result<()> {
+    write_blob_with(path, magic, version, codec, Durability::Synced, |w| {
         bincode::serde::encode_into_std_write(value, &mut &mut *w, bincode::config::standard())
             .map(|_| ())
             .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
@@ -292,8 +385,14 @@ where
     let map = unsafe { memmap2::Mmap::map(&file) }.at(path)?;
     let bytes: &[u8] = &map;
     let c = check_blob(bytes, path, magic, max_version)?;
-    let dec = zstd::stream::read::Decoder::new(&bytes[c.packed])
-        .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?;
+    let payload = &bytes[c.packed];
+    let dec: Box<dyn std::io::Read> = match c.codec {
+        Codec::Zstd => Box::new(
+            zstd::stream::read::Decoder::new(payload)
+                .map_err(|e| Error::corrupt(path, format!("payload does not decompress: {e}")))?,
+        ),
+        Codec::Stored => Box::new(payload),
+    };
     let mut counted = CountRead { inner: dec, len: 0 };
     let mut decoder = bincode::serde::OwnedSerdeDecoder::from_reader(
         ReadAll(&mut counted),
@@ -433,6 +532,70 @@ mod tests {
             };
             assert_corrupt(decode_blob(&bad, &p, MAGIC, 1).unwrap_err(), needle);
         }
+    }
+
+    #[test]
+    fn stored_blobs_read_as_zstd_ones_and_their_damage_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("b.blob");
+        let x = Sums {
+            weights: (0..1000).map(|i| (i as f64).cos()).collect(),
+            name: "basis".into(),
+            k: None,
+        };
+        let zstd = dir.path().join("z.blob");
+        write_bincode(&zstd, MAGIC, 1, &x).unwrap();
+        for durability in [Durability::Synced, Durability::Cache] {
+            write_blob_with(&p, MAGIC, 1, Codec::Stored, durability, |w| {
+                bincode::serde::encode_into_std_write(&x, &mut &mut *w, bincode::config::standard())
+                    .map(|_| ())
+                    .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
+            })
+            .unwrap();
+            assert_eq!(read_bincode::<Sums>(&p, MAGIC, 1).unwrap(), x);
+            // The payload is the encoding itself, and the zstd blob holds the same value.
+            assert_eq!(
+                read_blob(&p, MAGIC, 1).unwrap(),
+                read_blob(&zstd, MAGIC, 1).unwrap()
+            );
+            let bytes = std::fs::read(&p).unwrap();
+            assert_eq!(bytes[6], CODEC_STORED);
+            assert_eq!(
+                bytes.len(),
+                HEADER_LEN + FOOTER_LEN + 8000 + 1 + 2 + 5 + 1 + 1
+            );
+        }
+        let bytes = std::fs::read(&p).unwrap();
+        let n = bytes.len();
+        for k in [0, 7, 8, 100, n / 2, n - 30, n - 9, n - 1] {
+            let mut bad = bytes.clone();
+            bad[k] ^= 0x10;
+            let needle = match k {
+                0..4 => "bad magic",
+                _ if k >= n - 4 => "end marker",
+                _ => "checksum mismatch",
+            };
+            assert_corrupt(decode_blob(&bad, &p, MAGIC, 1).unwrap_err(), needle);
+        }
+        // A sound checksum over a footer whose lengths disagree (a writer's bug) is refused.
+        let mut bad = bytes.clone();
+        let raw_at = n - FOOTER_LEN;
+        bad[raw_at] ^= 1;
+        let crc = crc32fast::hash(&bad[..n - 8]);
+        bad[n - 8..n - 4].copy_from_slice(&crc.to_le_bytes());
+        assert_corrupt(
+            decode_blob(&bad, &p, MAGIC, 1).unwrap_err(),
+            "stored payload",
+        );
+        // An unknown codec is named.
+        let mut bad = bytes;
+        bad[6] = 7;
+        let crc = crc32fast::hash(&bad[..n - 8]);
+        bad[n - 8..n - 4].copy_from_slice(&crc.to_le_bytes());
+        assert_corrupt(
+            decode_blob(&bad, &p, MAGIC, 1).unwrap_err(),
+            "unknown codec 7",
+        );
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! Atomic file writes: write a temporary file in the same directory, fsync it, rename it over
-//! the target, fsync the directory. A reader (or a resumed run) sees either the old file or the
+//! the target, fsync the directory (checkpoints skip the fsyncs: [`Durability::Cache`]). A reader (or a resumed run) sees either the old file or the
 //! complete new one, never a half-written file — the rule every output of a run follows.
 
 use std::fs::{self, File};
@@ -18,6 +18,18 @@ pub fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(format!(".{name}.tmp"))
 }
 
+/// Whether an atomic write also survives a power cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Durability {
+    /// fsync the file before the rename and the directory after it: outputs.
+    Synced,
+    /// Rename only: the file survives the process (a crash, a kill), not a power cut. For
+    /// checkpoints that a reader checks (crc, hash) and can do without: a torn one is
+    /// detected and the work it saved is redone, and not waiting for the disk makes them
+    /// cheap enough to write often.
+    Cache,
+}
+
 /// Write `path` atomically: `fill` writes the content into a buffered writer; if it or any
 /// step fails, the temporary file is removed and `path` is untouched.
 ///
@@ -27,7 +39,18 @@ pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
-    write_atomic_file(path, |file| {
+    write_atomic_as(path, Durability::Synced, fill)
+}
+
+/// [`write_atomic`] with the given [`Durability`].
+///
+/// # Errors
+/// Whatever `fill` returns, or [`Error::Io`] naming the file.
+pub fn write_atomic_as<F>(path: &Path, durability: Durability, fill: F) -> Result<()>
+where
+    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+{
+    write_atomic_file_as(path, durability, |file| {
         let mut w = BufWriter::with_capacity(1 << 20, file);
         fill(&mut w)?;
         w.into_inner()
@@ -44,15 +67,27 @@ pub fn write_atomic_file<F>(path: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(File) -> Result<File>,
 {
+    write_atomic_file_as(path, Durability::Synced, fill)
+}
+
+fn write_atomic_file_as<F>(path: &Path, durability: Durability, fill: F) -> Result<()>
+where
+    F: FnOnce(File) -> Result<File>,
+{
     let tmp = temp_path(path);
+    let synced = durability == Durability::Synced;
     let result = (|| {
         let file = File::create(&tmp).at(&tmp)?;
         let file = fill(file)?;
-        file.sync_all().at(&tmp)?;
+        if synced {
+            file.sync_all().at(&tmp)?;
+        }
         drop(file);
         crate::faults::checkpoint_file("write_atomic: before rename", path);
         fs::rename(&tmp, path).at(path)?;
-        sync_dir(path)?;
+        if synced {
+            sync_dir(path)?;
+        }
         crate::faults::checkpoint_file("write_atomic: after rename", path);
         Ok(())
     })();
@@ -87,6 +122,22 @@ fn sync_dir(path: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_cache_write_replaces_the_file_whole_or_not_at_all() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("ckpt.bin");
+        write_bytes_atomic(&p, b"old").unwrap();
+        write_atomic_as(&p, Durability::Cache, |w| w.write_all(b"new").at(&p)).unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"new");
+        let r = write_atomic_as(&p, Durability::Cache, |w| {
+            w.write_all(b"partial").unwrap();
+            Err(Error::corrupt(&p, "simulated failure"))
+        });
+        assert!(r.is_err());
+        assert_eq!(fs::read(&p).unwrap(), b"new");
+        assert!(!temp_path(&p).exists());
+    }
 
     #[test]
     fn failed_fill_leaves_target_untouched_and_no_temp() {

@@ -29,7 +29,7 @@ use std::sync::Arc;
 use faer::{MatMut, MatRef};
 use rayon::prelude::*;
 
-use super::operator::{add_scaled_row, RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
+use super::operator::{add_scaled_row, csr_row, RowBlocks, RowSplit, DEFAULT_BLOCK_ROWS};
 use super::{BlockOperator, CsrOperator};
 use crate::cluster::{owner, Comm};
 use crate::data::chunk::{read_chunk, read_chunk_header, RowBlock};
@@ -218,9 +218,7 @@ fn csr_rows_apply(row_ptr: &[usize], cols: &[u32], vals: &[f64], x: MatRef<'_, f
     }
     out.par_chunks_mut(b).enumerate().for_each(|(r, acc)| {
         let e = row_ptr[r]..row_ptr[r + 1];
-        for (&j, &v) in cols[e.clone()].iter().zip(&vals[e]) {
-            add_scaled_row(acc, v, x, j as usize);
-        }
+        csr_row(acc, &cols[e.clone()], &vals[e], x);
     });
     out
 }

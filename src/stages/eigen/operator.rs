@@ -448,6 +448,51 @@ pub(crate) fn add_scaled_row(acc: &mut [f64], s: f64, x: MatRef<'_, f64>, j: usi
     }
 }
 
+/// `acc = Σ_e vals[e] · x[cols[e], ..]` for one sparse row (`acc.len() == x.ncols()`), each
+/// entry summed in storage order from zero. Block widths the solver uses (1, 2, 4, 8, 16) keep
+/// the sums in registers ([`csr_row_fixed`]); any other width goes through
+/// [`add_scaled_row`]. Both make the same operations in the same order, so the bits do not
+/// depend on the width's path.
+#[inline]
+pub(crate) fn csr_row(acc: &mut [f64], cols: &[u32], vals: &[f64], x: MatRef<'_, f64>) {
+    match acc.len() {
+        1 => csr_row_fixed::<1>(acc, cols, vals, x),
+        2 => csr_row_fixed::<2>(acc, cols, vals, x),
+        4 => csr_row_fixed::<4>(acc, cols, vals, x),
+        8 => csr_row_fixed::<8>(acc, cols, vals, x),
+        16 => csr_row_fixed::<16>(acc, cols, vals, x),
+        _ => {
+            acc.fill(0.0);
+            for (&j, &v) in cols.iter().zip(vals) {
+                add_scaled_row(acc, v, x, j as usize);
+            }
+        }
+    }
+}
+
+/// [`csr_row`] for a width known at compile time.
+#[inline]
+fn csr_row_fixed<const B: usize>(out: &mut [f64], cols: &[u32], vals: &[f64], x: MatRef<'_, f64>) {
+    let mut acc = [0.0f64; B];
+    for (&j, &v) in cols.iter().zip(vals) {
+        let row = x.row(j as usize);
+        match row.transpose().try_as_col_major() {
+            Some(r) => {
+                let r: &[f64; B] = r.as_slice().try_into().expect("a row of B values");
+                for c in 0..B {
+                    acc[c] += v * r[c];
+                }
+            }
+            None => {
+                for (c, a) in acc.iter_mut().enumerate() {
+                    *a += v * row[c];
+                }
+            }
+        }
+    }
+    out.copy_from_slice(&acc);
+}
+
 impl CsrOperator {
     /// Rows `first..first + y.nrows()` of `S x` into `y` (each row summed in column order, so
     /// a row's bits do not depend on which call computes it).
@@ -459,11 +504,8 @@ impl CsrOperator {
                 let mut acc = vec![0.0f64; b];
                 for r in 0..yc.nrows() {
                     let i = first + chunk * APPLY_ROWS + r;
-                    acc.iter_mut().for_each(|a| *a = 0.0);
                     let (cols, vals) = self.row(i);
-                    for (&j, &v) in cols.iter().zip(vals) {
-                        add_scaled_row(&mut acc, v, x, j as usize);
-                    }
+                    csr_row(&mut acc, cols, vals, x);
                     for (c, &a) in acc.iter().enumerate() {
                         yc[(r, c)] = a;
                     }

@@ -28,8 +28,9 @@ use super::{
     LanczosParams,
 };
 use crate::config::{EigenCount, JobConfig};
-use crate::data::blob;
+use crate::data::blob::{self, Codec};
 use crate::error::{Error, Result};
+use crate::io::atomic::Durability;
 use crate::pipeline::manifest::fingerprint;
 use crate::pipeline::{StageCtx, StageOutput};
 use crate::stages::kernel::stage::KernelArtifacts;
@@ -146,7 +147,13 @@ pub fn run(
         .collect();
     crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
     let vectors = ctx.dir.join("vectors.bin");
-    blob::write_bincode(&vectors, VECTORS_MAGIC, VECTORS_VERSION, &spectrum)?;
+    blob::write_bincode_as(
+        &vectors,
+        VECTORS_MAGIC,
+        VECTORS_VERSION,
+        Codec::Stored,
+        &spectrum,
+    )?;
     let mut files = vec![values, vectors];
     files.extend(write_npy(&ctx.dir, &spectrum)?);
     let report = serde_json::to_value(&report).expect("report serialises");
@@ -411,10 +418,17 @@ fn solve(
             r.header.restarts
         );
     }
+    let mut saved_at = resume.as_ref().map_or(0, |r| r.header.applications);
     block_lanczos_resumable(op, &params, resume, &mut |state| {
         // The basis rows are split over the ranks: they are gathered a block of columns at a
         // time (the solver completes the gather on the ranks that do not write) and rank 0
-        // alone streams them into the file.
+        // alone streams them into the file. The rule is the same on every rank (it reads only
+        // the replicated header), and it depends on counts, never on the clock, so a run's
+        // checkpoints — and the places a kill can land — are the same in every run.
+        if !save_restart(&state.header, state.shape().1, saved_at) {
+            return Ok(());
+        }
+        saved_at = state.header.applications;
         if !ctx.is_root() {
             return Ok(());
         }
@@ -423,48 +437,57 @@ fn solve(
     })
 }
 
-/// The wire form of a [`RestartState`]: the header, then the columns, column after column.
-#[derive(Serialize)]
-struct RestartOut<'a> {
-    header: &'a RestartHeader,
-    columns: Columns<'a, 'a>,
+/// Whether the state at a restart is worth saving: when the vectors applied since the last
+/// save are at least as many as the columns the save writes. Writing a column costs a
+/// fraction of applying and orthogonalising a vector of the same length, so saves take a
+/// small share of the solve (at 10k points and 100 pairs every restart's save was half of
+/// the stage's time; now every third restart is saved), and a crash loses at most a few
+/// cycles. The first restart is always saved: the first cycle applies the whole basis.
+fn save_restart(header: &RestartHeader, columns: usize, saved_at: usize) -> bool {
+    header.applications.saturating_sub(saved_at) * header.block_size >= columns
 }
 
-/// Basis columns serialised as one sequence, streamed as they are gathered (no copy of the
-/// basis).
-struct Columns<'a, 'b>(&'a RestartState<'b>);
-
-impl Serialize for Columns<'_, '_> {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
-        use serde::ser::SerializeSeq;
-        let (n, width) = self.0.shape();
-        let mut seq = s.serialize_seq(Some(n * width))?;
-        let mut failed = None;
-        // The gather runs to its end whatever happens, so the ranks stay in step.
-        let gathered = self.0.gather_columns(&mut |m| {
-            for j in 0..m.ncols() {
-                for i in 0..m.nrows() {
+/// Write a [`RestartState`]: its header, then the basis columns one after the other, as
+/// bincode would serialise the struct `{ header, columns: Vec<f64> }` (so [`read_restart`]
+/// decodes it as one), but with the columns copied as bytes while they are gathered, never
+/// held whole and never passed through serde element by element (at 10k rows that took
+/// most of the write).
+fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
+    let bincode_err =
+        |e: bincode::error::EncodeError| Error::io(path, std::io::Error::other(e.to_string()));
+    // A Lanczos basis is dense doubles: zstd saves ~3 % of it and costs most of the write.
+    // Not synced: a checkpoint torn by a power cut fails its checksum, and the solve starts
+    // over (the manifest's hash of it no longer matches either).
+    let (codec, durability) = (Codec::Stored, Durability::Cache);
+    blob::write_stream(
+        path,
+        RESTART_MAGIC,
+        RESTART_VERSION,
+        codec,
+        durability,
+        |w| {
+            let config = bincode::config::standard();
+            bincode::serde::encode_into_std_write(&state.header, &mut &mut *w, config)
+                .map_err(bincode_err)?;
+            let (n, width) = state.shape();
+            bincode::serde::encode_into_std_write((n * width) as u64, &mut &mut *w, config)
+                .map_err(bincode_err)?;
+            let mut bytes = Vec::new();
+            let mut failed = None;
+            // The gather runs to its end whatever happens, so the ranks stay in step.
+            state.gather_columns(&mut |m| {
+                for j in 0..m.ncols() {
+                    bytes.clear();
+                    bytes.extend(m.col(j).iter().flat_map(|x| x.to_le_bytes()));
                     if failed.is_none() {
-                        failed = seq.serialize_element(&m[(i, j)]).err();
+                        failed = w.write_all(&bytes).err();
                     }
                 }
-            }
-            Ok(())
-        });
-        if let Some(e) = failed {
-            return Err(e);
-        }
-        gathered.map_err(|e| serde::ser::Error::custom(e.to_string()))?;
-        seq.end()
-    }
-}
-
-fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
-    let out = RestartOut {
-        header: &state.header,
-        columns: Columns(state),
-    };
-    blob::write_bincode(path, RESTART_MAGIC, RESTART_VERSION, &out)
+                Ok(())
+            })?;
+            failed.map_or(Ok(()), |e| Err(Error::io(path, e)))
+        },
+    )
 }
 
 /// Read a restart file keeping only this rank's row blocks of the basis (`rows`), streamed
@@ -640,6 +663,46 @@ mod tests {
     use super::*;
     use crate::cluster::threads::ThreadComm;
     use crate::cluster::Comm;
+
+    /// Saves follow the work: the first restart is saved, the columns written never exceed
+    /// the vectors applied, and no more restarts go unsaved than the work rule allows.
+    #[test]
+    fn restarts_are_saved_when_the_work_since_the_last_save_outweighs_the_save() {
+        let op = crate::stages::eigen::tests::normalized_graph(&[2500], 1, 5);
+        let params = LanczosParams {
+            count: 12,
+            block_size: 2,
+            tolerance: 1e-10,
+            max_basis: Some(24),
+            seed: 3,
+            ..Default::default()
+        };
+        let (mut saved_at, mut saves) = (0, Vec::new());
+        let mut columns_written = 0;
+        let mut applied = 0;
+        block_lanczos_resumable(&op, &params, None, &mut |s| {
+            let columns = s.shape().1;
+            let save = save_restart(&s.header, columns, saved_at);
+            applied = s.header.applications * s.header.block_size;
+            if save {
+                saved_at = s.header.applications;
+                columns_written += columns;
+            }
+            saves.push(save);
+            Ok(())
+        })
+        .unwrap();
+        assert!(saves.len() >= 6, "{} restarts", saves.len());
+        assert!(saves[0], "the first restart is saved");
+        assert!(saves.iter().any(|s| !s), "every restart saved: {saves:?}");
+        assert!(
+            columns_written <= applied,
+            "{columns_written} columns for {applied} vectors"
+        );
+        // A cycle applies (24 − 18) / 2 = 3 blocks (6 vectors); a save writes 20 columns.
+        let longest_gap = saves.split(|s| *s).map(<[bool]>::len).max().unwrap();
+        assert!(longest_gap <= 20_usize.div_ceil(6), "{saves:?}");
+    }
 
     /// A restart file read for one rank keeps exactly that rank's row blocks, in the solver's
     /// full-width layout, with the values one process reads; resuming from it gives the

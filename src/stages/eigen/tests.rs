@@ -263,6 +263,35 @@ fn csr_apply_matches_dense() {
     }
 }
 
+/// The fixed-width sums ([`super::operator::csr_row`]) against the plain loop, bit for bit, on
+/// the two layouts the solver passes (a gathered, row-major block and a column-major one).
+#[test]
+fn sparse_rows_of_every_width_have_the_bits_of_the_plain_loop() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let n = 200;
+    for b in 1..=17 {
+        let col_major = Mat::<f64>::from_fn(n, b, |_, _| rng.random::<f64>() - 0.5);
+        let row_major = col_major.transpose().to_owned();
+        for x in [col_major.as_ref(), row_major.as_ref().transpose()] {
+            for _ in 0..20 {
+                let len = rng.random_range(0..40);
+                let cols: Vec<u32> = (0..len).map(|_| rng.random_range(0..n as u32)).collect();
+                let vals: Vec<f64> = (0..len).map(|_| rng.random::<f64>() * 2.0 - 1.0).collect();
+                let mut plain = vec![0.0f64; b];
+                for (&j, &v) in cols.iter().zip(&vals) {
+                    for (c, p) in plain.iter_mut().enumerate() {
+                        *p += v * x[(j as usize, c)];
+                    }
+                }
+                let mut fast = vec![f64::NAN; b];
+                super::operator::csr_row(&mut fast, &cols, &vals, x);
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&fast), bits(&plain), "width {b}, {len} entries");
+            }
+        }
+    }
+}
+
 #[test]
 fn csr_sums_duplicates_and_checks_symmetry() {
     let op = CsrOperator::from_triplets(3, &[(0, 1, 1.0), (0, 1, 2.0), (1, 0, 3.0), (2, 2, 1.0)])
