@@ -9,8 +9,10 @@
 //!
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
 //! eigenvectors over the connected rows, with the degrees and the connected-row map). While
-//! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of the last restart of the
-//! solve for `k = NNNNN` pairs, committed to the manifest at every restart, so that a killed
+//! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of a recent restart of the
+//! solve for `k = NNNNN` pairs (saved when the work since the last save outweighs the save,
+//! [`save_restart`]; written uncompressed and without fsync: a torn one fails its checksum),
+//! committed to the manifest, so that a killed
 //! (or preempted and requeued) run continues from there and ends with the same bytes
 //! (see [`super::lanczos`], "Checkpoints at restarts"). The runner removes these files once the
 //! stage is committed.
@@ -380,7 +382,8 @@ impl BlockOperator for Counted<'_> {
 }
 
 /// Solve for `k` pairs, continuing from the saved state of an interrupted run if there is one
-/// and saving the state at every restart (`resumed_at` gets the restart resumed from).
+/// and saving the state at restarts ([`save_restart`]; `resumed_at` gets the restart resumed
+/// from).
 fn solve(
     ctx: &mut StageCtx,
     op: &dyn BlockOperator,
