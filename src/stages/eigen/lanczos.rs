@@ -258,6 +258,14 @@ impl Columns<'_> {
         first_err.map_or(Ok(()), Err)
     }
 
+    /// Mark the columns as not wanted (see [`RestartState::skip_columns`]).
+    fn skip(&self) {
+        assert!(
+            !self.gathered.replace(true),
+            "restart columns are gathered or skipped once"
+        );
+    }
+
     /// Gather now if the callback did not (the other ranks may have).
     fn finish(&self) {
         if !self.gathered.get() {
@@ -292,6 +300,14 @@ impl<'a> RestartState<'a> {
         sink: &mut dyn FnMut(MatRef<'_, f64>) -> Result<()>,
     ) -> Result<()> {
         self.columns.gather(sink)
+    }
+
+    /// Tell the solver that no rank wants this state's columns, so that it does not gather
+    /// them (the gather is a collective it otherwise completes after the callback). Every
+    /// rank's callback must skip the same states: decide from the header, which is the same
+    /// on every rank. Instead of [`RestartState::gather_columns`], at most once per state.
+    pub fn skip_columns(&self) {
+        self.columns.skip();
     }
 
     /// The state as a [`Resume`] of every row block, gathering the whole basis on every rank

@@ -429,6 +429,7 @@ fn solve(
         // the replicated header), and it depends on counts, never on the clock, so a run's
         // checkpoints — and the places a kill can land — are the same in every run.
         if !save_restart(&state.header, state.shape().1, saved_at) {
+            state.skip_columns();
             return Ok(());
         }
         saved_at = state.header.applications;

@@ -674,8 +674,13 @@ fn basis_split_over_ranks_is_bit_identical_to_one_process() {
             };
             let full = block_lanczos(&s, &p).unwrap();
             // Only rank 0 gathers the checkpoints; the solver completes the others' part.
+            // Every other state is skipped by all ranks alike: no gather, no deadlock.
             let mut states = 0;
             let resumed = block_lanczos_resumable(&s, &p, Some(mid.clone()), &mut |st| {
+                if st.header.restarts % 2 == 1 {
+                    st.skip_columns();
+                    return Ok(());
+                }
                 if rank == 0 {
                     let whole = st.to_resume();
                     let rows: usize = whole.parts.iter().map(|m| m.nrows()).sum();
@@ -692,7 +697,10 @@ fn basis_split_over_ranks_is_bit_identical_to_one_process() {
             assert!(same_bits(full, &want), "{what}: uninterrupted");
             assert!(same_bits(resumed, &want), "{what}: resumed");
             if rank == 0 {
-                assert_eq!(*states, want.restarts - mid.header.restarts, "{what}");
+                let even = (mid.header.restarts + 1..=want.restarts)
+                    .filter(|r| r % 2 == 0)
+                    .count();
+                assert_eq!(*states, even, "{what}");
             }
             if ranks > 1 {
                 assert!(*bytes < one_rank, "{what}: {bytes} >= {one_rank} bytes");
