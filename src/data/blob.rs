@@ -1,8 +1,8 @@
 //! A small checked container for the binary artefacts that are not kernel chunks (the
 //! diffusion map, the DUB sums of paper §5.2, manifest-side data): the same discipline as
-//! [`crate::data::chunk`] — a caller-chosen magic and version, a zstd-compressed payload, a
-//! crc32 footer, atomic writes — without a schema of its own. Typed helpers store any serde
-//! value with bincode 2.
+//! [`crate::data::chunk`] — a caller-chosen magic and version, a zstd-compressed (or stored,
+//! [`Codec`]) payload, a crc32 footer, atomic writes — without a schema of its own. Typed
+//! helpers store any serde value with bincode 2.
 //!
 //! # Byte layout
 //!
@@ -181,7 +181,7 @@ where
     write_blob_with(path, magic, version, codec, durability, fill)
 }
 
-/// A checked blob: its version and where its compressed payload lies in the file bytes.
+/// A checked blob: its version, its codec and where its payload lies in the file bytes.
 struct Checked {
     version: u16,
     codec: Codec,
@@ -266,7 +266,7 @@ fn check_blob(bytes: &[u8], path: &Path, magic: [u8; 4], max_version: u16) -> Re
     })
 }
 
-/// Read the blob at `path`: check magic, checksum and version, decompress.
+/// Read the blob at `path`: check magic, checksum and version, decompress (if compressed).
 ///
 /// # Errors
 /// [`Error::Corrupt`] naming the file ("bad magic", "truncated: …", "checksum mismatch: …",

@@ -1,6 +1,8 @@
 //! Atomic file writes: write a temporary file in the same directory, fsync it, rename it over
-//! the target, fsync the directory (checkpoints skip the fsyncs: [`Durability::Cache`]). A reader (or a resumed run) sees either the old file or the
+//! the target, fsync the directory. A reader (or a resumed run) sees either the old file or the
 //! complete new one, never a half-written file — the rule every output of a run follows.
+//! Checkpoints may skip the fsyncs ([`Durability::Cache`]): whole after a crash of the
+//! process, possibly torn after a power cut, which their readers detect.
 
 use std::fs::{self, File};
 use std::io::{BufWriter, Write};

@@ -66,15 +66,16 @@
 //! Right after every restart (thick or verification) the whole state of the iteration is
 //! small and explicit: the `cur + b` basis columns, `H = diag(θ)`, the position in the
 //! random stream, the values of a pending verification and the counters ([`RestartState`]).
-//! [`block_lanczos_resumable`] hands it to a callback (the eigen stage writes it into the run
-//! directory) and can start from one ([`Resume`]) instead of the random start block: because
+//! [`block_lanczos_resumable`] hands it to a callback (the eigen stage writes some of them
+//! into the run directory) and can start from one ([`Resume`]) instead of the random start block: because
 //! nothing else carries over a restart (the rest of `H` and of the basis is overwritten before
 //! it is read again, `R` of the last block is recomputed by the first expansion), the
 //! resumed iteration is the uninterrupted one, bit for bit.
 //!
 //! Under MPI the columns are gathered to rank 0, one block of `b` columns at a time
 //! ([`RestartState::gather_columns`]; every rank takes part, the solver completes the gather
-//! where the callback did not ask for it), and rank 0 alone streams them into one file, the
+//! where the callback did not ask for it, unless every rank's callback said it wants no
+//! columns of that state, [`RestartState::skip_columns`]), and rank 0 alone streams them into one file, the
 //! same bytes as one process writes. The file does not depend on `R`, so a run may resume on
 //! any number of ranks: each rank streams the file and keeps only its row blocks, already
 //! laid out as the solver's basis, which the solver takes over ([`Resume`]), so resuming
@@ -222,7 +223,8 @@ type OnRestart<'c> = &'c mut dyn FnMut(RestartState<'_>) -> Result<()>;
 ///
 /// The basis columns are split over the ranks: [`RestartState::gather_columns`] brings
 /// them together. It is a collective that the solver completes itself on every rank after
-/// the callback, so a callback may call it once or not at all, on any rank.
+/// the callback, so a callback may call it once or not at all, on any rank — unless it calls
+/// [`RestartState::skip_columns`], which every rank must then call for the same state.
 pub struct RestartState<'a> {
     /// Everything but the basis.
     pub header: RestartHeader,

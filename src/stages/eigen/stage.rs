@@ -11,7 +11,7 @@
 //! eigenvectors over the connected rows, with the degrees and the connected-row map). While
 //! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of a recent restart of the
 //! solve for `k = NNNNN` pairs (saved when the work since the last save outweighs the save,
-//! [`save_restart`]; written uncompressed and without fsync: a torn one fails its checksum),
+//! `save_restart`; written uncompressed and without fsync: a torn one fails its checksum),
 //! committed to the manifest, so that a killed
 //! (or preempted and requeued) run continues from there and ends with the same bytes
 //! (see [`super::lanczos`], "Checkpoints at restarts"). The runner removes these files once the
@@ -382,7 +382,7 @@ impl BlockOperator for Counted<'_> {
 }
 
 /// Solve for `k` pairs, continuing from the saved state of an interrupted run if there is one
-/// and saving the state at restarts ([`save_restart`]; `resumed_at` gets the restart resumed
+/// and saving the state at restarts (`save_restart`; `resumed_at` gets the restart resumed
 /// from).
 fn solve(
     ctx: &mut StageCtx,
@@ -403,17 +403,23 @@ fn solve(
         });
     }
     let path = ctx.dir.join(format!("restart-k{k:05}.bin"));
-    let resume = if ctx.resumable.contains(&path) {
+    let mut resume = None;
+    if ctx.resumable.contains(&path) {
+        // The same on every rank (the manifest is), so every rank enters the vote below.
         match read_restart(&path, &op.rows()) {
-            Ok(r) => Some(r),
-            Err(e) => {
-                tracing::warn!("eigen: saved Lanczos state unusable ({e}); starting over");
-                None
-            }
+            Ok(r) => resume = Some(r),
+            Err(e) => tracing::warn!("eigen: saved Lanczos state unusable ({e}); starting over"),
         }
-    } else {
-        None
-    };
+        // Resume only if every rank could read its part: ranks that started from different
+        // states would diverge (and skip different checkpoints' collectives).
+        let mut unread = [if resume.is_some() { 0.0 } else { 1.0 }];
+        op.rows().comm.allreduce_sum_f64(&mut unread);
+        if unread[0] > 0.0 && resume.take().is_some() {
+            tracing::warn!(
+                "eigen: another rank could not read the saved Lanczos state; starting over"
+            );
+        }
+    }
     if let Some(r) = &resume {
         *resumed_at = r.header.restarts;
         tracing::info!(
@@ -421,18 +427,27 @@ fn solve(
             r.header.restarts
         );
     }
-    let mut saved_at = resume.as_ref().map_or(0, |r| r.header.applications);
+    let resumed_from = resume
+        .as_ref()
+        .map(|r| (r.header.restarts, r.header.applications));
+    let mut saved_at = None;
     block_lanczos_resumable(op, &params, resume, &mut |state| {
         // The basis rows are split over the ranks: they are gathered a block of columns at a
         // time (the solver completes the gather on the ranks that do not write) and rank 0
         // alone streams them into the file. The rule is the same on every rank (it reads only
         // the replicated header), and it depends on counts, never on the clock, so a run's
         // checkpoints — and the places a kill can land — are the same in every run.
-        if !save_restart(&state.header, state.shape().1, saved_at) {
+        let last = *saved_at.get_or_insert(match resumed_from {
+            // The solver continued from the saved state: it was the last save.
+            Some((restarts, applications)) if state.header.restarts > restarts => applications,
+            // None, or one the solver refused (it started over): nothing saved yet.
+            _ => 0,
+        });
+        if !save_restart(&state.header, state.shape().1, last) {
             state.skip_columns();
             return Ok(());
         }
-        saved_at = state.header.applications;
+        saved_at = Some(state.header.applications);
         if !ctx.is_root() {
             return Ok(());
         }
@@ -442,7 +457,8 @@ fn solve(
 }
 
 /// Whether the state at a restart is worth saving: when the vectors applied since the last
-/// save are at least as many as the columns the save writes. Writing a column costs a
+/// save (block passes times the block size: a proxy, the true-residual checks count as one
+/// pass) are at least as many as the columns the save writes. Writing a column costs a
 /// fraction of applying and orthogonalising a vector of the same length, so saves take a
 /// small share of the solve (at 10k points and 100 pairs every restart's save was half of
 /// the stage's time; now every third restart is saved), and a crash loses at most a few
@@ -501,7 +517,7 @@ fn read_restart(path: &std::path::Path, rows: &RowSplit) -> Result<Resume> {
     blob::read_bincode_seed(path, RESTART_MAGIC, RESTART_VERSION, RestartSeed { rows })
 }
 
-/// Decodes a [`RestartOut`]: the header, then its columns into this rank's blocks.
+/// Decodes the `{ header, columns }` layout [`write_restart`] writes: the header, then its columns into this rank's blocks.
 struct RestartSeed<'r> {
     rows: &'r RowSplit,
 }
