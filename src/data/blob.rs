@@ -348,10 +348,19 @@ pub fn write_bincode_as<T: Serialize>(
     value: &T,
 ) -> Result<()> {
     write_blob_with(path, magic, version, codec, Durability::Synced, |w| {
-        bincode::serde::encode_into_std_write(value, &mut &mut *w, bincode::config::standard())
-            .map(|_| ())
-            .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
+        encode_into(w, value, path)
     })
+}
+
+/// Encode `value` with bincode 2 (standard config, as every blob payload) into `w`: for
+/// [`write_stream`] writers that put several values, or raw bytes, one after the other.
+///
+/// # Errors
+/// [`Error::Io`] naming `path` (an encoding failure is reported as one).
+pub fn encode_into<T: Serialize + ?Sized>(w: &mut dyn Write, value: &T, path: &Path) -> Result<()> {
+    bincode::serde::encode_into_std_write(value, &mut &mut *w, bincode::config::standard())
+        .map(|_| ())
+        .map_err(|e| Error::io(path, std::io::Error::other(e.to_string())))
 }
 
 /// Read a blob written by [`write_bincode`], decoding as it decompresses.
@@ -502,6 +511,29 @@ mod tests {
         );
     }
 
+    /// Each byte at `at` flipped by `mask` is refused with the error its place calls for.
+    fn flips_are_named(bytes: &[u8], p: &Path, at: impl IntoIterator<Item = usize>, mask: u8) {
+        let n = bytes.len();
+        for k in at {
+            let mut bad = bytes.to_vec();
+            bad[k] ^= mask;
+            let needle = match k {
+                0..4 => "bad magic",
+                _ if k >= n - 4 => "end marker",
+                _ => "checksum mismatch",
+            };
+            assert_corrupt(decode_blob(&bad, p, MAGIC, 1).unwrap_err(), needle);
+        }
+    }
+
+    /// `bytes` with its crc recomputed: damage a sound checksum does not catch.
+    fn resealed(mut bytes: Vec<u8>) -> Vec<u8> {
+        let n = bytes.len();
+        let crc = crc32fast::hash(&bytes[..n - 8]);
+        bytes[n - 8..n - 4].copy_from_slice(&crc.to_le_bytes());
+        bytes
+    }
+
     fn sample(dir: &Path) -> (std::path::PathBuf, Vec<u8>) {
         let p = dir.join("b.blob");
         let payload: Vec<u8> = (0..500u32).flat_map(|i| (i * i).to_le_bytes()).collect();
@@ -522,16 +554,7 @@ mod tests {
             assert_corrupt(read_blob(&p, MAGIC, 1).unwrap_err(), "truncated");
         }
         // Any flipped byte.
-        for k in 0..n {
-            let mut bad = bytes.clone();
-            bad[k] ^= 0x04;
-            let needle = match k {
-                0..4 => "bad magic",
-                _ if k >= n - 4 => "end marker",
-                _ => "checksum mismatch",
-            };
-            assert_corrupt(decode_blob(&bad, &p, MAGIC, 1).unwrap_err(), needle);
-        }
+        flips_are_named(&bytes, &p, 0..n, 0x04);
     }
 
     #[test]
@@ -546,10 +569,8 @@ mod tests {
         let zstd = dir.path().join("z.blob");
         write_bincode(&zstd, MAGIC, 1, &x).unwrap();
         for durability in [Durability::Synced, Durability::Cache] {
-            write_blob_with(&p, MAGIC, 1, Codec::Stored, durability, |w| {
-                bincode::serde::encode_into_std_write(&x, &mut &mut *w, bincode::config::standard())
-                    .map(|_| ())
-                    .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
+            write_stream(&p, MAGIC, 1, Codec::Stored, durability, |w| {
+                encode_into(w, &x, &p)
             })
             .unwrap();
             assert_eq!(read_bincode::<Sums>(&p, MAGIC, 1).unwrap(), x);
@@ -567,22 +588,16 @@ mod tests {
         }
         let bytes = std::fs::read(&p).unwrap();
         let n = bytes.len();
-        for k in [0, 7, 8, 100, n / 2, n - 30, n - 9, n - 1] {
-            let mut bad = bytes.clone();
-            bad[k] ^= 0x10;
-            let needle = match k {
-                0..4 => "bad magic",
-                _ if k >= n - 4 => "end marker",
-                _ => "checksum mismatch",
-            };
-            assert_corrupt(decode_blob(&bad, &p, MAGIC, 1).unwrap_err(), needle);
-        }
+        flips_are_named(
+            &bytes,
+            &p,
+            [0, 7, 8, 100, n / 2, n - 30, n - 9, n - 1],
+            0x10,
+        );
         // A sound checksum over a footer whose lengths disagree (a writer's bug) is refused.
         let mut bad = bytes.clone();
-        let raw_at = n - FOOTER_LEN;
-        bad[raw_at] ^= 1;
-        let crc = crc32fast::hash(&bad[..n - 8]);
-        bad[n - 8..n - 4].copy_from_slice(&crc.to_le_bytes());
+        bad[n - FOOTER_LEN] ^= 1;
+        let bad = resealed(bad);
         assert_corrupt(
             decode_blob(&bad, &p, MAGIC, 1).unwrap_err(),
             "stored payload",
@@ -590,8 +605,7 @@ mod tests {
         // An unknown codec is named.
         let mut bad = bytes;
         bad[6] = 7;
-        let crc = crc32fast::hash(&bad[..n - 8]);
-        bad[n - 8..n - 4].copy_from_slice(&crc.to_le_bytes());
+        let bad = resealed(bad);
         assert_corrupt(
             decode_blob(&bad, &p, MAGIC, 1).unwrap_err(),
             "unknown codec 7",

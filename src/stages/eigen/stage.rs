@@ -473,8 +473,6 @@ fn save_restart(header: &RestartHeader, columns: usize, saved_at: usize) -> bool
 /// held whole and never passed through serde element by element (at 10k rows that took
 /// most of the write).
 fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
-    let bincode_err =
-        |e: bincode::error::EncodeError| Error::io(path, std::io::Error::other(e.to_string()));
     // A Lanczos basis is dense doubles: zstd saves ~3 % of it and costs most of the write.
     // Not synced: a checkpoint torn by a power cut fails its checksum, and the solve starts
     // over (the manifest's hash of it no longer matches either).
@@ -486,12 +484,9 @@ fn write_restart(path: &std::path::Path, state: &RestartState) -> Result<()> {
         codec,
         durability,
         |w| {
-            let config = bincode::config::standard();
-            bincode::serde::encode_into_std_write(&state.header, &mut &mut *w, config)
-                .map_err(bincode_err)?;
+            blob::encode_into(w, &state.header, path)?;
             let (n, width) = state.shape();
-            bincode::serde::encode_into_std_write((n * width) as u64, &mut &mut *w, config)
-                .map_err(bincode_err)?;
+            blob::encode_into(w, &((n * width) as u64), path)?;
             let mut bytes = Vec::new();
             let mut failed = None;
             // The gather runs to its end whatever happens, so the ranks stay in step.
