@@ -31,7 +31,7 @@ fn cloud() -> PointSet {
     let (positions, normals) = crate::demo::sample_surface("torus", 400, 3);
     PointSet {
         positions: positions.into(),
-        normals: Some(normals),
+        normals: Some(normals.into()),
         origin: [0.0; 3],
     }
 }

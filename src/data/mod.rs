@@ -2,9 +2,11 @@
 
 pub mod blob;
 pub mod chunk;
+pub mod column;
 pub mod matrix;
 pub mod mesh;
 pub mod point_set;
 pub mod transpose;
 
+pub use column::Column;
 pub use point_set::{Aabb, PointSet, Vec3};

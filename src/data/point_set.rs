@@ -5,23 +5,24 @@
 //! origin; the kernel's moment sums square and quarter-power those coordinates, and would lose
 //! every significant digit if we did not recentre first. Writers add `origin` back.
 
-use std::sync::Arc;
+use super::column::Column;
 
 /// A 3-vector. Plain arrays keep the hot loops free of abstraction and are what kiddo takes.
 pub type Vec3 = [f64; 3];
 
 /// An oriented point cloud in a local frame.
 ///
-/// The positions are shared (`Arc`): the normals stage's cloud is the ingested one with
-/// normals added, and a copy of the positions would be held twice until the run ends (48 MB
-/// at 2M points). Code that changes them calls `Arc::make_mut`, which copies only when they
-/// are shared.
+/// The per-point arrays are [`Column`]s: shared between clones (the normals stage's cloud is
+/// the ingested one with normals added, and a copy of the positions would be held twice until
+/// the run ends), and memory-mapped from the run directory once a stage has written them.
+/// Code that changes them calls [`Column::make_mut`], which copies only when they are shared
+/// or mapped.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PointSet {
     /// Positions relative to [`PointSet::origin`].
-    pub positions: Arc<Vec<Vec3>>,
+    pub positions: Column<Vec3>,
     /// Unit outward normals, one per position, when known.
-    pub normals: Option<Vec<Vec3>>,
+    pub normals: Option<Column<Vec3>>,
     /// Added to every position to get the input's coordinates back.
     pub origin: Vec3,
 }
@@ -75,8 +76,8 @@ impl PointSet {
             *p = sub(*p, origin);
         }
         PointSet {
-            positions: Arc::new(positions),
-            normals,
+            positions: Column::from(positions),
+            normals: normals.map(Column::from),
             origin,
         }
     }
@@ -104,12 +105,10 @@ impl PointSet {
     /// The subset at `indices`, in that order, sharing the origin.
     pub fn select(&self, indices: &[u32]) -> PointSet {
         PointSet {
-            positions: Arc::new(
-                indices
-                    .iter()
-                    .map(|&i| self.positions[i as usize])
-                    .collect(),
-            ),
+            positions: indices
+                .iter()
+                .map(|&i| self.positions[i as usize])
+                .collect(),
             normals: self
                 .normals
                 .as_ref()

@@ -34,7 +34,6 @@ use std::fs::File;
 use std::io::Read;
 use std::ops::Deref;
 use std::path::Path;
-use std::sync::Arc;
 
 use memmap2::Mmap;
 use rayon::prelude::*;
@@ -111,8 +110,8 @@ impl Loaded {
         };
         let points = match self.frame {
             Some(b) => PointSet {
-                positions: Arc::new(self.positions),
-                normals: self.normals,
+                positions: self.positions.into(),
+                normals: self.normals.map(Into::into),
                 origin: b.centre(),
             },
             None => recentre(self.positions, self.normals, bbox),
@@ -218,8 +217,8 @@ fn recentre(mut positions: Vec<Vec3>, normals: Option<Vec<Vec3>>, bbox: Option<A
     let origin = bbox.map(|b| b.centre()).unwrap_or([0.0; 3]);
     positions.par_iter_mut().for_each(|p| *p = sub(*p, origin));
     PointSet {
-        positions: Arc::new(positions),
-        normals,
+        positions: positions.into(),
+        normals: normals.map(Into::into),
         origin,
     }
 }

@@ -39,6 +39,10 @@ pub const STAGE_DATA_VERSION: u16 = 1;
 /// once, so that every run directory holds the files the docs list.
 pub const NPY_OUTPUTS_VERSION: u32 = 1;
 
+/// Version of the cloud's column files (`points.npy`, `normals.npy`: ingest and normals write
+/// the cloud as memory-mappable `.npy` files rather than inside their blobs).
+pub const CLOUD_COLUMNS_VERSION: u32 = 1;
+
 /// The stages, in run order. This is the one place that names them. Everything else reaches a
 /// stage's name, directory and upstream stages through its [`StageSpec`] in [`STAGES`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -334,11 +338,12 @@ pub fn input_fingerprint(cfg: &JobConfig, source: &Source) -> Result<String> {
 /// of [`StageSpec::upstream`]).
 fn own_fingerprint(stage: Stage, cfg: &JobConfig, input_fp: &str, up: &[&str]) -> String {
     let v = [STAGE_DATA_VERSION as u32];
+    let cloud_v = [STAGE_DATA_VERSION as u32, CLOUD_COLUMNS_VERSION];
     let seed = cfg.job.seed;
     let name = stage.name();
     match stage {
-        Stage::Ingest => fingerprint(name, &(&cfg.ingest, input_fp, seed), &v, up),
-        Stage::Normals => fingerprint(name, &cfg.normals, &v, up),
+        Stage::Ingest => fingerprint(name, &(&cfg.ingest, input_fp, seed), &cloud_v, up),
+        Stage::Normals => fingerprint(name, &cfg.normals, &cloud_v, up),
         Stage::Sample => fingerprint(
             name,
             &(&cfg.sample, seed),
@@ -881,17 +886,17 @@ mod tests {
         let fps = fingerprints(&cfg(&[]), "builtin:torus");
         let got: Vec<(&str, &str)> = STAGES.iter().map(|s| (s.name, fps.get(s.name))).collect();
         let want: &[(&str, &str)] = &[
-            ("ingest", "54539f79d71872211b4999729b5042ea"),
-            ("normals", "dbce6701d592608aef73fd04a8f67e53"),
-            ("sample", "000644464f55dfc1a5cd9a84c4d7552c"),
-            ("kernel", "562a9996c6ac1ea71a22543b2ed5243a"),
-            ("eigen", "796bbc74daac097898acbcfeb2f1a4aa"),
-            ("diffusion", "b89004eccd323f19e83f40045ece7b3a"),
-            ("segment", "9e88557afbec9bdec59c1e452682e88c"),
-            ("dub", "5813f480ef4d4fb4cb52a4b04906b847"),
-            ("reconstruct", "2beb6da670c65d17b3085a79cd873f9f"),
-            ("medialize", "7edc1c7616deeaeab03be71f72a901af"),
-            ("export", "69caafb5bf2f0f824c5d41a30b8ff5ac"),
+            ("ingest", "080ba50a72d3e01b2c0c94903d4192df"),
+            ("normals", "074aedd6969d722ae431a71db6ae2143"),
+            ("sample", "cbb377b3614e139fe12bd0e7f0598664"),
+            ("kernel", "65e1b6149eb7201d9f3cba62f406d2dd"),
+            ("eigen", "35ceedfbacfc8bc23c7ebba929a1e9c4"),
+            ("diffusion", "9736ca7041565a1e311a1b32c8f796d4"),
+            ("segment", "57c32b8a8c056df1795503df8fdbbfdc"),
+            ("dub", "2d7eda581ae9a687cddaebf5feeb23a0"),
+            ("reconstruct", "76f1913f75975b9ed313fd387cb96ddd"),
+            ("medialize", "c63e1584011a3dae085255bb70123403"),
+            ("export", "2b5d0254f685487fbb3fe3abf05df46e"),
         ];
         assert_eq!(got, want);
     }

@@ -103,7 +103,7 @@ pub fn distance_field(
     out: Option<&Path>,
 ) -> Result<(usize, PathBuf)> {
     finished_stage(run, "diffusion")?;
-    let points = job::load_oriented_cloud(run)?;
+    let points = job::load_oriented_cloud(run, &finished_stage(run, "normals")?)?;
     let working = crate::stages::sample::load(run)?;
     let map = DiffusionMap::read(&Stage::Diffusion.path(run, "map.f64"))?;
     let s = match source {

@@ -368,7 +368,8 @@ fn vec_bytes<T>(v: &[T]) -> u64 {
 
 impl Held for PointSet {
     fn held_bytes(&self) -> u64 {
-        vec_bytes(&self.positions) + self.normals.as_deref().map_or(0, vec_bytes)
+        // A mapped column is page cache, not heap (`data::column`).
+        self.positions.heap_bytes() + self.normals.as_ref().map_or(0, |n| n.heap_bytes())
     }
 }
 
@@ -508,12 +509,12 @@ impl Job<'_> {
         };
         let points = self.stage(
             Stage::Normals,
-            |run, _| normals::load(run, ing),
+            |run, _| normals::load(run, normals::keeps_input(&cfg.normals, ing), ing),
             |ctx| normals::run(ctx, &x),
         )?;
         // Its positions are the ingested cloud's (shared), already held.
-        let own = if std::sync::Arc::ptr_eq(&points.positions, &ing.points.positions) {
-            points.held_bytes() - vec_bytes(&points.positions)
+        let own = if crate::data::Column::ptr_eq(&points.positions, &ing.points.positions) {
+            points.held_bytes() - points.positions.heap_bytes()
         } else {
             points.held_bytes()
         };
@@ -786,13 +787,16 @@ impl Job<'_> {
     }
 }
 
-/// The full-resolution cloud of a run with its oriented normals (`01-ingest` + `02-normals`).
+/// The full-resolution cloud of a run with its oriented normals (`01-ingest` + `02-normals`),
+/// `normals` the normals stage's manifest entry.
 ///
 /// # Errors
 /// Blob errors naming the file.
-pub fn load_oriented_cloud(run: &Path) -> Result<PointSet> {
+pub fn load_oriented_cloud(run: &Path, normals: &super::manifest::StageEntry) -> Result<PointSet> {
     let ing = ingest::load(run)?;
-    normals::load(run, &ing)
+    // The stage reports whether it estimated the normals; when not, it kept the input's.
+    let keep_input = normals.report.get("estimated") == Some(&serde_json::Value::Bool(false));
+    normals::load(run, keep_input, &ing)
 }
 
 /// Input-point indices of the job's distance sources (`diffusion.sources` and the points

@@ -5,13 +5,12 @@
 //! frame) when the input carries them, and the ground-truth part labels of demo shapes.
 
 use std::path::Path;
-use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use crate::config::{DuplicatePolicy, IngestConfig};
 use crate::data::point_set::sub;
-use crate::data::{PointSet, Vec3};
+use crate::data::{Column, PointSet, Vec3};
 use crate::error::{Error, Result};
 use crate::{demo, io};
 
@@ -64,6 +63,9 @@ pub struct IngestReport {
     pub viewpoints: usize,
     /// Bounding-box diagonal.
     pub bbox_diagonal: f64,
+    /// The local frame's origin in the input's coordinates (the bounding-box centre): what
+    /// `points.npy` holds is each point minus this.
+    pub origin: Vec3,
 }
 
 /// Read and validate the input. `path` is `None` for `builtin:` inputs.
@@ -138,6 +140,7 @@ pub fn read(
         had_normals: ing.points.normals.is_some(),
         viewpoints: ing.viewpoints.len(),
         bbox_diagonal: ing.points.bbox().map(|b| b.diagonal()).unwrap_or(0.0),
+        origin: ing.points.origin,
     };
     Ok((ing, report))
 }
@@ -197,9 +200,9 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
         let mut k = keep.iter();
         v.retain(|_| *k.next().unwrap());
     }
-    retain(Arc::make_mut(&mut ing.points.positions), &keep);
+    retain(ing.points.positions.make_mut(), &keep);
     if let Some(n) = ing.points.normals.as_mut() {
-        retain(n, &keep);
+        retain(n.make_mut(), &keep);
     }
     if let Some(v) = ing.point_view.as_mut() {
         retain(v, &keep);
@@ -215,6 +218,34 @@ fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
 /// Magic of the stage's blob, `cloud.bin`.
 const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
 
+/// The local-frame positions, `points.npy` (`n × 3` doubles, [`Column`]).
+const POINTS_FILE: &str = "points.npy";
+/// The input's unit normals, `normals.npy`, when it has them.
+const NORMALS_FILE: &str = "normals.npy";
+
+/// `cloud.bin`: everything of [`Ingested`] but its two large columns, which are `.npy` files
+/// beside it so that later stages map them instead of holding them (`data::column`).
+#[derive(Serialize)]
+struct MetaRef<'a> {
+    origin: &'a Vec3,
+    has_normals: bool,
+    viewpoints: &'a [Vec3],
+    point_view: &'a Option<Vec<u32>>,
+    truth: &'a Option<Vec<u32>>,
+    scalars: &'a [(String, Vec<f32>)],
+}
+
+/// [`MetaRef`] read back (the same fields in the same order).
+#[derive(Deserialize)]
+struct Meta {
+    origin: Vec3,
+    has_normals: bool,
+    viewpoints: Vec<Vec3>,
+    point_view: Option<Vec<u32>>,
+    truth: Option<Vec<u32>>,
+    scalars: Vec<(String, Vec<f32>)>,
+}
+
 /// What the stage reads: the job's input.
 pub struct Inputs<'a> {
     /// `job.input` as written (a file or `builtin:<shape>`).
@@ -227,7 +258,9 @@ pub struct Inputs<'a> {
     pub seed: u64,
 }
 
-/// [`read`] the input and write it as `cloud.bin`.
+/// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
+/// and the rest as `cloud.bin`. The value handed on maps the two `.npy` files, so the heap
+/// copy of the cloud is gone when the stage returns.
 ///
 /// # Errors
 /// As [`read`]; I/O errors naming the file.
@@ -235,28 +268,88 @@ pub fn run(
     ctx: &crate::pipeline::StageCtx,
     x: &Inputs<'_>,
 ) -> Result<(Ingested, crate::pipeline::StageOutput)> {
-    let (ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
+    let (mut ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
+    let mut files = vec![ctx.dir.join(POINTS_FILE)];
+    Column::write_npy(&files[0], &ing.points.positions)?;
+    ing.points.positions = Column::map_npy(&files[0])?;
+    if let Some(n) = &ing.points.normals {
+        let f = ctx.dir.join(NORMALS_FILE);
+        Column::write_npy(&f, n)?;
+        ing.points.normals = Some(Column::map_npy(&f)?);
+        files.push(f);
+    }
     let f = ctx.dir.join("cloud.bin");
+    let meta = MetaRef {
+        origin: &ing.points.origin,
+        has_normals: ing.points.normals.is_some(),
+        viewpoints: &ing.viewpoints,
+        point_view: &ing.point_view,
+        truth: &ing.truth,
+        scalars: &ing.scalars,
+    };
     crate::data::blob::write_bincode(
         &f,
         CLOUD_MAGIC,
         crate::pipeline::graph::STAGE_DATA_VERSION,
-        &ing,
+        &meta,
     )?;
+    files.push(f);
     let report = serde_json::to_value(&report).expect("reports serialise");
-    Ok((ing, crate::stages::files::outputs(vec![f], report)))
+    Ok((ing, crate::stages::files::outputs(files, report)))
 }
 
-/// The validated, recentred input of a finished run.
+/// The validated, recentred input of a finished run, its columns mapped.
 ///
 /// # Errors
-/// Blob errors naming the file.
+/// Blob and `.npy` errors naming the file; [`Error::Corrupt`] when the columns and the
+/// per-point arrays of `cloud.bin` disagree on the point count.
 pub fn load(run: &Path) -> Result<Ingested> {
-    crate::data::blob::read_bincode(
-        &crate::pipeline::graph::Stage::Ingest.path(run, "cloud.bin"),
+    use crate::pipeline::graph::Stage;
+    let blob = Stage::Ingest.path(run, "cloud.bin");
+    let meta: Meta = crate::data::blob::read_bincode(
+        &blob,
         CLOUD_MAGIC,
         crate::pipeline::graph::STAGE_DATA_VERSION,
-    )
+    )?;
+    let positions: Column<Vec3> = Column::map_npy(&Stage::Ingest.path(run, POINTS_FILE))?;
+    let normals = if meta.has_normals {
+        let f = Stage::Ingest.path(run, NORMALS_FILE);
+        let n: Column<Vec3> = Column::map_npy(&f)?;
+        if n.len() != positions.len() {
+            return Err(Error::corrupt(
+                &f,
+                format!("{} normals for {} points", n.len(), positions.len()),
+            ));
+        }
+        Some(n)
+    } else {
+        None
+    };
+    let n = positions.len();
+    let lens = [
+        meta.point_view.as_ref().map(Vec::len),
+        meta.truth.as_ref().map(Vec::len),
+    ]
+    .into_iter()
+    .flatten()
+    .chain(meta.scalars.iter().map(|(_, v)| v.len()));
+    if let Some(bad) = lens.into_iter().find(|&l| l != n) {
+        return Err(Error::corrupt(
+            &blob,
+            format!("a per-point array of {bad} values for {n} points"),
+        ));
+    }
+    Ok(Ingested {
+        points: PointSet {
+            positions,
+            normals,
+            origin: meta.origin,
+        },
+        viewpoints: meta.viewpoints,
+        point_view: meta.point_view,
+        truth: meta.truth,
+        scalars: meta.scalars,
+    })
 }
 
 #[cfg(test)]

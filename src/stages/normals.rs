@@ -571,7 +571,7 @@ pub fn estimate(
             .filter(|(g, n)| dot(**g, **n) < 0.0)
             .count()
     });
-    points.normals = Some(normals);
+    points.normals = Some(normals.into());
     tracing::info!(
         method,
         flipped,
@@ -588,8 +588,13 @@ pub fn estimate(
     })
 }
 
-/// Magic of the stage's blob, `normals.bin`.
-const NORMALS_MAGIC: [u8; 4] = *b"MSNO";
+/// The estimated normals, `normals.npy` (`n × 3` doubles, [`crate::data::Column`]).
+const NORMALS_FILE: &str = "normals.npy";
+
+/// Whether the stage keeps the input's normals rather than estimating its own.
+pub fn keeps_input(cfg: &NormalsConfig, ing: &crate::stages::ingest::Ingested) -> bool {
+    ing.points.normals.is_some() && !cfg.recompute
+}
 
 /// What the stage reads.
 pub struct Inputs<'a> {
@@ -599,8 +604,9 @@ pub struct Inputs<'a> {
     pub cfg: &'a NormalsConfig,
 }
 
-/// The cloud with its normals [`estimate`]d (or the input's kept), the normals written as
-/// `normals.bin`.
+/// The cloud with its normals [`estimate`]d, written as `normals.npy` and handed on mapped;
+/// or the input's normals kept, which the ingest stage has written already (nothing is
+/// written twice).
 ///
 /// # Errors
 /// As [`estimate`]; I/O errors naming the file.
@@ -611,37 +617,42 @@ pub fn run(
     let mut points = x.ing.points.clone();
     let viewpoints = x.ing.scanner_positions(&x.cfg.viewpoints);
     let report = estimate(x.cfg, &mut points, &viewpoints, x.ing.point_view.as_deref())?;
-    let f = ctx.dir.join("normals.bin");
-    let n = points.normals.as_ref().expect("normals stage sets normals");
-    crate::data::blob::write_bincode(
-        &f,
-        NORMALS_MAGIC,
-        crate::pipeline::graph::STAGE_DATA_VERSION,
-        n,
-    )?;
+    let mut files = vec![];
+    if !keeps_input(x.cfg, x.ing) {
+        let f = ctx.dir.join(NORMALS_FILE);
+        let n = points.normals.as_ref().expect("normals stage sets normals");
+        crate::data::Column::write_npy(&f, n)?;
+        points.normals = Some(crate::data::Column::map_npy(&f)?);
+        files.push(f);
+    }
     let report = serde_json::to_value(&report).expect("reports serialise");
-    Ok((points, crate::stages::files::outputs(vec![f], report)))
+    Ok((points, crate::stages::files::outputs(files, report)))
 }
 
-/// The oriented normals of a finished run.
+/// The stage's value in a finished run: the ingested cloud `ing` with the run's normals
+/// (mapped), or with its own when the stage kept them (`keep_input`, see [`keeps_input`]).
 ///
 /// # Errors
-/// Blob errors naming the file.
-pub fn load_normals(run: &std::path::Path) -> Result<Vec<Vec3>> {
-    crate::data::blob::read_bincode(
-        &crate::pipeline::graph::Stage::Normals.path(run, "normals.bin"),
-        NORMALS_MAGIC,
-        crate::pipeline::graph::STAGE_DATA_VERSION,
-    )
-}
-
-/// The stage's value in a finished run: the ingested cloud `ing` with the run's normals.
-///
-/// # Errors
-/// As [`load_normals`].
-pub fn load(run: &std::path::Path, ing: &crate::stages::ingest::Ingested) -> Result<PointSet> {
+/// `.npy` errors naming the file; [`Error::Corrupt`] when it holds a normal count other than
+/// the cloud's.
+pub fn load(
+    run: &std::path::Path,
+    keep_input: bool,
+    ing: &crate::stages::ingest::Ingested,
+) -> Result<PointSet> {
+    if keep_input {
+        return Ok(ing.points.clone());
+    }
+    let f = crate::pipeline::graph::Stage::Normals.path(run, NORMALS_FILE);
+    let normals: crate::data::Column<Vec3> = crate::data::Column::map_npy(&f)?;
+    if normals.len() != ing.points.len() {
+        return Err(Error::corrupt(
+            &f,
+            format!("{} normals for {} points", normals.len(), ing.points.len()),
+        ));
+    }
     Ok(PointSet {
-        normals: Some(load_normals(run)?),
+        normals: Some(normals),
         ..ing.points.clone()
     })
 }
@@ -1034,7 +1045,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let pts = sphere(&mut rng, n, [0.0; 3], 1.0);
         PointSet {
-            normals: with_normals.then(|| pts.clone()),
+            normals: with_normals.then(|| pts.clone().into()),
             positions: pts.into(),
             origin: [0.0; 3],
         }
@@ -1053,7 +1064,7 @@ mod tests {
         // Recompute with MST: 37 given normals point inward; the result is outward, so
         // exactly those disagree.
         let mut ps = sphere_set(7, 1500, true);
-        let given = ps.normals.as_mut().unwrap();
+        let given = ps.normals.as_mut().unwrap().make_mut();
         for n in given.iter_mut().step_by(40) {
             *n = scale(*n, -1.0);
         }

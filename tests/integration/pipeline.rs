@@ -386,6 +386,29 @@ fn numpy_outputs_hold_the_runs_arrays_joined_to_the_input_cloud() {
     let field = read::<f32>(&run.join("06-diffusion/distance-5.npy")).unwrap();
     assert_eq!(field.data.len(), 1200);
     assert_eq!(field.data[5], 0.0, "the source's distance to itself");
+    // The ingested cloud's columns: plus the reported origin, the points of segments.ply.
+    let points = read::<f64>(&run.join("01-ingest/points.npy")).unwrap();
+    let normals = read::<f64>(&run.join("01-ingest/normals.npy")).unwrap();
+    assert_eq!(
+        (points.shape.clone(), normals.shape),
+        (vec![1200, 3], vec![1200, 3])
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let origin = &report["stages"]["ingest"]["origin"];
+    let origin: Vec<f64> = (0..3).map(|k| origin[k].as_f64().unwrap()).collect();
+    let seg = medial_stream::io::read_cloud(&run.join("07-segment/segments.ply")).unwrap();
+    for i in 0..1200 {
+        let a = seg.points.absolute(i);
+        for k in 0..3 {
+            let p = points.data[3 * i + k] + origin[k];
+            assert!(
+                (p - a[k]).abs() <= 1e-6 * (1.0 + p.abs()),
+                "point {i}: {p} vs {}",
+                a[k]
+            );
+        }
+    }
 }
 
 /// The README's Python snippet, run on a finished run with NumPy. Without a Python that has

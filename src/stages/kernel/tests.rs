@@ -204,7 +204,10 @@ fn matches_brute_force_after_recentring_far_from_origin() {
     let far: Vec<Vec3> = pts.iter().map(|p| add(*p, [1e6, -2e6, 5e5])).collect();
     let ps = PointSet::from_absolute(far, Some(nrm));
     assert!(ps.origin[0] > 9.9e5);
-    let cloud = (ps.positions.to_vec(), ps.normals.clone().unwrap());
+    let cloud = (
+        ps.positions.to_vec(),
+        ps.normals.as_deref().unwrap().to_vec(),
+    );
     let block = check_against_brute_force(&cloud, params_for(&cloud.0), "recentred torus");
     // And the recentred kernel is the kernel of the shape itself.
     let orig = (pts, cloud.1.clone());
@@ -611,7 +614,10 @@ fn local_mode_keeps_99_percent_of_the_mass_on_the_demo_hands() {
     for name in ["hand", "hand-missing"] {
         let s = crate::demo::builtin(name, 1000, 1).unwrap();
         let ps = PointSet::from_absolute(s.points, Some(s.normals));
-        let cloud: Cloud = (ps.positions.to_vec(), ps.normals.clone().unwrap());
+        let cloud: Cloud = (
+            ps.positions.to_vec(),
+            ps.normals.as_deref().unwrap().to_vec(),
+        );
         let diag = diagonal(&cloud.0);
         let mass = |pairs| {
             let cfg = KernelConfig {

@@ -1608,7 +1608,7 @@ mod tests {
             .collect();
         let points = PointSet {
             positions: pos.into(),
-            normals: Some(nor),
+            normals: Some(nor.into()),
             origin: [0.0; 3],
         };
         (points, map, dense, balls)
