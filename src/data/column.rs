@@ -126,7 +126,13 @@ impl<'de, T: Element + serde::Deserialize<'de>> serde::Deserialize<'de> for Colu
 
 /// Bytes in a chunk of [`Column::for_each_chunk`]: large enough that the per-chunk work
 /// (a page release, a parallel split) is noise, small enough to be nothing beside a budget.
-const CHUNK_BYTES: usize = 16 << 20;
+/// Unit tests use 64 KiB, so that their small clouds span several chunks and every chunked
+/// pass is checked across chunk borders.
+#[cfg(not(test))]
+pub const CHUNK_BYTES: usize = 16 << 20;
+/// See above: the unit tests' chunk.
+#[cfg(test)]
+pub const CHUNK_BYTES: usize = 64 << 10;
 
 impl<T: Element> Column<T> {
     /// Whether the elements are a map of a file (else on the heap).
@@ -167,6 +173,48 @@ impl<T: Element> Column<T> {
     pub fn write_npy(path: &Path, data: &[T]) -> Result<()> {
         let scalars: &[T::Scalar] = bytemuck::cast_slice(data);
         npy::write(path, &Self::shape(data.len()), npy::Order::C, scalars)
+    }
+
+    /// Write a `.npy` array of `n` elements to `path`, atomically, from the slices `fill`
+    /// hands to its `put`, in order: the column need never be whole in memory.
+    ///
+    /// # Errors
+    /// [`Error::Io`]; `fill`'s errors; [`Error::Corrupt`] naming the file when `fill` gives
+    /// other than `n` elements (nothing is written then).
+    pub fn write_npy_with(
+        path: &Path,
+        n: usize,
+        fill: impl FnOnce(&mut dyn FnMut(&[T]) -> Result<()>) -> Result<()>,
+    ) -> Result<()> {
+        use std::io::Write;
+        let head = npy::header(
+            <T::Scalar as npy::Element>::DESCR,
+            &Self::shape(n),
+            npy::Order::C,
+        );
+        crate::io::atomic::write_atomic(path, |w| {
+            w.write_all(&head).at(path)?;
+            let mut written = 0usize;
+            let mut buf: Vec<u8> = Vec::new();
+            fill(&mut |part: &[T]| {
+                written += part.len();
+                for chunk in part.chunks(8192) {
+                    buf.clear();
+                    for v in bytemuck::cast_slice::<T, T::Scalar>(chunk) {
+                        npy::Element::put(*v, &mut buf);
+                    }
+                    w.write_all(&buf).at(path)?;
+                }
+                Ok(())
+            })?;
+            if written != n {
+                return Err(Error::corrupt(
+                    path,
+                    format!("{written} elements written for a column of {n}"),
+                ));
+            }
+            Ok(())
+        })
     }
 
     fn shape(n: usize) -> Vec<usize> {
@@ -257,6 +305,32 @@ impl<T: Element> Column<T> {
         }
     }
 
+    /// The elements at `indices`, in that order. On a mapped column the indices are visited
+    /// in ascending order in one chunked pass, so that the pages read for them are handed
+    /// back as it goes: picking a few points spread over a large file would otherwise leave
+    /// most of its pages resident.
+    pub fn gather(&self, indices: &[u32]) -> Vec<T> {
+        if !self.is_mapped() {
+            return indices.iter().map(|&i| self[i as usize]).collect();
+        }
+        let mut order: Vec<u32> = (0..indices.len() as u32).collect();
+        order.sort_unstable_by_key(|&k| indices[k as usize]);
+        let mut out = vec![T::zeroed(); indices.len()];
+        let mut next = order.iter().peekable();
+        self.for_each_chunk(|start, chunk| {
+            while let Some(&&k) = next.peek() {
+                let i = indices[k as usize] as usize;
+                if i >= start + chunk.len() {
+                    break;
+                }
+                out[k as usize] = chunk[i - start];
+                next.next();
+            }
+        });
+        assert!(next.peek().is_none(), "gather index out of range");
+        out
+    }
+
     /// Give back the mapped pages wholly inside elements `start..start + len` (no-op on the
     /// heap). Their contents are unchanged: the next read maps the file's bytes again.
     pub fn release(&self, start: usize, len: usize) {
@@ -279,7 +353,8 @@ impl<T: Element> Column<T> {
     }
 }
 
-fn page_size() -> usize {
+/// The system's page size.
+pub(crate) fn page_size() -> usize {
     // SAFETY: sysconf has no preconditions.
     let p = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
     if p > 0 {
@@ -354,6 +429,25 @@ mod tests {
         assert!(e.contains("x.npy") && e.contains("data"), "{e}");
         std::fs::write(&p, b"not npy").unwrap();
         assert!(Column::<u32>::map_npy(&p).is_err());
+    }
+
+    #[test]
+    fn gather_picks_the_indices_in_their_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let v: Vec<u32> = (0..100_000).map(|_| rng.random()).collect();
+        let p = dir.path().join("g.npy");
+        Column::write_npy(&p, &v).unwrap();
+        let mapped = Column::<u32>::map_npy(&p).unwrap();
+        let heap = Column::from(v.clone());
+        for len in [0, 1, 17, 5000] {
+            let idx: Vec<u32> = (0..len)
+                .map(|_| rng.random_range(0..v.len() as u32))
+                .collect();
+            let want: Vec<u32> = idx.iter().map(|&i| v[i as usize]).collect();
+            assert_eq!(mapped.gather(&idx), want);
+            assert_eq!(heap.gather(&idx), want);
+        }
     }
 
     #[test]

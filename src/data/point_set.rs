@@ -53,6 +53,32 @@ impl Aabb {
         Some(b)
     }
 
+    /// The box of a column, in one chunked pass ([`Column::for_each_chunk`]), in parallel.
+    /// Min and max are exact and order-independent: the same bits as [`Aabb::of`].
+    pub fn of_column(points: &Column<Vec3>) -> Option<Aabb> {
+        use rayon::prelude::*;
+        let mut out: Option<Aabb> = None;
+        points.for_each_chunk(|_, chunk| {
+            let b = chunk
+                .par_chunks(1 << 14)
+                .filter_map(Aabb::of)
+                .reduce_with(Aabb::union);
+            out = match (out, b) {
+                (Some(a), Some(b)) => Some(a.union(b)),
+                (a, b) => a.or(b),
+            };
+        });
+        out
+    }
+
+    /// The smallest box holding both.
+    pub fn union(self, b: Aabb) -> Aabb {
+        Aabb {
+            min: std::array::from_fn(|k| self.min[k].min(b.min[k])),
+            max: std::array::from_fn(|k| self.max[k].max(b.max[k])),
+        }
+    }
+
     /// Length of the diagonal.
     pub fn diagonal(&self) -> f64 {
         norm(sub(self.max, self.min))
@@ -92,9 +118,9 @@ impl PointSet {
         self.positions.is_empty()
     }
 
-    /// Bounding box in the local frame.
+    /// Bounding box in the local frame (one chunked pass: [`Aabb::of_column`]).
     pub fn bbox(&self) -> Option<Aabb> {
-        Aabb::of(&self.positions)
+        Aabb::of_column(&self.positions)
     }
 
     /// Position `i` in the input's coordinates.
@@ -102,17 +128,11 @@ impl PointSet {
         add(self.positions[i], self.origin)
     }
 
-    /// The subset at `indices`, in that order, sharing the origin.
+    /// The subset at `indices`, in that order, sharing the origin ([`Column::gather`]).
     pub fn select(&self, indices: &[u32]) -> PointSet {
         PointSet {
-            positions: indices
-                .iter()
-                .map(|&i| self.positions[i as usize])
-                .collect(),
-            normals: self
-                .normals
-                .as_ref()
-                .map(|n| indices.iter().map(|&i| n[i as usize]).collect()),
+            positions: self.positions.gather(indices).into(),
+            normals: self.normals.as_ref().map(|n| n.gather(indices).into()),
             origin: self.origin,
         }
     }

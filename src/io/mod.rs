@@ -145,6 +145,28 @@ impl Deref for FileBytes {
     }
 }
 
+impl FileBytes {
+    /// Hand the mapped pages wholly inside bytes `offset..offset + len` back to the system
+    /// (no-op when read): a pass over a large file then keeps only what it is working on
+    /// resident. The bytes read the same afterwards, from the page cache or the disk.
+    pub(crate) fn release(&self, offset: usize, len: usize) {
+        let FileBytes::Mapped(map) = self else {
+            return;
+        };
+        let page = crate::data::column::page_size();
+        let lo = offset.next_multiple_of(page);
+        let hi = (offset + len) / page * page;
+        if hi > lo {
+            // SAFETY: MADV_DONTNEED on a read-only, file-backed map drops this process's
+            // pages; the next access reads the file again, whose bytes do not change while
+            // it is read (the contract of [`load`]). The result is ignored: it is a hint.
+            let _ = unsafe {
+                map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, lo, hi - lo)
+            };
+        }
+    }
+}
+
 /// Map (or read) the whole of `path`.
 ///
 /// **Contract of the map**: the file must not be written to or truncated by anyone while the
@@ -295,10 +317,16 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
     let len = std::fs::metadata(path).ok()?.len();
     match kind_of(path).ok()? {
         Kind::Ply => ply::declared_vertices(path)
-            .map(|(n, normals, min_record)| (n.min(len / min_record.max(1) as u64), normals)),
+            .map(|(n, normals, min_record, _)| (n.min(len / min_record.max(1) as u64), normals)),
         Kind::Las => las::declared_points(path),
         Kind::Text | Kind::E57 => None,
     }
+}
+
+/// Whether [`ply::VertexStream`] can read `path` block by block (a binary PLY with
+/// fixed-size vertex records), from its header; false for every other file.
+pub fn streams(path: &Path) -> bool {
+    matches!(kind_of(path), Ok(Kind::Ply)) && ply::declared_vertices(path).is_some_and(|d| d.3)
 }
 
 /// Describe a job input: a file as [`inspect`] does, or a `builtin:` demo shape generated as

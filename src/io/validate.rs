@@ -183,6 +183,57 @@ pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
     out
 }
 
+/// [`find_duplicates`] over a column too large to sort whole: the points are split by a hash
+/// of their position into buckets of about `bucket` points, and each bucket is collected in
+/// one chunked pass over the column (`Column::for_each_chunk`) and sorted on its own. Equal
+/// positions hash alike, so every group of duplicates lies in one bucket, and the pairs are
+/// those of [`find_duplicates`]. Memory: one bucket's keys; time: one pass per bucket.
+///
+/// # Panics
+/// As [`find_duplicates`].
+pub fn find_duplicates_bucketed(
+    positions: &crate::data::Column<Vec3>,
+    bucket: usize,
+) -> Vec<(u32, u32)> {
+    let n = positions.len();
+    assert!(n <= u32::MAX as usize, "point indices must fit in u32");
+    let buckets = n.div_ceil(bucket.max(1)).max(1) as u64;
+    let key = |p: Vec3| {
+        [
+            (p[0] + 0.0).to_bits(),
+            (p[1] + 0.0).to_bits(),
+            (p[2] + 0.0).to_bits(),
+        ]
+    };
+    // A fixed multiplicative mix: deterministic, and spreads grid-like bit patterns.
+    let hash = |k: [u64; 3]| {
+        let mut h = 0x9e37_79b9_7f4a_7c15u64;
+        for v in k {
+            h = (h ^ v).wrapping_mul(0xff51_afd7_ed55_8ccd);
+            h ^= h >> 33;
+        }
+        h % buckets
+    };
+    let mut out = Vec::new();
+    let mut keyed: Vec<([u64; 3], u32)> = Vec::new();
+    for b in 0..buckets {
+        keyed.clear();
+        positions.for_each_chunk(|start, chunk| {
+            keyed.par_extend(chunk.par_iter().enumerate().filter_map(|(i, &p)| {
+                let k = key(p);
+                (hash(k) == b).then_some((k, (start + i) as u32))
+            }));
+        });
+        // The index is part of the key: a total order, independent of rayon.
+        keyed.par_sort_unstable();
+        for group in keyed.chunk_by(|a, b| a.0 == b.0) {
+            out.extend(group[1..].iter().map(|&(_, dup)| (group[0].1, dup)));
+        }
+    }
+    out.par_sort_unstable_by_key(|&(_, dup)| dup);
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -277,5 +328,34 @@ mod tests {
             "e.xyz: end of file: the cloud has no points (only comments)"
         );
         non_empty(Path::new("e.xyz"), 1, "x", "y").unwrap();
+    }
+
+    #[test]
+    fn bucketed_duplicates_equal_the_whole_sort() {
+        let mut rng = ChaCha8Rng::seed_from_u64(8);
+        for case in 0..8 {
+            let n = [0, 1, 50, 3000, 9000, 20_000, 5, 7000][case];
+            let step = if case % 2 == 0 { 0.5 } else { 1e-3 };
+            let p: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    let q = [0, 1, 2].map(|_| rng.random_range(-3..4) as f64 * step);
+                    // Some zeros negative: -0.0 and 0.0 are the same position.
+                    let neg = rng.random_bool(0.1);
+                    q.map(|c| if neg && c == 0.0 { -0.0 } else { c })
+                })
+                .collect();
+            let col = crate::data::Column::from(p.clone());
+            let want = find_duplicates(&p);
+            for bucket in [1, 37, 2048, 1 << 30]
+                .into_iter()
+                .filter(|&b| b > 1 || n < 100)
+            {
+                assert_eq!(
+                    find_duplicates_bucketed(&col, bucket),
+                    want,
+                    "case {case}, {bucket}"
+                );
+            }
+        }
     }
 }

@@ -479,8 +479,11 @@ impl Job<'_> {
         };
         if let Some((n, normals)) = count {
             let n = usize::try_from(n).unwrap_or(usize::MAX);
-            self.runner
-                .plan_memory(Stage::Ingest.name(), ingest::min_bytes(n, normals));
+            let streamed = self.input_path.as_deref().is_some_and(crate::io::streams);
+            self.runner.plan_memory(
+                Stage::Ingest.name(),
+                ingest::min_bytes(n, normals, streamed),
+            );
         }
         let x = ingest::Inputs {
             input: &cfg.job.input,

@@ -31,7 +31,10 @@ pub fn needs_double(p: &PointSet) -> bool {
     p.origin.iter().any(|c| c.abs() > 1e4)
 }
 
-/// The full-resolution cloud with per-point properties, in the input's point order.
+/// The full-resolution cloud with per-point properties, in the input's point order. Written
+/// from the local frame with the origin added as it goes, and the mapped pages of the cloud
+/// handed back after each wave of records: no copy of the cloud is made, and what the write
+/// keeps resident does not grow with the cloud.
 ///
 /// # Errors
 /// I/O errors naming the file.
@@ -42,11 +45,16 @@ pub fn write_full_ply(
     ints: Vec<(&str, &[i32])>,
     colors: Option<&[[u8; 3]]>,
 ) -> Result<()> {
-    let abs: Vec<_> = (0..points.len()).map(|i| points.absolute(i)).collect();
+    let release = |r: std::ops::Range<usize>| {
+        points.positions.release(r.start, r.len());
+        if let Some(n) = &points.normals {
+            n.release(r.start, r.len());
+        }
+    };
     write_ply(
         path,
         &PlyData {
-            positions: &abs,
+            positions: &points.positions,
             double: needs_double(points),
             normals: points.normals.as_deref(),
             scalars,
@@ -54,6 +62,8 @@ pub fn write_full_ply(
             colors,
             faces: None,
             comments: vec!["medial-stream".to_string()],
+            origin: Some(points.origin),
+            written: Some(crate::io::ply::Written(&release)),
         },
     )
 }

@@ -9,6 +9,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{DuplicatePolicy, IngestConfig};
+use rayon::prelude::*;
+
 use crate::data::point_set::sub;
 use crate::data::{Column, PointSet, Vec3};
 use crate::error::{Error, Result};
@@ -108,22 +110,39 @@ pub fn read(
     };
     let points_read = ing.points.len();
     let dups = io::validate::find_duplicates(&ing.points.positions);
-    if let Some(&(first, dup)) = dups.first() {
-        match cfg.duplicates {
-            DuplicatePolicy::Error => {
-                return Err(Error::input(
-                    origin_name,
-                    format!("vertex {dup}"),
-                    format!(
-                        "duplicate of vertex {first} ({} duplicate points in all; set \
-                         ingest.duplicates = \"drop\" to keep only the first of each)",
-                        dups.len()
-                    ),
-                ))
-            }
-            DuplicatePolicy::Drop => drop_points(&mut ing, &dups),
-        }
+    if !dups.is_empty() {
+        duplicates_allowed(cfg, &origin_name, &dups)?;
+        drop_points(&mut ing, &dups);
     }
+    let report = finish_report(input, format, points_read, &ing, &origin_name)?;
+    Ok((ing, report))
+}
+
+/// `Ok` when `dups` (not empty) may be dropped, the error of the `error` policy otherwise.
+fn duplicates_allowed(cfg: &IngestConfig, origin_name: &str, dups: &[(u32, u32)]) -> Result<()> {
+    let (first, dup) = dups[0];
+    match cfg.duplicates {
+        DuplicatePolicy::Error => Err(Error::input(
+            origin_name,
+            format!("vertex {dup}"),
+            format!(
+                "duplicate of vertex {first} ({} duplicate points in all; set \
+                 ingest.duplicates = \"drop\" to keep only the first of each)",
+                dups.len()
+            ),
+        )),
+        DuplicatePolicy::Drop => Ok(()),
+    }
+}
+
+/// The report of a cloud read and deduplicated; the error for one of fewer than 2 points.
+fn finish_report(
+    input: &str,
+    format: String,
+    points_read: usize,
+    ing: &Ingested,
+    origin_name: &str,
+) -> Result<IngestReport> {
     if ing.points.len() < 2 {
         return Err(Error::input(
             origin_name,
@@ -131,7 +150,7 @@ pub fn read(
             "fewer than 2 distinct points",
         ));
     }
-    let report = IngestReport {
+    Ok(IngestReport {
         input: input.to_string(),
         format,
         points_read,
@@ -141,18 +160,160 @@ pub fn read(
         viewpoints: ing.viewpoints.len(),
         bbox_diagonal: ing.points.bbox().map(|b| b.diagonal()).unwrap_or(0.0),
         origin: ing.points.origin,
+    })
+}
+
+/// Points per bucket of the streaming duplicate search
+/// ([`io::validate::find_duplicates_bucketed`]): 32 bytes each, 64 MiB a bucket.
+const DUPLICATE_BUCKET: usize = 2 << 20;
+
+/// [`read`] and write a binary PLY with fixed-size records without holding the cloud: one
+/// pass validates the vertices, takes the bounding box (whose centre is the origin) and the
+/// extra properties; a second decodes them again and writes them, recentred, to `points.npy`
+/// and `normals.npy`, which are then mapped. The duplicate search runs over the mapped
+/// positions bucket by bucket; under `ingest.duplicates = "drop"` the columns are then
+/// copied without the duplicates. Gives the bits [`read`] gives (tests).
+///
+/// Still on the heap: the extra properties (`4n` bytes each) and, with duplicates, their
+/// list.
+fn read_streamed(
+    dir: &Path,
+    input: &str,
+    path: &Path,
+    cfg: &IngestConfig,
+    s: &io::ply::VertexStream,
+) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
+    let origin_name = path.display().to_string();
+    let n = s.len();
+    let mut bbox: Option<crate::data::Aabb> = None;
+    let mut scalars: Vec<(String, Vec<f32>)> = s
+        .extra_names()
+        .into_iter()
+        .map(|name| (name, Vec::with_capacity(n)))
+        .collect();
+    s.for_each_block(|_, b| {
+        let block = b
+            .positions
+            .par_chunks(1 << 14)
+            .filter_map(crate::data::Aabb::of)
+            .reduce_with(crate::data::Aabb::union);
+        if let Some(bb) = block {
+            bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
+        }
+        for ((_, all), e) in scalars.iter_mut().zip(b.extras) {
+            all.extend(e);
+        }
+        Ok(())
+    })?;
+    let origin = bbox.expect("a stream has at least one vertex").centre();
+    let pf = dir.join(POINTS_FILE);
+    let nf = dir.join(NORMALS_FILE);
+    let recentred = |p: &[Vec3]| -> Vec<Vec3> { p.par_iter().map(|&q| sub(q, origin)).collect() };
+    if s.has_normals() {
+        Column::write_npy_with(&pf, n, |put_p| {
+            Column::write_npy_with(&nf, n, |put_n| {
+                s.for_each_block(|_, b| {
+                    put_p(&recentred(&b.positions))?;
+                    put_n(b.normals.as_deref().expect("the stream has normals"))
+                })
+            })
+        })?;
+    } else {
+        Column::write_npy_with(&pf, n, |put_p| {
+            s.for_each_block(|_, b| put_p(&recentred(&b.positions)))
+        })?;
+    }
+    let mut ing = Ingested {
+        points: PointSet {
+            positions: Column::map_npy(&pf)?,
+            normals: if s.has_normals() {
+                Some(Column::map_npy(&nf)?)
+            } else {
+                None
+            },
+            origin,
+        },
+        viewpoints: vec![],
+        point_view: None,
+        truth: None,
+        scalars,
     };
-    Ok((ing, report))
+    let mut files = vec![pf.clone()];
+    if s.has_normals() {
+        files.push(nf.clone());
+    }
+    let dups = io::validate::find_duplicates_bucketed(&ing.points.positions, DUPLICATE_BUCKET);
+    if !dups.is_empty() {
+        if let Err(e) = duplicates_allowed(cfg, &origin_name, &dups) {
+            // Nothing of a refused input stays behind.
+            drop(ing);
+            for f in &files {
+                let _ = std::fs::remove_file(f);
+            }
+            return Err(e);
+        }
+        ing.points.positions = copy_without(&pf, &ing.points.positions, &dups)?;
+        if let Some(nrm) = &ing.points.normals {
+            ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
+        }
+        let keep = |v: &mut Vec<f32>| {
+            let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
+            let mut i = 0;
+            v.retain(|_| {
+                let gone = d.next_if_eq(&i).is_some();
+                i += 1;
+                !gone
+            });
+        };
+        for (_, v) in ing.scalars.iter_mut() {
+            keep(v);
+        }
+    }
+    let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
+    Ok((ing, report, files))
+}
+
+/// Rewrite column file `path` (mapped as `col`) without the points `dups` names (ordered by
+/// their second index), chunk by chunk, and map the result.
+fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<Column<Vec3>> {
+    let kept = col.len() - dups.len();
+    Column::write_npy_with(path, kept, |put| {
+        let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
+        let mut out = Vec::new();
+        let mut result = Ok(());
+        col.for_each_chunk(|start, chunk| {
+            if result.is_err() {
+                return;
+            }
+            out.clear();
+            for (i, &p) in chunk.iter().enumerate() {
+                if d.next_if_eq(&(start + i)).is_none() {
+                    out.push(p);
+                }
+            }
+            result = put(&out);
+        });
+        result
+    })?;
+    Column::map_npy(path)
 }
 
 /// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
-/// runner to refuse a job whose memory budget is smaller: the cloud in memory, `24n` for the
+/// runner to refuse a job whose memory budget is smaller. A `streamed` input
+/// ([`read_streamed`]) holds a block of records and a bucket of the duplicate search (not
+/// counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
 /// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
 /// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
 /// kernel can drop, not anonymous memory.
-pub fn min_bytes(n: usize, has_normals: bool) -> u64 {
+pub fn min_bytes(n: usize, has_normals: bool, streamed: bool) -> u64 {
     let n = n as u64;
+    if streamed {
+        // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, and
+        // one bucket of the duplicate search, 32 bytes a point.
+        let block = 2 * 48 * n.min(1 << 20);
+        return block.max(32 * n.min(DUPLICATE_BUCKET as u64));
+    }
     (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
 }
 
@@ -260,7 +421,8 @@ pub struct Inputs<'a> {
 
 /// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
 /// and the rest as `cloud.bin`. The value handed on maps the two `.npy` files, so the heap
-/// copy of the cloud is gone when the stage returns.
+/// copy of the cloud is gone when the stage returns. A binary PLY with fixed-size records is
+/// streamed instead ([`read_streamed`]): it is never whole on the heap.
 ///
 /// # Errors
 /// As [`read`]; I/O errors naming the file.
@@ -268,16 +430,26 @@ pub fn run(
     ctx: &crate::pipeline::StageCtx,
     x: &Inputs<'_>,
 ) -> Result<(Ingested, crate::pipeline::StageOutput)> {
-    let (mut ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
-    let mut files = vec![ctx.dir.join(POINTS_FILE)];
-    Column::write_npy(&files[0], &ing.points.positions)?;
-    ing.points.positions = Column::map_npy(&files[0])?;
-    if let Some(n) = &ing.points.normals {
-        let f = ctx.dir.join(NORMALS_FILE);
-        Column::write_npy(&f, n)?;
-        ing.points.normals = Some(Column::map_npy(&f)?);
-        files.push(f);
-    }
+    let stream = match x.path {
+        Some(p) if io::streams(p) => io::ply::VertexStream::open(p)?,
+        _ => None,
+    };
+    let (ing, report, mut files) = match (stream, x.path) {
+        (Some(s), Some(p)) => read_streamed(&ctx.dir, x.input, p, x.cfg, &s)?,
+        _ => {
+            let (mut ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
+            let mut files = vec![ctx.dir.join(POINTS_FILE)];
+            Column::write_npy(&files[0], &ing.points.positions)?;
+            ing.points.positions = Column::map_npy(&files[0])?;
+            if let Some(n) = &ing.points.normals {
+                let f = ctx.dir.join(NORMALS_FILE);
+                Column::write_npy(&f, n)?;
+                ing.points.normals = Some(Column::map_npy(&f)?);
+                files.push(f);
+            }
+            (ing, report, files)
+        }
+    };
     let f = ctx.dir.join("cloud.bin");
     let meta = MetaRef {
         origin: &ing.points.origin,
@@ -411,7 +583,84 @@ mod tests {
                 .as_deref()
                 .map_or(0, std::mem::size_of_val);
         let order = n * std::mem::size_of::<u32>();
-        assert!(min_bytes(n, true) >= (cloud + order) as u64);
-        assert!(min_bytes(n, false) >= (cloud / 2 + order) as u64);
+        assert!(min_bytes(n, true, false) >= (cloud + order) as u64);
+        assert!(min_bytes(n, false, false) >= (cloud / 2 + order) as u64);
+    }
+
+    /// The streamed ingest of a binary PLY gives exactly what the whole-file one gives: the
+    /// same columns, properties and report, with and without normals, with duplicates
+    /// dropped (in several blocks and buckets: unit tests use small ones) or refused with the
+    /// same error and no file left behind.
+    #[test]
+    fn streamed_ingest_equals_the_whole_file_read() {
+        use rand::{Rng, SeedableRng};
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for case in 0..6 {
+            let n = [2, 2500, 4000, 3001, 10, 2999][case];
+            // Far from the origin, on a coarse grid in some cases so that points coincide.
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    let q: Vec3 = if case % 2 == 1 {
+                        [0, 1, 2].map(|_| rng.random_range(0..12) as f64 * 0.25)
+                    } else {
+                        [rng.random(), rng.random(), rng.random()]
+                    };
+                    [q[0] + 5e5, q[1] - 3e6, q[2] + 12.0]
+                })
+                .collect();
+            let nrm: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    [
+                        rng.random::<f64>() + 0.1,
+                        rng.random(),
+                        -rng.random::<f64>(),
+                    ]
+                })
+                .collect();
+            let extra: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
+            let path = dir.path().join(format!("c{case}.ply"));
+            io::write_ply(
+                &path,
+                &io::PlyData {
+                    positions: &pts,
+                    double: case % 3 != 2,
+                    normals: (case < 4).then_some(&nrm[..]),
+                    scalars: vec![("intensity", &extra[..])],
+                    ints: vec![],
+                    colors: None,
+                    faces: None,
+                    comments: vec![],
+                    origin: None,
+                    written: None,
+                },
+            )
+            .unwrap();
+            for policy in [DuplicatePolicy::Drop, DuplicatePolicy::Error] {
+                let cfg = IngestConfig {
+                    duplicates: policy,
+                    ..IngestConfig::default()
+                };
+                let whole = read(&path.display().to_string(), Some(&path), &cfg, 1);
+                let out = dir.path().join(format!("out{case}"));
+                std::fs::create_dir_all(&out).unwrap();
+                let stream = io::ply::VertexStream::open(&path).unwrap().expect("binary");
+                let input = path.display().to_string();
+                let streamed = read_streamed(&out, &input, &path, &cfg, &stream);
+                match (whole, streamed) {
+                    (Ok((w, wr)), Ok((s, sr, files))) => {
+                        assert!(s.points.positions.is_mapped());
+                        assert_eq!(s, w, "case {case}");
+                        assert_eq!(sr, wr, "case {case}");
+                        assert_eq!(files.len(), 1 + usize::from(case < 4));
+                    }
+                    (Err(we), Err(se)) => {
+                        assert_eq!(se.to_string(), we.to_string());
+                        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "case {case}");
+                    }
+                    (w, s) => panic!("case {case}: {:?} vs {:?}", w.err(), s.err()),
+                }
+            }
+        }
     }
 }

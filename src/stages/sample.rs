@@ -29,6 +29,8 @@
 //! The start point is drawn from the job seed (ChaCha8), so the working set depends only on
 //! the points, the size and the seed.
 
+use std::collections::{HashMap, HashSet};
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -36,7 +38,7 @@ use serde::Serialize;
 
 use crate::config::SampleConfig;
 use crate::data::point_set::{dist2, Vec3};
-use crate::data::Aabb;
+use crate::data::{Aabb, Column};
 use crate::spatial::KnnIndex;
 
 /// The result of farthest point sampling.
@@ -222,13 +224,27 @@ pub fn brute_force_fps(points: &[Vec3], m: usize, start: u32) -> Fps {
 }
 
 /// For every point, the index of its nearest point of `working` (lowest index on ties).
-/// Parallel; the result does not depend on the thread count.
+/// Also returns the covering radius: the largest distance from a point to its working
+/// point. One chunked pass over the cloud (`Column::for_each_chunk`). Parallel; the result
+/// does not depend on the thread count.
 ///
 /// # Panics
 /// When `working` is empty and `points` is not.
-pub fn assign_nearest(points: &[Vec3], working: &[Vec3]) -> Vec<u32> {
+pub fn assign_nearest(points: &Column<Vec3>, working: &[Vec3]) -> (Vec<u32>, f64) {
     let index = KnnIndex::build(working);
-    points.par_iter().map(|&p| index.nearest(p).0).collect()
+    let mut assign = Vec::with_capacity(points.len());
+    let mut worst = 0.0f64;
+    points.for_each_chunk(|_, chunk| {
+        let start = assign.len();
+        assign.par_extend(chunk.par_iter().map(|&p| index.nearest(p).0));
+        let w = assign[start..]
+            .par_iter()
+            .zip(chunk)
+            .map(|(&a, &p)| dist2(p, working[a as usize]))
+            .reduce(|| 0.0, f64::max);
+        worst = worst.max(w);
+    });
+    (assign, worst.sqrt())
 }
 
 /// What the `sample` stage did, for the run report.
@@ -259,7 +275,7 @@ pub struct WorkingSet {
 /// Choose the working set of `cfg.size` points (every point when the cloud is no larger)
 /// by farthest point sampling from a start drawn from `seed`, pre-binning clouds above
 /// `cfg.prebin_above` points, and map every input point to its nearest working point.
-pub fn choose(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
+pub fn choose(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSet {
     let n = points.len();
     let m = cfg.size.max(1).min(n);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -268,7 +284,7 @@ pub fn choose(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
     } else if n > cfg.prebin_above {
         let reps = voxel_representatives(points, 8 * m);
         if reps.len() > m {
-            let rep_points: Vec<Vec3> = reps.iter().map(|&i| points[i as usize]).collect();
+            let rep_points = points.gather(&reps);
             let start = rng.random_range(0..reps.len() as u64) as u32;
             let fps = farthest_point_sample(&rep_points, m, start);
             let picks = fps.order.iter().map(|&r| reps[r as usize]).collect();
@@ -286,18 +302,12 @@ pub fn choose(cfg: &SampleConfig, points: &[Vec3], seed: u64) -> WorkingSet {
     };
     indices.sort_unstable();
 
-    let working: Vec<Vec3> = indices.iter().map(|&i| points[i as usize]).collect();
-    let assign = if m == n {
-        (0..n as u32).collect()
+    let working = points.gather(&indices);
+    let (assign, covering_radius) = if m == n {
+        ((0..n as u32).collect(), 0.0)
     } else {
         assign_nearest(points, &working)
     };
-    let covering_radius = assign
-        .par_iter()
-        .zip(points)
-        .map(|(&a, &p)| dist2(p, working[a as usize]))
-        .reduce(|| 0.0, f64::max)
-        .sqrt();
     let report = SampleReport {
         input_points: n,
         working_points: indices.len(),
@@ -322,34 +332,37 @@ fn fps_bytes(n: u64, m: u64) -> u64 {
         + 12 * m
 }
 
-/// A lower bound on the peak memory of [`run`] on `n` points (bytes), input positions
-/// included, for the runner to refuse a job whose memory budget is smaller. With
-/// `m = min(max(cfg.size, 1), n)`:
+/// A lower bound on the peak memory of [`run`] on `n` points (bytes), for the runner to
+/// refuse a job whose memory budget is smaller. The input positions are a mapped column
+/// (`data::column`), read chunk by chunk where the whole cloud is walked, so they count only
+/// where a phase reads them at random. With `m = min(max(cfg.size, 1), n)`, the largest phase
+/// of:
 ///
-/// * input positions `24n`, plus the largest phase:
 /// * `m = n`: the identity working set and map, `8n`;
 /// * exact FPS: [`farthest_point_sample`] on the n points (`fps_bytes`:
-///   `72n + 32·pow2(n) + 12m`);
-/// * pre-binned (`n > cfg.prebin_above`): the voxel keys (24 bytes per point) with the
-///   representatives, then FPS on `r` representatives and their copy (28r), where `r` is
-///   taken as `min(n, 9m)` (the binning aims at `8m` within 10%; the count it reaches is
-///   known only after binning, so this term is an estimate);
+///   `72n + 32·pow2(n) + 12m`), which reads the positions at random (`24n`);
+/// * pre-binned (`n > cfg.prebin_above`): one chunk of voxel keys
+///   ([`CHUNK_BYTES`](crate::data::column::CHUNK_BYTES) of positions make 24-byte keyed
+///   entries) and the voxel tables, up to [`VOXEL_CAP_FACTOR`]` · 8m` keys at 48 bytes each
+///   (a hash table's slack included), then FPS on `r` representatives and their copy
+///   (`28r`), where `r` is taken as `min(n, 9m)` (the binning aims at `8m` within 10%);
 /// * then the carry-back: the working points (24m), their k-d tree, and the map (4n).
 pub fn min_bytes(n: usize, cfg: &SampleConfig) -> u64 {
     let n = n as u64;
     let m = (cfg.size.max(1) as u64).min(n);
-    let input = 24 * n;
     if m == n {
-        return input + 8 * n + 24 * n;
+        return 8 * n + 24 * n;
     }
     let picks = if n > cfg.prebin_above as u64 {
         let r = n.min(9 * m);
-        (24 * n + 4 * r).max(28 * r + fps_bytes(r, m))
+        let chunk = crate::data::column::CHUNK_BYTES as u64;
+        let keys = n.min(VOXEL_CAP_FACTOR as u64 * 8 * m);
+        (chunk + 48 * keys + 4 * r).max(28 * r + fps_bytes(r, m))
     } else {
-        fps_bytes(n, m)
+        24 * n + fps_bytes(n, m)
     };
     let carry = 4 * m + 24 * m + crate::stages::normals::KNN_INDEX_BYTES_PER_POINT * m + 4 * n;
-    input + picks.max(carry)
+    picks.max(carry)
 }
 
 /// Exact FPS of `m` points of the whole cloud from a seeded start.
@@ -363,24 +376,42 @@ const MAX_CELLS_PER_AXIS: u64 = (1 << 21) - 1;
 
 /// One representative per occupied voxel (the point nearest the voxel centre, lowest index
 /// on ties), ascending, for a voxel size chosen so that about `target` voxels are occupied.
-fn voxel_representatives(points: &[Vec3], target: usize) -> Vec<u32> {
-    let Some(bbox) = Aabb::of(points) else {
+///
+/// One chunked pass: each chunk's points are keyed, sorted by (voxel, distance to the centre,
+/// index) and their best per voxel merged into a table of the voxels seen so far, keeping the
+/// smaller (distance, index). That is the first entry per voxel of the whole cloud sorted the
+/// same way, without holding the whole cloud's keys.
+fn voxel_representatives(points: &Column<Vec3>, target: usize) -> Vec<u32> {
+    let Some(bbox) = Aabb::of_column(points) else {
         return Vec::new();
     };
     let h = voxel_size(points, &bbox, target);
-    let mut keyed: Vec<(u64, f64, u32)> = points
-        .par_iter()
-        .enumerate()
-        .map(|(i, &p)| {
-            let (key, centre) = voxel_of(p, &bbox, h);
-            (key, dist2(p, centre), i as u32)
-        })
-        .collect();
-    keyed.par_sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let mut reps: Vec<u32> = keyed
-        .chunk_by(|a, b| a.0 == b.0)
-        .map(|voxel| voxel[0].2)
-        .collect();
+    let mut best: HashMap<u64, (f64, u32)> = HashMap::new();
+    let mut keyed: Vec<(u64, f64, u32)> = Vec::new();
+    points.for_each_chunk(|start, chunk| {
+        chunk
+            .par_iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let (key, centre) = voxel_of(p, &bbox, h);
+                (key, dist2(p, centre), (start + i) as u32)
+            })
+            .collect_into_vec(&mut keyed);
+        keyed.par_sort_unstable_by(|a, b| {
+            a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2))
+        });
+        for voxel in keyed.chunk_by(|a, b| a.0 == b.0) {
+            let (key, d, i) = voxel[0];
+            best.entry(key)
+                .and_modify(|b| {
+                    if d.total_cmp(&b.0).then(i.cmp(&b.1)).is_lt() {
+                        *b = (d, i);
+                    }
+                })
+                .or_insert((d, i));
+        }
+    });
+    let mut reps: Vec<u32> = best.into_values().map(|(_, i)| i).collect();
     reps.sort_unstable();
     reps
 }
@@ -398,18 +429,37 @@ fn voxel_of(p: Vec3, bbox: &Aabb, h: f64) -> (u64, Vec3) {
     (key, centre)
 }
 
-/// Number of occupied voxels of side `h`.
-fn occupied_voxels(points: &[Vec3], bbox: &Aabb, h: f64) -> usize {
-    let mut keys: Vec<u64> = points.par_iter().map(|&p| voxel_of(p, bbox, h).0).collect();
-    keys.par_sort_unstable();
-    keys.chunk_by(|a, b| a == b).count()
+/// The voxel search stops counting at this many times its target: a count that high only
+/// says the voxels are far too small, and an exact one would hold a table as large as the
+/// cloud.
+const VOXEL_CAP_FACTOR: usize = 16;
+
+/// Number of occupied voxels of side `h`, counted up to `cap` (a count of `cap` means at
+/// least `cap`). One chunked pass; each chunk's keys are sorted and deduplicated, then added
+/// to the set of keys seen.
+fn occupied_voxels(points: &Column<Vec3>, bbox: &Aabb, h: f64, cap: usize) -> usize {
+    let mut seen: HashSet<u64> = HashSet::new();
+    let mut keys: Vec<u64> = Vec::new();
+    points.for_each_chunk(|_, chunk| {
+        if seen.len() >= cap {
+            return;
+        }
+        chunk
+            .par_iter()
+            .map(|&p| voxel_of(p, bbox, h).0)
+            .collect_into_vec(&mut keys);
+        keys.par_sort_unstable();
+        keys.dedup();
+        seen.extend(keys.iter().copied());
+    });
+    seen.len().min(cap)
 }
 
 /// A voxel side giving about `target` occupied voxels (within 10% when the cloud allows),
 /// never fewer than `target / 8` when a finer grid reaches them. The count falls off with
 /// the voxel size like `h^−D`, D the cloud's dimension (2 for a surface scan), so the search
 /// steps in log h with a measured slope, starting from the box's surface area.
-fn voxel_size(points: &[Vec3], bbox: &Aabb, target: usize) -> f64 {
+fn voxel_size(points: &Column<Vec3>, bbox: &Aabb, target: usize) -> f64 {
     let e = [
         bbox.max[0] - bbox.min[0],
         bbox.max[1] - bbox.min[1],
@@ -423,7 +473,8 @@ fn voxel_size(points: &[Vec3], bbox: &Aabb, target: usize) -> f64 {
     let area = 2.0 * (e[0] * e[1] + e[1] * e[2] + e[2] * e[0]);
     let target_f = target as f64;
     let mut h = (area.max(extent * extent) / target_f).sqrt().max(min_h);
-    let mut count = occupied_voxels(points, bbox, h);
+    let cap = VOXEL_CAP_FACTOR.saturating_mul(target).max(1);
+    let mut count = occupied_voxels(points, bbox, h, cap);
     let mut best = (h, count);
     let mut slope = 2.0;
     let is_better = |c: usize, b: usize| {
@@ -446,7 +497,7 @@ fn voxel_size(points: &[Vec3], bbox: &Aabb, target: usize) -> f64 {
         if next_h == h {
             break;
         }
-        let next = occupied_voxels(points, bbox, next_h);
+        let next = occupied_voxels(points, bbox, next_h, cap);
         let measured =
             -((next.max(1) as f64).ln() - (count.max(1) as f64).ln()) / (next_h.ln() - h.ln());
         if measured.is_finite() {
@@ -541,6 +592,8 @@ fn write_working_ply(
         colors: None,
         faces: None,
         comments: vec!["medial-stream working set".to_string()],
+        origin: None,
+        written: None,
     };
     // Each working point's index in the input cloud, to join the map's rows to the scan.
     let input_index: Vec<i32> = ws.indices.iter().map(|&i| i as i32).collect();
@@ -599,13 +652,15 @@ mod tests {
             size: 100,
             prebin_above: 1000,
         };
-        let reps = voxel_representatives(&pts, 8 * binned.size).len() as u64;
+        let reps = voxel_representatives(&pts.clone().into(), 8 * binned.size).len() as u64;
         assert!(reps <= 9 * binned.size as u64, "{reps} representatives");
+        // A chunk of keys, and a table entry per voxel (the table is smaller than the
+        // cloud's keys here, so the whole cloud's keys bound it).
         let keyed = std::mem::size_of::<(u64, f64, u32)>() as u64 * n;
         let got = min_bytes(pts.len(), &binned);
-        assert!(got >= input + keyed + 4 * reps, "{got}");
+        assert!(got >= keyed + 4 * reps, "{got}");
         let rep_tour = 32 * reps.next_power_of_two();
-        assert!(got >= input + 28 * reps + rep_tour + 8 * reps, "{got}");
+        assert!(got >= 28 * reps + rep_tour + 8 * reps, "{got}");
 
         let all = SampleConfig {
             size: 10_000,
@@ -673,8 +728,10 @@ mod tests {
             })
             .collect();
         let working: Vec<Vec3> = points.iter().step_by(7).copied().collect();
-        let got = assign_nearest(&points, &working);
+        let (got, radius) = assign_nearest(&points.clone().into(), &working);
+        let mut worst = 0.0f64;
         for (p, &a) in points.iter().zip(&got) {
+            worst = worst.max(dist2(*p, working[a as usize]));
             let mut best = 0;
             for (j, w) in working.iter().enumerate() {
                 if dist2(*p, *w) < dist2(*p, working[best]) {
@@ -683,6 +740,7 @@ mod tests {
             }
             assert_eq!(a as usize, best);
         }
+        assert_eq!(radius, worst.sqrt());
     }
 
     fn check_working_set(ws: &WorkingSet, points: &[Vec3], m: usize) {
@@ -708,7 +766,7 @@ mod tests {
     #[test]
     fn run_exact() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let points = cloud(&mut rng, 1500);
+        let points: Column<Vec3> = cloud(&mut rng, 1500).into();
         let cfg = SampleConfig {
             size: 120,
             prebin_above: 1_000_000,
@@ -730,19 +788,19 @@ mod tests {
 
     #[test]
     fn run_takes_everything_when_small() {
-        let points = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let points = Column::from(vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
         let ws = choose(&SampleConfig::default(), &points, 1);
         assert_eq!(ws.indices, vec![0, 1, 2]);
         assert_eq!(ws.assign, vec![0, 1, 2]);
         assert_eq!(ws.report.covering_radius, 0.0);
-        let ws = choose(&SampleConfig::default(), &[], 1);
+        let ws = choose(&SampleConfig::default(), &Column::default(), 1);
         assert!(ws.indices.is_empty() && ws.assign.is_empty());
     }
 
     #[test]
     fn prebinned_fps_covers_nearly_as_well_as_exact() {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
-        let points = torus(&mut rng, 30_000);
+        let points: Column<Vec3> = torus(&mut rng, 30_000).into();
         let m = 300;
         let binned = choose(
             &SampleConfig {
@@ -773,11 +831,11 @@ mod tests {
     #[test]
     fn voxel_size_hits_the_target() {
         let mut rng = ChaCha8Rng::seed_from_u64(6);
-        let points = torus(&mut rng, 50_000);
+        let points: Column<Vec3> = torus(&mut rng, 50_000).into();
         let bbox = Aabb::of(&points).unwrap();
         for target in [500, 4000, 20_000] {
             let h = voxel_size(&points, &bbox, target);
-            let count = occupied_voxels(&points, &bbox, h);
+            let count = occupied_voxels(&points, &bbox, h, usize::MAX);
             let ratio = count as f64 / target as f64;
             assert!((0.9..=1.1).contains(&ratio), "target {target}: {count}");
         }
@@ -786,7 +844,7 @@ mod tests {
     #[test]
     fn independent_of_thread_count() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let points = torus(&mut rng, 20_000);
+        let points: Column<Vec3> = torus(&mut rng, 20_000).into();
         let cfg = SampleConfig {
             size: 200,
             prebin_above: 5_000,
@@ -799,5 +857,58 @@ mod tests {
             pool.install(|| choose(&cfg, &points, 9))
         };
         assert_eq!(go(1), go(3));
+    }
+
+    /// The whole cloud's voxel keys sorted at once: the plain version of the chunked passes.
+    fn plain_representatives(points: &[Vec3], bbox: &Aabb, h: f64) -> Vec<u32> {
+        let mut keyed: Vec<(u64, f64, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let (key, centre) = voxel_of(p, bbox, h);
+                (key, dist2(p, centre), i as u32)
+            })
+            .collect();
+        keyed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut reps: Vec<u32> = keyed.chunk_by(|a, b| a.0 == b.0).map(|v| v[0].2).collect();
+        reps.sort_unstable();
+        reps
+    }
+
+    /// The chunked voxel passes (several chunks at these sizes: unit tests use 64 KiB
+    /// chunks) against the whole cloud sorted at once, on clouds with many ties: points on a
+    /// grid coincide, and grid points sit exactly on voxel borders and centres.
+    #[test]
+    fn chunked_voxel_passes_equal_a_whole_cloud_sort() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for case in 0..6 {
+            let n = [500, 2731, 9000, 12_000, 20_000, 7][case];
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| {
+                    if case % 2 == 0 {
+                        [0, 1, 2].map(|_| rng.random_range(0..9) as f64 * 0.25)
+                    } else {
+                        [rng.random(), rng.random(), rng.random::<f64>() * 0.2]
+                    }
+                })
+                .collect();
+            let col = Column::from(pts.clone());
+            let bbox = Aabb::of(&pts).unwrap();
+            assert_eq!(Aabb::of_column(&col), Some(bbox));
+            for target in [20, 300, 4000] {
+                let h = voxel_size(&col, &bbox, target);
+                let plain = plain_representatives(&pts, &bbox, h);
+                assert_eq!(
+                    voxel_representatives(&col, target),
+                    plain,
+                    "case {case} {target}"
+                );
+                assert_eq!(occupied_voxels(&col, &bbox, h, usize::MAX), plain.len());
+                let cap = plain.len() / 2;
+                if cap > 0 {
+                    assert_eq!(occupied_voxels(&col, &bbox, h, cap), cap);
+                }
+            }
+        }
     }
 }

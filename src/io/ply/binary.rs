@@ -47,23 +47,29 @@ pub(super) fn decode_binary<const BE: bool>(
             }
         });
     }
-    if pos != bytes.len() {
-        let last = &h
-            .elements
-            .last()
-            .expect("the header has a vertex element")
-            .name;
-        return Err(Error::input(
-            path,
-            format!("byte {pos}"),
-            format!(
-                "{} unexpected bytes after the last element `{last}` (the header declares less \
-                 data than the file holds)",
-                bytes.len() - pos
-            ),
-        ));
-    }
+    trailing_bytes(path, bytes, h, pos)?;
     Ok(out.expect("the header has a vertex element"))
+}
+
+/// The error for bytes after the last element, which ends at `pos`.
+pub(super) fn trailing_bytes(path: &Path, bytes: &[u8], h: &Header, pos: usize) -> Result<()> {
+    if pos == bytes.len() {
+        return Ok(());
+    }
+    let last = &h
+        .elements
+        .last()
+        .expect("the header has a vertex element")
+        .name;
+    Err(Error::input(
+        path,
+        format!("byte {pos}"),
+        format!(
+            "{} unexpected bytes after the last element `{last}` (the header declares less \
+             data than the file holds)",
+            bytes.len() - pos
+        ),
+    ))
 }
 
 /// Bytes taken by fixed-size element `el` at `pos`, or the truncation error.

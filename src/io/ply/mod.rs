@@ -48,6 +48,7 @@ mod ascii;
 mod binary;
 mod header;
 mod mesh;
+mod stream;
 mod write;
 
 // Every piece sees every other's items: they are one reader split by encoding.
@@ -59,7 +60,8 @@ use mesh::*;
 #[cfg(test)]
 pub(crate) use mesh::parse_mesh;
 pub use mesh::read_mesh;
-pub use write::{write_ply, PlyData};
+pub(crate) use stream::VertexStream;
+pub use write::{write_ply, PlyData, Written};
 
 /// Where the fields the reader needs sit among the vertex properties.
 #[derive(Debug)]
@@ -203,10 +205,11 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
     parse(path, &bytes)
 }
 
-/// The vertex count a PLY file's header declares, whether the vertices have normals, and the
+/// The vertex count a PLY file's header declares, whether the vertices have normals, the
 /// fewest bytes one vertex record can take (its scalars' sizes in binary, `0 0 0\n` in
-/// ascii); from the first 1 MiB of the file, `None` when the header does not parse there.
-pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize)> {
+/// ascii), and whether [`VertexStream`] reads it (binary, fixed-size vertex records); from
+/// the first 1 MiB of the file, `None` when the header does not parse there.
+pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize, bool)> {
     use std::io::Read;
     let mut head = Vec::new();
     std::fs::File::open(path)
@@ -229,7 +232,8 @@ pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize)> {
             })
             .sum(),
     };
-    Some((vertex.count, normals, min_record))
+    let streams = header.encoding != Encoding::Ascii && vertex.fixed_size().is_some();
+    Some((vertex.count, normals, min_record, streams))
 }
 
 /// Decode a PLY file held in `bytes`; `path` names it in errors.

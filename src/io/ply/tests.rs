@@ -700,6 +700,8 @@ fn writer_header_is_standard() {
         colors: Some(&c),
         faces: Some(&f),
         comments: vec!["made by\nmedial-stream".into()],
+        origin: None,
+        written: None,
     };
     assert_eq!(
         data.header(),
@@ -750,6 +752,8 @@ fn writer_output_reads_back() {
             colors: Some(&col),
             faces: Some(&tri),
             comments: vec!["test".into()],
+            origin: None,
+            written: None,
         };
         let f = dir.path().join("out.ply");
         write_ply(&f, &data).unwrap();
@@ -1169,4 +1173,144 @@ fn never_panics_on_mutated_or_truncated_files() {
         std::fs::write(&f, &bytes).unwrap();
         let _ = read_cloud(&f);
     });
+}
+
+/// Decoding block by block ([`VertexStream`], 1000-record blocks in tests) gives the bits of
+/// the whole-file reader once recentred the same way, on random binary files of both byte
+/// orders and coordinate types, with normals, extra properties and other elements around
+/// the vertices; ascii files and vertex lists are left to the whole-file reader.
+#[test]
+fn vertex_blocks_equal_the_whole_file_reader() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    for case in 0..16 {
+        let enc = [Encoding::Le, Encoding::Be][case % 2];
+        let xyz = [Scalar::F32, Scalar::F64][(case / 2) % 2];
+        let normals = case % 3 != 0;
+        let n = [1, 999, 1000, 1001, 3456][case % 5];
+        let (v, _) = vertices(&mut rng, n, xyz, normals, false);
+        let elems = if case % 4 == 1 {
+            vec![
+                faces(&mut rng, 5, Scalar::I32),
+                v,
+                faces(&mut rng, 3, Scalar::U8),
+            ]
+        } else {
+            vec![v]
+        };
+        let f = write_tmp(&dir, &format!("s{case}.ply"), &encode(enc, &elems, false));
+        let whole = read_cloud(&f).unwrap();
+        let s = VertexStream::open(&f).unwrap().expect("fixed-size binary");
+        assert_eq!((s.len(), s.has_normals()), (n, normals));
+        assert_eq!(s.format(), whole.info.format);
+        let (mut pos, mut nrm) = (vec![], vec![]);
+        let mut extras = vec![vec![]; s.extra_names().len()];
+        s.for_each_block(|first, b| {
+            assert_eq!(first, pos.len());
+            pos.extend(b.positions);
+            nrm.extend(b.normals.unwrap_or_default());
+            for (e, v) in extras.iter_mut().zip(b.extras) {
+                e.extend(v);
+            }
+            Ok(())
+        })
+        .unwrap();
+        let origin = whole.points.origin;
+        let local: Vec<Vec3> = pos.iter().map(|p| sub(*p, origin)).collect();
+        assert_eq!(&local[..], &whole.points.positions[..], "case {case}");
+        assert_eq!(
+            &nrm[..],
+            whole.points.normals.as_deref().unwrap_or(&[]),
+            "case {case}"
+        );
+        let names: Vec<String> = whole.scalars.iter().map(|(n, _)| n.clone()).collect();
+        assert_eq!(s.extra_names(), names);
+        for ((_, w), e) in whole.scalars.iter().zip(&extras) {
+            assert_eq!(w, e, "case {case}");
+        }
+    }
+    for (enc, list) in [(Encoding::Ascii, false), (Encoding::Le, true)] {
+        let (v, _) = vertices(&mut rng, 10, Scalar::F32, true, list);
+        let f = write_tmp(&dir, "other.ply", &encode(enc, &[v], false));
+        assert!(VertexStream::open(&f).unwrap().is_none());
+    }
+}
+
+/// A bad value in a later block is named as the whole-file reader names it, and the layout
+/// errors (truncation, trailing bytes) come from opening the stream, before any block.
+#[test]
+fn vertex_stream_errors_name_what_the_whole_file_reader_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let (mut v, _) = vertices(&mut rng, 2500, Scalar::F32, false, false);
+    let x = match &v.props.iter().position(|p| matches!(p, TProp::S(_, "x"))) {
+        Some(k) => *k,
+        None => unreachable!(),
+    };
+    v.rows[1700][x] = vec![f64::NAN];
+    let bytes = encode(Encoding::Le, &[v], false);
+    let f = write_tmp(&dir, "nan.ply", &bytes);
+    let whole = read_cloud(&f).unwrap_err().to_string();
+    let s = VertexStream::open(&f).unwrap().unwrap();
+    let streamed = s.for_each_block(|_, _| Ok(())).unwrap_err().to_string();
+    assert_eq!(streamed, whole);
+    assert!(streamed.contains("vertex 1700"), "{streamed}");
+    for bad in [
+        &bytes[..bytes.len() - 3],
+        &[&bytes[..], &[0u8; 5][..]].concat()[..],
+    ] {
+        let f = write_tmp(&dir, "bad.ply", bad);
+        let whole = read_cloud(&f).unwrap_err().to_string();
+        let opened = VertexStream::open(&f)
+            .err()
+            .expect("a layout error")
+            .to_string();
+        assert_eq!(opened, whole);
+    }
+}
+
+/// Positions written from a local frame with `origin` are the bytes of the absolute ones,
+/// and the `written` callback sees every vertex once, in order.
+#[test]
+fn writer_adds_the_origin_and_reports_what_it_wrote() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let n = 5 * BLOCK + 3;
+    let local: Vec<Vec3> = (0..n)
+        .map(|_| {
+            [
+                rng.random::<f64>() - 0.5,
+                rng.random(),
+                -rng.random::<f64>(),
+            ]
+        })
+        .collect();
+    let origin = [4.5e5, -1.25e6, 30.0];
+    let abs: Vec<Vec3> = local
+        .iter()
+        .map(|&p| crate::data::point_set::add(p, origin))
+        .collect();
+    let (a, b) = (dir.path().join("a.ply"), dir.path().join("b.ply"));
+    write_ply(
+        &a,
+        &PlyData {
+            double: true,
+            ..PlyData::new(&abs)
+        },
+    )
+    .unwrap();
+    let seen = std::sync::Mutex::new(vec![]);
+    let note = |r: Range<usize>| seen.lock().unwrap().push(r);
+    let data = PlyData {
+        double: true,
+        origin: Some(origin),
+        written: Some(Written(&note)),
+        ..PlyData::new(&local)
+    };
+    write_ply(&b, &data).unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    let seen = seen.into_inner().unwrap();
+    assert_eq!(seen.first().map(|r| r.start), Some(0));
+    assert_eq!(seen.last().map(|r| r.end), Some(n));
+    assert!(seen.windows(2).all(|w| w[0].end == w[1].start));
 }

@@ -25,6 +25,23 @@ pub struct PlyData<'a> {
     pub faces: Option<&'a [[u32; 3]]>,
     /// `comment` lines (newlines in them are replaced by spaces).
     pub comments: Vec<String>,
+    /// When set, `positions` are relative to this point, which is added to each as it is
+    /// written (`PointSet::absolute`, the same bits): a cloud is written from its local
+    /// frame without an absolute copy of it.
+    pub origin: Option<Vec3>,
+    /// Called with each range of vertices once it is written, for a caller whose arrays are
+    /// mapped files to hand their pages back ([`crate::data::Column::release`]).
+    pub written: Option<Written<'a>>,
+}
+
+/// The callback of [`PlyData::written`].
+#[derive(Clone, Copy)]
+pub struct Written<'a>(pub &'a (dyn Fn(Range<usize>) + Sync));
+
+impl std::fmt::Debug for Written<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Written(..)")
+    }
 }
 
 impl<'a> PlyData<'a> {
@@ -103,7 +120,11 @@ impl<'a> PlyData<'a> {
     /// Append the records of vertices `range` to `out`.
     pub(super) fn encode_vertices(&self, range: Range<usize>, out: &mut Vec<u8>) {
         for i in range {
-            for c in self.positions[i] {
+            let p = match self.origin {
+                Some(o) => crate::data::point_set::add(self.positions[i], o),
+                None => self.positions[i],
+            };
+            for c in p {
                 if self.double {
                     out.extend_from_slice(&c.to_le_bytes());
                 } else {
@@ -158,6 +179,10 @@ pub fn write_ply(path: &Path, data: &PlyData<'_>) -> Result<()> {
                 .collect();
             for b in &encoded {
                 w.write_all(b).at(path)?;
+            }
+            if let Some(Written(done)) = data.written {
+                let first = starts[0];
+                done(first..(starts[starts.len() - 1] + BLOCK).min(n));
             }
         }
         if let Some(faces) = data.faces {
