@@ -26,11 +26,17 @@ cr = np.cross(bb - a, c - a)
 area = np.linalg.norm(cr, axis=1)
 nrm = cr / area[:, None]
 rng = np.random.default_rng(7)
-idx = rng.choice(nf, size=n, p=area / area.sum())
-u, w = rng.random(n), rng.random(n)
-s = np.sqrt(u)
-p = (1 - s)[:, None] * a[idx] + (s * (1 - w))[:, None] * bb[idx] + (s * w)[:, None] * c[idx]
-out = np.hstack([p, nrm[idx]]).astype('<f4')
 hdr = f"ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n"
+prob = area / area.sum()
+# Written in pieces of 5M points, so that a 100M-point cloud needs no more memory than a 5M
+# one; a cloud of at most 5M points is the same draw as in one piece.
+PIECE = 5_000_000
 with open(dst, 'wb') as o:
-    o.write(hdr.encode()); o.write(out.tobytes())
+    o.write(hdr.encode())
+    for start in range(0, n, PIECE):
+        k = min(PIECE, n - start)
+        idx = rng.choice(nf, size=k, p=prob)
+        u, w = rng.random(k), rng.random(k)
+        s = np.sqrt(u)
+        p = (1 - s)[:, None] * a[idx] + (s * (1 - w))[:, None] * bb[idx] + (s * w)[:, None] * c[idx]
+        o.write(np.hstack([p, nrm[idx]]).astype('<f4').tobytes())

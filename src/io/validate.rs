@@ -187,13 +187,15 @@ pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
 /// of their position into buckets of about `bucket` points, and each bucket is collected in
 /// one chunked pass over the column (`Column::for_each_chunk`) and sorted on its own. Equal
 /// positions hash alike, so every group of duplicates lies in one bucket, and the pairs are
-/// those of [`find_duplicates`]. Memory: one bucket's keys; time: one pass per bucket.
+/// those of [`find_duplicates`]. Memory: one bucket's keys; time: one pass per bucket, each
+/// reported to `progress` as the column's length.
 ///
 /// # Panics
 /// As [`find_duplicates`].
 pub fn find_duplicates_bucketed(
     positions: &crate::data::Column<Vec3>,
     bucket: usize,
+    progress: &dyn Fn(u64),
 ) -> Vec<(u32, u32)> {
     let n = positions.len();
     assert!(n <= u32::MAX as usize, "point indices must fit in u32");
@@ -224,6 +226,7 @@ pub fn find_duplicates_bucketed(
                 (hash(k) == b).then_some((k, (start + i) as u32))
             }));
         });
+        progress(n as u64);
         // The index is part of the key: a total order, independent of rayon.
         keyed.par_sort_unstable();
         for group in keyed.chunk_by(|a, b| a.0 == b.0) {
@@ -351,7 +354,7 @@ mod tests {
                 .filter(|&b| b > 1 || n < 100)
             {
                 assert_eq!(
-                    find_duplicates_bucketed(&col, bucket),
+                    find_duplicates_bucketed(&col, bucket, &|_| ()),
                     want,
                     "case {case}, {bucket}"
                 );

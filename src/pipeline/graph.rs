@@ -40,7 +40,8 @@ pub const STAGE_DATA_VERSION: u16 = 1;
 pub const NPY_OUTPUTS_VERSION: u32 = 1;
 
 /// Version of the cloud's column files (`points.npy`, `normals.npy`: ingest and normals write
-/// the cloud as memory-mappable `.npy` files rather than inside their blobs).
+/// the cloud as memory-mappable `.npy` files rather than inside their blobs; the sample
+/// stage's carry-back map is `nearest_working.npy` only, not also in `working.bin`).
 pub const CLOUD_COLUMNS_VERSION: u32 = 1;
 
 /// The stages, in run order. This is the one place that names them. Everything else reaches a
@@ -347,7 +348,11 @@ fn own_fingerprint(stage: Stage, cfg: &JobConfig, input_fp: &str, up: &[&str]) -
         Stage::Sample => fingerprint(
             name,
             &(&cfg.sample, seed),
-            &[STAGE_DATA_VERSION as u32, NPY_OUTPUTS_VERSION],
+            &[
+                STAGE_DATA_VERSION as u32,
+                NPY_OUTPUTS_VERSION,
+                CLOUD_COLUMNS_VERSION,
+            ],
             up,
         ),
         Stage::Kernel => kernel::stage::stage_fingerprint(cfg, up[0]),
@@ -888,15 +893,15 @@ mod tests {
         let want: &[(&str, &str)] = &[
             ("ingest", "080ba50a72d3e01b2c0c94903d4192df"),
             ("normals", "074aedd6969d722ae431a71db6ae2143"),
-            ("sample", "cbb377b3614e139fe12bd0e7f0598664"),
-            ("kernel", "65e1b6149eb7201d9f3cba62f406d2dd"),
-            ("eigen", "35ceedfbacfc8bc23c7ebba929a1e9c4"),
-            ("diffusion", "9736ca7041565a1e311a1b32c8f796d4"),
-            ("segment", "57c32b8a8c056df1795503df8fdbbfdc"),
-            ("dub", "2d7eda581ae9a687cddaebf5feeb23a0"),
-            ("reconstruct", "76f1913f75975b9ed313fd387cb96ddd"),
-            ("medialize", "c63e1584011a3dae085255bb70123403"),
-            ("export", "2b5d0254f685487fbb3fe3abf05df46e"),
+            ("sample", "665313e71eed020c915d2a0a97d70d0b"),
+            ("kernel", "31db8c6d8bc1452f9771a207aa93ce30"),
+            ("eigen", "8688376cf779fb894aa8b98ed683507f"),
+            ("diffusion", "af6fbeab06731f727f5ececa87cd4cb0"),
+            ("segment", "1c9cc272dda3d2e46060ecfbe67b42b5"),
+            ("dub", "4c6d258469c6e748d760262fbc71e8fa"),
+            ("reconstruct", "44910c8215695ed01ed07cb52449827a"),
+            ("medialize", "2fe2c2018549aa34dac7ac3027cfd583"),
+            ("export", "5bb3c2e187b4045b9b4c6c97fedbb344"),
         ];
         assert_eq!(got, want);
     }

@@ -389,7 +389,7 @@ impl Held for ingest::Ingested {
 
 impl Held for Working {
     fn held_bytes(&self) -> u64 {
-        self.points.held_bytes() + vec_bytes(&self.set.indices) + vec_bytes(&self.set.assign)
+        self.points.held_bytes() + vec_bytes(&self.set.indices) + self.set.assign.heap_bytes()
     }
 }
 
@@ -482,7 +482,7 @@ impl Job<'_> {
             let streamed = self.input_path.as_deref().is_some_and(crate::io::streams);
             self.runner.plan_memory(
                 Stage::Ingest.name(),
-                ingest::min_bytes(n, normals, streamed),
+                ingest::min_bytes(n, normals, streamed, cfg.job.memory_budget.0),
             );
         }
         let x = ingest::Inputs {
@@ -490,6 +490,7 @@ impl Job<'_> {
             path: self.input_path.as_deref(),
             cfg: &cfg.ingest,
             seed: cfg.job.seed,
+            budget: cfg.job.memory_budget.0,
         };
         let ing = self.stage(
             Stage::Ingest,

@@ -238,8 +238,12 @@ fn signed_pow(l: f64, t: f64) -> f64 {
 }
 
 /// Carry per-working-point values back to every input point through the assignment map.
-pub fn carry_back<T: Copy>(working_values: &[T], assign: &[u32]) -> Vec<T> {
-    assign.iter().map(|&w| working_values[w as usize]).collect()
+pub fn carry_back<T: Copy>(working_values: &[T], assign: &crate::data::Column<u32>) -> Vec<T> {
+    let mut out = Vec::with_capacity(assign.len());
+    assign.for_each_chunk(|_, chunk| {
+        out.extend(chunk.iter().map(|&w| working_values[w as usize]));
+    });
+    out
 }
 
 /// What the stage reads.
@@ -394,6 +398,6 @@ mod tests {
     fn negative_eigenvalues_with_even_t_do_not_flip_sign() {
         assert_eq!(signed_pow(-0.5, 2.0), 0.25);
         assert_eq!(signed_pow(-0.5, 3.0), -0.125);
-        assert_eq!(carry_back(&[7, 8], &[1, 0, 1]), vec![8, 7, 8]);
+        assert_eq!(carry_back(&[7, 8], &vec![1, 0, 1].into()), vec![8, 7, 8]);
     }
 }

@@ -164,8 +164,14 @@ fn finish_report(
 }
 
 /// Points per bucket of the streaming duplicate search
-/// ([`io::validate::find_duplicates_bucketed`]): 32 bytes each, 64 MiB a bucket.
-const DUPLICATE_BUCKET: usize = 2 << 20;
+/// ([`io::validate::find_duplicates_bucketed`], 32 bytes each, one pass over the positions
+/// per bucket) under `budget`: a quarter of what the budget leaves for plans
+/// ([`crate::pipeline::plan_share`]), between 1M points (32 MiB) and 64M. A 100M-point cloud
+/// takes 9 passes in 2 GiB. The result does not depend on it.
+fn duplicate_bucket(budget: u64) -> usize {
+    let share = crate::pipeline::plan_share(budget) / 4 / 32;
+    share.clamp(1 << 20, 1 << 26) as usize
+}
 
 /// [`read`] and write a binary PLY with fixed-size records without holding the cloud: one
 /// pass validates the vertices, takes the bounding box (whose centre is the origin) and the
@@ -182,9 +188,16 @@ fn read_streamed(
     path: &Path,
     cfg: &IngestConfig,
     s: &io::ply::VertexStream,
+    budget: u64,
 ) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
     let origin_name = path.display().to_string();
     let n = s.len();
+    // Progress in points: the two passes over the file, then the duplicate search's passes
+    // over the positions.
+    let prog = crate::pipeline::progress::current();
+    let bucket = duplicate_bucket(budget);
+    let buckets = n.div_ceil(bucket) as u64;
+    prog.set_total((2 + buckets) * n as u64, "points");
     let mut bbox: Option<crate::data::Aabb> = None;
     let mut scalars: Vec<(String, Vec<f32>)> = s
         .extra_names()
@@ -203,6 +216,7 @@ fn read_streamed(
         for ((_, all), e) in scalars.iter_mut().zip(b.extras) {
             all.extend(e);
         }
+        prog.inc(b.positions.len() as u64);
         Ok(())
     })?;
     let origin = bbox.expect("a stream has at least one vertex").centre();
@@ -213,6 +227,7 @@ fn read_streamed(
         Column::write_npy_with(&pf, n, |put_p| {
             Column::write_npy_with(&nf, n, |put_n| {
                 s.for_each_block(|_, b| {
+                    prog.inc(b.positions.len() as u64);
                     put_p(&recentred(&b.positions))?;
                     put_n(b.normals.as_deref().expect("the stream has normals"))
                 })
@@ -220,7 +235,10 @@ fn read_streamed(
         })?;
     } else {
         Column::write_npy_with(&pf, n, |put_p| {
-            s.for_each_block(|_, b| put_p(&recentred(&b.positions)))
+            s.for_each_block(|_, b| {
+                prog.inc(b.positions.len() as u64);
+                put_p(&recentred(&b.positions))
+            })
         })?;
     }
     let mut ing = Ingested {
@@ -242,7 +260,8 @@ fn read_streamed(
     if s.has_normals() {
         files.push(nf.clone());
     }
-    let dups = io::validate::find_duplicates_bucketed(&ing.points.positions, DUPLICATE_BUCKET);
+    let dups =
+        io::validate::find_duplicates_bucketed(&ing.points.positions, bucket, &|k| prog.inc(k));
     if !dups.is_empty() {
         if let Err(e) = duplicates_allowed(cfg, &origin_name, &dups) {
             // Nothing of a refused input stays behind.
@@ -300,19 +319,19 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 
 /// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
 /// runner to refuse a job whose memory budget is smaller. A `streamed` input
-/// ([`read_streamed`]) holds a block of records and a bucket of the duplicate search (not
-/// counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
+/// ([`read_streamed`]) holds a block of records and a bucket of the duplicate search, whose
+/// size follows `budget` (not counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
 /// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
 /// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
 /// kernel can drop, not anonymous memory.
-pub fn min_bytes(n: usize, has_normals: bool, streamed: bool) -> u64 {
+pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u64 {
     let n = n as u64;
     if streamed {
         // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, and
         // one bucket of the duplicate search, 32 bytes a point.
-        let block = 2 * 48 * n.min(1 << 20);
-        return block.max(32 * n.min(DUPLICATE_BUCKET as u64));
+        let block = 2 * 48 * n.min(1 << 19);
+        return block.max(32 * n.min(duplicate_bucket(budget) as u64));
     }
     (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
 }
@@ -417,6 +436,8 @@ pub struct Inputs<'a> {
     pub cfg: &'a IngestConfig,
     /// `job.seed`.
     pub seed: u64,
+    /// `job.memory_budget`, bytes (the streamed duplicate search's bucket follows it).
+    pub budget: u64,
 }
 
 /// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
@@ -435,7 +456,7 @@ pub fn run(
         _ => None,
     };
     let (ing, report, mut files) = match (stream, x.path) {
-        (Some(s), Some(p)) => read_streamed(&ctx.dir, x.input, p, x.cfg, &s)?,
+        (Some(s), Some(p)) => read_streamed(&ctx.dir, x.input, p, x.cfg, &s, x.budget)?,
         _ => {
             let (mut ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
             let mut files = vec![ctx.dir.join(POINTS_FILE)];
@@ -583,8 +604,8 @@ mod tests {
                 .as_deref()
                 .map_or(0, std::mem::size_of_val);
         let order = n * std::mem::size_of::<u32>();
-        assert!(min_bytes(n, true, false) >= (cloud + order) as u64);
-        assert!(min_bytes(n, false, false) >= (cloud / 2 + order) as u64);
+        assert!(min_bytes(n, true, false, 1 << 30) >= (cloud + order) as u64);
+        assert!(min_bytes(n, false, false, 1 << 30) >= (cloud / 2 + order) as u64);
     }
 
     /// The streamed ingest of a binary PLY gives exactly what the whole-file one gives: the
@@ -646,7 +667,8 @@ mod tests {
                 std::fs::create_dir_all(&out).unwrap();
                 let stream = io::ply::VertexStream::open(&path).unwrap().expect("binary");
                 let input = path.display().to_string();
-                let streamed = read_streamed(&out, &input, &path, &cfg, &stream);
+                // The bucketed search itself is checked on several buckets in `io::validate`.
+                let streamed = read_streamed(&out, &input, &path, &cfg, &stream, 64 << 20);
                 match (whole, streamed) {
                     (Ok((w, wr)), Ok((s, sr, files))) => {
                         assert!(s.points.positions.is_mapped());

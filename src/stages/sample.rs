@@ -266,8 +266,10 @@ pub struct WorkingSet {
     /// Working points as indices into the input, ascending (input order).
     pub indices: Vec<u32>,
     /// For every input point, the position in `indices` of its nearest working point
-    /// (lowest position on ties).
-    pub assign: Vec<u32>,
+    /// (lowest position on ties). Not in `working.bin`: it is `nearest_working.npy`, mapped
+    /// once written (a column as long as the cloud).
+    #[serde(skip)]
+    pub assign: Column<u32>,
     /// What was done.
     pub report: SampleReport,
 }
@@ -308,6 +310,7 @@ pub fn choose(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSe
     } else {
         assign_nearest(points, &working)
     };
+    let assign = Column::from(assign);
     let report = SampleReport {
         input_points: n,
         working_points: indices.len(),
@@ -538,7 +541,7 @@ pub fn run(
     x: &Inputs<'_>,
 ) -> crate::error::Result<(WorkingSet, crate::pipeline::StageOutput)> {
     use crate::io::npy;
-    let ws = choose(x.cfg, &x.cloud.positions, x.seed);
+    let mut ws = choose(x.cfg, &x.cloud.positions, x.seed);
     let f = ctx.dir.join("working.bin");
     crate::data::blob::write_bincode(
         &f,
@@ -551,7 +554,8 @@ pub fn run(
     let index = ctx.dir.join("input_index.npy");
     npy::write(&index, &[ws.indices.len()], npy::Order::C, &ws.indices)?;
     let nearest = ctx.dir.join("nearest_working.npy");
-    npy::write(&nearest, &[ws.assign.len()], npy::Order::C, &ws.assign)?;
+    Column::write_npy(&nearest, &ws.assign)?;
+    ws.assign = Column::map_npy(&nearest)?;
     let report = serde_json::to_value(&ws.report).expect("reports serialise");
     Ok((
         ws,
@@ -564,11 +568,22 @@ pub fn run(
 /// # Errors
 /// Blob errors naming the file.
 pub fn load(run: &std::path::Path) -> crate::error::Result<WorkingSet> {
-    crate::data::blob::read_bincode(
-        &crate::pipeline::graph::Stage::Sample.path(run, "working.bin"),
+    use crate::pipeline::graph::Stage;
+    let mut ws: WorkingSet = crate::data::blob::read_bincode(
+        &Stage::Sample.path(run, "working.bin"),
         WORKING_MAGIC,
         crate::pipeline::graph::STAGE_DATA_VERSION,
-    )
+    )?;
+    let f = Stage::Sample.path(run, "nearest_working.npy");
+    ws.assign = Column::map_npy(&f)?;
+    let (n, m) = (ws.report.input_points, ws.indices.len());
+    if ws.assign.len() != n || ws.assign.iter().any(|&a| a as usize >= m) {
+        return Err(crate::error::Error::corrupt(
+            &f,
+            format!("not a map of {n} input points to {m} working points"),
+        ));
+    }
+    Ok(ws)
 }
 
 /// The working cloud with its normals (and ground-truth parts for demo shapes) as PLY.
@@ -791,7 +806,7 @@ mod tests {
         let points = Column::from(vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
         let ws = choose(&SampleConfig::default(), &points, 1);
         assert_eq!(ws.indices, vec![0, 1, 2]);
-        assert_eq!(ws.assign, vec![0, 1, 2]);
+        assert_eq!(&ws.assign[..], &[0, 1, 2]);
         assert_eq!(ws.report.covering_radius, 0.0);
         let ws = choose(&SampleConfig::default(), &Column::default(), 1);
         assert!(ws.indices.is_empty() && ws.assign.is_empty());

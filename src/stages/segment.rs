@@ -730,10 +730,8 @@ fn write(
     use crate::io::npy;
     use crate::render;
     use crate::stages::files;
-    let full: Vec<i32> = crate::stages::diffusion::carry_back(&c.labels, &x.working.assign)
-        .iter()
-        .map(|&l| l as i32)
-        .collect();
+    let working_labels: Vec<i32> = c.labels.iter().map(|&l| l as i32).collect();
+    let full: Vec<i32> = crate::stages::diffusion::carry_back(&working_labels, &x.working.assign);
     let colours: Vec<[u8; 3]> = full
         .iter()
         .map(|&l| render::part_colour(l as u32))

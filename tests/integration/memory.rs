@@ -227,3 +227,84 @@ fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for(
         );
     }
 }
+
+/// Issue 14: a 2.1-million-point binary PLY with normals, in no spatial order, runs through
+/// every stage but the mesh in 128 MiB, less than holding its cloud once took before the
+/// stages streamed (positions and normals as doubles are 100 MB, the sampling's sort of
+/// every point's voxel key 50 MB more, beside the mapped input), with the bytes of a 4 GiB
+/// run.
+#[test]
+fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
+    use rand::{Rng, SeedableRng};
+    let dir = tempfile::tempdir().unwrap();
+    let n = 2_100_000;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
+    // An ellipsoid's surface, its outward normals.
+    let (mut pos, mut nrm) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let axes = [1.0, 0.6, 0.35];
+    for _ in 0..n {
+        let g: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() * 2.0 - 1.0);
+        let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-9);
+        let u = g.map(|c| c / len);
+        pos.push([0, 1, 2].map(|k| 100.0 + axes[k] * u[k]));
+        nrm.push([0, 1, 2].map(|k| u[k] / axes[k]));
+    }
+    let input = dir.path().join("scan.ply");
+    medial_stream::io::write_ply(
+        &input,
+        &medial_stream::io::PlyData {
+            normals: Some(&nrm),
+            ..medial_stream::io::PlyData::new(&pos)
+        },
+    )
+    .unwrap();
+    drop((pos, nrm));
+    let job = |budget: &str| -> Vec<String> {
+        [
+            format!("job.input=\"{}\"", input.display()),
+            // Points rounded to f32 coincide now and then: the drop path streams too.
+            "ingest.duplicates=\"drop\"".into(),
+            "sample.size=1500".into(),
+            "eigen.count=16".into(),
+            "diffusion.sources=[0]".into(),
+            "reconstruct.enabled=false".into(),
+            format!("job.memory_budget=\"{budget}\""),
+        ]
+        .into_iter()
+        .flat_map(|s| ["--set".to_string(), s])
+        .collect()
+    };
+    let (small, large) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let report = run(small.path(), &job("128MiB"));
+    assert_eq!(report["stages"]["ingest"]["points_read"], n);
+    assert!(report["stages"]["sample"]["prebinned"].is_u64(), "{report}");
+    let peak = report["timings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            t["peak_rss_bytes"]
+                .as_u64()
+                .expect("VmHWM is read on Linux")
+        })
+        .max()
+        .unwrap();
+    assert!(
+        peak < 128 * MIB,
+        "peak RSS {:.1} MiB exceeds the 128 MiB budget",
+        peak as f64 / MIB as f64
+    );
+    run(large.path(), &job("4GiB"));
+    let (a, b) = (
+        results(&small.path().join("run")),
+        results(&large.path().join("run")),
+    );
+    assert_eq!(a.len(), b.len());
+    for ((name, x), (other, y)) in a.iter().zip(&b) {
+        assert_eq!(name, other);
+        assert!(
+            x == y,
+            "{name} differs between the 128 MiB and the 4 GiB run"
+        );
+    }
+}

@@ -11,7 +11,7 @@ use crate::io::FileBytes;
 
 /// Vertex records per block.
 #[cfg(not(test))]
-const RECORDS: usize = 1 << 20;
+const RECORDS: usize = 1 << 19;
 /// Unit tests use small blocks so that their clouds span several.
 #[cfg(test)]
 const RECORDS: usize = 1000;

@@ -1,0 +1,61 @@
+#!/usr/bin/env python3
+"""Large clouds under a memory budget: the default job (mesh included) on area-uniform
+samples of a mesh, written in sampling order (no spatial order), at several sizes, in one
+budget. Prints, per size, each stage's seconds and the process's peak RSS (VmHWM, all of
+it: heap and mapped pages) after it, then the whole run's seconds per million points and
+peak bytes per input point.
+
+    python3 benches/cloud_scale.py --bin target/release/medial-stream \\
+        --mesh ../shared/data/camel_mesh.ply --sizes 2e6,20e6,100e6 --budget 2GiB \\
+        --work /tmp/scale
+
+Needs numpy (for benches/sample_mesh.py) and about 90 bytes of disk per point at the
+largest size (the input, the run's columns and its per-point outputs). Clouds already in
+`--work` are reused. Float32 samples coincide now and then at these sizes, so the job
+drops exact duplicates (`ingest.duplicates = "drop"`), as a user would.
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+here = os.path.dirname(os.path.abspath(__file__))
+ap = argparse.ArgumentParser()
+ap.add_argument("--bin", default=os.path.join(here, "..", "target", "release", "medial-stream"))
+ap.add_argument("--mesh", required=True)
+ap.add_argument("--sizes", default="2e6,20e6")
+ap.add_argument("--budget", default="2GiB")
+ap.add_argument("--work", default="/tmp/medial-scale")
+ap.add_argument("--extra", action="append", default=[], help="more --set KEY=VALUE")
+a = ap.parse_args()
+os.makedirs(a.work, exist_ok=True)
+
+rows = []
+for size in [int(float(s)) for s in a.sizes.split(",")]:
+    cloud = os.path.join(a.work, f"cloud_{size}.ply")
+    if not os.path.exists(cloud):
+        subprocess.run([sys.executable, os.path.join(here, "sample_mesh.py"), a.mesh, cloud,
+                        str(size)], check=True)
+    run = os.path.join(a.work, f"run_{size}")
+    subprocess.run(["rm", "-rf", run], check=True)
+    sets = [f"job.input={json.dumps(cloud)}", f"job.run_dir={json.dumps(run)}",
+            f'job.memory_budget="{a.budget}"', 'ingest.duplicates="drop"'] + a.extra
+    cmd = [a.bin, "--quiet"] + [x for s in sets for x in ("--set", s)]
+    t0 = time.time()
+    subprocess.run(cmd, check=True)
+    wall = time.time() - t0
+    report = json.load(open(os.path.join(run, "report.json")))
+    stages = [(t["stage"], t["wall_seconds"], t["peak_rss_bytes"]) for t in report["timings"]]
+    peak = max(p for _, _, p in stages)
+    print(f"\n{size:,} points, budget {a.budget}: {wall:.1f} s, peak RSS {peak / 2**20:.0f} MiB")
+    for name, sec, p in stages:
+        print(f"  {name:12s} {sec:7.2f} s   peak so far {p / 2**20:7.0f} MiB")
+    rows.append((size, wall, peak))
+
+print("\n| points | seconds | s per M points | peak RSS | bytes per point |")
+print("|---|---|---|---|---|")
+for size, wall, peak in rows:
+    print(f"| {size / 1e6:g}M | {wall:.1f} | {wall / size * 1e6:.2f} | {peak / 2**20:.0f} MiB | "
+          f"{peak / size:.1f} |")
