@@ -31,7 +31,8 @@ pub fn needs_double(p: &PointSet) -> bool {
     p.origin.iter().any(|c| c.abs() > 1e4)
 }
 
-/// The full-resolution cloud with per-point properties, in the input's point order. Written
+/// The full-resolution cloud with per-point properties, in the input's point order, coloured
+/// (when `colors_of_first_int` is given) by a function of each point's first int. Written
 /// from the local frame with the origin added as it goes, and the mapped pages of the cloud
 /// handed back after each wave of records: no copy of the cloud is made, and what the write
 /// keeps resident does not grow with the cloud.
@@ -43,7 +44,7 @@ pub fn write_full_ply(
     points: &PointSet,
     scalars: Vec<(&str, &[f32])>,
     ints: Vec<(&str, &[i32])>,
-    colors: Option<&[[u8; 3]]>,
+    colors_of_first_int: Option<fn(i32) -> [u8; 3]>,
 ) -> Result<()> {
     let release = |r: std::ops::Range<usize>| {
         points.positions.release(r.start, r.len());
@@ -59,7 +60,8 @@ pub fn write_full_ply(
             normals: points.normals.as_deref(),
             scalars,
             ints,
-            colors,
+            colors: None,
+            colors_of_first_int,
             faces: None,
             comments: vec!["medial-stream".to_string()],
             origin: Some(points.origin),

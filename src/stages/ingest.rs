@@ -652,6 +652,7 @@ mod tests {
                     colors: None,
                     faces: None,
                     comments: vec![],
+                    colors_of_first_int: None,
                     origin: None,
                     written: None,
                 },

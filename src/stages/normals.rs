@@ -27,6 +27,25 @@
 //!
 //! Everything is deterministic: the k-NN graph is in (distance, index) order, the spanning
 //! tree comes from a sort on unique keys, parallel loops only map.
+//!
+//! **Out of core (the plan; today the estimation holds the whole cloud, about 100 bytes a
+//! point).** Both steps can run tile by tile and give these bits:
+//! * *k-NN and PCA.* Cut the box into tiles of about a million points (a counting pass over
+//!   a coarse grid, then a scatter into a tile-sorted file that keeps each point's input
+//!   index). For a tile, load it and the points of the grid cells within a halo `h`; a
+//!   point's k nearest among those are its true k nearest when its k-th distance is at most
+//!   its distance to the halo's outer boundary. The few points that fail the check go to a
+//!   second round with a larger halo. Ties are broken by input index, as here, so the graph,
+//!   and with it every PCA sum, is the same.
+//! * *The spanning forest.* By the cycle property, an edge that is not in the minimum
+//!   spanning forest of the edges inside one tile is not in the global one either. So the
+//!   global forest is the forest of (each tile's own forest) ∪ (the edges that cross
+//!   tiles): at most n − 1 + the border edges, sorted externally by the same unique keys.
+//! * *Orientation without the tree.* Run Kruskal on those edges with a union-find that
+//!   keeps, per point, the parity of sign flips to its root (4 bytes a point in all). A
+//!   point's orientation is its seed's times the product of `sign(n_i·n_j)` along its tree
+//!   path, which is exactly what the traversal below computes by flipping each child to
+//!   agree with its parent.
 
 use rayon::prelude::*;
 use serde::Serialize;

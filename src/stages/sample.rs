@@ -607,6 +607,7 @@ fn write_working_ply(
         colors: None,
         faces: None,
         comments: vec!["medial-stream working set".to_string()],
+        colors_of_first_int: None,
         origin: None,
         written: None,
     };

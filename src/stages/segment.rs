@@ -732,10 +732,6 @@ fn write(
     use crate::stages::files;
     let working_labels: Vec<i32> = c.labels.iter().map(|&l| l as i32).collect();
     let full: Vec<i32> = crate::stages::diffusion::carry_back(&working_labels, &x.working.assign);
-    let colours: Vec<[u8; 3]> = full
-        .iter()
-        .map(|&l| render::part_colour(l as u32))
-        .collect();
     let f = ctx.dir.join("labels.bin");
     crate::data::blob::write_bincode(
         &f,
@@ -761,7 +757,7 @@ fn write(
         x.cloud,
         vec![],
         vec![("label", &full)],
-        Some(&colours),
+        Some(|l| render::part_colour(l as u32)),
     )?;
     let ari = x.ing.truth.as_ref().map(|t| {
         let t_work: Vec<u32> = x.working.indices.iter().map(|&i| t[i as usize]).collect();

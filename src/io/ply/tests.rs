@@ -700,6 +700,7 @@ fn writer_header_is_standard() {
         colors: Some(&c),
         faces: Some(&f),
         comments: vec!["made by\nmedial-stream".into()],
+        colors_of_first_int: None,
         origin: None,
         written: None,
     };
@@ -752,6 +753,7 @@ fn writer_output_reads_back() {
             colors: Some(&col),
             faces: Some(&tri),
             comments: vec!["test".into()],
+            colors_of_first_int: None,
             origin: None,
             written: None,
         };
@@ -1313,4 +1315,43 @@ fn writer_adds_the_origin_and_reports_what_it_wrote() {
     assert_eq!(seen.first().map(|r| r.start), Some(0));
     assert_eq!(seen.last().map(|r| r.end), Some(n));
     assert!(seen.windows(2).all(|w| w[0].end == w[1].start));
+}
+
+/// Colours computed from the first int property are the bytes of the same colours given as
+/// an array.
+#[test]
+fn writer_colours_from_the_first_int_equal_a_colour_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(24);
+    let n = 2 * BLOCK + 9;
+    let pos: Vec<Vec3> = (0..n)
+        .map(|_| [rng.random(), rng.random(), rng.random()])
+        .collect();
+    let labels: Vec<i32> = (0..n).map(|_| rng.random_range(0..7)).collect();
+    fn colour(l: i32) -> [u8; 3] {
+        [l as u8 * 30, 255 - l as u8, 7]
+    }
+    let array: Vec<[u8; 3]> = labels.iter().map(|&l| colour(l)).collect();
+    let (a, b) = (dir.path().join("a.ply"), dir.path().join("b.ply"));
+    let base = PlyData {
+        ints: vec![("label", &labels)],
+        ..PlyData::new(&pos)
+    };
+    write_ply(
+        &a,
+        &PlyData {
+            colors: Some(&array),
+            ..base.clone()
+        },
+    )
+    .unwrap();
+    write_ply(
+        &b,
+        &PlyData {
+            colors_of_first_int: Some(colour),
+            ..base
+        },
+    )
+    .unwrap();
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }

@@ -20,6 +20,9 @@ pub struct PlyData<'a> {
     pub ints: Vec<(&'a str, &'a [i32])>,
     /// Per-vertex colours, `uchar red green blue`.
     pub colors: Option<&'a [[u8; 3]]>,
+    /// Instead of `colors`: each vertex coloured by this function of its first `ints` value
+    /// (a part's colour from its label), so no array of colours is made.
+    pub colors_of_first_int: Option<fn(i32) -> [u8; 3]>,
     /// Triangles as vertex indices: `element face` with `property list uchar int
     /// vertex_indices`.
     pub faces: Option<&'a [[u32; 3]]>,
@@ -66,6 +69,12 @@ impl<'a> PlyData<'a> {
         if let Some(v) = self.colors {
             assert_eq!(v.len(), n, "one colour per vertex");
         }
+        if self.colors_of_first_int.is_some() {
+            assert!(
+                self.colors.is_none() && !self.ints.is_empty(),
+                "colours from the first int property need one, and no colour array"
+            );
+        }
         let names = self.scalars.iter().map(|(s, v)| (*s, v.len()));
         for (name, len) in names.chain(self.ints.iter().map(|(s, v)| (*s, v.len()))) {
             assert_eq!(len, n, "property `{name}`: one value per vertex");
@@ -104,7 +113,7 @@ impl<'a> PlyData<'a> {
         for (name, _) in &self.ints {
             h += &format!("property int {name}\n");
         }
-        if self.colors.is_some() {
+        if self.colors.is_some() || self.colors_of_first_int.is_some() {
             h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
         }
         if let Some(f) = self.faces {
@@ -144,6 +153,9 @@ impl<'a> PlyData<'a> {
             }
             if let Some(c) = self.colors {
                 out.extend_from_slice(&c[i]);
+            }
+            if let Some(f) = self.colors_of_first_int {
+                out.extend_from_slice(&f(self.ints[0].1[i]));
             }
         }
     }
