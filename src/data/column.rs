@@ -342,6 +342,14 @@ impl<T: Element> Column<T> {
     /// Give back the mapped pages wholly inside elements `start..start + len` (no-op on the
     /// heap). Their contents are unchanged: the next read maps the file's bytes again.
     pub fn release(&self, start: usize, len: usize) {
+        #[cfg(not(unix))]
+        let _ = (start, len);
+        #[cfg(unix)]
+        self.release_unix(start, len);
+    }
+
+    #[cfg(unix)]
+    fn release_unix(&self, start: usize, len: usize) {
         let Store::Mapped { map, offset, .. } = &*self.0 else {
             return;
         };
@@ -362,6 +370,7 @@ impl<T: Element> Column<T> {
 }
 
 /// The system's page size.
+#[cfg(unix)]
 pub(crate) fn page_size() -> usize {
     // SAFETY: sysconf has no preconditions.
     let p = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };

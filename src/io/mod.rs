@@ -150,6 +150,14 @@ impl FileBytes {
     /// (no-op when read): a pass over a large file then keeps only what it is working on
     /// resident. The bytes read the same afterwards, from the page cache or the disk.
     pub(crate) fn release(&self, offset: usize, len: usize) {
+        #[cfg(not(unix))]
+        let _ = (offset, len);
+        #[cfg(unix)]
+        self.release_unix(offset, len);
+    }
+
+    #[cfg(unix)]
+    fn release_unix(&self, offset: usize, len: usize) {
         let FileBytes::Mapped(map) = self else {
             return;
         };
@@ -323,7 +331,7 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
     }
 }
 
-/// Whether [`ply::VertexStream`] can read `path` block by block (a binary PLY with
+/// Whether `ply::VertexStream` can read `path` block by block (a binary PLY with
 /// fixed-size vertex records), from its header; false for every other file.
 pub fn streams(path: &Path) -> bool {
     matches!(kind_of(path), Ok(Kind::Ply)) && ply::declared_vertices(path).is_some_and(|d| d.3)

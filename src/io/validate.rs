@@ -9,6 +9,7 @@
 //! Header/body agreement (truncated bodies, trailing bytes, too few or too many ascii lines)
 //! is checked by each reader while it decodes, since only it knows the layout.
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use rayon::prelude::*;
@@ -184,11 +185,13 @@ pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
 }
 
 /// [`find_duplicates`] over a column too large to sort whole: the points are split by a hash
-/// of their position into buckets of about `bucket` points, and each bucket is collected in
-/// one chunked pass over the column (`Column::for_each_chunk`) and sorted on its own. Equal
-/// positions hash alike, so every group of duplicates lies in one bucket, and the pairs are
-/// those of [`find_duplicates`]. Memory: one bucket's keys; time: one pass per bucket, each
-/// reported to `progress` as the column's length.
+/// of their position into buckets of about `bucket` points, and each bucket is found in one
+/// chunked pass over the column (`Column::for_each_chunk`): each chunk's share of the bucket
+/// is sorted, and its groups are matched against a table of the bucket's distinct positions
+/// seen so far. Equal positions hash alike, so every group of duplicates lies in one bucket,
+/// and the pairs are those of [`find_duplicates`]. Memory: a chunk's keys, the bucket's
+/// distinct positions (many copies of one position cost one entry), and the pairs; time: one
+/// pass per bucket, each reported to `progress` as the column's length.
 ///
 /// # Panics
 /// As [`find_duplicates`].
@@ -218,20 +221,31 @@ pub fn find_duplicates_bucketed(
     };
     let mut out = Vec::new();
     let mut keyed: Vec<([u64; 3], u32)> = Vec::new();
+    // Per bucket, the first index of every distinct position seen so far. Chunks come in
+    // index order, so the first time a position is seen is at its lowest index; the table
+    // grows with the distinct positions, not with the copies of one.
+    let mut first: HashMap<[u64; 3], u32> = HashMap::new();
     for b in 0..buckets {
-        keyed.clear();
+        first.clear();
         positions.for_each_chunk(|start, chunk| {
+            keyed.clear();
             keyed.par_extend(chunk.par_iter().enumerate().filter_map(|(i, &p)| {
                 let k = key(p);
                 (hash(k) == b).then_some((k, (start + i) as u32))
             }));
+            // The index is part of the key: a total order, independent of rayon.
+            keyed.par_sort_unstable();
+            for group in keyed.chunk_by(|a, b| a.0 == b.0) {
+                let head = *first.entry(group[0].0).or_insert(group[0].1);
+                let rest = if head == group[0].1 {
+                    &group[1..]
+                } else {
+                    group
+                };
+                out.extend(rest.iter().map(|&(_, dup)| (head, dup)));
+            }
         });
         progress(n as u64);
-        // The index is part of the key: a total order, independent of rayon.
-        keyed.par_sort_unstable();
-        for group in keyed.chunk_by(|a, b| a.0 == b.0) {
-            out.extend(group[1..].iter().map(|&(_, dup)| (group[0].1, dup)));
-        }
     }
     out.par_sort_unstable_by_key(|&(_, dup)| dup);
     out

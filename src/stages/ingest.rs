@@ -163,14 +163,18 @@ fn finish_report(
     })
 }
 
-/// Points per bucket of the streaming duplicate search
-/// ([`io::validate::find_duplicates_bucketed`], 32 bytes each, one pass over the positions
-/// per bucket) under `budget`: a quarter of what the budget leaves for plans
-/// ([`crate::pipeline::plan_share`]), between 1M points (32 MiB) and 64M. A 100M-point cloud
-/// takes 9 passes in 2 GiB. The result does not depend on it.
+/// Bytes per point of a bucket of the streaming duplicate search
+/// ([`io::validate::find_duplicates_bucketed`]): a chunk's keyed entry, or a distinct
+/// position's entry in the bucket's table with its slack.
+const DUPLICATE_BYTES: u64 = 64;
+
+/// Points per bucket of the streaming duplicate search (one pass over the positions per
+/// bucket) under `budget`: a quarter of what the budget leaves for plans
+/// ([`crate::pipeline::plan_share`]), between 1M points (64 MiB) and 32M. A 100M-point cloud
+/// takes 17 passes in 2 GiB. The result does not depend on it.
 fn duplicate_bucket(budget: u64) -> usize {
-    let share = crate::pipeline::plan_share(budget) / 4 / 32;
-    share.clamp(1 << 20, 1 << 26) as usize
+    let share = crate::pipeline::plan_share(budget) / 4 / DUPLICATE_BYTES;
+    share.clamp(1 << 20, 1 << 25) as usize
 }
 
 /// [`read`] and write a binary PLY with fixed-size records without holding the cloud: one
@@ -181,8 +185,30 @@ fn duplicate_bucket(budget: u64) -> usize {
 /// copied without the duplicates. Gives the bits [`read`] gives (tests).
 ///
 /// Still on the heap: the extra properties (`4n` bytes each) and, with duplicates, their
-/// list.
+/// list (8 bytes each). A block is validated as the whole-file reader validates the whole
+/// cloud, so of several bad values in different blocks the first block's is named (the
+/// whole-file reader names the first non-finite coordinate of the file before any
+/// out-of-range one).
 fn read_streamed(
+    dir: &Path,
+    input: &str,
+    path: &Path,
+    cfg: &IngestConfig,
+    s: &io::ply::VertexStream,
+    budget: u64,
+) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
+    let out = stream_columns(dir, input, path, cfg, s, budget);
+    if out.is_err() {
+        // Nothing of a refused or failed input stays behind (the columns can be gigabytes).
+        for f in [POINTS_FILE, NORMALS_FILE] {
+            let _ = std::fs::remove_file(dir.join(f));
+        }
+    }
+    out
+}
+
+/// The body of [`read_streamed`], which removes the columns when this fails.
+fn stream_columns(
     dir: &Path,
     input: &str,
     path: &Path,
@@ -263,14 +289,7 @@ fn read_streamed(
     let dups =
         io::validate::find_duplicates_bucketed(&ing.points.positions, bucket, &|k| prog.inc(k));
     if !dups.is_empty() {
-        if let Err(e) = duplicates_allowed(cfg, &origin_name, &dups) {
-            // Nothing of a refused input stays behind.
-            drop(ing);
-            for f in &files {
-                let _ = std::fs::remove_file(f);
-            }
-            return Err(e);
-        }
+        duplicates_allowed(cfg, &origin_name, &dups)?;
         ing.points.positions = copy_without(&pf, &ing.points.positions, &dups)?;
         if let Some(nrm) = &ing.points.normals {
             ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
@@ -319,7 +338,7 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 
 /// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
 /// runner to refuse a job whose memory budget is smaller. A `streamed` input
-/// ([`read_streamed`]) holds a block of records and a bucket of the duplicate search, whose
+/// (`read_streamed`) holds a block of records and a bucket of the duplicate search, whose
 /// size follows `budget` (not counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
 /// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
@@ -329,9 +348,9 @@ pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u6
     let n = n as u64;
     if streamed {
         // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, and
-        // one bucket of the duplicate search, 32 bytes a point.
+        // one bucket of the duplicate search.
         let block = 2 * 48 * n.min(1 << 19);
-        return block.max(32 * n.min(duplicate_bucket(budget) as u64));
+        return block.max(DUPLICATE_BYTES * n.min(duplicate_bucket(budget) as u64));
     }
     (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
 }
@@ -443,7 +462,7 @@ pub struct Inputs<'a> {
 /// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
 /// and the rest as `cloud.bin`. The value handed on maps the two `.npy` files, so the heap
 /// copy of the cloud is gone when the stage returns. A binary PLY with fixed-size records is
-/// streamed instead ([`read_streamed`]): it is never whole on the heap.
+/// streamed instead (`read_streamed`): it is never whole on the heap.
 ///
 /// # Errors
 /// As [`read`]; I/O errors naming the file.

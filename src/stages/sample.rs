@@ -346,7 +346,7 @@ fn fps_bytes(n: u64, m: u64) -> u64 {
 ///   `72n + 32·pow2(n) + 12m`), which reads the positions at random (`24n`);
 /// * pre-binned (`n > cfg.prebin_above`): one chunk of voxel keys
 ///   ([`CHUNK_BYTES`](crate::data::column::CHUNK_BYTES) of positions make 24-byte keyed
-///   entries) and the voxel tables, up to [`VOXEL_CAP_FACTOR`]` · 8m` keys at 48 bytes each
+///   entries) and the voxel tables, up to `VOXEL_CAP_FACTOR · 8m` keys at 48 bytes each
 ///   (a hash table's slack included), then FPS on `r` representatives and their copy
 ///   (`28r`), where `r` is taken as `min(n, 9m)` (the binning aims at `8m` within 10%);
 /// * then the carry-back: the working points (24m), their k-d tree, and the map (4n).
@@ -434,7 +434,10 @@ fn voxel_of(p: Vec3, bbox: &Aabb, h: f64) -> (u64, Vec3) {
 
 /// The voxel search stops counting at this many times its target: a count that high only
 /// says the voxels are far too small, and an exact one would hold a table as large as the
-/// cloud.
+/// cloud. Where a guess overshoots that far (a cloud filling a volume rather than a
+/// surface), the search steps from the capped count, so it can settle on another voxel size
+/// than an uncapped count would: the one place the chunked sampling is not the whole-cloud
+/// sort's bits. On surface scans the first guess lands near the target.
 const VOXEL_CAP_FACTOR: usize = 16;
 
 /// Number of occupied voxels of side `h`, counted up to `cap` (a count of `cap` means at
@@ -577,7 +580,10 @@ pub fn load(run: &std::path::Path) -> crate::error::Result<WorkingSet> {
     let f = Stage::Sample.path(run, "nearest_working.npy");
     ws.assign = Column::map_npy(&f)?;
     let (n, m) = (ws.report.input_points, ws.indices.len());
-    if ws.assign.len() != n || ws.assign.iter().any(|&a| a as usize >= m) {
+    let mut in_range = true;
+    ws.assign
+        .for_each_chunk(|_, c| in_range &= c.iter().all(|&a| (a as usize) < m));
+    if ws.assign.len() != n || !in_range {
         return Err(crate::error::Error::corrupt(
             &f,
             format!("not a map of {n} input points to {m} working points"),
