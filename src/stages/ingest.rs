@@ -171,7 +171,7 @@ const DUPLICATE_BYTES: u64 = 64;
 /// Points per bucket of the streaming duplicate search (one pass over the positions per
 /// bucket) under `budget`: a quarter of what the budget leaves for plans
 /// ([`crate::pipeline::plan_share`]), between 1M points (64 MiB) and 32M. A 100M-point cloud
-/// takes 17 passes in 2 GiB. The result does not depend on it.
+/// takes 16 passes in 2 GiB. The result does not depend on it.
 fn duplicate_bucket(budget: u64) -> usize {
     let share = crate::pipeline::plan_share(budget) / 4 / DUPLICATE_BYTES;
     share.clamp(1 << 20, 1 << 25) as usize
