@@ -354,18 +354,25 @@ impl<T: Element> Column<T> {
             return;
         };
         let size = std::mem::size_of::<T>();
-        let page = page_size();
-        let lo = (offset + start * size).next_multiple_of(page);
-        let hi = (offset + (start + len) * size) / page * page;
-        if hi > lo {
-            // SAFETY: MADV_DONTNEED on a read-only, file-backed private map drops the pages
-            // from this process; the next access faults them in again from the file, whose
-            // bytes do not change (module docs). No byte anyone can observe changes. The
-            // result is ignored: the call is an optimisation.
-            let _ = unsafe {
-                map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, lo, hi - lo)
-            };
-        }
+        release_pages(map, offset + start * size, len * size);
+    }
+}
+
+/// Hand back the pages of read-only map `map` wholly inside bytes `offset..offset + len`
+/// (`MADV_DONTNEED`): what both the columns and the input readers call after a pass.
+#[cfg(unix)]
+pub(crate) fn release_pages(map: &Mmap, offset: usize, len: usize) {
+    let page = page_size();
+    let lo = offset.next_multiple_of(page);
+    let hi = (offset + len) / page * page;
+    if hi > lo {
+        // SAFETY: MADV_DONTNEED on a read-only, file-backed map drops the pages from this
+        // process; the next access faults them in again from the file, whose bytes do not
+        // change while it is mapped (the callers' contract: run files are replaced by rename,
+        // inputs are not modified while read). No byte anyone can observe changes. The
+        // result is ignored: the call is an optimisation.
+        let _ =
+            unsafe { map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, lo, hi - lo) };
     }
 }
 

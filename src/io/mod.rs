@@ -161,17 +161,7 @@ impl FileBytes {
         let FileBytes::Mapped(map) = self else {
             return;
         };
-        let page = crate::data::column::page_size();
-        let lo = offset.next_multiple_of(page);
-        let hi = (offset + len) / page * page;
-        if hi > lo {
-            // SAFETY: MADV_DONTNEED on a read-only, file-backed map drops this process's
-            // pages; the next access reads the file again, whose bytes do not change while
-            // it is read (the contract of [`load`]). The result is ignored: it is a hint.
-            let _ = unsafe {
-                map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, lo, hi - lo)
-            };
-        }
+        crate::data::column::release_pages(map, offset, len);
     }
 }
 

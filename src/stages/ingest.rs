@@ -197,7 +197,102 @@ fn read_streamed(
     s: &io::ply::VertexStream,
     budget: u64,
 ) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
-    let out = stream_columns(dir, input, path, cfg, s, budget);
+    let out = (|| {
+        let origin_name = path.display().to_string();
+        let n = s.len();
+        // Progress in points: the two passes over the file, then the duplicate search's passes
+        // over the positions.
+        let prog = crate::pipeline::progress::current();
+        let bucket = duplicate_bucket(budget);
+        let buckets = n.div_ceil(bucket) as u64;
+        prog.set_total((2 + buckets) * n as u64, "points");
+        let mut bbox: Option<crate::data::Aabb> = None;
+        let mut scalars: Vec<(String, Vec<f32>)> = s
+            .extra_names()
+            .into_iter()
+            .map(|name| (name, Vec::with_capacity(n)))
+            .collect();
+        s.for_each_block(|_, b| {
+            let block = b
+                .positions
+                .par_chunks(1 << 14)
+                .filter_map(crate::data::Aabb::of)
+                .reduce_with(crate::data::Aabb::union);
+            if let Some(bb) = block {
+                bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
+            }
+            for ((_, all), e) in scalars.iter_mut().zip(b.extras) {
+                all.extend(e);
+            }
+            prog.inc(b.positions.len() as u64);
+            Ok(())
+        })?;
+        let origin = bbox.expect("a stream has at least one vertex").centre();
+        let pf = dir.join(POINTS_FILE);
+        let nf = dir.join(NORMALS_FILE);
+        let recentred =
+            |p: &[Vec3]| -> Vec<Vec3> { p.par_iter().map(|&q| sub(q, origin)).collect() };
+        if s.has_normals() {
+            Column::write_npy_with(&pf, n, |put_p| {
+                Column::write_npy_with(&nf, n, |put_n| {
+                    s.for_each_block(|_, b| {
+                        prog.inc(b.positions.len() as u64);
+                        put_p(&recentred(&b.positions))?;
+                        put_n(b.normals.as_deref().expect("the stream has normals"))
+                    })
+                })
+            })?;
+        } else {
+            Column::write_npy_with(&pf, n, |put_p| {
+                s.for_each_block(|_, b| {
+                    prog.inc(b.positions.len() as u64);
+                    put_p(&recentred(&b.positions))
+                })
+            })?;
+        }
+        let mut ing = Ingested {
+            points: PointSet {
+                positions: Column::map_npy(&pf)?,
+                normals: if s.has_normals() {
+                    Some(Column::map_npy(&nf)?)
+                } else {
+                    None
+                },
+                origin,
+            },
+            viewpoints: vec![],
+            point_view: None,
+            truth: None,
+            scalars,
+        };
+        let mut files = vec![pf.clone()];
+        if s.has_normals() {
+            files.push(nf.clone());
+        }
+        let dups =
+            io::validate::find_duplicates_bucketed(&ing.points.positions, bucket, &|k| prog.inc(k));
+        if !dups.is_empty() {
+            duplicates_allowed(cfg, &origin_name, &dups)?;
+            ing.points.positions = copy_without(&pf, &ing.points.positions, &dups)?;
+            if let Some(nrm) = &ing.points.normals {
+                ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
+            }
+            let keep = |v: &mut Vec<f32>| {
+                let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
+                let mut i = 0;
+                v.retain(|_| {
+                    let gone = d.next_if_eq(&i).is_some();
+                    i += 1;
+                    !gone
+                });
+            };
+            for (_, v) in ing.scalars.iter_mut() {
+                keep(v);
+            }
+        }
+        let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
+        Ok((ing, report, files))
+    })();
     if out.is_err() {
         // Nothing of a refused or failed input stays behind (the columns can be gigabytes).
         for f in [POINTS_FILE, NORMALS_FILE] {
@@ -205,110 +300,6 @@ fn read_streamed(
         }
     }
     out
-}
-
-/// The body of [`read_streamed`], which removes the columns when this fails.
-fn stream_columns(
-    dir: &Path,
-    input: &str,
-    path: &Path,
-    cfg: &IngestConfig,
-    s: &io::ply::VertexStream,
-    budget: u64,
-) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
-    let origin_name = path.display().to_string();
-    let n = s.len();
-    // Progress in points: the two passes over the file, then the duplicate search's passes
-    // over the positions.
-    let prog = crate::pipeline::progress::current();
-    let bucket = duplicate_bucket(budget);
-    let buckets = n.div_ceil(bucket) as u64;
-    prog.set_total((2 + buckets) * n as u64, "points");
-    let mut bbox: Option<crate::data::Aabb> = None;
-    let mut scalars: Vec<(String, Vec<f32>)> = s
-        .extra_names()
-        .into_iter()
-        .map(|name| (name, Vec::with_capacity(n)))
-        .collect();
-    s.for_each_block(|_, b| {
-        let block = b
-            .positions
-            .par_chunks(1 << 14)
-            .filter_map(crate::data::Aabb::of)
-            .reduce_with(crate::data::Aabb::union);
-        if let Some(bb) = block {
-            bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
-        }
-        for ((_, all), e) in scalars.iter_mut().zip(b.extras) {
-            all.extend(e);
-        }
-        prog.inc(b.positions.len() as u64);
-        Ok(())
-    })?;
-    let origin = bbox.expect("a stream has at least one vertex").centre();
-    let pf = dir.join(POINTS_FILE);
-    let nf = dir.join(NORMALS_FILE);
-    let recentred = |p: &[Vec3]| -> Vec<Vec3> { p.par_iter().map(|&q| sub(q, origin)).collect() };
-    if s.has_normals() {
-        Column::write_npy_with(&pf, n, |put_p| {
-            Column::write_npy_with(&nf, n, |put_n| {
-                s.for_each_block(|_, b| {
-                    prog.inc(b.positions.len() as u64);
-                    put_p(&recentred(&b.positions))?;
-                    put_n(b.normals.as_deref().expect("the stream has normals"))
-                })
-            })
-        })?;
-    } else {
-        Column::write_npy_with(&pf, n, |put_p| {
-            s.for_each_block(|_, b| {
-                prog.inc(b.positions.len() as u64);
-                put_p(&recentred(&b.positions))
-            })
-        })?;
-    }
-    let mut ing = Ingested {
-        points: PointSet {
-            positions: Column::map_npy(&pf)?,
-            normals: if s.has_normals() {
-                Some(Column::map_npy(&nf)?)
-            } else {
-                None
-            },
-            origin,
-        },
-        viewpoints: vec![],
-        point_view: None,
-        truth: None,
-        scalars,
-    };
-    let mut files = vec![pf.clone()];
-    if s.has_normals() {
-        files.push(nf.clone());
-    }
-    let dups =
-        io::validate::find_duplicates_bucketed(&ing.points.positions, bucket, &|k| prog.inc(k));
-    if !dups.is_empty() {
-        duplicates_allowed(cfg, &origin_name, &dups)?;
-        ing.points.positions = copy_without(&pf, &ing.points.positions, &dups)?;
-        if let Some(nrm) = &ing.points.normals {
-            ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
-        }
-        let keep = |v: &mut Vec<f32>| {
-            let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
-            let mut i = 0;
-            v.retain(|_| {
-                let gone = d.next_if_eq(&i).is_some();
-                i += 1;
-                !gone
-            });
-        };
-        for (_, v) in ing.scalars.iter_mut() {
-            keep(v);
-        }
-    }
-    let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
-    Ok((ing, report, files))
 }
 
 /// Rewrite column file `path` (mapped as `col`) without the points `dups` names (ordered by

@@ -63,6 +63,21 @@ fn results(run: &Path) -> Vec<(String, Vec<u8>)> {
     out
 }
 
+/// The run's peak RSS: the largest `VmHWM` its report records after a stage.
+fn peak_rss(report: &serde_json::Value) -> u64 {
+    report["timings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            t["peak_rss_bytes"]
+                .as_u64()
+                .expect("VmHWM is read on Linux")
+        })
+        .max()
+        .unwrap()
+}
+
 #[test]
 fn a_small_budget_bounds_peak_memory_and_changes_no_result() {
     let small = tempfile::tempdir().unwrap();
@@ -72,17 +87,7 @@ fn a_small_budget_bounds_peak_memory_and_changes_no_result() {
         chunks >= 3,
         "the kernel should spill several chunks, got {chunks}"
     );
-    let peaks: Vec<u64> = report["timings"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| {
-            t["peak_rss_bytes"]
-                .as_u64()
-                .expect("VmHWM is read on Linux")
-        })
-        .collect();
-    let peak = *peaks.iter().max().unwrap();
+    let peak = peak_rss(&report);
     assert!(
         peak < 64 * MIB,
         "peak RSS {:.1} MiB exceeds the 64 MiB budget",
@@ -278,17 +283,7 @@ fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
     let report = run(small.path(), &job("128MiB"));
     assert_eq!(report["stages"]["ingest"]["points_read"], n);
     assert!(report["stages"]["sample"]["prebinned"].is_u64(), "{report}");
-    let peak = report["timings"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|t| {
-            t["peak_rss_bytes"]
-                .as_u64()
-                .expect("VmHWM is read on Linux")
-        })
-        .max()
-        .unwrap();
+    let peak = peak_rss(&report);
     assert!(
         peak < 128 * MIB,
         "peak RSS {:.1} MiB exceeds the 128 MiB budget",
