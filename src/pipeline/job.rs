@@ -504,12 +504,13 @@ impl Job<'_> {
     fn normals(&self, ing: &ingest::Ingested) -> Result<PointSet> {
         let cfg = self.cfg;
         if cfg.normals.recompute || ing.points.normals.is_none() {
-            let need = normals::min_bytes(ing.points.len(), &cfg.normals);
+            let need = normals::min_bytes(ing.points.len(), &cfg.normals, cfg.job.memory_budget.0);
             self.runner.plan_memory(Stage::Normals.name(), need);
         }
         let x = normals::Inputs {
             ing,
             cfg: &cfg.normals,
+            budget: cfg.job.memory_budget.0,
         };
         let points = self.stage(
             Stage::Normals,

@@ -233,18 +233,11 @@ fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for(
     }
 }
 
-/// Issue 14: a 2.1-million-point binary PLY with normals, in no spatial order, runs through
-/// every stage but the mesh in 128 MiB, less than holding its cloud once took before the
-/// stages streamed (positions and normals as doubles are 100 MB, the sampling's sort of
-/// every point's voxel key 50 MB more, beside the mapped input), with the bytes of a 4 GiB
-/// run.
-#[test]
-fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
+/// Points on an ellipsoid's surface around (100, 100, 100), uniform in direction, in no
+/// spatial order, with their outward normals.
+fn ellipsoid(n: usize, seed: u64) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
     use rand::{Rng, SeedableRng};
-    let dir = tempfile::tempdir().unwrap();
-    let n = 2_100_000;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
-    // An ellipsoid's surface, its outward normals.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let (mut pos, mut nrm) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let axes = [1.0, 0.6, 0.35];
     for _ in 0..n {
@@ -254,42 +247,40 @@ fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
         pos.push([0, 1, 2].map(|k| 100.0 + axes[k] * u[k]));
         nrm.push([0, 1, 2].map(|k| u[k] / axes[k]));
     }
-    let input = dir.path().join("scan.ply");
-    medial_stream::io::write_ply(
-        &input,
-        &medial_stream::io::PlyData {
-            normals: Some(&nrm),
-            ..medial_stream::io::PlyData::new(&pos)
-        },
-    )
-    .unwrap();
-    drop((pos, nrm));
-    let job = |budget: &str| -> Vec<String> {
-        [
-            format!("job.input=\"{}\"", input.display()),
-            // Points rounded to f32 coincide now and then: the drop path streams too.
-            "ingest.duplicates=\"drop\"".into(),
-            "sample.size=1500".into(),
-            "eigen.count=16".into(),
-            "diffusion.sources=[0]".into(),
-            "reconstruct.enabled=false".into(),
-            format!("job.memory_budget=\"{budget}\""),
-        ]
-        .into_iter()
-        .flat_map(|s| ["--set".to_string(), s])
-        .collect()
-    };
+    (pos, nrm)
+}
+
+/// `--set` arguments for a job on `input` under `budget` that stops before the mesh.
+fn streaming_job(input: &Path, budget: &str) -> Vec<String> {
+    [
+        format!("job.input=\"{}\"", input.display()),
+        // Points rounded to f32 coincide now and then: the drop path streams too.
+        "ingest.duplicates=\"drop\"".into(),
+        "sample.size=1500".into(),
+        // Sampling by voxel representatives streams; exact FPS over all points would not.
+        "sample.prebin_above=100000".into(),
+        "eigen.count=16".into(),
+        "diffusion.sources=[0]".into(),
+        "reconstruct.enabled=false".into(),
+        format!("job.memory_budget=\"{budget}\""),
+    ]
+    .into_iter()
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect()
+}
+
+/// The job on `input` in 128 MiB (peak RSS checked) and in 4 GiB give the same bytes;
+/// returns the small run's report.
+fn same_bytes_in_128_mib_and_4_gib(input: &Path) -> serde_json::Value {
     let (small, large) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let report = run(small.path(), &job("128MiB"));
-    assert_eq!(report["stages"]["ingest"]["points_read"], n);
-    assert!(report["stages"]["sample"]["prebinned"].is_u64(), "{report}");
+    let report = run(small.path(), &streaming_job(input, "128MiB"));
     let peak = peak_rss(&report);
     assert!(
         peak < 128 * MIB,
         "peak RSS {:.1} MiB exceeds the 128 MiB budget",
         peak as f64 / MIB as f64
     );
-    run(large.path(), &job("4GiB"));
+    run(large.path(), &streaming_job(input, "4GiB"));
     let (a, b) = (
         results(&small.path().join("run")),
         results(&large.path().join("run")),
@@ -302,4 +293,47 @@ fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
             "{name} differs between the 128 MiB and the 4 GiB run"
         );
     }
+    report
+}
+
+/// Issue 14: a 2.1-million-point binary PLY with normals, in no spatial order, runs through
+/// every stage but the mesh in 128 MiB, less than holding its cloud once took before the
+/// stages streamed (positions and normals as doubles are 100 MB, the sampling's sort of
+/// every point's voxel key 50 MB more, beside the mapped input), with the bytes of a 4 GiB
+/// run.
+#[test]
+fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 2_100_000;
+    let (pos, nrm) = ellipsoid(n, 14);
+    let input = dir.path().join("scan.ply");
+    medial_stream::io::write_ply(
+        &input,
+        &medial_stream::io::PlyData {
+            normals: Some(&nrm),
+            ..medial_stream::io::PlyData::new(&pos)
+        },
+    )
+    .unwrap();
+    drop((pos, nrm));
+    let report = same_bytes_in_128_mib_and_4_gib(&input);
+    assert_eq!(report["stages"]["ingest"]["points_read"], n);
+    assert!(report["stages"]["sample"]["prebinned"].is_u64(), "{report}");
+}
+
+/// Issue 14: a cloud without normals whose k-NN graph (about 280 bytes a point in core)
+/// is several times the budget: the normals are estimated and oriented tile by tile in
+/// 128 MiB, and are the bytes the in-core estimate gives in 4 GiB.
+#[test]
+fn normals_of_a_cloud_beyond_the_budget_are_estimated_in_tiles_with_the_in_core_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 1_200_000;
+    let (pos, _) = ellipsoid(n, 15);
+    let input = dir.path().join("scan.ply");
+    medial_stream::io::write_ply(&input, &medial_stream::io::PlyData::new(&pos)).unwrap();
+    drop(pos);
+    let report = same_bytes_in_128_mib_and_4_gib(&input);
+    let normals = &report["stages"]["normals"];
+    assert_eq!(normals["estimated"], true, "{report}");
+    assert_eq!(normals["components"], 1, "{report}");
 }

@@ -28,24 +28,22 @@
 //! Everything is deterministic: the k-NN graph is in (distance, index) order, the spanning
 //! tree comes from a sort on unique keys, parallel loops only map.
 //!
-//! **Out of core (the plan; today the estimation holds the whole cloud, about 100 bytes a
-//! point).** Both steps can run tile by tile and give these bits:
-//! * *k-NN and PCA.* Cut the box into tiles of about a million points (a counting pass over
-//!   a coarse grid, then a scatter into a tile-sorted file that keeps each point's input
-//!   index). For a tile, load it and the points of the grid cells within a halo `h`; a
-//!   point's k nearest among those are its true k nearest when its k-th distance is at most
-//!   its distance to the halo's outer boundary. The few points that fail the check go to a
-//!   second round with a larger halo. Ties are broken by input index, as here, so the graph,
-//!   and with it every PCA sum, is the same.
-//! * *The spanning forest.* By the cycle property, an edge that is not in the minimum
-//!   spanning forest of the edges inside one tile is not in the global one either. So the
-//!   global forest is the forest of (each tile's own forest) ∪ (the edges that cross
-//!   tiles): at most n − 1 + the border edges, sorted externally by the same unique keys.
-//! * *Orientation without the tree.* Run Kruskal on those edges with a union-find that
-//!   keeps, per point, the parity of sign flips to its root (4 bytes a point in all). A
-//!   point's orientation is its seed's times the product of `sign(n_i·n_j)` along its tree
-//!   path, which is exactly what the traversal below computes by flipping each child to
-//!   agree with its parent.
+//! **Out of core.** In core, the stage holds the k-d tree, the `n × k` neighbour array and
+//! the spanning tree's edge keys: about `12k + 88` bytes a point. When that does not fit the
+//! memory budget ([`plan`]), the module `tiled` computes the same normals, bit for bit,
+//! tile by tile over a Morton-sorted copy of the cloud on disk, holding about five bytes a
+//! point (a union-find with parity) and one tile:
+//! * *k-NN and PCA.* A tile is loaded with the points of other tiles within a halo; a
+//!   point's k nearest among those are certified when the ball of its k-th distance lies in
+//!   its leaf's box, and the rest are searched again in the cube that distance gives (an
+//!   upper bound on the true one), or leaf by leaf. Ties are broken by input index, as here.
+//! * *The spanning forest.* By the cycle property, an edge between two points of one tile
+//!   that is not in that tile's minimum spanning forest is not in the global one; the global
+//!   forest is Kruskal's over the tiles' forests and the edges between tiles, merged in key
+//!   order.
+//! * *Orientation without the tree.* The union-find keeps, per point, the parity of sign
+//!   flips to its root; a point's orientation is its seed's times that parity, which is what
+//!   the traversal below computes by flipping each child to agree with its parent.
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -56,6 +54,8 @@ use crate::data::PointSet;
 use crate::error::{Error, Result};
 use crate::pipeline::progress::{self, StageProgress};
 use crate::spatial::KnnIndex;
+
+mod tiled;
 
 /// Unit, unoriented normals by PCA over each point and its `k` nearest neighbours.
 ///
@@ -86,7 +86,7 @@ fn pca_from_graph(points: &[Vec3], nbrs: &[u32], k: usize, prog: &StageProgress)
 /// Covariance of `p` and `others` about their mean. Coordinates are taken relative to `p`
 /// first, so that a cloud far from the origin loses no digits.
 #[allow(clippy::needless_range_loop)] // index loops read like the matrix algebra
-fn covariance(p: Vec3, others: impl Iterator<Item = Vec3> + Clone) -> [[f64; 3]; 3] {
+pub(super) fn covariance(p: Vec3, others: impl Iterator<Item = Vec3> + Clone) -> [[f64; 3]; 3] {
     let mut mean = [0.0; 3];
     let mut count = 1.0;
     for q in others.clone() {
@@ -120,7 +120,7 @@ fn covariance(p: Vec3, others: impl Iterator<Item = Vec3> + Clone) -> [[f64; 3];
 
 /// The unit eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix, by cyclic
 /// Jacobi rotations (converges quadratically; a handful of sweeps reach rounding level).
-fn smallest_eigenvector(mut a: [[f64; 3]; 3]) -> Vec3 {
+pub(super) fn smallest_eigenvector(mut a: [[f64; 3]; 3]) -> Vec3 {
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     for _sweep in 0..64 {
         let off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
@@ -308,7 +308,12 @@ fn orient_mst_graph(
                     continue;
                 }
                 visited[w] = true;
-                if dot(normals[u], normals[w]) < 0.0 {
+                // A child takes its parent's orientation times the sign of their
+                // (unoriented) normals' dot product; a zero product counts as agreement, so
+                // that orientation is a parity along the tree path (the tiled path keeps
+                // just that parity per point).
+                let d = dot(normals[u], normals[w]);
+                if d < 0.0 || (d == 0.0 && flipped[u]) {
                     normals[w] = scale(normals[w], -1.0);
                     flipped[w] = true;
                 }
@@ -335,14 +340,19 @@ fn orient_mst_graph(
 /// expensive edges instead (measured: the demo hand after random flips went from 44% to
 /// ≥ 99% agreement with the truth).
 fn edge_weight(points: &[Vec3], normals: &[Vec3], i: usize, j: usize) -> f64 {
-    let d = crate::data::point_set::sub(points[j], points[i]);
+    edge_weight_of(points[i], points[j], normals[i], normals[j])
+}
+
+/// [`edge_weight`] of the points `pi`, `pj` with normals `ni`, `nj`.
+pub(super) fn edge_weight_of(pi: Vec3, pj: Vec3, ni: Vec3, nj: Vec3) -> f64 {
+    let d = sub(pj, pi);
     let len = dot(d, d).sqrt();
     let off_plane = if len > 0.0 {
-        (dot(d, normals[i]).abs() + dot(d, normals[j]).abs()) / len
+        (dot(d, ni).abs() + dot(d, nj).abs()) / len
     } else {
         0.0
     };
-    1.0 - dot(normals[i], normals[j]).abs() + off_plane
+    1.0 - dot(ni, nj).abs() + off_plane
 }
 
 /// Kruskal's minimum spanning forest of the symmetric k-NN graph, as `(i, j)` edges.
@@ -468,8 +478,76 @@ impl UnionFind {
 /// coordinates (24), item indices (8) and construction scratch, rounded up.
 pub(crate) const KNN_INDEX_BYTES_PER_POINT: u64 = 64;
 
+/// How the stage estimates normals for a cloud under a memory budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Plan {
+    /// The whole k-NN graph in memory (the cloud's size, times about `12k + 88` bytes).
+    InCore,
+    /// Tile by tile (module `tiled`): about five bytes a point and one tile of this many
+    /// points. The same normals, bit for bit.
+    Tiled {
+        /// Points per tile.
+        tile_points: usize,
+    },
+}
+
+/// The smallest tile the tiled path uses, whatever the budget.
+const MIN_TILE: usize = 1 << 16;
+
+/// The largest tile: larger ones fit a large budget but not the caches (measured on a
+/// 20M-point cloud: tiles of 2.5M points took twice the time per point of tiles of 65k),
+/// and the halo a tile loads is a thin shell at this size already.
+const MAX_TILE: usize = 1 << 18;
+
+/// The plan for `n` points under a memory budget of `budget` bytes: in core when that fits
+/// what the budget leaves for plans ([`crate::pipeline::plan_share`]), else tiles as large
+/// as it allows.
+pub fn plan(n: usize, cfg: &NormalsConfig, budget: u64) -> Plan {
+    let share = crate::pipeline::plan_share(budget);
+    if in_core_bytes(n, cfg) <= share {
+        return Plan::InCore;
+    }
+    let k = cfg.knn.min(n.saturating_sub(1));
+    let mst = mst_possible(cfg);
+    // The largest tile that fits (the bytes grow with the tile).
+    let (mut lo, mut hi) = (MIN_TILE, n.clamp(MIN_TILE, MAX_TILE));
+    while lo < hi {
+        let mid = lo + (hi - lo).div_ceil(2);
+        if tiled::bytes(n, k, mst, mid) <= share {
+            lo = mid;
+        } else {
+            hi = mid - 1;
+        }
+    }
+    Plan::Tiled { tile_points: lo }
+}
+
+/// Whether the orientation may be by spanning tree: `auto` falls back to it when no
+/// viewpoint is known.
+fn mst_possible(cfg: &NormalsConfig) -> bool {
+    !matches!(cfg.orient, Orientation::Viewpoints)
+}
+
 /// A lower bound on the peak memory of [`run`] when it estimates normals for `n` points
-/// (bytes), input included, for the runner to refuse a job whose memory budget is smaller.
+/// under a budget of `budget` bytes, for the runner to refuse a job whose budget is
+/// smaller: [`in_core_bytes`] or, on the tiled [`plan`], its union-find (`5.125n` under MST
+/// orientation), one tile with its halo, and the fixed buffers.
+///
+/// When the stage keeps the input's normals (`recompute = false` and the input has them)
+/// it allocates nothing and this bound does not apply.
+pub fn min_bytes(n: usize, cfg: &NormalsConfig, budget: u64) -> u64 {
+    match plan(n, cfg, budget) {
+        Plan::InCore => in_core_bytes(n, cfg),
+        Plan::Tiled { tile_points } => tiled::bytes(
+            n,
+            cfg.knn.min(n.saturating_sub(1)),
+            mst_possible(cfg),
+            tile_points,
+        ),
+    }
+}
+
+/// The peak memory of the in-core path for `n` points (bytes), input included.
 ///
 /// With `k = min(cfg.knn, n − 1)`, every term the size of an array the stage holds:
 ///
@@ -483,18 +561,15 @@ pub(crate) const KNN_INDEX_BYTES_PER_POINT: u64 = 64;
 ///     u64), a union-find (8n) and the forest's edges (8n): `(12k + 40)·n`;
 ///   * viewpoint orientation: the neighbour array and the normals, `(4k + 24)·n`, below the
 ///     neighbour phase.
-///
-/// When the stage keeps the input's normals (`recompute = false` and the input has them)
-/// it allocates nothing and this bound does not apply.
-pub fn min_bytes(n: usize, cfg: &NormalsConfig) -> u64 {
+pub fn in_core_bytes(n: usize, cfg: &NormalsConfig) -> u64 {
     let n = n as u64;
     let k = (cfg.knn as u64).min(n.saturating_sub(1));
     let input = 48 * n;
     let neighbours = (KNN_INDEX_BYTES_PER_POINT + 4 * k) * n;
-    let mst = match cfg.orient {
-        Orientation::Viewpoints => 0,
-        // `auto` may fall back to MST when no viewpoint is known: count it.
-        Orientation::Mst | Orientation::Auto => (12 * k + 40) * n,
+    let mst = if mst_possible(cfg) {
+        (12 * k + 40) * n
+    } else {
+        0
     };
     input + neighbours.max(mst)
 }
@@ -534,14 +609,39 @@ pub fn estimate(
     viewpoints_local: &[Vec3],
     point_view: Option<&[u32]>,
 ) -> Result<NormalsReport> {
+    match check(cfg, points, viewpoints_local)? {
+        None => Ok(kept_report()),
+        Some(use_viewpoints) => estimate_planned(
+            cfg,
+            points,
+            viewpoints_local,
+            point_view,
+            use_viewpoints,
+            None,
+        ),
+    }
+}
+
+/// The report when the input's normals are kept.
+fn kept_report() -> NormalsReport {
+    NormalsReport {
+        estimated: false,
+        method: "input".into(),
+        flipped: 0,
+        components: 0,
+        disagree_with_input: None,
+    }
+}
+
+/// [`estimate`]'s checks: `None` when the input's normals are kept, else whether the
+/// orientation is toward the viewpoints.
+fn check(
+    cfg: &NormalsConfig,
+    points: &PointSet,
+    viewpoints_local: &[Vec3],
+) -> Result<Option<bool>> {
     if points.normals.is_some() && !cfg.recompute {
-        return Ok(NormalsReport {
-            estimated: false,
-            method: "input".into(),
-            flipped: 0,
-            components: 0,
-            disagree_with_input: None,
-        });
+        return Ok(None);
     }
     let n = points.len();
     let k = cfg.knn;
@@ -566,36 +666,89 @@ pub fn estimate(
         }
         Orientation::Viewpoints => true,
     };
+    // The spanning tree's edge keys hold `index·k + slot` in 32 bits.
+    if !use_viewpoints && (n as u64) * (k as u64) > u64::from(u32::MAX) {
+        return Err(Error::config(
+            "normals.knn",
+            format!("{n} points × {k} neighbours is more edges than the spanning-tree orientation counts (2³²); lower it or orient toward viewpoints"),
+        ));
+    }
+    Ok(Some(use_viewpoints))
+}
 
+/// [`estimate`] past its checks, in core or, given `tiled = (tile_points, dir)`, tile by
+/// tile with its output in `dir/normals.npy` (then mapped) and its scratch files in
+/// `dir/tiles.tmp`.
+fn estimate_planned(
+    cfg: &NormalsConfig,
+    points: &mut PointSet,
+    viewpoints_local: &[Vec3],
+    point_view: Option<&[u32]>,
+    use_viewpoints: bool,
+    tiled: Option<(usize, &std::path::Path)>,
+) -> Result<NormalsReport> {
+    let n = points.len();
+    let k = cfg.knn;
     // Progress counts each point three times: neighbours, PCA, orientation.
     let prog = progress::current();
     prog.set_total(3 * n as u64, "points");
-    let positions = &points.positions;
-    let nbrs = KnnIndex::build(positions).knn_all(k);
-    prog.inc(n as u64);
-    let mut normals = pca_from_graph(positions, &nbrs, k, &prog);
-    let (method, flipped, components) = if use_viewpoints {
-        drop(nbrs);
-        let flipped = orient_toward(positions, &mut normals, viewpoints_local, point_view);
-        ("pca+viewpoints", flipped, 0)
+    let method = if use_viewpoints {
+        "pca+viewpoints"
     } else {
-        let o = orient_mst_graph(positions, &mut normals, &nbrs, k);
-        ("pca+mst", o.flipped, o.components)
+        "pca+mst"
     };
-    prog.inc(n as u64);
-    let disagree_with_input = points.normals.as_ref().map(|given| {
-        given
-            .par_iter()
-            .zip(&normals)
-            .filter(|(g, n)| dot(**g, **n) < 0.0)
-            .count()
-    });
-    points.normals = Some(normals.into());
+    let (flipped, components, disagree_with_input) = if let Some((tile_points, dir)) = tiled {
+        let out = dir.join(NORMALS_FILE);
+        let orient = if use_viewpoints {
+            tiled::Orient::Viewpoints {
+                viewpoints: viewpoints_local,
+                point_view,
+            }
+        } else {
+            tiled::Orient::Mst
+        };
+        let found = tiled::estimate(
+            &out,
+            &dir.join("tiles.tmp"),
+            &points.positions,
+            points.normals.as_ref(),
+            k,
+            &orient,
+            tile_points,
+            &prog,
+        )?;
+        points.normals = Some(crate::data::Column::map_npy(&out)?);
+        (found.flipped, found.components, found.disagree_with_input)
+    } else {
+        let positions = &points.positions;
+        let nbrs = KnnIndex::build(positions).knn_all(k);
+        prog.inc(n as u64);
+        let mut normals = pca_from_graph(positions, &nbrs, k, &prog);
+        let (flipped, components) = if use_viewpoints {
+            drop(nbrs);
+            let flipped = orient_toward(positions, &mut normals, viewpoints_local, point_view);
+            (flipped, 0)
+        } else {
+            let o = orient_mst_graph(positions, &mut normals, &nbrs, k);
+            (o.flipped, o.components)
+        };
+        prog.inc(n as u64);
+        let disagree_with_input = points.normals.as_ref().map(|given| {
+            given
+                .par_iter()
+                .zip(&normals)
+                .filter(|(g, n)| dot(**g, **n) < 0.0)
+                .count()
+        });
+        points.normals = Some(normals.into());
+        (flipped, components, disagree_with_input)
+    };
     tracing::info!(
         method,
         flipped,
         components,
         ?disagree_with_input,
+        tiled = tiled.is_some(),
         "normals estimated"
     );
     Ok(NormalsReport {
@@ -621,6 +774,8 @@ pub struct Inputs<'a> {
     pub ing: &'a crate::stages::ingest::Ingested,
     /// `[normals]`.
     pub cfg: &'a NormalsConfig,
+    /// `job.memory_budget`, bytes: above what it allows in core, the stage runs in tiles.
+    pub budget: u64,
 }
 
 /// The cloud with its normals [`estimate`]d, written as `normals.npy` and handed on mapped;
@@ -635,15 +790,33 @@ pub fn run(
 ) -> Result<(PointSet, crate::pipeline::StageOutput)> {
     let mut points = x.ing.points.clone();
     let viewpoints = x.ing.scanner_positions(&x.cfg.viewpoints);
-    let report = estimate(x.cfg, &mut points, &viewpoints, x.ing.point_view.as_deref())?;
+    let point_view = x.ing.point_view.as_deref();
     let mut files = vec![];
-    if !keeps_input(x.cfg, x.ing) {
-        let f = ctx.dir.join(NORMALS_FILE);
-        let n = points.normals.as_ref().expect("normals stage sets normals");
-        crate::data::Column::write_npy(&f, n)?;
-        points.normals = Some(crate::data::Column::map_npy(&f)?);
-        files.push(f);
-    }
+    let report = match check(x.cfg, &points, &viewpoints)? {
+        None => kept_report(),
+        Some(use_viewpoints) => {
+            let f = ctx.dir.join(NORMALS_FILE);
+            let tiled = match plan(points.len(), x.cfg, x.budget) {
+                Plan::InCore => None,
+                Plan::Tiled { tile_points } => Some((tile_points, ctx.dir.as_path())),
+            };
+            let report = estimate_planned(
+                x.cfg,
+                &mut points,
+                &viewpoints,
+                point_view,
+                use_viewpoints,
+                tiled,
+            )?;
+            let n = points.normals.as_ref().expect("normals stage sets normals");
+            if !n.is_mapped() {
+                crate::data::Column::write_npy(&f, n)?;
+                points.normals = Some(crate::data::Column::map_npy(&f)?);
+            }
+            files.push(f);
+            report
+        }
+    };
     let report = serde_json::to_value(&report).expect("reports serialise");
     Ok((points, crate::stages::files::outputs(files, report)))
 }
@@ -708,7 +881,7 @@ mod tests {
                     let forest = 8 * (n as u64 - 1) + 8 * n as u64;
                     need = need.max(input + nb + nor + keys + forest);
                 }
-                let got = min_bytes(n, &cfg);
+                let got = in_core_bytes(n, &cfg);
                 assert!(got >= need, "{orient:?} k={knn}: {got} < {need}");
                 // and not wildly above: within 2× of the arrays counted
                 assert!(got <= 2 * need, "{orient:?} k={knn}: {got} > 2 × {need}");
@@ -1058,6 +1231,102 @@ mod tests {
             }
         }
         assert_eq!((fa, a), (fb, b));
+    }
+
+    /// The tiled path gives the in-core normals and report, bit for bit, on clouds built
+    /// to stress it: tiles of a few hundred points (most neighbourhoods cross tiles, leaves
+    /// are refined), two separate shapes (two components), far outliers (searched alone),
+    /// exact duplicates and distance ties on a grid, given normals to disagree with, and
+    /// viewpoint orientation; the points in random order.
+    #[test]
+    fn tiled_matches_in_core_bit_for_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        for case in 0..8 {
+            let mut pts = sphere(&mut rng, 1500, [0.0; 3], 1.0);
+            pts.extend(sphere(&mut rng, 600, [3.0, 0.5, 0.0], 0.4));
+            match case % 4 {
+                1 => pts.extend((0..25).map(|_| {
+                    let c = gaussian3(&mut rng);
+                    [40.0 * c[0], 40.0 * c[1], 40.0 * c[2]]
+                })),
+                2 => pts.extend((0..400).map(|_| {
+                    let g = |r: &mut ChaCha8Rng| f64::from(r.random_range(0..6)) * 0.1;
+                    [g(&mut rng), g(&mut rng) - 3.0, g(&mut rng)]
+                })),
+                3 => pts.extend((0..300).map(|_| {
+                    [
+                        rng.random_range(-1.0..1.0),
+                        1.5,
+                        rng.random_range(-1.0..1.0),
+                    ]
+                })),
+                _ => {}
+            }
+            // a random order, so that input order says nothing about space
+            for i in (1..pts.len()).rev() {
+                pts.swap(i, rng.random_range(0..=i));
+            }
+            let given = (case >= 4).then(|| {
+                let g: Vec<Vec3> = (0..pts.len()).map(|_| unit(gaussian3(&mut rng))).collect();
+                crate::data::Column::from(g)
+            });
+            let (orient, vps) = if case == 6 {
+                (
+                    Orientation::Viewpoints,
+                    vec![[0.0, 0.0, 5.0], [3.0, 0.5, -5.0]],
+                )
+            } else {
+                (Orientation::Auto, vec![])
+            };
+            let cfg = NormalsConfig {
+                recompute: true,
+                knn: [16, 8, 5, 12][case % 4],
+                orient,
+                ..NormalsConfig::default()
+            };
+            let tile = [300, 700, 90, 5000][case % 4];
+            let mut a = PointSet {
+                positions: pts.clone().into(),
+                normals: given.clone(),
+                origin: [0.0; 3],
+            };
+            let mut b = a.clone();
+            let ra = estimate(&cfg, &mut a, &vps, None).unwrap();
+            let use_vp = check(&cfg, &b, &vps).unwrap().unwrap();
+            let rb = estimate_planned(&cfg, &mut b, &vps, None, use_vp, Some((tile, dir.path())))
+                .unwrap();
+            assert_eq!(ra, rb, "case {case}");
+            let (na, nb) = (a.normals.unwrap(), b.normals.unwrap());
+            assert!(nb.is_mapped());
+            assert_eq!(na.len(), nb.len());
+            for (i, (x, y)) in na.iter().zip(nb.iter()).enumerate() {
+                assert_eq!(
+                    x.map(f64::to_bits),
+                    y.map(f64::to_bits),
+                    "case {case} point {i}"
+                );
+            }
+            assert!(!dir.path().join("tiles.tmp").exists(), "scratch removed");
+        }
+    }
+
+    #[test]
+    fn the_plan_tiles_what_does_not_fit_and_the_tiles_fit() {
+        let cfg = NormalsConfig::default();
+        assert_eq!(plan(100_000, &cfg, 2 << 30), Plan::InCore);
+        let n = 100_000_000;
+        let budget = 2u64 << 30;
+        let Plan::Tiled { tile_points } = plan(n, &cfg, budget) else {
+            panic!("100M points do not fit 2 GiB in core");
+        };
+        assert_eq!(tile_points, MAX_TILE);
+        let need = min_bytes(n, &cfg, budget);
+        assert!(need <= crate::pipeline::plan_share(budget), "{need}");
+        assert!(need > 5 * n as u64, "the union-find is counted: {need}");
+        // A budget too small for even the smallest tile asks for more than it has.
+        let tiny = 64u64 << 20;
+        assert!(min_bytes(n, &cfg, tiny) > crate::pipeline::plan_share(tiny));
     }
 
     fn sphere_set(seed: u64, n: usize, with_normals: bool) -> PointSet {
