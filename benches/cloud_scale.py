@@ -9,6 +9,10 @@ peak bytes per input point.
         --mesh ../shared/data/camel_mesh.ply --sizes 2e6,20e6,100e6 --budget 2GiB \\
         --work /tmp/scale
 
+With `--extra normals.recompute=true` the samples' normals are ignored and estimated and
+oriented again (in tiles, above 1M points); the report's `disagree_with_input` then counts
+the estimates that face against the sampled face normals.
+
 Needs numpy (for benches/sample_mesh.py) and about 90 bytes of disk per point at the
 largest size (the input, the run's columns and its per-point outputs). Clouds already in
 `--work` are reused. Float32 samples coincide now and then at these sizes, so the job

@@ -323,7 +323,8 @@ fn a_two_million_point_scan_streams_through_a_budget_below_its_size() {
 
 /// Issue 14: a cloud without normals whose k-NN graph (about 280 bytes a point in core)
 /// is several times the budget: the normals are estimated and oriented tile by tile in
-/// 128 MiB, and are the bytes the in-core estimate gives in 4 GiB.
+/// 128 MiB, with the bytes of a 4 GiB run (whose tiles are four times larger; the unit
+/// tests hold the tiles to the in-core estimate).
 #[test]
 fn normals_of_a_cloud_beyond_the_budget_are_estimated_in_tiles_with_the_in_core_bytes() {
     let dir = tempfile::tempdir().unwrap();

@@ -499,12 +499,17 @@ const MIN_TILE: usize = 1 << 16;
 /// and the halo a tile loads is a thin shell at this size already.
 const MAX_TILE: usize = 1 << 18;
 
-/// The plan for `n` points under a memory budget of `budget` bytes: in core when that fits
-/// what the budget leaves for plans ([`crate::pipeline::plan_share`]), else tiles as large
-/// as it allows.
+/// Above this many points the tiled path runs even when the in-core one fits: its
+/// Morton-ordered tiles keep the k-d trees in cache (measured on 2M points: 7.5 s against
+/// 12.2 s in core), and its bytes are the same.
+const IN_CORE_UP_TO: usize = 1 << 20;
+
+/// The plan for `n` points under a memory budget of `budget` bytes: in core up to
+/// [`IN_CORE_UP_TO`] points when that fits what the budget leaves for plans
+/// ([`crate::pipeline::plan_share`]), else tiles as large as it allows, up to `MAX_TILE`.
 pub fn plan(n: usize, cfg: &NormalsConfig, budget: u64) -> Plan {
     let share = crate::pipeline::plan_share(budget);
-    if in_core_bytes(n, cfg) <= share {
+    if n <= IN_CORE_UP_TO && in_core_bytes(n, cfg) <= share {
         return Plan::InCore;
     }
     let k = cfg.knn.min(n.saturating_sub(1));
