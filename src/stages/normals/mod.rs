@@ -694,9 +694,15 @@ fn estimate_planned(
 ) -> Result<NormalsReport> {
     let n = points.len();
     let k = cfg.knn;
-    // Progress counts each point three times: neighbours, PCA, orientation.
+    // Progress counts each point three times: neighbours, PCA, orientation; in tiles
+    // a fourth, for the tiles' spanning forests.
     let prog = progress::current();
-    prog.set_total(3 * n as u64, "points");
+    let passes = if tiled.is_some() && !use_viewpoints {
+        4
+    } else {
+        3
+    };
+    prog.set_total(passes * n as u64, "points");
     let method = if use_viewpoints {
         "pca+viewpoints"
     } else {

@@ -215,7 +215,7 @@ fn run(
     };
 
     let mut parity = if mst {
-        let edges = forest_runs(scratch, &store, &tiles, k)?;
+        let edges = forest_runs(scratch, &store, &tiles, k, prog)?;
         let mut uf = ParityUnionFind::new(n);
         edges.merge(|e| {
             uf.union(e.a, e.b & !PARITY, e.b & PARITY != 0);
@@ -1262,13 +1262,20 @@ impl Runs {
 
 /// Pass 4: per tile, its own minimum spanning forest and its edges to other tiles, sorted
 /// by key, as runs of `edges.bin`.
-fn forest_runs(scratch: &Path, store: &Store, tiles: &[Tile], k: usize) -> Result<Runs> {
+fn forest_runs(
+    scratch: &Path,
+    store: &Store,
+    tiles: &[Tile],
+    k: usize,
+    prog: &StageProgress,
+) -> Result<Runs> {
     let path = scratch.join("edges.bin");
     let mut w = Appender::create(&path)?;
     let mut runs = Vec::new();
     let mut at = 0u64;
     for t in tiles {
         let edges = tile_edges(store, t, k)?;
+        prog.inc(t.len() as u64);
         w.put(&edges)?;
         runs.push(at..at + edges.len() as u64);
         at += edges.len() as u64;
@@ -1301,17 +1308,29 @@ fn tile_edges(store: &Store, t: &Tile, k: usize) -> Result<Vec<Edge>> {
     let mut o_idx = Vec::with_capacity(outer.len());
     let mut o_nrm = Vec::with_capacity(outer.len());
     let mut o_rows = Vec::with_capacity(outer.len() * k);
+    // Ranks close together are read in one span (fewer, larger reads), keeping those named.
+    const GAP: u32 = 64;
     let mut s = 0;
     while s < outer.len() {
         let mut e = s + 1;
-        while e < outer.len() && outer[e] == outer[e - 1] + 1 {
+        while e < outer.len() && outer[e] - outer[e - 1] <= GAP {
             e += 1;
         }
-        let r = u64::from(outer[s])..u64::from(outer[e - 1]) + 1;
-        o_pos.extend(store.positions(r.clone())?);
-        o_idx.extend(store.indices(r.clone())?);
-        o_nrm.extend(store.normals(r.clone())?);
-        o_rows.extend(store.rows(r, k)?);
+        let first = outer[s];
+        let r = u64::from(first)..u64::from(outer[e - 1]) + 1;
+        let (sp, si, sn, sr) = (
+            store.positions(r.clone())?,
+            store.indices(r.clone())?,
+            store.normals(r.clone())?,
+            store.rows(r, k)?,
+        );
+        for &rank in &outer[s..e] {
+            let j = (rank - first) as usize;
+            o_pos.push(sp[j]);
+            o_idx.push(si[j]);
+            o_nrm.push(sn[j]);
+            o_rows.extend_from_slice(&sr[j * k..(j + 1) * k]);
+        }
         s = e;
     }
     let at = |rank: u32| -> (Vec3, u32, Vec3, &[u32]) {
