@@ -2,8 +2,9 @@
 //! budget: the same normals, bit for bit, as the in-core path (tests), holding about five
 //! bytes a point plus one tile.
 //!
-//! The passes, each over the mapped positions or over scratch files in the stage directory
-//! (removed at the end):
+//! The passes, each over the mapped positions or over scratch files in `tiles.tmp` of the
+//! stage directory (about 150 bytes of disk a point at their peak; removed at the end, on
+//! an error, and when the stage starts again after a crash):
 //!
 //! 1. **Leaves.** A Morton grid of 2²¹ cells a side over the bounding cube. A count over
 //!    its 128³ top cells, then over the children of the cells holding more than a quarter
