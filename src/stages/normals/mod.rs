@@ -505,7 +505,7 @@ const MAX_TILE: usize = 1 << 18;
 const IN_CORE_UP_TO: usize = 1 << 20;
 
 /// The plan for `n` points under a memory budget of `budget` bytes: in core up to
-/// [`IN_CORE_UP_TO`] points when that fits what the budget leaves for plans
+/// `IN_CORE_UP_TO` (1M) points when that fits what the budget leaves for plans
 /// ([`crate::pipeline::plan_share`]), else tiles as large as it allows, up to `MAX_TILE`.
 pub fn plan(n: usize, cfg: &NormalsConfig, budget: u64) -> Plan {
     let share = crate::pipeline::plan_share(budget);
