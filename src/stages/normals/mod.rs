@@ -681,7 +681,8 @@ fn check(
     Ok(Some(use_viewpoints))
 }
 
-/// [`estimate`] past its checks, in core or, given `tiled = (tile_points, dir)`, tile by
+/// [`estimate`] past its checks, in core or, given `tiled = (tile_points, plan share,
+/// dir)`, tile by
 /// tile with its output in `dir/normals.npy` (then mapped) and its scratch files in
 /// `dir/tiles.tmp`.
 fn estimate_planned(
@@ -690,7 +691,7 @@ fn estimate_planned(
     viewpoints_local: &[Vec3],
     point_view: Option<&[u32]>,
     use_viewpoints: bool,
-    tiled: Option<(usize, &std::path::Path)>,
+    tiled: Option<(usize, u64, &std::path::Path)>,
 ) -> Result<NormalsReport> {
     let n = points.len();
     let k = cfg.knn;
@@ -708,7 +709,8 @@ fn estimate_planned(
     } else {
         "pca+mst"
     };
-    let (flipped, components, disagree_with_input) = if let Some((tile_points, dir)) = tiled {
+    let (flipped, components, disagree_with_input) = if let Some((tile_points, share, dir)) = tiled
+    {
         let out = dir.join(NORMALS_FILE);
         let orient = if use_viewpoints {
             tiled::Orient::Viewpoints {
@@ -726,6 +728,7 @@ fn estimate_planned(
             k,
             &orient,
             tile_points,
+            share,
             &prog,
         )?;
         points.normals = Some(crate::data::Column::map_npy(&out)?);
@@ -809,7 +812,11 @@ pub fn run(
             let f = ctx.dir.join(NORMALS_FILE);
             let tiled = match plan(points.len(), x.cfg, x.budget) {
                 Plan::InCore => None,
-                Plan::Tiled { tile_points } => Some((tile_points, ctx.dir.as_path())),
+                Plan::Tiled { tile_points } => Some((
+                    tile_points,
+                    crate::pipeline::plan_share(x.budget),
+                    ctx.dir.as_path(),
+                )),
             };
             let report = estimate_planned(
                 x.cfg,
@@ -1305,8 +1312,15 @@ mod tests {
             let mut b = a.clone();
             let ra = estimate(&cfg, &mut a, &vps, None).unwrap();
             let use_vp = check(&cfg, &b, &vps).unwrap().unwrap();
-            let rb = estimate_planned(&cfg, &mut b, &vps, None, use_vp, Some((tile, dir.path())))
-                .unwrap();
+            let rb = estimate_planned(
+                &cfg,
+                &mut b,
+                &vps,
+                None,
+                use_vp,
+                Some((tile, u64::MAX, dir.path())),
+            )
+            .unwrap();
             assert_eq!(ra, rb, "case {case}");
             let (na, nb) = (a.normals.unwrap(), b.normals.unwrap());
             assert!(nb.is_mapped());
@@ -1320,6 +1334,88 @@ mod tests {
             }
             assert!(!dir.path().join("tiles.tmp").exists(), "scratch removed");
         }
+    }
+
+    /// Tiled and in-core normals of `pts` (MST, `knn`), compared bit for bit; the tiled
+    /// run's largest load of one solve.
+    fn tiled_against_in_core(pts: Vec<Vec3>, knn: usize, tile: usize, share: u64) -> Result<usize> {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = NormalsConfig {
+            recompute: true,
+            knn,
+            orient: Orientation::Mst,
+            ..NormalsConfig::default()
+        };
+        let mut a = PointSet {
+            positions: pts.into(),
+            normals: None,
+            origin: [0.0; 3],
+        };
+        let mut b = a.clone();
+        let ra = estimate(&cfg, &mut a, &[], None).unwrap();
+        tiled::LARGEST_SOLVE.with(|c| c.set(0));
+        let rb = estimate_planned(
+            &cfg,
+            &mut b,
+            &[],
+            None,
+            false,
+            Some((tile, share, dir.path())),
+        )?;
+        assert_eq!(ra, rb);
+        let (na, nb) = (a.normals.unwrap(), b.normals.unwrap());
+        for (x, y) in na.iter().zip(nb.iter()) {
+            assert_eq!(x.map(f64::to_bits), y.map(f64::to_bits));
+        }
+        Ok(tiled::LARGEST_SOLVE.with(|c| c.get()))
+    }
+
+    /// A sparse grid beside a dense blob: the sparse tiles' halo would take in the whole
+    /// blob; batches keep each load near two tiles, with the same normals.
+    #[test]
+    fn a_sparse_tile_beside_a_dense_one_loads_a_bounded_halo() {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut pts: Vec<Vec3> = (0..4096)
+            .map(|i| {
+                [
+                    f64::from(i % 16),
+                    f64::from(i / 16 % 16),
+                    f64::from(i / 256),
+                ]
+            })
+            .collect();
+        pts.extend((0..20000).map(|_| {
+            [
+                16.2 + 0.3 * rng.random::<f64>(),
+                8.0 + 0.3 * rng.random::<f64>(),
+                8.0 + 0.3 * rng.random::<f64>(),
+            ]
+        }));
+        let largest = tiled_against_in_core(pts, 16, 1000, u64::MAX).unwrap();
+        assert!(
+            largest <= 4000,
+            "one solve loaded {largest} points for tiles of 1000"
+        );
+    }
+
+    /// One far point squeezes the cloud into a few finest cells, each a tile larger than
+    /// planned: the stage says so through the budget when that does not fit, and is exact
+    /// when it does.
+    #[test]
+    fn a_far_outlier_that_packs_the_cloud_into_one_cell_is_a_budget_error() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut pts = sphere(&mut rng, 6000, [0.0; 3], 1.0);
+        pts.push([2.0e7, 0.0, 0.0]);
+        match tiled_against_in_core(pts.clone(), 8, 400, 1 << 20) {
+            Err(Error::Budget {
+                stage, requested, ..
+            }) => {
+                assert_eq!(stage, "normals");
+                assert!(requested > 1 << 20);
+            }
+            other => panic!("expected a budget error, got {other:?}"),
+        }
+        tiled_against_in_core(pts, 8, 400, u64::MAX).unwrap();
     }
 
     #[test]

@@ -15,13 +15,14 @@
 //!    scratch file; each tile is then sorted by (Morton code, index) and appended to
 //!    `pos.bin`/`idx.bin`. A point's place in that order is its *rank*; a leaf is a range
 //!    of ranks.
-//! 3. **k-NN and PCA, per tile.** The k nearest among the tile alone bound each point's
-//!    true k-th distance `D` from above. So all of its true neighbours lie in the cube of
-//!    half-width `D` around it: the tile is loaded with every point of other tiles inside
-//!    those cubes (per leaf, the bounding box of its points grown by the largest `D`), and
-//!    the k nearest among these are the true k nearest, ties broken by input index as the
-//!    in-core k-d tree breaks them. A point whose `D` is far above its leaf's median (an
-//!    outlier, which would grow its leaf's box over much of the cloud) is instead searched
+//! 3. **k-NN and PCA, per tile.** The tile is loaded with the points of other tiles
+//!    within a halo `h` of each leaf's points (`h` a high quantile of the k-th distance
+//!    among the tile, sampled), in batches that load at most two tiles' worth. A point's k
+//!    nearest among those, ties broken by input index as the in-core k-d tree breaks them,
+//!    are certified when the ball of its k-th distance lies in its leaf's box. That
+//!    distance bounds the true one from above, so a point that fails is found again among
+//!    the points of the cube of that half-width around it, which holds all of its true
+//!    neighbours; one whose cube would load more than a batch (a far outlier) is searched
 //!    exactly, leaf by leaf in order of distance. The PCA of each neighbourhood is the
 //!    in-core one. Unoriented normals and neighbour rows (as ranks) go to `nrm.bin` and
 //!    `nbr.bin`; each normal with its index also goes to the region of its input-index
@@ -91,11 +92,14 @@ const FIXED_BYTES: u64 = 16 << 20;
 /// the union-find (MST only), one tile with its halo (a last tile may be 5/4 of the
 /// others), the region buffers of the two scattering passes, and [`FIXED_BYTES`].
 pub(crate) fn bytes(n: usize, k: usize, mst: bool, tile_points: usize) -> u64 {
+    // The seeds' maps: a component has at least k + 1 points; 80 bytes an entry in two maps.
+    let seeds = if mst { (n / (k + 1)) as u64 * 80 } else { 0 };
     let regions =
         n.div_ceil(tile_points.max(1)) as u64 + n.div_ceil(BACK_TILES * tile_points.max(1)) as u64;
     (global_bytes_per_point(mst) * n as f64) as u64
         + tile_points as u64 * tile_bytes_per_point(k) * 5 / 4
         + regions * (REGION_BUFFER as u64 + 64)
+        + seeds
         + FIXED_BYTES
 }
 
@@ -131,13 +135,24 @@ pub(crate) fn estimate(
     k: usize,
     orient: &Orient<'_>,
     tile_points: usize,
+    share: u64,
     prog: &StageProgress,
 ) -> Result<Tiled> {
     if scratch.exists() {
         std::fs::remove_dir_all(scratch).at(scratch)?;
     }
     std::fs::create_dir_all(scratch).at(scratch)?;
-    let result = run(out, scratch, positions, given, k, orient, tile_points, prog);
+    let result = run(
+        out,
+        scratch,
+        positions,
+        given,
+        k,
+        orient,
+        tile_points,
+        share,
+        prog,
+    );
     let cleaned = std::fs::remove_dir_all(scratch).at(scratch);
     let found = result?;
     cleaned?;
@@ -153,6 +168,7 @@ fn run(
     k: usize,
     orient: &Orient<'_>,
     tile_points: usize,
+    share: u64,
     prog: &StageProgress,
 ) -> Result<Tiled> {
     let n = positions.len();
@@ -169,8 +185,27 @@ fn run(
         tiles = tiles.len(),
         "tiled normal estimation"
     );
-    let store = sort_into_tiles(scratch, positions, &grid, &leaves, &tiles)?;
     let mst = matches!(orient, Orient::Mst);
+    // A finest cell (2⁻²¹ of the box) is never split: many points there make a tile larger
+    // than planned. Far outliers that stretch the box do that; so do many near-duplicates.
+    let largest = tiles.iter().map(Tile::len).max().unwrap_or(0);
+    if largest > tile_points + tile_points / 4 {
+        let requested = bytes(n, k, mst, largest);
+        tracing::warn!(
+            largest,
+            tile_points,
+            "a cell of 1/2^21 of the cloud's box holds more points than a tile: far outliers \
+             stretching the box, or near-duplicates?"
+        );
+        if requested > share {
+            return Err(Error::Budget {
+                stage: "normals".into(),
+                requested,
+                available: share,
+            });
+        }
+    }
+    let store = sort_into_tiles(scratch, positions, &grid, &leaves, &tiles)?;
     let bucket = BACK_TILES * tile_points.max(1);
     let back_path = scratch.join("back.bin");
     let mut back = Regions::create(
@@ -955,19 +990,6 @@ fn neighbours_of_tile(
     } else {
         0.0
     };
-    // Round 1: each leaf's points with the points of other tiles within `h` of their box.
-    let groups: Vec<Group> = leaves[t.leaves.clone()]
-        .iter()
-        .map(|l| {
-            let r =
-                (l.start - t.ranks.start) as usize..(l.start - t.ranks.start + l.count) as usize;
-            let b = Aabb::of(&pos[r.clone()]).expect("leaves are not empty");
-            Group {
-                bounds: grow(&b, h + grid.pad),
-                members: r.collect(),
-            }
-        })
-        .collect();
     let mut rows = vec![0u32; len * k];
     let mut normals = vec![[0.0; 3]; len];
     let tile = TileData {
@@ -976,18 +998,50 @@ fn neighbours_of_tile(
         idx: &idx,
         grid,
     };
-    // Points whose k nearest may reach out of their box, with a bound on their k-th distance.
-    let mut alone = solve(store, leaves, &tile, &groups, k, &mut rows, &mut normals)?;
-    drop(groups);
-    // Round 2: those, each in the cube its bound gives, in batches that load at most about
-    // two tiles; a point whose cube alone would load more is searched leaf by leaf.
-    alone.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    // A solve loads at most about this many points of other tiles (counted as whole leaves,
+    // an upper bound).
     let load_cap = 2 * len as u64;
-    let mut batch: Vec<Group> = Vec::new();
-    let mut batch_leaves: std::collections::HashSet<usize> = std::collections::HashSet::new();
-    let mut batch_load = 0u64;
+    // Round 1: each leaf's points with the points of other tiles within `h` of their box. A
+    // leaf whose grown box would load more than a batch (a sparse leaf beside a dense
+    // region) keeps its bare box: its points near the border go to round 2.
+    let groups: Vec<(Group, Vec<usize>)> = leaves[t.leaves.clone()]
+        .iter()
+        .map(|l| {
+            let r =
+                (l.start - t.ranks.start) as usize..(l.start - t.ranks.start + l.count) as usize;
+            let b = Aabb::of(&pos[r.clone()]).expect("leaves are not empty");
+            let grown = grow(&b, h + grid.pad);
+            let (met, load) = load_of(grid, leaves, t, &grown);
+            let (bounds, met) = if load > load_cap {
+                (grow(&b, grid.pad), Vec::new())
+            } else {
+                (grown, met)
+            };
+            let members = r.collect();
+            (Group { bounds, members }, met)
+        })
+        .collect();
+    // Points whose k nearest may reach out of their box, with a bound on their k-th distance.
+    let mut alone = solve_in_batches(
+        store,
+        leaves,
+        &tile,
+        groups,
+        k,
+        &mut rows,
+        &mut normals,
+        load_cap,
+    )?;
+    // Round 2: those, each in the cube its bound gives, in batches; a point whose cube alone
+    // would load more than a batch is searched leaf by leaf.
+    alone.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    let mut cubes: Vec<(Group, Vec<usize>)> = Vec::new();
     let mut streamed: Vec<(usize, f64)> = Vec::new();
     for &(j, bound) in &alone {
+        if !bound.is_finite() {
+            streamed.push((j, bound));
+            continue;
+        }
         // Widened past the bound so that rounding cannot leave the ball outside the cube.
         let cube = grow(
             &Aabb {
@@ -996,39 +1050,31 @@ fn neighbours_of_tile(
             },
             bound * (1.0 + 1e-9) + grid.pad,
         );
-        let mut met = Vec::new();
-        if bound.is_finite() {
-            leaves_meeting(grid, leaves, &cube, |q| met.push(q));
-        }
-        let own_load: u64 = met.iter().map(|&q| leaves[q].count).sum();
-        if !bound.is_finite() || own_load > load_cap {
+        let (met, load) = load_of(grid, leaves, t, &cube);
+        if load > load_cap {
             streamed.push((j, bound));
             continue;
         }
-        let extra: u64 = met
-            .iter()
-            .filter(|q| !batch_leaves.contains(q))
-            .map(|&q| leaves[q].count)
-            .sum();
-        if batch_load + extra > load_cap {
-            let left = solve(store, leaves, &tile, &batch, k, &mut rows, &mut normals)?;
-            streamed.extend(left);
-            batch.clear();
-            batch_leaves.clear();
-            batch_load = own_load;
-        } else {
-            batch_load += extra;
-        }
-        batch_leaves.extend(met);
-        batch.push(Group {
-            bounds: cube,
-            members: vec![j],
-        });
+        cubes.push((
+            Group {
+                bounds: cube,
+                members: vec![j],
+            },
+            met,
+        ));
     }
     // The cube holds the ball of the bound, so none is left here; should rounding leave
     // one, the search below is exact too.
-    let left = solve(store, leaves, &tile, &batch, k, &mut rows, &mut normals)?;
-    streamed.extend(left);
+    streamed.extend(solve_in_batches(
+        store,
+        leaves,
+        &tile,
+        cubes,
+        k,
+        &mut rows,
+        &mut normals,
+        load_cap,
+    )?);
     for &(j, bound) in &streamed {
         let me = t.ranks.start + j as u64;
         let found = search_alone(store, grid, leaves, pos[j], me, k, bound)?;
@@ -1038,6 +1084,56 @@ fn neighbours_of_tile(
         normals[j] = smallest_eigenvector(covariance(pos[j], found.iter().map(|f| f.1)));
     }
     Ok(Found { idx, rows, normals })
+}
+
+/// The leaves of other tiles than `t` that meet `b`, and their points in all.
+fn load_of(grid: &Grid, leaves: &[Leaf], t: &Tile, b: &Aabb) -> (Vec<usize>, u64) {
+    let mut met = Vec::new();
+    leaves_meeting(grid, leaves, b, |q| {
+        if !t.leaves.contains(&q) {
+            met.push(q);
+        }
+    });
+    let load = met.iter().map(|&q| leaves[q].count).sum();
+    (met, load)
+}
+
+/// [`solve`] the groups in batches whose loads (the points of the other tiles' leaves their
+/// boxes meet, `met`) stay under `cap`; the members left, as `solve` returns them.
+#[allow(clippy::too_many_arguments)]
+fn solve_in_batches(
+    store: &Store,
+    leaves: &[Leaf],
+    tile: &TileData<'_>,
+    groups: Vec<(Group, Vec<usize>)>,
+    k: usize,
+    rows: &mut [u32],
+    normals: &mut [Vec3],
+    cap: u64,
+) -> Result<Vec<(usize, f64)>> {
+    let mut left = Vec::new();
+    let mut batch: Vec<Group> = Vec::new();
+    let mut seen: std::collections::HashSet<usize> = std::collections::HashSet::new();
+    let mut load = 0u64;
+    for (g, met) in groups {
+        let extra: u64 = met
+            .iter()
+            .filter(|q| !seen.contains(q))
+            .map(|&q| leaves[q].count)
+            .sum();
+        if !batch.is_empty() && load + extra > cap {
+            left.extend(solve(store, leaves, tile, &batch, k, rows, normals)?);
+            batch.clear();
+            seen.clear();
+            load = met.iter().map(|&q| leaves[q].count).sum();
+        } else {
+            load += extra;
+        }
+        seen.extend(met);
+        batch.push(g);
+    }
+    left.extend(solve(store, leaves, tile, &batch, k, rows, normals)?);
+    Ok(left)
 }
 
 /// Tile points and a box: every point within a member's k-th distance is, or may be, in it.
@@ -1102,6 +1198,8 @@ fn solve(
     }
     drop(wanted);
     near.sort_unstable_by_key(|e| e.0);
+    #[cfg(test)]
+    LARGEST_SOLVE.with(|c| c.set(c.get().max(near.len())));
     let near_pos: Vec<Vec3> = near.iter().map(|e| e.2).collect();
     let mut local: HashMap<usize, u32> = HashMap::new();
     let members: Vec<(usize, usize)> = groups
@@ -1482,6 +1580,12 @@ fn component_seeds(
         );
     }
     Ok(seeds)
+}
+
+#[cfg(test)]
+thread_local! {
+    /// The most points one [`solve`] on this thread has loaded (tests).
+    pub(super) static LARGEST_SOLVE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 #[cfg(test)]
