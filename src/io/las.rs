@@ -22,12 +22,10 @@ use std::path::Path;
 
 use ::las::{point::Format, Builder, PointDataBuilder, Transform, Vector, Vlr, Writer};
 
+use super::stream::VertexBlock;
 use super::{validate, Loaded};
 use crate::data::{PointSet, Vec3};
 use crate::error::{Error, IoContext, Result};
-
-/// Points decoded per call into the `las` crate: bounds the temporary buffer.
-const BATCH: u64 = 1 << 20;
 
 /// Points per batch when writing: two buffers of this many records (in and out) of at most
 /// [`MAX_RECORD`] bytes are what a writer holds besides its inputs.
@@ -37,7 +35,6 @@ pub const WRITE_BATCH: u64 = 1 << 16;
 /// the input's: an estimate for memory plans, not a limit.
 pub const MAX_RECORD: u64 = 256;
 
-/// Read a LAS or LAZ file.
 /// The point count a LAS/LAZ header declares (capped at what an uncompressed file's size can
 /// hold), and `false`: LAS carries no normals. `None` when the header does not parse.
 pub(crate) fn declared_points(path: &Path) -> Option<(u64, bool)> {
@@ -50,90 +47,174 @@ pub(crate) fn declared_points(path: &Path) -> Option<(u64, bool)> {
     Some((if compressed { n } else { n.min(len / 20 + 1) }, false))
 }
 
+/// Read a LAS or LAZ file whole: every block of [`LasStream`], collected.
 pub(crate) fn read(path: &Path) -> Result<Loaded> {
-    let file = File::open(path).at(path)?;
-    let file_len = file.metadata().at(path)?.len();
-    let mut reader = ::las::Reader::new(BufReader::new(file))
-        .map_err(|e| Error::input(path, "header", e.to_string()))?;
-    let header = reader.header().clone();
-    let declared = header.number_of_points();
-    let format = header.point_format();
-    // A LAS record is at least 20 bytes: no honest header declares more points than that
-    // allows (LAZ compresses, so it is only bounded by the decoder running out of data).
-    let cap = declared.min(file_len / 20 + 1) as usize;
-    let mut positions: Vec<Vec3> = Vec::with_capacity(cap);
-    while (positions.len() as u64) < declared {
-        let first = positions.len();
-        let batch = reader
-            .read_points(BATCH.min(declared - first as u64))
-            .map_err(|e| {
-                Error::input(
-                    path,
-                    format!("point {first}"),
-                    format!("cannot decode: {e}"),
-                )
-            })?;
-        if batch.is_empty() {
-            break;
-        }
-        positions.extend(
-            batch
-                .x()
-                .zip(batch.y())
-                .zip(batch.z())
-                .map(|((x, y), z)| [x, y, z]),
-        );
-    }
-    if (positions.len() as u64) < declared {
-        return Err(Error::input(
-            path,
-            format!("point {}", positions.len()),
-            format!(
-                "truncated: header declares {declared} points but the file holds {}",
-                positions.len()
-            ),
-        ));
-    }
-    validate::non_empty(
-        path,
-        positions.len(),
-        "header",
-        "number of point records is 0",
-    )?;
-    validate::check_points(path, &positions, None, |i| format!("point {i}"))?;
-    let mut properties: Vec<String> = [
-        "x",
-        "y",
-        "z",
-        "intensity",
-        "return_number",
-        "number_of_returns",
-        "classification",
-        "scan_angle",
-        "user_data",
-        "point_source_id",
-    ]
-    .map(String::from)
-    .to_vec();
-    if format.has_gps_time {
-        properties.push("gps_time".into());
-    }
-    if format.has_color {
-        properties.extend(["red", "green", "blue"].map(String::from));
-    }
-    if format.has_nir {
-        properties.push("nir".into());
-    }
-    let kind = if format.is_compressed { "LAZ" } else { "LAS" };
-    let id = format
-        .to_u8()
-        .map_or_else(|_| "?".to_string(), |n| n.to_string());
+    let s = LasStream::open(path)?;
+    let mut positions: Vec<Vec3> = Vec::with_capacity(s.capacity);
+    s.for_each_block(|_, b| {
+        positions.extend(b.positions);
+        Ok(())
+    })?;
     Ok(Loaded {
         positions,
-        format: format!("{kind} {} point format {id}", header.version()),
-        properties,
+        format: s.format(),
+        properties: s.properties(),
         ..Default::default()
     })
+}
+
+/// Points decoded per block when streaming: a block holds its records (at most
+/// [`MAX_RECORD`] bytes each) and their positions, under 20 MB.
+#[cfg(not(test))]
+const STREAM_BATCH: u64 = 1 << 16;
+/// Unit tests use small blocks so that their clouds span several.
+#[cfg(test)]
+const STREAM_BATCH: u64 = 1000;
+
+/// A LAS or LAZ file read a block of records at a time (stage `ingest`), or whole ([`read`],
+/// the same code). The header is read when the stream is opened; each pass opens the file
+/// again and decodes it in order (LAZ decompresses sequentially).
+pub(crate) struct LasStream {
+    path: std::path::PathBuf,
+    /// The header's point count, capped at what an uncompressed file's size can hold.
+    declared: u64,
+    /// The points a whole read reserves room for: the count capped at what the file's size
+    /// could hold uncompressed (a lying LAZ header reserves no more).
+    capacity: usize,
+    format: String,
+    properties: Vec<String>,
+}
+
+impl LasStream {
+    /// Read the header of `path`.
+    ///
+    /// # Errors
+    /// [`Error::Io`]; a header the `las` crate refuses; a header that declares no points.
+    pub(crate) fn open(path: &Path) -> Result<LasStream> {
+        let file = File::open(path).at(path)?;
+        let file_len = file.metadata().at(path)?.len();
+        let reader = ::las::Reader::new(BufReader::new(file))
+            .map_err(|e| Error::input(path, "header", e.to_string()))?;
+        let header = reader.header();
+        let format = header.point_format();
+        let declared = header.number_of_points();
+        validate::non_empty(
+            path,
+            usize::from(declared > 0),
+            "header",
+            "number of point records is 0",
+        )?;
+        let mut properties: Vec<String> = [
+            "x",
+            "y",
+            "z",
+            "intensity",
+            "return_number",
+            "number_of_returns",
+            "classification",
+            "scan_angle",
+            "user_data",
+            "point_source_id",
+        ]
+        .map(String::from)
+        .to_vec();
+        if format.has_gps_time {
+            properties.push("gps_time".into());
+        }
+        if format.has_color {
+            properties.extend(["red", "green", "blue"].map(String::from));
+        }
+        if format.has_nir {
+            properties.push("nir".into());
+        }
+        let kind = if format.is_compressed { "LAZ" } else { "LAS" };
+        let id = format
+            .to_u8()
+            .map_or_else(|_| "?".to_string(), |n| n.to_string());
+        // A LAS record is at least 20 bytes: no honest header declares more points than that
+        // allows (LAZ compresses, so it is only bounded by the decoder running out of data).
+        let cap = if format.is_compressed {
+            declared
+        } else {
+            declared.min(file_len / 20 + 1)
+        };
+        Ok(LasStream {
+            path: path.to_path_buf(),
+            declared: cap,
+            capacity: usize::try_from(declared.min(file_len / 20 + 1)).unwrap_or(usize::MAX),
+            format: format!("{kind} {} point format {id}", header.version()),
+            properties,
+        })
+    }
+
+    /// The points the header declares (a truncated file ends the pass with an error).
+    pub(crate) fn len(&self) -> usize {
+        usize::try_from(self.declared).unwrap_or(usize::MAX)
+    }
+
+    /// `LAS 1.2 point format 3`, `LAZ 1.4 point format 6` and the like.
+    pub(crate) fn format(&self) -> String {
+        self.format.clone()
+    }
+
+    /// The record's fields, as [`CloudInfo::properties`](super::CloudInfo) lists them.
+    pub(crate) fn properties(&self) -> Vec<String> {
+        self.properties.clone()
+    }
+
+    /// Call `f(first, block)` on consecutive blocks of points, in file order, each decoded
+    /// and validated ([`validate::check_points`], naming the point).
+    ///
+    /// # Errors
+    /// A record that does not decode; the first invalid point of the first block that has
+    /// one; fewer records than the header declares; `f`'s errors.
+    pub(crate) fn for_each_block(
+        &self,
+        mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
+    ) -> Result<()> {
+        let path = &self.path;
+        let file = File::open(path).at(path)?;
+        let mut reader = ::las::Reader::new(BufReader::new(file))
+            .map_err(|e| Error::input(path, "header", e.to_string()))?;
+        let declared = reader.header().number_of_points();
+        let mut records = PointDataBuilder::new().for_header(reader.header()).build();
+        let mut done = 0u64;
+        while done < declared {
+            let got = reader
+                .fill_points(STREAM_BATCH.min(declared - done), &mut records)
+                .map_err(|e| {
+                    Error::input(path, format!("point {done}"), format!("cannot decode: {e}"))
+                })?;
+            if got == 0 {
+                break;
+            }
+            let positions: Vec<Vec3> = records
+                .x()
+                .zip(records.y())
+                .zip(records.z())
+                .map(|((x, y), z)| [x, y, z])
+                .collect();
+            let first = done as usize;
+            validate::check_points(path, &positions, None, |i| format!("point {}", first + i))?;
+            f(
+                first,
+                VertexBlock {
+                    positions,
+                    normals: None,
+                    extras: vec![],
+                },
+            )?;
+            done += got;
+        }
+        if done < declared {
+            return Err(Error::input(
+                path,
+                format!("point {done}"),
+                format!("truncated: header declares {declared} points but the file holds {done}"),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// What the writers put in the header's "generating software" field.
@@ -591,12 +672,13 @@ pub fn write_new(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use ::las::{point::Format, Builder, Point, Transform, Vector, Writer};
 
     use super::{Field, Values, EXTRA_BYTES_RECORD, SPEC_USER};
 
-    fn write(path: &std::path::Path, pts: &[[f64; 3]], scale: f64, offset: [f64; 3]) {
+    /// Write `pts` as LAS (or LAZ, by the extension), point format 1.
+    pub(crate) fn write(path: &std::path::Path, pts: &[[f64; 3]], scale: f64, offset: [f64; 3]) {
         let mut b = Builder::from((1, 4));
         b.point_format = Format::new(1).unwrap();
         let t = |offset| Transform { scale, offset };

@@ -16,6 +16,9 @@
 //! declares. Normals are normalised to unit length; positions are recentred with
 //! [`PointSet::from_absolute`] (the medial kernel's moment sums need coordinates near the
 //! origin, see `data::point_set`).
+//!
+//! Stage `ingest` reads binary PLY, LAS/LAZ and text a block at a time instead
+//! ([`stream`]), never holding the cloud.
 
 pub mod atomic;
 pub mod e57;
@@ -24,6 +27,7 @@ pub mod mtx;
 pub mod npy;
 pub mod npz;
 pub mod ply;
+pub(crate) mod stream;
 pub mod text;
 pub mod validate;
 
@@ -321,10 +325,15 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
     }
 }
 
-/// Whether `ply::VertexStream` can read `path` block by block (a binary PLY with
-/// fixed-size vertex records), from its header; false for every other file.
+/// Whether stage `ingest` reads `path` block by block ([`stream::CloudStream`]): a binary PLY
+/// with fixed-size vertex records (from its header), LAS, LAZ and text; false for ascii PLY,
+/// PLY with lists in its vertex records, and E57, which are read whole.
 pub fn streams(path: &Path) -> bool {
-    matches!(kind_of(path), Ok(Kind::Ply)) && ply::declared_vertices(path).is_some_and(|d| d.3)
+    match kind_of(path) {
+        Ok(Kind::Ply) => ply::declared_vertices(path).is_some_and(|d| d.3),
+        Ok(Kind::Las | Kind::Text) => true,
+        Ok(Kind::E57) | Err(_) => false,
+    }
 }
 
 /// Describe a job input: a file as [`inspect`] does, or a `builtin:` demo shape generated as

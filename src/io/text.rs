@@ -18,8 +18,8 @@
 
 use std::path::Path;
 
+use super::stream::VertexBlock;
 use super::{validate, Loaded};
-use crate::data::Vec3;
 use crate::error::{Error, Result};
 
 /// What the columns of a file mean.
@@ -31,13 +31,9 @@ enum Layout {
     PtsIntensity,
 }
 
-/// Read a text cloud.
+/// Read a text cloud whole: every block of [`TextStream`], collected.
 pub(crate) fn read(path: &Path) -> Result<Loaded> {
-    let bytes = super::load(path)?;
-    let pts = path
-        .extension()
-        .is_some_and(|e| e.to_string_lossy().eq_ignore_ascii_case("pts"));
-    parse(path, &bytes, pts)
+    TextStream::open(path)?.collect()
 }
 
 fn line_err(path: &Path, line: usize, reason: impl Into<String>) -> Error {
@@ -57,21 +53,16 @@ fn fields(line: &[u8]) -> impl Iterator<Item = &[u8]> {
         .filter(|t| !t.is_empty())
 }
 
-/// Lines with their 1-based numbers.
-fn numbered_lines(bytes: &[u8]) -> impl Iterator<Item = (usize, &[u8])> {
+/// Lines with their 1-based numbers, the first numbered `first`.
+fn numbered_lines(bytes: &[u8], first: usize) -> impl Iterator<Item = (usize, &[u8])> {
     bytes
         .split(|&b| b == b'\n')
         .enumerate()
-        .map(|(i, l)| (i + 1, l))
+        .map(move |(i, l)| (i + first, l))
 }
 
-/// The line number of data record `i` (the `i`-th point): only used to name a bad point, so a
-/// rescan is fine.
-fn line_of_point(bytes: &[u8], skip_count_line: bool, i: usize) -> usize {
-    numbered_lines(bytes)
-        .filter(|(_, l)| fields(data_part(l)).next().is_some())
-        .nth(i + usize::from(skip_count_line))
-        .map_or(0, |(n, _)| n)
+fn newlines(bytes: &[u8]) -> usize {
+    bytes.iter().filter(|&&b| b == b'\n').count()
 }
 
 fn layout_for(path: &Path, line: usize, columns: usize, pts: bool) -> Result<Layout> {
@@ -99,129 +90,367 @@ fn columns_error(path: &Path, line: usize, columns: usize, pts: bool) -> Error {
     )
 }
 
-/// Parse a text cloud from `bytes`; `pts` enables the `.pts` column conventions.
-pub(crate) fn parse(path: &Path, bytes: &[u8], pts: bool) -> Result<Loaded> {
-    let mut positions: Vec<Vec3> = Vec::new();
-    let mut normals: Vec<Vec3> = Vec::new();
-    let mut intensity: Vec<f32> = Vec::new();
-    let mut declared: Option<(usize, u64)> = None;
-    let mut shape: Option<(usize, usize, Layout)> = None; // (first line, columns, layout)
-    let mut values = [0.0f64; 7];
-    for (line, raw) in numbered_lines(bytes) {
-        let data = data_part(raw);
-        let mut count = 0;
-        let mut n = 0;
-        for t in fields(data) {
-            if n < values.len() {
-                values[n] = std::str::from_utf8(t)
-                    .ok()
-                    .and_then(|s| s.parse::<f64>().ok())
-                    .ok_or_else(|| {
-                        line_err(
-                            path,
-                            line,
-                            format!(
-                                "column {}: `{}` is not a number",
-                                n + 1,
-                                String::from_utf8_lossy(&t[..t.len().min(24)])
-                            ),
-                        )
-                    })?;
-            }
-            n += 1;
-            count = n;
-        }
-        if count == 0 {
-            continue;
-        }
-        if count == 1 && shape.is_none() && declared.is_none() {
-            let t = fields(data).next().unwrap_or_default();
-            let c = std::str::from_utf8(t)
+/// The number of fields of line `line`'s data part, the first seven parsed into `values`.
+fn parse_line(path: &Path, line: usize, data: &[u8], values: &mut [f64; 7]) -> Result<usize> {
+    let mut n = 0;
+    for t in fields(data) {
+        if n < values.len() {
+            values[n] = std::str::from_utf8(t)
                 .ok()
-                .and_then(|s| s.parse::<u64>().ok());
-            match c {
-                Some(c) => {
-                    declared = Some((line, c));
-                    continue;
+                .and_then(|s| s.parse::<f64>().ok())
+                .ok_or_else(|| {
+                    line_err(
+                        path,
+                        line,
+                        format!(
+                            "column {}: `{}` is not a number",
+                            n + 1,
+                            String::from_utf8_lossy(&t[..t.len().min(24)])
+                        ),
+                    )
+                })?;
+        }
+        n += 1;
+    }
+    Ok(n)
+}
+
+/// Bytes of the file per block of [`TextStream::for_each_block`]: at most about 700 000
+/// points (the shortest line, `0 0 0`, is 6 bytes), 17 MB decoded.
+#[cfg(not(test))]
+const BLOCK_BYTES: usize = 4 << 20;
+/// Unit tests use small blocks so that their clouds span several.
+#[cfg(test)]
+const BLOCK_BYTES: usize = 64;
+
+/// Bytes per piece of a block parsed on its own thread.
+#[cfg(not(test))]
+const PIECE_BYTES: usize = 64 << 10;
+#[cfg(test)]
+const PIECE_BYTES: usize = 16;
+
+/// The data lines' shape, fixed by the first of them.
+#[derive(Clone, Copy, Debug)]
+struct Shape {
+    /// The first data line's number.
+    first: usize,
+    columns: usize,
+    layout: Layout,
+}
+
+/// A text cloud read a block of lines at a time (stage `ingest`), or whole ([`read`]: the
+/// same code, its blocks collected). Opening reads the lines up to the first data line, which
+/// fix the layout (and may declare the count); after it every line is checked on its own,
+/// so a block is cut into pieces parsed in parallel. A bad line is the first in file order:
+/// the pieces' errors are taken in order. Points are validated ([`validate::check_points`])
+/// a block at a time, so a non-finite value in one block is named before a malformed line in
+/// a later one.
+pub(crate) struct TextStream {
+    path: std::path::PathBuf,
+    bytes: super::FileBytes,
+    /// `None`: the file has no data line, apart from a count line.
+    shape: Option<Shape>,
+    /// The count line: its number and the count it declares.
+    declared: Option<(usize, u64)>,
+    /// Lines of the file: an upper bound on the points.
+    lines: usize,
+    /// [`BLOCK_BYTES`] and [`PIECE_BYTES`] (tests vary them).
+    block_bytes: usize,
+    piece_bytes: usize,
+}
+
+impl TextStream {
+    /// Map `path` and read its first data lines.
+    ///
+    /// # Errors
+    /// [`Error::Io`]; a malformed line before or at the first data line (naming it).
+    pub(crate) fn open(path: &Path) -> Result<TextStream> {
+        let bytes = super::load(path)?;
+        let pts = path
+            .extension()
+            .is_some_and(|e| e.to_string_lossy().eq_ignore_ascii_case("pts"));
+        TextStream::new(path, bytes, pts)
+    }
+
+    fn new(path: &Path, bytes: super::FileBytes, pts: bool) -> Result<TextStream> {
+        let mut declared = None;
+        let mut shape = None;
+        let mut values = [0.0f64; 7];
+        let mut lines = 0;
+        for (line, raw) in numbered_lines(&bytes, 1) {
+            let data = data_part(raw);
+            let count = parse_line(path, line, data, &mut values)?;
+            if count == 0 {
+                continue;
+            }
+            if count == 1 && declared.is_none() {
+                let t = fields(data).next().unwrap_or_default();
+                match std::str::from_utf8(t)
+                    .ok()
+                    .and_then(|s| s.parse::<u64>().ok())
+                {
+                    Some(c) => {
+                        declared = Some((line, c));
+                        continue;
+                    }
+                    None => return Err(columns_error(path, line, 1, pts)),
                 }
-                None => return Err(columns_error(path, line, 1, pts)),
             }
+            shape = Some(Shape {
+                first: line,
+                columns: count,
+                layout: layout_for(path, line, count, pts)?,
+            });
+            break;
         }
-        let (first, columns, layout) = match shape {
-            Some(s) => s,
-            None => {
-                let s = (line, count, layout_for(path, line, count, pts)?);
-                shape = Some(s);
-                s
-            }
-        };
-        if count != columns {
-            return Err(line_err(
-                path,
-                line,
-                format!(
-                    "{count} columns, but line {first} (the first data line) has {columns}; \
-                     every line must have the same columns"
-                ),
-            ));
+        // Counted a chunk at a time, each chunk's pages handed back: a pass over a file of
+        // gigabytes keeps little of it resident.
+        for lo in (0..bytes.len()).step_by(64 << 20) {
+            let hi = (lo + (64 << 20)).min(bytes.len());
+            lines += newlines(&bytes[lo..hi]);
+            bytes.release(lo, hi - lo);
         }
-        positions.push([values[0], values[1], values[2]]);
-        match layout {
+        Ok(TextStream {
+            path: path.to_path_buf(),
+            lines: lines + usize::from(!bytes.ends_with(b"\n")),
+            bytes,
+            shape,
+            declared,
+            block_bytes: BLOCK_BYTES,
+            piece_bytes: PIECE_BYTES,
+        })
+    }
+
+    /// An upper bound on the points (the file's lines), for progress.
+    pub(crate) fn len_hint(&self) -> usize {
+        self.lines
+    }
+
+    fn layout(&self) -> Layout {
+        self.shape.map_or(Layout::Xyz, |s| s.layout)
+    }
+
+    /// Whether the points have normals (columns 4–6).
+    pub(crate) fn has_normals(&self) -> bool {
+        self.layout() == Layout::XyzNormals
+    }
+
+    /// `text (xyz)` and the like.
+    pub(crate) fn format(&self) -> String {
+        let ext = self
+            .path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        format!("text ({ext})")
+    }
+
+    /// The column names.
+    pub(crate) fn properties(&self) -> Vec<String> {
+        let mut out: Vec<String> = ["x", "y", "z"].map(String::from).to_vec();
+        match self.layout() {
             Layout::Xyz => {}
-            Layout::XyzNormals => normals.push([values[3], values[4], values[5]]),
-            Layout::PtsIntensity => intensity.push(values[3] as f32),
-        }
-    }
-    let newlines = bytes.iter().filter(|&&b| b == b'\n').count();
-    let last_line = (newlines + usize::from(!bytes.ends_with(b"\n"))).max(1);
-    if let Some((line, c)) = declared {
-        if c != positions.len() as u64 {
-            return Err(line_err(
-                path,
-                line,
-                format!(
-                    "the first line declares {c} points but the file holds {}",
-                    positions.len()
-                ),
-            ));
-        }
-    }
-    validate::non_empty(
-        path,
-        positions.len(),
-        &format!("line {last_line}"),
-        "no data lines, only blank lines or comments",
-    )?;
-    let layout = shape.map(|s| s.2).unwrap_or(Layout::Xyz);
-    let mut normals = (layout == Layout::XyzNormals).then_some(normals);
-    validate::check_points(path, &positions, normals.as_deref_mut(), |i| {
-        format!("line {}", line_of_point(bytes, declared.is_some(), i))
-    })?;
-    let mut properties: Vec<String> = ["x", "y", "z"].map(String::from).to_vec();
-    let mut scalars = Vec::new();
-    match layout {
-        Layout::Xyz => {}
-        Layout::XyzNormals => properties.extend(["nx", "ny", "nz"].map(String::from)),
-        Layout::PtsIntensity => {
-            properties.push("intensity".into());
-            if shape.is_some_and(|s| s.1 == 7) {
-                properties.extend(["red", "green", "blue"].map(String::from));
+            Layout::XyzNormals => out.extend(["nx", "ny", "nz"].map(String::from)),
+            Layout::PtsIntensity => {
+                out.push("intensity".into());
+                if self.shape.is_some_and(|s| s.columns == 7) {
+                    out.extend(["red", "green", "blue"].map(String::from));
+                }
             }
-            scalars.push(("intensity".to_string(), intensity));
+        }
+        out
+    }
+
+    /// The extra scalars ([`VertexBlock::extras`]): `.pts` intensity.
+    pub(crate) fn extra_names(&self) -> Vec<String> {
+        match self.layout() {
+            Layout::PtsIntensity => vec!["intensity".into()],
+            _ => vec![],
         }
     }
-    let ext = path
-        .extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase())
-        .unwrap_or_default();
-    Ok(Loaded {
-        positions,
-        normals,
-        scalars,
-        format: format!("text ({ext})"),
-        properties,
-        ..Default::default()
-    })
+
+    /// Call `f(first, block)` on consecutive blocks of points in file order, each parsed and
+    /// validated; a block's pages of the map are handed back after `f` returns. After the
+    /// last block: the count line checked against the points, and at least one point.
+    ///
+    /// # Errors
+    /// The first malformed line of the first block that has one, else its first invalid
+    /// point; `f`'s errors; a count line that does not match; a file without points.
+    pub(crate) fn for_each_block(
+        &self,
+        mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
+    ) -> Result<()> {
+        let bytes = &self.bytes[..];
+        let mut points = 0;
+        let mut lo = 0;
+        let mut line = 1;
+        while lo < bytes.len() {
+            let hi = line_end(bytes, lo.saturating_add(self.block_bytes));
+            let mut block = self.parse_block(lo, hi, line)?;
+            validate::check_points(
+                &self.path,
+                &block.positions,
+                block.normals.as_deref_mut(),
+                |i| format!("line {}", self.line_of_point(lo, hi, line, i)),
+            )?;
+            let len = block.positions.len();
+            if len > 0 {
+                f(points, block)?;
+            }
+            points += len;
+            line += newlines(&bytes[lo..hi]);
+            self.bytes.release(lo, hi - lo);
+            lo = hi;
+        }
+        if let Some((line, c)) = self.declared {
+            if c != points as u64 {
+                return Err(line_err(
+                    &self.path,
+                    line,
+                    format!("the first line declares {c} points but the file holds {points}"),
+                ));
+            }
+        }
+        validate::non_empty(
+            &self.path,
+            points,
+            &format!("line {}", self.lines.max(1)),
+            "no data lines, only blank lines or comments",
+        )
+    }
+
+    /// The points of lines `lo..hi` (bytes; `hi` just after a newline or the end), the first
+    /// numbered `line`, parsed in pieces in parallel.
+    fn parse_block(&self, lo: usize, hi: usize, line: usize) -> Result<VertexBlock> {
+        use rayon::prelude::*;
+        let bytes = &self.bytes[..];
+        let mut pieces = Vec::new();
+        let (mut a, mut l) = (lo, line);
+        while a < hi {
+            let b = line_end(bytes, a.saturating_add(self.piece_bytes)).min(hi);
+            pieces.push((a, b, l));
+            l += newlines(&bytes[a..b]);
+            a = b;
+        }
+        let parsed: Vec<Result<VertexBlock>> = pieces
+            .par_iter()
+            .map(|&(a, b, l)| self.parse_piece(&bytes[a..b], l))
+            .collect();
+        let mut out = self.empty_block();
+        for p in parsed {
+            let p = p?;
+            out.positions.extend(p.positions);
+            if let (Some(all), Some(n)) = (out.normals.as_mut(), p.normals) {
+                all.extend(n);
+            }
+            for (all, e) in out.extras.iter_mut().zip(p.extras) {
+                all.extend(e);
+            }
+        }
+        Ok(out)
+    }
+
+    fn empty_block(&self) -> VertexBlock {
+        VertexBlock {
+            positions: Vec::new(),
+            normals: self.has_normals().then(Vec::new),
+            extras: self.extra_names().iter().map(|_| Vec::new()).collect(),
+        }
+    }
+
+    /// The points of `piece` (whole lines, the first numbered `first`).
+    fn parse_piece(&self, piece: &[u8], first: usize) -> Result<VertexBlock> {
+        let mut out = self.empty_block();
+        let Some(shape) = self.shape else {
+            return Ok(out);
+        };
+        let mut values = [0.0f64; 7];
+        for (line, raw) in numbered_lines(piece, first) {
+            // The lines before the first data line were read by `new`.
+            if line < shape.first {
+                continue;
+            }
+            let count = parse_line(&self.path, line, data_part(raw), &mut values)?;
+            if count == 0 {
+                continue;
+            }
+            if count != shape.columns {
+                return Err(line_err(
+                    &self.path,
+                    line,
+                    format!(
+                        "{count} columns, but line {} (the first data line) has {}; every line \
+                         must have the same columns",
+                        shape.first, shape.columns
+                    ),
+                ));
+            }
+            out.positions.push([values[0], values[1], values[2]]);
+            match shape.layout {
+                Layout::Xyz => {}
+                Layout::XyzNormals => {
+                    if let Some(n) = out.normals.as_mut() {
+                        n.push([values[3], values[4], values[5]]);
+                    }
+                }
+                Layout::PtsIntensity => out.extras[0].push(values[3] as f32),
+            }
+        }
+        Ok(out)
+    }
+
+    /// The number of the line of point `i` of the block `lo..hi` whose first line is `line`:
+    /// only used to name a bad point, so a rescan is fine.
+    fn line_of_point(&self, lo: usize, hi: usize, line: usize, i: usize) -> usize {
+        let first = self.shape.map_or(usize::MAX, |s| s.first);
+        numbered_lines(&self.bytes[lo..hi], line)
+            .filter(|&(n, l)| n >= first && fields(data_part(l)).next().is_some())
+            .nth(i)
+            .map_or(0, |(n, _)| n)
+    }
+
+    /// Every block, collected: the whole-file read.
+    ///
+    /// # Errors
+    /// As [`TextStream::for_each_block`].
+    pub(crate) fn collect(&self) -> Result<Loaded> {
+        let mut all = self.empty_block();
+        self.for_each_block(|_, b| {
+            all.positions.extend(b.positions);
+            if let (Some(n), Some(bn)) = (all.normals.as_mut(), b.normals) {
+                n.extend(bn);
+            }
+            for (a, e) in all.extras.iter_mut().zip(b.extras) {
+                a.extend(e);
+            }
+            Ok(())
+        })?;
+        Ok(Loaded {
+            positions: all.positions,
+            normals: all.normals,
+            scalars: self.extra_names().into_iter().zip(all.extras).collect(),
+            format: self.format(),
+            properties: self.properties(),
+            ..Default::default()
+        })
+    }
+}
+
+/// The end of the line holding byte `at` (just after its newline), or the end of `bytes`.
+fn line_end(bytes: &[u8], at: usize) -> usize {
+    if at >= bytes.len() {
+        return bytes.len();
+    }
+    bytes[at..]
+        .iter()
+        .position(|&b| b == b'\n')
+        .map_or(bytes.len(), |k| at + k + 1)
+}
+
+/// Parse a text cloud from `bytes`; `pts` enables the `.pts` column conventions.
+#[cfg(test)]
+pub(crate) fn parse(path: &Path, bytes: &[u8], pts: bool) -> Result<Loaded> {
+    TextStream::new(path, super::FileBytes::Owned(bytes.to_vec()), pts)?.collect()
 }
 
 #[cfg(test)]
@@ -357,6 +586,111 @@ mod tests {
                         Just(b'-'), Just(b'e'), any::<u8>()], 0..200), pts in any::<bool>())| {
             let _ = parse(&p("f.pts"), &bytes, pts);
         });
+    }
+
+    /// Blocks and pieces of any size give what one piece (a plain sequential parse) gives,
+    /// and valid files give the numbers a plain split of their lines gives: random files of
+    /// data lines, comments, blank lines, CRLF endings and an optional count line, with at
+    /// most one defect (a bad token, a NaN, a wrong column count, a wrong count line).
+    #[test]
+    fn blocks_and_pieces_of_any_size_parse_as_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for round in 0..400 {
+            let columns = [3, 6, 4, 7][round % 4];
+            let pts = columns == 4 || columns == 7;
+            let n = rng.random_range(0..40);
+            let mut text = String::new();
+            let mut want: Vec<Vec<f64>> = Vec::new();
+            let defect = rng.random_range(0..6); // 0..4: one defect; else none
+            let at = rng.random_range(0..n.max(1));
+            let mut broken = false;
+            if rng.random_bool(0.4) {
+                let c = if defect == 3 { n + 1 } else { n };
+                broken |= defect == 3;
+                text += &format!("{c}\n");
+            }
+            for i in 0..n {
+                if rng.random_bool(0.2) {
+                    text += ["\n", "# note 1 2 3\n", "  \t\n"][rng.random_range(0..3)];
+                }
+                let mut row: Vec<f64> = (0..columns).map(|_| rng.random_range(-1e3..1e3)).collect();
+                if columns == 6 {
+                    row[5] = 1.0; // never a zero normal
+                }
+                let mut tokens: Vec<String> = row.iter().map(|v| format!("{v:?}")).collect();
+                if i == at {
+                    broken |= defect < 3;
+                    match defect {
+                        0 => tokens[1] = "x1".into(),
+                        1 => tokens[0] = "nan".into(),
+                        2 => tokens.push("5".into()),
+                        _ => {}
+                    }
+                }
+                let sep = [" ", ",", " , ", "\t"][rng.random_range(0..4)];
+                text += &tokens.join(sep);
+                text += ["\n", "\r\n", " # c\n"][rng.random_range(0..3)];
+                want.push(row);
+            }
+            let bytes = text.as_bytes();
+            let with = |block: usize, piece: usize| {
+                let mut s = TextStream::new(
+                    &p("r.pts"),
+                    crate::io::FileBytes::Owned(bytes.to_vec()),
+                    pts,
+                )?;
+                s.block_bytes = block;
+                s.piece_bytes = piece;
+                s.collect()
+            };
+            let plain = with(usize::MAX, usize::MAX);
+            for _ in 0..4 {
+                let (b, q) = (rng.random_range(1..200), rng.random_range(1..60));
+                match (&plain, with(b, q)) {
+                    (Ok(a), Ok(c)) => {
+                        assert_eq!(a.positions, c.positions, "round {round} {b} {q}");
+                        assert_eq!(a.normals, c.normals, "round {round} {b} {q}");
+                        assert_eq!(a.scalars, c.scalars, "round {round} {b} {q}");
+                    }
+                    (Err(a), Err(c)) => assert_eq!(a.to_string(), c.to_string(), "round {round}"),
+                    (a, c) => panic!(
+                        "round {round} {b} {q}: {:?} vs {:?}",
+                        a.as_ref().err(),
+                        c.err()
+                    ),
+                }
+            }
+            if !broken && n > 0 {
+                let l = plain.unwrap_or_else(|e| panic!("round {round}: {e}\n{text}"));
+                let xyz: Vec<crate::data::Vec3> = want.iter().map(|r| [r[0], r[1], r[2]]).collect();
+                assert_eq!(l.positions, xyz, "round {round}");
+                if columns == 6 {
+                    let unit = |r: &Vec<f64>| {
+                        let len = (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]).sqrt();
+                        [r[3] / len, r[4] / len, r[5] / len]
+                    };
+                    let got = l.normals.unwrap();
+                    for (g, r) in got.iter().zip(&want) {
+                        let u = unit(r);
+                        assert!((0..3).all(|k| (g[k] - u[k]).abs() < 1e-12), "round {round}");
+                    }
+                }
+                if pts {
+                    let i: Vec<f32> = want.iter().map(|r| r[3] as f32).collect();
+                    assert_eq!(
+                        l.scalars,
+                        vec![("intensity".to_string(), i)],
+                        "round {round}"
+                    );
+                }
+            } else if broken {
+                assert!(
+                    plain.is_err(),
+                    "round {round}: defect {defect} accepted\n{text}"
+                );
+            }
+        }
     }
 
     #[test]

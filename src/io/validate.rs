@@ -223,8 +223,11 @@ pub fn find_duplicates_bucketed(
     let mut keyed: Vec<([u64; 3], u32)> = Vec::new();
     // Per bucket, the first index of every distinct position seen so far. Chunks come in
     // index order, so the first time a position is seen is at its lowest index; the table
-    // grows with the distinct positions, not with the copies of one.
-    let mut first: HashMap<[u64; 3], u32> = HashMap::new();
+    // grows with the distinct positions, not with the copies of one. Sized once for a
+    // bucket (`table_capacity`): grown by doubling, a table just past a power of two held
+    // twice the slots it needed, and three times while it moved.
+    let per = n.div_ceil(buckets as usize);
+    let mut first: HashMap<[u64; 3], u32> = HashMap::with_capacity(table_capacity(per));
     for b in 0..buckets {
         first.clear();
         positions.for_each_chunk(|start, chunk| {
@@ -249,6 +252,45 @@ pub fn find_duplicates_bucketed(
     }
     out.par_sort_unstable_by_key(|&(_, dup)| dup);
     out
+}
+
+/// Bytes of a slot of the bucketed search's table: a key and an index (32 bytes) and a
+/// control byte.
+const TABLE_SLOT: u64 = 33;
+
+/// What the table of a bucket of `per` points reserves: the points and a twentieth more, for
+/// a hash that does not split the points quite evenly.
+fn table_capacity(per: usize) -> usize {
+    per.saturating_add(per / 19 + 1)
+}
+
+/// The slots of a `HashMap` made with capacity `c` (hashbrown: the next power of two of
+/// `c · 8/7`, at least 4).
+fn table_slots(c: usize) -> u64 {
+    if c < 8 {
+        return if c < 4 { 4 } else { 8 };
+    }
+    (c as u64).saturating_mul(8).div_ceil(7).next_power_of_two()
+}
+
+/// The largest bucket (points) of [`find_duplicates_bucketed`] whose table fits in `bytes`:
+/// its table then fills most of a power of two of slots.
+pub fn bucket_fitting(bytes: u64) -> usize {
+    let slots = (bytes / TABLE_SLOT).max(8);
+    let slots = 1u64 << (63 - slots.leading_zeros());
+    let capacity = slots / 8 * 7;
+    // `table_capacity` of the result is at most `capacity`.
+    (capacity * 19 / 20).max(1) as usize
+}
+
+/// The peak bytes of [`find_duplicates_bucketed`] over `n` points in buckets of `bucket`,
+/// besides the pairs it finds (8 bytes each): a bucket's table, and the keys of a chunk's
+/// share of the bucket (`Column::for_each_chunk`, 32 bytes each).
+pub fn bucketed_bytes(n: usize, bucket: usize) -> u64 {
+    let buckets = n.div_ceil(bucket.max(1)).max(1);
+    let per = n.div_ceil(buckets);
+    let chunk = crate::data::column::CHUNK_BYTES / std::mem::size_of::<Vec3>();
+    TABLE_SLOT * table_slots(table_capacity(per)) + 32 * per.min(chunk) as u64
 }
 
 #[cfg(test)]
@@ -345,6 +387,56 @@ mod tests {
             "e.xyz: end of file: the cloud has no points (only comments)"
         );
         non_empty(Path::new("e.xyz"), 1, "x", "y").unwrap();
+    }
+
+    /// The table sizes the memory plan counts are those of the `HashMap` the search makes,
+    /// filling a bucket never grows it, and the bucket that fits a size fits it and fills at
+    /// least two fifths of it.
+    #[test]
+    fn the_bucketed_search_table_is_the_size_it_is_planned_at() {
+        for per in [
+            0usize,
+            1,
+            5,
+            7,
+            100,
+            1000,
+            56_000,
+            917_503,
+            1 << 20,
+            3_000_001,
+        ] {
+            let mut t: HashMap<[u64; 3], u32> = HashMap::with_capacity(table_capacity(per));
+            let slots = table_slots(table_capacity(per));
+            let usable = if slots <= 8 {
+                slots - 1
+            } else {
+                slots - slots / 8
+            };
+            assert_eq!(t.capacity() as u64, usable, "per {per}");
+            if per <= 100_000 {
+                for i in 0..per as u64 {
+                    t.insert([i, 0, 0], 0);
+                }
+                assert_eq!(t.capacity() as u64, usable, "per {per}: it grew");
+            }
+        }
+        for bytes in [
+            1u64 << 10,
+            33 << 20,
+            (33 << 20) + 1,
+            50 << 20,
+            100 << 20,
+            33 << 25,
+        ] {
+            let b = bucket_fitting(bytes);
+            let used = TABLE_SLOT * table_slots(table_capacity(b));
+            assert!(used <= bytes.max(TABLE_SLOT * 8), "{bytes}: {used}");
+            assert!(used * 5 >= bytes * 2 || bytes < 1 << 12, "{bytes}: {used}");
+            // Exactly `b` points in one bucket, or n points in buckets of at most `b`.
+            assert!(bucketed_bytes(b, b) >= used, "{bytes}");
+            assert!(bucketed_bytes(5 * b + 1, b) >= used / 2, "{bytes}");
+        }
     }
 
     #[test]

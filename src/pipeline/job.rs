@@ -475,7 +475,12 @@ impl Job<'_> {
         // the allocator halfway through reading it.
         let count = match self.input_path.as_deref() {
             None => Some((cfg.ingest.builtin_points as u64, true)),
-            Some(p) => crate::io::declared_points(p),
+            // A text cloud declares no count. Streamed, its plan hardly depends on one, and
+            // the bound its size sets will do (the shortest line, `0 0 0`, is 6 bytes).
+            Some(p) => crate::io::declared_points(p).or_else(|| {
+                let len = std::fs::metadata(p).ok()?.len();
+                crate::io::streams(p).then_some((len / 6 + 1, false))
+            }),
         };
         if let Some((n, normals)) = count {
             let n = usize::try_from(n).unwrap_or(usize::MAX);

@@ -13,7 +13,8 @@ use rayon::prelude::*;
 
 use crate::data::point_set::sub;
 use crate::data::{Column, PointSet, Vec3};
-use crate::error::{Error, Result};
+use crate::error::{Error, IoContext, Result};
+use crate::io::stream::VertexBlock;
 use crate::{demo, io};
 
 /// Everything later stages need from the input.
@@ -163,54 +164,58 @@ fn finish_report(
     })
 }
 
-/// Bytes per point of a bucket of the streaming duplicate search
-/// ([`io::validate::find_duplicates_bucketed`]): a chunk's keyed entry, or a distinct
-/// position's entry in the bucket's table with its slack.
-const DUPLICATE_BYTES: u64 = 64;
-
 /// Points per bucket of the streaming duplicate search (one pass over the positions per
-/// bucket) under `budget`: a quarter of what the budget leaves for plans
-/// ([`crate::pipeline::plan_share`]), between 1M points (64 MiB) and 32M. A 100M-point cloud
-/// takes 16 passes in 2 GiB. The result does not depend on it.
+/// bucket) under `budget`: the bucket whose table fills a quarter of what the budget leaves
+/// for plans ([`crate::pipeline::plan_share`]), 35 MB to 1.1 GB (0.87M to 28M points). A
+/// 100M-point cloud takes 8 passes in 2 GiB. The result does not depend on it.
 fn duplicate_bucket(budget: u64) -> usize {
-    let share = crate::pipeline::plan_share(budget) / 4 / DUPLICATE_BYTES;
-    share.clamp(1 << 20, 1 << 25) as usize
+    let share = crate::pipeline::plan_share(budget) / 4;
+    io::validate::bucket_fitting(share.clamp(33 << 20, 33 << 25))
 }
 
-/// [`read`] and write a binary PLY with fixed-size records without holding the cloud: one
-/// pass validates the vertices, takes the bounding box (whose centre is the origin) and the
-/// extra properties; a second decodes them again and writes them, recentred, to `points.npy`
-/// and `normals.npy`, which are then mapped. The duplicate search runs over the mapped
-/// positions bucket by bucket; under `ingest.duplicates = "drop"` the columns are then
-/// copied without the duplicates. Gives the bits [`read`] gives (tests).
+/// [`read`] and write a streamed input ([`io::stream::CloudStream`]: binary PLY with
+/// fixed-size records, LAS/LAZ, text) without holding the cloud: one pass validates the
+/// points, takes the bounding box (whose centre is the origin) and the extra properties; a
+/// second writes them, recentred, to `points.npy` and `normals.npy`, which are then mapped. A
+/// PLY is decoded again for the second pass; a LAS/LAZ or text file, dear to decode, is
+/// decoded once, the first pass keeping a raw copy of its positions and normals in the stage
+/// directory (`Scratch`, 24 or 48 bytes a point of disk, removed before the stage returns)
+/// that the second reads back. The duplicate search runs over the mapped positions bucket by
+/// bucket; under `ingest.duplicates = "drop"` the columns are then copied without the
+/// duplicates. Gives the bits [`read`] gives (tests).
 ///
 /// Still on the heap: the extra properties (`4n` bytes each) and, with duplicates, their
 /// list (8 bytes each). A block is validated as the whole-file reader validates the whole
 /// cloud, so of several bad values in different blocks the first block's is named (the
-/// whole-file reader names the first non-finite coordinate of the file before any
+/// whole-file PLY reader names the first non-finite coordinate of the file before any
 /// out-of-range one).
 fn read_streamed(
     dir: &Path,
     input: &str,
     path: &Path,
     cfg: &IngestConfig,
-    s: &io::ply::VertexStream,
+    s: &io::stream::CloudStream,
     budget: u64,
 ) -> Result<(Ingested, IngestReport, Vec<std::path::PathBuf>)> {
     let out = (|| {
         let origin_name = path.display().to_string();
-        let n = s.len();
         // Progress in points: the two passes over the file, then the duplicate search's passes
-        // over the positions.
+        // over the positions. Set again when the first pass has counted the points.
         let prog = crate::pipeline::progress::current();
         let bucket = duplicate_bucket(budget);
-        let buckets = n.div_ceil(bucket) as u64;
-        prog.set_total((2 + buckets) * n as u64, "points");
+        let total = |n: usize| (2 + n.div_ceil(bucket) as u64) * n as u64;
+        prog.set_total(total(s.len_hint()), "points");
+        let mut scratch = if s.rereads_cheaply() {
+            None
+        } else {
+            Some(Scratch::create(dir, s.has_normals())?)
+        };
+        let mut n = 0;
         let mut bbox: Option<crate::data::Aabb> = None;
         let mut scalars: Vec<(String, Vec<f32>)> = s
             .extra_names()
             .into_iter()
-            .map(|name| (name, Vec::with_capacity(n)))
+            .map(|name| (name, Vec::with_capacity(s.len_hint())))
             .collect();
         s.for_each_block(|_, b| {
             let block = b
@@ -221,21 +226,31 @@ fn read_streamed(
             if let Some(bb) = block {
                 bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
             }
-            for ((_, all), e) in scalars.iter_mut().zip(b.extras) {
+            for ((_, all), e) in scalars.iter_mut().zip(&b.extras) {
                 all.extend(e);
             }
+            n += b.positions.len();
             prog.inc(b.positions.len() as u64);
-            Ok(())
+            match scratch.as_mut() {
+                Some(sc) => sc.put(&b),
+                None => Ok(()),
+            }
         })?;
+        prog.set_total(total(n), "points");
         let origin = bbox.expect("a stream has at least one vertex").centre();
         let pf = dir.join(POINTS_FILE);
         let nf = dir.join(NORMALS_FILE);
         let recentred =
             |p: &[Vec3]| -> Vec<Vec3> { p.par_iter().map(|&q| sub(q, origin)).collect() };
+        // The second pass: the stream again, or the first pass's copy.
+        let mut second = |f: &mut dyn FnMut(VertexBlock) -> Result<()>| match scratch.take() {
+            Some(sc) => sc.read_back(n, f),
+            None => s.for_each_block(|_, b| f(b)),
+        };
         if s.has_normals() {
             Column::write_npy_with(&pf, n, |put_p| {
                 Column::write_npy_with(&nf, n, |put_n| {
-                    s.for_each_block(|_, b| {
+                    second(&mut |b| {
                         prog.inc(b.positions.len() as u64);
                         put_p(&recentred(&b.positions))?;
                         put_n(b.normals.as_deref().expect("the stream has normals"))
@@ -244,7 +259,7 @@ fn read_streamed(
             })?;
         } else {
             Column::write_npy_with(&pf, n, |put_p| {
-                s.for_each_block(|_, b| {
+                second(&mut |b| {
                     prog.inc(b.positions.len() as u64);
                     put_p(&recentred(&b.positions))
                 })
@@ -293,6 +308,7 @@ fn read_streamed(
         let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
         Ok((ing, report, files))
     })();
+    Scratch::remove(dir);
     if out.is_err() {
         // Nothing of a refused or failed input stays behind (the columns can be gigabytes).
         for f in [POINTS_FILE, NORMALS_FILE] {
@@ -300,6 +316,89 @@ fn read_streamed(
         }
     }
     out
+}
+
+/// The first pass's absolute positions and normals as raw little-endian `f64` triples in the
+/// stage directory, for streams that are dear to decode twice (`read_streamed`). Named as
+/// temporary files (`.NAME.tmp`), so a run that crashes mid-pass removes them when it resumes.
+struct Scratch {
+    files: Vec<(std::path::PathBuf, std::io::BufWriter<std::fs::File>)>,
+}
+
+/// The scratch files' names, positions first.
+const SCRATCH_FILES: [&str; 2] = [".points.abs.tmp", ".normals.abs.tmp"];
+
+impl Scratch {
+    fn create(dir: &Path, normals: bool) -> Result<Scratch> {
+        let mut files = Vec::new();
+        for name in &SCRATCH_FILES[..1 + usize::from(normals)] {
+            let path = dir.join(name);
+            let f = std::fs::File::create(&path).at(&path)?;
+            files.push((path, std::io::BufWriter::with_capacity(1 << 20, f)));
+        }
+        Ok(Scratch { files })
+    }
+
+    fn put(&mut self, b: &VertexBlock) -> Result<()> {
+        use std::io::Write;
+        let columns = std::iter::once(&b.positions).chain(b.normals.as_ref());
+        let mut buf = Vec::new();
+        for ((path, w), col) in self.files.iter_mut().zip(columns) {
+            for chunk in col.chunks(8192) {
+                buf.clear();
+                buf.extend(chunk.iter().flatten().flat_map(|v| v.to_le_bytes()));
+                w.write_all(&buf).at(path.as_path())?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Hand the `n` points back in blocks, in order (normals when written).
+    fn read_back(self, n: usize, f: &mut dyn FnMut(VertexBlock) -> Result<()>) -> Result<()> {
+        use std::io::Read;
+        const BLOCK: usize = 1 << 16;
+        let mut readers = Vec::new();
+        for (path, w) in self.files {
+            let file = w
+                .into_inner()
+                .map_err(|e| crate::error::Error::io(&path, e.into_error()))?;
+            drop(file);
+            let r = std::fs::File::open(&path).at(&path)?;
+            readers.push((path, std::io::BufReader::with_capacity(1 << 20, r)));
+        }
+        let normals = readers.len() > 1;
+        let mut buf = vec![0u8; BLOCK * 24];
+        let mut read = |k: usize, len: usize| -> Result<Vec<Vec3>> {
+            let (path, r) = &mut readers[k];
+            r.read_exact(&mut buf[..len * 24]).at(path.as_path())?;
+            Ok(buf[..len * 24]
+                .chunks_exact(24)
+                .map(|c| {
+                    [0, 1, 2].map(|j| {
+                        f64::from_le_bytes(c[8 * j..8 * j + 8].try_into().expect("8 bytes"))
+                    })
+                })
+                .collect())
+        };
+        for first in (0..n).step_by(BLOCK) {
+            let len = BLOCK.min(n - first);
+            let positions = read(0, len)?;
+            let normals = if normals { Some(read(1, len)?) } else { None };
+            f(VertexBlock {
+                positions,
+                normals,
+                extras: vec![],
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Remove whatever scratch files `dir` holds.
+    fn remove(dir: &Path) {
+        for name in SCRATCH_FILES {
+            let _ = std::fs::remove_file(dir.join(name));
+        }
+    }
 }
 
 /// Rewrite column file `path` (mapped as `col`) without the points `dups` names (ordered by
@@ -329,8 +428,9 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 
 /// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
 /// runner to refuse a job whose memory budget is smaller. A `streamed` input
-/// (`read_streamed`) holds a block of records and a bucket of the duplicate search, whose
-/// size follows `budget` (not counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
+/// (`read_streamed`) holds a block of points (PLY: 2^19 records; LAS: 2^16 records; text:
+/// 4 MiB of lines, at most 700 000 points) and a bucket of the duplicate search, whose size
+/// follows `budget` (not counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
 /// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
 /// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
@@ -338,10 +438,11 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u64 {
     let n = n as u64;
     if streamed {
-        // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, and
-        // one bucket of the duplicate search.
+        // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, or
+        // the duplicate search.
         let block = 2 * 48 * n.min(1 << 19);
-        return block.max(DUPLICATE_BYTES * n.min(duplicate_bucket(budget) as u64));
+        let n = usize::try_from(n).unwrap_or(usize::MAX);
+        return block.max(io::validate::bucketed_bytes(n, duplicate_bucket(budget)));
     }
     (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
 }
@@ -452,8 +553,9 @@ pub struct Inputs<'a> {
 
 /// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
 /// and the rest as `cloud.bin`. The value handed on maps the two `.npy` files, so the heap
-/// copy of the cloud is gone when the stage returns. A binary PLY with fixed-size records is
-/// streamed instead (`read_streamed`): it is never whole on the heap.
+/// copy of the cloud is gone when the stage returns. A binary PLY with fixed-size records, a
+/// LAS/LAZ or a text file is streamed instead (`read_streamed`): it is never whole on the
+/// heap.
 ///
 /// # Errors
 /// As [`read`]; I/O errors naming the file.
@@ -462,7 +564,7 @@ pub fn run(
     x: &Inputs<'_>,
 ) -> Result<(Ingested, crate::pipeline::StageOutput)> {
     let stream = match x.path {
-        Some(p) if io::streams(p) => io::ply::VertexStream::open(p)?,
+        Some(p) if io::streams(p) => io::stream::CloudStream::open(p)?,
         _ => None,
     };
     let (ing, report, mut files) = match (stream, x.path) {
@@ -618,10 +720,10 @@ mod tests {
         assert!(min_bytes(n, false, false, 1 << 30) >= (cloud / 2 + order) as u64);
     }
 
-    /// The streamed ingest of a binary PLY gives exactly what the whole-file one gives: the
-    /// same columns, properties and report, with and without normals, with duplicates
-    /// dropped (in several blocks and buckets: unit tests use small ones) or refused with the
-    /// same error and no file left behind.
+    /// The streamed ingest of a binary PLY, a text file and a LAS/LAZ file gives exactly what
+    /// the whole-file one gives: the same columns, properties and report, with and without
+    /// normals, with duplicates dropped (in several blocks and buckets: unit tests use small
+    /// ones) or refused with the same error, and no file left behind but the outputs.
     #[test]
     fn streamed_ingest_equals_the_whole_file_read() {
         use rand::{Rng, SeedableRng};
@@ -629,6 +731,7 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         for case in 0..6 {
             let n = [2, 2500, 4000, 3001, 10, 2999][case];
+            let normals = case < 4;
             // Far from the origin, on a coarse grid in some cases so that points coincide.
             let pts: Vec<Vec3> = (0..n)
                 .map(|_| {
@@ -650,13 +753,13 @@ mod tests {
                 })
                 .collect();
             let extra: Vec<f32> = (0..n).map(|i| i as f32 * 0.5).collect();
-            let path = dir.path().join(format!("c{case}.ply"));
+            let ply = dir.path().join(format!("c{case}.ply"));
             io::write_ply(
-                &path,
+                &ply,
                 &io::PlyData {
                     positions: &pts,
                     double: case % 3 != 2,
-                    normals: (case < 4).then_some(&nrm[..]),
+                    normals: normals.then_some(&nrm[..]),
                     scalars: vec![("intensity", &extra[..])],
                     ints: vec![],
                     colors: None,
@@ -668,30 +771,68 @@ mod tests {
                 },
             )
             .unwrap();
-            for policy in [DuplicatePolicy::Drop, DuplicatePolicy::Error] {
-                let cfg = IngestConfig {
-                    duplicates: policy,
-                    ..IngestConfig::default()
+            // Text: `x y z nx ny nz`, or a `.pts` with intensity; a count line in some.
+            let text = dir
+                .path()
+                .join(format!("c{case}.{}", if normals { "xyz" } else { "pts" }));
+            let mut body = if case % 2 == 0 {
+                format!("{n}\n")
+            } else {
+                "# a comment\n\n".to_string()
+            };
+            for i in 0..n {
+                let [x, y, z] = pts[i];
+                body += &if normals {
+                    let [a, b, c] = nrm[i];
+                    format!("{x:?} {y:?} {z:?} {a:?} {b:?} {c:?}\n")
+                } else {
+                    format!("{x:?},{y:?},{z:?},{:?}\r\n", extra[i])
                 };
-                let whole = read(&path.display().to_string(), Some(&path), &cfg, 1);
-                let out = dir.path().join(format!("out{case}"));
-                std::fs::create_dir_all(&out).unwrap();
-                let stream = io::ply::VertexStream::open(&path).unwrap().expect("binary");
-                let input = path.display().to_string();
-                // The bucketed search itself is checked on several buckets in `io::validate`.
-                let streamed = read_streamed(&out, &input, &path, &cfg, &stream, 64 << 20);
-                match (whole, streamed) {
-                    (Ok((w, wr)), Ok((s, sr, files))) => {
-                        assert!(s.points.positions.is_mapped());
-                        assert_eq!(s, w, "case {case}");
-                        assert_eq!(sr, wr, "case {case}");
-                        assert_eq!(files.len(), 1 + usize::from(case < 4));
+            }
+            std::fs::write(&text, body).unwrap();
+            let las = dir.path().join(format!(
+                "c{case}.{}",
+                if case % 2 == 0 { "laz" } else { "las" }
+            ));
+            io::las::tests::write(&las, &pts, 1e-4, [5e5, -3e6, 0.0]);
+            for path in [&ply, &text, &las] {
+                for policy in [DuplicatePolicy::Drop, DuplicatePolicy::Error] {
+                    let cfg = IngestConfig {
+                        duplicates: policy,
+                        ..IngestConfig::default()
+                    };
+                    let whole = read(&path.display().to_string(), Some(path), &cfg, 1);
+                    let out = dir.path().join(format!("out{case}"));
+                    let _ = std::fs::remove_dir_all(&out);
+                    std::fs::create_dir_all(&out).unwrap();
+                    assert!(io::streams(path), "{}", path.display());
+                    let stream = io::stream::CloudStream::open(path)
+                        .unwrap()
+                        .expect("streams");
+                    let input = path.display().to_string();
+                    // The bucketed search itself is checked on several buckets in
+                    // `io::validate`.
+                    let streamed = read_streamed(&out, &input, path, &cfg, &stream, 64 << 20);
+                    let what = format!("case {case} {}", path.display());
+                    let left: Vec<_> = std::fs::read_dir(&out)
+                        .unwrap()
+                        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                        .collect();
+                    match (whole, streamed) {
+                        (Ok((w, wr)), Ok((s, sr, files))) => {
+                            assert!(s.points.positions.is_mapped());
+                            assert_eq!(s, w, "{what}");
+                            assert_eq!(sr, wr, "{what}");
+                            let with_normals = w.points.normals.is_some();
+                            assert_eq!(files.len(), 1 + usize::from(with_normals), "{what}");
+                            assert_eq!(left.len(), files.len(), "{what}: {left:?}");
+                        }
+                        (Err(we), Err(se)) => {
+                            assert_eq!(se.to_string(), we.to_string());
+                            assert!(left.is_empty(), "{what}: {left:?}");
+                        }
+                        (w, s) => panic!("{what}: {:?} vs {:?}", w.err(), s.err()),
                     }
-                    (Err(we), Err(se)) => {
-                        assert_eq!(se.to_string(), we.to_string());
-                        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "case {case}");
-                    }
-                    (w, s) => panic!("case {case}: {:?} vs {:?}", w.err(), s.err()),
                 }
             }
         }

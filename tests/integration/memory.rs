@@ -338,3 +338,33 @@ fn normals_of_a_cloud_beyond_the_budget_are_estimated_in_tiles_with_the_in_core_
     assert_eq!(normals["estimated"], true, "{report}");
     assert_eq!(normals["components"], 1, "{report}");
 }
+
+/// Issue 14: text and LAS/LAZ stream as binary PLY does. A 2-million-point `x y z nx ny nz`
+/// text file (140 MB; read whole, its parsed cloud alone was 96 MB beside the mapped file)
+/// runs through every stage but the mesh in 128 MiB, with the bytes of a 4 GiB run.
+#[test]
+fn a_two_million_point_text_scan_streams_through_a_budget_below_its_size() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let n = 2_000_000;
+    let (pos, nrm) = ellipsoid(n, 16);
+    let input = dir.path().join("scan.xyz");
+    let mut w = std::io::BufWriter::new(std::fs::File::create(&input).unwrap());
+    writeln!(w, "# x y z nx ny nz").unwrap();
+    for (p, q) in pos.iter().zip(&nrm) {
+        writeln!(
+            w,
+            "{:.6} {:.6} {:.6} {:.5} {:.5} {:.5}",
+            p[0], p[1], p[2], q[0], q[1], q[2]
+        )
+        .unwrap();
+    }
+    drop(w);
+    drop((pos, nrm));
+    let report = same_bytes_in_128_mib_and_4_gib(&input);
+    assert_eq!(report["stages"]["ingest"]["points_read"], n);
+    assert_eq!(
+        report["stages"]["ingest"]["format"], "text (xyz)",
+        "{report}"
+    );
+}

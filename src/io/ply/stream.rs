@@ -7,6 +7,7 @@
 //! records cannot be found without walking every one before them.
 
 use super::*;
+use crate::io::stream::VertexBlock;
 use crate::io::FileBytes;
 
 /// Vertex records per block.
@@ -145,14 +146,4 @@ impl VertexStream {
         }
         Ok(())
     }
-}
-
-/// One block of decoded vertices, absolute coordinates.
-pub(crate) struct VertexBlock {
-    /// Positions as in the file.
-    pub(crate) positions: Vec<Vec3>,
-    /// Unit normals, when the file has them.
-    pub(crate) normals: Option<Vec<Vec3>>,
-    /// The extra scalar properties ([`VertexStream::extra_names`]), as `f32`.
-    pub(crate) extras: Vec<Vec<f32>>,
 }

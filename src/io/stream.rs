@@ -1,0 +1,115 @@
+//! Clouds read a block of points at a time, for stage `ingest`: whatever the file's size, a
+//! pass over it holds one block of decoded points and hands the file's pages back as it goes.
+//!
+//! | input | stream | passes cheap to repeat |
+//! |---|---|---|
+//! | binary PLY, fixed-size vertex records | [`ply::VertexStream`](super::ply::VertexStream): mapped, records found by offset | yes: decoding is a copy |
+//! | LAS, LAZ | [`las::LasStream`](super::las::LasStream): the `las` crate's reader, in order | no: LAZ decompresses |
+//! | text (`.xyz` `.pts` `.txt` `.csv`) | [`text::TextStream`](super::text::TextStream): mapped, lines parsed in parallel pieces | no: parsing floats is the cost |
+//!
+//! Each stream validates a block as the whole-file reader validates the cloud (the text and
+//! LAS whole-file readers *are* their streams, collected), so both give the same points and
+//! the same error for a file with one bad value. Not streamed: ascii PLY and PLY with list
+//! properties in the vertex records (a record's place is only known by walking all before
+//! it), and E57.
+
+use std::path::Path;
+
+use super::{kind_of, las, ply, text, Kind};
+use crate::data::Vec3;
+use crate::error::Result;
+
+/// One block of decoded points, absolute coordinates.
+pub(crate) struct VertexBlock {
+    /// Positions as in the file.
+    pub(crate) positions: Vec<Vec3>,
+    /// Unit normals, when the file has them.
+    pub(crate) normals: Option<Vec<Vec3>>,
+    /// The extra scalar properties ([`CloudStream::extra_names`]), as `f32`.
+    pub(crate) extras: Vec<Vec<f32>>,
+}
+
+/// A cloud file read block by block.
+pub(crate) enum CloudStream {
+    /// A binary PLY with fixed-size vertex records.
+    Ply(ply::VertexStream),
+    /// LAS or LAZ.
+    Las(las::LasStream),
+    /// A text cloud.
+    Text(text::TextStream),
+}
+
+impl CloudStream {
+    /// The stream of `path`, `None` when its format is not streamed (module docs).
+    ///
+    /// # Errors
+    /// The reader's errors for the header (PLY, LAS) or the first data lines (text).
+    pub(crate) fn open(path: &Path) -> Result<Option<CloudStream>> {
+        Ok(match kind_of(path)? {
+            Kind::Ply => ply::VertexStream::open(path)?.map(CloudStream::Ply),
+            Kind::Las => Some(CloudStream::Las(las::LasStream::open(path)?)),
+            Kind::Text => Some(CloudStream::Text(text::TextStream::open(path)?)),
+            Kind::E57 => None,
+        })
+    }
+
+    /// The points the header declares (PLY, LAS), or an upper bound (text: its lines), for
+    /// progress and reservations; a pass tells the true count.
+    pub(crate) fn len_hint(&self) -> usize {
+        match self {
+            CloudStream::Ply(s) => s.len(),
+            CloudStream::Las(s) => s.len(),
+            CloudStream::Text(s) => s.len_hint(),
+        }
+    }
+
+    /// Whether a second pass costs little next to keeping a copy of the first's positions
+    /// (module docs).
+    pub(crate) fn rereads_cheaply(&self) -> bool {
+        matches!(self, CloudStream::Ply(_))
+    }
+
+    /// Whether the points have normals.
+    pub(crate) fn has_normals(&self) -> bool {
+        match self {
+            CloudStream::Ply(s) => s.has_normals(),
+            CloudStream::Las(_) => false,
+            CloudStream::Text(s) => s.has_normals(),
+        }
+    }
+
+    /// The format, as the whole-file reader reports it.
+    pub(crate) fn format(&self) -> String {
+        match self {
+            CloudStream::Ply(s) => s.format(),
+            CloudStream::Las(s) => s.format(),
+            CloudStream::Text(s) => s.format(),
+        }
+    }
+
+    /// The names of the extra scalar properties, the order of [`VertexBlock::extras`].
+    pub(crate) fn extra_names(&self) -> Vec<String> {
+        match self {
+            CloudStream::Ply(s) => s.extra_names(),
+            CloudStream::Las(_) => vec![],
+            CloudStream::Text(s) => s.extra_names(),
+        }
+    }
+
+    /// Call `f(first, block)` on consecutive blocks of points in file order, each decoded and
+    /// validated; an empty cloud is an error, never an empty pass.
+    ///
+    /// # Errors
+    /// The stream's first invalid record or point (naming it), its checks of the whole file
+    /// (truncation, a count line); `f`'s errors.
+    pub(crate) fn for_each_block(
+        &self,
+        f: impl FnMut(usize, VertexBlock) -> Result<()>,
+    ) -> Result<()> {
+        match self {
+            CloudStream::Ply(s) => s.for_each_block(f),
+            CloudStream::Las(s) => s.for_each_block(f),
+            CloudStream::Text(s) => s.for_each_block(f),
+        }
+    }
+}
