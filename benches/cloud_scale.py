@@ -13,6 +13,10 @@ With `--extra normals.recompute=true` the samples' normals are ignored and estim
 oriented again (in tiles, above 1M points); the report's `disagree_with_input` then counts
 the estimates that face against the sampled face normals.
 
+With `--format xyz` the samples are written as text (`x y z nx ny nz`, 6 and 5 decimals),
+with `--format laz` as LAZ without normals (scale 1e-5; needs `pip install laspy lazrs`), to
+measure the streamed text and LAS/LAZ readers; LAZ has no normals, so they are estimated.
+
 Needs numpy (for benches/sample_mesh.py) and about 90 bytes of disk per point at the
 largest size (the input, the run's columns and its per-point outputs). Clouds already in
 `--work` are reused. Float32 samples coincide now and then at these sizes, so the job
@@ -33,8 +37,38 @@ ap.add_argument("--sizes", default="2e6,20e6")
 ap.add_argument("--budget", default="2GiB")
 ap.add_argument("--work", default="/tmp/medial-scale")
 ap.add_argument("--extra", action="append", default=[], help="more --set KEY=VALUE")
+ap.add_argument("--format", choices=["ply", "xyz", "laz"], default="ply")
 a = ap.parse_args()
 os.makedirs(a.work, exist_ok=True)
+
+
+
+def convert(ply, fmt):
+    """`ply` (binary float x y z nx ny nz, as sample_mesh.py writes it) as text or LAZ beside
+    it, in the same order."""
+    import numpy as np
+    out = ply[:-len(".ply")] + "." + fmt
+    if os.path.exists(out):
+        return out
+    head = open(ply, "rb").read(4096)
+    body = head.index(b"end_header\n") + len(b"end_header\n")
+    a = np.memmap(ply, dtype="<f4", mode="r", offset=body).reshape(-1, 6)
+    tmp = out + ".part"
+    if fmt == "xyz":
+        with open(tmp, "w") as f:
+            for lo in range(0, len(a), 1_000_000):
+                np.savetxt(f, a[lo:lo + 1_000_000], fmt="%.6f %.6f %.6f %.5f %.5f %.5f")
+    else:
+        import laspy
+        h = laspy.LasHeader(point_format=1, version="1.4")
+        h.scales = np.array([1e-5] * 3)
+        h.offsets = np.zeros(3)
+        las = laspy.LasData(h)
+        las.x, las.y, las.z = (a[:, k].astype(np.float64) for k in range(3))
+        las.write(tmp, do_compress=True)
+    os.rename(tmp, out)
+    return out
+
 
 rows = []
 for size in [int(float(s)) for s in a.sizes.split(",")]:
@@ -42,7 +76,9 @@ for size in [int(float(s)) for s in a.sizes.split(",")]:
     if not os.path.exists(cloud):
         subprocess.run([sys.executable, os.path.join(here, "sample_mesh.py"), a.mesh, cloud,
                         str(size)], check=True)
-    run = os.path.join(a.work, f"run_{size}")
+    if a.format != "ply":
+        cloud = convert(cloud, a.format)
+    run = os.path.join(a.work, f"run_{size}_{a.format}")
     subprocess.run(["rm", "-rf", run], check=True)
     sets = [f"job.input={json.dumps(cloud)}", f"job.run_dir={json.dumps(run)}",
             f'job.memory_budget="{a.budget}"', 'ingest.duplicates="drop"'] + a.extra

@@ -437,13 +437,13 @@ fn component_seeds(points: &[Vec3], uf: &mut UnionFind) -> Vec<u32> {
 }
 
 /// Disjoint sets with path halving and union by size.
-struct UnionFind {
+pub(super) struct UnionFind {
     parent: Vec<u32>,
     size: Vec<u32>,
 }
 
 impl UnionFind {
-    fn new(n: usize) -> Self {
+    pub(super) fn new(n: usize) -> Self {
         UnionFind {
             parent: (0..n as u32).collect(),
             size: vec![1; n],
@@ -460,7 +460,7 @@ impl UnionFind {
     }
 
     /// Merge the sets of `a` and `b`; false when they were already one.
-    fn union(&mut self, a: u32, b: u32) -> bool {
+    pub(super) fn union(&mut self, a: u32, b: u32) -> bool {
         let (mut ra, mut rb) = (self.find(a), self.find(b));
         if ra == rb {
             return false;

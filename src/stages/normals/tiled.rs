@@ -245,8 +245,12 @@ fn run(
     }
     let back = back.finish()?;
     let store = Store {
-        nrm: Some(open(&nrm_path)?),
-        nbr: if mst { Some(open(&nbr_path)?) } else { None },
+        nrm: Some(RankFile::open(nrm_path)?),
+        nbr: if mst {
+            Some(RankFile::open(nbr_path)?)
+        } else {
+            None
+        },
         ..store
     };
 
@@ -804,46 +808,56 @@ impl Regions {
 
 /// The sorted copy and what later passes add to it, all indexed by rank.
 struct Store {
-    pos: File,
-    pos_path: PathBuf,
-    idx: File,
-    idx_path: PathBuf,
-    nrm: Option<File>,
-    nbr: Option<File>,
-    dir: PathBuf,
+    pos: RankFile,
+    idx: RankFile,
+    nrm: Option<RankFile>,
+    nbr: Option<RankFile>,
+}
+
+/// A scratch file of fixed-size records in rank order, open for reading.
+struct RankFile {
+    file: File,
+    path: PathBuf,
+}
+
+impl RankFile {
+    fn open(path: PathBuf) -> Result<RankFile> {
+        Ok(RankFile {
+            file: open(&path)?,
+            path,
+        })
+    }
+
+    /// Elements `first..first + len` of `T`.
+    fn read<T: Pod>(&self, first: u64, len: usize) -> Result<Vec<T>> {
+        let mut v = vec![T::zeroed(); len];
+        read_at(&self.file, &self.path, first, &mut v)?;
+        Ok(v)
+    }
 }
 
 impl Store {
     fn positions(&self, ranks: Range<u64>) -> Result<Vec<Vec3>> {
-        let mut v = vec![[0.0; 3]; (ranks.end - ranks.start) as usize];
-        read_at(&self.pos, &self.pos_path, ranks.start, &mut v)?;
-        Ok(v)
+        self.pos
+            .read(ranks.start, (ranks.end - ranks.start) as usize)
     }
 
     fn indices(&self, ranks: Range<u64>) -> Result<Vec<u32>> {
-        let mut v = vec![0u32; (ranks.end - ranks.start) as usize];
-        read_at(&self.idx, &self.idx_path, ranks.start, &mut v)?;
-        Ok(v)
+        self.idx
+            .read(ranks.start, (ranks.end - ranks.start) as usize)
     }
 
     fn normals(&self, ranks: Range<u64>) -> Result<Vec<Vec3>> {
-        let mut v = vec![[0.0; 3]; (ranks.end - ranks.start) as usize];
-        let path = self.dir.join("nrm.bin");
-        read_at(
-            self.nrm.as_ref().expect("normals written"),
-            &path,
-            ranks.start,
-            &mut v,
-        )?;
-        Ok(v)
+        let f = self.nrm.as_ref().expect("normals written");
+        f.read(ranks.start, (ranks.end - ranks.start) as usize)
     }
 
     fn rows(&self, ranks: Range<u64>, k: usize) -> Result<Vec<u32>> {
-        let mut v = vec![0u32; (ranks.end - ranks.start) as usize * k];
-        let path = self.dir.join("nbr.bin");
         let f = self.nbr.as_ref().expect("rows written");
-        read_at(f, &path, ranks.start * k as u64, &mut v)?;
-        Ok(v)
+        f.read(
+            ranks.start * k as u64,
+            (ranks.end - ranks.start) as usize * k,
+        )
     }
 
     /// Call `f(rank, position, index)` on every point of `ranks`, a slice at a time.
@@ -928,13 +942,10 @@ fn sort_into_tiles(
     drop(placed.file);
     std::fs::remove_file(&placed_path).at(&placed_path)?;
     Ok(Store {
-        pos: open(&pos_path)?,
-        pos_path,
-        idx: open(&idx_path)?,
-        idx_path,
+        pos: RankFile::open(pos_path)?,
+        idx: RankFile::open(idx_path)?,
         nrm: None,
         nbr: None,
-        dir: scratch.to_path_buf(),
     })
 }
 
@@ -1469,10 +1480,10 @@ fn tile_edges(store: &Store, t: &Tile, k: usize) -> Result<Vec<Edge>> {
     listed.par_sort_unstable_by_key(|e| e.key);
     // Kruskal inside the tile; edges to other tiles all go on.
     let base = ranks.start as u32;
-    let mut uf = ParityUnionFind::new(len);
+    let mut uf = super::UnionFind::new(len);
     listed.retain(|e| {
         let b = e.b & !PARITY;
-        !ranks.contains(&u64::from(b)) || uf.union(e.a - base, b - base, false)
+        !ranks.contains(&u64::from(b)) || uf.union(e.a - base, b - base)
     });
     Ok(listed)
 }
