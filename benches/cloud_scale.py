@@ -46,10 +46,10 @@ os.makedirs(a.work, exist_ok=True)
 def convert(ply, fmt):
     """`ply` (binary float x y z nx ny nz, as sample_mesh.py writes it) as text or LAZ beside
     it, in the same order."""
-    import numpy as np
     out = ply[:-len(".ply")] + "." + fmt
     if os.path.exists(out):
         return out
+    import numpy as np
     head = open(ply, "rb").read(4096)
     body = head.index(b"end_header\n") + len(b"end_header\n")
     a = np.memmap(ply, dtype="<f4", mode="r", offset=body).reshape(-1, 6)

@@ -186,8 +186,8 @@ pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
 
 /// [`find_duplicates`] over a column too large to sort whole: the points are split by a hash
 /// of their position into buckets of about `bucket` points, and each bucket is found in one
-/// chunked pass over the column (`Column::for_each_chunk`): each chunk's share of the bucket
-/// is sorted, and its groups are matched against a table of the bucket's distinct positions
+/// chunked pass over the column (`Column::for_each_chunk`): each point of a chunk's share of
+/// the bucket, in index order, is looked up in a table of the bucket's distinct positions
 /// seen so far. Equal positions hash alike, so every group of duplicates lies in one bucket,
 /// and the pairs are those of [`find_duplicates`]. Memory: a chunk's keys, the bucket's
 /// distinct positions (many copies of one position cost one entry), and the pairs; time: one
@@ -227,7 +227,8 @@ pub fn find_duplicates_bucketed(
     // bucket (`table_capacity`): grown by doubling, a table just past a power of two held
     // twice the slots it needed, and three times while it moved.
     let per = n.div_ceil(buckets as usize);
-    let mut first: HashMap<[u64; 3], u32> = HashMap::with_capacity(table_capacity(per));
+    let mut first: HashMap<[u64; 3], u32, MixState> =
+        HashMap::with_capacity_and_hasher(table_capacity(per), MixState);
     for b in 0..buckets {
         first.clear();
         positions.for_each_chunk(|start, chunk| {
@@ -236,22 +237,61 @@ pub fn find_duplicates_bucketed(
                 let k = key(p);
                 (hash(k) == b).then_some((k, (start + i) as u32))
             }));
-            // The index is part of the key: a total order, independent of rayon.
-            keyed.par_sort_unstable();
-            for group in keyed.chunk_by(|a, b| a.0 == b.0) {
-                let head = *first.entry(group[0].0).or_insert(group[0].1);
-                let rest = if head == group[0].1 {
-                    &group[1..]
-                } else {
-                    group
-                };
-                out.extend(rest.iter().map(|&(_, dup)| (head, dup)));
+            // In index order (an ordered `par_extend`), so a position's first entry is its
+            // lowest index.
+            for &(k, i) in &keyed {
+                match first.entry(k) {
+                    std::collections::hash_map::Entry::Occupied(e) => out.push((*e.get(), i)),
+                    std::collections::hash_map::Entry::Vacant(e) => {
+                        e.insert(i);
+                    }
+                }
             }
         });
         progress(n as u64);
     }
     out.par_sort_unstable_by_key(|&(_, dup)| dup);
     out
+}
+
+/// The table's hasher: a multiplicative mix of the key's words. The keys are a cloud's own
+/// coordinates, not an adversary's, and the default SipHash took most of the search's time.
+#[derive(Clone, Copy, Default)]
+struct MixState;
+
+impl std::hash::BuildHasher for MixState {
+    type Hasher = Mix;
+    fn build_hasher(&self) -> Mix {
+        Mix(0x9e37_79b9_7f4a_7c15)
+    }
+}
+
+/// The state of [`MixState`]'s hasher.
+struct Mix(u64);
+
+impl std::hash::Hasher for Mix {
+    fn finish(&self) -> u64 {
+        let h = self.0;
+        (h ^ (h >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) ^ (h >> 32)
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for c in bytes.chunks(8) {
+            let mut w = [0u8; 8];
+            w[..c.len()].copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(w));
+        }
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0 ^ v)
+            .wrapping_mul(0xff51_afd7_ed55_8ccd)
+            .rotate_left(29);
+    }
+
+    fn write_usize(&mut self, v: usize) {
+        self.write_u64(v as u64);
+    }
 }
 
 /// Bytes of a slot of the bucketed search's table: a key and an index (32 bytes) and a
@@ -406,7 +446,8 @@ mod tests {
             1 << 20,
             3_000_001,
         ] {
-            let mut t: HashMap<[u64; 3], u32> = HashMap::with_capacity(table_capacity(per));
+            let mut t: HashMap<[u64; 3], u32, MixState> =
+                HashMap::with_capacity_and_hasher(table_capacity(per), MixState);
             let slots = table_slots(table_capacity(per));
             let usable = if slots <= 8 {
                 slots - 1
