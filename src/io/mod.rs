@@ -302,12 +302,35 @@ pub fn read_cloud(path: &Path) -> Result<Cloud> {
 
 /// Describe a point-cloud file (format, count, normals, bounding box, properties, header).
 /// Reads and validates the whole file, so a file `inspect` accepts is one `read_cloud`
-/// accepts.
+/// accepts; a file [`stream`] reads is read block by block, never whole.
 ///
 /// # Errors
 /// As [`read_cloud`].
 pub fn inspect(path: &Path) -> Result<CloudInfo> {
-    read_cloud(path).map(|c| c.info)
+    let stream = match kind_of(path) {
+        Ok(_) if !path.is_dir() => stream::CloudStream::open(path)?,
+        _ => None,
+    };
+    let Some(s) = stream else {
+        return read_cloud(path).map(|c| c.info);
+    };
+    let mut count = 0;
+    let mut bbox: Option<Aabb> = None;
+    s.for_each_block(|_, b| {
+        count += b.positions.len();
+        if let Some(bb) = par_bbox(&b.positions) {
+            bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
+        }
+        Ok(())
+    })?;
+    Ok(CloudInfo {
+        format: s.format(),
+        count,
+        has_normals: s.has_normals(),
+        bbox,
+        properties: s.properties(),
+        header: s.header(),
+    })
 }
 
 /// The number of points a cloud file declares and whether it has normals, read from its
@@ -458,5 +481,72 @@ mod tests {
         assert_eq!(b.min, [1e6, 0.0, 2.0]);
         assert_eq!(b.max, [1e6 + 2.0, 4.0, 4.0]);
         assert_eq!(c.info.count, 2);
+    }
+
+    /// `inspect` reads streamed formats block by block and says what the whole read says:
+    /// binary PLY (with an extra property), text with and without normals, LAS and LAZ, over
+    /// several blocks (unit tests use small ones); and the same error for a bad file.
+    #[test]
+    fn streamed_inspect_equals_the_whole_read() {
+        use rand::{Rng, SeedableRng};
+        let dir = tempfile::tempdir().unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let pts: Vec<Vec3> = (0..3500)
+            .map(|_| {
+                [
+                    rng.random::<f64>() * 10.0 - 3.0,
+                    rng.random(),
+                    rng.random::<f64>() + 40.0,
+                ]
+            })
+            .collect();
+        let nrm: Vec<Vec3> = (0..pts.len()).map(|i| [1.0, i as f64, 0.5]).collect();
+        let extra: Vec<f32> = (0..pts.len()).map(|i| i as f32).collect();
+        let ply = dir.path().join("a.ply");
+        write_ply(
+            &ply,
+            &PlyData {
+                normals: Some(&nrm),
+                scalars: vec![("quality", &extra[..])],
+                ..PlyData::new(&pts)
+            },
+        )
+        .unwrap();
+        let xyz = dir.path().join("a.xyz");
+        let lines: String = pts
+            .iter()
+            .map(|p| format!("{:?} {:?} {:?}\n", p[0], p[1], p[2]))
+            .collect();
+        std::fs::write(&xyz, lines).unwrap();
+        let nxyz = dir.path().join("n.txt");
+        let lines: String = pts
+            .iter()
+            .zip(&nrm)
+            .map(|(p, n)| format!("{} {} {} {} {} {}\n", p[0], p[1], p[2], n[0], n[1], n[2]))
+            .collect();
+        std::fs::write(&nxyz, lines).unwrap();
+        let las = dir.path().join("a.las");
+        las::tests::write(&las, &pts, 1e-3, [0.0; 3]);
+        let laz = dir.path().join("a.laz");
+        las::tests::write(&laz, &pts, 1e-3, [0.0; 3]);
+        let bad = dir.path().join("bad.xyz");
+        std::fs::write(&bad, "1 2 3\n".repeat(40) + "1 2\n").unwrap();
+        for f in [&ply, &xyz, &nxyz, &las, &laz] {
+            assert!(
+                stream::CloudStream::open(f).unwrap().is_some(),
+                "{}",
+                f.display()
+            );
+            assert_eq!(
+                inspect(f).unwrap(),
+                read_cloud(f).unwrap().info,
+                "{}",
+                f.display()
+            );
+        }
+        assert_eq!(
+            inspect(&bad).unwrap_err().to_string(),
+            read_cloud(&bad).unwrap_err().to_string()
+        );
     }
 }

@@ -87,6 +87,23 @@ impl CloudStream {
         }
     }
 
+    /// The per-point fields the file declares, as [`super::CloudInfo::properties`] lists them.
+    pub(crate) fn properties(&self) -> Vec<String> {
+        match self {
+            CloudStream::Ply(s) => s.properties(),
+            CloudStream::Las(s) => s.properties(),
+            CloudStream::Text(s) => s.properties(),
+        }
+    }
+
+    /// A PLY file's header text, `ply` through `end_header`; `None` for other formats.
+    pub(crate) fn header(&self) -> Option<String> {
+        match self {
+            CloudStream::Ply(s) => Some(s.header_text()),
+            CloudStream::Las(_) | CloudStream::Text(_) => None,
+        }
+    }
+
     /// The names of the extra scalar properties, the order of [`VertexBlock::extras`].
     pub(crate) fn extra_names(&self) -> Vec<String> {
         match self {

@@ -782,11 +782,15 @@ impl Job<'_> {
         c: &segment::Clustering,
     ) -> Result<()> {
         let cfg = self.cfg;
-        let need = export::min_bytes(points.len(), d.sources.len());
+        let las_input = self.input_path.as_deref().filter(|_| cfg.input_is_las());
+        let read = las_input
+            .and_then(crate::io::las::declared_points)
+            .map(|(m, _)| usize::try_from(m).unwrap_or(usize::MAX));
+        let need = export::min_bytes(points.len(), d.sources.len(), read);
         self.runner.plan_memory(Stage::Export.name(), need);
         let x = export::Inputs {
             file: export_name(cfg),
-            las_input: self.input_path.as_deref().filter(|_| cfg.input_is_las()),
+            las_input,
             cloud: points,
             working: &w.set,
             map: &d.map,

@@ -41,10 +41,14 @@ pub fn file_name(las_input: bool, input: &str) -> &'static str {
 
 /// Peak bytes for `points` input points and `sources` distance fields: per point the part,
 /// each distance and the normal as 4-byte values, and the part index of the duplicates'
-/// stand-ins; one batch of records in and out on top.
-pub fn min_bytes(points: usize, sources: usize) -> u64 {
+/// stand-ins; one batch of records in and out on top. A LAS input of `read` points, more
+/// than `points` (duplicates were dropped), is read again whole to map each of its points
+/// to its stand-in ([`ingest::input_to_kept`]: the positions, their sort order, the map
+/// and its scratch, 40 bytes a point).
+pub fn min_bytes(points: usize, sources: usize, read: Option<usize>) -> u64 {
     let columns = 2 + sources as u64 + 3;
-    points as u64 * 4 * columns + 2 * las::WRITE_BATCH * las::MAX_RECORD
+    let kept = read.filter(|&m| m != points).map_or(0, |m| 40 * m as u64);
+    points as u64 * 4 * columns + kept + 2 * las::WRITE_BATCH * las::MAX_RECORD
 }
 
 /// Write the cloud with its parts and fields.

@@ -92,6 +92,17 @@ impl VertexStream {
         format!("PLY {}", self.header.encoding.name())
     }
 
+    /// Every vertex property's name, in file order.
+    pub(crate) fn properties(&self) -> Vec<String> {
+        let vertex = &self.header.elements[self.header.vertex];
+        vertex.props.iter().map(|p| p.name.clone()).collect()
+    }
+
+    /// The header text, `ply` through `end_header`.
+    pub(crate) fn header_text(&self) -> String {
+        self.header.text.clone()
+    }
+
     /// The names of the extra scalar properties, the order of [`VertexBlock::extras`].
     pub(crate) fn extra_names(&self) -> Vec<String> {
         let vertex = &self.header.elements[self.header.vertex];
