@@ -18,7 +18,7 @@
 //! origin, see `data::point_set`).
 //!
 //! Stage `ingest` reads binary PLY, LAS/LAZ and text a block at a time instead
-//! ([`stream`]), never holding the cloud.
+//! (`io::stream`), never holding the cloud.
 
 pub mod atomic;
 pub mod e57;
@@ -302,7 +302,7 @@ pub fn read_cloud(path: &Path) -> Result<Cloud> {
 
 /// Describe a point-cloud file (format, count, normals, bounding box, properties, header).
 /// Reads and validates the whole file, so a file `inspect` accepts is one `read_cloud`
-/// accepts; a file [`stream`] reads is read block by block, never whole.
+/// accepts; a file `io::stream` reads is read block by block, never whole.
 ///
 /// # Errors
 /// As [`read_cloud`].
@@ -348,7 +348,7 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
     }
 }
 
-/// Whether stage `ingest` reads `path` block by block ([`stream::CloudStream`]): a binary PLY
+/// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): a binary PLY
 /// with fixed-size vertex records (from its header), LAS, LAZ and text; false for ascii PLY,
 /// PLY with lists in its vertex records, and E57, which are read whole.
 pub fn streams(path: &Path) -> bool {
