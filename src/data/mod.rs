@@ -6,6 +6,7 @@ pub mod column;
 pub mod matrix;
 pub mod mesh;
 pub mod point_set;
+pub(crate) mod scratch;
 pub mod transpose;
 
 pub use column::Column;

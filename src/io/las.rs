@@ -36,15 +36,10 @@ pub const WRITE_BATCH: u64 = 1 << 16;
 pub const MAX_RECORD: u64 = 256;
 
 /// The point count a LAS/LAZ header declares (capped at what an uncompressed file's size can
-/// hold), and `false`: LAS carries no normals. `None` when the header does not parse.
+/// hold, [`LasStream::len`]), and `false`: LAS carries no normals. `None` when the header
+/// does not parse.
 pub(crate) fn declared_points(path: &Path) -> Option<(u64, bool)> {
-    let file = File::open(path).ok()?;
-    let len = file.metadata().ok()?.len();
-    let reader = ::las::Reader::new(BufReader::new(file)).ok()?;
-    let header = reader.header();
-    let n = header.number_of_points();
-    let compressed = header.point_format().is_compressed;
-    Some((if compressed { n } else { n.min(len / 20 + 1) }, false))
+    LasStream::open(path).ok().map(|s| (s.declared, false))
 }
 
 /// Read a LAS or LAZ file whole: every block of [`LasStream`], collected.
@@ -89,7 +84,7 @@ impl LasStream {
     /// Read the header of `path`.
     ///
     /// # Errors
-    /// [`Error::Io`]; a header the `las` crate refuses; a header that declares no points.
+    /// [`Error::Io`]; a header the `las` crate refuses.
     pub(crate) fn open(path: &Path) -> Result<LasStream> {
         let file = File::open(path).at(path)?;
         let file_len = file.metadata().at(path)?.len();
@@ -98,12 +93,6 @@ impl LasStream {
         let header = reader.header();
         let format = header.point_format();
         let declared = header.number_of_points();
-        validate::non_empty(
-            path,
-            usize::from(declared > 0),
-            "header",
-            "number of point records is 0",
-        )?;
         let mut properties: Vec<String> = [
             "x",
             "y",
@@ -166,8 +155,9 @@ impl LasStream {
     /// and validated ([`validate::check_points`], naming the point).
     ///
     /// # Errors
-    /// A record that does not decode; the first invalid point of the first block that has
-    /// one; fewer records than the header declares; `f`'s errors.
+    /// A header that declares no points; a record that does not decode; the first invalid
+    /// point of the first block that has one; fewer records than the header declares; `f`'s
+    /// errors.
     pub(crate) fn for_each_block(
         &self,
         mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
@@ -177,6 +167,12 @@ impl LasStream {
         let mut reader = ::las::Reader::new(BufReader::new(file))
             .map_err(|e| Error::input(path, "header", e.to_string()))?;
         let declared = reader.header().number_of_points();
+        validate::non_empty(
+            path,
+            usize::from(declared > 0),
+            "header",
+            "number of point records is 0",
+        )?;
         let mut records = PointDataBuilder::new().for_header(reader.header()).build();
         let mut done = 0u64;
         while done < declared {

@@ -224,14 +224,11 @@ pub(crate) fn advise_huge_pages<T>(v: &mut [T]) {
 
 /// [`Aabb::of`] in parallel. Min and max are exact and order-independent, so the result is
 /// the same bit for bit whatever the thread count.
-fn par_bbox(positions: &[Vec3]) -> Option<Aabb> {
+pub(crate) fn par_bbox(positions: &[Vec3]) -> Option<Aabb> {
     positions
         .par_chunks(1 << 14)
         .filter_map(Aabb::of)
-        .reduce_with(|a, b| Aabb {
-            min: std::array::from_fn(|k| a.min[k].min(b.min[k])),
-            max: std::array::from_fn(|k| a.max[k].max(b.max[k])),
-        })
+        .reduce_with(Aabb::union)
 }
 
 /// Exactly what [`PointSet::from_absolute`] computes (origin = bounding-box centre,

@@ -286,7 +286,7 @@ impl TextStream {
         let mut line = 1;
         while lo < bytes.len() {
             let hi = line_end(bytes, lo.saturating_add(self.block_bytes));
-            let mut block = self.parse_block(lo, hi, line)?;
+            let (mut block, next) = self.parse_block(lo, hi, line)?;
             validate::check_points(
                 &self.path,
                 &block.positions,
@@ -298,7 +298,7 @@ impl TextStream {
                 f(points, block)?;
             }
             points += len;
-            line += newlines(&bytes[lo..hi]);
+            line = next;
             self.bytes.release(lo, hi - lo);
             lo = hi;
         }
@@ -320,8 +320,8 @@ impl TextStream {
     }
 
     /// The points of lines `lo..hi` (bytes; `hi` just after a newline or the end), the first
-    /// numbered `line`, parsed in pieces in parallel.
-    fn parse_block(&self, lo: usize, hi: usize, line: usize) -> Result<VertexBlock> {
+    /// numbered `line`, parsed in pieces in parallel; and the number of the line after them.
+    fn parse_block(&self, lo: usize, hi: usize, line: usize) -> Result<(VertexBlock, usize)> {
         use rayon::prelude::*;
         let bytes = &self.bytes[..];
         let mut pieces = Vec::new();
@@ -347,7 +347,7 @@ impl TextStream {
                 all.extend(e);
             }
         }
-        Ok(out)
+        Ok((out, l))
     }
 
     fn empty_block(&self) -> VertexBlock {

@@ -12,6 +12,7 @@ use crate::config::{DuplicatePolicy, IngestConfig};
 use rayon::prelude::*;
 
 use crate::data::point_set::sub;
+use crate::data::scratch::Appender;
 use crate::data::{Column, PointSet, Vec3};
 use crate::error::{Error, IoContext, Result};
 use crate::io::stream::VertexBlock;
@@ -218,12 +219,7 @@ fn read_streamed(
             .map(|name| (name, Vec::with_capacity(s.len_hint())))
             .collect();
         s.for_each_block(|_, b| {
-            let block = b
-                .positions
-                .par_chunks(1 << 14)
-                .filter_map(crate::data::Aabb::of)
-                .reduce_with(crate::data::Aabb::union);
-            if let Some(bb) = block {
+            if let Some(bb) = io::par_bbox(&b.positions) {
                 bbox = Some(bbox.map_or(bb, |a| a.union(bb)));
             }
             for ((_, all), e) in scalars.iter_mut().zip(&b.extras) {
@@ -318,11 +314,11 @@ fn read_streamed(
     out
 }
 
-/// The first pass's absolute positions and normals as raw little-endian `f64` triples in the
-/// stage directory, for streams that are dear to decode twice (`read_streamed`). Named as
+/// The first pass's absolute positions and normals as raw `f64` triples in the stage
+/// directory ([`Appender`]), for streams that are dear to decode twice (`read_streamed`). Named as
 /// temporary files (`.NAME.tmp`), so a run that crashes mid-pass removes them when it resumes.
 struct Scratch {
-    files: Vec<(std::path::PathBuf, std::io::BufWriter<std::fs::File>)>,
+    files: Vec<(std::path::PathBuf, Appender)>,
 }
 
 /// The scratch files' names, positions first.
@@ -333,22 +329,16 @@ impl Scratch {
         let mut files = Vec::new();
         for name in &SCRATCH_FILES[..1 + usize::from(normals)] {
             let path = dir.join(name);
-            let f = std::fs::File::create(&path).at(&path)?;
-            files.push((path, std::io::BufWriter::with_capacity(1 << 20, f)));
+            let w = Appender::create(&path)?;
+            files.push((path, w));
         }
         Ok(Scratch { files })
     }
 
     fn put(&mut self, b: &VertexBlock) -> Result<()> {
-        use std::io::Write;
         let columns = std::iter::once(&b.positions).chain(b.normals.as_ref());
-        let mut buf = Vec::new();
-        for ((path, w), col) in self.files.iter_mut().zip(columns) {
-            for chunk in col.chunks(8192) {
-                buf.clear();
-                buf.extend(chunk.iter().flatten().flat_map(|v| v.to_le_bytes()));
-                w.write_all(&buf).at(path.as_path())?;
-            }
+        for ((_, w), col) in self.files.iter_mut().zip(columns) {
+            w.put(col)?;
         }
         Ok(())
     }
@@ -359,26 +349,17 @@ impl Scratch {
         const BLOCK: usize = 1 << 16;
         let mut readers = Vec::new();
         for (path, w) in self.files {
-            let file = w
-                .into_inner()
-                .map_err(|e| crate::error::Error::io(&path, e.into_error()))?;
-            drop(file);
+            drop(w.flush()?);
             let r = std::fs::File::open(&path).at(&path)?;
             readers.push((path, std::io::BufReader::with_capacity(1 << 20, r)));
         }
         let normals = readers.len() > 1;
-        let mut buf = vec![0u8; BLOCK * 24];
         let mut read = |k: usize, len: usize| -> Result<Vec<Vec3>> {
             let (path, r) = &mut readers[k];
-            r.read_exact(&mut buf[..len * 24]).at(path.as_path())?;
-            Ok(buf[..len * 24]
-                .chunks_exact(24)
-                .map(|c| {
-                    [0, 1, 2].map(|j| {
-                        f64::from_le_bytes(c[8 * j..8 * j + 8].try_into().expect("8 bytes"))
-                    })
-                })
-                .collect())
+            let mut v = vec![[0.0; 3]; len];
+            r.read_exact(bytemuck::cast_slice_mut(&mut v))
+                .at(path.as_path())?;
+            Ok(v)
         };
         for first in (0..n).step_by(BLOCK) {
             let len = BLOCK.min(n - first);
@@ -436,15 +417,13 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 /// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
 /// kernel can drop, not anonymous memory.
 pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u64 {
-    let n = n as u64;
     if streamed {
         // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, or
         // the duplicate search.
-        let block = 2 * 48 * n.min(1 << 19);
-        let n = usize::try_from(n).unwrap_or(usize::MAX);
+        let block = 2 * 48 * n.min(1 << 19) as u64;
         return block.max(io::validate::bucketed_bytes(n, duplicate_bucket(budget)));
     }
-    (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n)
+    (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n as u64)
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.

@@ -42,7 +42,7 @@
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::{BufWriter, Read, Seek, SeekFrom, Write};
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -51,6 +51,7 @@ use rayon::prelude::*;
 
 use super::{covariance, edge_weight_of, orient_toward, smallest_eigenvector};
 use crate::data::point_set::{dist2, dot, Vec3};
+use crate::data::scratch::Appender;
 use crate::data::{Aabb, Column};
 use crate::error::{Error, IoContext, Result};
 use crate::pipeline::progress::StageProgress;
@@ -684,35 +685,6 @@ fn read_at<T: Pod>(f: &File, path: &Path, elem: u64, out: &mut [T]) -> Result<()
     f.seek(SeekFrom::Start(elem * std::mem::size_of::<T>() as u64))
         .at(path)?;
     f.read_exact(bytemuck::cast_slice_mut(out)).at(path)
-}
-
-/// A file written front to back.
-struct Appender {
-    w: BufWriter<File>,
-    path: PathBuf,
-}
-
-impl Appender {
-    fn create(path: &Path) -> Result<Appender> {
-        Ok(Appender {
-            w: BufWriter::with_capacity(1 << 20, File::create(path).at(path)?),
-            path: path.to_path_buf(),
-        })
-    }
-
-    fn put<T: Pod>(&mut self, v: &[T]) -> Result<()> {
-        self.w.write_all(bytemuck::cast_slice(v)).at(&self.path)
-    }
-
-    fn finish(self) -> Result<()> {
-        let path = self.path;
-        self.w
-            .into_inner()
-            .map_err(|e| Error::io(&path, e.into_error()))?
-            .sync_data()
-            .ok();
-        Ok(())
-    }
 }
 
 /// A file cut into regions of known sizes, each filled front to back through its own
