@@ -35,6 +35,10 @@ impl Element for [f64; 3] {
     type Scalar = f64;
     const WIDTH: usize = 3;
 }
+impl Element for [u32; 2] {
+    type Scalar = u32;
+    const WIDTH: usize = 2;
+}
 impl Element for f64 {
     type Scalar = f64;
     const WIDTH: usize = 1;
@@ -45,6 +49,10 @@ impl Element for f32 {
 }
 impl Element for u32 {
     type Scalar = u32;
+    const WIDTH: usize = 1;
+}
+impl Element for i32 {
+    type Scalar = i32;
     const WIDTH: usize = 1;
 }
 
@@ -355,6 +363,61 @@ impl<T: Element> Column<T> {
         };
         let size = std::mem::size_of::<T>();
         release_pages(map, offset + start * size, len * size);
+    }
+}
+
+/// One value per point of the cloud, looked up as a writer reaches the point: held per point,
+/// or per working point and carried to every point through the carry-back map (point `k`
+/// takes the value of working point `assign[k]`), so that a full-resolution field need not
+/// be built as an array as long as the cloud.
+#[derive(Debug, Clone, Copy)]
+pub enum PerPoint<'a, T> {
+    /// The value of every point.
+    Each(&'a [T]),
+    /// The value of every working point, and each point's working point.
+    Carried {
+        /// One per working point.
+        values: &'a [T],
+        /// One per point: its working point (the sample stage's `nearest_working`).
+        assign: &'a Column<u32>,
+    },
+}
+
+impl<T: Copy> PerPoint<'_, T> {
+    /// The value of point `k`.
+    pub fn at(&self, k: usize) -> T {
+        match self {
+            PerPoint::Each(v) => v[k],
+            PerPoint::Carried { values, assign } => values[assign[k] as usize],
+        }
+    }
+
+    /// The points.
+    pub fn len(&self) -> usize {
+        match self {
+            PerPoint::Each(v) => v.len(),
+            PerPoint::Carried { assign, .. } => assign.len(),
+        }
+    }
+
+    /// Whether there are no points.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every value any point can take (each point's own, or the working points').
+    pub fn all(&self) -> &[T] {
+        match self {
+            PerPoint::Each(v) | PerPoint::Carried { values: v, .. } => v,
+        }
+    }
+
+    /// The writer is done with points `start..start + len`: hand back the mapped pages
+    /// behind them ([`Column::release`]).
+    pub fn release(&self, start: usize, len: usize) {
+        if let PerPoint::Carried { assign, .. } = self {
+            assign.release(start, len);
+        }
     }
 }
 

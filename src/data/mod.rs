@@ -9,5 +9,5 @@ pub mod point_set;
 pub(crate) mod scratch;
 pub mod transpose;
 
-pub use column::Column;
+pub use column::{Column, PerPoint};
 pub use point_set::{Aabb, PointSet, Vec3};

@@ -330,7 +330,8 @@ fn seeds() -> Vec<(String, Target, Vec<u8>)> {
             data.faces = Some(&faces);
         } else {
             data.normals = Some(&normals);
-            data.scalars.push(("scalar_s", &scalar));
+            data.scalars
+                .push(("scalar_s", crate::data::PerPoint::Each(&scalar)));
         }
         let p = dir.path().join(name);
         ply::write_ply(&p, &data).unwrap();

@@ -24,7 +24,7 @@ use ::las::{point::Format, Builder, PointDataBuilder, Transform, Vector, Vlr, Wr
 
 use super::stream::VertexBlock;
 use super::{validate, Loaded};
-use crate::data::{PointSet, Vec3};
+use crate::data::{Column, PerPoint, PointSet, Vec3};
 use crate::error::{Error, IoContext, Result};
 
 /// Points per batch when writing: two buffers of this many records (in and out) of at most
@@ -222,37 +222,47 @@ const DESCRIPTOR_LEN: usize = 192;
 const SPEC_USER: &str = "LASF_Spec";
 const EXTRA_BYTES_RECORD: u16 = 4;
 
-/// Per-point values of one extra-bytes field, one per ingested point.
+/// Per-point values of one extra-bytes field, LAS `float` (data type 9).
 #[derive(Debug, Clone, Copy)]
 pub enum Values<'a> {
-    /// LAS `unsigned long` (data type 5).
-    U32(&'a [u32]),
-    /// LAS `float` (data type 9).
-    F32(&'a [f32]),
+    /// An `f32` per point or per working point.
+    F32(PerPoint<'a, f32>),
+    /// Component `axis` of a triple per point (a normal), written as `f32`.
+    Axis {
+        /// One triple per point.
+        column: &'a Column<Vec3>,
+        /// 0, 1 or 2.
+        axis: usize,
+    },
 }
 
 impl Values<'_> {
     fn data_type(&self) -> u8 {
-        match self {
-            Values::U32(_) => 5,
-            Values::F32(_) => 9,
-        }
+        9
     }
 
     fn len(&self) -> usize {
         match self {
-            Values::U32(v) => v.len(),
             Values::F32(v) => v.len(),
+            Values::Axis { column, .. } => column.len(),
         }
     }
 
-    /// Bytes per point: both kinds are 4.
+    /// Bytes per point: every kind is 4.
     const SIZE: usize = 4;
 
     fn put(&self, k: usize, out: &mut Vec<u8>) {
+        let v = match self {
+            Values::F32(v) => v.at(k),
+            Values::Axis { column, axis } => column[k][*axis] as f32,
+        };
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+
+    fn release(&self, start: usize, len: usize) {
         match self {
-            Values::U32(v) => out.extend_from_slice(&v[k].to_le_bytes()),
-            Values::F32(v) => out.extend_from_slice(&v[k].to_le_bytes()),
+            Values::F32(v) => v.release(start, len),
+            Values::Axis { column, .. } => column.release(start, len),
         }
     }
 }
@@ -463,8 +473,11 @@ fn finish(w: Writer<BufWriter<File>>, output: &Path) -> Result<File> {
 }
 
 /// Write `input`'s point records to `output` (atomically), each with the part and the fields
-/// of the ingested point that stands for it: record `i` is ingested point `kept[i]`, or `i`
-/// when `kept` is `None` (nothing was dropped). The output is LAZ when the input is.
+/// of the ingested point that stands for it: the record itself, or for a record dropped at
+/// ingest as a duplicate (`duplicates`, [`validate::StandIns`]), the first at its position.
+/// Batch by batch: besides its inputs (looked up per point, their mapped pages handed back
+/// after each batch) the writer holds one batch of records in and one out. The output is
+/// LAZ when the input is.
 ///
 /// # Errors
 /// [`Error::Input`] when the input cannot be read or no longer matches the run (another
@@ -472,16 +485,16 @@ fn finish(w: Writer<BufWriter<File>>, output: &Path) -> Result<File> {
 pub fn write_back(
     input: &Path,
     output: &Path,
-    labels: &[u32],
+    labels: &PerPoint<'_, u32>,
     fields: &[Field<'_>],
-    kept: Option<&[u32]>,
+    duplicates: &[[u32; 2]],
 ) -> Result<Written> {
     let file = File::open(input).at(input)?;
     let mut reader =
         ::las::Reader::new(BufReader::new(file)).map_err(|e| las_error(input, "header", e))?;
     let header = reader.header().clone();
     let n = header.number_of_points();
-    let expect = kept.map_or(labels.len(), <[u32]>::len);
+    let expect = labels.len() + duplicates.len();
     if n != expect as u64 {
         return Err(Error::input(
             input,
@@ -498,7 +511,7 @@ pub fn write_back(
     } else {
         (15, 31)
     };
-    let classify = labels.iter().all(|&l| l <= class_max);
+    let classify = labels.all().iter().all(|&l| l <= class_max);
     if !classify {
         tracing::warn!(
             "LAS point format {} holds classifications up to {class_max}: the parts are in \
@@ -533,6 +546,7 @@ pub fn write_back(
         let mut w = Writer::new(BufWriter::with_capacity(1 << 20, file), out_header)
             .map_err(|e| las_error(output, "header", e))?;
         let mut g = 0usize;
+        let mut stand_in = validate::StandIns::new(duplicates);
         while (g as u64) < n {
             let batch = reader
                 .read_points(WRITE_BATCH.min(n - g as u64))
@@ -541,11 +555,15 @@ pub fn write_back(
                 break;
             }
             let mut bytes = Vec::with_capacity(batch.len() * (in_len + added));
+            // The lowest ingested point the batch reads: its first kept point, or a
+            // duplicate's first, which can be anywhere before.
+            let mut lowest = g - stand_in.dropped();
             for rec in batch.raw_bytes().chunks_exact(in_len) {
-                let k = kept.map_or(g, |m| m[g] as usize);
+                let k = stand_in.of(g);
+                lowest = lowest.min(k);
                 let start = bytes.len();
                 bytes.extend_from_slice(rec);
-                let label = labels[k];
+                let label = labels.at(k);
                 bytes.extend_from_slice(&label.to_le_bytes());
                 if classify {
                     let c = rec[class_at];
@@ -563,6 +581,13 @@ pub fn write_back(
                 g += 1;
             }
             write_slab(&mut w, bytes, output, g)?;
+            // Everything the batch touched: a duplicate's first maps its page (and the
+            // pages the kernel maps around a fault) again, far behind the batch.
+            let touched = g - stand_in.dropped() - lowest;
+            labels.release(lowest, touched);
+            for f in fields {
+                f.values.release(lowest, touched);
+            }
         }
         if (g as u64) < n {
             return Err(Error::input(
@@ -590,12 +615,13 @@ pub fn write_back(
 pub fn write_new(
     output: &Path,
     points: &PointSet,
-    labels: &[u32],
+    labels: &PerPoint<'_, u32>,
     fields: &[Field<'_>],
     compressed: bool,
 ) -> Result<Written> {
     let n = points.len();
     debug_assert_eq!(labels.len(), n);
+    debug_assert!(fields.iter().all(|f| f.values.len() == n));
     let diagonal = points
         .bbox()
         .map_or(1.0, |b| b.diagonal())
@@ -604,7 +630,7 @@ pub fn write_new(
     let mut builder = Builder::from((1, 4));
     let mut format = Format::new(6).expect("point format 6 exists");
     format.is_compressed = compressed;
-    let classify = labels.iter().all(|&l| l <= 255);
+    let classify = labels.all().iter().all(|&l| l <= 255);
     let ours = our_descriptors(false, fields);
     let added = 4 + Values::SIZE * fields.len();
     let names = extend_extra_bytes_vlr(&mut builder.vlrs, &mut builder.evlrs, 0, &ours);
@@ -637,6 +663,7 @@ pub fn write_new(
             let end = (start + WRITE_BATCH as usize).min(n);
             let mut bytes = Vec::with_capacity((end - start) * record);
             for i in start..end {
+                let label = labels.at(i);
                 let p = points.absolute(i);
                 for k in 0..3 {
                     // |p - offset| is within the diagonal of the origin: about 10^6 steps.
@@ -646,17 +673,22 @@ pub fn write_new(
                 bytes.extend_from_slice(&0u16.to_le_bytes()); // intensity
                 bytes.push(0x11); // return 1 of 1
                 bytes.push(0); // classification flags, scanner channel, scan direction, edge
-                bytes.push(if classify { labels[i] as u8 } else { 0 });
+                bytes.push(if classify { label as u8 } else { 0 });
                 bytes.push(0); // user data
                 bytes.extend_from_slice(&0i16.to_le_bytes()); // scan angle
                 bytes.extend_from_slice(&0u16.to_le_bytes()); // point source id
                 bytes.extend_from_slice(&0f64.to_le_bytes()); // GPS time
-                bytes.extend_from_slice(&labels[i].to_le_bytes());
+                bytes.extend_from_slice(&label.to_le_bytes());
                 for f in fields {
                     f.values.put(i, &mut bytes);
                 }
             }
             write_slab(&mut w, bytes, output, start)?;
+            points.positions.release(start, end - start);
+            labels.release(start, end - start);
+            for f in fields {
+                f.values.release(start, end - start);
+            }
         }
         finish(w, output)
     })?;
@@ -672,6 +704,7 @@ pub(crate) mod tests {
     use ::las::{point::Format, Builder, Point, Transform, Vector, Writer};
 
     use super::{Field, Values, EXTRA_BYTES_RECORD, SPEC_USER};
+    use crate::data::{Column, PerPoint, Vec3};
 
     /// Write `pts` as LAS (or LAZ, by the extension), point format 1.
     pub(crate) fn write(path: &std::path::Path, pts: &[[f64; 3]], scale: f64, offset: [f64; 3]) {
@@ -860,9 +893,10 @@ pub(crate) mod tests {
             let fields = [Field {
                 name: "distance_4".into(),
                 description: "d".into(),
-                values: Values::F32(&dist),
+                values: Values::F32(PerPoint::Each(&dist)),
             }];
-            let written = super::write_back(&input, &out, &labels, &fields, None).unwrap();
+            let written =
+                super::write_back(&input, &out, &PerPoint::Each(&labels), &fields, &[]).unwrap();
             assert_eq!(written.points, n as u64);
             assert!(written.classification_is_segment);
             // Theirs is called `segment` already: ours is renamed, theirs kept.
@@ -914,7 +948,7 @@ pub(crate) mod tests {
         // 40 parts do not fit the 5 bits of point format 3.
         let labels: Vec<u32> = (0..50).map(|i| i % 40).collect();
         let out = dir.path().join("out.las");
-        let w = super::write_back(&input, &out, &labels, &[], None).unwrap();
+        let w = super::write_back(&input, &out, &PerPoint::Each(&labels), &[], &[]).unwrap();
         assert!(!w.classification_is_segment);
         assert_eq!(w.extra_bytes, ["segment_ms"]);
         let back = all_points(&out);
@@ -926,25 +960,68 @@ pub(crate) mod tests {
 
     #[test]
     fn dropped_duplicates_take_the_part_of_the_point_they_repeat() {
+        use rand::{Rng, SeedableRng};
         let dir = tempfile::tempdir().unwrap();
         let input = dir.path().join("in.las");
-        let pts = rich_las(&input, 1, 20);
-        // Ingested points 0..=9 stand for records 0..=9 and 10..=19 (as after a drop).
-        let kept: Vec<u32> = (0..20).map(|i| i % 10).collect();
-        let labels: Vec<u32> = (0..10).map(|i| i % 3).collect();
+        let n = 300;
+        let pts = rich_las(&input, 1, n);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Records dropped as duplicates, each of an earlier kept record (runs, repeats of
+        // one first, the last record).
+        let mut dups: Vec<[u32; 2]> = vec![];
+        let mut dropped = vec![false; n];
+        for d in 1..n {
+            if rng.random_bool(0.4) || d == n - 1 {
+                let first = loop {
+                    let f = rng.random_range(0..d);
+                    if !dropped[f] {
+                        break f;
+                    }
+                };
+                dropped[d] = true;
+                dups.push([first as u32, d as u32]);
+            }
+        }
+        let kept = n - dups.len();
+        // The plain map: a kept record is the next kept point; a duplicate, its first's.
+        let mut oracle = vec![0usize; n];
+        let mut next = 0;
+        for i in 0..n {
+            oracle[i] = match dups.iter().find(|d| d[1] as usize == i) {
+                Some(d) => oracle[d[0] as usize],
+                None => {
+                    next += 1;
+                    next - 1
+                }
+            };
+        }
+        let labels: Vec<u32> = (0..kept as u32).map(|i| i % 7).collect();
+        // Distances of 5 working points carried to the kept points.
+        let working: Vec<f32> = (0..5).map(|w| w as f32 * 1.5).collect();
+        let assign: Column<u32> = (0..kept as u32).map(|k| (k * 3) % 5).collect();
+        let fields = [Field {
+            name: "distance_0".into(),
+            description: "d".into(),
+            values: Values::F32(PerPoint::Carried {
+                values: &working,
+                assign: &assign,
+            }),
+        }];
         let out = dir.path().join("out.las");
-        super::write_back(&input, &out, &labels, &[], Some(&kept)).unwrap();
+        super::write_back(&input, &out, &PerPoint::Each(&labels), &fields, &dups).unwrap();
         let seg = field(&out, "segment_ms", u32::from_le_bytes);
+        let dist = field(&out, "distance_0", f32::from_le_bytes);
         assert_eq!(seg.len(), pts.len());
-        for i in 0..20 {
-            assert_eq!(seg[i], labels[i % 10]);
+        for i in 0..n {
+            assert_eq!(seg[i], labels[oracle[i]], "record {i}");
+            assert_eq!(dist[i], working[assign[oracle[i]] as usize], "record {i}");
         }
         // A count that does not match the input is refused, naming the file.
-        let e = super::write_back(&input, &out, &labels, &[], None)
+        let e = super::write_back(&input, &out, &PerPoint::Each(&labels), &[], &[])
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("in.las") && e.contains("declares 20 points"),
+            e.contains("in.las") && e.contains(&format!("declares {n} points")),
             "{e}"
         );
     }
@@ -966,11 +1043,34 @@ pub(crate) mod tests {
         let fields = [Field {
             name: "nz".into(),
             description: "normal".into(),
-            values: Values::F32(&nz),
+            values: Values::F32(PerPoint::Each(&nz)),
+        }];
+        // The same fields looked up through mapped columns: the parts of 10 working points
+        // carried back, the normal's component read from the column.
+        let assign_file = dir.path().join("assign.npy");
+        let assign: Vec<u32> = (0..1000).map(|i| i / 100).collect();
+        Column::write_npy(&assign_file, &assign).unwrap();
+        let assign: Column<u32> = Column::map_npy(&assign_file).unwrap();
+        let normals_file = dir.path().join("normals.npy");
+        Column::write_npy(&normals_file, points.normals.as_ref().unwrap()).unwrap();
+        let mapped_normals: Column<Vec3> = Column::map_npy(&normals_file).unwrap();
+        let parts: Vec<u32> = (0..10).collect();
+        let carried = PerPoint::Carried {
+            values: &parts,
+            assign: &assign,
+        };
+        let looked_up = [Field {
+            name: "nz".into(),
+            description: "normal".into(),
+            values: Values::Axis {
+                column: &mapped_normals,
+                axis: 2,
+            },
         }];
         for name in ["new.las", "new.laz"] {
             let out = dir.path().join(name);
-            let w = super::write_new(&out, &points, &labels, &fields, name.ends_with("z")).unwrap();
+            let each = PerPoint::Each(&labels);
+            let w = super::write_new(&out, &points, &each, &fields, name.ends_with("z")).unwrap();
             assert!(w.classification_is_segment);
             let r = ::las::Reader::from_path(&out).unwrap();
             let scale = r.header().transforms().x.scale;
@@ -990,8 +1090,12 @@ pub(crate) mod tests {
             assert_eq!(field(&out, "nz", f32::from_le_bytes), nz);
             // The same cloud gives the same bytes.
             let again = dir.path().join(format!("again-{name}"));
-            super::write_new(&again, &points, &labels, &fields, name.ends_with("z")).unwrap();
+            super::write_new(&again, &points, &each, &fields, name.ends_with("z")).unwrap();
             assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&again).unwrap());
+            // And the same values looked up give the same bytes.
+            let other = dir.path().join(format!("looked-up-{name}"));
+            super::write_new(&other, &points, &carried, &looked_up, name.ends_with("z")).unwrap();
+            assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&other).unwrap());
         }
     }
 }

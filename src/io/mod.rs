@@ -504,7 +504,7 @@ mod tests {
             &ply,
             &PlyData {
                 normals: Some(&nrm),
-                scalars: vec![("quality", &extra[..])],
+                scalars: vec![("quality", crate::data::PerPoint::Each(&extra))],
                 ..PlyData::new(&pts)
             },
         )

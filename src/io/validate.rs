@@ -184,6 +184,56 @@ pub fn find_duplicates(positions: &[Vec3]) -> Vec<(u32, u32)> {
     out
 }
 
+/// For each point of an input read in order, the index of the point that stands for it once
+/// the duplicates `dups` ([`find_duplicates`]'s pairs `[first, dup]`, ordered by `dup`) are
+/// dropped: the point itself, shifted down by the duplicates before it, or for a duplicate,
+/// its first's. Holds nothing per point, so an output written record by record from the
+/// input (the LAS write-back) maps every record without a table as long as the cloud.
+#[derive(Debug, Clone)]
+pub struct StandIns<'a> {
+    dups: &'a [[u32; 2]],
+    /// Duplicates below the next index asked for.
+    passed: usize,
+    /// The next index [`StandIns::of`] expects.
+    next: usize,
+}
+
+impl<'a> StandIns<'a> {
+    /// The cursor at input point 0.
+    pub fn new(dups: &'a [[u32; 2]]) -> Self {
+        debug_assert!(dups.windows(2).all(|w| w[0][1] < w[1][1]));
+        StandIns {
+            dups,
+            passed: 0,
+            next: 0,
+        }
+    }
+
+    /// Duplicates among the points asked for so far.
+    pub fn dropped(&self) -> usize {
+        self.passed
+    }
+
+    /// The stand-in of input point `i`; `i` must be the point after the last one asked for.
+    ///
+    /// # Panics
+    /// When `i` is not the next point (a programming error).
+    pub fn of(&mut self, i: usize) -> usize {
+        assert_eq!(i, self.next, "stand-ins are asked for in input order");
+        self.next += 1;
+        match self.dups.get(self.passed) {
+            Some(&[first, dup]) if dup as usize == i => {
+                self.passed += 1;
+                // `first` is no duplicate (it is the lowest index at its position): it is
+                // shifted down by the duplicates below it, all of them already passed.
+                let first = first as usize;
+                first - self.dups[..self.passed].partition_point(|d| (d[1] as usize) < first)
+            }
+            _ => i - self.passed,
+        }
+    }
+}
+
 /// [`find_duplicates`] over a column too large to sort whole: the points are split by a hash
 /// of their position into buckets of about `bucket` points, and each bucket is found in one
 /// chunked pass over the column (`Column::for_each_chunk`): each point of a chunk's share of
@@ -347,6 +397,40 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn stand_ins_map_every_input_point_to_its_kept_copy() {
+        // Random clouds on a coarse grid, so that many points coincide (and whole runs of
+        // duplicates, and duplicates of duplicates' firsts, occur).
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for round in 0..60 {
+            let n = rng.random_range(1..400);
+            let side = rng.random_range(1..6);
+            let pts: Vec<Vec3> = (0..n)
+                .map(|_| [0, 1, 2].map(|_| rng.random_range(0..side) as f64))
+                .collect();
+            let dups: Vec<[u32; 2]> = brute_duplicates(&pts)
+                .into_iter()
+                .map(|(a, b)| [a, b])
+                .collect();
+            let dropped: Vec<u32> = dups.iter().map(|d| d[1]).collect();
+            let kept: Vec<Vec3> = (0..n as u32)
+                .filter(|i| !dropped.contains(i))
+                .map(|i| pts[i as usize])
+                .collect();
+            let mut s = StandIns::new(&dups);
+            let mut last = None;
+            for (i, p) in pts.iter().enumerate() {
+                let k = s.of(i);
+                assert_eq!(kept[k], *p, "round {round} point {i}");
+                if !dropped.contains(&(i as u32)) {
+                    // A kept point stands for itself: the next kept index.
+                    assert_eq!(Some(k), last.map_or(Some(0), |l: usize| Some(l + 1)));
+                    last = Some(k);
+                }
+            }
+        }
     }
 
     #[test]

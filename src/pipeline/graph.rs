@@ -41,8 +41,9 @@ pub const NPY_OUTPUTS_VERSION: u32 = 1;
 
 /// Version of the cloud's column files (`points.npy`, `normals.npy`: ingest and normals write
 /// the cloud as memory-mappable `.npy` files rather than inside their blobs; the sample
-/// stage's carry-back map is `nearest_working.npy` only, not also in `working.bin`).
-pub const CLOUD_COLUMNS_VERSION: u32 = 1;
+/// stage's carry-back map is `nearest_working.npy` only, not also in `working.bin`; 2:
+/// ingest writes the duplicates it dropped, `duplicates.npy`).
+pub const CLOUD_COLUMNS_VERSION: u32 = 2;
 
 /// The stages, in run order. This is the one place that names them. Everything else reaches a
 /// stage's name, directory and upstream stages through its [`StageSpec`] in [`STAGES`].
@@ -246,7 +247,9 @@ pub const STAGES: &[StageSpec] = &[
         dir: "11-export",
         // The normals and the distance fields go into the file beside the parts.
         upstream: &[Stage::Normals, Stage::Diffusion, Stage::Segment],
+        // Ingest: the duplicates dropped, whose records take their first's values.
         reads: &[
+            Stage::Ingest,
             Stage::Normals,
             Stage::Sample,
             Stage::Diffusion,
@@ -891,17 +894,17 @@ mod tests {
         let fps = fingerprints(&cfg(&[]), "builtin:torus");
         let got: Vec<(&str, &str)> = STAGES.iter().map(|s| (s.name, fps.get(s.name))).collect();
         let want: &[(&str, &str)] = &[
-            ("ingest", "080ba50a72d3e01b2c0c94903d4192df"),
-            ("normals", "074aedd6969d722ae431a71db6ae2143"),
-            ("sample", "665313e71eed020c915d2a0a97d70d0b"),
-            ("kernel", "31db8c6d8bc1452f9771a207aa93ce30"),
-            ("eigen", "8688376cf779fb894aa8b98ed683507f"),
-            ("diffusion", "af6fbeab06731f727f5ececa87cd4cb0"),
-            ("segment", "1c9cc272dda3d2e46060ecfbe67b42b5"),
-            ("dub", "4c6d258469c6e748d760262fbc71e8fa"),
-            ("reconstruct", "44910c8215695ed01ed07cb52449827a"),
-            ("medialize", "2fe2c2018549aa34dac7ac3027cfd583"),
-            ("export", "5bb3c2e187b4045b9b4c6c97fedbb344"),
+            ("ingest", "c3b7d95306ba3b3c273a843f6ae167e7"),
+            ("normals", "44bba1a8d23f80d676bf1eb8158b0236"),
+            ("sample", "c87787353eecf74864717fef35f0ca56"),
+            ("kernel", "c3ab5ae027e9a77468843faace8fc6ba"),
+            ("eigen", "422bcda96602fad70a7df6c79edb115f"),
+            ("diffusion", "da5cf04dcd9c3849ed6e1d323bd9556e"),
+            ("segment", "91f47abace4139ebb0e9cefbfdd6888f"),
+            ("dub", "5376297ec5525fe2fcb39e4087beb399"),
+            ("reconstruct", "2d2049e993bec0d10a622ce450e5d27e"),
+            ("medialize", "010892cc113846272423ac13c3808146"),
+            ("export", "a4005a5acd483aed016b9bde303a2eac"),
         ];
         assert_eq!(got, want);
     }

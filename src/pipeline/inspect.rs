@@ -11,7 +11,7 @@ use crate::data::chunk::{read_chunk_header, ChunkKind};
 use crate::data::matrix::{write_matrix_market, ChunkEntry, ChunkedMatrix};
 use crate::data::Vec3;
 use crate::error::{Error, Result};
-use crate::stages::diffusion::{carry_back, DiffusionMap};
+use crate::stages::diffusion::DiffusionMap;
 
 /// The verified entry of `stage` in the run directory `run`.
 fn finished_stage(run: &Path, stage: &str) -> Result<StageEntry> {
@@ -125,17 +125,18 @@ pub fn distance_field(
         }
     };
     let d = map.distances_from(working.assign[s] as usize);
-    let full: Vec<f32> = carry_back(&d, &working.assign)
-        .iter()
-        .map(|&v| v as f32)
-        .collect();
+    let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+    let full = crate::data::PerPoint::Carried {
+        values: &field,
+        assign: &working.assign,
+    };
     let out = out
         .map(Path::to_path_buf)
         .unwrap_or_else(|| run.join(format!("distance-{s}.ply")));
     crate::stages::files::write_full_ply(
         &out,
         &points,
-        vec![("scalar_distance", &full)],
+        vec![("scalar_distance", full)],
         vec![],
         None,
     )?;

@@ -158,9 +158,9 @@ pub fn run_reporting(
                 d.actor_if(
                     graph::enabled(Stage::Export, cfg),
                     Stage::Export,
-                    (p.clone(), w.clone(), m.clone(), s.clone()),
+                    (i.clone(), p.clone(), w.clone(), m.clone(), s.clone()),
                     exp_out,
-                    |(p, w, m, s)| job.export(&p, &w, &m, &s)
+                    |(i, p, w, m, s)| job.export(&i, &p, &w, &m, &s)
                 ),
             );
         })
@@ -384,6 +384,7 @@ impl Held for ingest::Ingested {
                 .iter()
                 .map(|(name, v)| (name.len() as u64) + vec_bytes(v))
                 .sum::<u64>()
+            + self.duplicates.heap_bytes()
     }
 }
 
@@ -776,6 +777,7 @@ impl Job<'_> {
     /// [`crate::io::las::write_new`]).
     fn export(
         &self,
+        ing: &ingest::Ingested,
         points: &PointSet,
         w: &Working,
         d: &Diffused,
@@ -783,15 +785,13 @@ impl Job<'_> {
     ) -> Result<()> {
         let cfg = self.cfg;
         let las_input = self.input_path.as_deref().filter(|_| cfg.input_is_las());
-        let read = las_input
-            .and_then(crate::io::las::declared_points)
-            .map(|(m, _)| usize::try_from(m).unwrap_or(usize::MAX));
-        let need = export::min_bytes(points.len(), d.sources.len(), read);
+        let need = export::min_bytes(w.set.indices.len(), d.sources.len(), ing.duplicates.len());
         self.runner.plan_memory(Stage::Export.name(), need);
         let x = export::Inputs {
             file: export_name(cfg),
             las_input,
             cloud: points,
+            duplicates: &ing.duplicates,
             working: &w.set,
             map: &d.map,
             sources: &d.sources,

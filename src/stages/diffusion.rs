@@ -14,7 +14,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use crate::data::Vec3;
+use crate::data::{PerPoint, Vec3};
 use crate::error::{Error, IoContext, Result};
 use crate::spatial::KnnIndex;
 
@@ -237,15 +237,6 @@ fn signed_pow(l: f64, t: f64) -> f64 {
     }
 }
 
-/// Carry per-working-point values back to every input point through the assignment map.
-pub fn carry_back<T: Copy>(working_values: &[T], assign: &crate::data::Column<u32>) -> Vec<T> {
-    let mut out = Vec::with_capacity(assign.len());
-    assign.for_each_chunk(|_, chunk| {
-        out.extend(chunk.iter().map(|&w| working_values[w as usize]));
-    });
-    out
-}
-
 /// What the stage reads.
 pub struct Inputs<'a> {
     /// The full cloud with its oriented normals (the distance fields are written on it).
@@ -306,22 +297,23 @@ pub fn run(
         &map.data,
     )?;
     let mut out = vec![f, mapped];
+    let assign = &x.working.assign;
     for &src in x.sources {
-        let full = files::to_full(
-            &map.distances_from(x.working.assign[src] as usize),
-            x.working,
-        );
+        // Per working point; every input point takes its working point's.
+        let field: Vec<f32> = map
+            .distances_from(assign[src] as usize)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        let full = PerPoint::Carried {
+            values: &field,
+            assign,
+        };
         let ply = ctx.dir.join(format!("distance-{src}.ply"));
-        files::write_full_ply(
-            &ply,
-            x.cloud,
-            vec![("scalar_distance", &full)],
-            vec![],
-            None,
-        )?;
-        let field = ctx.dir.join(format!("distance-{src}.npy"));
-        crate::io::npy::write(&field, &[full.len()], crate::io::npy::Order::C, &full)?;
-        out.extend([ply, field]);
+        files::write_full_ply(&ply, x.cloud, vec![("scalar_distance", full)], vec![], None)?;
+        let npy = ctx.dir.join(format!("distance-{src}.npy"));
+        files::write_full_npy(&npy, &field, assign)?;
+        out.extend([ply, npy]);
     }
     if let Some(&first) = x.sources.first() {
         let d = map.distances_from(x.working.assign[first] as usize);
@@ -398,6 +390,5 @@ mod tests {
     fn negative_eigenvalues_with_even_t_do_not_flip_sign() {
         assert_eq!(signed_pow(-0.5, 2.0), 0.25);
         assert_eq!(signed_pow(-0.5, 3.0), -0.125);
-        assert_eq!(carry_back(&[7, 8], &vec![1, 0, 1].into()), vec![8, 7, 8]);
     }
 }

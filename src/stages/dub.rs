@@ -193,7 +193,8 @@ pub fn run(
     let ply = ctx.dir.join("balls.ply");
     let mut data = PlyData::new(&centres);
     data.double = files::needs_double(x.working_points);
-    data.scalars.push(("radius", &radii));
+    data.scalars
+        .push(("radius", crate::data::PerPoint::Each(&radii)));
     data.comments
         .push(format!("medial-stream union of balls, DUB t = {}", x.t));
     write_ply(&ply, &data)?;

@@ -6,11 +6,11 @@
 
 use std::path::Path;
 
-use crate::data::PointSet;
+use crate::data::{PerPoint, PointSet};
 use crate::error::Result;
 use crate::io::las::{self, Field, Values};
 use crate::pipeline::{StageCtx, StageOutput};
-use crate::stages::{diffusion, files, ingest, sample};
+use crate::stages::{diffusion, files, sample};
 
 /// What the stage reads.
 pub struct Inputs<'a> {
@@ -20,6 +20,9 @@ pub struct Inputs<'a> {
     pub las_input: Option<&'a Path>,
     /// The full cloud with its oriented normals.
     pub cloud: &'a PointSet,
+    /// The input's points dropped at ingest as duplicates
+    /// ([`crate::stages::ingest::Ingested::duplicates`]).
+    pub duplicates: &'a [[u32; 2]],
     /// The working set and its carry-back map.
     pub working: &'a sample::WorkingSet,
     /// The diffusion map, for the distance fields.
@@ -39,16 +42,14 @@ pub fn file_name(las_input: bool, input: &str) -> &'static str {
     }
 }
 
-/// Peak bytes for `points` input points and `sources` distance fields: per point the part,
-/// each distance and the normal as 4-byte values, and the part index of the duplicates'
-/// stand-ins; one batch of records in and out on top. A LAS input of `read` points, more
-/// than `points` (duplicates were dropped), is read again whole to map each of its points
-/// to its stand-in ([`ingest::input_to_kept`]: the positions, their sort order, the map
-/// and its scratch, 40 bytes a point).
-pub fn min_bytes(points: usize, sources: usize, read: Option<usize>) -> u64 {
-    let columns = 2 + sources as u64 + 3;
-    let kept = read.filter(|&m| m != points).map_or(0, |m| 40 * m as u64);
-    points as u64 * 4 * columns + kept + 2 * las::WRITE_BATCH * las::MAX_RECORD
+/// Peak bytes for `working` working points, `sources` distance fields and `duplicates`
+/// dropped points: the fields per working point (f64 while computed, then f32), the pages of
+/// the duplicate pairs, and one batch of records in and out. Nothing per input point: parts,
+/// distances and normals are looked up per record through the mapped carry-back map and
+/// normals ([`PerPoint`]), whose pages are handed back batch by batch.
+pub fn min_bytes(working: usize, sources: usize, duplicates: usize) -> u64 {
+    let fields = working as u64 * (8 + 4 * sources as u64);
+    fields + 8 * duplicates as u64 + 2 * las::WRITE_BATCH * las::MAX_RECORD
 }
 
 /// Write the cloud with its parts and fields.
@@ -56,48 +57,41 @@ pub fn min_bytes(points: usize, sources: usize, read: Option<usize>) -> u64 {
 /// # Errors
 /// I/O errors naming the file; LAS errors of the input being written back.
 pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
-    let n = x.cloud.len() as u64;
-    let labels = diffusion::carry_back(x.labels, &x.working.assign);
+    let assign = &x.working.assign;
+    let labels = PerPoint::Carried {
+        values: x.labels,
+        assign,
+    };
+    // Per working point (the diffusion stage's `distance-N` fields, carried back as written).
     let distances: Vec<(usize, Vec<f32>)> = x
         .sources
         .iter()
         .map(|&s| {
-            let field = x.map.distances_from(x.working.assign[s] as usize);
-            (s, files::to_full(&field, x.working))
+            let field = x.map.distances_from(assign[s] as usize);
+            (s, field.iter().map(|&v| v as f32).collect())
         })
         .collect();
-    let normals: Option<[Vec<f32>; 3]> = x
-        .cloud
-        .normals
-        .as_ref()
-        .map(|nv| [0, 1, 2].map(|k| nv.iter().map(|v| v[k] as f32).collect()));
     let mut fields: Vec<Field<'_>> = distances
         .iter()
         .map(|(s, v)| Field {
             name: format!("distance_{s}"),
             description: format!("diffusion distance from {s}"),
-            values: Values::F32(v),
+            values: Values::F32(PerPoint::Carried { values: v, assign }),
         })
         .collect();
-    if let Some(nv) = &normals {
-        for (k, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
+    if let Some(column) = &x.cloud.normals {
+        for (axis, name) in ["nx", "ny", "nz"].into_iter().enumerate() {
             fields.push(Field {
                 name: name.into(),
                 description: "oriented normal".into(),
-                values: Values::F32(&nv[k]),
+                values: Values::Axis { column, axis },
             });
         }
     }
     let file = ctx.dir.join(x.file);
     let written = match x.las_input {
-        Some(input) => {
-            // Points dropped as duplicates take the part of the point they repeat.
-            let kept = match las::declared_points(input) {
-                Some((m, _)) if m != n => Some(ingest::input_to_kept(input)?),
-                _ => None,
-            };
-            las::write_back(input, &file, &labels, &fields, kept.as_deref())?
-        }
+        // Points dropped as duplicates take the part of the point they repeat.
+        Some(input) => las::write_back(input, &file, &labels, &fields, x.duplicates)?,
         None => las::write_new(&file, x.cloud, &labels, &fields, false)?,
     };
     let report = serde_json::json!({

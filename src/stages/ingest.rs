@@ -31,6 +31,12 @@ pub struct Ingested {
     pub truth: Option<Vec<u32>>,
     /// Extra per-point properties of the input, by name.
     pub scalars: Vec<(String, Vec<f32>)>,
+    /// The input's points dropped as duplicates: `[first, dup]` in input indices, ordered
+    /// by `dup` ([`io::validate::find_duplicates`]); empty when none were. Not in
+    /// `cloud.bin`: it is `duplicates.npy`, mapped, for whatever maps the input's records
+    /// to the kept points ([`io::validate::StandIns`]: the LAS write-back).
+    #[serde(skip)]
+    pub duplicates: Column<[u32; 2]>,
 }
 
 impl Ingested {
@@ -94,6 +100,7 @@ pub fn read(
                 point_view: None,
                 truth: Some(shape.labels),
                 scalars: vec![],
+                duplicates: Column::default(),
             };
             (ing, format!("built-in shape `{name}`"), input.to_string())
         }
@@ -106,6 +113,7 @@ pub fn read(
                 point_view: cloud.point_view,
                 truth: None,
                 scalars: cloud.scalars,
+                duplicates: Column::default(),
             };
             (ing, cloud.info.format, p.display().to_string())
         }
@@ -115,9 +123,15 @@ pub fn read(
     if !dups.is_empty() {
         duplicates_allowed(cfg, &origin_name, &dups)?;
         drop_points(&mut ing, &dups);
+        ing.duplicates = pairs(&dups);
     }
     let report = finish_report(input, format, points_read, &ing, &origin_name)?;
     Ok((ing, report))
+}
+
+/// The duplicate pairs as [`Ingested::duplicates`] holds them.
+fn pairs(dups: &[(u32, u32)]) -> Column<[u32; 2]> {
+    dups.iter().map(|&(a, b)| [a, b]).collect()
 }
 
 /// `Ok` when `dups` (not empty) may be dropped, the error of the `error` policy otherwise.
@@ -275,6 +289,7 @@ fn read_streamed(
             point_view: None,
             truth: None,
             scalars,
+            duplicates: Column::default(),
         };
         let mut files = vec![pf.clone()];
         if s.has_normals() {
@@ -300,6 +315,7 @@ fn read_streamed(
             for (_, v) in ing.scalars.iter_mut() {
                 keep(v);
             }
+            ing.duplicates = pairs(&dups);
         }
         let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
         Ok((ing, report, files))
@@ -427,40 +443,6 @@ pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u6
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.
-/// For each point of the input file, the index of the ingested point that stands for it:
-/// the point itself, or, for a duplicate dropped under `ingest.duplicates = "drop"`, the
-/// first point at its position. Reads the input again (only needed when points were
-/// dropped); the same reader and duplicate search as [`run`] give the same answer.
-///
-/// # Errors
-/// Reader errors naming the file.
-pub fn input_to_kept(path: &Path) -> Result<Vec<u32>> {
-    let cloud = io::read_cloud(path)?;
-    let dups = io::validate::find_duplicates(&cloud.points.positions);
-    Ok(kept_index(cloud.points.len(), &dups))
-}
-
-/// [`input_to_kept`] from the duplicate pairs of [`io::validate::find_duplicates`].
-fn kept_index(n: usize, dups: &[(u32, u32)]) -> Vec<u32> {
-    let mut first_of: Vec<Option<u32>> = vec![None; n];
-    for &(first, dup) in dups {
-        first_of[dup as usize] = Some(first);
-    }
-    let mut out = vec![0u32; n];
-    let mut next = 0u32;
-    for i in 0..n {
-        out[i] = match first_of[i] {
-            // `first < i`: its entry is already set.
-            Some(f) => out[f as usize],
-            None => {
-                next += 1;
-                next - 1
-            }
-        };
-    }
-    out
-}
-
 fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
     let mut keep = vec![true; ing.points.len()];
     for &(_, d) in dups {
@@ -492,6 +474,8 @@ const CLOUD_MAGIC: [u8; 4] = *b"MSPC";
 const POINTS_FILE: &str = "points.npy";
 /// The input's unit normals, `normals.npy`, when it has them.
 const NORMALS_FILE: &str = "normals.npy";
+/// The duplicate pairs, `duplicates.npy` (`d × 2` u32, [`Ingested::duplicates`]).
+const DUPLICATES_FILE: &str = "duplicates.npy";
 
 /// `cloud.bin`: everything of [`Ingested`] but its two large columns, which are `.npy` files
 /// beside it so that later stages map them instead of holding them (`data::column`).
@@ -546,7 +530,7 @@ pub fn run(
         Some(p) if io::streams(p) => io::stream::CloudStream::open(p)?,
         _ => None,
     };
-    let (ing, report, mut files) = match (stream, x.path) {
+    let (mut ing, report, mut files) = match (stream, x.path) {
         (Some(s), Some(p)) => read_streamed(&ctx.dir, x.input, p, x.cfg, &s, x.budget)?,
         _ => {
             let (mut ing, report) = read(x.input, x.path, x.cfg, x.seed)?;
@@ -562,6 +546,10 @@ pub fn run(
             (ing, report, files)
         }
     };
+    let f = ctx.dir.join(DUPLICATES_FILE);
+    Column::write_npy(&f, &ing.duplicates)?;
+    ing.duplicates = Column::map_npy(&f)?;
+    files.push(f);
     let f = ctx.dir.join("cloud.bin");
     let meta = MetaRef {
         origin: &ing.points.origin,
@@ -610,6 +598,20 @@ pub fn load(run: &Path) -> Result<Ingested> {
         None
     };
     let n = positions.len();
+    let f = Stage::Ingest.path(run, DUPLICATES_FILE);
+    let duplicates: Column<[u32; 2]> = Column::map_npy(&f)?;
+    let read = n + duplicates.len();
+    let mut after = None;
+    if let Some(bad) = duplicates.iter().position(|&[first, dup]| {
+        let bad = first >= dup || dup as usize >= read || after.is_some_and(|a| dup <= a);
+        after = Some(dup);
+        bad
+    }) {
+        return Err(Error::corrupt(
+            &f,
+            format!("pair {bad} is not a later duplicate of an earlier point of {read}, in order"),
+        ));
+    }
     let lens = [
         meta.point_view.as_ref().map(Vec::len),
         meta.truth.as_ref().map(Vec::len),
@@ -633,6 +635,7 @@ pub fn load(run: &Path) -> Result<Ingested> {
         point_view: meta.point_view,
         truth: meta.truth,
         scalars: meta.scalars,
+        duplicates,
     })
 }
 
@@ -641,42 +644,35 @@ mod tests {
     use super::*;
 
     #[test]
-    fn kept_index_maps_every_input_point_to_its_ingested_stand_in() {
+    fn the_duplicates_kept_map_every_input_point_to_its_stand_in() {
         // Random clouds on a coarse grid, so that many points coincide.
         use rand::{Rng, SeedableRng};
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = IngestConfig {
+            duplicates: DuplicatePolicy::Drop,
+            ..IngestConfig::default()
+        };
         for seed in 0..20 {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let n = rng.random_range(2..300);
-            let pts: Vec<Vec3> = (0..n)
+            let n = rng.random_range(3..300);
+            let mut pts: Vec<Vec3> = (0..n)
                 .map(|_| [0, 1, 2].map(|_| rng.random_range(0..4) as f64))
                 .collect();
-            let mut ing = Ingested {
-                points: PointSet::from_absolute(pts.clone(), None),
-                viewpoints: vec![],
-                point_view: None,
-                truth: None,
-                scalars: vec![],
-            };
-            let dups = io::validate::find_duplicates(&ing.points.positions);
-            drop_points(&mut ing, &dups);
-            let kept = kept_index(n, &dups);
+            // At least two distinct points.
+            pts[0] = [9.0; 3];
+            let f = dir.path().join(format!("c{seed}.xyz"));
+            let text: String = pts
+                .iter()
+                .map(|p| format!("{} {} {}\n", p[0], p[1], p[2]))
+                .collect();
+            std::fs::write(&f, text).unwrap();
+            let (ing, report) = read("c.xyz", Some(&f), &cfg, 1).unwrap();
+            assert_eq!(report.duplicates_dropped, ing.duplicates.len());
+            let mut s = io::validate::StandIns::new(&ing.duplicates);
             for (i, p) in pts.iter().enumerate() {
-                assert_eq!(
-                    ing.points.absolute(kept[i] as usize),
-                    *p,
-                    "seed {seed} point {i}"
-                );
+                let k = s.of(i);
+                assert_eq!(ing.points.absolute(k), *p, "seed {seed} point {i}");
             }
-            // The kept points map to themselves, in order.
-            let mut seen = 0;
-            for i in 0..n {
-                if kept[i] == seen {
-                    seen += 1;
-                } else {
-                    assert!(kept[i] < seen);
-                }
-            }
-            assert_eq!(seen as usize, ing.points.len());
         }
     }
 
@@ -739,7 +735,7 @@ mod tests {
                     positions: &pts,
                     double: case % 3 != 2,
                     normals: normals.then_some(&nrm[..]),
-                    scalars: vec![("intensity", &extra[..])],
+                    scalars: vec![("intensity", crate::data::PerPoint::Each(&extra))],
                     ints: vec![],
                     colors: None,
                     faces: None,

@@ -7,6 +7,7 @@
 //! `distance_N`, the diffusion distance from source `N` of `diffusion.sources`.
 
 use crate::data::matrix::ChunkedMatrix;
+use crate::data::PerPoint;
 use crate::error::{Error, Result};
 use crate::stages::{diffusion, dub, eigen, ingest, sample};
 
@@ -32,8 +33,9 @@ pub struct Inputs<'a> {
     pub cloud: &'a crate::data::PointSet,
 }
 
-/// Each field of `input.names`, medialized and carried back to every input point, as
-/// `(scalar_<name>_medial, values)`.
+/// Each field of `input.names`, medialized over the working set, as
+/// `(scalar_<name>_medial, one value per working point)`: every input point takes its working
+/// point's ([`run`] carries them back as it writes).
 ///
 /// # Errors
 /// [`Error::Config`] naming `dub.medialize[k]` when a name is neither an input property nor a
@@ -71,11 +73,8 @@ pub fn medialize(input: &Inputs<'_>) -> Result<Vec<(String, Vec<f32>)>> {
                 input.t as f64,
             );
         }
-        let full = diffusion::carry_back(&f, &input.working.assign)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        fields.push((format!("scalar_{name}_medial"), full));
+        let working = f.iter().map(|&v| v as f32).collect();
+        fields.push((format!("scalar_{name}_medial"), working));
     }
     Ok(fields)
 }
@@ -117,9 +116,10 @@ pub fn run(
 ) -> Result<((), crate::pipeline::StageOutput)> {
     let fields = medialize(x)?;
     let ply = ctx.dir.join("medialized.ply");
+    let assign = &x.working.assign;
     let scalars = fields
         .iter()
-        .map(|(n, v)| (n.as_str(), v.as_slice()))
+        .map(|(n, values)| (n.as_str(), PerPoint::Carried { values, assign }))
         .collect();
     crate::stages::files::write_full_ply(&ply, x.cloud, scalars, vec![], None)?;
     let report = serde_json::json!({"t": x.t, "fields": x.names});

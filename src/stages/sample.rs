@@ -619,9 +619,11 @@ fn write_working_ply(
     };
     // Each working point's index in the input cloud, to join the map's rows to the scan.
     let input_index: Vec<i32> = ws.indices.iter().map(|&i| i as i32).collect();
-    data.ints.push(("input_index", &input_index));
+    data.ints
+        .push(("input_index", crate::data::PerPoint::Each(&input_index)));
     if let Some(l) = labels.as_deref() {
-        data.ints.push(("truth_part", l));
+        data.ints
+            .push(("truth_part", crate::data::PerPoint::Each(l)));
     }
     write_ply(path, &data)
 }

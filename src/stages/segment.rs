@@ -731,7 +731,12 @@ fn write(
     use crate::render;
     use crate::stages::files;
     let working_labels: Vec<i32> = c.labels.iter().map(|&l| l as i32).collect();
-    let full: Vec<i32> = crate::stages::diffusion::carry_back(&working_labels, &x.working.assign);
+    let assign = &x.working.assign;
+    // Every input point takes its working point's part: looked up as the files are written.
+    let full = crate::data::PerPoint::Carried {
+        values: &working_labels,
+        assign,
+    };
     let f = ctx.dir.join("labels.bin");
     crate::data::blob::write_bincode(
         &f,
@@ -740,7 +745,7 @@ fn write(
         c,
     )?;
     let labels_full = ctx.dir.join("labels.npy");
-    npy::write(&labels_full, &[full.len()], npy::Order::C, &full)?;
+    files::write_full_npy(&labels_full, &working_labels, assign)?;
     let labels_working = ctx.dir.join("labels_working.npy");
     npy::write(&labels_working, &[c.labels.len()], npy::Order::C, &c.labels)?;
     let img = render::points_sheet(
@@ -756,7 +761,7 @@ fn write(
         &ply,
         x.cloud,
         vec![],
-        vec![("label", &full)],
+        vec![("label", full)],
         Some(|l| render::part_colour(l as u32)),
     )?;
     let ari = x.ing.truth.as_ref().map(|t| {
@@ -769,7 +774,11 @@ fn write(
     let mut sizes = vec![0usize; count];
     c.labels.iter().for_each(|&l| sizes[l as usize] += 1);
     let mut full_sizes = vec![0usize; count];
-    full.iter().for_each(|&l| full_sizes[l as usize] += 1);
+    assign.for_each_chunk(|_, chunk| {
+        chunk
+            .iter()
+            .for_each(|&w| full_sizes[c.labels[w as usize] as usize] += 1)
+    });
     if count < x.cfg.parts {
         tracing::warn!(
             "segment: {count} parts instead of {}: the others were too small \

@@ -695,8 +695,8 @@ fn writer_header_is_standard() {
         positions: &p,
         double: true,
         normals: Some(&n),
-        scalars: vec![("scalar_distance", &d)],
-        ints: vec![("label", &l)],
+        scalars: vec![("scalar_distance", crate::data::PerPoint::Each(&d))],
+        ints: vec![("label", crate::data::PerPoint::Each(&l))],
         colors: Some(&c),
         faces: Some(&f),
         comments: vec!["made by\nmedial-stream".into()],
@@ -748,8 +748,8 @@ fn writer_output_reads_back() {
             positions: &pos,
             double,
             normals: Some(&nor),
-            scalars: vec![("scalar_distance", &dist)],
-            ints: vec![("label", &label)],
+            scalars: vec![("scalar_distance", crate::data::PerPoint::Each(&dist))],
+            ints: vec![("label", crate::data::PerPoint::Each(&label))],
             colors: Some(&col),
             faces: Some(&tri),
             comments: vec!["test".into()],
@@ -818,7 +818,7 @@ fn writer_asserts_lengths() {
     let p = [[0.0; 3]; 2];
     let d = [1.0f32];
     let data = PlyData {
-        scalars: vec![("s", &d)],
+        scalars: vec![("s", crate::data::PerPoint::Each(&d))],
         ..PlyData::new(&p)
     };
     let _ = write_ply(Path::new("/nonexistent/never.ply"), &data);
@@ -1334,7 +1334,7 @@ fn writer_colours_from_the_first_int_equal_a_colour_array() {
     let array: Vec<[u8; 3]> = labels.iter().map(|&l| colour(l)).collect();
     let (a, b) = (dir.path().join("a.ply"), dir.path().join("b.ply"));
     let base = PlyData {
-        ints: vec![("label", &labels)],
+        ints: vec![("label", crate::data::PerPoint::Each(&labels))],
         ..PlyData::new(&pos)
     };
     write_ply(

@@ -1,6 +1,7 @@
 //! The writer: binary little-endian, atomically, in the layout MeshLab and CloudCompare read.
 
 use super::*;
+use crate::data::PerPoint;
 
 /// What [`write_ply`] writes: per-vertex arrays, all of the same length as `positions`, and
 /// optional triangles.
@@ -15,9 +16,9 @@ pub struct PlyData<'a> {
     pub normals: Option<&'a [Vec3]>,
     /// Per-vertex fields written as `property float NAME`, names verbatim (callers pass
     /// `scalar_distance` etc., the prefix CloudCompare shows as a scalar field).
-    pub scalars: Vec<(&'a str, &'a [f32])>,
+    pub scalars: Vec<(&'a str, PerPoint<'a, f32>)>,
     /// Per-vertex fields written as `property int NAME` (e.g. `label`).
-    pub ints: Vec<(&'a str, &'a [i32])>,
+    pub ints: Vec<(&'a str, PerPoint<'a, i32>)>,
     /// Per-vertex colours, `uchar red green blue`.
     pub colors: Option<&'a [[u8; 3]]>,
     /// Instead of `colors`: each vertex coloured by this function of its first `ints` value
@@ -146,16 +147,16 @@ impl<'a> PlyData<'a> {
                 }
             }
             for (_, v) in &self.scalars {
-                out.extend_from_slice(&v[i].to_le_bytes());
+                out.extend_from_slice(&v.at(i).to_le_bytes());
             }
             for (_, v) in &self.ints {
-                out.extend_from_slice(&v[i].to_le_bytes());
+                out.extend_from_slice(&v.at(i).to_le_bytes());
             }
             if let Some(c) = self.colors {
                 out.extend_from_slice(&c[i]);
             }
             if let Some(f) = self.colors_of_first_int {
-                out.extend_from_slice(&f(self.ints[0].1[i]));
+                out.extend_from_slice(&f(self.ints[0].1.at(i)));
             }
         }
     }

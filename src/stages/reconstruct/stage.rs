@@ -140,8 +140,10 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
     let mut data = PlyData::new(&abs);
     data.double = files::needs_double(x.working_points);
     data.normals = Some(&normals);
-    data.ints.push(("part", &parts));
-    data.ints.push(("segment", &segments));
+    data.ints
+        .push(("part", crate::data::PerPoint::Each(&parts)));
+    data.ints
+        .push(("segment", crate::data::PerPoint::Each(&segments)));
     data.colors = Some(&colours);
     data.faces = Some(&mesh.mesh.faces);
     data.comments
