@@ -12,79 +12,187 @@
 //! [`Cloud::viewpoints`]: super::Cloud::viewpoints
 //! [`Cloud::point_view`]: super::Cloud::point_view
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use ::e57::{CartesianCoordinate, E57Reader};
+use ::e57::{CartesianCoordinate, E57Reader, PointCloud};
 
+use super::stream::VertexBlock;
 use super::{validate, Loaded};
 use crate::data::Vec3;
 use crate::error::{Error, Result};
 
-/// Read an E57 file: every scan, posed into the file's frame.
+/// Read an E57 file whole: every scan, posed into the file's frame ([`E57Stream`], collected).
 pub(crate) fn read(path: &Path) -> Result<Loaded> {
-    let mut reader = E57Reader::from_file(path).map_err(|e| map_err(path, "file", e))?;
-    let scans = reader.pointclouds();
-    if scans.len() > u32::MAX as usize {
-        return Err(Error::input(path, "file", "more than 2^32 scans"));
-    }
-    let mut positions: Vec<Vec3> = Vec::new();
-    let mut point_view: Vec<u32> = Vec::new();
-    let mut viewpoints = Vec::with_capacity(scans.len());
-    let mut skipped = 0u64;
-    for (k, scan) in scans.iter().enumerate() {
-        let t = scan.transform.clone().unwrap_or_default().translation;
-        viewpoints.push([t.x, t.y, t.z]);
-        let scan_at = |j: usize| format!("scan {k} point {j}");
-        let mut points = reader
-            .pointcloud_simple(scan)
-            .map_err(|e| map_err(path, &format!("scan {k}"), e))?;
-        points.apply_pose(true);
-        points.spherical_to_cartesian(true);
-        for (j, p) in points.enumerate() {
-            let p = p.map_err(|e| map_err(path, &scan_at(j), e))?;
-            match p.cartesian {
-                CartesianCoordinate::Valid { x, y, z } => {
-                    positions.push([x, y, z]);
-                    point_view.push(k as u32);
-                }
-                CartesianCoordinate::Direction { .. } | CartesianCoordinate::Invalid => {
-                    skipped += 1;
-                }
-            }
-        }
-    }
-    if skipped > 0 {
-        tracing::warn!(
-            "{}: skipped {skipped} points without a valid Cartesian position",
-            path.display()
-        );
-    }
-    validate::non_empty(path, positions.len(), "file", "no scan holds a valid point")?;
-    validate::check_points(path, &positions, None, |i| {
-        // Scans are read in order, so `point_view` is sorted and a scan's points contiguous.
-        let k = point_view[i];
-        format!(
-            "scan {k} point {}",
-            i - point_view.partition_point(|&v| v < k)
-        )
+    let s = E57Stream::open(path)?;
+    let mut positions: Vec<Vec3> = Vec::with_capacity(s.len());
+    let mut point_view: Vec<u32> = Vec::with_capacity(s.len());
+    s.for_each_block(|_, b| {
+        positions.extend(b.positions);
+        point_view.extend(b.views.expect("E57 blocks carry their scans"));
+        Ok(())
     })?;
-    let mut properties: Vec<String> = Vec::new();
-    for scan in &scans {
-        for r in &scan.prototype {
-            let name = format!("{:?}", r.name);
-            if !properties.contains(&name) {
-                properties.push(name);
-            }
-        }
-    }
     Ok(Loaded {
         positions,
-        viewpoints,
+        viewpoints: s.viewpoints(),
         point_view: Some(point_view),
-        format: format!("E57 ({} scans)", scans.len()),
-        properties,
+        format: s.format(),
+        properties: s.properties(),
         ..Default::default()
     })
+}
+
+/// Valid points decoded per block when streaming (24 bytes each and their scan's index).
+#[cfg(not(test))]
+const STREAM_BATCH: usize = 1 << 16;
+/// Unit tests use small blocks so that their scans span several.
+#[cfg(test)]
+const STREAM_BATCH: usize = 5;
+
+/// An E57 file read a block of points at a time (stage `ingest`), or whole ([`read`], the
+/// same code). The XML section (scans, poses, record counts) is read when the stream is
+/// opened; each pass opens the file again and decodes the scans in order. A block never
+/// spans two scans, and every point of a block carries its scan's index
+/// ([`VertexBlock::views`]).
+pub(crate) struct E57Stream {
+    path: PathBuf,
+    scans: Vec<PointCloud>,
+    /// The file's size in bytes.
+    bytes: u64,
+}
+
+impl E57Stream {
+    /// Read the XML section of `path`.
+    ///
+    /// # Errors
+    /// [`Error::Input`] naming the file when it is no E57 file or holds too many scans.
+    pub(crate) fn open(path: &Path) -> Result<E57Stream> {
+        let reader = E57Reader::from_file(path).map_err(|e| map_err(path, "file", e))?;
+        let scans = reader.pointclouds();
+        if scans.len() > u32::MAX as usize {
+            return Err(Error::input(path, "file", "more than 2^32 scans"));
+        }
+        let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+        Ok(E57Stream {
+            path: path.to_path_buf(),
+            scans,
+            bytes,
+        })
+    }
+
+    /// The records the scans declare (some may carry no position and be skipped), capped at
+    /// a bit a record of the file's size: a lying header neither reserves memory nor makes a
+    /// memory plan refuse a small file.
+    pub(crate) fn len(&self) -> usize {
+        let n = self
+            .scans
+            .iter()
+            .fold(0u64, |a, s| a.saturating_add(s.records))
+            .min(self.bytes.saturating_mul(8));
+        usize::try_from(n).unwrap_or(usize::MAX)
+    }
+
+    /// Each scan's scanner position: its pose's translation (the origin without a pose).
+    pub(crate) fn viewpoints(&self) -> Vec<Vec3> {
+        self.scans
+            .iter()
+            .map(|scan| {
+                let t = scan.transform.clone().unwrap_or_default().translation;
+                [t.x, t.y, t.z]
+            })
+            .collect()
+    }
+
+    /// As the whole-file reader reports it.
+    pub(crate) fn format(&self) -> String {
+        format!("E57 ({} scans)", self.scans.len())
+    }
+
+    /// The record fields of every scan, each named once, in order of appearance.
+    pub(crate) fn properties(&self) -> Vec<String> {
+        let mut properties: Vec<String> = Vec::new();
+        for scan in &self.scans {
+            for r in &scan.prototype {
+                let name = format!("{:?}", r.name);
+                if !properties.contains(&name) {
+                    properties.push(name);
+                }
+            }
+        }
+        properties
+    }
+
+    /// Call `f(first, block)` on consecutive blocks of valid points, each posed into the
+    /// file's frame and validated; points with no valid Cartesian position are skipped (a
+    /// warning counts them).
+    ///
+    /// # Errors
+    /// The reader's errors naming the scan and point; the first invalid point; no valid
+    /// point at all; `f`'s errors.
+    pub(crate) fn for_each_block(
+        &self,
+        mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
+    ) -> Result<()> {
+        let path = self.path.as_path();
+        let mut reader = E57Reader::from_file(path).map_err(|e| map_err(path, "file", e))?;
+        let mut done = 0usize;
+        let mut skipped = 0u64;
+        for (k, scan) in self.scans.iter().enumerate() {
+            let mut points = reader
+                .pointcloud_simple(scan)
+                .map_err(|e| map_err(path, &format!("scan {k}"), e))?;
+            points.apply_pose(true);
+            points.spherical_to_cartesian(true);
+            // Valid points of this scan before the block: points are named by their place
+            // among the scan's valid points.
+            let mut in_scan = 0usize;
+            let mut block: Vec<Vec3> = Vec::with_capacity(STREAM_BATCH);
+            let mut flush = |block: &mut Vec<Vec3>, in_scan: &mut usize| -> Result<()> {
+                if block.is_empty() {
+                    return Ok(());
+                }
+                let base = *in_scan;
+                validate::check_points(path, block, None, |i| {
+                    format!("scan {k} point {}", base + i)
+                })?;
+                let positions = std::mem::replace(block, Vec::with_capacity(STREAM_BATCH));
+                let len = positions.len();
+                f(
+                    done,
+                    VertexBlock {
+                        views: Some(vec![k as u32; len]),
+                        positions,
+                        normals: None,
+                        extras: vec![],
+                    },
+                )?;
+                done += len;
+                *in_scan += len;
+                Ok(())
+            };
+            for (j, p) in points.enumerate() {
+                let p = p.map_err(|e| map_err(path, &format!("scan {k} point {j}"), e))?;
+                match p.cartesian {
+                    CartesianCoordinate::Valid { x, y, z } => {
+                        block.push([x, y, z]);
+                        if block.len() == STREAM_BATCH {
+                            flush(&mut block, &mut in_scan)?;
+                        }
+                    }
+                    CartesianCoordinate::Direction { .. } | CartesianCoordinate::Invalid => {
+                        skipped += 1;
+                    }
+                }
+            }
+            flush(&mut block, &mut in_scan)?;
+        }
+        if skipped > 0 {
+            tracing::warn!(
+                "{}: skipped {skipped} points without a valid Cartesian position",
+                path.display()
+            );
+        }
+        validate::non_empty(path, done, "file", "no scan holds a valid point")
+    }
 }
 
 fn map_err(path: &Path, location: &str, e: ::e57::Error) -> Error {
@@ -92,8 +200,36 @@ fn map_err(path: &Path, location: &str, e: ::e57::Error) -> Error {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use ::e57::{E57Writer, Quaternion, Record, RecordValue, Transform, Translation};
+
+    /// Write `scans` as E57: each its scanner position (the pose's translation, no rotation)
+    /// and its points in the file's frame (stored relative to the scanner).
+    pub(crate) fn write(path: &std::path::Path, scans: &[([f64; 3], &[[f64; 3]])]) {
+        let mut w = E57Writer::from_file(path, "file-guid").unwrap();
+        for (k, (t, pts)) in scans.iter().enumerate() {
+            let proto = vec![
+                Record::CARTESIAN_X_F64,
+                Record::CARTESIAN_Y_F64,
+                Record::CARTESIAN_Z_F64,
+            ];
+            let mut pc = w.add_pointcloud(&format!("scan-{k}"), proto).unwrap();
+            pc.set_transform(Some(Transform {
+                rotation: Quaternion::default(),
+                translation: Translation {
+                    x: t[0],
+                    y: t[1],
+                    z: t[2],
+                },
+            }));
+            for p in pts.iter() {
+                let local = [0, 1, 2].map(|c| RecordValue::Double(p[c] - t[c]));
+                pc.add_point(local.to_vec()).unwrap();
+            }
+            pc.finalize().unwrap();
+        }
+        w.finalize().unwrap();
+    }
 
     /// Rotate `v` by the unit quaternion `(w, x, y, z)`: `v + 2w(q×v) + 2 q×(q×v)` with `q` the
     /// vector part. Written out independently of the `e57` crate's matrix.

@@ -198,6 +198,7 @@ impl LasStream {
                     positions,
                     normals: None,
                     extras: vec![],
+                    views: None,
                 },
             )?;
             done += got;

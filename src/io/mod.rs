@@ -331,8 +331,9 @@ pub fn inspect(path: &Path) -> Result<CloudInfo> {
 }
 
 /// The number of points a cloud file declares and whether it has normals, read from its
-/// header alone (PLY, LAS/LAZ), for the memory plan before the body is read; `None` when the
-/// format declares no count up front (text, E57) or the header does not parse (the reader
+/// header alone (PLY, LAS/LAZ, E57's XML section: its scans' record counts), for the memory
+/// plan before the body is read; `None` when the format declares no count up front (text)
+/// or the header does not parse (the reader
 /// then says why). The count is capped by what the file's size can hold, so a lying header
 /// does not make a plan refuse a small file.
 pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
@@ -341,18 +342,27 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
         Kind::Ply => ply::declared_vertices(path)
             .map(|(n, normals, min_record, _)| (n.min(len / min_record.max(1) as u64), normals)),
         Kind::Las => las::declared_points(path),
-        Kind::Text | Kind::E57 => None,
+        Kind::E57 => e57::E57Stream::open(path)
+            .ok()
+            .map(|s| (s.len() as u64, false)),
+        Kind::Text => None,
     }
 }
 
+/// Whether the file names each point's scan (E57, [`Cloud::point_view`]), which ingest holds
+/// on the heap (4 bytes a point).
+pub fn has_point_views(path: &Path) -> bool {
+    matches!(kind_of(path), Ok(Kind::E57))
+}
+
 /// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): a binary PLY
-/// with fixed-size vertex records (from its header), LAS, LAZ and text; false for ascii PLY,
-/// PLY with lists in its vertex records, and E57, which are read whole.
+/// with fixed-size vertex records (from its header), LAS, LAZ, text and E57; false for ascii
+/// PLY and PLY with lists in its vertex records, which are read whole.
 pub fn streams(path: &Path) -> bool {
     match kind_of(path) {
         Ok(Kind::Ply) => ply::declared_vertices(path).is_some_and(|d| d.3),
-        Ok(Kind::Las | Kind::Text) => true,
-        Ok(Kind::E57) | Err(_) => false,
+        Ok(Kind::Las | Kind::Text | Kind::E57) => true,
+        Err(_) => false,
     }
 }
 

@@ -6,16 +6,17 @@
 //! | binary PLY, fixed-size vertex records | [`ply::VertexStream`](super::ply::VertexStream): mapped, records found by offset | yes: decoding is a copy |
 //! | LAS, LAZ | [`las::LasStream`](super::las::LasStream): the `las` crate's reader, in order | no: LAZ decompresses |
 //! | text (`.xyz` `.pts` `.txt` `.csv`) | [`text::TextStream`](super::text::TextStream): mapped, lines parsed in parallel pieces | no: parsing floats is the cost |
+//! | E57 | [`e57::E57Stream`](super::e57::E57Stream): the `e57` crate's reader, scan by scan, each point with its scan's index | no: records are bit-packed and compressed |
 //!
-//! Each stream validates a block as the whole-file reader validates the cloud (the text and
-//! LAS whole-file readers *are* their streams, collected), so both give the same points and
-//! the same error for a file with one bad value. Not streamed: ascii PLY and PLY with list
-//! properties in the vertex records (a record's place is only known by walking all before
-//! it), and E57.
+//! Each stream validates a block as the whole-file reader validates the cloud (the text, LAS
+//! and E57 whole-file readers *are* their streams, collected), so both give the same points
+//! and the same error for a file with one bad value. Not streamed: ascii PLY and PLY with
+//! list properties in the vertex records (a record's place is only known by walking all
+//! before it).
 
 use std::path::Path;
 
-use super::{kind_of, las, ply, text, Kind};
+use super::{e57, kind_of, las, ply, text, Kind};
 use crate::data::Vec3;
 use crate::error::Result;
 
@@ -27,6 +28,8 @@ pub(crate) struct VertexBlock {
     pub(crate) normals: Option<Vec<Vec3>>,
     /// The extra scalar properties ([`CloudStream::extra_names`]), as `f32`.
     pub(crate) extras: Vec<Vec<f32>>,
+    /// Each point's scan, an index into [`CloudStream::viewpoints`] (E57).
+    pub(crate) views: Option<Vec<u32>>,
 }
 
 /// A cloud file read block by block.
@@ -37,6 +40,8 @@ pub(crate) enum CloudStream {
     Las(las::LasStream),
     /// A text cloud.
     Text(text::TextStream),
+    /// An E57 file's scans.
+    E57(e57::E57Stream),
 }
 
 impl CloudStream {
@@ -49,7 +54,7 @@ impl CloudStream {
             Kind::Ply => ply::VertexStream::open(path)?.map(CloudStream::Ply),
             Kind::Las => Some(CloudStream::Las(las::LasStream::open(path)?)),
             Kind::Text => Some(CloudStream::Text(text::TextStream::open(path)?)),
-            Kind::E57 => None,
+            Kind::E57 => Some(CloudStream::E57(e57::E57Stream::open(path)?)),
         })
     }
 
@@ -60,6 +65,7 @@ impl CloudStream {
             CloudStream::Ply(s) => s.len(),
             CloudStream::Las(s) => s.len(),
             CloudStream::Text(s) => s.len_hint(),
+            CloudStream::E57(s) => s.len(),
         }
     }
 
@@ -73,8 +79,17 @@ impl CloudStream {
     pub(crate) fn has_normals(&self) -> bool {
         match self {
             CloudStream::Ply(s) => s.has_normals(),
-            CloudStream::Las(_) => false,
+            CloudStream::Las(_) | CloudStream::E57(_) => false,
             CloudStream::Text(s) => s.has_normals(),
+        }
+    }
+
+    /// The scanner positions the file gives (E57: one per scan, each block's points
+    /// naming theirs in [`VertexBlock::views`]); empty for other formats.
+    pub(crate) fn viewpoints(&self) -> Vec<Vec3> {
+        match self {
+            CloudStream::E57(s) => s.viewpoints(),
+            _ => vec![],
         }
     }
 
@@ -84,6 +99,7 @@ impl CloudStream {
             CloudStream::Ply(s) => s.format(),
             CloudStream::Las(s) => s.format(),
             CloudStream::Text(s) => s.format(),
+            CloudStream::E57(s) => s.format(),
         }
     }
 
@@ -93,6 +109,7 @@ impl CloudStream {
             CloudStream::Ply(s) => s.properties(),
             CloudStream::Las(s) => s.properties(),
             CloudStream::Text(s) => s.properties(),
+            CloudStream::E57(s) => s.properties(),
         }
     }
 
@@ -100,7 +117,7 @@ impl CloudStream {
     pub(crate) fn header(&self) -> Option<String> {
         match self {
             CloudStream::Ply(s) => Some(s.header_text()),
-            CloudStream::Las(_) | CloudStream::Text(_) => None,
+            CloudStream::Las(_) | CloudStream::Text(_) | CloudStream::E57(_) => None,
         }
     }
 
@@ -108,7 +125,7 @@ impl CloudStream {
     pub(crate) fn extra_names(&self) -> Vec<String> {
         match self {
             CloudStream::Ply(s) => s.extra_names(),
-            CloudStream::Las(_) => vec![],
+            CloudStream::Las(_) | CloudStream::E57(_) => vec![],
             CloudStream::Text(s) => s.extra_names(),
         }
     }
@@ -127,6 +144,7 @@ impl CloudStream {
             CloudStream::Ply(s) => s.for_each_block(f),
             CloudStream::Las(s) => s.for_each_block(f),
             CloudStream::Text(s) => s.for_each_block(f),
+            CloudStream::E57(s) => s.for_each_block(f),
         }
     }
 }

@@ -355,6 +355,7 @@ impl TextStream {
             positions: Vec::new(),
             normals: self.has_normals().then(Vec::new),
             extras: self.extra_names().iter().map(|_| Vec::new()).collect(),
+            views: None,
         }
     }
 

@@ -488,7 +488,15 @@ impl Job<'_> {
             let streamed = self.input_path.as_deref().is_some_and(crate::io::streams);
             self.runner.plan_memory(
                 Stage::Ingest.name(),
-                ingest::min_bytes(n, normals, streamed, cfg.job.memory_budget.0),
+                ingest::min_bytes(
+                    n,
+                    normals,
+                    streamed,
+                    self.input_path
+                        .as_deref()
+                        .is_some_and(crate::io::has_point_views),
+                    cfg.job.memory_budget.0,
+                ),
             );
         }
         let x = ingest::Inputs {

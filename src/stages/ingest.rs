@@ -227,6 +227,8 @@ fn read_streamed(
         };
         let mut n = 0;
         let mut bbox: Option<crate::data::Aabb> = None;
+        // Each point's scan (E57): the one per-point array held on the heap.
+        let mut point_view: Option<Vec<u32>> = None;
         let mut scalars: Vec<(String, Vec<f32>)> = s
             .extra_names()
             .into_iter()
@@ -238,6 +240,9 @@ fn read_streamed(
             }
             for ((_, all), e) in scalars.iter_mut().zip(&b.extras) {
                 all.extend(e);
+            }
+            if let Some(v) = &b.views {
+                point_view.get_or_insert_with(Vec::new).extend(v);
             }
             n += b.positions.len();
             prog.inc(b.positions.len() as u64);
@@ -285,8 +290,8 @@ fn read_streamed(
                 },
                 origin,
             },
-            viewpoints: vec![],
-            point_view: None,
+            viewpoints: s.viewpoints().iter().map(|&v| sub(v, origin)).collect(),
+            point_view,
             truth: None,
             scalars,
             duplicates: Column::default(),
@@ -303,7 +308,7 @@ fn read_streamed(
             if let Some(nrm) = &ing.points.normals {
                 ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
             }
-            let keep = |v: &mut Vec<f32>| {
+            fn keep<T>(v: &mut Vec<T>, dups: &[(u32, u32)]) {
                 let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
                 let mut i = 0;
                 v.retain(|_| {
@@ -311,9 +316,12 @@ fn read_streamed(
                     i += 1;
                     !gone
                 });
-            };
+            }
             for (_, v) in ing.scalars.iter_mut() {
-                keep(v);
+                keep(v, &dups);
+            }
+            if let Some(v) = ing.point_view.as_mut() {
+                keep(v, &dups);
             }
             ing.duplicates = pairs(&dups);
         }
@@ -385,6 +393,7 @@ impl Scratch {
                 positions,
                 normals,
                 extras: vec![],
+                views: None,
             })?;
         }
         Ok(())
@@ -427,19 +436,23 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 /// runner to refuse a job whose memory budget is smaller. A `streamed` input
 /// (`read_streamed`) holds a block of points (PLY: 2^19 records; LAS: 2^16 records; text:
 /// 4 MiB of lines, at most 700 000 points) and a bucket of the duplicate search, whose size
-/// follows `budget` (not counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
+/// follows `budget`, and each point's scan when the file gives it (`views`, E57: `4n`; not
+/// counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
 /// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
 /// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
 /// kernel can drop, not anonymous memory.
-pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, budget: u64) -> u64 {
+pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, views: bool, budget: u64) -> u64 {
+    let views = if views { 4 * n as u64 } else { 0 };
     if streamed {
         // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, or
         // the duplicate search.
         let block = 2 * 48 * n.min(1 << 19) as u64;
-        return block.max(io::validate::bucketed_bytes(n, duplicate_bucket(budget)));
+        return views + block.max(io::validate::bucketed_bytes(n, duplicate_bucket(budget)));
     }
-    (24 + if has_normals { 24 } else { 0 } + 4u64).saturating_mul(n as u64)
+    (24 + if has_normals { 24 } else { 0 } + 4u64)
+        .saturating_mul(n as u64)
+        .saturating_add(views)
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.
@@ -691,8 +704,8 @@ mod tests {
                 .as_deref()
                 .map_or(0, std::mem::size_of_val);
         let order = n * std::mem::size_of::<u32>();
-        assert!(min_bytes(n, true, false, 1 << 30) >= (cloud + order) as u64);
-        assert!(min_bytes(n, false, false, 1 << 30) >= (cloud / 2 + order) as u64);
+        assert!(min_bytes(n, true, false, false, 1 << 30) >= (cloud + order) as u64);
+        assert!(min_bytes(n, false, false, false, 1 << 30) >= (cloud / 2 + order) as u64);
     }
 
     /// The streamed ingest of a binary PLY, a text file and a LAS/LAZ file gives exactly what
@@ -770,7 +783,17 @@ mod tests {
                 if case % 2 == 0 { "laz" } else { "las" }
             ));
             io::las::tests::write(&las, &pts, 1e-4, [5e5, -3e6, 0.0]);
-            for path in [&ply, &text, &las] {
+            // E57: two scans (one when there are two points), each from its own scanner.
+            let e57 = dir.path().join(format!("c{case}.e57"));
+            let half = n / 2;
+            io::e57::tests::write(
+                &e57,
+                &[
+                    ([5e5, -3e6, 20.0], &pts[..half]),
+                    ([5e5 + 1.0, -3e6, 20.0], &pts[half..]),
+                ],
+            );
+            for path in [&ply, &text, &las, &e57] {
                 for policy in [DuplicatePolicy::Drop, DuplicatePolicy::Error] {
                     let cfg = IngestConfig {
                         duplicates: policy,

@@ -151,6 +151,7 @@ impl VertexStream {
                     positions: cols.positions,
                     normals: cols.normals,
                     extras: cols.extras,
+                    views: None,
                 },
             )?;
             self.bytes.release(lo, hi - lo);
