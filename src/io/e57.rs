@@ -80,14 +80,14 @@ impl E57Stream {
     }
 
     /// The records the scans declare (some may carry no position and be skipped), capped at
-    /// a bit a record of the file's size: a lying header neither reserves memory nor makes a
-    /// memory plan refuse a small file.
+    /// one a byte of the file (a record holds three coordinates): a lying header makes no
+    /// memory plan refuse a small file, and no reservation larger than a few times the file.
     pub(crate) fn len(&self) -> usize {
         let n = self
             .scans
             .iter()
             .fold(0u64, |a, s| a.saturating_add(s.records))
-            .min(self.bytes.saturating_mul(8));
+            .min(self.bytes);
         usize::try_from(n).unwrap_or(usize::MAX)
     }
 
@@ -308,6 +308,71 @@ pub(crate) mod tests {
                 i += 1;
             }
         }
+    }
+
+    /// Scans of `(valid, invalid)` records: `[x, 0, 0]` for the valid, `x` numbering them
+    /// within the scan, and records with an invalid position after every third.
+    fn write_with_invalid(path: &std::path::Path, scans: &[usize], bad: Option<(usize, usize)>) {
+        let mut w = E57Writer::from_file(path, "file-guid").unwrap();
+        for (k, &valid) in scans.iter().enumerate() {
+            let proto = vec![
+                Record::CARTESIAN_X_F64,
+                Record::CARTESIAN_Y_F64,
+                Record::CARTESIAN_Z_F64,
+                Record::CARTESIAN_INVALID_STATE,
+            ];
+            let mut pc = w.add_pointcloud(&format!("scan-{k}"), proto).unwrap();
+            for j in 0..valid {
+                let x = if bad == Some((k, j)) {
+                    f64::NAN
+                } else {
+                    j as f64
+                };
+                let v = |c: f64| RecordValue::Double(c);
+                pc.add_point(vec![v(x), v(k as f64), v(0.0), RecordValue::Integer(0)])
+                    .unwrap();
+                if j % 3 == 2 {
+                    let v = |c: f64| RecordValue::Double(c);
+                    pc.add_point(vec![v(-1.0), v(-1.0), v(-1.0), RecordValue::Integer(2)])
+                        .unwrap();
+                }
+            }
+            pc.finalize().unwrap();
+        }
+        w.finalize().unwrap();
+    }
+
+    #[test]
+    fn invalid_records_are_skipped_and_points_named_in_their_scan() {
+        // Blocks of 5 points in tests: scan 1's 13 valid points span three, and the invalid
+        // records do not count.
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("s.e57");
+        write_with_invalid(&f, &[4, 13, 6], None);
+        let c = crate::io::read_cloud(&f).unwrap();
+        assert_eq!(c.info.count, 23);
+        assert_eq!(c.viewpoints.len(), 3);
+        let views = c.point_view.as_deref().unwrap();
+        let want: Vec<u32> = [(0, 4), (1, 13), (2, 6)]
+            .iter()
+            .flat_map(|&(k, n)| std::iter::repeat_n(k, n))
+            .collect();
+        assert_eq!(views, want);
+        let mut i = 0;
+        for (k, n) in [(0, 4), (1, 13), (2, 6)] {
+            for j in 0..n {
+                assert_eq!(c.points.absolute(i), [j as f64, k as f64, 0.0], "point {i}");
+                i += 1;
+            }
+        }
+        // A bad value in scan 1's third block is named by its place among scan 1's points.
+        let bad = dir.path().join("bad.e57");
+        write_with_invalid(&bad, &[4, 13, 6], Some((1, 11)));
+        let e = crate::io::read_cloud(&bad).unwrap_err().to_string();
+        assert!(
+            e.contains("bad.e57") && e.contains("scan 1 point 11"),
+            "{e}"
+        );
     }
 
     #[test]

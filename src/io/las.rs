@@ -29,7 +29,11 @@ use crate::error::{Error, IoContext, Result};
 
 /// Points per batch when writing: two buffers of this many records (in and out) of at most
 /// [`MAX_RECORD`] bytes are what a writer holds besides its inputs.
+#[cfg(not(test))]
 pub const WRITE_BATCH: u64 = 1 << 16;
+/// Unit tests write small batches, so that their files span several.
+#[cfg(test)]
+pub const WRITE_BATCH: u64 = 64;
 
 /// Bytes of the longest record of a standard point format with our extra bytes and a few of
 /// the input's: an estimate for memory plans, not a limit.
@@ -548,6 +552,9 @@ pub fn write_back(
             .map_err(|e| las_error(output, "header", e))?;
         let mut g = 0usize;
         let mut stand_in = validate::StandIns::new(duplicates);
+        // The lowest point the previous batch read: releasing from there also takes the page
+        // the two batches share, which neither holds wholly.
+        let mut before = 0usize;
         while (g as u64) < n {
             let batch = reader
                 .read_points(WRITE_BATCH.min(n - g as u64))
@@ -584,11 +591,13 @@ pub fn write_back(
             write_slab(&mut w, bytes, output, g)?;
             // Everything the batch touched: a duplicate's first maps its page (and the
             // pages the kernel maps around a fault) again, far behind the batch.
-            let touched = g - stand_in.dropped() - lowest;
-            labels.release(lowest, touched);
+            let from = before.min(lowest);
+            let touched = g - stand_in.dropped() - from;
+            labels.release(from, touched);
             for f in fields {
-                f.values.release(lowest, touched);
+                f.values.release(from, touched);
             }
+            before = lowest;
         }
         if (g as u64) < n {
             return Err(Error::input(
@@ -685,10 +694,12 @@ pub fn write_new(
                 }
             }
             write_slab(&mut w, bytes, output, start)?;
-            points.positions.release(start, end - start);
-            labels.release(start, end - start);
+            // From the previous batch's start: the page the two share goes too.
+            let from = start.saturating_sub(WRITE_BATCH as usize);
+            points.positions.release(from, end - from);
+            labels.release(from, end - from);
             for f in fields {
-                f.values.release(start, end - start);
+                f.values.release(from, end - from);
             }
         }
         finish(w, output)
@@ -999,7 +1010,11 @@ pub(crate) mod tests {
         let labels: Vec<u32> = (0..kept as u32).map(|i| i % 7).collect();
         // Distances of 5 working points carried to the kept points.
         let working: Vec<f32> = (0..5).map(|w| w as f32 * 1.5).collect();
-        let assign: Column<u32> = (0..kept as u32).map(|k| (k * 3) % 5).collect();
+        // Mapped, as in a run: the writer hands its pages back batch by batch.
+        let assign: Vec<u32> = (0..kept as u32).map(|k| (k * 3) % 5).collect();
+        let assign_file = dir.path().join("assign.npy");
+        Column::write_npy(&assign_file, &assign).unwrap();
+        let assign: Column<u32> = Column::map_npy(&assign_file).unwrap();
         let fields = [Field {
             name: "distance_0".into(),
             description: "d".into(),

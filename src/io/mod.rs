@@ -17,7 +17,7 @@
 //! [`PointSet::from_absolute`] (the medial kernel's moment sums need coordinates near the
 //! origin, see `data::point_set`).
 //!
-//! Stage `ingest` reads binary PLY, LAS/LAZ and text a block at a time instead
+//! Stage `ingest` reads binary PLY, LAS/LAZ, text and E57 a block at a time instead
 //! (`io::stream`), never holding the cloud.
 
 pub mod atomic;

@@ -189,18 +189,18 @@ fn duplicate_bucket(budget: u64) -> usize {
 }
 
 /// [`read`] and write a streamed input ([`io::stream::CloudStream`]: binary PLY with
-/// fixed-size records, LAS/LAZ, text) without holding the cloud: one pass validates the
+/// fixed-size records, LAS/LAZ, text, E57) without holding the cloud: one pass validates the
 /// points, takes the bounding box (whose centre is the origin) and the extra properties; a
 /// second writes them, recentred, to `points.npy` and `normals.npy`, which are then mapped. A
-/// PLY is decoded again for the second pass; a LAS/LAZ or text file, dear to decode, is
+/// PLY is decoded again for the second pass; a LAS/LAZ, text or E57 file, dear to decode, is
 /// decoded once, the first pass keeping a raw copy of its positions and normals in the stage
 /// directory (`Scratch`, 24 or 48 bytes a point of disk, removed before the stage returns)
 /// that the second reads back. The duplicate search runs over the mapped positions bucket by
 /// bucket; under `ingest.duplicates = "drop"` the columns are then copied without the
 /// duplicates. Gives the bits [`read`] gives (tests).
 ///
-/// Still on the heap: the extra properties (`4n` bytes each) and, with duplicates, their
-/// list (8 bytes each). A block is validated as the whole-file reader validates the whole
+/// Still on the heap: the extra properties (`4n` bytes each), an E57 point's scan (`4n`)
+/// and, with duplicates, their list (8 bytes each) until it is written. A block is validated as the whole-file reader validates the whole
 /// cloud, so of several bad values in different blocks the first block's is named (the
 /// whole-file PLY reader names the first non-finite coordinate of the file before any
 /// out-of-range one).
@@ -242,7 +242,9 @@ fn read_streamed(
                 all.extend(e);
             }
             if let Some(v) = &b.views {
-                point_view.get_or_insert_with(Vec::new).extend(v);
+                point_view
+                    .get_or_insert_with(|| Vec::with_capacity(s.len_hint()))
+                    .extend(v);
             }
             n += b.positions.len();
             prog.inc(b.positions.len() as u64);
@@ -434,8 +436,8 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 
 /// A lower bound on the peak memory of [`run`] for an input of `n` points (bytes), for the
 /// runner to refuse a job whose memory budget is smaller. A `streamed` input
-/// (`read_streamed`) holds a block of points (PLY: 2^19 records; LAS: 2^16 records; text:
-/// 4 MiB of lines, at most 700 000 points) and a bucket of the duplicate search, whose size
+/// (`read_streamed`) holds a block of points (PLY: 2^19 records; LAS, E57: 2^16 records;
+/// text: 4 MiB of lines, at most 700 000 points) and a bucket of the duplicate search, whose size
 /// follows `budget`, and each point's scan when the file gives it (`views`, E57: `4n`; not
 /// counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
@@ -453,6 +455,31 @@ pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, views: bool, budge
     (24 + if has_normals { 24 } else { 0 } + 4u64)
         .saturating_mul(n as u64)
         .saturating_add(views)
+}
+
+/// `Ok` when `dups` is a list [`io::validate::StandIns`] can follow for `kept` kept points:
+/// pairs `[first, dup]` ordered by `dup`, each `first` an earlier point that is no duplicate
+/// itself, every index among the `kept + dups.len()` points read.
+fn check_duplicates(path: &Path, dups: &[[u32; 2]], kept: usize) -> Result<()> {
+    let read = kept + dups.len();
+    let mut after = None;
+    let bad = dups.iter().position(|&[first, dup]| {
+        let bad = first >= dup
+            || dup as usize >= read
+            || after.is_some_and(|a| dup <= a)
+            || dups.binary_search_by_key(&first, |d| d[1]).is_ok();
+        after = Some(dup);
+        bad
+    });
+    match bad {
+        Some(k) => Err(Error::corrupt(
+            path,
+            format!(
+                "pair {k} is not a later duplicate of a kept earlier point of {read}, in order"
+            ),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Remove the later copy of every duplicate pair from every per-point array.
@@ -490,7 +517,8 @@ const NORMALS_FILE: &str = "normals.npy";
 /// The duplicate pairs, `duplicates.npy` (`d × 2` u32, [`Ingested::duplicates`]).
 const DUPLICATES_FILE: &str = "duplicates.npy";
 
-/// `cloud.bin`: everything of [`Ingested`] but its two large columns, which are `.npy` files
+/// `cloud.bin`: everything of [`Ingested`] but its columns (positions, normals, duplicates),
+/// which are `.npy` files
 /// beside it so that later stages map them instead of holding them (`data::column`).
 #[derive(Serialize)]
 struct MetaRef<'a> {
@@ -527,10 +555,10 @@ pub struct Inputs<'a> {
     pub budget: u64,
 }
 
-/// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals)
-/// and the rest as `cloud.bin`. The value handed on maps the two `.npy` files, so the heap
-/// copy of the cloud is gone when the stage returns. A binary PLY with fixed-size records, a
-/// LAS/LAZ or a text file is streamed instead (`read_streamed`): it is never whole on the
+/// [`read`] the input and write it: `points.npy`, `normals.npy` (when the input has normals),
+/// `duplicates.npy` and the rest as `cloud.bin`. The value handed on maps the `.npy` files,
+/// so the heap copy of the cloud is gone when the stage returns. A binary PLY with fixed-size
+/// records, a LAS/LAZ, a text or an E57 file is streamed instead (`read_streamed`): it is never whole on the
 /// heap.
 ///
 /// # Errors
@@ -612,19 +640,16 @@ pub fn load(run: &Path) -> Result<Ingested> {
     };
     let n = positions.len();
     let f = Stage::Ingest.path(run, DUPLICATES_FILE);
-    let duplicates: Column<[u32; 2]> = Column::map_npy(&f)?;
-    let read = n + duplicates.len();
-    let mut after = None;
-    if let Some(bad) = duplicates.iter().position(|&[first, dup]| {
-        let bad = first >= dup || dup as usize >= read || after.is_some_and(|a| dup <= a);
-        after = Some(dup);
-        bad
-    }) {
-        return Err(Error::corrupt(
-            &f,
-            format!("pair {bad} is not a later duplicate of an earlier point of {read}, in order"),
-        ));
-    }
+    // A run directory made before ingest kept its duplicates has none: its ingest stage is
+    // stale (another fingerprint) and is redone by a run, but the read-only tools
+    // (`distance`) still load it. Without the list a LAS write-back of such a cloud fails on
+    // the point count; nothing else reads it.
+    let duplicates: Column<[u32; 2]> = if f.exists() {
+        Column::map_npy(&f)?
+    } else {
+        Column::default()
+    };
+    check_duplicates(&f, &duplicates, n)?;
     let lens = [
         meta.point_view.as_ref().map(Vec::len),
         meta.truth.as_ref().map(Vec::len),
@@ -686,6 +711,29 @@ mod tests {
                 let k = s.of(i);
                 assert_eq!(ing.points.absolute(k), *p, "seed {seed} point {i}");
             }
+        }
+    }
+
+    #[test]
+    fn a_damaged_duplicate_list_is_refused() {
+        let f = Path::new("duplicates.npy");
+        assert!(check_duplicates(f, &[[0, 2], [1, 3], [0, 5]], 4).is_ok());
+        assert!(check_duplicates(f, &[], 4).is_ok());
+        for (dups, kept) in [
+            // A first that is itself dropped: its stand-in would be past the kept points.
+            (vec![[0, 1], [1, 2]], 1),
+            // A first after its duplicate, or the point itself.
+            (vec![[3, 2]], 3),
+            (vec![[2, 2]], 3),
+            // Out of order, or past the points read.
+            (vec![[0, 3], [0, 2]], 2),
+            (vec![[0, 9]], 3),
+        ] {
+            let e = check_duplicates(f, &dups, kept).unwrap_err().to_string();
+            assert!(
+                e.contains("duplicates.npy") && e.contains("pair"),
+                "{dups:?}: {e}"
+            );
         }
     }
 
