@@ -313,12 +313,29 @@ impl<T: Element> Column<T> {
     /// about one chunk resident (a heap column is simply split). The pages are read again
     /// from the page cache, or the disk, when the column is next touched.
     pub fn for_each_chunk(&self, mut f: impl FnMut(usize, &[T])) {
+        let _ = self.try_for_each_chunk(|start, chunk| {
+            f(start, chunk);
+            Ok::<(), std::convert::Infallible>(())
+        });
+    }
+
+    /// [`Column::for_each_chunk`] for an `f` that can fail: the pass stops at its first error,
+    /// which it returns (the chunk's pages are handed back all the same).
+    ///
+    /// # Errors
+    /// `f`'s first error.
+    pub fn try_for_each_chunk<E>(
+        &self,
+        mut f: impl FnMut(usize, &[T]) -> std::result::Result<(), E>,
+    ) -> std::result::Result<(), E> {
         let per = (CHUNK_BYTES / std::mem::size_of::<T>().max(1)).max(1);
         let all: &[T] = self;
         for (c, chunk) in all.chunks(per).enumerate() {
-            f(c * per, chunk);
+            let done = f(c * per, chunk);
             self.release(c * per, chunk.len());
+            done?;
         }
+        Ok(())
     }
 
     /// The elements at `indices`, in that order. On a mapped column the indices are visited

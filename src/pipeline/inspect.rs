@@ -124,8 +124,7 @@ pub fn distance_field(
                 .0 as usize
         }
     };
-    let d = map.distances_from(working.assign[s] as usize);
-    let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+    let field = map.distances_f32(working.assign[s] as usize);
     let full = crate::data::PerPoint::Carried {
         values: &field,
         assign: &working.assign,

@@ -159,6 +159,14 @@ impl DiffusionMap {
             .collect()
     }
 
+    /// [`DiffusionMap::distances_from`] as the files store it, `f32`.
+    pub fn distances_f32(&self, source: usize) -> Vec<f32> {
+        self.distances_from(source)
+            .iter()
+            .map(|&v| v as f32)
+            .collect()
+    }
+
     /// Write the map file atomically (layout in [`MAP_MAGIC`]).
     ///
     /// # Errors
@@ -298,13 +306,10 @@ pub fn run(
     )?;
     let mut out = vec![f, mapped];
     let assign = &x.working.assign;
+    let mut preview = None;
     for &src in x.sources {
         // Per working point; every input point takes its working point's.
-        let field: Vec<f32> = map
-            .distances_from(assign[src] as usize)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
+        let field = map.distances_f32(assign[src] as usize);
         let full = PerPoint::Carried {
             values: &field,
             assign,
@@ -314,10 +319,10 @@ pub fn run(
         let npy = ctx.dir.join(format!("distance-{src}.npy"));
         files::write_full_npy(&npy, &field, assign)?;
         out.extend([ply, npy]);
+        // The first source's field is the picture's.
+        preview.get_or_insert(field);
     }
-    if let Some(&first) = x.sources.first() {
-        let d = map.distances_from(x.working.assign[first] as usize);
-        let field: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+    if let Some(field) = preview {
         let img = crate::render::points_sheet(
             &x.working_points.positions,
             x.working_points.normals.as_deref(),

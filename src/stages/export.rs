@@ -66,10 +66,7 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
     let distances: Vec<(usize, Vec<f32>)> = x
         .sources
         .iter()
-        .map(|&s| {
-            let field = x.map.distances_from(assign[s] as usize);
-            (s, field.iter().map(|&v| v as f32).collect())
-        })
+        .map(|&s| (s, x.map.distances_f32(assign[s] as usize)))
         .collect();
     let mut fields: Vec<Field<'_>> = distances
         .iter()

@@ -26,16 +26,12 @@ pub fn outputs(files: Vec<PathBuf>, report: serde_json::Value) -> StageOutput {
 /// I/O errors naming the file.
 pub fn write_full_npy<T: Element>(path: &Path, values: &[T], assign: &Column<u32>) -> Result<()> {
     Column::<T>::write_npy_with(path, assign.len(), |put| {
-        let mut out = Ok(());
         let mut buf = Vec::new();
-        assign.for_each_chunk(|_, chunk| {
-            if out.is_ok() {
-                buf.clear();
-                buf.extend(chunk.iter().map(|&w| values[w as usize]));
-                out = put(&buf);
-            }
-        });
-        out
+        assign.try_for_each_chunk(|_, chunk| {
+            buf.clear();
+            buf.extend(chunk.iter().map(|&w| values[w as usize]));
+            put(&buf)
+        })
     })
 }
 

@@ -310,21 +310,7 @@ fn read_streamed(
             if let Some(nrm) = &ing.points.normals {
                 ing.points.normals = Some(copy_without(&nf, nrm, &dups)?);
             }
-            fn keep<T>(v: &mut Vec<T>, dups: &[(u32, u32)]) {
-                let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
-                let mut i = 0;
-                v.retain(|_| {
-                    let gone = d.next_if_eq(&i).is_some();
-                    i += 1;
-                    !gone
-                });
-            }
-            for (_, v) in ing.scalars.iter_mut() {
-                keep(v, &dups);
-            }
-            if let Some(v) = ing.point_view.as_mut() {
-                keep(v, &dups);
-            }
+            drop_from_heap_arrays(&mut ing, &dups);
             ing.duplicates = pairs(&dups);
         }
         let report = finish_report(input, s.format(), n, &ing, &origin_name)?;
@@ -416,20 +402,15 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
     Column::write_npy_with(path, kept, |put| {
         let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
         let mut out = Vec::new();
-        let mut result = Ok(());
-        col.for_each_chunk(|start, chunk| {
-            if result.is_err() {
-                return;
-            }
+        col.try_for_each_chunk(|start, chunk| {
             out.clear();
             for (i, &p) in chunk.iter().enumerate() {
                 if d.next_if_eq(&(start + i)).is_none() {
                     out.push(p);
                 }
             }
-            result = put(&out);
-        });
-        result
+            put(&out)
+        })
     })?;
     Column::map_npy(path)
 }
@@ -484,27 +465,36 @@ fn check_duplicates(path: &Path, dups: &[[u32; 2]], kept: usize) -> Result<()> {
 
 /// Remove the later copy of every duplicate pair from every per-point array.
 fn drop_points(ing: &mut Ingested, dups: &[(u32, u32)]) {
-    let mut keep = vec![true; ing.points.len()];
-    for &(_, d) in dups {
-        keep[d as usize] = false;
-    }
-    fn retain<T: Clone>(v: &mut Vec<T>, keep: &[bool]) {
-        let mut k = keep.iter();
-        v.retain(|_| *k.next().unwrap());
-    }
-    retain(ing.points.positions.make_mut(), &keep);
+    without_duplicates(ing.points.positions.make_mut(), dups);
     if let Some(n) = ing.points.normals.as_mut() {
-        retain(n.make_mut(), &keep);
+        without_duplicates(n.make_mut(), dups);
     }
+    drop_from_heap_arrays(ing, dups);
+}
+
+/// [`drop_points`] for the per-point arrays held on the heap (not the cloud's columns, which
+/// the streamed ingest copies file to file, `copy_without`).
+fn drop_from_heap_arrays(ing: &mut Ingested, dups: &[(u32, u32)]) {
     if let Some(v) = ing.point_view.as_mut() {
-        retain(v, &keep);
+        without_duplicates(v, dups);
     }
     if let Some(t) = ing.truth.as_mut() {
-        retain(t, &keep);
+        without_duplicates(t, dups);
     }
     for (_, s) in ing.scalars.iter_mut() {
-        retain(s, &keep);
+        without_duplicates(s, dups);
     }
+}
+
+/// Remove from `v` the points `dups` names (ordered by their second index), in one pass.
+fn without_duplicates<T>(v: &mut Vec<T>, dups: &[(u32, u32)]) {
+    let mut d = dups.iter().map(|&(_, d)| d as usize).peekable();
+    let mut i = 0;
+    v.retain(|_| {
+        let gone = d.next_if_eq(&i).is_some();
+        i += 1;
+        !gone
+    });
 }
 
 /// Magic of the stage's blob, `cloud.bin`.
