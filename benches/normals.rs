@@ -62,8 +62,10 @@ fn bench_fps() {
         };
         common::reset_peak_rss();
         let base = common::rss_mib();
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let map = dir.path().join("nearest_working.npy");
         let (t, ws) = common::time(common::runs(3), || {
-            sample::choose(&cfg, &cloud.positions, 1)
+            sample::choose(&cfg, &cloud.positions, 1, &map).expect("the map written")
         });
         let peak = common::peak_rss_mib();
         println!(

@@ -188,6 +188,195 @@ pub fn knn_all(points: &[Vec3], k: usize) -> Vec<u32> {
     KnnIndex::build(points).knn_all(k)
 }
 
+/// Candidates a thread's [`CellNearest`] cache holds before it starts again: a cap on its
+/// memory (4 bytes a candidate, about a dozen a cube, and 16 bytes a cube) for query clouds
+/// far larger than the indexed set's neighbourhood. Queries near the indexed points touch
+/// about two cubes per indexed point.
+#[cfg(not(test))]
+const CELL_CACHE_CAP: usize = 1 << 22;
+/// Small in tests, so that the tests start caches again.
+#[cfg(test)]
+const CELL_CACHE_CAP: usize = 256;
+
+/// Cube coordinates are kept within this many cubes of the indexed set's corner, so that a
+/// cube packs into 21 bits per axis; queries farther out go to the tree.
+const CELL_REACH: f64 = (1u64 << 20) as f64;
+
+/// Nearest-point queries, exact and in [`KnnIndex::nearest`]'s order, for many query points
+/// against one indexed set (the carry-back of every input point to its working point).
+///
+/// Space is cut into cubes of the indexed points' typical spacing. The first query in a
+/// cube finds the indexed point nearest the cube's centre `c`, at distance `d`; every point of
+/// the cube is then within `d + e` of that point (`e` the cube's half-diagonal), so its nearest
+/// indexed point is within `d + 2e` of `c`. Those candidates, about a dozen, are kept for the
+/// cube, and each later query in it scans them alone instead of descending the tree. Ties go
+/// to the lowest index, as in the scan the candidates are visited in.
+///
+/// The cube side trades the scan's length against the cache's size: on a 20M-point carry-back
+/// to 10k working points, cubes of the spacing made the pass three times faster than the tree,
+/// cubes of half the spacing only 1.7 times (four times the cubes, and the cache no longer fits
+/// the processor's cache). The queries come in the cloud's order, which is rarely spatial, so
+/// what matters is that the cache stays small.
+///
+/// Each thread keeps its own cache (`rayon`'s thread index picks it), so queries from a
+/// parallel iterator never wait on each other; the answers do not depend on which thread asks.
+pub struct CellNearest<'a> {
+    index: &'a KnnIndex,
+    origin: Vec3,
+    /// Cube side; `None` when the indexed points give no usable spacing (fewer than two
+    /// distinct points): every query then goes to the tree.
+    side: Option<f64>,
+    caches: Vec<std::sync::Mutex<CellCache>>,
+}
+
+/// One thread's cubes: each packed cube key's run of candidates in `arena`.
+#[derive(Default)]
+struct CellCache {
+    runs: CellMap<(u32, u32)>,
+    arena: Vec<u32>,
+}
+
+/// A hash map from packed cell keys (21 bits an axis) with [`KeyHasher`].
+pub(crate) type CellMap<V> =
+    std::collections::HashMap<u64, V, std::hash::BuildHasherDefault<KeyHasher>>;
+
+/// A multiplicative hash for packed cell keys (`HashMap`'s default SipHash costs more than
+/// the work it guards here); hashbrown takes its control bits from the top and its bucket from
+/// the bottom, so the product's halves are folded together. Not for keys an adversary picks.
+#[derive(Default)]
+pub(crate) struct KeyHasher(u64);
+
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_u64(&mut self, x: u64) {
+        let h = (self.0 ^ x).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+        self.0 = h ^ (h >> 29);
+    }
+}
+
+impl<'a> CellNearest<'a> {
+    /// Bytes the caches of `threads` threads come to for `m` indexed points, at most: measured
+    /// on a surface scan, two cubes and 25 candidates per indexed point, 160 bytes with the
+    /// hash table's slack; never more than the cap allows.
+    pub fn cache_bytes(m: usize, threads: usize) -> u64 {
+        let per_thread = (160 * m as u64).min(8 * CELL_CACHE_CAP as u64);
+        per_thread * (threads as u64 + 1)
+    }
+
+    /// A cell cache over `index`, its cube side the median distance from a sample of the
+    /// indexed points to their nearest other indexed point.
+    pub fn new(index: &'a KnnIndex) -> CellNearest<'a> {
+        let points = index.points();
+        let stride = (points.len() / 1024).max(1);
+        let mut spacing: Vec<f64> = points
+            .iter()
+            .step_by(stride)
+            .filter_map(|&p| index.knn(p, 2).get(1).map(|h| h.1.sqrt()))
+            .collect();
+        spacing.sort_unstable_by(f64::total_cmp);
+        let side = spacing
+            .get(spacing.len() / 2)
+            .copied()
+            .filter(|h| h.is_finite() && *h > 0.0);
+        let mut origin = [f64::INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                origin[a] = origin[a].min(p[a]);
+            }
+        }
+        let slots = rayon::current_num_threads() + 1;
+        CellNearest {
+            index,
+            origin,
+            side,
+            caches: (0..slots).map(|_| Default::default()).collect(),
+        }
+    }
+
+    /// The nearest indexed point to `q` and its squared distance (lowest index on ties): the
+    /// same answer as [`KnnIndex::nearest`].
+    ///
+    /// # Panics
+    /// When the index is empty.
+    pub fn nearest(&self, q: Vec3) -> (u32, f64) {
+        let Some(h) = self.side else {
+            return self.index.nearest(q);
+        };
+        let mut cube = [0i64; 3];
+        let mut key = 0u64;
+        for a in 0..3 {
+            let t = ((q[a] - self.origin[a]) / h).floor();
+            // Far outside the indexed set's box (or not finite): ask the tree.
+            if t.is_nan() || t.abs() >= CELL_REACH {
+                return self.index.nearest(q);
+            }
+            cube[a] = t as i64;
+            key = (key << 21) | (cube[a] + CELL_REACH as i64) as u64;
+        }
+        let slot = rayon::current_thread_index()
+            .filter(|&t| t + 1 < self.caches.len())
+            .unwrap_or(self.caches.len() - 1);
+        let mut guard = self.caches[slot]
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        let cache = &mut *guard;
+        let (start, len) = match cache.runs.get(&key) {
+            Some(&run) => run,
+            None => {
+                if cache.arena.len() >= CELL_CACHE_CAP {
+                    cache.runs.clear();
+                    cache.arena.clear();
+                }
+                let start = cache.arena.len();
+                self.candidates(cube, h, &mut cache.arena);
+                let run = (start as u32, (cache.arena.len() - start) as u32);
+                cache.runs.insert(key, run);
+                run
+            }
+        };
+        let mut best = (u32::MAX, f64::INFINITY);
+        let points = self.index.points();
+        for &i in &cache.arena[start as usize..(start + len) as usize] {
+            let d2 = dist2(q, points[i as usize]);
+            if d2 < best.1 {
+                best = (i, d2);
+            }
+        }
+        best
+    }
+
+    /// Append every indexed point that can be nearest to a point of `cube`, ascending by
+    /// index, to `out`.
+    fn candidates(&self, cube: [i64; 3], h: f64, out: &mut Vec<u32>) {
+        let c: Vec3 = std::array::from_fn(|a| self.origin[a] + (cube[a] as f64 + 0.5) * h);
+        // A query rounded onto a neighbouring cube is still within this reach of `c`; the
+        // factor covers the rounding of the cube's corners, and a larger reach only adds
+        // candidates.
+        let e = 0.5 * 3f64.sqrt() * h * 1.001;
+        let d = self.index.nearest(c).1.sqrt();
+        let r = (d + 2.0 * e) * (1.0 + 1e-9);
+        let start = out.len();
+        self.index.for_each_within(c, r * r, |i, _| out.push(i));
+        out[start..].sort_unstable();
+    }
+}
+
+impl std::fmt::Debug for CellNearest<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CellNearest")
+            .field("points", &self.index.len())
+            .field("side", &self.side)
+            .finish()
+    }
+}
+
 /// Sort query hits by squared distance, then index.
 fn sort_hits(hits: &mut [(u32, f64)]) {
     hits.sort_unstable_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
@@ -224,6 +413,48 @@ mod tests {
             .collect();
         sort_hits(&mut all);
         all
+    }
+
+    #[test]
+    fn cell_nearest_matches_a_linear_scan() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        for round in 0..24 {
+            let grid = round % 3 == 0;
+            let n = rng.random_range(1..300);
+            let points = random_cloud(&mut rng, n, grid);
+            let index = KnnIndex::build(&points);
+            let cells = CellNearest::new(&index);
+            // Queries near the points, on them (exact ties on the grid), and far away.
+            let queries: Vec<Vec3> = (0..2000)
+                .map(|k| match k % 4 {
+                    0 => points[rng.random_range(0..n)],
+                    1 => {
+                        let s = if rng.random_bool(0.1) { 1e6 } else { 3.0 };
+                        [
+                            rng.random_range(-s..s),
+                            rng.random_range(-s..s),
+                            rng.random_range(-s..s),
+                        ]
+                    }
+                    _ if grid => [
+                        rng.random_range(0..10) as f64 * 0.5,
+                        rng.random_range(0..10) as f64 * 0.5,
+                        rng.random_range(0..6) as f64 * 0.5,
+                    ],
+                    _ => [rng.random(), rng.random(), rng.random()],
+                })
+                .collect();
+            let got: Vec<(u32, f64)> = queries.par_iter().map(|&q| cells.nearest(q)).collect();
+            for (q, g) in queries.iter().zip(&got) {
+                assert_eq!(
+                    *g,
+                    scan(&points, *q)[0],
+                    "round {round}, n {n}, query {q:?}"
+                );
+            }
+        }
+        let one = KnnIndex::build(&[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]);
+        assert_eq!(CellNearest::new(&one).nearest([0.0; 3]), (0, 14.0));
     }
 
     #[test]

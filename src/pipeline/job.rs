@@ -837,14 +837,37 @@ fn resolve_sources(cfg: &JobConfig, points: &PointSet) -> Result<Vec<usize>> {
         }
         out.push(s);
     }
-    if !cfg.diffusion.sources_near.is_empty() {
-        let index = crate::spatial::KnnIndex::build(&points.positions);
-        for q in &cfg.diffusion.sources_near {
-            let local = crate::data::point_set::sub(*q, points.origin);
-            out.push(index.nearest(local).0 as usize);
-        }
-    }
+    out.extend(nearest_points(points, &cfg.diffusion.sources_near));
     Ok(out)
+}
+
+/// The input point nearest to each of `queries` (given in the input's frame; lowest index on
+/// ties), by one chunked scan of the mapped cloud: a handful of queries do not justify a tree
+/// of the whole cloud, which would hold 24 bytes a point and more.
+fn nearest_points(points: &PointSet, queries: &[crate::data::point_set::Vec3]) -> Vec<usize> {
+    use rayon::prelude::*;
+    if queries.is_empty() {
+        return Vec::new();
+    }
+    let local: Vec<crate::data::point_set::Vec3> = queries
+        .iter()
+        .map(|&q| crate::data::point_set::sub(q, points.origin))
+        .collect();
+    let mut best = vec![(f64::INFINITY, usize::MAX); local.len()];
+    points.positions.for_each_chunk(|start, chunk| {
+        for (b, &q) in best.iter_mut().zip(&local) {
+            let found = chunk
+                .par_iter()
+                .enumerate()
+                .map(|(i, &p)| (crate::data::point_set::dist2(q, p), start + i))
+                .min_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            // Strictly nearer only: on a tie the earlier chunk's point, the lower index, stays.
+            if let Some(f) = found.filter(|f| f.0 < b.0 || b.1 == usize::MAX) {
+                *b = f;
+            }
+        }
+    });
+    best.into_iter().map(|b| b.1).collect()
 }
 
 fn write_report(runner: &Runner, summary: &RunSummary) -> Result<()> {
@@ -870,4 +893,34 @@ fn write_report(runner: &Runner, summary: &RunSummary) -> Result<()> {
 /// Serialise a stage report.
 pub fn to_json<T: Serialize>(v: &T) -> serde_json::Value {
     serde_json::to_value(v).expect("reports serialise")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn nearest_points_match_the_tree() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Integer coordinates: many points tie for the nearest, some are duplicates.
+        let cloud: Vec<[f64; 3]> = (0..3000)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0..8) as f64 + 100.0))
+            .collect();
+        let points = PointSet::from_absolute(cloud, None);
+        let queries: Vec<[f64; 3]> = (0..40)
+            .map(|_| std::array::from_fn(|_| rng.random_range(0..20) as f64 * 0.5 + 98.0))
+            .collect();
+        let index = crate::spatial::KnnIndex::build(&points.positions);
+        let want: Vec<usize> = queries
+            .iter()
+            .map(|&q| {
+                index
+                    .nearest(crate::data::point_set::sub(q, points.origin))
+                    .0 as usize
+            })
+            .collect();
+        assert_eq!(nearest_points(&points, &queries), want);
+        assert!(nearest_points(&points, &[]).is_empty());
+    }
 }

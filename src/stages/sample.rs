@@ -26,10 +26,16 @@
 //! stays close to exact FPS (the tests hold it within 2× on a medium cloud). When binning
 //! cannot produce more than `m` representatives, exact FPS runs on the whole cloud.
 //!
+//! **The carry-back** asks, for every input point in the file's order, for its nearest working
+//! point through a [`CellNearest`] cache: cubes of the working spacing, each with the handful
+//! of working points that can be nearest within it. It answers as the tree would (lowest index
+//! on ties), three times faster on large clouds, and the answers go to `nearest_working.npy`
+//! chunk by chunk rather than into an array as long as the cloud.
+//!
 //! The start point is drawn from the job seed (ChaCha8), so the working set depends only on
 //! the points, the size and the seed.
 
-use std::collections::{HashMap, HashSet};
+use std::path::Path;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,7 +45,8 @@ use serde::Serialize;
 use crate::config::SampleConfig;
 use crate::data::point_set::{dist2, Vec3};
 use crate::data::{Aabb, Column};
-use crate::spatial::KnnIndex;
+use crate::error::Result;
+use crate::spatial::{CellMap, CellNearest, KnnIndex};
 
 /// The result of farthest point sampling.
 #[derive(Debug, Clone, PartialEq)]
@@ -223,28 +230,54 @@ pub fn brute_force_fps(points: &[Vec3], m: usize, start: u32) -> Fps {
     Fps { order, radii }
 }
 
-/// For every point, the index of its nearest point of `working` (lowest index on ties).
-/// Also returns the covering radius: the largest distance from a point to its working
-/// point. One chunked pass over the cloud (`Column::for_each_chunk`). Parallel; the result
-/// does not depend on the thread count.
+/// For every point, the index of its nearest point of `working` (lowest index on ties),
+/// written to `path` as a `.npy` column and mapped. Also returns the covering radius: the
+/// largest distance from a point to its working point. One chunked pass over the cloud
+/// (`Column::for_each_chunk`) through a [`CellNearest`] cache, each chunk's answers written as
+/// they come, so that nothing as long as the cloud is held. Parallel; the result does not
+/// depend on the thread count.
+///
+/// # Errors
+/// I/O errors naming the file.
 ///
 /// # Panics
 /// When `working` is empty and `points` is not.
-pub fn assign_nearest(points: &Column<Vec3>, working: &[Vec3]) -> (Vec<u32>, f64) {
+pub fn assign_nearest(
+    points: &Column<Vec3>,
+    working: &[Vec3],
+    path: &Path,
+) -> Result<(Column<u32>, f64)> {
     let index = KnnIndex::build(working);
-    let mut assign = Vec::with_capacity(points.len());
+    let cells = CellNearest::new(&index);
     let mut worst = 0.0f64;
-    points.for_each_chunk(|_, chunk| {
-        let start = assign.len();
-        assign.par_extend(chunk.par_iter().map(|&p| index.nearest(p).0));
-        let w = assign[start..]
-            .par_iter()
-            .zip(chunk)
-            .map(|(&a, &p)| dist2(p, working[a as usize]))
-            .reduce(|| 0.0, f64::max);
-        worst = worst.max(w);
-    });
-    (assign, worst.sqrt())
+    let (mut hits, mut nearest) = (Vec::new(), Vec::new());
+    Column::<u32>::write_npy_with(path, points.len(), |put| {
+        points.try_for_each_chunk(|_, chunk| {
+            hits.clear();
+            hits.par_extend(chunk.par_iter().map(|&p| cells.nearest(p)));
+            nearest.clear();
+            nearest.extend(hits.iter().map(|h| h.0));
+            worst = hits.iter().fold(worst, |w, h| w.max(h.1));
+            put(&nearest)
+        })
+    })?;
+    Ok((Column::map_npy(path)?, worst.sqrt()))
+}
+
+/// The identity carry-back map of `n` points (every point is a working point), written to
+/// `path` and mapped.
+fn identity_map(n: usize, path: &Path) -> Result<Column<u32>> {
+    const PART: usize = 1 << 16;
+    Column::<u32>::write_npy_with(path, n, |put| {
+        let mut part = Vec::with_capacity(PART.min(n));
+        for start in (0..n).step_by(PART) {
+            part.clear();
+            part.extend(start as u32..(start + PART).min(n) as u32);
+            put(&part)?;
+        }
+        Ok(())
+    })?;
+    Column::map_npy(path)
 }
 
 /// What the `sample` stage did, for the run report.
@@ -276,8 +309,17 @@ pub struct WorkingSet {
 
 /// Choose the working set of `cfg.size` points (every point when the cloud is no larger)
 /// by farthest point sampling from a start drawn from `seed`, pre-binning clouds above
-/// `cfg.prebin_above` points, and map every input point to its nearest working point.
-pub fn choose(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSet {
+/// `cfg.prebin_above` points, and map every input point to its nearest working point, the
+/// map written to `map` (`nearest_working.npy`) and mapped.
+///
+/// # Errors
+/// I/O errors naming the map's file.
+pub fn choose(
+    cfg: &SampleConfig,
+    points: &Column<Vec3>,
+    seed: u64,
+    map: &Path,
+) -> Result<WorkingSet> {
     let n = points.len();
     let m = cfg.size.max(1).min(n);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -306,11 +348,10 @@ pub fn choose(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSe
 
     let working = points.gather(&indices);
     let (assign, covering_radius) = if m == n {
-        ((0..n as u32).collect(), 0.0)
+        (identity_map(n, map)?, 0.0)
     } else {
-        assign_nearest(points, &working)
+        assign_nearest(points, &working, map)?
     };
-    let assign = Column::from(assign);
     let report = SampleReport {
         input_points: n,
         working_points: indices.len(),
@@ -318,11 +359,11 @@ pub fn choose(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSe
         covering_radius,
     };
     tracing::info!(?report, "working set chosen");
-    WorkingSet {
+    Ok(WorkingSet {
         indices,
         assign,
         report,
-    }
+    })
 }
 
 /// Peak bytes of [`farthest_point_sample`] on `n` points, `m` picks: the k-d tree, the
@@ -345,11 +386,13 @@ fn fps_bytes(n: u64, m: u64) -> u64 {
 /// * exact FPS: [`farthest_point_sample`] on the n points (`fps_bytes`:
 ///   `72n + 32·pow2(n) + 12m`), which reads the positions at random (`24n`);
 /// * pre-binned (`n > cfg.prebin_above`): one chunk of voxel keys
-///   ([`CHUNK_BYTES`](crate::data::column::CHUNK_BYTES) of positions make 24-byte keyed
+///   ([`CHUNK_BYTES`](crate::data::column::CHUNK_BYTES) of positions make 16-byte keyed
 ///   entries) and the voxel tables, up to `VOXEL_CAP_FACTOR · 8m` keys at 48 bytes each
 ///   (a hash table's slack included), then FPS on `r` representatives and their copy
 ///   (`28r`), where `r` is taken as `min(n, 9m)` (the binning aims at `8m` within 10%);
-/// * then the carry-back: the working points (24m), their k-d tree, and the map (4n).
+/// * then the carry-back: the working points (24m), their k-d tree, each thread's cube cache
+///   ([`CellNearest::cache_bytes`]) and one chunk's answers (16 bytes and 4 a point; the map
+///   itself goes to its file chunk by chunk).
 pub fn min_bytes(n: usize, cfg: &SampleConfig) -> u64 {
     let n = n as u64;
     let m = (cfg.size.max(1) as u64).min(n);
@@ -364,7 +407,12 @@ pub fn min_bytes(n: usize, cfg: &SampleConfig) -> u64 {
     } else {
         24 * n + fps_bytes(n, m)
     };
-    let carry = 4 * m + 24 * m + crate::stages::normals::KNN_INDEX_BYTES_PER_POINT * m + 4 * n;
+    let chunk_points = (crate::data::column::CHUNK_BYTES / 24) as u64;
+    let carry = 4 * m
+        + 24 * m
+        + crate::stages::normals::KNN_INDEX_BYTES_PER_POINT * m
+        + CellNearest::cache_bytes(m as usize, rayon::current_num_threads())
+        + 20 * n.min(chunk_points);
     picks.max(carry)
 }
 
@@ -380,31 +428,27 @@ const MAX_CELLS_PER_AXIS: u64 = (1 << 21) - 1;
 /// One representative per occupied voxel (the point nearest the voxel centre, lowest index
 /// on ties), ascending, for a voxel size chosen so that about `target` voxels are occupied.
 ///
-/// One chunked pass: each chunk's points are keyed, sorted by (voxel, distance to the centre,
-/// index) and their best per voxel merged into a table of the voxels seen so far, keeping the
-/// smaller (distance, index). That is the first entry per voxel of the whole cloud sorted the
-/// same way, without holding the whole cloud's keys.
+/// One chunked pass: each chunk's points are keyed in parallel, then merged one by one into a
+/// table of the voxels seen so far, keeping the smaller (distance, index). The smaller of two
+/// does not depend on the order they come in, so the table ends as the whole cloud sorted by
+/// (voxel, distance, index) would give, without holding the whole cloud's keys.
 fn voxel_representatives(points: &Column<Vec3>, target: usize) -> Vec<u32> {
     let Some(bbox) = Aabb::of_column(points) else {
         return Vec::new();
     };
     let h = voxel_size(points, &bbox, target);
-    let mut best: HashMap<u64, (f64, u32)> = HashMap::new();
-    let mut keyed: Vec<(u64, f64, u32)> = Vec::new();
+    let mut best: CellMap<(f64, u32)> = CellMap::default();
+    let mut keyed: Vec<(u64, f64)> = Vec::new();
     points.for_each_chunk(|start, chunk| {
         chunk
             .par_iter()
-            .enumerate()
-            .map(|(i, &p)| {
+            .map(|&p| {
                 let (key, centre) = voxel_of(p, &bbox, h);
-                (key, dist2(p, centre), (start + i) as u32)
+                (key, dist2(p, centre))
             })
             .collect_into_vec(&mut keyed);
-        keyed.par_sort_unstable_by(|a, b| {
-            a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2))
-        });
-        for voxel in keyed.chunk_by(|a, b| a.0 == b.0) {
-            let (key, d, i) = voxel[0];
+        for (i, &(key, d)) in keyed.iter().enumerate() {
+            let i = (start + i) as u32;
             best.entry(key)
                 .and_modify(|b| {
                     if d.total_cmp(&b.0).then(i.cmp(&b.1)).is_lt() {
@@ -441,10 +485,10 @@ fn voxel_of(p: Vec3, bbox: &Aabb, h: f64) -> (u64, Vec3) {
 const VOXEL_CAP_FACTOR: usize = 16;
 
 /// Number of occupied voxels of side `h`, counted up to `cap` (a count of `cap` means at
-/// least `cap`). One chunked pass; each chunk's keys are sorted and deduplicated, then added
-/// to the set of keys seen.
+/// least `cap`). One chunked pass; each chunk's keys are computed in parallel, then added to
+/// the set of keys seen.
 fn occupied_voxels(points: &Column<Vec3>, bbox: &Aabb, h: f64, cap: usize) -> usize {
-    let mut seen: HashSet<u64> = HashSet::new();
+    let mut seen: CellMap<()> = CellMap::default();
     let mut keys: Vec<u64> = Vec::new();
     points.for_each_chunk(|_, chunk| {
         if seen.len() >= cap {
@@ -454,9 +498,7 @@ fn occupied_voxels(points: &Column<Vec3>, bbox: &Aabb, h: f64, cap: usize) -> us
             .par_iter()
             .map(|&p| voxel_of(p, bbox, h).0)
             .collect_into_vec(&mut keys);
-        keys.par_sort_unstable();
-        keys.dedup();
-        seen.extend(keys.iter().copied());
+        seen.extend(keys.iter().map(|&k| (k, ())));
     });
     seen.len().min(cap)
 }
@@ -544,7 +586,8 @@ pub fn run(
     x: &Inputs<'_>,
 ) -> crate::error::Result<(WorkingSet, crate::pipeline::StageOutput)> {
     use crate::io::npy;
-    let mut ws = choose(x.cfg, &x.cloud.positions, x.seed);
+    let nearest = ctx.dir.join("nearest_working.npy");
+    let ws = choose(x.cfg, &x.cloud.positions, x.seed, &nearest)?;
     let f = ctx.dir.join("working.bin");
     crate::data::blob::write_bincode(
         &f,
@@ -556,9 +599,6 @@ pub fn run(
     write_working_ply(&ply, x.cloud, &ws, x.truth)?;
     let index = ctx.dir.join("input_index.npy");
     npy::write(&index, &[ws.indices.len()], npy::Order::C, &ws.indices)?;
-    let nearest = ctx.dir.join("nearest_working.npy");
-    Column::write_npy(&nearest, &ws.assign)?;
-    ws.assign = Column::map_npy(&nearest)?;
     let report = serde_json::to_value(&ws.report).expect("reports serialise");
     Ok((
         ws,
@@ -631,6 +671,13 @@ fn write_working_ply(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`choose`] with its carry-back map in a temporary file (mapped, so it outlives the
+    /// directory).
+    fn pick(cfg: &SampleConfig, points: &Column<Vec3>, seed: u64) -> WorkingSet {
+        let dir = tempfile::tempdir().unwrap();
+        choose(cfg, points, seed, &dir.path().join("nearest_working.npy")).unwrap()
+    }
     use proptest::prelude::*;
     use rand::Rng;
 
@@ -752,7 +799,11 @@ mod tests {
             })
             .collect();
         let working: Vec<Vec3> = points.iter().step_by(7).copied().collect();
-        let (got, radius) = assign_nearest(&points.clone().into(), &working);
+        let (got, radius) = {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("map.npy");
+            assign_nearest(&points.clone().into(), &working, &path).unwrap()
+        };
         let mut worst = 0.0f64;
         for (p, &a) in points.iter().zip(&got) {
             worst = worst.max(dist2(*p, working[a as usize]));
@@ -795,7 +846,7 @@ mod tests {
             size: 120,
             prebin_above: 1_000_000,
         };
-        let ws = choose(&cfg, &points, 42);
+        let ws = pick(&cfg, &points, 42);
         check_working_set(&ws, &points, 120);
         assert_eq!(ws.report.prebinned, None);
         // The covering radius is the FPS one, from the seeded start.
@@ -806,18 +857,18 @@ mod tests {
         assert_eq!(ws.indices, order);
         assert_eq!(ws.report.covering_radius, fps.radii[119]);
         // Same seed, same set; another seed, another start.
-        assert_eq!(choose(&cfg, &points, 42), ws);
-        assert_ne!(choose(&cfg, &points, 43).indices, ws.indices);
+        assert_eq!(pick(&cfg, &points, 42), ws);
+        assert_ne!(pick(&cfg, &points, 43).indices, ws.indices);
     }
 
     #[test]
     fn run_takes_everything_when_small() {
         let points = Column::from(vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]);
-        let ws = choose(&SampleConfig::default(), &points, 1);
+        let ws = pick(&SampleConfig::default(), &points, 1);
         assert_eq!(ws.indices, vec![0, 1, 2]);
         assert_eq!(&ws.assign[..], &[0, 1, 2]);
         assert_eq!(ws.report.covering_radius, 0.0);
-        let ws = choose(&SampleConfig::default(), &Column::default(), 1);
+        let ws = pick(&SampleConfig::default(), &Column::default(), 1);
         assert!(ws.indices.is_empty() && ws.assign.is_empty());
     }
 
@@ -826,7 +877,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let points: Column<Vec3> = torus(&mut rng, 30_000).into();
         let m = 300;
-        let binned = choose(
+        let binned = pick(
             &SampleConfig {
                 size: m,
                 prebin_above: 10_000,
@@ -834,7 +885,7 @@ mod tests {
             &points,
             5,
         );
-        let exact = choose(
+        let exact = pick(
             &SampleConfig {
                 size: m,
                 prebin_above: usize::MAX,
@@ -878,7 +929,7 @@ mod tests {
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            pool.install(|| choose(&cfg, &points, 9))
+            pool.install(|| pick(&cfg, &points, 9))
         };
         assert_eq!(go(1), go(3));
     }
