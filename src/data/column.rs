@@ -263,6 +263,49 @@ impl<T: Element> Column<T> {
         Ok(Column(Arc::new(Store::Mapped { map, offset, len })))
     }
 
+    /// Map `len` little-endian elements from byte `offset` of `path`, a file of one of our own
+    /// layouts whose header the caller has read and checked. On a big-endian machine, where
+    /// the file cannot be mapped or the offset is not aligned for `T`, the elements are read
+    /// onto the heap instead.
+    ///
+    /// # Errors
+    /// [`Error::Corrupt`] when the file is shorter than `offset` plus the elements;
+    /// [`Error::Io`].
+    pub fn map_raw(path: &Path, offset: usize, len: usize) -> Result<Column<T>> {
+        let size = std::mem::size_of::<T>();
+        let end = len.checked_mul(size).and_then(|b| b.checked_add(offset));
+        let file = std::fs::File::open(path).at(path)?;
+        let have = file.metadata().at(path)?.len();
+        if end.is_none_or(|e| e as u64 > have) {
+            return Err(Error::corrupt(
+                path,
+                format!("{have} bytes cannot hold {len} elements from byte {offset}"),
+            ));
+        }
+        // SAFETY: as in `map_npy`, files in a run directory are replaced by rename, never
+        // modified in place, while the run holds its lock.
+        match unsafe { Mmap::map(&file) } {
+            Ok(map)
+                if cfg!(target_endian = "little")
+                    && offset.is_multiple_of(std::mem::align_of::<T>()) =>
+            {
+                Ok(Column(Arc::new(Store::Mapped { map, offset, len })))
+            }
+            _ => {
+                use std::io::{Read, Seek};
+                let mut bytes = vec![0u8; len * size];
+                let mut f = file;
+                f.seek(std::io::SeekFrom::Start(offset as u64)).at(path)?;
+                f.read_exact(&mut bytes).at(path)?;
+                let scalars: Vec<T::Scalar> = bytes
+                    .chunks_exact(std::mem::size_of::<T::Scalar>())
+                    .map(<T::Scalar as npy::Element>::take)
+                    .collect();
+                Ok(Column::from(bytemuck::cast_slice(&scalars).to_vec()))
+            }
+        }
+    }
+
     fn read_npy(path: &Path) -> Result<Column<T>> {
         let a = npy::read::<T::Scalar>(path)?;
         if a.shape != Self::shape(a.shape.first().copied().unwrap_or(0)) || a.order != npy::Order::C
@@ -472,6 +515,37 @@ pub(crate) fn page_size() -> usize {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn a_raw_mapping_reads_the_elements_after_a_header() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("raw.bin");
+        let values: Vec<f64> = (0..100).map(|i| i as f64 * 0.25 - 3.0).collect();
+        let mut bytes = vec![7u8; 16];
+        for v in &values {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let c = Column::<f64>::map_raw(&path, 16, 100).unwrap();
+        assert!(c.is_mapped());
+        assert_eq!(&c[..], &values[..]);
+        // Another offset; then an offset not aligned for f64, read onto the heap.
+        let c = Column::<f64>::map_raw(&path, 24, 99).unwrap();
+        assert_eq!(&c[..], &values[1..]);
+        let odd = dir.path().join("odd.bin");
+        std::fs::write(&odd, &bytes[4..]).unwrap();
+        let c = Column::<f64>::map_raw(&odd, 12, 100).unwrap();
+        assert!(!c.is_mapped());
+        assert_eq!(&c[..], &values[..]);
+        let e = Column::<f64>::map_raw(&path, 16, 101)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("raw.bin") && e.contains("cannot hold 101"),
+            "{e}"
+        );
+        assert!(Column::<f64>::map_raw(&path, 0, usize::MAX).is_err());
+    }
 
     #[test]
     fn a_mapped_column_reads_back_what_was_written() {

@@ -416,7 +416,7 @@ impl Held for eigen::stage::Spectrum {
 
 impl Held for Diffused {
     fn held_bytes(&self) -> u64 {
-        vec_bytes(&self.map.data) + vec_bytes(&self.sources)
+        self.map.data.heap_bytes() + vec_bytes(&self.sources)
     }
 }
 

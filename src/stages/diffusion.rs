@@ -14,7 +14,7 @@
 use std::io::Write;
 use std::path::Path;
 
-use crate::data::{PerPoint, Vec3};
+use crate::data::{Column, PerPoint, Vec3};
 use crate::error::{Error, IoContext, Result};
 use crate::spatial::KnnIndex;
 
@@ -36,8 +36,9 @@ pub struct DiffusionMap {
     pub cols: usize,
     /// Diffusion time.
     pub t: f64,
-    /// Row-major `rows × cols`.
-    pub data: Vec<f64>,
+    /// Row-major `rows × cols`: built on the heap, mapped from `map.f64` once written or
+    /// read back, so that a large map is the page cache's to drop, not the process's heap.
+    pub data: Column<f64>,
 }
 
 impl DiffusionMap {
@@ -97,7 +98,7 @@ impl DiffusionMap {
             rows,
             cols,
             t,
-            data,
+            data: data.into(),
         }
     }
 
@@ -192,15 +193,21 @@ impl DiffusionMap {
     /// # Errors
     /// [`Error::Corrupt`] / [`Error::IncompatibleFormat`] naming the file.
     pub fn read(path: &Path) -> Result<DiffusionMap> {
-        let bytes = std::fs::read(path).at(path)?;
-        if bytes.len() < MAP_HEADER_BYTES || bytes[..4] != MAP_MAGIC {
+        use std::io::Read;
+        let mut file = std::fs::File::open(path).at(path)?;
+        let size = file.metadata().at(path)?.len();
+        let mut header = [0u8; MAP_HEADER_BYTES];
+        if size < MAP_HEADER_BYTES as u64
+            || file.read_exact(&mut header).is_err()
+            || header[..4] != MAP_MAGIC
+        {
             return Err(Error::corrupt(
                 path,
                 "not a diffusion-map file (bad magic or too short)",
             ));
         }
-        let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
-        let version = u32::from_le_bytes(bytes[4..8].try_into().unwrap());
+        let u64_at = |o: usize| u64::from_le_bytes(header[o..o + 8].try_into().unwrap());
+        let version = u32::from_le_bytes(header[4..8].try_into().unwrap());
         if version != MAP_FORMAT_VERSION {
             return Err(Error::IncompatibleFormat {
                 path: path.to_path_buf(),
@@ -208,22 +215,18 @@ impl DiffusionMap {
                 supported: format!("{MAP_FORMAT_VERSION}"),
             });
         }
-        let (rows, cols) = (u64_at(8) as usize, u64_at(16) as usize);
-        let t = f64::from_le_bytes(bytes[24..32].try_into().unwrap());
+        let (rows, cols) = (u64_at(8), u64_at(16));
+        let t = f64::from_le_bytes(header[24..32].try_into().unwrap());
+        let body = size - MAP_HEADER_BYTES as u64;
         let expected = rows.checked_mul(cols).and_then(|e| e.checked_mul(8));
-        if expected != Some(bytes.len() - MAP_HEADER_BYTES) {
+        if expected != Some(body) {
             return Err(Error::corrupt(
                 path,
-                format!(
-                    "truncated: header says {rows}×{cols} but the body holds {} bytes",
-                    bytes.len() - MAP_HEADER_BYTES
-                ),
+                format!("truncated: header says {rows}×{cols} but the body holds {body} bytes"),
             ));
         }
-        let data = bytes[MAP_HEADER_BYTES..]
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-            .collect();
+        let (rows, cols) = (rows as usize, cols as usize);
+        let data = Column::map_raw(path, MAP_HEADER_BYTES, rows * cols)?;
         Ok(DiffusionMap {
             rows,
             cols,
@@ -297,6 +300,8 @@ pub fn run(
     map.check()?;
     let f = ctx.dir.join("map.f64");
     map.write(&f)?;
+    // What later stages hold is the written file, mapped.
+    let map = DiffusionMap::read(&f)?;
     let mapped = ctx.dir.join("map.npy");
     crate::io::npy::write(
         &mapped,
@@ -383,8 +388,13 @@ mod tests {
         let p = dir.path().join("map.f64");
         let m = toy();
         m.write(&p).unwrap();
-        assert_eq!(DiffusionMap::read(&p).unwrap(), m);
+        let back = DiffusionMap::read(&p).unwrap();
+        assert_eq!(back, m);
+        assert!(back.data.is_mapped() && !m.data.is_mapped());
         let mut bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..10]).unwrap();
+        let e = DiffusionMap::read(&p).unwrap_err().to_string();
+        assert!(e.contains("map.f64") && e.contains("too short"), "{e}");
         bytes.truncate(bytes.len() - 3);
         std::fs::write(&p, &bytes).unwrap();
         let e = DiffusionMap::read(&p).unwrap_err().to_string();

@@ -1422,7 +1422,7 @@ mod tests {
             rows: 5,
             cols: 0,
             t: 1.0,
-            data: vec![],
+            data: crate::data::Column::default(),
         };
         assert_eq!(diffusion_knn(&flat, 2), [1, 2, 0, 2, 0, 1, 0, 1, 0, 1]);
     }
