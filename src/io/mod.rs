@@ -355,9 +355,9 @@ pub fn has_point_views(path: &Path) -> bool {
     matches!(kind_of(path), Ok(Kind::E57))
 }
 
-/// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): a binary PLY
-/// with fixed-size vertex records (from its header), LAS, LAZ, text and E57; false for ascii
-/// PLY and PLY with lists in its vertex records, which are read whole.
+/// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): an ascii PLY
+/// or a binary PLY with fixed-size vertex records (from its header), LAS, LAZ, text and E57;
+/// false for binary PLY with lists in its vertex records, which is read whole.
 pub fn streams(path: &Path) -> bool {
     match kind_of(path) {
         Ok(Kind::Ply) => ply::declared_vertices(path).is_some_and(|d| d.3),

@@ -4,15 +4,16 @@
 //! | input | stream | passes cheap to repeat |
 //! |---|---|---|
 //! | binary PLY, fixed-size vertex records | [`ply::VertexStream`](super::ply::VertexStream): mapped, records found by offset | yes: decoding is a copy |
+//! | ascii PLY | [`ply::VertexStream`](super::ply::VertexStream): mapped, lines walked in order | no: parsing floats is the cost |
 //! | LAS, LAZ | [`las::LasStream`](super::las::LasStream): the `las` crate's reader, in order | no: LAZ decompresses |
 //! | text (`.xyz` `.pts` `.txt` `.csv`) | [`text::TextStream`](super::text::TextStream): mapped, lines parsed in parallel pieces | no: parsing floats is the cost |
 //! | E57 | [`e57::E57Stream`](super::e57::E57Stream): the `e57` crate's reader, scan by scan, each point with its scan's index | no: records are bit-packed and compressed |
 //!
 //! Each stream validates a block as the whole-file reader validates the cloud (the text, LAS
 //! and E57 whole-file readers *are* their streams, collected), so both give the same points
-//! and the same error for a file with one bad value. Not streamed: ascii PLY and PLY with
-//! list properties in the vertex records (a record's place is only known by walking all
-//! before it).
+//! and the same error for a file with one bad value. Not streamed: binary PLY with list
+//! properties in the vertex records (a record's place is only known by decoding all before
+//! it).
 
 use std::path::Path;
 
@@ -34,7 +35,7 @@ pub(crate) struct VertexBlock {
 
 /// A cloud file read block by block.
 pub(crate) enum CloudStream {
-    /// A binary PLY with fixed-size vertex records.
+    /// An ascii PLY, or a binary PLY with fixed-size vertex records.
     Ply(ply::VertexStream),
     /// LAS or LAZ.
     Las(las::LasStream),
@@ -72,7 +73,7 @@ impl CloudStream {
     /// Whether a second pass costs little next to keeping a copy of the first's positions
     /// (module docs).
     pub(crate) fn rereads_cheaply(&self) -> bool {
-        matches!(self, CloudStream::Ply(_))
+        matches!(self, CloudStream::Ply(s) if s.is_binary())
     }
 
     /// Whether the points have normals.

@@ -797,6 +797,24 @@ mod tests {
                 },
             )
             .unwrap();
+            // The same as an ascii PLY.
+            let ascii = dir.path().join(format!("c{case}_ascii.ply"));
+            let mut body = format!("ply\nformat ascii 1.0\nelement vertex {n}\n");
+            body += "property double x\nproperty double y\nproperty double z\n";
+            if normals {
+                body += "property double nx\nproperty double ny\nproperty double nz\n";
+            }
+            body += "property float intensity\nend_header\n";
+            for i in 0..n {
+                let [x, y, z] = pts[i];
+                body += &format!("{x:?} {y:?} {z:?} ");
+                if normals {
+                    let [a, b, c] = nrm[i];
+                    body += &format!("{a:?} {b:?} {c:?} ");
+                }
+                body += &format!("{:?}\n", extra[i]);
+            }
+            std::fs::write(&ascii, body).unwrap();
             // Text: `x y z nx ny nz`, or a `.pts` with intensity; a count line in some.
             let text = dir
                 .path()
@@ -831,7 +849,7 @@ mod tests {
                     ([5e5 + 1.0, -3e6, 20.0], &pts[half..]),
                 ],
             );
-            for path in [&ply, &text, &las, &e57] {
+            for path in [&ply, &ascii, &text, &las, &e57] {
                 for policy in [DuplicatePolicy::Drop, DuplicatePolicy::Error] {
                     let cfg = IngestConfig {
                         duplicates: policy,

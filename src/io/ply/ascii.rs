@@ -58,15 +58,7 @@ pub(super) fn decode_ascii(
         let mut row = vec![0.0; el.props.len()];
         for r in 0..el.count {
             let Some(text) = lines.next() else {
-                return Err(line_err(
-                    path,
-                    line + 1,
-                    format!(
-                        "unexpected end of file: header declares {} `{}` elements but the file \
-                         ends after {r}",
-                        el.count, el.name
-                    ),
-                ));
+                return Err(ended_early(path, line, el, r));
             };
             line += 1;
             match faces.as_deref_mut().filter(|s| s.element == i) {
@@ -89,15 +81,45 @@ pub(super) fn decode_ascii(
     for text in lines {
         line += 1;
         if !text.iter().all(|b| b.is_ascii_whitespace()) {
-            return Err(line_err(
-                path,
-                line,
-                "extra data after the last element (the header declares fewer elements than \
-                 the file holds)",
-            ));
+            return Err(extra_data(path, line));
         }
     }
     Ok(out.expect("the header has a vertex element"))
+}
+
+/// The file ended after `line` (the last line read), record `r` of `el` missing.
+pub(super) fn ended_early(path: &Path, line: usize, el: &Element, r: u64) -> Error {
+    line_err(
+        path,
+        line + 1,
+        format!(
+            "unexpected end of file: header declares {} `{}` elements but the file ends after {r}",
+            el.count, el.name
+        ),
+    )
+}
+
+/// Line `line` holds data after the last element.
+pub(super) fn extra_data(path: &Path, line: usize) -> Error {
+    line_err(
+        path,
+        line,
+        "extra data after the last element (the header declares fewer elements than the file \
+         holds)",
+    )
+}
+
+/// The line of `bytes` starting at byte `pos` (without its `\n`) and where the next starts,
+/// `None` at the end: [`body_lines`] one step at a time, by position.
+pub(super) fn line_at(bytes: &[u8], pos: usize) -> Option<(&[u8], usize)> {
+    if pos >= bytes.len() {
+        return None;
+    }
+    let end = bytes[pos..]
+        .iter()
+        .position(|&b| b == b'\n')
+        .map_or(bytes.len(), |k| pos + k);
+    Some((&bytes[pos..end], end + 1))
 }
 
 /// Parse record `r` of `el` from one ascii line into `row` (scalar values by property index),

@@ -1,10 +1,13 @@
-//! Fixed-size binary vertex bodies decoded a block of records at a time, for the streaming
-//! ingest: the file is mapped, each block is decoded and validated with the same decoders and
-//! checks as [`parse`], and its pages are handed back once the caller is done with it. So a
-//! pass over the cloud keeps one block of the file resident, whatever its size.
+//! Vertex bodies decoded a block of records at a time, for the streaming ingest: the file is
+//! mapped, each block is decoded and validated with the same decoders and checks as [`parse`],
+//! and its pages are handed back once the caller is done with it. So a pass over the cloud
+//! keeps one block of the file resident, whatever its size.
 //!
-//! Other encodings (ascii, vertex records with lists) are read whole by [`parse`]: their
-//! records cannot be found without walking every one before them.
+//! Fixed-size binary records are found by arithmetic. Ascii records are one per line: opening
+//! walks the lines once to check the layout (every element's line count, the other elements'
+//! records, nothing after the last) and notes where the vertices start; each pass then walks
+//! the vertex lines block by block. Binary vertex records with lists are read whole by
+//! [`parse`]: a record cannot be found without decoding every one before it.
 
 use super::*;
 use crate::io::stream::VertexBlock;
@@ -17,52 +20,68 @@ const RECORDS: usize = 1 << 19;
 #[cfg(test)]
 const RECORDS: usize = 1000;
 
-/// A binary PLY file with fixed-size vertex records, its layout checked.
+/// A PLY file whose vertices stream (ascii, or binary with fixed-size vertex records), its
+/// layout checked.
 pub(crate) struct VertexStream {
     path: std::path::PathBuf,
     bytes: FileBytes,
     header: Header,
     plan: Plan,
-    big_endian: bool,
-    /// Byte offset of the first vertex record.
-    start: usize,
-    stride: usize,
+    body: Body,
     count: usize,
 }
 
+/// Where the vertex records are.
+enum Body {
+    /// Record `i` at byte `start + i·stride`.
+    Fixed {
+        big_endian: bool,
+        start: usize,
+        stride: usize,
+    },
+    /// Record `i` on line `first_line + i`, the first at byte `start`.
+    Ascii { start: usize, first_line: usize },
+}
+
 impl VertexStream {
-    /// The stream of `path` when it is a binary PLY with fixed-size vertex records, `None`
-    /// when it is another PLY (read it with [`read`]). The whole layout is checked first, as
-    /// [`parse`] does: the body must hold exactly the declared elements.
+    /// The stream of `path` when it is an ascii PLY or a binary PLY with fixed-size vertex
+    /// records, `None` when it is another PLY (read it with [`read`]). The whole layout is
+    /// checked first, as [`parse`] does: the body must hold exactly the declared elements.
     ///
     /// # Errors
     /// As [`parse`] for the header and the layout.
     pub(crate) fn open(path: &Path) -> Result<Option<VertexStream>> {
         let bytes = crate::io::load(path)?;
         let header = parse_header(path, &bytes)?;
-        let big_endian = match header.encoding {
-            Encoding::Ascii => return Ok(None),
-            Encoding::Le => false,
-            Encoding::Be => true,
-        };
         let vertex = &header.elements[header.vertex];
-        let Some(stride) = vertex.fixed_size() else {
-            return Ok(None);
-        };
         let plan = Plan::new(path, vertex)?;
-        let mut pos = header.body_start;
-        let mut start = pos;
-        for (i, el) in header.elements.iter().enumerate() {
-            if i == header.vertex {
-                start = pos;
-                pos += fixed_span(path, &bytes, pos, el, stride)?;
-            } else if big_endian {
-                pos = skip_binary::<true>(path, &bytes, pos, el)?;
-            } else {
-                pos = skip_binary::<false>(path, &bytes, pos, el)?;
+        let body = match header.encoding {
+            Encoding::Ascii => ascii_layout(path, &bytes, &header)?,
+            Encoding::Le | Encoding::Be => {
+                let Some(stride) = vertex.fixed_size() else {
+                    return Ok(None);
+                };
+                let big_endian = header.encoding == Encoding::Be;
+                let mut pos = header.body_start;
+                let mut start = pos;
+                for (i, el) in header.elements.iter().enumerate() {
+                    if i == header.vertex {
+                        start = pos;
+                        pos += fixed_span(path, &bytes, pos, el, stride)?;
+                    } else if big_endian {
+                        pos = skip_binary::<true>(path, &bytes, pos, el)?;
+                    } else {
+                        pos = skip_binary::<false>(path, &bytes, pos, el)?;
+                    }
+                }
+                trailing_bytes(path, &bytes, &header, pos)?;
+                Body::Fixed {
+                    big_endian,
+                    start,
+                    stride,
+                }
             }
-        }
-        trailing_bytes(path, &bytes, &header, pos)?;
+        };
         let count = vertex.count as usize;
         validate::non_empty(path, count, "header", "element vertex 0")?;
         Ok(Some(VertexStream {
@@ -70,11 +89,14 @@ impl VertexStream {
             bytes,
             header,
             plan,
-            big_endian,
-            start,
-            stride,
+            body,
             count,
         }))
+    }
+
+    /// Whether the records are binary (a pass is a copy; ascii parses every value).
+    pub(crate) fn is_binary(&self) -> bool {
+        matches!(self.body, Body::Fixed { .. })
     }
 
     /// Vertices in the file.
@@ -125,19 +147,45 @@ impl VertexStream {
         mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
     ) -> Result<()> {
         let vertex = &self.header.elements[self.header.vertex];
-        let loc = VertexLoc::Byte {
-            start: self.start,
-            stride: self.stride,
+        let mut row = vec![0.0; vertex.props.len()];
+        // Ascii: the byte the next block's first line starts at.
+        let mut line_pos = match self.body {
+            Body::Ascii { start, .. } => start,
+            Body::Fixed { .. } => 0,
         };
         for first in (0..self.count).step_by(RECORDS) {
             let end = (first + RECORDS).min(self.count);
-            let lo = self.start + first * self.stride;
-            let hi = self.start + end * self.stride;
-            let body = &self.bytes[lo..hi];
-            let mut cols = if self.big_endian {
-                decode_fixed::<true>(body, self.stride, vertex, &self.plan)
-            } else {
-                decode_fixed::<false>(body, self.stride, vertex, &self.plan)
+            let (mut cols, loc, lo, hi) = match self.body {
+                Body::Fixed {
+                    big_endian,
+                    start,
+                    stride,
+                } => {
+                    let (lo, hi) = (start + first * stride, start + end * stride);
+                    let body = &self.bytes[lo..hi];
+                    let cols = if big_endian {
+                        decode_fixed::<true>(body, stride, vertex, &self.plan)
+                    } else {
+                        decode_fixed::<false>(body, stride, vertex, &self.plan)
+                    };
+                    (cols, VertexLoc::Byte { start, stride }, lo, hi)
+                }
+                Body::Ascii { first_line, .. } => {
+                    let lo = line_pos;
+                    let mut cols = Columns::with_capacity(&self.plan, end - first);
+                    for r in first..end {
+                        let (text, next) = line_at(&self.bytes, line_pos)
+                            .expect("opening counted every vertex line");
+                        let line = first_line + r;
+                        parse_ascii_record(
+                            &self.path, line, text, vertex, r as u64, &mut row, None,
+                        )?;
+                        cols.push_row(&self.plan, &row);
+                        line_pos = next;
+                    }
+                    let hi = line_pos.min(self.bytes.len());
+                    (cols, VertexLoc::Line { first: first_line }, lo, hi)
+                }
             };
             validate::check_points(
                 &self.path,
@@ -158,4 +206,51 @@ impl VertexStream {
         }
         Ok(())
     }
+}
+
+/// Walk an ascii body's lines once, as [`decode_ascii`] does but keeping nothing: each
+/// element must have its declared lines, the records of the elements other than the vertices
+/// must parse, and only blank lines may follow the last. Returns where the vertex lines start.
+/// The pages walked are handed back as it goes.
+fn ascii_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
+    const RELEASE: usize = 16 << 20;
+    let (mut pos, mut line) = (h.body_start, h.lines);
+    let mut released = 0;
+    let mut release_to = |pos: usize| {
+        if pos >= released + RELEASE {
+            bytes.release(released, pos - released);
+            released = pos;
+        }
+    };
+    let mut body = None;
+    for (i, el) in h.elements.iter().enumerate() {
+        if i == h.vertex {
+            body = Some(Body::Ascii {
+                start: pos,
+                first_line: line + 1,
+            });
+        }
+        let mut row = vec![0.0; el.props.len()];
+        for r in 0..el.count {
+            let Some((text, next)) = line_at(bytes, pos) else {
+                return Err(ended_early(path, line, el, r));
+            };
+            line += 1;
+            if i != h.vertex {
+                parse_ascii_record(path, line, text, el, r, &mut row, None)?;
+            }
+            pos = next;
+            release_to(pos.min(bytes.len()));
+        }
+    }
+    while let Some((text, next)) = line_at(bytes, pos) {
+        line += 1;
+        if !text.iter().all(|b| b.is_ascii_whitespace()) {
+            return Err(extra_data(path, line));
+        }
+        pos = next;
+        release_to(pos.min(bytes.len()));
+    }
+    bytes.release(released, bytes.len() - released);
+    Ok(body.expect("the header has a vertex element"))
 }

@@ -1178,15 +1178,15 @@ fn never_panics_on_mutated_or_truncated_files() {
 }
 
 /// Decoding block by block ([`VertexStream`], 1000-record blocks in tests) gives the bits of
-/// the whole-file reader once recentred the same way, on random binary files of both byte
-/// orders and coordinate types, with normals, extra properties and other elements around
-/// the vertices; ascii files and vertex lists are left to the whole-file reader.
+/// the whole-file reader once recentred the same way, on random files of all three encodings
+/// and both coordinate types, with normals, extra properties and other elements around the
+/// vertices; binary vertex records with lists are left to the whole-file reader.
 #[test]
 fn vertex_blocks_equal_the_whole_file_reader() {
     let dir = tempfile::tempdir().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    for case in 0..16 {
-        let enc = [Encoding::Le, Encoding::Be][case % 2];
+    for case in 0..24 {
+        let enc = [Encoding::Le, Encoding::Be, Encoding::Ascii][case % 3];
         let xyz = [Scalar::F32, Scalar::F64][(case / 2) % 2];
         let normals = case % 3 != 0;
         let n = [1, 999, 1000, 1001, 3456][case % 5];
@@ -1202,7 +1202,9 @@ fn vertex_blocks_equal_the_whole_file_reader() {
         };
         let f = write_tmp(&dir, &format!("s{case}.ply"), &encode(enc, &elems, false));
         let whole = read_cloud(&f).unwrap();
-        let s = VertexStream::open(&f).unwrap().expect("fixed-size binary");
+        let s = VertexStream::open(&f)
+            .unwrap()
+            .expect("ascii or fixed-size binary");
         assert_eq!((s.len(), s.has_normals()), (n, normals));
         assert_eq!(s.format(), whole.info.format);
         let (mut pos, mut nrm) = (vec![], vec![]);
@@ -1231,10 +1233,81 @@ fn vertex_blocks_equal_the_whole_file_reader() {
             assert_eq!(w, e, "case {case}");
         }
     }
-    for (enc, list) in [(Encoding::Ascii, false), (Encoding::Le, true)] {
-        let (v, _) = vertices(&mut rng, 10, Scalar::F32, true, list);
+    for (enc, streams) in [(Encoding::Ascii, true), (Encoding::Le, false)] {
+        let (v, _) = vertices(&mut rng, 10, Scalar::F32, true, true);
         let f = write_tmp(&dir, "other.ply", &encode(enc, &[v], false));
-        assert!(VertexStream::open(&f).unwrap().is_none());
+        let s = VertexStream::open(&f).unwrap();
+        assert_eq!(s.is_some(), streams);
+        assert_eq!(declared_vertices(&f).map(|d| d.3), Some(streams));
+        if let Some(s) = s {
+            let mut n = 0;
+            s.for_each_block(|_, b| {
+                n += b.positions.len();
+                Ok(())
+            })
+            .unwrap();
+            assert_eq!(n, read_cloud(&f).unwrap().points.len());
+        }
+    }
+}
+
+/// Ascii streams name errors as the whole-file reader does: a bad value in a later block, a
+/// bad record of another element, too few lines, data after the last element.
+#[test]
+fn ascii_stream_errors_name_what_the_whole_file_reader_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(24);
+    let (v, _) = vertices(&mut rng, 2500, Scalar::F32, true, false);
+    let x = v
+        .props
+        .iter()
+        .position(|p| matches!(p, TProp::S(_, "x")))
+        .unwrap();
+    let elems = vec![v, faces(&mut rng, 4, Scalar::U8)];
+    let bytes = encode(Encoding::Ascii, &elems, false);
+    let text = String::from_utf8(bytes.clone()).unwrap();
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    let head = lines
+        .iter()
+        .position(|l| l.starts_with("end_header"))
+        .unwrap()
+        + 1;
+    let with_line = |k: usize, new: &str| {
+        let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
+        l[k] = new.to_string();
+        l.concat()
+    };
+    let with_x = |k: usize, value: &str| {
+        let mut t: Vec<&str> = lines[k].split_whitespace().collect();
+        t[x] = value;
+        with_line(k, &format!("{}\n", t.join(" ")))
+    };
+    let nan = with_x(head + 1700, "nan");
+    let word = with_x(head + 2200, "three");
+    let face = with_line(head + 2500 + 2, "3 0 1 x\n");
+    let short = lines[..lines.len() - 1].concat();
+    let extra = format!("{text}1 2 3\n");
+    for (name, body, at_open) in [
+        ("nan", nan, false),
+        ("word", word, false),
+        ("face", face, true),
+        ("short", short, true),
+        ("extra", extra, true),
+    ] {
+        let f = write_tmp(&dir, &format!("{name}.ply"), body.as_bytes());
+        let whole = read_cloud(&f).unwrap_err().to_string();
+        let streamed = match VertexStream::open(&f) {
+            Err(e) => {
+                assert!(at_open, "{name}: {e}");
+                e.to_string()
+            }
+            Ok(s) => {
+                assert!(!at_open, "{name} opened");
+                let s = s.expect("ascii streams");
+                s.for_each_block(|_, _| Ok(())).unwrap_err().to_string()
+            }
+        };
+        assert_eq!(streamed, whole, "{name}");
     }
 }
 
