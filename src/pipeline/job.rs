@@ -496,6 +496,10 @@ impl Job<'_> {
                         .as_deref()
                         .is_some_and(crate::io::has_point_views),
                     cfg.job.memory_budget.0,
+                    self.input_path
+                        .as_deref()
+                        .and_then(|p| std::fs::metadata(p).ok())
+                        .map_or(0, |m| m.len()),
                 ),
             );
         }

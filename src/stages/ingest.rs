@@ -422,10 +422,18 @@ fn copy_without(path: &Path, col: &Column<Vec3>, dups: &[(u32, u32)]) -> Result<
 /// follows `budget`, and each point's scan when the file gives it (`views`, E57: `4n`; not
 /// counted: its extra properties, `4n` each). Otherwise: the cloud in memory, `24n` for the
 /// f64 positions and `24n` more for normals when the input has them, plus the duplicate
-/// search's index array (`4n`, [`io::find_duplicates`]). Not counted: extra per-point
-/// properties (`4n` each, as f32) and the memory-mapped input file, which is page cache the
-/// kernel can drop, not anonymous memory.
-pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, views: bool, budget: u64) -> u64 {
+/// search's index array (`4n`, [`io::find_duplicates`]), plus the input file's `file_bytes`:
+/// a file read whole is mapped and every page of it is touched before the first is let go,
+/// so all of it is resident at once (20M points of ascii PLY, before it streamed: 1.28 GB of
+/// a 2149 MiB peak). Not counted: extra per-point properties (`4n` each, as f32).
+pub fn min_bytes(
+    n: usize,
+    has_normals: bool,
+    streamed: bool,
+    views: bool,
+    budget: u64,
+    file_bytes: u64,
+) -> u64 {
     let views = if views { 4 * n as u64 } else { 0 };
     if streamed {
         // Two decoded blocks (a block and its recentred copy), 48 bytes a record each, or
@@ -436,6 +444,7 @@ pub fn min_bytes(n: usize, has_normals: bool, streamed: bool, views: bool, budge
     (24 + if has_normals { 24 } else { 0 } + 4u64)
         .saturating_mul(n as u64)
         .saturating_add(views)
+        .saturating_add(file_bytes)
 }
 
 /// `Ok` when `dups` is a list [`io::validate::StandIns`] can follow for `kept` kept points:
@@ -742,8 +751,12 @@ mod tests {
                 .as_deref()
                 .map_or(0, std::mem::size_of_val);
         let order = n * std::mem::size_of::<u32>();
-        assert!(min_bytes(n, true, false, false, 1 << 30) >= (cloud + order) as u64);
-        assert!(min_bytes(n, false, false, false, 1 << 30) >= (cloud / 2 + order) as u64);
+        assert!(min_bytes(n, true, false, false, 1 << 30, 0) >= (cloud + order) as u64);
+        assert!(min_bytes(n, false, false, false, 1 << 30, 0) >= (cloud / 2 + order) as u64);
+        assert_eq!(
+            min_bytes(n, false, false, false, 1 << 30, 1000),
+            min_bytes(n, false, false, false, 1 << 30, 0) + 1000
+        );
     }
 
     /// The streamed ingest of a binary PLY, a text file and a LAS/LAZ file gives exactly what
