@@ -163,6 +163,17 @@ impl Columns {
         }
     }
 
+    /// Append `other`'s vertices (decoded with the same plan).
+    fn append(&mut self, other: Columns) {
+        self.positions.extend(other.positions);
+        if let (Some(all), Some(n)) = (self.normals.as_mut(), other.normals) {
+            all.extend(n);
+        }
+        for (all, e) in self.extras.iter_mut().zip(other.extras) {
+            all.extend(e);
+        }
+    }
+
     /// Append one vertex given the values of all its scalar properties (by property index).
     fn push_row(&mut self, plan: &Plan, row: &[f64]) {
         let [x, y, z] = plan.xyz;

@@ -13,6 +13,13 @@ use super::*;
 use crate::io::stream::VertexBlock;
 use crate::io::FileBytes;
 
+/// Ascii vertex records per piece parsed on one thread.
+#[cfg(not(test))]
+const PIECE: usize = 8192;
+/// Unit tests cut their blocks into several pieces.
+#[cfg(test)]
+const PIECE: usize = 128;
+
 /// Vertex records per block.
 #[cfg(not(test))]
 const RECORDS: usize = 1 << 19;
@@ -147,7 +154,6 @@ impl VertexStream {
         mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
     ) -> Result<()> {
         let vertex = &self.header.elements[self.header.vertex];
-        let mut row = vec![0.0; vertex.props.len()];
         // Ascii: the byte the next block's first line starts at.
         let mut line_pos = match self.body {
             Body::Ascii { start, .. } => start,
@@ -172,16 +178,25 @@ impl VertexStream {
                 }
                 Body::Ascii { first_line, .. } => {
                     let lo = line_pos;
+                    // Pieces of the block's lines, found by their newlines, parsed in
+                    // parallel; the first error in file order is the first piece's that has one.
+                    let mut pieces = Vec::new();
+                    for r in (first..end).step_by(PIECE) {
+                        let k = PIECE.min(end - r);
+                        pieces.push((line_pos, r, k));
+                        for _ in 0..k {
+                            line_pos = line_at(&self.bytes, line_pos)
+                                .expect("opening counted every vertex line")
+                                .1;
+                        }
+                    }
+                    let parsed: Vec<Result<Columns>> = pieces
+                        .par_iter()
+                        .map(|&(pos, r, k)| self.parse_lines(pos, r, k, first_line))
+                        .collect();
                     let mut cols = Columns::with_capacity(&self.plan, end - first);
-                    for r in first..end {
-                        let (text, next) = line_at(&self.bytes, line_pos)
-                            .expect("opening counted every vertex line");
-                        let line = first_line + r;
-                        parse_ascii_record(
-                            &self.path, line, text, vertex, r as u64, &mut row, None,
-                        )?;
-                        cols.push_row(&self.plan, &row);
-                        line_pos = next;
+                    for piece in parsed {
+                        cols.append(piece?);
                     }
                     let hi = line_pos.min(self.bytes.len());
                     (cols, VertexLoc::Line { first: first_line }, lo, hi)
@@ -205,6 +220,37 @@ impl VertexStream {
             self.bytes.release(lo, hi - lo);
         }
         Ok(())
+    }
+}
+
+impl VertexStream {
+    /// The `k` ascii vertex records from record `r`, whose line starts at byte `pos`.
+    fn parse_lines(
+        &self,
+        mut pos: usize,
+        r: usize,
+        k: usize,
+        first_line: usize,
+    ) -> Result<Columns> {
+        let vertex = &self.header.elements[self.header.vertex];
+        let mut row = vec![0.0; vertex.props.len()];
+        let mut cols = Columns::with_capacity(&self.plan, k);
+        for r in r..r + k {
+            let (text, next) =
+                line_at(&self.bytes, pos).expect("opening counted every vertex line");
+            parse_ascii_record(
+                &self.path,
+                first_line + r,
+                text,
+                vertex,
+                r as u64,
+                &mut row,
+                None,
+            )?;
+            cols.push_row(&self.plan, &row);
+            pos = next;
+        }
+        Ok(cols)
     }
 }
 
