@@ -7,15 +7,8 @@ use super::*;
 pub(super) fn body_lines(body: &[u8]) -> impl Iterator<Item = &[u8]> {
     let mut pos = 0;
     std::iter::from_fn(move || {
-        if pos >= body.len() {
-            return None;
-        }
-        let end = body[pos..]
-            .iter()
-            .position(|&b| b == b'\n')
-            .map_or(body.len(), |k| pos + k);
-        let line = &body[pos..end];
-        pos = end + 1;
+        let (line, next) = line_at(body, pos)?;
+        pos = next;
         Some(line)
     })
 }
@@ -110,7 +103,7 @@ pub(super) fn extra_data(path: &Path, line: usize) -> Error {
 }
 
 /// The line of `bytes` starting at byte `pos` (without its `\n`) and where the next starts,
-/// `None` at the end: [`body_lines`] one step at a time, by position.
+/// `None` at the end: one step of [`body_lines`], by position.
 pub(super) fn line_at(bytes: &[u8], pos: usize) -> Option<(&[u8], usize)> {
     if pos >= bytes.len() {
         return None;
