@@ -543,6 +543,11 @@ pub struct ReconstructConfig {
     /// `surface = "poisson"`, with lines of sight: space outside the trusted balls that no
     /// view saw is left to the fit (`"free"`) or pulled outside (`"outside"`).
     pub poisson_shadow: PoissonShadow,
+    /// `surface = "poisson"`: a separate piece of the surface holding at least this many of
+    /// the fitted points (a thin part the scan saw, closed on its own) is joined to the body
+    /// along the indicator's ridge, when the ridge stays above half the level; 0 joins
+    /// nothing, leaving such pieces to `min_component`.
+    pub poisson_join: usize,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -588,6 +593,7 @@ impl Default for ReconstructConfig {
             poisson_boundary: PoissonBoundary::Box,
             poisson_points: PoissonPoints::Working,
             poisson_shadow: PoissonShadow::Free,
+            poisson_join: 8,
             parts: 24,
             padding: 25,
             voxel: 0.005,
@@ -1283,6 +1289,8 @@ mod tests {
                 "reconstruct.refine_free_weight",
             ),
             ("reconstruct.min_component=3", "reconstruct.min_component"),
+            ("reconstruct.poisson_join=-1", "poisson_join"),
+            ("reconstruct.poisson_join=2.5", "poisson_join"),
         ] {
             let e = load_str(base, &[set]).unwrap_err().to_string();
             assert!(e.contains(key), "{set}: {e}");

@@ -902,7 +902,7 @@ mod tests {
             ("diffusion", "da5cf04dcd9c3849ed6e1d323bd9556e"),
             ("segment", "91f47abace4139ebb0e9cefbfdd6888f"),
             ("dub", "5376297ec5525fe2fcb39e4087beb399"),
-            ("reconstruct", "2d2049e993bec0d10a622ce450e5d27e"),
+            ("reconstruct", "bc120e7c3ccf46868af82f0b7d557d93"),
             ("medialize", "010892cc113846272423ac13c3808146"),
             ("export", "a4005a5acd483aed016b9bde303a2eac"),
         ];

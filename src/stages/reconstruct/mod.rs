@@ -1,7 +1,8 @@
 //! Reconstruction by parts (paper §5.3, docs/method.md §9): the geometric core. The parts' DUB
 //! balls form one union ([`union::BallUnion`]). The default surface (`reconstruct.surface =
 //! "poisson"`) is a screened Poisson fit to the oriented working points with the union's
-//! trusted balls as a prior on the inside ([`poisson`]); the paper's surface (`"balls"`) is
+//! trusted balls as a prior on the inside ([`poisson`]), whose separate pieces that hold scan
+//! points are joined to the body along the indicator's ridge ([`join`]); the paper's surface (`"balls"`) is
 //! the union isosurfaced into a closed mesh ([`isosurface`]), then refined by interleaving
 //! an APSS projection onto the input points of each vertex's own part ([`apss`]) with a
 //! least-squares mesh step ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
@@ -11,6 +12,7 @@ pub mod apss;
 pub mod cleanup;
 pub mod freespace;
 pub mod isosurface;
+pub mod join;
 pub mod lsmesh;
 pub mod parts;
 pub mod poisson;
@@ -22,8 +24,9 @@ pub mod union;
 /// cavities and small pieces dropped, projection only where the data supports it. 4: the
 /// surface by screened Poisson with the union of balls as prior (`reconstruct.surface`). 5:
 /// segment colours from the pictures' palette ([`crate::render::part_colour`]). 6: the prior
-/// on by default, its balls checked against the scanner's lines of sight ([`freespace`]).
-pub const METHOD_VERSION: u32 = 6;
+/// on by default, its balls checked against the scanner's lines of sight ([`freespace`]). 7:
+/// the Poisson surface's pieces that hold scan points joined to the body ([`join`]).
+pub const METHOD_VERSION: u32 = 7;
 
 pub use parts::{
     reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,
@@ -75,7 +78,9 @@ pub fn estimate_poisson_nodes(voxel: f64, extent: Vec3) -> usize {
 
 /// The bytes the Poisson surface step holds at its peak besides the working points, for a grid
 /// of `nodes` nodes and `n` points: nine node vectors (the solve's six, the diagonal, the
-/// prior's weight and target), each point's splat and interpolation stencils `136·n`.
+/// prior's weight and target), each point's splat and interpolation stencils `136·n`. Joining
+/// the pieces afterwards ([`join`]) holds the values and at most 44 more bytes per node (a
+/// label, the search's cost, parent, heap and node lists), within the solve's.
 pub fn poisson_min_bytes(nodes: usize, n: usize) -> u64 {
     72 * nodes as u64 + 136 * n as u64
 }

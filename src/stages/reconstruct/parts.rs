@@ -35,6 +35,7 @@ use super::apss::{project_supported, spacing, ApssParams, SupportGate};
 use super::cleanup::{drop_small_components, CleanupReport};
 use super::freespace::FreeSpace;
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
+use super::join::{join_pieces, JoinParams, JoinReport};
 use super::lsmesh::LsMeshParams;
 use super::poisson::{self, Boundary, PoissonParams};
 use super::union::BallUnion;
@@ -928,6 +929,9 @@ pub struct PoissonReport {
     /// Grid nodes outside the trusted balls left to the fit: near the data, and with
     /// `poisson_shadow = "free"` in the scan's shadow.
     pub unpulled_nodes: usize,
+    /// What joining the pieces did (`reconstruct.poisson_join`; absent when off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub join: Option<JoinReport>,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -1088,7 +1092,7 @@ fn poisson_surface(
             .filter(|(w, t)| **w == 0.0 && **t == 0.0)
             .count()
     });
-    let indicator = poisson::solve(
+    let mut indicator = poisson::solve(
         &grid,
         fit_points,
         fit_normals,
@@ -1097,10 +1101,19 @@ fn poisson_surface(
         prior.as_ref(),
         &params,
     )?;
+    drop(prior);
+    // Pieces the scan saw but the fit closed on their own (a thin part seen from one side)
+    // are joined to the body along the indicator's ridge (`poisson_join`, docs).
+    let join = (cfg.poisson_join > 0).then(|| {
+        let params = JoinParams {
+            min_points: cfg.poisson_join,
+            ..JoinParams::default()
+        };
+        join_pieces(&mut indicator, fit_points, &params)
+    });
     let fitted = if full.is_some() { "full" } else { "working" };
     let fitted_points = fit_points.len();
     drop(full);
-    drop(prior);
     let report = PoissonReport {
         cells: grid.cells,
         iterations: indicator.iterations,
@@ -1117,6 +1130,7 @@ fn poisson_surface(
             Boundary::Box => "box",
         },
         unpulled_nodes: shadow_nodes,
+        join,
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);
