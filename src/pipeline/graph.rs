@@ -898,13 +898,13 @@ mod tests {
             ("normals", "44bba1a8d23f80d676bf1eb8158b0236"),
             ("sample", "c87787353eecf74864717fef35f0ca56"),
             ("kernel", "c3ab5ae027e9a77468843faace8fc6ba"),
-            ("eigen", "422bcda96602fad70a7df6c79edb115f"),
-            ("diffusion", "da5cf04dcd9c3849ed6e1d323bd9556e"),
-            ("segment", "91f47abace4139ebb0e9cefbfdd6888f"),
+            ("eigen", "174b3958c1a556c4b57402629e0e910c"),
+            ("diffusion", "2250bc60b70dc990a30a5c4d9d7db06d"),
+            ("segment", "1b634fa73bf99f2899fa124ca77302db"),
             ("dub", "5376297ec5525fe2fcb39e4087beb399"),
-            ("reconstruct", "bc120e7c3ccf46868af82f0b7d557d93"),
-            ("medialize", "010892cc113846272423ac13c3808146"),
-            ("export", "a4005a5acd483aed016b9bde303a2eac"),
+            ("reconstruct", "412c5cb39d72c112acc82fb7acf730bf"),
+            ("medialize", "2699f6b9ca3da5baa27c68e65d6490fc"),
+            ("export", "948db5d92e9c5985c28633acfbaaedef"),
         ];
         assert_eq!(got, want);
     }

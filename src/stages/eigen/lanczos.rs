@@ -25,17 +25,19 @@
 //!
 //! # Convergence and multiplicities
 //!
-//! When every estimate of the `k` wanted pairs is ≤ `tolerance`, the Ritz vectors are formed
-//! and `S` is applied to them once: the **true** residuals `‖S v − θ v‖` decide, and they are
-//! what [`EigenResult::residuals`] reports. A Krylov space started from `b` vectors holds at
-//! most `b` directions of any eigenspace, so an eigenvalue of multiplicity above `b` (e.g.
-//! eigenvalue 1 once per connected component) could be missed. Therefore the first time all
-//! `k` pairs pass, the solver runs one verification cycle: it keeps only the `k` converged
-//! vectors, adds a fresh random block orthogonal to them and fills the basis again. It stops
-//! only when the `k` wanted values come out of such a cycle unchanged (within
-//! `2 · tolerance`) with all true residuals passing; a value that changed means a missing
-//! eigenvalue was found, and convergence plus verification repeat. One verification costs
-//! about `(m − k)/b + 1` applications.
+//! Stopping takes the **true** residuals `‖S v − θ v‖` of the Ritz vectors (`S` applied to
+//! all `k` of them at once), and they are what [`EigenResult::residuals`] reports. A Krylov
+//! space started from `b` vectors holds at most `b` directions of any eigenspace, so an
+//! eigenvalue of multiplicity above `b` (e.g. eigenvalue 1 once per connected component) could
+//! be missed. Therefore the first time every estimate of the `k` wanted pairs is ≤
+//! `tolerance`, the solver runs one verification cycle: it keeps only the `k` Ritz vectors,
+//! adds a fresh random block orthogonal to them and fills the basis again. When the estimates
+//! pass after it, the true residuals are taken; it stops only when the `k` wanted values came
+//! out of the cycle unchanged (within `2 · tolerance`) with all true residuals passing. A value
+//! that changed means a missing eigenvalue was found, and verification repeats; a true
+//! residual that fails sends it back to thick restarts. One verification costs about
+//! `(m − k)/b + 1` applications. The true residuals are not taken before the first
+//! verification: stopping needs one anyway, and they cost as much as `k / b` applications.
 //!
 //! # The basis split over ranks
 //!
@@ -644,6 +646,111 @@ fn orthonormalize_block(
             before = after;
         }
     }
+    // CholQR twice ("twice is enough", as for the columns): the second pass removes what the
+    // rounding of the first left, and finds a block near the identity.
+    let r = match cholqr(d, v, c, b, &n0) {
+        None => orthonormalize_columns(d, v, c, b, &n0, &mut coeffs, rng)?,
+        Some(r1) => {
+            let unit = vec![1.0; b];
+            let r2 = match cholqr(d, v, c, b, &unit) {
+                Some(r2) => r2,
+                None => {
+                    // Not seen: the first pass left a well-conditioned block. The sweep's
+                    // coefficients are then of `W R₁⁻¹`, so they are carried back by `R₁`.
+                    let mut extra = Mat::<f64>::zeros(c, b);
+                    let r2 = orthonormalize_columns(d, v, c, b, &unit, &mut extra, rng)?;
+                    coeffs += &extra * &r1;
+                    r2
+                }
+            };
+            upper_product(r2.as_ref(), r1.as_ref())
+        }
+    };
+    Ok(BlockQr { coeffs, r })
+}
+
+/// One Cholesky QR pass over the block's columns `c..c + b` (already orthogonal to the
+/// basis): `G = Wᵀ W = Rᵀ R`, `W ← W R⁻¹`; returns `R`. Two reductions and products over the
+/// basis rows, where the column-by-column sweep makes about `7b` passes, each too small to pay
+/// for its synchronisation. Returns `None`, with `v` untouched, when a column would lose rank
+/// (`r_jj ≤ RANK_TOL · norms[j]`) or more than the DGKS share of its norm to the columns before
+/// it (`r_jj < REORTH · ‖w_j‖`): the column-by-column path then replaces it or projects the
+/// basis out of it once more. Lanczos blocks are nearly always well conditioned, and both
+/// paths give the same result in exact arithmetic.
+fn cholqr(d: &Dist, v: &mut Tall, c: usize, b: usize, norms: &[f64]) -> Option<Mat<f64>> {
+    let g = d.gram(v, c, b, c, b);
+    let r = cholesky_upper(g.as_ref())?;
+    for j in 0..b {
+        let (rjj, wj) = (r[(j, j)], g[(j, j)].sqrt());
+        if !(rjj > RANK_TOL * norms[j] && rjj >= REORTH * wj) {
+            return None;
+        }
+    }
+    v.mul_cols(c, upper_inverse(r.as_ref()).as_ref());
+    Some(r)
+}
+
+/// `a · b` of two upper-triangular `p × p` matrices.
+fn upper_product(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let p = a.nrows();
+    Mat::from_fn(p, p, |i, j| {
+        if i > j {
+            0.0
+        } else {
+            (i..=j).map(|l| a[(i, l)] * b[(l, j)]).sum()
+        }
+    })
+}
+
+/// The upper-triangular `R` with `Rᵀ R = g` (symmetric, `p × p`, upper triangle read), or `None`
+/// when `g` is not numerically positive definite. Plain sequential Cholesky: `p ≤` the block
+/// size, and the same operations in the same order on every rank.
+fn cholesky_upper(g: MatRef<'_, f64>) -> Option<Mat<f64>> {
+    let p = g.nrows();
+    let mut r = Mat::<f64>::zeros(p, p);
+    for j in 0..p {
+        let s = g[(j, j)] - (0..j).map(|i| r[(i, j)] * r[(i, j)]).sum::<f64>();
+        if s.is_nan() || s <= 0.0 {
+            return None;
+        }
+        let rjj = s.sqrt();
+        r[(j, j)] = rjj;
+        for l in j + 1..p {
+            let t = g[(j, l)] - (0..j).map(|i| r[(i, j)] * r[(i, l)]).sum::<f64>();
+            r[(j, l)] = t / rjj;
+        }
+    }
+    Some(r)
+}
+
+/// `R⁻¹` of an upper-triangular `R` with a non-zero diagonal, by back substitution.
+fn upper_inverse(r: MatRef<'_, f64>) -> Mat<f64> {
+    let p = r.nrows();
+    let mut x = Mat::<f64>::zeros(p, p);
+    for j in 0..p {
+        x[(j, j)] = 1.0 / r[(j, j)];
+        for i in (0..j).rev() {
+            let s: f64 = (i + 1..=j).map(|l| r[(i, l)] * x[(l, j)]).sum();
+            x[(i, j)] = -s / r[(i, i)];
+        }
+    }
+    x
+}
+
+/// The block's columns `c..c + b` orthonormalised one at a time (two Gram–Schmidt passes
+/// against the block's earlier columns each), with the basis projected out once more from a
+/// column that cancelled heavily, and a column that lost rank replaced by a random one: the
+/// path for blocks [`cholqr2`] declines. Adds what it projects out along the basis to
+/// `coeffs`; returns `R`.
+fn orthonormalize_columns(
+    d: &Dist,
+    v: &mut Tall,
+    c: usize,
+    b: usize,
+    n0: &[f64],
+    coeffs: &mut Mat<f64>,
+    rng: &mut ChaCha8Rng,
+) -> Result<Mat<f64>> {
     let mut r = Mat::<f64>::zeros(b, b);
     for j in 0..b {
         let col = c + j;
@@ -676,7 +783,7 @@ fn orthonormalize_block(
             replace_col(d, v, col, rng)?;
         }
     }
-    Ok(BlockQr { coeffs, r })
+    Ok(r)
 }
 
 /// The state of one block Lanczos run. The basis is split by rows ([`Dist`], [`Tall`]);
@@ -778,8 +885,24 @@ impl<'a> Solver<'a> {
             let estimates = self.estimates(&y);
             let exhausted = self.restarts >= self.max_restarts;
             let estimated = estimates.iter().all(|&e| e <= self.tol);
+            tracing::debug!(
+                restarts = self.restarts,
+                applications = self.applications,
+                converged = estimates.iter().filter(|&&e| e <= self.tol).count(),
+                leading = estimates.iter().take_while(|&&e| e <= self.tol).count(),
+                worst = estimates.iter().cloned().fold(0.0, f64::max),
+                "eigen: cycle"
+            );
             self.v.rotate(y.as_ref().subcols(0, self.keep));
-            let kept = if estimated || exhausted {
+            let kept = if estimated && verified.is_none() && !exhausted {
+                // The first time the estimates pass, verify before checking: the check
+                // (`S` on all `k` Ritz vectors) decides only whether to stop, and stopping
+                // needs a verified cycle anyway, so the check after it is the one that
+                // counts. Estimates that were wrong cost a verification cycle, not a result.
+                verified = Some(theta[..k].to_vec());
+                self.restart_verify(&theta[..k])?;
+                k
+            } else if estimated || exhausted {
                 let residuals = self.true_residuals(&theta[..k])?;
                 let passed = residuals.iter().all(|&r| r <= self.tol);
                 let unchanged = verified.as_deref().is_some_and(|old| {
@@ -1142,5 +1265,166 @@ mod resume_tests {
         let other = LanczosParams { seed: 99, ..params };
         let resumed = block_lanczos_resumable(&op, &other, first, &mut |_| Ok(())).unwrap();
         assert!(same(&resumed, &block_lanczos(&op, &other).unwrap()));
+    }
+}
+
+#[cfg(test)]
+mod block_qr_tests {
+    use super::super::operator::CsrOperator;
+    use super::*;
+
+    fn random_mat(p: usize, q: usize, rng: &mut ChaCha8Rng) -> Mat<f64> {
+        Mat::from_fn(p, q, |_, _| rng.random::<f64>() - 0.5)
+    }
+
+    fn max_abs(m: MatRef<'_, f64>) -> f64 {
+        (0..m.ncols())
+            .flat_map(|j| (0..m.nrows()).map(move |i| m[(i, j)].abs()))
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn cholesky_and_triangular_inverse_against_the_definitions() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for p in 1..=16 {
+            let a = random_mat(p + 3, p, &mut rng);
+            let g = a.transpose() * &a;
+            let r = cholesky_upper(g.as_ref()).expect("a Gram matrix of full rank");
+            for j in 0..p {
+                assert!(r[(j, j)] > 0.0);
+                for i in j + 1..p {
+                    assert_eq!(r[(i, j)], 0.0, "upper triangular");
+                }
+            }
+            let back = r.transpose() * &r;
+            assert!(max_abs((&back - &g).as_ref()) <= 1e-13 * max_abs(g.as_ref()));
+            let x = upper_inverse(r.as_ref());
+            let eye = Mat::<f64>::identity(p, p);
+            assert!(max_abs((&r * &x - &eye).as_ref()) <= 1e-11);
+            let s = random_mat(p, p, &mut rng);
+            let t = random_mat(p, p, &mut rng);
+            let upper =
+                |m: &Mat<f64>| Mat::from_fn(p, p, |i, j| if i <= j { m[(i, j)] } else { 0.0 });
+            let (s, t) = (upper(&s), upper(&t));
+            let prod = upper_product(s.as_ref(), t.as_ref());
+            assert!(max_abs((&prod - &s * &t).as_ref()) <= 1e-14);
+        }
+        // Not positive definite: refused, not a NaN factor.
+        let mut g = Mat::<f64>::identity(3, 3);
+        g[(2, 2)] = -1.0;
+        assert!(cholesky_upper(g.as_ref()).is_none());
+        let singular = Mat::from_fn(2, 2, |_, _| 1.0);
+        assert!(cholesky_upper(singular.as_ref()).is_none());
+    }
+
+    /// A basis of `c` orthonormal columns and a raw block of `b` after it, on a split of `n`
+    /// rows into several row blocks.
+    fn setup(n: usize, c: usize, b: usize, seed: u64) -> (Dist, Tall, Mat<f64>, ChaCha8Rng) {
+        let op = CsrOperator::from_triplets(n, &[]).unwrap();
+        let dist = Dist::new(op.rows());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut v = dist.zeros(c + b);
+        fill_random_split(&dist, &mut v, 0, c, &mut rng);
+        for j in 0..c {
+            for _ in 0..2 {
+                project_out(&dist, &mut v, 0, j);
+            }
+            let norm = col_norm(&dist, &v, j);
+            v.scale_col(j, 1.0 / norm);
+        }
+        fill_random_split(&dist, &mut v, c, b, &mut rng);
+        let raw = whole(&dist, &v, c, b);
+        (dist, v, raw, rng)
+    }
+
+    fn whole(d: &Dist, v: &Tall, c0: usize, w: usize) -> Mat<f64> {
+        d.gather(v, c0, w).to_col_major()
+    }
+
+    /// `Q` orthonormal and orthogonal to the basis, `raw = V coeffs + Q r`, `r` upper
+    /// triangular with a positive diagonal.
+    fn check_qr(d: &Dist, v: &Tall, c: usize, b: usize, raw: &Mat<f64>, qr: &BlockQr) {
+        let basis = whole(d, v, 0, c);
+        let q = whole(d, v, c, b);
+        let eye = Mat::<f64>::identity(b, b);
+        assert!(max_abs((q.transpose() * &q - &eye).as_ref()) <= 1e-14);
+        assert!(max_abs((basis.transpose() * &q).as_ref()) <= 1e-14);
+        let rebuilt = &basis * &qr.coeffs + &q * &qr.r;
+        assert!(max_abs((&rebuilt - raw).as_ref()) <= 1e-13 * max_abs(raw.as_ref()));
+        for j in 0..b {
+            assert!(qr.r[(j, j)] > 0.0);
+            for i in j + 1..b {
+                assert_eq!(qr.r[(i, j)], 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn cholesky_qr_and_the_column_sweep_give_the_same_block() {
+        for (n, c, b, seed) in [
+            (3000, 40, 8, 1),
+            (2500, 17, 5, 2),
+            (1100, 0, 8, 3),
+            (4096, 64, 16, 4),
+        ] {
+            let (d, mut v, raw, mut rng) = setup(n, c, b, seed);
+            let mut v2 = Tall {
+                parts: v.parts.clone(),
+            };
+            let qr = orthonormalize_block(&d, &mut v, c, b, &mut rng).unwrap();
+            check_qr(&d, &v, c, b, &raw, &qr);
+            // The plain path: the basis projected out as `orthonormalize_block` does, then the
+            // columns one by one.
+            let n0 = d.col_norms(&v2, c, b);
+            let mut coeffs = Mat::<f64>::zeros(c, b);
+            if c > 0 {
+                for _ in 0..2 {
+                    let g = d.gram(&v2, 0, c, c, b);
+                    v2.sub_mul(c, 0, g.as_ref());
+                    coeffs += &g;
+                }
+            }
+            let r = orthonormalize_columns(&d, &mut v2, c, b, &n0, &mut coeffs, &mut rng).unwrap();
+            let plain = BlockQr { coeffs, r };
+            check_qr(&d, &v2, c, b, &raw, &plain);
+            // QR with a positive diagonal is unique: both paths give the same factors.
+            let (q1, q2) = (whole(&d, &v, c, b), whole(&d, &v2, c, b));
+            assert!(max_abs((&q1 - &q2).as_ref()) <= 1e-12, "n {n} c {c} b {b}");
+            assert!(max_abs((&qr.r - &plain.r).as_ref()) <= 1e-12 * max_abs(qr.r.as_ref()));
+        }
+    }
+
+    #[test]
+    fn blocks_cholesky_qr_declines_go_column_by_column() {
+        // Column 2 nearly a copy of column 0 (heavy cancellation), column 4 exactly one of
+        // column 1 (no rank): CholQR declines, the sweep projects again and replaces.
+        let (n, c, b) = (2000, 24, 6);
+        let (d, mut v, _, mut rng) = setup(n, c, b, 9);
+        let mut w = whole(&d, &v, c, b);
+        let mut rng2 = ChaCha8Rng::seed_from_u64(10);
+        for i in 0..n {
+            w[(i, 2)] = w[(i, 0)] + 1e-6 * (rng2.random::<f64>() - 0.5);
+            w[(i, 4)] = w[(i, 1)];
+        }
+        d.scatter(w.as_ref(), &mut v, c);
+        let n0 = d.col_norms(&v, c, b);
+        let before = Tall {
+            parts: v.parts.clone(),
+        };
+        assert!(cholqr(&d, &mut v, c, b, &n0).is_none());
+        assert!(
+            (0..c + b).all(|j| whole(&d, &v, j, 1) == whole(&d, &before, j, 1)),
+            "a declined block is left as it was"
+        );
+        let qr = orthonormalize_block(&d, &mut v, c, b, &mut rng).unwrap();
+        let q = whole(&d, &v, c, b);
+        let basis = whole(&d, &v, 0, c);
+        let eye = Mat::<f64>::identity(b, b);
+        assert!(max_abs((q.transpose() * &q - &eye).as_ref()) <= 1e-13);
+        assert!(max_abs((basis.transpose() * &q).as_ref()) <= 1e-13);
+        assert!(
+            qr.r[(2, 2)] < 1e-5 * qr.r[(0, 0)],
+            "the near copy keeps only its remainder"
+        );
     }
 }

@@ -463,27 +463,29 @@ pub(crate) fn csr_row(acc: &mut [f64], cols: &[u32], vals: &[f64], x: MatRef<'_,
         16 => csr_row_fixed::<16>(acc, cols, vals, x),
         _ => {
             acc.fill(0.0);
-            for (&j, &v) in cols.iter().zip(vals) {
-                add_scaled_row(acc, v, x, j as usize);
+            match packed(x) {
+                Some(xs) => wide::sum_rows_any(acc, cols, vals, xs),
+                None => {
+                    for (&j, &v) in cols.iter().zip(vals) {
+                        add_scaled_row(acc, v, x, j as usize);
+                    }
+                }
             }
         }
     }
 }
 
-/// [`csr_row`] for a width known at compile time.
+/// [`csr_row`] for a width known at compile time. When the rows of `x` are contiguous and
+/// `B` apart (the solver's gathered blocks), the whole of `x` is one slice and a row is a
+/// fixed-size window of it: the layout is checked once per sparse row, not once per entry.
 #[inline]
 fn csr_row_fixed<const B: usize>(out: &mut [f64], cols: &[u32], vals: &[f64], x: MatRef<'_, f64>) {
     let mut acc = [0.0f64; B];
-    for (&j, &v) in cols.iter().zip(vals) {
-        let row = x.row(j as usize);
-        match row.transpose().try_as_col_major() {
-            Some(r) => {
-                let r: &[f64; B] = r.as_slice().try_into().expect("a row of B values");
-                for c in 0..B {
-                    acc[c] += v * r[c];
-                }
-            }
-            None => {
+    match packed_rows::<B>(x) {
+        Some(xs) => wide::sum_rows::<B>(&mut acc, cols, vals, xs),
+        None => {
+            for (&j, &v) in cols.iter().zip(vals) {
+                let row = x.row(j as usize);
                 for (c, a) in acc.iter_mut().enumerate() {
                     *a += v * row[c];
                 }
@@ -491,6 +493,197 @@ fn csr_row_fixed<const B: usize>(out: &mut [f64], cols: &[u32], vals: &[f64], x:
         }
     }
     out.copy_from_slice(&acc);
+}
+
+/// The packed sum of [`csr_row_fixed`], compiled also for the wider vector units and picked
+/// at run time. Only separate multiplies and adds are used (no fused multiply-add, which rounds
+/// once instead of twice), so every unit gives the same bits and a job's bytes do not depend
+/// on the machine; the wider units only do more of the same operations at once.
+mod wide {
+    /// `acc[c] += v · xs[j·B + c]` over the entries `(j, v)`, in order.
+    #[inline(always)]
+    fn plain<const B: usize>(acc: &mut [f64; B], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        for (&j, &v) in cols.iter().zip(vals) {
+            let r: &[f64; B] = xs[j as usize * B..][..B]
+                .try_into()
+                .expect("a row of B values");
+            for c in 0..B {
+                acc[c] += v * r[c];
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn avx512<const B: usize>(acc: &mut [f64; B], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        plain::<B>(acc, cols, vals, xs)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn avx<const B: usize>(acc: &mut [f64; B], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        plain::<B>(acc, cols, vals, xs)
+    }
+
+    /// `acc[c] += v · xs[j·w + c]` over the entries `(j, v)`, in order, `w = acc.len()`:
+    /// [`super::add_scaled_row`]'s operations on a packed block.
+    #[inline(always)]
+    fn plain_any(acc: &mut [f64], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        let w = acc.len();
+        for (&j, &v) in cols.iter().zip(vals) {
+            let r = &xs[j as usize * w..][..w];
+            for (a, &x) in acc.iter_mut().zip(r) {
+                *a += v * x;
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn avx512_any(acc: &mut [f64], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        plain_any(acc, cols, vals, xs)
+    }
+
+    /// [`plain_any`] on the widest unit there is (the true-residual check's `k` columns).
+    #[inline]
+    pub(super) fn sum_rows_any(acc: &mut [f64], cols: &[u32], vals: &[f64], xs: &[f64]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if acc.len() >= 8 && std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the feature was detected on this processor.
+                return unsafe { avx512_any(acc, cols, vals, xs) };
+            }
+        }
+        plain_any(acc, cols, vals, xs)
+    }
+
+    #[inline]
+    pub(super) fn sum_rows<const B: usize>(
+        acc: &mut [f64; B],
+        cols: &[u32],
+        vals: &[f64],
+        xs: &[f64],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if B >= 8 && std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the feature was detected on this processor.
+                return unsafe { avx512::<B>(acc, cols, vals, xs) };
+            }
+            if B >= 4 && std::arch::is_x86_feature_detected!("avx") {
+                // SAFETY: as above.
+                return unsafe { avx::<B>(acc, cols, vals, xs) };
+            }
+        }
+        plain::<B>(acc, cols, vals, xs)
+    }
+
+    /// Every variant this processor can run against the plain loop, bit for bit (the
+    /// dispatching caller is tested with the solver's layouts in `eigen::tests`).
+    #[cfg(test)]
+    mod tests {
+        use rand::{Rng, SeedableRng};
+
+        fn each_width<const B: usize>(rng: &mut rand_chacha::ChaCha8Rng) {
+            let n = 300;
+            let xs: Vec<f64> = (0..n * B).map(|_| rng.random::<f64>() - 0.5).collect();
+            for _ in 0..50 {
+                let len = rng.random_range(0..200);
+                let cols: Vec<u32> = (0..len).map(|_| rng.random_range(0..n as u32)).collect();
+                let vals: Vec<f64> = (0..len).map(|_| rng.random::<f64>() * 2.0 - 1.0).collect();
+                let mut want = [0.0f64; B];
+                for (&j, &v) in cols.iter().zip(&vals) {
+                    for (c, w) in want.iter_mut().enumerate() {
+                        *w += v * xs[j as usize * B + c];
+                    }
+                }
+                let bits = |a: &[f64; B]| a.map(f64::to_bits);
+                let mut got = [0.0f64; B];
+                super::plain::<B>(&mut got, &cols, &vals, &xs);
+                assert_eq!(bits(&got), bits(&want), "plain, width {B}");
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if std::arch::is_x86_feature_detected!("avx") {
+                        let mut got = [0.0f64; B];
+                        // SAFETY: detected.
+                        unsafe { super::avx::<B>(&mut got, &cols, &vals, &xs) };
+                        assert_eq!(bits(&got), bits(&want), "avx, width {B}");
+                    }
+                    if std::arch::is_x86_feature_detected!("avx512f") {
+                        let mut got = [0.0f64; B];
+                        // SAFETY: detected.
+                        unsafe { super::avx512::<B>(&mut got, &cols, &vals, &xs) };
+                        assert_eq!(bits(&got), bits(&want), "avx512, width {B}");
+                    }
+                }
+                let mut got = [0.0f64; B];
+                super::sum_rows::<B>(&mut got, &cols, &vals, &xs);
+                assert_eq!(bits(&got), bits(&want), "dispatched, width {B}");
+            }
+        }
+
+        #[test]
+        fn any_width_on_every_unit_gives_the_bits_of_the_plain_loop() {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+            let n = 150;
+            for w in [3, 5, 9, 23, 100] {
+                let xs: Vec<f64> = (0..n * w).map(|_| rng.random::<f64>() - 0.5).collect();
+                let len = rng.random_range(0..120);
+                let cols: Vec<u32> = (0..len).map(|_| rng.random_range(0..n as u32)).collect();
+                let vals: Vec<f64> = (0..len).map(|_| rng.random::<f64>() * 2.0 - 1.0).collect();
+                let mut want = vec![0.0f64; w];
+                for (&j, &v) in cols.iter().zip(&vals) {
+                    for (c, x) in want.iter_mut().enumerate() {
+                        *x += v * xs[j as usize * w + c];
+                    }
+                }
+                let bits = |a: &[f64]| a.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                let mut got = vec![0.0f64; w];
+                super::sum_rows_any(&mut got, &cols, &vals, &xs);
+                assert_eq!(bits(&got), bits(&want), "dispatched, width {w}");
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    let mut got = vec![0.0f64; w];
+                    // SAFETY: detected.
+                    unsafe { super::avx512_any(&mut got, &cols, &vals, &xs) };
+                    assert_eq!(bits(&got), bits(&want), "avx512, width {w}");
+                }
+            }
+        }
+
+        #[test]
+        fn every_vector_unit_gives_the_bits_of_the_plain_loop() {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+            each_width::<1>(&mut rng);
+            each_width::<2>(&mut rng);
+            each_width::<4>(&mut rng);
+            each_width::<8>(&mut rng);
+            each_width::<16>(&mut rng);
+        }
+    }
+}
+
+/// All of `x` (`n × B`) as one row-major slice, if that is its layout.
+#[inline]
+fn packed_rows<const B: usize>(x: MatRef<'_, f64>) -> Option<&[f64]> {
+    if x.ncols() != B {
+        return None;
+    }
+    packed(x)
+}
+
+/// All of `x` (`n × w`) as one row-major slice, if that is its layout: rows contiguous and
+/// `w` apart (the solver's gathered blocks).
+#[inline]
+fn packed(x: MatRef<'_, f64>) -> Option<&[f64]> {
+    let w = x.ncols();
+    if w == 0 || x.nrows() == 0 || x.col_stride() != 1 || x.row_stride() != w as isize {
+        return None;
+    }
+    // SAFETY: `x` is `nrows × w` with unit column stride and row stride `w`, so its elements
+    // are exactly the `nrows · w` consecutive values from its first element, all borrowed by
+    // `x` for the slice's lifetime.
+    Some(unsafe { std::slice::from_raw_parts(x.as_ptr(), x.nrows() * w) })
 }
 
 impl CsrOperator {

@@ -41,6 +41,11 @@ const VECTORS_MAGIC: [u8; 4] = *b"MSEV";
 const VECTORS_VERSION: u16 = 1;
 const RESTART_MAGIC: [u8; 4] = *b"MSLR";
 const RESTART_VERSION: u16 = 1;
+/// The solver's arithmetic: a change that moves the pairs' bits (not their values beyond the
+/// tolerance) bumps it, so a run directory of an older solver recomputes the stage instead of
+/// resuming from a checkpoint the new solver would continue differently. 2: the block
+/// orthonormalised by Cholesky QR.
+const METHOD_VERSION: u32 = 2;
 
 /// Eigenpairs over the connected working points, and what is needed to use them.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -103,6 +108,7 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
         &[
             VECTORS_VERSION as u32,
             crate::pipeline::graph::NPY_OUTPUTS_VERSION,
+            METHOD_VERSION,
         ],
         &[kernel_fingerprint],
     )

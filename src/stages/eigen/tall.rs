@@ -196,6 +196,14 @@ impl Tall {
             .for_each(|m| rotate_in_place(m.as_mut().subcols_mut(0, c), y));
     }
 
+    /// `v[:, c0..c0 + p] = v[:, c0..c0 + p] · y` in place (`y` is `p × p`), block by block.
+    pub(crate) fn mul_cols(&mut self, c0: usize, y: MatRef<'_, f64>) {
+        let p = y.nrows();
+        self.parts
+            .par_iter_mut()
+            .for_each(|m| rotate_in_place(m.as_mut().subcols_mut(c0, p), y));
+    }
+
     /// Multiply column `j` by `s`.
     pub(crate) fn scale_col(&mut self, j: usize, s: f64) {
         self.parts
