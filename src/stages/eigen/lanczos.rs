@@ -7,8 +7,9 @@
 //! The basis `V` (`n × (m + b)`, `m` = [`LanczosParams::max_basis`], `b` = block size) grows
 //! one block at a time: `W = S V_j` (one operator application, i.e. one pass over the disk),
 //! then `W` is orthogonalised against the whole basis by two passes of block classical
-//! Gram–Schmidt ("twice is enough"), and orthonormalised column by column with two more
-//! passes inside the block. The coefficients of the first step are exactly the entries of the
+//! Gram–Schmidt ("twice is enough"), and orthonormalised inside the block by Cholesky QR, also
+//! twice (a block that would lose rank or cancel heavily goes column by column instead, two
+//! Gram–Schmidt passes per column). The coefficients of the first step are exactly the entries of the
 //! projected matrix `H = Vᵀ S V`, so `H` is filled column block by column block and its
 //! eigenpairs (Rayleigh–Ritz, faer's dense self-adjoint solver) are the Ritz pairs. A column
 //! that loses rank (its remainder is below `1e-10` of `‖S v‖`: the Krylov space is locally
@@ -740,7 +741,7 @@ fn upper_inverse(r: MatRef<'_, f64>) -> Mat<f64> {
 /// The block's columns `c..c + b` orthonormalised one at a time (two Gram–Schmidt passes
 /// against the block's earlier columns each), with the basis projected out once more from a
 /// column that cancelled heavily, and a column that lost rank replaced by a random one: the
-/// path for blocks [`cholqr2`] declines. Adds what it projects out along the basis to
+/// path for blocks [`cholqr`] declines. Adds what it projects out along the basis to
 /// `coeffs`; returns `R`.
 fn orthonormalize_columns(
     d: &Dist,
