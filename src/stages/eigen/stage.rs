@@ -10,7 +10,7 @@
 //! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
 //! eigenvectors over the connected rows, with the degrees and the connected-row map). While
 //! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of a recent restart of the
-//! solve for `k = NNNNN` pairs (saved when the work since the last save outweighs the save,
+//! solve for `k = NNNNN` pairs (saved when the work since the last save is four times the save,
 //! `save_restart`; written uncompressed and without fsync: a torn one fails its checksum),
 //! committed to the manifest, so that a killed
 //! (or preempted and requeued) run continues from there and ends with the same bytes
@@ -464,14 +464,20 @@ fn solve(
 
 /// Whether the state at a restart is worth saving: when the vectors applied since the last
 /// save (block passes times the block size: a proxy, the true-residual checks count as one
-/// pass) are at least as many as the columns the save writes. Writing a column costs a
-/// fraction of applying and orthogonalising a vector of the same length, so saves take a
-/// small share of the solve (at 10k points and 100 pairs every restart's save was half of
-/// the stage's time; now every third restart is saved), and a crash loses at most a few
-/// cycles. The first restart is always saved: the first cycle applies the whole basis.
+/// pass) are at least [`SAVE_WORK_RATIO`] times the columns the save writes. Writing a column
+/// costs a fraction of applying and orthogonalising a vector of the same length, so saves take
+/// a small share of the solve, and a crash loses at most a few cycles. The first restart is
+/// always saved: the first cycle applies the whole basis.
 fn save_restart(header: &RestartHeader, columns: usize, saved_at: usize) -> bool {
-    header.applications.saturating_sub(saved_at) * header.block_size >= columns
+    let since = header.applications.saturating_sub(saved_at) * header.block_size;
+    saved_at == 0 || since >= SAVE_WORK_RATIO * columns
 }
+
+/// Vectors applied per column saved. With every restart saved, the saves were half of the
+/// stage's time at 10k points and 100 pairs; at one vector per column they were still five
+/// saves of 14 MB, a tenth of it. At four, about two saves are made there, and a crash loses
+/// at most about four columns' worth of products per saved column.
+const SAVE_WORK_RATIO: usize = 4;
 
 /// Write a [`RestartState`]: its header, then the basis columns one after the other, as
 /// bincode would serialise the struct `{ header, columns: Vec<f64> }` (so [`read_restart`]
@@ -720,9 +726,16 @@ mod tests {
             columns_written <= applied,
             "{columns_written} columns for {applied} vectors"
         );
+        assert!(
+            columns_written * SAVE_WORK_RATIO <= applied + 20 * SAVE_WORK_RATIO,
+            "{columns_written} columns for {applied} vectors"
+        );
         // A cycle applies (24 − 18) / 2 = 3 blocks (6 vectors); a save writes 20 columns.
         let longest_gap = saves.split(|s| *s).map(<[bool]>::len).max().unwrap();
-        assert!(longest_gap <= 20_usize.div_ceil(6), "{saves:?}");
+        assert!(
+            longest_gap <= (SAVE_WORK_RATIO * 20).div_ceil(6),
+            "{saves:?}"
+        );
     }
 
     /// A restart file read for one rank keeps exactly that rank's row blocks, in the solver's
