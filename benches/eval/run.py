@@ -71,6 +71,17 @@ def write_json(path, value):
     os.replace(tmp, path)
 
 
+def seed_run_dir(source, run_dir):
+    """Start `run_dir` as a copy of the run directory `source` (another label's), so that our job
+    reruns only the stages whose inputs or settings differ: every stage checks its fingerprint
+    against the manifest, and a stage the overrides touch (and everything after it) is
+    recomputed. The copy's lock file is left out; the source is not touched."""
+    if not os.path.isdir(source):
+        raise SystemExit(f"--seed-from: {source} is not a run directory (run that label first)")
+    shutil.rmtree(run_dir, ignore_errors=True)
+    shutil.copytree(source, run_dir, ignore=shutil.ignore_patterns("lock"))
+
+
 def run_ours(entry, run_dir, overrides, binary, fresh, views=False):
     """Run (or resume) our default job; returns a dict with status, mesh, time and segmentation."""
     record_path = run_dir + ".run.json"
@@ -205,6 +216,8 @@ def evaluate(entry, args, earlier):
                          "error": p.get("error"), "params": p.get("params")}
     if not args.skip_ours:
         log(f"{name}: ours ({args.label})")
+        if args.seed_from:
+            seed_run_dir(os.path.join(base, args.seed_from), os.path.join(base, args.label))
         methods[args.label] = run_ours(entry, os.path.join(base, args.label), args.ours_set, args.binary, args.fresh,
                                      args.views)
         if methods[args.label]["status"] != "ok":
@@ -312,6 +325,10 @@ def main():
     ap.add_argument("--views", action="store_true",
                     help="give our job the manifest's cameras as normals.viewpoints (its lines of sight); "
                          "give the variant its own --label")
+    ap.add_argument("--seed-from", metavar="LABEL",
+                    help="start the variant's run directory as a copy of LABEL's (e.g. ours), so that only the "
+                         "stages its --ours-set touches rerun (a reconstruct-only variant takes seconds, not "
+                         "minutes); its time is then partial (†)")
     ap.add_argument("--binary", default=DEFAULT_BINARY, help=f"medial-stream binary (default {DEFAULT_BINARY})")
     ap.add_argument("--jobs", type=int, default=1, help="clouds processed at once (default 1)")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per peer (default 1800)")
@@ -321,6 +338,8 @@ def main():
         ap.error("--ours-set and --views change the job: give the variant its own --label")
     if args.label in PEERS:
         ap.error(f"--label {args.label} is the name of a peer")
+    if args.seed_from and (args.seed_from == args.label or args.fresh):
+        ap.error("--seed-from needs a label other than --label, and no --fresh")
 
     entries = read_json(args.manifest)["clouds"]
     order = {e["name"]: i for i, e in enumerate(entries)}
