@@ -355,9 +355,9 @@ pub fn has_point_views(path: &Path) -> bool {
     matches!(kind_of(path), Ok(Kind::E57))
 }
 
-/// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): an ascii PLY
-/// or a binary PLY with fixed-size vertex records (from its header), LAS, LAZ, text and E57;
-/// false for binary PLY with lists in its vertex records, which is read whole.
+/// Whether stage `ingest` reads `path` block by block (`io::stream::CloudStream`): a PLY whose
+/// header parses, LAS, LAZ, text and E57 (a PLY whose header does not parse is left to the
+/// whole-file reader, which says why).
 pub fn streams(path: &Path) -> bool {
     match kind_of(path) {
         Ok(Kind::Ply) => ply::declared_vertices(path).is_some_and(|d| d.3),

@@ -4,6 +4,7 @@
 //! | input | stream | passes cheap to repeat |
 //! |---|---|---|
 //! | binary PLY, fixed-size vertex records | [`ply::VertexStream`](super::ply::VertexStream): mapped, records found by offset | yes: decoding is a copy |
+//! | binary PLY, lists in the vertex records | [`ply::VertexStream`](super::ply::VertexStream): mapped, records walked in order | no: every record is walked |
 //! | ascii PLY | [`ply::VertexStream`](super::ply::VertexStream): mapped, lines walked in order | no: parsing floats is the cost |
 //! | LAS, LAZ | [`las::LasStream`](super::las::LasStream): the `las` crate's reader, in order | no: LAZ decompresses |
 //! | text (`.xyz` `.pts` `.txt` `.csv`) | [`text::TextStream`](super::text::TextStream): mapped, lines parsed in parallel pieces | no: parsing floats is the cost |
@@ -11,9 +12,7 @@
 //!
 //! Each stream validates a block as the whole-file reader validates the cloud (the text, LAS
 //! and E57 whole-file readers *are* their streams, collected), so both give the same points
-//! and the same error for a file with one bad value. Not streamed: binary PLY with list
-//! properties in the vertex records (a record's place is only known by decoding all before
-//! it).
+//! and the same error for a file with one bad value.
 
 use std::path::Path;
 
@@ -35,7 +34,7 @@ pub(crate) struct VertexBlock {
 
 /// A cloud file read block by block.
 pub(crate) enum CloudStream {
-    /// An ascii PLY, or a binary PLY with fixed-size vertex records.
+    /// A PLY, ascii or binary.
     Ply(ply::VertexStream),
     /// LAS or LAZ.
     Las(las::LasStream),

@@ -188,12 +188,12 @@ fn duplicate_bucket(budget: u64) -> usize {
     io::validate::bucket_fitting(share.clamp(33 << 20, 33 << 25))
 }
 
-/// [`read`] and write a streamed input ([`io::stream::CloudStream`]: binary PLY with
-/// fixed-size records, LAS/LAZ, text, E57) without holding the cloud: one pass validates the
+/// [`read`] and write a streamed input ([`io::stream::CloudStream`]: PLY, LAS/LAZ, text,
+/// E57) without holding the cloud: one pass validates the
 /// points, takes the bounding box (whose centre is the origin) and the extra properties; a
 /// second writes them, recentred, to `points.npy` and `normals.npy`, which are then mapped. A
-/// PLY is decoded again for the second pass; a LAS/LAZ, text or E57 file, dear to decode, is
-/// decoded once, the first pass keeping a raw copy of its positions and normals in the stage
+/// binary PLY with fixed-size records is decoded again for the second pass; any other input
+/// (ascii PLY, PLY records with lists, LAS/LAZ, text, E57), dear to decode, is decoded once, the first pass keeping a raw copy of its positions and normals in the stage
 /// directory (`Scratch`, 24 or 48 bytes a point of disk, removed before the stage returns)
 /// that the second reads back. The duplicate search runs over the mapped positions bucket by
 /// bucket; under `ingest.duplicates = "drop"` the columns are then copied without the

@@ -368,3 +368,45 @@ fn a_two_million_point_text_scan_streams_through_a_budget_below_its_size() {
         "{report}"
     );
 }
+
+/// Issue 14: a binary PLY with a list in every vertex record (a record's place is known only
+/// by walking the ones before it; read whole, such a file once held its cloud on the heap)
+/// streams too: 2 million points, lists of 0–2 items, through every stage but the mesh in
+/// 128 MiB, with the bytes of a 4 GiB run.
+#[test]
+fn a_two_million_point_ply_with_lists_in_its_vertices_streams_through_a_budget() {
+    use std::io::Write;
+    let dir = tempfile::tempdir().unwrap();
+    let n = 2_000_000;
+    let (pos, nrm) = ellipsoid(n, 17);
+    let input = dir.path().join("lists.ply");
+    let mut w = std::io::BufWriter::new(std::fs::File::create(&input).unwrap());
+    write!(
+        w,
+        "ply\nformat binary_little_endian 1.0\nelement vertex {n}\nproperty float x\n\
+         property float y\nproperty float z\nproperty list uchar int ids\nproperty float nx\n\
+         property float ny\nproperty float nz\nend_header\n"
+    )
+    .unwrap();
+    for (i, (p, q)) in pos.iter().zip(&nrm).enumerate() {
+        for v in p {
+            w.write_all(&(*v as f32).to_le_bytes()).unwrap();
+        }
+        let k = (i % 3) as u8;
+        w.write_all(&[k]).unwrap();
+        for j in 0..i32::from(k) {
+            w.write_all(&(i as i32 + j).to_le_bytes()).unwrap();
+        }
+        for v in q {
+            w.write_all(&(*v as f32).to_le_bytes()).unwrap();
+        }
+    }
+    drop(w);
+    drop((pos, nrm));
+    let report = same_bytes_in_128_mib_and_4_gib(&input);
+    assert_eq!(report["stages"]["ingest"]["points_read"], n);
+    assert_eq!(
+        report["stages"]["ingest"]["format"], "PLY binary_little_endian",
+        "{report}"
+    );
+}

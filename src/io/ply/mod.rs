@@ -218,9 +218,8 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
 
 /// The vertex count a PLY file's header declares, whether the vertices have normals, the
 /// fewest bytes one vertex record can take (its scalars' sizes in binary, `0 0 0\n` in
-/// ascii), and whether [`VertexStream`] reads it (ascii, or binary with fixed-size vertex
-/// records); from
-/// the first 1 MiB of the file, `None` when the header does not parse there.
+/// ascii), and whether [`VertexStream`] reads it (every PLY does); from the first 1 MiB of the
+/// file, `None` when the header does not parse there.
 pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize, bool)> {
     use std::io::Read;
     let mut head = Vec::new();
@@ -244,8 +243,7 @@ pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize, bool)>
             })
             .sum(),
     };
-    let streams = header.encoding == Encoding::Ascii || vertex.fixed_size().is_some();
-    Some((vertex.count, normals, min_record, streams))
+    Some((vertex.count, normals, min_record, true))
 }
 
 /// Decode a PLY file held in `bytes`; `path` names it in errors.

@@ -6,8 +6,10 @@
 //! Fixed-size binary records are found by arithmetic. Ascii records are one per line: opening
 //! walks the lines once to check the layout (every element's line count, the other elements'
 //! records, nothing after the last) and notes where the vertices start; each pass then walks
-//! the vertex lines block by block. Binary vertex records with lists are read whole by
-//! [`parse`]: a record cannot be found without decoding every one before it.
+//! the vertex lines block by block. Binary vertex records with lists are walked the same way:
+//! a record cannot be found without walking every one before it, so opening walks them all
+//! once (checking every list count and the file's end), and each pass walks them again in
+//! order, a block at a time, decoding as it goes.
 
 use super::*;
 use crate::io::stream::VertexBlock;
@@ -48,11 +50,13 @@ enum Body {
     },
     /// Record `i` on line `first_line + i`, the first at byte `start`.
     Ascii { start: usize, first_line: usize },
+    /// Binary records with lists, one after the other from byte `start`.
+    Walked { big_endian: bool, start: usize },
 }
 
 impl VertexStream {
-    /// The stream of `path` when it is an ascii PLY or a binary PLY with fixed-size vertex
-    /// records, `None` when it is another PLY (read it with [`read`]). The whole layout is
+    /// The stream of `path`, a PLY of any encoding (`Option` for the callers that fall back to
+    /// a whole-file read for formats that do not stream; every PLY does). The whole layout is
     /// checked first, as [`parse`] does: the body must hold exactly the declared elements.
     ///
     /// # Errors
@@ -64,10 +68,11 @@ impl VertexStream {
         let plan = Plan::new(path, vertex)?;
         let body = match header.encoding {
             Encoding::Ascii => ascii_layout(path, &bytes, &header)?,
+            Encoding::Le | Encoding::Be if vertex.fixed_size().is_none() => {
+                walked_layout(path, &bytes, &header)?
+            }
             Encoding::Le | Encoding::Be => {
-                let Some(stride) = vertex.fixed_size() else {
-                    return Ok(None);
-                };
+                let stride = vertex.fixed_size().expect("matched above");
                 let big_endian = header.encoding == Encoding::Be;
                 let mut pos = header.body_start;
                 let mut start = pos;
@@ -101,7 +106,8 @@ impl VertexStream {
         }))
     }
 
-    /// Whether the records are binary (a pass is a copy; ascii parses every value).
+    /// Whether the records are fixed-size binary (a pass is a copy; ascii parses every value,
+    /// and records with lists are walked one by one).
     pub(crate) fn is_binary(&self) -> bool {
         matches!(self.body, Body::Fixed { .. })
     }
@@ -154,9 +160,9 @@ impl VertexStream {
         mut f: impl FnMut(usize, VertexBlock) -> Result<()>,
     ) -> Result<()> {
         let vertex = &self.header.elements[self.header.vertex];
-        // Ascii: the byte the next block's first line starts at.
+        // Ascii and walked records: the byte the next block's first record starts at.
         let mut line_pos = match self.body {
-            Body::Ascii { start, .. } => start,
+            Body::Ascii { start, .. } | Body::Walked { start, .. } => start,
             Body::Fixed { .. } => 0,
         };
         for first in (0..self.count).step_by(RECORDS) {
@@ -201,6 +207,15 @@ impl VertexStream {
                     let hi = line_pos.min(self.bytes.len());
                     (cols, VertexLoc::Line { first: first_line }, lo, hi)
                 }
+                Body::Walked { big_endian, .. } => {
+                    let lo = line_pos;
+                    let cols = if big_endian {
+                        self.walk_records::<true>(&mut line_pos, end - first)
+                    } else {
+                        self.walk_records::<false>(&mut line_pos, end - first)
+                    };
+                    (cols, VertexLoc::Index, lo, line_pos)
+                }
             };
             validate::check_points(
                 &self.path,
@@ -224,6 +239,20 @@ impl VertexStream {
 }
 
 impl VertexStream {
+    /// The `k` binary vertex records with lists from byte `pos`, which moves past them.
+    /// Opening walked them all, so every record is whole.
+    fn walk_records<const BE: bool>(&self, pos: &mut usize, k: usize) -> Columns {
+        let vertex = &self.header.elements[self.header.vertex];
+        let mut row = vec![0.0; vertex.props.len()];
+        let mut cols = Columns::with_capacity(&self.plan, k);
+        for _ in 0..k {
+            *pos = walk_record::<BE>(&self.bytes, *pos, vertex, Some(&mut row), None)
+                .unwrap_or_else(|_| unreachable!("opening walked every vertex record"));
+            cols.push_row(&self.plan, &row);
+        }
+        cols
+    }
+
     /// The `k` ascii vertex records from record `r`, whose line starts at byte `pos`.
     fn parse_lines(
         &self,
@@ -252,6 +281,39 @@ impl VertexStream {
         }
         Ok(cols)
     }
+}
+
+/// Walk a binary body with list properties in its vertex records once, as [`parse`] does but
+/// keeping nothing: every record of every element must be whole, no list count negative, and
+/// nothing may follow the last. Returns where the vertex records start. The pages walked are
+/// handed back as it goes.
+fn walked_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
+    const RELEASE: usize = 16 << 20;
+    let big_endian = h.encoding == Encoding::Be;
+    let mut pos = h.body_start;
+    let mut released = 0;
+    let mut start = pos;
+    for (i, el) in h.elements.iter().enumerate() {
+        if i == h.vertex {
+            start = pos;
+        }
+        // Every record holds at least one byte (a list count), so this loop ends with the file.
+        for r in 0..el.count {
+            let next = if big_endian {
+                walk_record::<true>(bytes, pos, el, None, None)
+            } else {
+                walk_record::<false>(bytes, pos, el, None, None)
+            };
+            pos = next.map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
+            if pos >= released + RELEASE {
+                bytes.release(released, pos - released);
+                released = pos;
+            }
+        }
+    }
+    trailing_bytes(path, bytes, h, pos)?;
+    bytes.release(released, bytes.len() - released);
+    Ok(Body::Walked { big_endian, start })
 }
 
 /// Walk an ascii body's lines once, as [`decode_ascii`] does but keeping nothing: each

@@ -1179,18 +1179,19 @@ fn never_panics_on_mutated_or_truncated_files() {
 
 /// Decoding block by block ([`VertexStream`], 1000-record blocks in tests) gives the bits of
 /// the whole-file reader once recentred the same way, on random files of all three encodings
-/// and both coordinate types, with normals, extra properties and other elements around the
-/// vertices; binary vertex records with lists are left to the whole-file reader.
+/// and both coordinate types, with normals, extra properties, a list in the vertex records
+/// (walked record by record) and other elements around the vertices.
 #[test]
 fn vertex_blocks_equal_the_whole_file_reader() {
     let dir = tempfile::tempdir().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    for case in 0..24 {
+    for case in 0..36 {
         let enc = [Encoding::Le, Encoding::Be, Encoding::Ascii][case % 3];
         let xyz = [Scalar::F32, Scalar::F64][(case / 2) % 2];
         let normals = case % 3 != 0;
         let n = [1, 999, 1000, 1001, 3456][case % 5];
-        let (v, _) = vertices(&mut rng, n, xyz, normals, false);
+        let list = case >= 24;
+        let (v, _) = vertices(&mut rng, n, xyz, normals, list);
         let elems = if case % 4 == 1 {
             vec![
                 faces(&mut rng, 5, Scalar::I32),
@@ -1202,9 +1203,8 @@ fn vertex_blocks_equal_the_whole_file_reader() {
         };
         let f = write_tmp(&dir, &format!("s{case}.ply"), &encode(enc, &elems, false));
         let whole = read_cloud(&f).unwrap();
-        let s = VertexStream::open(&f)
-            .unwrap()
-            .expect("ascii or fixed-size binary");
+        let s = VertexStream::open(&f).unwrap().expect("every PLY streams");
+        assert_eq!(s.is_binary(), enc != Encoding::Ascii && !list);
         assert_eq!((s.len(), s.has_normals()), (n, normals));
         assert_eq!(s.format(), whole.info.format);
         let (mut pos, mut nrm) = (vec![], vec![]);
@@ -1233,7 +1233,7 @@ fn vertex_blocks_equal_the_whole_file_reader() {
             assert_eq!(w, e, "case {case}");
         }
     }
-    for (enc, streams) in [(Encoding::Ascii, true), (Encoding::Le, false)] {
+    for (enc, streams) in [(Encoding::Ascii, true), (Encoding::Le, true)] {
         let (v, _) = vertices(&mut rng, 10, Scalar::F32, true, true);
         let f = write_tmp(&dir, "other.ply", &encode(enc, &[v], false));
         let s = VertexStream::open(&f).unwrap();
@@ -1315,9 +1315,17 @@ fn ascii_stream_errors_name_what_the_whole_file_reader_names() {
 /// errors (truncation, trailing bytes) come from opening the stream, before any block.
 #[test]
 fn vertex_stream_errors_name_what_the_whole_file_reader_names() {
+    for list in [false, true] {
+        vertex_stream_errors_match(list);
+    }
+}
+
+/// [`vertex_stream_errors_name_what_the_whole_file_reader_names`], with fixed-size vertex
+/// records or with a list in each.
+fn vertex_stream_errors_match(list: bool) {
     let dir = tempfile::tempdir().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(22);
-    let (mut v, _) = vertices(&mut rng, 2500, Scalar::F32, false, false);
+    let (mut v, _) = vertices(&mut rng, 2500, Scalar::F32, false, list);
     let x = match &v.props.iter().position(|p| matches!(p, TProp::S(_, "x"))) {
         Some(k) => *k,
         None => unreachable!(),
