@@ -340,7 +340,7 @@ pub fn declared_points(path: &Path) -> Option<(u64, bool)> {
     let len = std::fs::metadata(path).ok()?.len();
     match kind_of(path).ok()? {
         Kind::Ply => ply::declared_vertices(path)
-            .map(|(n, normals, min_record, _)| (n.min(len / min_record.max(1) as u64), normals)),
+            .map(|(n, normals, min_record)| (n.min(len / min_record.max(1) as u64), normals)),
         Kind::Las => las::declared_points(path),
         Kind::E57 => e57::E57Stream::open(path)
             .ok()
@@ -360,7 +360,7 @@ pub fn has_point_views(path: &Path) -> bool {
 /// whole-file reader, which says why).
 pub fn streams(path: &Path) -> bool {
     match kind_of(path) {
-        Ok(Kind::Ply) => ply::declared_vertices(path).is_some_and(|d| d.3),
+        Ok(Kind::Ply) => ply::declared_vertices(path).is_some(),
         Ok(Kind::Las | Kind::Text | Kind::E57) => true,
         Err(_) => false,
     }

@@ -193,9 +193,10 @@ fn duplicate_bucket(budget: u64) -> usize {
 /// points, takes the bounding box (whose centre is the origin) and the extra properties; a
 /// second writes them, recentred, to `points.npy` and `normals.npy`, which are then mapped. A
 /// binary PLY with fixed-size records is decoded again for the second pass; any other input
-/// (ascii PLY, PLY records with lists, LAS/LAZ, text, E57), dear to decode, is decoded once, the first pass keeping a raw copy of its positions and normals in the stage
-/// directory (`Scratch`, 24 or 48 bytes a point of disk, removed before the stage returns)
-/// that the second reads back. The duplicate search runs over the mapped positions bucket by
+/// (ascii PLY, PLY records with lists, LAS/LAZ, text, E57), dear to decode, is decoded once,
+/// the first pass keeping a raw copy of its positions and normals in the stage directory
+/// (`Scratch`, 24 or 48 bytes a point of disk, removed before the stage returns) that the
+/// second reads back. The duplicate search runs over the mapped positions bucket by
 /// bucket; under `ingest.duplicates = "drop"` the columns are then copied without the
 /// duplicates. Gives the bits [`read`] gives (tests).
 ///

@@ -177,8 +177,20 @@ pub(super) fn walk_error(
 pub(super) fn skip_binary<const BE: bool>(
     path: &Path,
     bytes: &[u8],
+    pos: usize,
+    el: &Element,
+) -> Result<usize> {
+    skip_binary_with::<BE>(path, bytes, pos, el, |_| {})
+}
+
+/// [`skip_binary`], calling `walked(offset)` after each record it has to walk (records with
+/// lists; fixed-size records are skipped by arithmetic, without touching them).
+pub(super) fn skip_binary_with<const BE: bool>(
+    path: &Path,
+    bytes: &[u8],
     mut pos: usize,
     el: &Element,
+    mut walked: impl FnMut(usize),
 ) -> Result<usize> {
     if let Some(stride) = el.fixed_size() {
         return Ok(pos + fixed_span(path, bytes, pos, el, stride)?);
@@ -187,6 +199,7 @@ pub(super) fn skip_binary<const BE: bool>(
     for r in 0..el.count {
         pos = walk_record::<BE>(bytes, pos, el, None, None)
             .map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
+        walked(pos);
     }
     Ok(pos)
 }

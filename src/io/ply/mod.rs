@@ -218,9 +218,8 @@ pub(crate) fn read(path: &Path) -> Result<Loaded> {
 
 /// The vertex count a PLY file's header declares, whether the vertices have normals, the
 /// fewest bytes one vertex record can take (its scalars' sizes in binary, `0 0 0\n` in
-/// ascii), and whether [`VertexStream`] reads it (every PLY does); from the first 1 MiB of the
-/// file, `None` when the header does not parse there.
-pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize, bool)> {
+/// ascii); from the first 1 MiB of the file, `None` when the header does not parse there.
+pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize)> {
     use std::io::Read;
     let mut head = Vec::new();
     std::fs::File::open(path)
@@ -243,7 +242,7 @@ pub(crate) fn declared_vertices(path: &Path) -> Option<(u64, bool, usize, bool)>
             })
             .sum(),
     };
-    Some((vertex.count, normals, min_record, true))
+    Some((vertex.count, normals, min_record))
 }
 
 /// Decode a PLY file held in `bytes`; `path` names it in errors.

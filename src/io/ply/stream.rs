@@ -68,8 +68,11 @@ impl VertexStream {
         let plan = Plan::new(path, vertex)?;
         let body = match header.encoding {
             Encoding::Ascii => ascii_layout(path, &bytes, &header)?,
-            Encoding::Le | Encoding::Be if vertex.fixed_size().is_none() => {
-                walked_layout(path, &bytes, &header)?
+            Encoding::Le if vertex.fixed_size().is_none() => {
+                walked_layout::<false>(path, &bytes, &header)?
+            }
+            Encoding::Be if vertex.fixed_size().is_none() => {
+                walked_layout::<true>(path, &bytes, &header)?
             }
             Encoding::Le | Encoding::Be => {
                 let stride = vertex.fixed_size().expect("matched above");
@@ -287,33 +290,51 @@ impl VertexStream {
 /// keeping nothing: every record of every element must be whole, no list count negative, and
 /// nothing may follow the last. Returns where the vertex records start. The pages walked are
 /// handed back as it goes.
-fn walked_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
-    const RELEASE: usize = 16 << 20;
-    let big_endian = h.encoding == Encoding::Be;
+fn walked_layout<const BE: bool>(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
     let mut pos = h.body_start;
-    let mut released = 0;
     let mut start = pos;
+    let mut release = Release::new(bytes);
     for (i, el) in h.elements.iter().enumerate() {
         if i == h.vertex {
             start = pos;
         }
-        // Every record holds at least one byte (a list count), so this loop ends with the file.
-        for r in 0..el.count {
-            let next = if big_endian {
-                walk_record::<true>(bytes, pos, el, None, None)
-            } else {
-                walk_record::<false>(bytes, pos, el, None, None)
-            };
-            pos = next.map_err(|e| walk_error(path, el, r, pos, bytes, e))?;
-            if pos >= released + RELEASE {
-                bytes.release(released, pos - released);
-                released = pos;
-            }
-        }
+        pos = skip_binary_with::<BE>(path, bytes, pos, el, |at| release.to(at))?;
     }
     trailing_bytes(path, bytes, h, pos)?;
-    bytes.release(released, bytes.len() - released);
-    Ok(Body::Walked { big_endian, start })
+    release.rest();
+    Ok(Body::Walked {
+        big_endian: BE,
+        start,
+    })
+}
+
+/// Hands the pages of a mapped file back as a walk over it moves on, 16 MiB at a time.
+struct Release<'a> {
+    bytes: &'a FileBytes,
+    released: usize,
+}
+
+impl<'a> Release<'a> {
+    const STEP: usize = 16 << 20;
+
+    fn new(bytes: &'a FileBytes) -> Release<'a> {
+        Release { bytes, released: 0 }
+    }
+
+    /// The walk has passed byte `pos`.
+    fn to(&mut self, pos: usize) {
+        let pos = pos.min(self.bytes.len());
+        if pos >= self.released + Self::STEP {
+            self.bytes.release(self.released, pos - self.released);
+            self.released = pos;
+        }
+    }
+
+    /// The walk is over: the rest of the file goes too.
+    fn rest(self) {
+        self.bytes
+            .release(self.released, self.bytes.len() - self.released);
+    }
 }
 
 /// Walk an ascii body's lines once, as [`decode_ascii`] does but keeping nothing: each
@@ -321,15 +342,8 @@ fn walked_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
 /// must parse, and only blank lines may follow the last. Returns where the vertex lines start.
 /// The pages walked are handed back as it goes.
 fn ascii_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
-    const RELEASE: usize = 16 << 20;
     let (mut pos, mut line) = (h.body_start, h.lines);
-    let mut released = 0;
-    let mut release_to = |pos: usize| {
-        if pos >= released + RELEASE {
-            bytes.release(released, pos - released);
-            released = pos;
-        }
-    };
+    let mut release = Release::new(bytes);
     let mut body = None;
     for (i, el) in h.elements.iter().enumerate() {
         if i == h.vertex {
@@ -348,7 +362,7 @@ fn ascii_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
                 parse_ascii_record(path, line, text, el, r, &mut row, None)?;
             }
             pos = next;
-            release_to(pos.min(bytes.len()));
+            release.to(pos);
         }
     }
     while let Some((text, next)) = line_at(bytes, pos) {
@@ -357,8 +371,8 @@ fn ascii_layout(path: &Path, bytes: &FileBytes, h: &Header) -> Result<Body> {
             return Err(extra_data(path, line));
         }
         pos = next;
-        release_to(pos.min(bytes.len()));
+        release.to(pos);
     }
-    bytes.release(released, bytes.len() - released);
+    release.rest();
     Ok(body.expect("the header has a vertex element"))
 }

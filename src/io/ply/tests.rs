@@ -1238,7 +1238,7 @@ fn vertex_blocks_equal_the_whole_file_reader() {
         let f = write_tmp(&dir, "other.ply", &encode(enc, &[v], false));
         let s = VertexStream::open(&f).unwrap();
         assert_eq!(s.is_some(), streams);
-        assert_eq!(declared_vertices(&f).map(|d| d.3), Some(streams));
+        assert_eq!(declared_vertices(&f).is_some(), streams);
         if let Some(s) = s {
             let mut n = 0;
             s.for_each_block(|_, b| {
