@@ -45,7 +45,7 @@ pub enum BallOutcome {
 ///
 /// Not symmetric to the last bit in `(i, j)` (`r` is measured from `p_i`): the kernel always
 /// calls it with `i < j`.
-#[inline]
+#[inline(always)]
 pub fn candidate_ball(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> BallOutcome {
     let d = sub(pj, pi);
     let d2 = dot(d, d);
@@ -89,7 +89,7 @@ pub fn candidate_ball(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3) -> BallOutcome {
 }
 
 /// `τ = |n_i − s_i| + |n_j − s_j|` with `s = (p − c)/r`.
-#[inline]
+#[inline(always)]
 pub fn tangency(pi: Vec3, ni: Vec3, pj: Vec3, nj: Vec3, c: Vec3, r: f64) -> f64 {
     let inv = 1.0 / r;
     let si = scale(sub(pi, c), inv);

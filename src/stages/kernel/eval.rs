@@ -36,6 +36,13 @@ use crate::error::{Error, Result};
 /// force decides it.
 const EXIT_MARGIN: f64 = 1e-9;
 
+/// Rows per parallel task. A row `i` has `n − 1 − i` partners, so the cost of a range of rows
+/// falls steeply along the block; rayon's adaptive split leaves ranges of about a quarter of
+/// the block that no idle thread can steal from, and the first of them holds most of the
+/// work (at 10k points one core sat idle for a third of the stage). Small tasks let the
+/// threads share the tail; a row costs at least microseconds, so the scheduling is noise.
+const ROWS_PER_TASK: usize = 8;
+
 /// `PARALLEL_EPS²`: the sign test's threshold, squared, for the tangent-plane skip.
 const PRUNE_EPS2: f64 = super::ball::PARALLEL_EPS * super::ball::PARALLEL_EPS;
 
@@ -568,7 +575,7 @@ impl<'a> KernelEngine<'a> {
         self.eval_pair(self.partner(i), self.partner(j), &mut witness, &mut stats)
     }
 
-    #[inline]
+    #[inline(always)]
     fn eval_pair(
         &self,
         a: Partner,
@@ -634,14 +641,14 @@ impl<'a> KernelEngine<'a> {
     }
 
     /// Evaluate one partner `b` of row `a` into the row's results.
-    #[inline]
+    #[inline(always)]
     fn visit(&self, a: Partner, b: Partner, witness: &mut Witnesses, out: &mut RowOut) {
         let o = self.eval_pair(a, b, witness, &mut out.stats);
         self.record(b, o, out);
     }
 
     /// Count a pair's outcome and keep its entry and DUB term if it is kept.
-    #[inline]
+    #[inline(always)]
     fn record(&self, b: Partner, o: PairOutcome, out: &mut RowOut) {
         out.stats.count(&o);
         if let PairOutcome::Kept { ball, phi, .. } = o {
@@ -681,6 +688,7 @@ impl<'a> KernelEngine<'a> {
     /// and a node lying wholly on the outer side of `p_i`'s tangent plane (every partner has
     /// `n_i·(p_j − p_i) > 0` by a margin far above rounding) holds only pairs that
     /// [`candidate_ball`] would reject as exterior — they are counted as such, unvisited.
+    #[inline(always)]
     fn eval_row_all(&self, i: u32) -> RowOut {
         let mut out = RowOut::default();
         let mut witness = Witnesses::default();
@@ -742,6 +750,7 @@ impl<'a> KernelEngine<'a> {
     /// `p_i`'s tangent plane (exterior pairs), or is both beyond the near reach and wholly
     /// outside the huge-ball slab `|n_i·d| < |d|²/(2L)` (bounded over its box, with a margin
     /// so that rounding never skips a pair the per-pair test admits).
+    #[inline(always)]
     fn eval_row_local(&self, i: u32, radii: &[f64], rule: &local::PartnerRule) -> RowOut {
         let mut out = RowOut::default();
         let mut witness = Witnesses::default();
@@ -792,11 +801,20 @@ impl<'a> KernelEngine<'a> {
     /// # Panics
     /// When `rows` is not within `0..len()`.
     pub fn evaluate_upper_block(&self, rows: Range<u32>) -> UpperBlock {
+        self.evaluate_upper_block_on(rows, wide::detected())
+    }
+
+    /// [`KernelEngine::evaluate_upper_block`] with the row walks compiled for AVX2 when `wide`
+    /// (which must then be [`wide::detected`]) or for the baseline unit: the same bytes
+    /// either way, which a test checks.
+    pub(crate) fn evaluate_upper_block_on(&self, rows: Range<u32>, wide: bool) -> UpperBlock {
         let n = self.len() as u32;
         assert!(
             rows.start <= rows.end && rows.end <= n,
             "rows {rows:?} outside 0..{n}"
         );
+        assert!(!wide || wide::detected(), "AVX2 asked for but not present");
+        let rows_par = rows.clone().into_par_iter().with_max_len(ROWS_PER_TASK);
         let out: Vec<RowOut> = match (self.params.pairs, &self.local) {
             (
                 PairSelection::Local {
@@ -810,17 +828,71 @@ impl<'a> KernelEngine<'a> {
                     cos: huge_cos,
                     ..local::PartnerRule::new(factor, max_ball)
                 };
-                rows.clone()
-                    .into_par_iter()
-                    .map(|i| self.eval_row_local(i, radii, &rule))
+                rows_par
+                    .map(|i| {
+                        if wide {
+                            // SAFETY: the processor has the unit (asserted above).
+                            unsafe { wide::row_local(self, i, radii, &rule) }
+                        } else {
+                            self.eval_row_local(i, radii, &rule)
+                        }
+                    })
                     .collect()
             }
-            _ => rows
-                .clone()
-                .into_par_iter()
-                .map(|i| self.eval_row_all(i))
+            _ => rows_par
+                .map(|i| {
+                    if wide {
+                        // SAFETY: the processor has the unit (asserted above).
+                        unsafe { wide::row_all(self, i) }
+                    } else {
+                        self.eval_row_all(i)
+                    }
+                })
                 .collect(),
         };
         assemble(rows.start, out, self.scale)
+    }
+}
+
+/// The row walks compiled a second time for AVX2, picked at run time. Rust never fuses a
+/// multiply and an add unless told to, so the wider unit runs the same IEEE operations in the
+/// same order (the leaf sums keep their four fixed running sums; they just fit one register)
+/// and the kernel's bytes do not depend on the machine.
+pub(crate) mod wide {
+    use super::{local, KernelEngine, RowOut};
+
+    /// True when the row walks may use AVX2 on this processor.
+    pub(crate) fn detected() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx2")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// [`KernelEngine::eval_row_all`] with AVX2.
+    ///
+    /// # Safety
+    /// The processor must have AVX2 ([`detected`]).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    pub(super) unsafe fn row_all(e: &KernelEngine<'_>, i: u32) -> RowOut {
+        e.eval_row_all(i)
+    }
+
+    /// [`KernelEngine::eval_row_local`] with AVX2.
+    ///
+    /// # Safety
+    /// The processor must have AVX2 ([`detected`]).
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2"))]
+    pub(super) unsafe fn row_local(
+        e: &KernelEngine<'_>,
+        i: u32,
+        radii: &[f64],
+        rule: &local::PartnerRule,
+    ) -> RowOut {
+        e.eval_row_local(i, radii, rule)
     }
 }

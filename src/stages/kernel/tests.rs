@@ -441,6 +441,38 @@ proptest! {
     }
 }
 
+/// The AVX2 row walks give the bytes of the baseline ones, in both pair modes (on a
+/// processor without AVX2 there is only one unit and nothing to compare).
+#[test]
+fn the_wide_unit_gives_the_baseline_bytes() {
+    if !super::eval::wide::detected() {
+        return;
+    }
+    for seed in 0..6u64 {
+        let mut rng = ChaCha8Rng::seed_from_u64(100 + seed);
+        let cloud = two_spheres(400, &mut rng);
+        let mut params = params_for(&cloud.0);
+        if seed % 2 == 1 {
+            params.pairs = PairSelection::Local {
+                factor: 1.25,
+                max_ball: 4.0,
+                huge_cos: super::local::HUGE_COS,
+            };
+        }
+        let e = engine(&cloud, params);
+        let plain = e.evaluate_upper_block_on(0..400, false);
+        let wide = e.evaluate_upper_block_on(0..400, true);
+        assert!(plain.nnz() > 100, "seed {seed}: {} entries", plain.nnz());
+        assert_eq!(plain.cols, wide.cols, "seed {seed}");
+        assert_eq!(plain.row_ptr, wide.row_ptr, "seed {seed}");
+        let bits = |b: &UpperBlock| b.vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&plain), bits(&wide), "seed {seed}");
+        assert_eq!(plain.stats, wide.stats, "seed {seed}");
+        assert_eq!(plain.dub_rows.rows, wide.dub_rows.rows, "seed {seed}");
+        assert_eq!(plain.dub_partners, wide.dub_partners, "seed {seed}");
+    }
+}
+
 #[test]
 fn dub_sums_match_plain_weighted_means() {
     let mut rng = ChaCha8Rng::seed_from_u64(12);

@@ -457,6 +457,7 @@ impl KdTree {
 
     /// [`KdTree::gamma`] from the root, noting the nodes that contributed in `rec` (cleared
     /// first).
+    #[inline(always)]
     pub fn gamma_recording(
         &self,
         c: Vec3,
@@ -474,7 +475,7 @@ impl KdTree {
     /// point when it is a leaf) or, when it is an inner node the sphere cuts, left out. Every
     /// `μ ≥ 0`, so the sum is a lower bound of `γ`. Returns the sum (as far as it went), the
     /// verdict and the nodes tested.
-    #[inline]
+    #[inline(always)]
     pub fn lower_bound(
         &self,
         nodes: &[u32],
@@ -522,7 +523,7 @@ impl KdTree {
     }
 
     /// `Σ μ` over the points of leaf `node`.
-    #[inline]
+    #[inline(always)]
     fn leaf_sum(&self, node: &Node, c: Vec3, r2: f64, inv_r2: f64) -> f64 {
         let r = node.start as usize..node.end as usize;
         leaf_gamma(
@@ -695,7 +696,7 @@ impl KdTree {
 }
 
 /// `Σ μ` over the points of a leaf.
-#[inline]
+#[inline(always)]
 fn leaf_gamma(xyz: [&[f64]; 3], c: Vec3, r2: f64, inv_r2: f64) -> f64 {
     // Four running sums (added in a fixed order at the end), so the loop vectorises; the
     // select keeps it branch-free.
