@@ -717,12 +717,21 @@ impl<'a> KernelEngine<'a> {
                 continue;
             }
             if node.is_leaf() {
-                for t in node.start as usize..node.end as usize {
-                    let j = index[t];
-                    if j > i {
-                        debug_assert_eq!(pos[t], self.input.points[j as usize]);
-                        self.visit(row, self.partner_at(t), &mut witness, &mut out);
-                    }
+                // The partners of a leaf that belong to this row, gathered without a branch:
+                // in an FPS working set `j > i` is a coin toss, which a branch mispredicts
+                // half the time.
+                let mut later = [0u32; super::tree::LEAF_SIZE];
+                let mut m = 0;
+                for t in node.start..node.end {
+                    later[m] = t;
+                    m += usize::from(index[t as usize] > i);
+                }
+                for &t in &later[..m] {
+                    debug_assert_eq!(
+                        pos[t as usize],
+                        self.input.points[index[t as usize] as usize]
+                    );
+                    self.visit(row, self.partner_at(t as usize), &mut witness, &mut out);
                 }
             } else {
                 node.push_children(p, &mut stack, &mut top);
