@@ -284,8 +284,10 @@ struct Working {
 }
 
 /// Run (or reuse) the kernel stage on the working set `points`, whose stage's fingerprint is
-/// `upstream`: a job that cannot fit the stage's minimum fails before it starts, naming both
-/// amounts. A free function, so that the rank tests can drive it without a whole job.
+/// `upstream`: a job that cannot fit the stage's minimum, or the eigen stage's Lanczos basis
+/// (known from the working set's size alone), fails before the kernel starts, naming the
+/// stage and both amounts. A free function, so that the rank tests can drive it without a
+/// whole job.
 ///
 /// # Errors
 /// [`crate::error::Error::Budget`]; as [`kernel::stage::run`].
@@ -307,6 +309,10 @@ pub(crate) fn run_kernel(
                 requested: need,
                 available,
             });
+        }
+        let eigen_fp = eigen::stage::stage_fingerprint(cfg, &fp);
+        if runner.valid_entry(Stage::Eigen.name(), &eigen_fp).is_none() {
+            eigen::stage::basis_plan(cfg, n, runner.comm().size())?;
         }
     }
     let value = runner.stage_collective(

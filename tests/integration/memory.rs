@@ -156,8 +156,11 @@ fn a_kernel_that_cannot_fit_fails_before_it_starts() {
     );
 }
 
+/// The Lanczos basis depends on the working set's size alone, so a basis that cannot fit
+/// fails before the kernel, not after its minutes (at 200k points in scale mode the kernel
+/// took 11 minutes before the eigen stage refused the default budget).
 #[test]
-fn an_eigen_basis_that_cannot_fit_fails_before_the_stage_starts() {
+fn an_eigen_basis_that_cannot_fit_fails_before_the_kernel_starts() {
     let dir = tempfile::tempdir().unwrap();
     let e = budget_error(
         dir.path(),
@@ -174,11 +177,13 @@ fn an_eigen_basis_that_cannot_fit_fails_before_the_stage_starts() {
         ],
     );
     assert!(e.contains("eigen: needs at least"), "{e}");
-    assert!(dir.path().join("run/04-kernel").is_dir(), "the kernel ran");
-    assert!(
-        !dir.path().join("run/05-eigen").exists(),
-        "the eigen stage must not have started"
-    );
+    assert!(dir.path().join("run/03-sample").is_dir(), "the sample ran");
+    for stage in ["04-kernel", "05-eigen"] {
+        assert!(
+            !dir.path().join("run").join(stage).exists(),
+            "{stage} must not have started"
+        );
+    }
 }
 
 /// Issue 16, row 14: the demo job (mesh included) at 3000 points does not fit 64 MiB: its

@@ -209,6 +209,38 @@ fn decoded_chunk_bytes(meta: &crate::data::chunk::ChunkMeta, b: usize) -> u64 {
     meta.file_len_bytes + 2 * csr + rows * (32 + 8 * b as u64)
 }
 
+/// The Lanczos basis's part of [`memory_plan`]: the solver's parameters and the bytes the
+/// rank holding the most rows allocates for `n` working points on `ranks` ranks. It needs
+/// no kernel, so the job checks it before the kernel runs: a basis that cannot fit fails
+/// at the start, not after the kernel's minutes.
+///
+/// # Errors
+/// [`Error::Budget`] when the basis needs more than half the budget.
+pub fn basis_plan(cfg: &JobConfig, n: usize, ranks: usize) -> Result<(LanczosParams, u64)> {
+    let budget = cfg.job.memory_budget.0;
+    let blocks = n.div_ceil(DEFAULT_BLOCK_ROWS);
+    let own_rows = (blocks.div_ceil(ranks) * DEFAULT_BLOCK_ROWS).min(n);
+    let k = match cfg.eigen.count {
+        EigenCount::Fixed(k) => k,
+        EigenCount::Auto => 32,
+    }
+    .min(n);
+    let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
+    let lanczos_bytes = if ranks == 1 {
+        estimate_bytes(n, &params)
+    } else {
+        estimate_rank_bytes(n, own_rows, blocks, &params)
+    };
+    if lanczos_bytes > budget / 2 {
+        return Err(Error::Budget {
+            stage: "eigen".into(),
+            requested: lanczos_bytes,
+            available: budget / 2,
+        });
+    }
+    Ok((params, lanczos_bytes))
+}
+
 /// The eigen stage's memory plan for kernel `chunks` over `n` working points on the ranks of
 /// `comm`, from the chunk headers alone. Under MPI a rank holds only the basis rows and the
 /// operator rows of its own chunks ([`crate::cluster::owner`]); the plan is for the rank that
@@ -236,26 +268,7 @@ pub fn memory_plan(
         own_nnz[crate::cluster::owner(c, ranks)] += m.nnz;
     }
     let nnz = own_nnz.iter().copied().max().unwrap_or(0);
-    let blocks = n.div_ceil(DEFAULT_BLOCK_ROWS);
-    let own_rows = (blocks.div_ceil(ranks) * DEFAULT_BLOCK_ROWS).min(n);
-    let k = match cfg.eigen.count {
-        EigenCount::Fixed(k) => k,
-        EigenCount::Auto => 32,
-    }
-    .min(n);
-    let params = LanczosParams::from_config(&cfg.eigen, k, cfg.job.seed);
-    let lanczos_bytes = if ranks == 1 {
-        estimate_bytes(n, &params)
-    } else {
-        estimate_rank_bytes(n, own_rows, blocks, &params)
-    };
-    if lanczos_bytes > budget / 2 {
-        return Err(Error::Budget {
-            stage: "eigen".into(),
-            requested: lanczos_bytes,
-            available: budget / 2,
-        });
-    }
+    let (params, lanczos_bytes) = basis_plan(cfg, n, ranks)?;
     let in_memory = in_memory_bytes(nnz, n.div_ceil(ranks)) <= budget / 4;
     let largest = metas
         .iter()
