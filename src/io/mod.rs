@@ -304,13 +304,11 @@ pub fn read_cloud(path: &Path) -> Result<Cloud> {
 /// # Errors
 /// As [`read_cloud`].
 pub fn inspect(path: &Path) -> Result<CloudInfo> {
-    let stream = match kind_of(path) {
-        Ok(_) if !path.is_dir() => stream::CloudStream::open(path)?,
-        _ => None,
-    };
-    let Some(s) = stream else {
+    if kind_of(path).is_err() || path.is_dir() {
+        // The whole-file reader names what is wrong (the format, a directory).
         return read_cloud(path).map(|c| c.info);
-    };
+    }
+    let s = stream::CloudStream::open(path)?;
     let mut count = 0;
     let mut bbox: Option<Aabb> = None;
     s.for_each_block(|_, b| {
@@ -539,11 +537,7 @@ mod tests {
         let bad = dir.path().join("bad.xyz");
         std::fs::write(&bad, "1 2 3\n".repeat(40) + "1 2\n").unwrap();
         for f in [&ply, &xyz, &nxyz, &las, &laz] {
-            assert!(
-                stream::CloudStream::open(f).unwrap().is_some(),
-                "{}",
-                f.display()
-            );
+            stream::CloudStream::open(f).unwrap();
             assert_eq!(
                 inspect(f).unwrap(),
                 read_cloud(f).unwrap().info,

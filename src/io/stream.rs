@@ -45,16 +45,16 @@ pub(crate) enum CloudStream {
 }
 
 impl CloudStream {
-    /// The stream of `path`, `None` when its format is not streamed (module docs).
+    /// The stream of `path`: every cloud format streams.
     ///
     /// # Errors
     /// The reader's errors for the header (PLY, LAS) or the first data lines (text).
-    pub(crate) fn open(path: &Path) -> Result<Option<CloudStream>> {
+    pub(crate) fn open(path: &Path) -> Result<CloudStream> {
         Ok(match kind_of(path)? {
-            Kind::Ply => ply::VertexStream::open(path)?.map(CloudStream::Ply),
-            Kind::Las => Some(CloudStream::Las(las::LasStream::open(path)?)),
-            Kind::Text => Some(CloudStream::Text(text::TextStream::open(path)?)),
-            Kind::E57 => Some(CloudStream::E57(e57::E57Stream::open(path)?)),
+            Kind::Ply => CloudStream::Ply(ply::VertexStream::open(path)?),
+            Kind::Las => CloudStream::Las(las::LasStream::open(path)?),
+            Kind::Text => CloudStream::Text(text::TextStream::open(path)?),
+            Kind::E57 => CloudStream::E57(e57::E57Stream::open(path)?),
         })
     }
 

@@ -55,13 +55,12 @@ enum Body {
 }
 
 impl VertexStream {
-    /// The stream of `path`, a PLY of any encoding (`Option` for the callers that fall back to
-    /// a whole-file read for formats that do not stream; every PLY does). The whole layout is
-    /// checked first, as [`parse`] does: the body must hold exactly the declared elements.
+    /// The stream of `path`, a PLY of any encoding. The whole layout is checked first, as
+    /// [`parse`] does: the body must hold exactly the declared elements.
     ///
     /// # Errors
     /// As [`parse`] for the header and the layout.
-    pub(crate) fn open(path: &Path) -> Result<Option<VertexStream>> {
+    pub(crate) fn open(path: &Path) -> Result<VertexStream> {
         let bytes = crate::io::load(path)?;
         let header = parse_header(path, &bytes)?;
         let vertex = &header.elements[header.vertex];
@@ -99,14 +98,14 @@ impl VertexStream {
         };
         let count = vertex.count as usize;
         validate::non_empty(path, count, "header", "element vertex 0")?;
-        Ok(Some(VertexStream {
+        Ok(VertexStream {
             path: path.to_path_buf(),
             bytes,
             header,
             plan,
             body,
             count,
-        }))
+        })
     }
 
     /// Whether the records are fixed-size binary (a pass is a copy; ascii parses every value,

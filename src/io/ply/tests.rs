@@ -1203,7 +1203,7 @@ fn vertex_blocks_equal_the_whole_file_reader() {
         };
         let f = write_tmp(&dir, &format!("s{case}.ply"), &encode(enc, &elems, false));
         let whole = read_cloud(&f).unwrap();
-        let s = VertexStream::open(&f).unwrap().expect("every PLY streams");
+        let s = VertexStream::open(&f).unwrap();
         assert_eq!(s.is_binary(), enc != Encoding::Ascii && !list);
         assert_eq!((s.len(), s.has_normals()), (n, normals));
         assert_eq!(s.format(), whole.info.format);
@@ -1233,21 +1233,18 @@ fn vertex_blocks_equal_the_whole_file_reader() {
             assert_eq!(w, e, "case {case}");
         }
     }
-    for (enc, streams) in [(Encoding::Ascii, true), (Encoding::Le, true)] {
+    for enc in [Encoding::Ascii, Encoding::Le] {
         let (v, _) = vertices(&mut rng, 10, Scalar::F32, true, true);
         let f = write_tmp(&dir, "other.ply", &encode(enc, &[v], false));
         let s = VertexStream::open(&f).unwrap();
-        assert_eq!(s.is_some(), streams);
-        assert_eq!(declared_vertices(&f).is_some(), streams);
-        if let Some(s) = s {
-            let mut n = 0;
-            s.for_each_block(|_, b| {
-                n += b.positions.len();
-                Ok(())
-            })
-            .unwrap();
-            assert_eq!(n, read_cloud(&f).unwrap().points.len());
-        }
+        assert!(declared_vertices(&f).is_some());
+        let mut n = 0;
+        s.for_each_block(|_, b| {
+            n += b.positions.len();
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(n, read_cloud(&f).unwrap().points.len());
     }
 }
 
@@ -1303,7 +1300,6 @@ fn ascii_stream_errors_name_what_the_whole_file_reader_names() {
             }
             Ok(s) => {
                 assert!(!at_open, "{name} opened");
-                let s = s.expect("ascii streams");
                 s.for_each_block(|_, _| Ok(())).unwrap_err().to_string()
             }
         };
@@ -1334,7 +1330,7 @@ fn vertex_stream_errors_match(list: bool) {
     let bytes = encode(Encoding::Le, &[v], false);
     let f = write_tmp(&dir, "nan.ply", &bytes);
     let whole = read_cloud(&f).unwrap_err().to_string();
-    let s = VertexStream::open(&f).unwrap().unwrap();
+    let s = VertexStream::open(&f).unwrap();
     let streamed = s.for_each_block(|_, _| Ok(())).unwrap_err().to_string();
     assert_eq!(streamed, whole);
     assert!(streamed.contains("vertex 1700"), "{streamed}");
