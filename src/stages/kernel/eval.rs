@@ -617,6 +617,7 @@ impl<'a> KernelEngine<'a> {
             .gamma_recording(ball.c, ball.r, ranks, budget, &mut rec);
         stats.node_visits += g.visits as u64;
         if g.exceeded {
+            rec.sort_by_contribution();
             *witness = rec;
             return PairOutcome::EarlyExit {
                 ball,

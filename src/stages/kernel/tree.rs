@@ -242,6 +242,7 @@ const CONTRIBUTION: f64 = 0.25;
 #[derive(Debug, Clone, Copy)]
 pub struct Contributors {
     ids: [u32; CONTRIBUTORS],
+    adds: [f64; CONTRIBUTORS],
     len: usize,
 }
 
@@ -249,6 +250,7 @@ impl Default for Contributors {
     fn default() -> Self {
         Contributors {
             ids: [NO_NODE; CONTRIBUTORS],
+            adds: [0.0; CONTRIBUTORS],
             len: 0,
         }
     }
@@ -265,7 +267,22 @@ impl Contributors {
     fn note(&mut self, k: u32, add: f64) {
         if add > CONTRIBUTION && self.len < CONTRIBUTORS {
             self.ids[self.len] = k;
+            self.adds[self.len] = add;
             self.len += 1;
+        }
+    }
+
+    /// Order the nodes by what they contributed, largest first (ties: in the order met), so
+    /// that a lower bound over the next, similar ball passes its budget after as few nodes
+    /// as it can.
+    pub fn sort_by_contribution(&mut self) {
+        for a in 1..self.len {
+            let mut b = a;
+            while b > 0 && self.adds[b - 1] < self.adds[b] {
+                self.ids.swap(b - 1, b);
+                self.adds.swap(b - 1, b);
+                b -= 1;
+            }
         }
     }
 }
