@@ -568,7 +568,7 @@ pub fn run(
     x: &Inputs<'_>,
 ) -> Result<(Ingested, crate::pipeline::StageOutput)> {
     let stream = match x.path {
-        Some(p) if io::streams(p) => io::stream::CloudStream::open(p)?,
+        Some(p) if io::streams(p) => Some(io::stream::CloudStream::open(p)?),
         _ => None,
     };
     let (mut ing, report, mut files) = match (stream, x.path) {
@@ -874,9 +874,7 @@ mod tests {
                     let _ = std::fs::remove_dir_all(&out);
                     std::fs::create_dir_all(&out).unwrap();
                     assert!(io::streams(path), "{}", path.display());
-                    let stream = io::stream::CloudStream::open(path)
-                        .unwrap()
-                        .expect("streams");
+                    let stream = io::stream::CloudStream::open(path).unwrap();
                     let input = path.display().to_string();
                     // The bucketed search itself is checked on several buckets in
                     // `io::validate`.

@@ -41,7 +41,7 @@ const EXIT_MARGIN: f64 = 1e-9;
 /// the block that no idle thread can steal from, and the first of them holds most of the
 /// work (at 10k points one core sat idle for a third of the stage). Small tasks let the
 /// threads share the tail; a row costs at least microseconds, so the scheduling is noise.
-const ROWS_PER_TASK: usize = 8;
+pub(crate) const ROWS_PER_TASK: usize = 8;
 
 /// `PARALLEL_EPS²`: the sign test's threshold, squared, for the tangent-plane skip.
 const PRUNE_EPS2: f64 = super::ball::PARALLEL_EPS * super::ball::PARALLEL_EPS;

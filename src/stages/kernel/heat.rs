@@ -128,9 +128,12 @@ impl<'a> HeatEngine<'a> {
             rows.start <= rows.end && rows.end <= n,
             "rows {rows:?} outside 0..{n}"
         );
+        // Row i's partners are the points j > i within reach: small tasks, as the medial
+        // kernel's, so that the threads share the costly first rows.
         let out: Vec<RowOut> = rows
             .clone()
             .into_par_iter()
+            .with_max_len(super::eval::ROWS_PER_TASK)
             .map(|i| self.eval_row(i))
             .collect();
         assemble(rows.start, out, self.scale)
