@@ -828,6 +828,35 @@ mod tests {
         );
     }
 
+    /// Sorting the noted nodes keeps the same nodes, orders their contributions largest
+    /// first and keeps the traversal's order among equal ones.
+    #[test]
+    fn sorting_the_noted_nodes_orders_them_by_contribution() {
+        let pts = cloud(3000, 11, 0.0);
+        let t = KdTree::build(&pts);
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let mut moved = 0;
+        for _ in 0..200 {
+            let c = [
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-0.5..0.5),
+            ];
+            let mut rec = Contributors::default();
+            t.gamma_recording(c, rng.random_range(0.05..0.6), [NO_NODE; 2], 8.0, &mut rec);
+            let before: Vec<(u32, f64)> = rec.nodes().iter().copied().zip(rec.adds).collect();
+            rec.sort_by_contribution();
+            let after: Vec<(u32, f64)> = rec.nodes().iter().copied().zip(rec.adds).collect();
+            let mut plain = before.clone();
+            // A stable sort, largest first: the obviously right order.
+            plain.sort_by(|a, b| b.1.total_cmp(&a.1));
+            assert_eq!(after, plain);
+            moved += usize::from(after != before);
+        }
+        // The traversal meets the crowded nodes first, so most lists are in order already.
+        assert!(moved > 5, "only {moved} of 200 lists changed order");
+    }
+
     #[test]
     fn structure_is_a_partition_with_tight_boxes() {
         let pts = cloud(1000, 3, 0.0);
