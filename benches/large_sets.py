@@ -15,16 +15,17 @@ Needs numpy (for benches/sample_mesh.py). The cloud is made once in `--work` and
 import argparse
 import json
 import os
-import re
 import subprocess
 import sys
+
+import timev
 
 
 def run_case(args, cloud, mode, n):
     run = os.path.join(args.work, f"run-{mode}-{n}")
     subprocess.run(["rm", "-rf", run], check=True)
     cmd = [
-        "/usr/bin/time", "-v", args.bin,
+        args.bin,
         "--set", f'job.input="{cloud}"',
         "--set", f'job.run_dir="{run}"',
         "--set", f"sample.size={n}",
@@ -36,16 +37,13 @@ def run_case(args, cloud, mode, n):
         sys.exit(f"unknown mode {mode!r} (exact or local)")
     for kv in args.set:
         cmd += ["--set", kv]
-    p = subprocess.run(cmd, capture_output=True, text=True)
+    p, wall, rss = timev.run(cmd)
     if p.returncode != 0:
         sys.exit(f"{mode} {n} failed ({p.returncode}):\n{p.stderr[-2000:]}")
-    m = re.search(r"Elapsed \(wall clock\) time.*: (?:(\d+):)?(\d+):([\d.]+)", p.stderr)
-    wall = (int(m.group(1) or 0)) * 3600 + int(m.group(2)) * 60 + float(m.group(3))
-    rss = int(re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr).group(1))
     rep = json.load(open(os.path.join(run, "report.json")))
     k, e = rep["stages"]["kernel"], rep["stages"]["eigen"]
     stages = " ".join(f"{t['stage']} {t['wall_seconds']:.1f}" for t in rep["timings"])
-    print(f"large_sets: {mode} n={n} | wall {wall:.1f} s | peak RSS {rss / 1024:.0f} MiB | "
+    print(f"large_sets: {mode} n={n} | wall {wall:.1f} s | peak RSS {rss:.0f} MiB | "
           f"{stages}")
     print(f"large_sets: {mode} n={n} | kernel pairs evaluated {k['pairs']['evaluated']:,} "
           f"entries {k['nnz']:,} | eigen {e['count']} pairs, {e['passes']} passes, "

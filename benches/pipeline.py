@@ -9,11 +9,11 @@ Defaults: target/release/medial-stream, config/demo.toml, 5. Standard library on
 """
 import json
 import os
-import re
 import statistics
-import subprocess
 import sys
 import tempfile
+
+import timev
 
 
 def main():
@@ -25,17 +25,12 @@ def main():
     for _ in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
             run_dir = os.path.join(tmp, "run")
-            p = subprocess.run(
-                ["/usr/bin/time", "-v", binary, "--config", config,
-                 "--set", f'job.run_dir="{run_dir}"', "--quiet"],
-                capture_output=True, text=True)
+            p, w, r = timev.run([binary, "--config", config,
+                                 "--set", f'job.run_dir="{run_dir}"', "--quiet"])
             if p.returncode != 0:
                 sys.exit(f"run failed ({p.returncode}):\n{p.stderr}")
-            m = re.search(r"Elapsed \(wall clock\) time.*: (?:(\d+):)?(\d+):([\d.]+)", p.stderr)
-            h, mi, s = m.group(1), m.group(2), m.group(3)
-            wall.append((int(h) if h else 0) * 3600 + int(mi) * 60 + float(s))
-            rss.append(int(re.search(r"Maximum resident set size \(kbytes\): (\d+)",
-                                     p.stderr).group(1)) / 1024)
+            wall.append(w)
+            rss.append(r)
             report = json.load(open(os.path.join(run_dir, "report.json")))
             for t in report["timings"]:
                 if t["stage"] not in stages:
