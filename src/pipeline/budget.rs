@@ -34,7 +34,8 @@ pub(super) struct MemoryBudget {
 struct Usage {
     /// Reserved by the stages computing now.
     computing: u64,
-    /// Held until the run ends: the process's share and the values kept for later stages.
+    /// Held: the process's share (until the run ends) and the values kept for the stages that
+    /// read them (until the last of them has ended).
     held: u64,
 }
 
@@ -100,15 +101,25 @@ impl MemoryBudget {
         })
     }
 
-    /// The budget less what is held until the run ends: the most a stage can reserve.
+    /// The budget less what is held now: the most a stage can reserve.
     pub(super) fn available(&self) -> u64 {
         self.total.saturating_sub(self.lock().held)
     }
 
-    /// Count `bytes` as held until the run ends.
+    /// Count `bytes` as held, until [`MemoryBudget::release`] gives them back.
     pub(super) fn hold(&self, bytes: u64) {
         self.lock().held += bytes;
         // A waiting stage may now never fit: wake it to find out.
+        self.freed.notify_all();
+    }
+
+    /// Stop counting `bytes` of what [`MemoryBudget::hold`] counted: the value was dropped.
+    pub(super) fn release(&self, bytes: u64) {
+        {
+            let mut usage = self.lock();
+            usage.held = usage.held.saturating_sub(bytes);
+        }
+        // A waiting stage may fit now.
         self.freed.notify_all();
     }
 }
@@ -182,6 +193,9 @@ mod budget_tests {
         let err = budget.reserve("eigen", 501).err().expect("over the budget");
         assert!(matches!(err, Error::Budget { available: 500, .. }), "{err}");
         drop(budget.reserve("eigen", 500).expect("fits"));
+        // A released value leaves its room to the next stage.
+        budget.release(200);
+        drop(budget.reserve("segment", 700).expect("fits once released"));
     }
 
     #[test]

@@ -17,6 +17,12 @@
 //!   to the running ones waits, one that cannot fit at all (beside what the runner holds,
 //!   [`super::Runner::hold`]) fails before it starts.
 //!
+//! - Values are released as soon as they can be: a port counts the actors that read it (the
+//!   registry's edges), and when the last of them has ended (computed, failed or been
+//!   skipped) the port drops its value. What the runner counted against the budget for it
+//!   ([`super::Runner::hold`]) is given back when the value goes (`job::Kept`), so the
+//!   eigenvectors, for one, do not weigh on the stages after the diffusion map.
+//!
 //! Results never depend on the schedule: a stage's value depends on its inputs only, and
 //! the manifest is a map saved whole under a lock, so concurrent commits give the same file.
 //!
@@ -36,6 +42,7 @@
 
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use tokio::sync::{oneshot, watch};
@@ -43,16 +50,43 @@ use tokio::sync::{oneshot, watch};
 use super::graph::{Stage, STAGES};
 use crate::error::{Error, Result};
 
+/// A published value, held until the port's last reader is done with it.
+struct Published<T> {
+    value: Mutex<Option<Arc<T>>>,
+}
+
+impl<T> Published<T> {
+    fn value(&self) -> Option<Arc<T>> {
+        self.value
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    fn release(&self) {
+        let value = self
+            .value
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .take();
+        // Dropped here, outside the lock.
+        drop(value);
+    }
+}
+
 /// Where an actor publishes its value: the port of one stage.
 pub struct Port<T> {
     stage: Stage,
-    tx: watch::Sender<Option<Arc<T>>>,
+    tx: watch::Sender<Option<Arc<Published<T>>>>,
+    readers_left: Arc<AtomicUsize>,
 }
 
 /// An actor's input: the value of the upstream stage [`Input::stage`], once it is published.
 pub struct Input<T> {
     stage: Stage,
-    rx: watch::Receiver<Option<Arc<T>>>,
+    rx: watch::Receiver<Option<Arc<Published<T>>>>,
+    /// The actors reading this port that have not ended yet.
+    readers_left: Arc<AtomicUsize>,
 }
 
 impl<T> Clone for Input<T> {
@@ -60,14 +94,53 @@ impl<T> Clone for Input<T> {
         Input {
             stage: self.stage,
             rx: self.rx.clone(),
+            readers_left: self.readers_left.clone(),
         }
     }
 }
 
 /// The port of `stage` and an input on it (clone the input for every actor that reads it).
+/// The value is dropped once every actor that the registry says reads `stage` has ended.
 pub fn port<T>(stage: Stage) -> (Port<T>, Input<T>) {
+    let readers = STAGES.iter().filter(|s| s.reads.contains(&stage)).count();
     let (tx, rx) = watch::channel(None);
-    (Port { stage, tx }, Input { stage, rx })
+    let readers_left = Arc::new(AtomicUsize::new(readers));
+    (
+        Port {
+            stage,
+            tx,
+            readers_left: readers_left.clone(),
+        },
+        Input {
+            stage,
+            rx,
+            readers_left,
+        },
+    )
+}
+
+impl<T> Port<T> {
+    /// Publish `value`, unless every reader has already ended (after a failure upstream of
+    /// them, or when the stage has none): then nobody will read it and it is dropped.
+    fn publish(&self, value: T) {
+        if self.readers_left.load(Ordering::Acquire) == 0 {
+            return;
+        }
+        let published = Arc::new(Published {
+            value: Mutex::new(Some(Arc::new(value))),
+        });
+        self.tx.send_replace(Some(published));
+        // A reader that ended meanwhile found nothing to release.
+        if self.readers_left.load(Ordering::Acquire) == 0 {
+            self.release();
+        }
+    }
+
+    fn release(&self) {
+        if let Some(p) = self.tx.borrow().as_ref() {
+            p.release();
+        }
+    }
 }
 
 impl<T> Input<T> {
@@ -79,20 +152,34 @@ impl<T> Input<T> {
     /// The value, once published; `None` when the producer ended without one (it failed or
     /// a stage upstream of it did).
     pub async fn get(mut self) -> Option<Arc<T>> {
-        let value = self.rx.wait_for(Option::is_some).await.ok()?;
-        value.clone()
+        let published = self.rx.wait_for(Option::is_some).await.ok()?.clone()?;
+        published.value()
     }
 
-    /// The value if it has been published (after the graph has run).
+    /// The value if it has been published and not yet released.
     pub fn peek(&self) -> Option<Arc<T>> {
-        self.rx.borrow().clone()
+        self.rx.borrow().as_ref().and_then(|p| p.value())
+    }
+
+    /// The actor holding this input has ended: when it was the port's last reader, the
+    /// port's value is dropped.
+    fn done(&self) {
+        let last = self
+            .readers_left
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| n.checked_sub(1))
+            == Ok(1);
+        if last {
+            if let Some(p) = self.rx.borrow().as_ref() {
+                p.release();
+            }
+        }
     }
 }
 
 /// What an actor reads: no input `()`, one [`Input`], or a tuple of them. The graph checks the
 /// stages they come from against the registry's [`super::graph::StageSpec::reads`] before the
 /// actor runs, so the wiring of [`super::job`] cannot drift from [`STAGES`].
-pub trait Inputs {
+pub trait Inputs: Clone {
     /// The values, in the order of the inputs.
     type Values;
 
@@ -101,6 +188,9 @@ pub trait Inputs {
 
     /// All the values, once published; `None` when one producer ended without one.
     fn get(self) -> impl Future<Output = Option<Self::Values>>;
+
+    /// The reading actor has ended ([`Input::done`] for each input).
+    fn done(&self);
 }
 
 impl Inputs for () {
@@ -113,6 +203,8 @@ impl Inputs for () {
     async fn get(self) -> Option<()> {
         Some(())
     }
+
+    fn done(&self) {}
 }
 
 impl<A> Inputs for Input<A> {
@@ -124,6 +216,10 @@ impl<A> Inputs for Input<A> {
 
     fn get(self) -> impl Future<Output = Option<Arc<A>>> {
         Input::get(self)
+    }
+
+    fn done(&self) {
+        Input::done(self);
     }
 }
 
@@ -141,6 +237,11 @@ macro_rules! tuple_inputs {
             async fn get(self) -> Option<Self::Values> {
                 let ($($v,)+) = self;
                 Some(($($v.get().await?,)+))
+            }
+
+            fn done(&self) {
+                let ($($v,)+) = self;
+                $($v.done();)+
             }
         }
     };
@@ -228,6 +329,7 @@ impl<'scope, 'env> Dag<'scope, 'env> {
         if let Err(e) = check_wiring(stage, &inputs.stages(), out.stage) {
             self.fail(e);
         }
+        let reading = inputs.clone();
         let inputs = if self.failed() {
             None
         } else {
@@ -239,10 +341,11 @@ impl<'scope, 'env> Dag<'scope, 'env> {
             self.scope.spawn(move || {
                 let _ = tx.send(pool.install(|| work(inputs)));
             });
-            match rx.await {
-                Ok(Ok(value)) => {
-                    out.tx.send_replace(Some(Arc::new(value)));
-                }
+            let result = rx.await;
+            // The work is over and its inputs dropped: what only it still read goes now.
+            reading.done();
+            match result {
+                Ok(Ok(value)) => out.publish(value),
                 Ok(Err(e)) => self.fail(e),
                 // The thread panicked; the scope re-raises the panic when it joins.
                 Err(_) => self.fail(Error::Numerical {
@@ -250,6 +353,8 @@ impl<'scope, 'env> Dag<'scope, 'env> {
                     reason: "the stage panicked".into(),
                 }),
             }
+        } else {
+            reading.done();
         }
         drop(out);
         self.ended[&stage].send_replace(true);
@@ -282,6 +387,7 @@ impl<'scope, 'env> Dag<'scope, 'env> {
                 self.fail(e);
             }
             self.skip(stage).await;
+            inputs.done();
         }
     }
 
@@ -402,8 +508,121 @@ mod tests {
     /// An input of `stage` already holding `value`: a stage the test does not run.
     fn ready<T>(stage: Stage, value: T) -> Input<T> {
         let (out, input) = port(stage);
-        out.tx.send_replace(Some(Arc::new(value)));
+        out.tx.send_replace(Some(Arc::new(Published {
+            value: Mutex::new(Some(Arc::new(value))),
+        })));
         input
+    }
+
+    /// Sets its flag when dropped.
+    struct Flag<'a>(&'a std::sync::atomic::AtomicBool);
+
+    impl Drop for Flag<'_> {
+        fn drop(&mut self) {
+            self.0.store(true, Ordering::SeqCst);
+        }
+    }
+
+    #[test]
+    fn a_value_is_dropped_when_its_last_reader_has_ended() {
+        use std::sync::atomic::AtomicBool;
+        let pool = pool();
+        let dropped = AtomicBool::new(false);
+        let seen = Mutex::new(vec![]);
+        let note = |s: &'static str| {
+            seen.lock()
+                .unwrap()
+                .push((s, dropped.load(Ordering::SeqCst)));
+            Ok(())
+        };
+        // Serial, so the stages run in the order of STAGES: the kernel's readers are eigen,
+        // dub and the two switched-off stages; segment runs between them, export after.
+        run(&pool, true, |dag| {
+            dag.block_on(async {
+                let (i, n, w) = (
+                    ready(Stage::Ingest, ()),
+                    ready(Stage::Normals, ()),
+                    ready(Stage::Sample, ()),
+                );
+                let (d, s) = (ready(Stage::Diffusion, ()), ready(Stage::Segment, ()));
+                let (k_out, k) = port::<Flag<'_>>(Stage::Kernel);
+                let (e_out, e) = port::<()>(Stage::Eigen);
+                let (s_out, _) = port::<()>(Stage::Segment);
+                let (b_out, _) = port::<()>(Stage::Dub);
+                let (r_out, _) = port::<()>(Stage::Reconstruct);
+                let (m_out, _) = port::<()>(Stage::Medialize);
+                let (x_out, _) = port::<()>(Stage::Export);
+                let all = (i.clone(), n.clone(), w.clone());
+                tokio::join!(
+                    dag.skip(Stage::Ingest),
+                    dag.skip(Stage::Normals),
+                    dag.skip(Stage::Sample),
+                    dag.actor(Stage::Kernel, w.clone(), k_out, |_| Ok(Flag(&dropped))),
+                    dag.actor(Stage::Eigen, k.clone(), e_out, |_| note("eigen")),
+                    dag.skip(Stage::Diffusion),
+                    dag.actor(
+                        Stage::Segment,
+                        (i.clone(), n.clone(), w.clone(), d.clone()),
+                        s_out,
+                        |_| note("segment")
+                    ),
+                    dag.actor(Stage::Dub, (w.clone(), k.clone()), b_out, |_| note("dub")),
+                    dag.actor_if(
+                        false,
+                        Stage::Reconstruct,
+                        (
+                            i.clone(),
+                            n.clone(),
+                            w.clone(),
+                            k.clone(),
+                            d.clone(),
+                            s.clone()
+                        ),
+                        r_out,
+                        |_| Ok(())
+                    ),
+                    dag.actor_if(
+                        false,
+                        Stage::Medialize,
+                        (all.0, all.1, all.2, k.clone(), e, d.clone()),
+                        m_out,
+                        |_| Ok(())
+                    ),
+                    dag.actor(Stage::Export, (i, n, w, d, s), x_out, |_| note("export")),
+                );
+                // Dropped already: nothing holds the port's value any more.
+                assert!(k.peek().is_none());
+            })
+        })
+        .unwrap();
+        assert_eq!(
+            *seen.lock().unwrap(),
+            [
+                ("eigen", false),
+                ("segment", false),
+                ("dub", false),
+                ("export", true)
+            ]
+        );
+    }
+
+    #[test]
+    fn a_value_stays_while_a_reader_has_not_ended() {
+        // A graph that never runs one of the kernel's readers keeps the value.
+        let pool = pool();
+        run(&pool, false, |dag| {
+            dag.block_on(async {
+                let w = ready(Stage::Sample, ());
+                let (k_out, k) = port::<u32>(Stage::Kernel);
+                let (e_out, _) = port::<()>(Stage::Eigen);
+                tokio::join!(
+                    dag.actor(Stage::Kernel, w, k_out, |_| Ok(7)),
+                    dag.actor(Stage::Eigen, k.clone(), e_out, |_| Ok(())),
+                );
+                assert_eq!(k.peek().as_deref(), Some(&7));
+            })
+        })
+        .unwrap();
     }
 
     #[test]

@@ -4,6 +4,7 @@
 //! files it writes.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use serde::Serialize;
 
@@ -84,6 +85,8 @@ pub fn run_reporting(
         input_path: cfg.input_path(source),
         fps: graph::fingerprints(cfg, &input_fp),
         runner: &runner,
+        kernel_outputs: OnceLock::new(),
+        sources: OnceLock::new(),
     };
     // Serial under MPI (collectives in one order on every rank) and under fault injection
     // (reproducible checkpoint numbers); see `dag`.
@@ -165,14 +168,13 @@ pub fn run_reporting(
             );
         })
     })?;
-    let diffused = map.peek().expect("the diffusion stage ran");
     let summary = RunSummary {
         run_dir: runner.run_dir().to_path_buf(),
         stages: in_graph_order(runner.timings()),
         outputs: output_list(
             cfg,
-            &kern.peek().expect("the kernel ran"),
-            &diffused.sources,
+            job.kernel_outputs.get().expect("the kernel ran"),
+            job.sources.get().expect("the diffusion stage ran"),
         ),
     };
     if runner.is_root() {
@@ -190,14 +192,14 @@ fn in_graph_order(mut timings: Vec<StageTiming>) -> Vec<StageTiming> {
 /// The user-facing outputs of a finished run, in stage order.
 fn output_list(
     cfg: &JobConfig,
-    kernel: &kernel::stage::KernelArtifacts,
+    kernel_outputs: &[(String, String)],
     sources: &[usize],
 ) -> Vec<(String, String)> {
     let mut out: Vec<(String, String)> = vec![(
         "oriented working cloud".into(),
         Stage::Sample.rel("working.ply"),
     )];
-    out.extend(kernel.outputs.iter().cloned());
+    out.extend(kernel_outputs.iter().cloned());
     out.push((
         "spectrum (text)".into(),
         Stage::Eigen.rel("eigenvalues.txt"),
@@ -275,6 +277,34 @@ struct Job<'a> {
     input_path: Option<PathBuf>,
     fps: Fingerprints,
     runner: &'a Runner,
+    /// What the run's summary lists from the kernel and the diffusion stage, kept aside:
+    /// their values are dropped once their last reader is done.
+    kernel_outputs: OnceLock<Vec<(String, String)>>,
+    sources: OnceLock<Vec<usize>>,
+}
+
+/// A stage's value that the runner keeps for the stages reading it, counted against the
+/// budget ([`Runner::hold`]) until it is dropped, which the graph does when the last of them
+/// has ended ([`dag`]).
+struct Kept<'r, T> {
+    value: T,
+    bytes: u64,
+    stage: Stage,
+    runner: &'r Runner,
+}
+
+impl<T> std::ops::Deref for Kept<'_, T> {
+    type Target = T;
+
+    fn deref(&self) -> &T {
+        &self.value
+    }
+}
+
+impl<T> Drop for Kept<'_, T> {
+    fn drop(&mut self) {
+        self.runner.release(self.stage.name(), self.bytes);
+    }
 }
 
 /// The working set and its points (positions and oriented normals), in working order.
@@ -432,13 +462,23 @@ impl Held for segment::Clustering {
     }
 }
 
-impl Job<'_> {
-    /// Count `value` of stage `name` against the budget for as long as the runner keeps it
-    /// (until the run ends: every value is kept for the final summary and for any later
-    /// stage that reads it).
-    fn keep<T: Held>(&self, stage: Stage, value: T) -> T {
-        self.runner.hold(stage.name(), value.held_bytes());
-        value
+impl<'a> Job<'a> {
+    /// Count `value` of `stage` against the budget for as long as it is kept: until the
+    /// last stage reading it has ended.
+    fn keep<T: Held>(&self, stage: Stage, value: T) -> Kept<'a, T> {
+        let bytes = value.held_bytes();
+        self.keep_bytes(stage, value, bytes)
+    }
+
+    /// [`Job::keep`] for a value whose own bytes are `bytes` (the rest shared with another).
+    fn keep_bytes<T>(&self, stage: Stage, value: T, bytes: u64) -> Kept<'a, T> {
+        self.runner.hold(stage.name(), bytes);
+        Kept {
+            value,
+            bytes,
+            stage,
+            runner: self.runner,
+        }
     }
 
     /// [`Runner::stage`] for `stage` of the graph, in its directory, with its fingerprint.
@@ -475,7 +515,7 @@ impl Job<'_> {
     }
 
     /// 01-ingest: the validated, recentred cloud.
-    fn ingest(&self) -> Result<ingest::Ingested> {
+    fn ingest(&self) -> Result<Kept<'a, ingest::Ingested>> {
         let cfg = self.cfg;
         // The point count is known before a point is read: a demo shape's from the job, a
         // file's from its header. So a cloud the budget cannot hold is refused here, not by
@@ -525,7 +565,7 @@ impl Job<'_> {
     }
 
     /// 02-normals: the full cloud with oriented normals.
-    fn normals(&self, ing: &ingest::Ingested) -> Result<PointSet> {
+    fn normals(&self, ing: &ingest::Ingested) -> Result<Kept<'a, PointSet>> {
         let cfg = self.cfg;
         if cfg.normals.recompute || ing.points.normals.is_none() {
             let need = normals::min_bytes(ing.points.len(), &cfg.normals, cfg.job.memory_budget.0);
@@ -547,12 +587,11 @@ impl Job<'_> {
         } else {
             points.held_bytes()
         };
-        self.runner.hold(Stage::Normals.name(), own);
-        Ok(points)
+        Ok(self.keep_bytes(Stage::Normals, points, own))
     }
 
     /// 03-sample: the working set, the carry-back map and the working cloud as PLY.
-    fn sample(&self, ing: &ingest::Ingested, points: &PointSet) -> Result<Working> {
+    fn sample(&self, ing: &ingest::Ingested, points: &PointSet) -> Result<Kept<'a, Working>> {
         let cfg = self.cfg;
         self.runner.plan_memory(
             Stage::Sample.name(),
@@ -619,18 +658,22 @@ impl Job<'_> {
     }
 
     /// 04-kernel: the kernel chunks and the initial DUB balls.
-    fn kernel(&self, w: &Working) -> Result<kernel::stage::KernelArtifacts> {
+    fn kernel(&self, w: &Working) -> Result<Kept<'a, kernel::stage::KernelArtifacts>> {
         let n = w.points.len();
         let rows = kernel::stage::planned_block_rows(self.cfg).min(n).max(1);
         self.runner
             .plan_memory(Stage::Kernel.name(), kernel::stage::min_bytes(n, rows));
         let k = run_kernel(self.runner, self.cfg, &w.points, self.fps.of(Stage::Sample))?;
         debug_assert_eq!(k.fingerprint, self.fps.of(Stage::Kernel));
+        let _ = self.kernel_outputs.set(k.outputs.clone());
         Ok(self.keep(Stage::Kernel, k))
     }
 
     /// 05-eigen: the eigenpairs of the normalised kernel.
-    fn eigen(&self, k: &kernel::stage::KernelArtifacts) -> Result<eigen::stage::Spectrum> {
+    fn eigen(
+        &self,
+        k: &kernel::stage::KernelArtifacts,
+    ) -> Result<Kept<'a, eigen::stage::Spectrum>> {
         if self
             .runner
             .valid_entry(Stage::Eigen.name(), self.fps.of(Stage::Eigen))
@@ -655,7 +698,7 @@ impl Job<'_> {
         points: &PointSet,
         w: &Working,
         spectrum: &eigen::stage::Spectrum,
-    ) -> Result<Diffused> {
+    ) -> Result<Kept<'a, Diffused>> {
         let sources = resolve_sources(self.cfg, points)?;
         let need = diffusion::min_bytes(w.points.len(), spectrum.values.len());
         self.runner.plan_memory(Stage::Diffusion.name(), need);
@@ -676,6 +719,7 @@ impl Job<'_> {
                 )
             },
         )?;
+        let _ = self.sources.set(sources.clone());
         Ok(self.keep(Stage::Diffusion, Diffused { map, sources }))
     }
 
@@ -686,7 +730,7 @@ impl Job<'_> {
         points: &PointSet,
         w: &Working,
         d: &Diffused,
-    ) -> Result<segment::Clustering> {
+    ) -> Result<Kept<'a, segment::Clustering>> {
         let cfg = self.cfg;
         let map = &d.map;
         let need = segment::min_bytes(map.rows, map.cols, cfg.segment.parts);
@@ -789,7 +833,7 @@ impl Job<'_> {
     }
 }
 
-impl Job<'_> {
+impl<'a> Job<'a> {
     /// 11-export: every input point with its part, its distance fields and its normal, as
     /// LAS/LAZ ([`crate::io::las::write_back`] for LAS inputs, else
     /// [`crate::io::las::write_new`]).

@@ -272,18 +272,26 @@ impl Runner {
         self.budget = Some(MemoryBudget::new(bytes));
     }
 
-    /// What the budget leaves a stage now, beside what is held until the run ends (`None`
+    /// What the budget leaves a stage now, beside the values held for later stages (`None`
     /// without a budget).
     pub fn available_bytes(&self) -> Option<u64> {
         self.budget.as_ref().map(MemoryBudget::available)
     }
 
-    /// Stage `name` produced a value of `bytes` that the runner keeps for later stages until
-    /// the run ends: it counts against the budget from now on.
+    /// Stage `name` produced a value of `bytes` that the runner keeps for later stages: it
+    /// counts against the budget until [`Runner::release`] (when its last reader is done).
     pub fn hold(&self, name: &str, bytes: u64) {
         if let Some(budget) = &self.budget {
             tracing::debug!("{name}: holding {bytes} bytes for later stages");
             budget.hold(bytes);
+        }
+    }
+
+    /// Stage `name`'s value of `bytes` that [`Runner::hold`] counted was dropped.
+    pub fn release(&self, name: &str, bytes: u64) {
+        if let Some(budget) = &self.budget {
+            tracing::debug!("{name}: its value of {bytes} bytes is released");
+            budget.release(bytes);
         }
     }
 
