@@ -263,6 +263,42 @@ impl<T: Element> Column<T> {
         Ok(Column(Arc::new(Store::Mapped { map, offset, len })))
     }
 
+    /// Map the elements of `path`, a `.npy` file that must hold exactly an array of `shape`
+    /// in `order` (a matrix, which [`Column::map_npy`]'s one-column layout does not describe),
+    /// as one column in the file's element order.
+    ///
+    /// # Errors
+    /// [`Error::Corrupt`] when the header or the size is not that of such an array (naming
+    /// what differs); [`Error::Io`].
+    pub fn map_npy_array(path: &Path, shape: &[usize], order: npy::Order) -> Result<Column<T>> {
+        use std::io::Read;
+        let want = npy::header(<T::Scalar as npy::Element>::DESCR, shape, order);
+        let lanes = std::mem::size_of::<T>() / std::mem::size_of::<T::Scalar>();
+        let scalars: usize = shape.iter().product();
+        let len = scalars / lanes;
+        let mut file = std::fs::File::open(path).at(path)?;
+        let have = file.metadata().at(path)?.len();
+        let mut head = vec![0u8; want.len()];
+        let read = file.read_exact(&mut head);
+        let body = (len * std::mem::size_of::<T>()) as u64;
+        if read.is_err() || head != want || !scalars.is_multiple_of(lanes) {
+            return Err(Error::corrupt(
+                path,
+                format!("not a .npy array of shape {shape:?} in {order:?} order"),
+            ));
+        }
+        if have != want.len() as u64 + body {
+            return Err(Error::corrupt(
+                path,
+                format!(
+                    "{have} bytes, where an array of shape {shape:?} takes {}",
+                    want.len() as u64 + body
+                ),
+            ));
+        }
+        Self::map_raw(path, want.len(), len)
+    }
+
     /// Map `len` little-endian elements from byte `offset` of `path`, a file of one of our own
     /// layouts whose header the caller has read and checked. On a big-endian machine, where
     /// the file cannot be mapped or the offset is not aligned for `T`, the elements are read
@@ -515,6 +551,38 @@ pub(crate) fn page_size() -> usize {
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn a_matrix_npy_maps_in_its_own_order_and_no_other_shape() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.npy");
+        let values: Vec<f64> = (0..15).map(|i| f64::from(i) * 1.5 - 4.0).collect();
+        npy::write(&p, &[5, 3], npy::Order::Fortran, &values).unwrap();
+        let c = Column::<f64>::map_npy_array(&p, &[5, 3], npy::Order::Fortran).unwrap();
+        assert!(c.is_mapped());
+        assert_eq!(&c[..], &values[..]);
+        for (shape, order) in [
+            ([5, 3], npy::Order::C),
+            ([3, 5], npy::Order::Fortran),
+            ([5, 2], npy::Order::Fortran),
+        ] {
+            let e = Column::<f64>::map_npy_array(&p, &shape, order)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("m.npy") && e.contains("not a .npy array"), "{e}");
+        }
+        // A body longer or shorter than the header says.
+        let mut bytes = std::fs::read(&p).unwrap();
+        bytes.extend_from_slice(&[0u8; 8]);
+        std::fs::write(&p, &bytes).unwrap();
+        let e = Column::<f64>::map_npy_array(&p, &[5, 3], npy::Order::Fortran)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bytes, where an array of shape"), "{e}");
+        bytes.truncate(bytes.len() - 16);
+        std::fs::write(&p, &bytes).unwrap();
+        assert!(Column::<f64>::map_npy_array(&p, &[5, 3], npy::Order::Fortran).is_err());
+    }
 
     #[test]
     fn a_raw_mapping_reads_the_elements_after_a_header() {

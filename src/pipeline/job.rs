@@ -444,7 +444,7 @@ impl Held for kernel::stage::KernelArtifacts {
 impl Held for eigen::stage::Spectrum {
     fn held_bytes(&self) -> u64 {
         vec_bytes(&self.values)
-            + vec_bytes(&self.vectors)
+            + self.vectors.heap_bytes()
             + vec_bytes(&self.degree)
             + vec_bytes(&self.connected)
     }

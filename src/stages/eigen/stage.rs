@@ -31,6 +31,7 @@ use super::{
 };
 use crate::config::{EigenCount, JobConfig};
 use crate::data::blob::{self, Codec};
+use crate::data::Column;
 use crate::error::{Error, Result};
 use crate::io::atomic::Durability;
 use crate::pipeline::manifest::fingerprint;
@@ -52,8 +53,10 @@ const METHOD_VERSION: u32 = 2;
 pub struct Spectrum {
     /// Eigenvalues of `S` (= of `M̂`), descending.
     pub values: Vec<f64>,
-    /// Eigenvectors of `S`, column-major `connected.len() × values.len()`.
-    pub vectors: Vec<f64>,
+    /// Eigenvectors of `S`, column-major `connected.len() × values.len()`: on the heap as the
+    /// solver makes them, mapped from `eigenvectors.npy` once the stage has written it (they
+    /// are the largest value the runner keeps, `n · k` doubles).
+    pub vectors: Column<f64>,
     /// Kernel row sums per working point.
     pub degree: Vec<f64>,
     /// Working index of each eigen-row.
@@ -119,11 +122,28 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
 /// # Errors
 /// I/O errors and a corrupt `vectors.bin`.
 pub fn load(run: &Path) -> Result<Spectrum> {
-    blob::read_bincode(
+    let spectrum = blob::read_bincode(
         &Stage::Eigen.path(run, "vectors.bin"),
         VECTORS_MAGIC,
         VECTORS_VERSION,
-    )
+    )?;
+    map_vectors(&Stage::Eigen.path(run, ""), spectrum)
+}
+
+/// `spectrum` with its eigenvectors mapped from `dir/eigenvectors.npy`, which must hold the
+/// same values (the stage wrote both; a file that differs is refused).
+fn map_vectors(dir: &Path, mut spectrum: Spectrum) -> Result<Spectrum> {
+    let path = dir.join("eigenvectors.npy");
+    let shape = [spectrum.connected.len(), spectrum.values.len()];
+    let mapped = Column::map_npy_array(&path, &shape, crate::io::npy::Order::Fortran)?;
+    if mapped[..] != spectrum.vectors[..] {
+        return Err(Error::corrupt(
+            &path,
+            "differs from the stage's vectors.bin",
+        ));
+    }
+    spectrum.vectors = mapped;
+    Ok(spectrum)
 }
 
 /// Compute the stage in `ctx` (every rank takes part) from `kernel`, with its `memory` plan
@@ -164,6 +184,7 @@ pub fn run(
     )?;
     let mut files = vec![values, vectors];
     files.extend(write_npy(&ctx.dir, &spectrum)?);
+    let spectrum = map_vectors(&ctx.dir, spectrum)?;
     let report = serde_json::to_value(&report).expect("report serialises");
     Ok(Some((spectrum, StageOutput { files, report })))
 }
@@ -183,7 +204,7 @@ fn write_npy(dir: &std::path::Path, s: &Spectrum) -> Result<Vec<std::path::PathB
     ]
     .map(|f| dir.join(f));
     write(&files[0], &[k], Order::C, &s.values)?;
-    write(&files[1], &[m, k], Order::Fortran, &s.vectors)?;
+    write(&files[1], &[m, k], Order::Fortran, &s.vectors[..])?;
     write(&files[2], &[m], Order::C, &s.connected)?;
     write(&files[3], &[s.degree.len()], Order::C, &s.degree)?;
     Ok(files.to_vec())
@@ -365,7 +386,7 @@ fn compute(
     }
     let spectrum = Spectrum {
         values: result.values,
-        vectors,
+        vectors: vectors.into(),
         degree: norm.degree,
         connected: norm.connected,
     };
@@ -706,6 +727,34 @@ mod tests {
 
     /// Saves follow the work: the first restart is saved, the columns written never exceed
     /// the vectors applied, and no more restarts go unsaved than the work rule allows.
+    #[test]
+    fn the_kept_eigenvectors_are_the_written_file_mapped() {
+        let dir = tempfile::tempdir().unwrap();
+        let (m, k) = (40, 3);
+        let s = Spectrum {
+            values: vec![1.0, 0.5, 0.25],
+            vectors: (0..m * k)
+                .map(|i| (i as f64 * 0.37).sin())
+                .collect::<Vec<f64>>()
+                .into(),
+            degree: vec![2.0; m + 2],
+            connected: (0..m as u32).collect(),
+        };
+        write_npy(dir.path(), &s).unwrap();
+        let mapped = map_vectors(dir.path(), s.clone()).unwrap();
+        assert!(mapped.vectors.is_mapped() && !s.vectors.is_mapped());
+        assert_eq!(mapped, s);
+        assert_eq!(mapped.vectors().col(2)[7], s.vectors[2 * m + 7]);
+        // A file that holds other values is refused, not taken.
+        let mut other = s.clone();
+        other.vectors = vec![0.0; m * k].into();
+        let e = map_vectors(dir.path(), other).unwrap_err().to_string();
+        assert!(
+            e.contains("eigenvectors.npy") && e.contains("differs"),
+            "{e}"
+        );
+    }
+
     #[test]
     fn restarts_are_saved_when_the_work_since_the_last_save_outweighs_the_save() {
         let op = crate::stages::eigen::tests::normalized_graph(&[2500], 1, 5);
