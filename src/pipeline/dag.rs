@@ -189,7 +189,7 @@ pub trait Inputs: Clone {
     /// All the values, once published; `None` when one producer ended without one.
     fn get(self) -> impl Future<Output = Option<Self::Values>>;
 
-    /// The reading actor has ended ([`Input::done`] for each input).
+    /// The reading actor has ended (each input counts one reader less).
     fn done(&self);
 }
 
