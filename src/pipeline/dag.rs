@@ -120,25 +120,16 @@ pub fn port<T>(stage: Stage) -> (Port<T>, Input<T>) {
 }
 
 impl<T> Port<T> {
-    /// Publish `value`, unless every reader has already ended (after a failure upstream of
-    /// them, or when the stage has none): then nobody will read it and it is dropped.
+    /// Publish `value`. When every reader has already ended (after a failure upstream of
+    /// them, or when the stage has none), nobody will read it and it is dropped at once.
     fn publish(&self, value: T) {
-        if self.readers_left.load(Ordering::Acquire) == 0 {
-            return;
-        }
         let published = Arc::new(Published {
             value: Mutex::new(Some(Arc::new(value))),
         });
-        self.tx.send_replace(Some(published));
-        // A reader that ended meanwhile found nothing to release.
+        self.tx.send_replace(Some(published.clone()));
+        // A reader that ended before this found nothing to release.
         if self.readers_left.load(Ordering::Acquire) == 0 {
-            self.release();
-        }
-    }
-
-    fn release(&self) {
-        if let Some(p) = self.tx.borrow().as_ref() {
-            p.release();
+            published.release();
         }
     }
 }

@@ -127,20 +127,21 @@ pub fn load(run: &Path) -> Result<Spectrum> {
         VECTORS_MAGIC,
         VECTORS_VERSION,
     )?;
-    map_vectors(&Stage::Eigen.path(run, ""), spectrum)
+    with_mapped_vectors(&Stage::Eigen.path(run, "eigenvectors.npy"), spectrum)
 }
 
-/// `spectrum` with its eigenvectors mapped from `dir/eigenvectors.npy`, which must hold the
-/// same values (the stage wrote both; a file that differs is refused).
-fn map_vectors(dir: &Path, mut spectrum: Spectrum) -> Result<Spectrum> {
-    let path = dir.join("eigenvectors.npy");
-    let shape = [spectrum.connected.len(), spectrum.values.len()];
-    let mapped = Column::map_npy_array(&path, &shape, crate::io::npy::Order::Fortran)?;
+/// The eigenvectors of `path` (the stage's `eigenvectors.npy`, Fortran `m × k`), mapped.
+fn mapped_vectors(path: &Path, m: usize, k: usize) -> Result<Column<f64>> {
+    Column::map_npy_array(path, &[m, k], crate::io::npy::Order::Fortran)
+}
+
+/// `spectrum` as read back from `vectors.bin`, its eigenvectors replaced by the mapped
+/// `path`, which must hold the same values (the stage wrote both; a file that differs is
+/// refused).
+fn with_mapped_vectors(path: &Path, mut spectrum: Spectrum) -> Result<Spectrum> {
+    let mapped = mapped_vectors(path, spectrum.connected.len(), spectrum.values.len())?;
     if mapped[..] != spectrum.vectors[..] {
-        return Err(Error::corrupt(
-            &path,
-            "differs from the stage's vectors.bin",
-        ));
+        return Err(Error::corrupt(path, "differs from the stage's vectors.bin"));
     }
     spectrum.vectors = mapped;
     Ok(spectrum)
@@ -184,7 +185,13 @@ pub fn run(
     )?;
     let mut files = vec![values, vectors];
     files.extend(write_npy(&ctx.dir, &spectrum)?);
-    let spectrum = map_vectors(&ctx.dir, spectrum)?;
+    // Just written from these very values: mapped without reading it back.
+    let mut spectrum = spectrum;
+    spectrum.vectors = mapped_vectors(
+        &ctx.dir.join("eigenvectors.npy"),
+        spectrum.connected.len(),
+        spectrum.values.len(),
+    )?;
     let report = serde_json::to_value(&report).expect("report serialises");
     Ok(Some((spectrum, StageOutput { files, report })))
 }
@@ -741,14 +748,15 @@ mod tests {
             connected: (0..m as u32).collect(),
         };
         write_npy(dir.path(), &s).unwrap();
-        let mapped = map_vectors(dir.path(), s.clone()).unwrap();
+        let path = dir.path().join("eigenvectors.npy");
+        let mapped = with_mapped_vectors(&path, s.clone()).unwrap();
         assert!(mapped.vectors.is_mapped() && !s.vectors.is_mapped());
         assert_eq!(mapped, s);
         assert_eq!(mapped.vectors().col(2)[7], s.vectors[2 * m + 7]);
         // A file that holds other values is refused, not taken.
         let mut other = s.clone();
         other.vectors = vec![0.0; m * k].into();
-        let e = map_vectors(dir.path(), other).unwrap_err().to_string();
+        let e = with_mapped_vectors(&path, other).unwrap_err().to_string();
         assert!(
             e.contains("eigenvectors.npy") && e.contains("differs"),
             "{e}"
