@@ -548,6 +548,10 @@ pub struct ReconstructConfig {
     /// along the indicator's ridge, when the ridge stays above half the level; 0 joins
     /// nothing, leaving such pieces to `min_component`.
     pub poisson_join: usize,
+    /// `surface = "poisson"`: a handle of the inside born less than this fraction of the
+    /// level above it (a bridge where two parts come closer than the grid separates) is
+    /// opened before the surface is extracted; 0 keeps every handle.
+    pub poisson_handles: f64,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -594,6 +598,7 @@ impl Default for ReconstructConfig {
             poisson_points: PoissonPoints::Working,
             poisson_shadow: PoissonShadow::Free,
             poisson_join: 8,
+            poisson_handles: 0.5,
             parts: 24,
             padding: 25,
             voxel: 0.005,
@@ -1019,6 +1024,15 @@ impl JobConfig {
         if let Some(f) = r.poisson_reach {
             pos("reconstruct.poisson_reach", f)?;
         }
+        if !(r.poisson_handles.is_finite() && (0.0..=1.0).contains(&r.poisson_handles)) {
+            return Err(Error::config(
+                "reconstruct.poisson_handles",
+                format!(
+                    "must be between 0 and 1 (a fraction of the level), got {}",
+                    r.poisson_handles
+                ),
+            ));
+        }
         if !(r.poisson_trust.is_finite() && (0.0..=1.0).contains(&r.poisson_trust)) {
             return Err(Error::config(
                 "reconstruct.poisson_trust",
@@ -1291,6 +1305,8 @@ mod tests {
             ("reconstruct.min_component=3", "reconstruct.min_component"),
             ("reconstruct.poisson_join=-1", "poisson_join"),
             ("reconstruct.poisson_join=2.5", "poisson_join"),
+            ("reconstruct.poisson_handles=1.5", "poisson_handles"),
+            ("reconstruct.poisson_handles=-0.1", "poisson_handles"),
         ] {
             let e = load_str(base, &[set]).unwrap_err().to_string();
             assert!(e.contains(key), "{set}: {e}");

@@ -902,7 +902,7 @@ mod tests {
             ("diffusion", "2250bc60b70dc990a30a5c4d9d7db06d"),
             ("segment", "1b634fa73bf99f2899fa124ca77302db"),
             ("dub", "5376297ec5525fe2fcb39e4087beb399"),
-            ("reconstruct", "412c5cb39d72c112acc82fb7acf730bf"),
+            ("reconstruct", "e724317edb742018ea72aafb7caea3eb"),
             ("medialize", "2699f6b9ca3da5baa27c68e65d6490fc"),
             ("export", "948db5d92e9c5985c28633acfbaaedef"),
         ];

@@ -31,7 +31,7 @@ use super::poisson::Indicator;
 use crate::data::point_set::Vec3;
 
 /// The neighbours of a node along the edges of the Kuhn tetrahedra.
-const KUHN_STEPS: [[i64; 3]; 14] = [
+pub(super) const KUHN_STEPS: [[i64; 3]; 14] = [
     [1, 0, 0],
     [-1, 0, 0],
     [0, 1, 0],
@@ -128,7 +128,7 @@ fn neighbours(grid: &IsoGrid, i: usize) -> impl Iterator<Item = (usize, f64)> + 
     })
 }
 
-fn on_boundary(grid: &IsoGrid, i: usize) -> bool {
+pub(super) fn on_boundary(grid: &IsoGrid, i: usize) -> bool {
     let n = grid.nodes();
     let c = unpack(grid, i);
     (0..3).any(|a| c[a] == 0 || c[a] + 1 == n[a])

@@ -2,7 +2,8 @@
 //! balls form one union ([`union::BallUnion`]). The default surface (`reconstruct.surface =
 //! "poisson"`) is a screened Poisson fit to the oriented working points with the union's
 //! trusted balls as a prior on the inside ([`poisson`]), whose separate pieces that hold scan
-//! points are joined to the body along the indicator's ridge ([`join`]); the paper's surface (`"balls"`) is
+//! points are joined to the body along the indicator's ridge ([`join`]) and whose bridges
+//! between parts closer than a cell are opened ([`handles`]); the paper's surface (`"balls"`) is
 //! the union isosurfaced into a closed mesh ([`isosurface`]), then refined by interleaving
 //! an APSS projection onto the input points of each vertex's own part ([`apss`]) with a
 //! least-squares mesh step ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
@@ -11,6 +12,7 @@
 pub mod apss;
 pub mod cleanup;
 pub mod freespace;
+pub mod handles;
 pub mod isosurface;
 pub mod join;
 pub mod lsmesh;

@@ -34,6 +34,7 @@ use serde::Serialize;
 use super::apss::{project_supported, spacing, ApssParams, SupportGate};
 use super::cleanup::{drop_small_components, CleanupReport};
 use super::freespace::FreeSpace;
+use super::handles::{open_thin_handles, HandleReport};
 use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::join::{join_pieces, JoinParams, JoinReport};
 use super::lsmesh::LsMeshParams;
@@ -932,6 +933,9 @@ pub struct PoissonReport {
     /// What joining the pieces did (`reconstruct.poisson_join`; absent when off).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub join: Option<JoinReport>,
+    /// What opening the thin handles did (`reconstruct.poisson_handles`; absent when off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub handles: Option<HandleReport>,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -1111,6 +1115,11 @@ fn poisson_surface(
         };
         join_pieces(&mut indicator, fit_points, &params)
     });
+    // Bridges where two parts come closer than the grid separates are opened (docs).
+    let handles = (cfg.poisson_handles > 0.0).then(|| {
+        let depth = cfg.poisson_handles * indicator.iso;
+        open_thin_handles(&mut indicator, depth)
+    });
     let fitted = if full.is_some() { "full" } else { "working" };
     let fitted_points = fit_points.len();
     drop(full);
@@ -1131,6 +1140,7 @@ fn poisson_surface(
         },
         unpulled_nodes: shadow_nodes,
         join,
+        handles,
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);
