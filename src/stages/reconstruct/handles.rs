@@ -81,7 +81,9 @@ struct Cone {
 /// Holds a `u32` per grid node and per inside node beside the values: less than the solve
 /// that made them.
 pub fn open_thin_handles(indicator: &mut Indicator, depth: f64) -> HandleReport {
-    if depth <= 0.0 {
+    // Node ids are u32 here; a grid that large (32 GB of values) never gets this far, but
+    // leaving it alone is the honest answer if one does.
+    if depth <= 0.0 || indicator.values.len() >= u32::MAX as usize {
         return HandleReport::default();
     }
     let grid = indicator.grid;
@@ -383,9 +385,11 @@ mod tests {
 
     #[test]
     fn a_sampled_thin_ring_keeps_its_handle_at_the_default_bound() {
-        // A torus whose tube is only five cells across, sampled and solved as the stage
-        // does: a real handle, however thin, rises well above the level.
-        let (big, small, h) = (1.0, 0.125, 0.05);
+        // A torus whose tube is three cells across, sampled on its upper half only (a view
+        // from above) and solved as the stage does: a real handle, however thin, rises well
+        // above the level. (This one is born at 0.7–0.8 of the level above it: a bound of
+        // 0.8 opens it.)
+        let (big, small, h) = (1.0, 0.075, 0.05);
         let (mut p, mut nrm, mut a) = (vec![], vec![], vec![]);
         let (nu, nv) = (400, 40);
         for iu in 0..nu {
@@ -393,6 +397,9 @@ mod tests {
             for iv in 0..nv {
                 let v = iv as f64 / nv as f64 * std::f64::consts::TAU;
                 let n = [u.cos() * v.cos(), u.sin() * v.cos(), v.sin()];
+                if n[2] < 0.0 {
+                    continue;
+                }
                 let c = [big * u.cos(), big * u.sin(), 0.0];
                 p.push([c[0] + small * n[0], c[1] + small * n[1], small * n[2]]);
                 nrm.push(n);
