@@ -898,13 +898,13 @@ mod tests {
             ("normals", "44bba1a8d23f80d676bf1eb8158b0236"),
             ("sample", "c87787353eecf74864717fef35f0ca56"),
             ("kernel", "c3ab5ae027e9a77468843faace8fc6ba"),
-            ("eigen", "174b3958c1a556c4b57402629e0e910c"),
-            ("diffusion", "2250bc60b70dc990a30a5c4d9d7db06d"),
-            ("segment", "1b634fa73bf99f2899fa124ca77302db"),
+            ("eigen", "a796c5570f57b40833bae12bc4b8614c"),
+            ("diffusion", "7e6bbc79ea956553974195682e99b879"),
+            ("segment", "9d40319d0e863f99256b88adf959a5d2"),
             ("dub", "5376297ec5525fe2fcb39e4087beb399"),
-            ("reconstruct", "e724317edb742018ea72aafb7caea3eb"),
-            ("medialize", "2699f6b9ca3da5baa27c68e65d6490fc"),
-            ("export", "948db5d92e9c5985c28633acfbaaedef"),
+            ("reconstruct", "1bc8226705845a5c3bf13bfa1420098a"),
+            ("medialize", "b90f82462176fbd7798b5294a0c0f655"),
+            ("export", "7b8c3a67ef8563e7981d1351eaa784f9"),
         ];
         assert_eq!(got, want);
     }

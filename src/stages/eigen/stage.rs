@@ -7,8 +7,10 @@
 //! the same iteration on its rows, the eigenvectors are gathered at the end, and rank 0
 //! writes.
 //!
-//! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `vectors.bin` (the
-//! eigenvectors over the connected rows, with the degrees and the connected-row map). While
+//! Directory `05-eigen/`: `eigenvalues.txt` (one per line, descending), `spectrum.bin` (the
+//! eigenvalues, the degrees and the connected-row map) and the NumPy files, of which
+//! `eigenvectors.npy` is the only copy of the eigenvectors (mapped when the stage is reused;
+//! the manifest's hash vouches for it as for every output). While
 //! the stage runs, `restart-kNNNNN.bin` holds the Lanczos state of a recent restart of the
 //! solve for `k = NNNNN` pairs (saved when the work since the last save is four times the save,
 //! `save_restart`; written uncompressed and without fsync: a torn one fails its checksum),
@@ -38,8 +40,29 @@ use crate::pipeline::manifest::fingerprint;
 use crate::pipeline::{StageCtx, StageOutput};
 use crate::stages::kernel::stage::KernelArtifacts;
 
-const VECTORS_MAGIC: [u8; 4] = *b"MSEV";
-const VECTORS_VERSION: u16 = 1;
+const SPECTRUM_MAGIC: [u8; 4] = *b"MSEV";
+/// 2: the eigenvectors left out (they are `eigenvectors.npy`'s alone), the file renamed from
+/// `vectors.bin`.
+const SPECTRUM_VERSION: u16 = 2;
+/// The name of the file with everything of the [`Spectrum`] but its eigenvectors.
+const SPECTRUM_FILE: &str = "spectrum.bin";
+
+/// What `spectrum.bin` holds: the [`Spectrum`] without its eigenvectors (written borrowed,
+/// read owned; bincode lays a slice and a `Vec` out alike).
+#[derive(Serialize)]
+struct SpectrumFileRef<'a> {
+    values: &'a [f64],
+    degree: &'a [f64],
+    connected: &'a [u32],
+}
+
+/// [`SpectrumFileRef`], read back.
+#[derive(Deserialize)]
+struct SpectrumFile {
+    values: Vec<f64>,
+    degree: Vec<f64>,
+    connected: Vec<u32>,
+}
 const RESTART_MAGIC: [u8; 4] = *b"MSLR";
 const RESTART_VERSION: u16 = 1;
 /// The solver's arithmetic: a change that moves the pairs' bits (not their values beyond the
@@ -109,7 +132,7 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
         "eigen",
         &(&cfg.eigen, cfg.diffusion.t, cfg.job.seed),
         &[
-            VECTORS_VERSION as u32,
+            SPECTRUM_VERSION as u32,
             crate::pipeline::graph::NPY_OUTPUTS_VERSION,
             METHOD_VERSION,
         ],
@@ -117,34 +140,34 @@ pub fn stage_fingerprint(cfg: &JobConfig, kernel_fingerprint: &str) -> String {
     )
 }
 
-/// The finished stage's value from its run directory.
+/// The finished stage's value from its run directory: `spectrum.bin`, and the eigenvectors
+/// mapped from `eigenvectors.npy`.
 ///
 /// # Errors
-/// I/O errors and a corrupt `vectors.bin`.
+/// I/O errors; a corrupt `spectrum.bin`, or an `eigenvectors.npy` whose shape is not
+/// connected rows × eigenvalues.
 pub fn load(run: &Path) -> Result<Spectrum> {
-    let spectrum = blob::read_bincode(
-        &Stage::Eigen.path(run, "vectors.bin"),
-        VECTORS_MAGIC,
-        VECTORS_VERSION,
+    let file: SpectrumFile = blob::read_bincode(
+        &Stage::Eigen.path(run, SPECTRUM_FILE),
+        SPECTRUM_MAGIC,
+        SPECTRUM_VERSION,
     )?;
-    with_mapped_vectors(&Stage::Eigen.path(run, "eigenvectors.npy"), spectrum)
+    let vectors = mapped_vectors(
+        &Stage::Eigen.path(run, "eigenvectors.npy"),
+        file.connected.len(),
+        file.values.len(),
+    )?;
+    Ok(Spectrum {
+        values: file.values,
+        vectors,
+        degree: file.degree,
+        connected: file.connected,
+    })
 }
 
 /// The eigenvectors of `path` (the stage's `eigenvectors.npy`, Fortran `m × k`), mapped.
 fn mapped_vectors(path: &Path, m: usize, k: usize) -> Result<Column<f64>> {
     Column::map_npy_array(path, &[m, k], crate::io::npy::Order::Fortran)
-}
-
-/// `spectrum` as read back from `vectors.bin`, its eigenvectors replaced by the mapped
-/// `path`, which must hold the same values (the stage wrote both; a file that differs is
-/// refused).
-fn with_mapped_vectors(path: &Path, mut spectrum: Spectrum) -> Result<Spectrum> {
-    let mapped = mapped_vectors(path, spectrum.connected.len(), spectrum.values.len())?;
-    if mapped[..] != spectrum.vectors[..] {
-        return Err(Error::corrupt(path, "differs from the stage's vectors.bin"));
-    }
-    spectrum.vectors = mapped;
-    Ok(spectrum)
 }
 
 /// Compute the stage in `ctx` (every rank takes part) from `kernel`, with its `memory` plan
@@ -175,15 +198,19 @@ pub fn run(
         .map(|v| format!("{v:.17e}\n"))
         .collect();
     crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
-    let vectors = ctx.dir.join("vectors.bin");
+    let header = ctx.dir.join(SPECTRUM_FILE);
     blob::write_bincode_as(
-        &vectors,
-        VECTORS_MAGIC,
-        VECTORS_VERSION,
+        &header,
+        SPECTRUM_MAGIC,
+        SPECTRUM_VERSION,
         Codec::Stored,
-        &spectrum,
+        &SpectrumFileRef {
+            values: &spectrum.values,
+            degree: &spectrum.degree,
+            connected: &spectrum.connected,
+        },
     )?;
-    let mut files = vec![values, vectors];
+    let mut files = vec![values, header];
     files.extend(write_npy(&ctx.dir, &spectrum)?);
     // Just written from these very values: mapped without reading it back.
     let mut spectrum = spectrum;
@@ -747,20 +774,50 @@ mod tests {
             degree: vec![2.0; m + 2],
             connected: (0..m as u32).collect(),
         };
-        write_npy(dir.path(), &s).unwrap();
-        let path = dir.path().join("eigenvectors.npy");
-        let mapped = with_mapped_vectors(&path, s.clone()).unwrap();
+        // The stage's files as `run` writes them, in a run directory's `05-eigen/`.
+        let stage_dir = Stage::Eigen.path(dir.path(), "");
+        std::fs::create_dir_all(&stage_dir).unwrap();
+        write_npy(&stage_dir, &s).unwrap();
+        let header = SpectrumFileRef {
+            values: &s.values,
+            degree: &s.degree,
+            connected: &s.connected,
+        };
+        let spectrum_bin = stage_dir.join(SPECTRUM_FILE);
+        blob::write_bincode_as(
+            &spectrum_bin,
+            SPECTRUM_MAGIC,
+            SPECTRUM_VERSION,
+            Codec::Stored,
+            &header,
+        )
+        .unwrap();
+        let mapped = load(dir.path()).unwrap();
         assert!(mapped.vectors.is_mapped() && !s.vectors.is_mapped());
         assert_eq!(mapped, s);
         assert_eq!(mapped.vectors().col(2)[7], s.vectors[2 * m + 7]);
-        // A file that holds other values is refused, not taken.
-        let mut other = s.clone();
-        other.vectors = vec![0.0; m * k].into();
-        let e = with_mapped_vectors(&path, other).unwrap_err().to_string();
-        assert!(
-            e.contains("eigenvectors.npy") && e.contains("differs"),
-            "{e}"
-        );
+        // The file holds no second copy of the vectors.
+        assert!(std::fs::metadata(&spectrum_bin).unwrap().len() < (8 * m * k) as u64);
+        // An eigenvectors.npy of another shape is refused, naming the file.
+        let other = Spectrum {
+            values: vec![1.0, 0.5],
+            ..s.clone()
+        };
+        let header = SpectrumFileRef {
+            values: &other.values,
+            degree: &other.degree,
+            connected: &other.connected,
+        };
+        blob::write_bincode_as(
+            &spectrum_bin,
+            SPECTRUM_MAGIC,
+            SPECTRUM_VERSION,
+            Codec::Stored,
+            &header,
+        )
+        .unwrap();
+        let e = load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("eigenvectors.npy"), "{e}");
     }
 
     #[test]
