@@ -165,6 +165,22 @@ pub fn load(run: &Path) -> Result<Spectrum> {
     })
 }
 
+/// `spectrum.bin` at `path`: everything of `s` but its eigenvectors.
+fn write_spectrum_file(path: &Path, s: &Spectrum) -> Result<()> {
+    let header = SpectrumFileRef {
+        values: &s.values,
+        degree: &s.degree,
+        connected: &s.connected,
+    };
+    blob::write_bincode_as(
+        path,
+        SPECTRUM_MAGIC,
+        SPECTRUM_VERSION,
+        Codec::Stored,
+        &header,
+    )
+}
+
 /// The eigenvectors of `path` (the stage's `eigenvectors.npy`, Fortran `m × k`), mapped.
 fn mapped_vectors(path: &Path, m: usize, k: usize) -> Result<Column<f64>> {
     Column::map_npy_array(path, &[m, k], crate::io::npy::Order::Fortran)
@@ -199,17 +215,7 @@ pub fn run(
         .collect();
     crate::io::atomic::write_bytes_atomic(&values, text.as_bytes())?;
     let header = ctx.dir.join(SPECTRUM_FILE);
-    blob::write_bincode_as(
-        &header,
-        SPECTRUM_MAGIC,
-        SPECTRUM_VERSION,
-        Codec::Stored,
-        &SpectrumFileRef {
-            values: &spectrum.values,
-            degree: &spectrum.degree,
-            connected: &spectrum.connected,
-        },
-    )?;
+    write_spectrum_file(&header, &spectrum)?;
     let mut files = vec![values, header];
     files.extend(write_npy(&ctx.dir, &spectrum)?);
     // Just written from these very values: mapped without reading it back.
@@ -778,20 +784,8 @@ mod tests {
         let stage_dir = Stage::Eigen.path(dir.path(), "");
         std::fs::create_dir_all(&stage_dir).unwrap();
         write_npy(&stage_dir, &s).unwrap();
-        let header = SpectrumFileRef {
-            values: &s.values,
-            degree: &s.degree,
-            connected: &s.connected,
-        };
         let spectrum_bin = stage_dir.join(SPECTRUM_FILE);
-        blob::write_bincode_as(
-            &spectrum_bin,
-            SPECTRUM_MAGIC,
-            SPECTRUM_VERSION,
-            Codec::Stored,
-            &header,
-        )
-        .unwrap();
+        write_spectrum_file(&spectrum_bin, &s).unwrap();
         let mapped = load(dir.path()).unwrap();
         assert!(mapped.vectors.is_mapped() && !s.vectors.is_mapped());
         assert_eq!(mapped, s);
@@ -803,19 +797,7 @@ mod tests {
             values: vec![1.0, 0.5],
             ..s.clone()
         };
-        let header = SpectrumFileRef {
-            values: &other.values,
-            degree: &other.degree,
-            connected: &other.connected,
-        };
-        blob::write_bincode_as(
-            &spectrum_bin,
-            SPECTRUM_MAGIC,
-            SPECTRUM_VERSION,
-            Codec::Stored,
-            &header,
-        )
-        .unwrap();
+        write_spectrum_file(&spectrum_bin, &other).unwrap();
         let e = load(dir.path()).unwrap_err().to_string();
         assert!(e.contains("eigenvectors.npy"), "{e}");
     }
