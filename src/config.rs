@@ -829,6 +829,17 @@ impl JobConfig {
                 ))
             }
         }
+        // `v` in [0, 1] (NaN is not), `what` saying of what, if anything.
+        fn fraction(key: &str, v: f64, what: &str) -> Result<()> {
+            if (0.0..=1.0).contains(&v) {
+                Ok(())
+            } else {
+                Err(Error::config(
+                    key,
+                    format!("must be between 0 and 1{what}, got {v}"),
+                ))
+            }
+        }
         fn at_least(key: &str, v: usize, min: usize) -> Result<()> {
             if v >= min {
                 Ok(())
@@ -963,13 +974,8 @@ impl JobConfig {
             self.reconstruct.refine_iterations,
             100,
         )?;
-        let m = self.segment.min_part;
-        if !(m.is_finite() && (0.0..=1.0).contains(&m)) {
-            return Err(Error::config(
-                "segment.min_part",
-                format!("must be between 0 and 1 (a fraction of the mean part size), got {m}"),
-            ));
-        }
+        const OF_PART: &str = " (a fraction of the mean part size)";
+        fraction("segment.min_part", self.segment.min_part, OF_PART)?;
         at_least("reconstruct.parts", self.reconstruct.parts, 1)?;
         pos("reconstruct.voxel", self.reconstruct.voxel)?;
         if !(1e-4..=0.25).contains(&self.reconstruct.voxel) {
@@ -995,21 +1001,8 @@ impl JobConfig {
         }
         pos("reconstruct.refine_max_move", r.refine_max_move)?;
         pos("reconstruct.refine_free_weight", r.refine_free_weight)?;
-        if !(0.0..=1.0).contains(&r.refine_free_detail) {
-            return Err(Error::config(
-                "reconstruct.refine_free_detail",
-                format!("must be between 0 and 1, got {}", r.refine_free_detail),
-            ));
-        }
-        if !(r.min_part.is_finite() && (0.0..=1.0).contains(&r.min_part)) {
-            return Err(Error::config(
-                "reconstruct.min_part",
-                format!(
-                    "must be between 0 and 1 (a fraction of the mean part size), got {}",
-                    r.min_part
-                ),
-            ));
-        }
+        fraction("reconstruct.refine_free_detail", r.refine_free_detail, "")?;
+        fraction("reconstruct.min_part", r.min_part, OF_PART)?;
         for (key, v) in [
             ("reconstruct.poisson_screening", r.poisson_screening),
             ("reconstruct.poisson_prior", r.poisson_prior),
@@ -1024,27 +1017,13 @@ impl JobConfig {
         if let Some(f) = r.poisson_reach {
             pos("reconstruct.poisson_reach", f)?;
         }
-        if !(r.poisson_handles.is_finite() && (0.0..=1.0).contains(&r.poisson_handles)) {
-            return Err(Error::config(
-                "reconstruct.poisson_handles",
-                format!(
-                    "must be between 0 and 1 (a fraction of the level), got {}",
-                    r.poisson_handles
-                ),
-            ));
-        }
-        if !(r.poisson_trust.is_finite() && (0.0..=1.0).contains(&r.poisson_trust)) {
-            return Err(Error::config(
-                "reconstruct.poisson_trust",
-                format!("must be between 0 and 1, got {}", r.poisson_trust),
-            ));
-        }
-        if !(r.min_component.is_finite() && (0.0..=1.0).contains(&r.min_component)) {
-            return Err(Error::config(
-                "reconstruct.min_component",
-                format!("must be between 0 and 1, got {}", r.min_component),
-            ));
-        }
+        fraction(
+            "reconstruct.poisson_handles",
+            r.poisson_handles,
+            " (a fraction of the level)",
+        )?;
+        fraction("reconstruct.poisson_trust", r.poisson_trust, "")?;
+        fraction("reconstruct.min_component", r.min_component, "")?;
         Ok(())
     }
 
