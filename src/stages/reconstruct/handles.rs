@@ -153,8 +153,8 @@ pub fn open_thin_handles(indicator: &mut Indicator, depth: f64) -> HandleReport 
     // Admit `x`, or return false when it would only open a thin handle.
     let admit = |up: &mut [u32], x: u32| -> bool {
         let c = cone(up, x);
-        let handles = c.comps.saturating_sub(c.distinct.max(1));
-        if handles > 0 && c.distinct == 1 && values[x as usize] - iso < depth {
+        // Several link components, all of one piece: only loops, no merge.
+        if c.comps > 1 && c.distinct == 1 && values[x as usize] - iso < depth {
             return false;
         }
         up[x as usize] = x;
