@@ -460,6 +460,65 @@ pub enum PoissonPoints {
     Working,
 }
 
+/// Whether the Poisson solve runs by tiles (`reconstruct.poisson_tile`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoissonTile {
+    /// By tiles when the whole grid's solve would not fit its share of the memory budget.
+    Auto,
+    /// Always the whole grid.
+    Off,
+    /// Always by tiles of this many nodes a side.
+    Nodes(usize),
+}
+
+/// Smallest tile side `reconstruct.poisson_tile` accepts, in nodes.
+pub const MIN_POISSON_TILE: usize = 16;
+
+impl Serialize for PoissonTile {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            PoissonTile::Auto => s.serialize_str("auto"),
+            PoissonTile::Off => s.serialize_str("off"),
+            PoissonTile::Nodes(n) => s.serialize_u64(*n as u64),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for PoissonTile {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = PoissonTile;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("\"auto\", \"off\" or a tile side in grid nodes")
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> std::result::Result<PoissonTile, E> {
+                usize::try_from(v).map(PoissonTile::Nodes).map_err(|_| {
+                    E::custom(format!(
+                        "{v} is negative; expected \"auto\", \"off\" or a tile side in grid nodes"
+                    ))
+                })
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> std::result::Result<PoissonTile, E> {
+                Ok(PoissonTile::Nodes(v as usize))
+            }
+            fn visit_str<E: serde::de::Error>(
+                self,
+                v: &str,
+            ) -> std::result::Result<PoissonTile, E> {
+                match v {
+                    "auto" => Ok(PoissonTile::Auto),
+                    "off" => Ok(PoissonTile::Off),
+                    _ => Err(E::custom(format!(
+                        "\"{v}\" is not \"auto\", \"off\" or a tile side in grid nodes"
+                    ))),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
 /// `[segment]`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -552,6 +611,10 @@ pub struct ReconstructConfig {
     /// level above it (a bridge where two parts come closer than the grid separates) is
     /// opened before the surface is extracted; 0 keeps every handle.
     pub poisson_handles: f64,
+    /// `surface = "poisson"`: solve the grid by tiles of this many nodes a side, a coarse
+    /// solve of the whole giving each tile its edge (`"auto"`: when the whole grid's solve
+    /// would not fit the memory budget; `"off"`: never).
+    pub poisson_tile: PoissonTile,
     /// Parts for reconstruction by parts (paper: 20–30).
     pub parts: usize,
     /// Points of other parts padded onto each part, nearest in diffusion space (paper: 25).
@@ -599,6 +662,7 @@ impl Default for ReconstructConfig {
             poisson_shadow: PoissonShadow::Free,
             poisson_join: 8,
             poisson_handles: 0.5,
+            poisson_tile: PoissonTile::Auto,
             parts: 24,
             padding: 25,
             voxel: 0.005,
@@ -1022,6 +1086,24 @@ impl JobConfig {
             r.poisson_handles,
             " (a fraction of the level)",
         )?;
+        if let PoissonTile::Nodes(t) = r.poisson_tile {
+            if !(MIN_POISSON_TILE..=4096).contains(&t) {
+                return Err(Error::config(
+                    "reconstruct.poisson_tile",
+                    format!(
+                        "a tile side of {t} nodes is outside {MIN_POISSON_TILE}..=4096 \
+                         (or \"auto\", \"off\")"
+                    ),
+                ));
+            }
+            if r.poisson_boundary == PoissonBoundary::Far {
+                return Err(Error::config(
+                    "reconstruct.poisson_tile",
+                    "tiles need reconstruct.poisson_boundary = \"box\" (a tile's edge is \
+                     held, so the grid's must be too)",
+                ));
+            }
+        }
         fraction("reconstruct.poisson_trust", r.poisson_trust, "")?;
         fraction("reconstruct.min_component", r.min_component, "")?;
         Ok(())
@@ -1285,10 +1367,32 @@ mod tests {
             ("reconstruct.poisson_join=-1", "poisson_join"),
             ("reconstruct.poisson_join=2.5", "poisson_join"),
             ("reconstruct.poisson_handles=1.5", "poisson_handles"),
+            ("reconstruct.poisson_tile=8", "poisson_tile"),
+            ("reconstruct.poisson_tile=-3", "poisson_tile"),
+            ("reconstruct.poisson_tile=\"big\"", "poisson_tile"),
             ("reconstruct.poisson_handles=-0.1", "poisson_handles"),
         ] {
             let e = load_str(base, &[set]).unwrap_err().to_string();
             assert!(e.contains(key), "{set}: {e}");
+        }
+        let e = load_str(
+            base,
+            &[
+                "reconstruct.poisson_tile=64",
+                "reconstruct.poisson_boundary=\"far\"",
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("poisson_tile") && e.contains("box"), "{e}");
+        for (set, want) in [
+            ("reconstruct.poisson_tile=\"off\"", PoissonTile::Off),
+            ("reconstruct.poisson_tile=48", PoissonTile::Nodes(48)),
+        ] {
+            assert_eq!(
+                load_str(base, &[set]).unwrap().reconstruct.poisson_tile,
+                want
+            );
         }
     }
 

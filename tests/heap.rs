@@ -131,3 +131,71 @@ fn a_job_allocates_within_its_memory_budget() {
         counting::packing_buffers()
     );
 }
+
+/// The Poisson surface step, whole and by tiles, against the estimates the stage budgets with
+/// (`reconstruct::poisson_min_bytes`, `reconstruct::tiled_min_bytes`): the solve, then the
+/// joins and the handles, which read the whole grid's values either way.
+#[test]
+fn the_poisson_step_allocates_within_its_estimate_whole_and_by_tiles() {
+    use medial_stream::stages::reconstruct::{
+        handles, join, poisson, poisson_min_bytes, tiled_min_bytes, tiles,
+    };
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // A sampled unit sphere with its top cap unseen, on a grid of about 1.2 M nodes.
+    let count = 20_000;
+    let area = 4.0 * std::f64::consts::PI / count as f64;
+    let (mut p, mut n) = (vec![], vec![]);
+    for u in medial_stream::demo::fibonacci_sphere(count) {
+        if u[1] < 0.6 {
+            p.push(u);
+            n.push(u);
+        }
+    }
+    let areas = vec![area; p.len()];
+    let splat = vec![0.0; p.len()];
+    let grid = poisson::grid_around([-1.0; 3], [1.0; 3], 0.02, 0.1).unwrap();
+    let nodes: usize = grid.nodes().iter().product();
+    assert!(nodes > 1_000_000, "{nodes} nodes");
+    let params = poisson::PoissonParams::default();
+    let step = |ind: &mut poisson::Indicator| {
+        join::join_pieces(ind, &p, &join::JoinParams::default());
+        handles::open_thin_handles(ind, 0.5 * ind.iso);
+    };
+    let (whole_peak, whole) = peak_of(|| {
+        let mut ind = poisson::solve(&grid, &p, &n, &areas, &splat, None, &params).unwrap();
+        step(&mut ind);
+        ind.iso
+    });
+    let whole_estimate = poisson_min_bytes(nodes, p.len()) as usize;
+    assert!(
+        whole_peak <= whole_estimate && whole_peak as f64 >= 0.7 * whole_estimate as f64,
+        "whole: peak {whole_peak} bytes, estimate {whole_estimate}"
+    );
+    let tiling = tiles::Tiling::with_core(40);
+    let (tiled_peak, tiled) = peak_of(|| {
+        let (mut ind, report) = tiles::solve_tiled(
+            &grid,
+            (&p, &n, &areas, &splat),
+            &|_, _| None,
+            &params,
+            tiling,
+        )
+        .unwrap();
+        assert!(report.tiles >= 8, "{report:?}");
+        step(&mut ind);
+        ind.iso
+    });
+    let tiled_estimate = tiled_min_bytes(nodes, p.len(), tiling) as usize;
+    assert!(
+        tiled_peak <= tiled_estimate && tiled_peak as f64 >= 0.5 * tiled_estimate as f64,
+        "tiled: peak {tiled_peak} bytes, estimate {tiled_estimate}"
+    );
+    assert!(
+        (tiled_peak as f64) < 0.5 * whole_peak as f64,
+        "tiles {tiled_peak} bytes, whole {whole_peak}"
+    );
+    assert!(
+        (tiled - whole).abs() < 0.01 * whole,
+        "levels {tiled} {whole}"
+    );
+}

@@ -186,15 +186,17 @@ fn an_eigen_basis_that_cannot_fit_fails_before_the_kernel_starts() {
     }
 }
 
-/// Issue 16, row 14: the demo job (mesh included) at 3000 points does not fit 64 MiB: its
-/// Poisson grid alone needs more. The run says so before the stage starts, naming the stage
-/// and both amounts, and keeps what it made; given the budget, the rerun reuses every stage
-/// before the mesh and stays within it.
+/// Issue 16, row 14: the demo job (mesh included) at 3000 points, its Poisson grid solved
+/// whole (`reconstruct.poisson_tile = "off"`), does not fit 64 MiB: the grid alone needs
+/// more. The run says so before the stage starts, naming the stage and both amounts, and
+/// keeps what it made. Issue 14: at 160 MiB the whole grid still does not fit the grid's
+/// share, so the default solves it by tiles; the rerun reuses every stage before the mesh
+/// and stays within the budget.
 #[test]
 fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for() {
     let dir = tempfile::tempdir().unwrap();
     let demo = concat!(env!("CARGO_MANIFEST_DIR"), "/config/demo.toml");
-    let args = |budget: &str| {
+    let args = |budget: &str, tile: &str| {
         vec![
             "--config".to_string(),
             demo.to_string(),
@@ -204,9 +206,11 @@ fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for(
             format!("job.memory_budget=\"{budget}\""),
             "--set".into(),
             "job.run_dir=\"run\"".into(),
+            "--set".into(),
+            format!("reconstruct.poisson_tile={tile}"),
         ]
     };
-    let a = args("64MiB");
+    let a = args("64MiB", "\"off\"");
     let a: Vec<&str> = a.iter().map(String::as_str).collect();
     let e = budget_error(dir.path(), &a);
     assert!(e.contains("reconstruct: needs at least"), "{e}");
@@ -218,7 +222,10 @@ fn the_demo_mesh_that_cannot_fit_64_mib_says_so_and_fits_the_budget_it_asks_for(
         .unwrap_or_else(|| panic!("no amount in {e}"));
     assert!(needs > 64.0 * 0.75, "{e}");
     let budget = "160MiB";
-    let report = run(dir.path(), &args(budget));
+    let report = run(dir.path(), &args(budget, "\"auto\""));
+    let tiles = &report["stages"]["reconstruct"]["poisson"]["tiles"];
+    assert!(tiles["tiles"].as_u64().unwrap() > 1, "{tiles}");
+    assert_eq!(report["stages"]["reconstruct"]["genus"][0], 0);
     let timings = report["timings"].as_array().unwrap();
     for t in timings {
         let stage = t["stage"].as_str().unwrap();

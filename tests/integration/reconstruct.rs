@@ -410,6 +410,30 @@ fn the_solve_fits_the_whole_cloud_not_only_the_working_set() {
     );
 }
 
+/// Issue 14: the Poisson grid solved by tiles (`reconstruct.poisson_tile`, here forced to
+/// tiles of 24 nodes) gives the surface of the whole solve, lines of sight and prior included:
+/// the same error against the true ellipsoid and the same area to a fraction of a cell.
+#[test]
+fn a_grid_solved_by_tiles_gives_the_whole_grids_surface() {
+    let (a, c) = (1.0, 0.8);
+    let whole = tempfile::tempdir().unwrap();
+    let (we, wa, wp) = one_view_run(whole.path(), a, c, &["reconstruct.poisson_tile=\"off\""]);
+    assert!(wp.get("tiles").is_none(), "{wp}");
+    let tiled = tempfile::tempdir().unwrap();
+    let (te, ta, tp) = one_view_run(tiled.path(), a, c, &["reconstruct.poisson_tile=24"]);
+    assert!(tp["tiles"]["tiles"].as_u64().unwrap() >= 27, "{tp}");
+    assert_eq!(tp["views"], "estimated", "{tp}");
+    // A cell is 0.01 of the diagonal of the seen half (2 × 2 × 0.8): about 0.029.
+    assert!(
+        (te - we).abs() < 0.003,
+        "error: tiled {te:.5}, whole {we:.5}"
+    );
+    assert!(
+        (ta - wa).abs() < 0.01,
+        "area ratio: tiled {ta:.4}, whole {wa:.4}"
+    );
+}
+
 /// Issue 13: in the scan's shadow nothing is known, so the prior pulls the surface in only
 /// through space a view saw empty (`poisson_shadow = "free"`, the default), and the shadow
 /// off the trusted balls is left to the fit. On a single view of a round ellipsoid that frees

@@ -228,31 +228,29 @@ pub fn join_pieces(indicator: &mut Indicator, points: &[Vec3], params: &JoinPara
             members[slot[l as usize]].push(i);
         }
     }
-    // The search's state, reset after each piece where it was touched.
-    let mut cost = vec![f64::INFINITY; label.len()];
-    let mut parent = vec![usize::MAX; label.len()];
-    let mut touched: Vec<usize> = Vec::new();
-    let heap_cap = label.len() / 2;
+    // The search's state, per node it reached: (cost, parent). A map, not two arrays over the
+    // grid: the search reaches few of the nodes, and a tiled grid is too large for 16 more
+    // bytes per node (docs/architecture.md, memory).
+    let mut state: HashMap<usize, (f64, usize)> = HashMap::new();
+    let cost_of = |state: &HashMap<usize, (f64, usize)>, i: usize| {
+        state.get(&i).map_or(f64::INFINITY, |s| s.0)
+    };
+    let heap_cap = label.len() / 8;
     for (piece, members) in order.into_iter().zip(members) {
-        for &i in &touched {
-            cost[i] = f64::INFINITY;
-            parent[i] = usize::MAX;
-        }
-        touched.clear();
+        state.clear();
         // Dijkstra from the piece: a step costs its length in cells times (STEP_COST + the
         // node's deficit below the level, relative to the level), so the path crosses the gap
         // where it is narrowest and highest instead of creeping along the body just outside
         // it; it never passes below the floor.
         let mut heap = BinaryHeap::new();
         for &i in &members {
-            cost[i] = 0.0;
-            touched.push(i);
+            state.insert(i, (0.0, usize::MAX));
             heap.push(Open(0.0, i));
         }
         let mut reached = None;
         let mut visits = 0usize;
         while let Some(Open(c, i)) = heap.pop() {
-            if cost[i] < c {
+            if cost_of(&state, i) < c {
                 continue;
             }
             if label[i] != u32::MAX && body[label[i] as usize] {
@@ -260,9 +258,9 @@ pub fn join_pieces(indicator: &mut Indicator, points: &[Vec3], params: &JoinPara
                 break;
             }
             visits += 1;
-            // Bounds the search's memory too: the heap holds at most half a node's worth of
-            // entries per node (16 bytes each), beside the per-node cost and parent.
-            if visits > params.max_visits || heap.len() > heap_cap {
+            // Bounds the search's memory too: the heap (16 bytes an entry) and the map
+            // (about 32) hold at most an eighth of the grid's nodes each, 6 bytes per node.
+            if visits > params.max_visits || heap.len() > heap_cap || state.len() > heap_cap {
                 break;
             }
             for (q, len) in neighbours(&grid, i) {
@@ -271,12 +269,8 @@ pub fn join_pieces(indicator: &mut Indicator, points: &[Vec3], params: &JoinPara
                     continue;
                 }
                 let next = c + len * (STEP_COST + (iso - v).max(0.0) / iso);
-                if next < cost[q] {
-                    if cost[q] == f64::INFINITY {
-                        touched.push(q);
-                    }
-                    cost[q] = next;
-                    parent[q] = i;
+                if next < cost_of(&state, q) {
+                    state.insert(q, (next, i));
                     heap.push(Open(next, q));
                 }
             }
@@ -286,7 +280,7 @@ pub fn join_pieces(indicator: &mut Indicator, points: &[Vec3], params: &JoinPara
             let mut i = end;
             while i != usize::MAX {
                 path.push(i);
-                i = parent[i];
+                i = state[&i].1;
             }
             let low = path
                 .iter()

@@ -19,6 +19,7 @@ pub mod lsmesh;
 pub mod parts;
 pub mod poisson;
 pub mod stage;
+pub mod tiles;
 pub mod union;
 
 /// Version of the reconstruction method, part of the stage's fingerprint: a run directory made
@@ -81,10 +82,63 @@ pub fn estimate_poisson_nodes(voxel: f64, extent: Vec3) -> usize {
 /// The bytes the Poisson surface step holds at its peak besides the working points, for a grid
 /// of `nodes` nodes and `n` points: nine node vectors (the solve's six, the diagonal, the
 /// prior's weight and target), each point's splat and interpolation stencils `136·n`. Joining
-/// the pieces afterwards ([`join`]) holds the values and at most 44 more bytes per node (a
-/// label, the search's cost, parent, heap and node lists), within the solve's.
+/// the pieces afterwards ([`join`]) holds the values and at most 10 more bytes per node (a
+/// label; the search's map and heap, each bounded to an eighth of the nodes), and opening the
+/// handles ([`handles`]) 8, within the solve's.
 pub fn poisson_min_bytes(nodes: usize, n: usize) -> u64 {
     72 * nodes as u64 + 136 * n as u64
+}
+
+/// Bytes per node that a tiled solve and the steps after it hold over the whole grid: the
+/// values (8), the pieces' labels (4, [`join`]), the handles' marks and their order of the
+/// inside nodes ([`handles`], at most 12).
+pub const TILED_BYTES_PER_NODE: u64 = 24;
+
+/// The bytes of the Poisson step solved by `tiling` ([`tiles`]) for a grid of `nodes` nodes
+/// and `n` points: the whole grid's [`TILED_BYTES_PER_NODE`], and the largest of the coarse
+/// solve and one tile's, each as [`poisson_min_bytes`] has it.
+pub fn tiled_min_bytes(nodes: usize, n: usize, tiling: tiles::Tiling) -> u64 {
+    let coarse = nodes.div_ceil(tiling.coarse.pow(3));
+    TILED_BYTES_PER_NODE * nodes as u64
+        + poisson_min_bytes(coarse.max(tiling.tile_nodes().min(nodes)), n)
+}
+
+/// How the Poisson grid of `nodes` nodes fitting `n` points is solved within `grid_bytes`:
+/// whole (`None`), or by tiles. `"auto"` solves the whole grid when its
+/// [`poisson_min_bytes`] fits, else by the largest tiles (a multiple of 8 nodes, at least
+/// [`crate::config::MIN_POISSON_TILE`]) whose [`tiled_min_bytes`] fits, or the smallest when
+/// none does (the budget check then names what is missing).
+pub fn plan_tiling(
+    tile: crate::config::PoissonTile,
+    nodes: usize,
+    n: usize,
+    grid_bytes: u64,
+) -> Option<tiles::Tiling> {
+    use crate::config::{PoissonTile, MIN_POISSON_TILE};
+    match tile {
+        PoissonTile::Off => None,
+        PoissonTile::Nodes(core) => Some(tiles::Tiling::with_core(core)),
+        PoissonTile::Auto if poisson_min_bytes(nodes, n) <= grid_bytes => None,
+        PoissonTile::Auto => {
+            let side = (nodes as f64).cbrt().ceil() as usize;
+            let fits = |core: usize| {
+                tiled_min_bytes(nodes, n, tiles::Tiling::with_core(core)) <= grid_bytes
+            };
+            let best = (MIN_POISSON_TILE..=side.max(MIN_POISSON_TILE))
+                .step_by(8)
+                .take_while(|&c| fits(c))
+                .last()
+                .unwrap_or(MIN_POISSON_TILE);
+            Some(tiles::Tiling::with_core(best))
+        }
+    }
+}
+
+/// The share of the memory budget the Poisson grid plans with: half of what budget-derived
+/// plans may take ([`crate::pipeline::plan_share`]), the rest being the stage's points, map
+/// and balls and the values the runner holds for later stages.
+pub fn grid_share(memory_budget: u64) -> u64 {
+    crate::pipeline::plan_share(memory_budget) / 2
 }
 
 /// An honest lower estimate of the bytes the reconstruct stage holds at its peak, besides its
@@ -246,6 +300,33 @@ mod tests {
     use super::*;
     use crate::data::point_set::norm;
     use crate::spatial::KnnIndex;
+
+    #[test]
+    fn the_grid_is_tiled_only_when_it_does_not_fit_and_then_the_tiles_fit() {
+        use crate::config::PoissonTile;
+        let (nodes, n) = (20_000_000, 10_000);
+        let whole = poisson_min_bytes(nodes, n);
+        assert_eq!(plan_tiling(PoissonTile::Auto, nodes, n, whole), None);
+        assert_eq!(plan_tiling(PoissonTile::Off, nodes, n, 1), None);
+        assert_eq!(
+            plan_tiling(PoissonTile::Nodes(40), nodes, n, u64::MAX),
+            Some(tiles::Tiling::with_core(40))
+        );
+        for share in [whole - 1, whole / 2, whole * 2 / 5] {
+            let t = plan_tiling(PoissonTile::Auto, nodes, n, share).expect("tiled");
+            assert!(tiled_min_bytes(nodes, n, t) <= share, "{t:?} in {share}");
+            // The next size up would not fit (or is past the grid's side).
+            let bigger = tiles::Tiling::with_core(t.core + 8);
+            assert!(
+                tiled_min_bytes(nodes, n, bigger) > share || t.core + 8 > 272,
+                "{t:?}"
+            );
+        }
+        // Below what any tiling needs: the smallest tiles, and the budget check refuses.
+        let t = plan_tiling(PoissonTile::Auto, nodes, n, 1 << 20).unwrap();
+        assert_eq!(t.core, crate::config::MIN_POISSON_TILE);
+        assert!(tiled_min_bytes(nodes, n, t) > 1 << 20);
+    }
 
     #[test]
     fn min_bytes_grows_with_every_size_and_covers_its_largest_buffers() {

@@ -75,6 +75,9 @@ pub struct PartSettings<'a> {
     /// The whole oriented input cloud, in the working points' frame, for the Poisson solve
     /// (`reconstruct.poisson_points = "full"`); `None` fits the working points.
     pub cloud: Option<&'a PointSet>,
+    /// Bytes the Poisson grid may take ([`super::grid_share`] of the budget): beyond them
+    /// `reconstruct.poisson_tile = "auto"` solves it by tiles.
+    pub grid_bytes: u64,
 }
 
 /// A reconstructed mesh with each vertex's part and the working point that owns it.
@@ -825,6 +828,7 @@ pub fn reconstruct_by_parts_on(
             (&centres, &radii, &owners),
             &labels,
             (diag, h),
+            settings.grid_bytes,
         )
         .inspect(|_| prog.inc(1))?,
         Surface::Balls => balls_surface(
@@ -936,6 +940,10 @@ pub struct PoissonReport {
     /// What opening the thin handles did (`reconstruct.poisson_handles`; absent when off).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub handles: Option<HandleReport>,
+    /// How the solve was tiled (`reconstruct.poisson_tile`; absent when the grid was solved
+    /// whole).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<super::tiles::TileReport>,
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
@@ -954,6 +962,7 @@ fn poisson_surface(
     (centres, radii, owners): (&[Vec3], &[f64], &[(u32, u32)]),
     labels: &[u32],
     (diag, h): (f64, f64),
+    grid_bytes: u64,
 ) -> Result<BuiltSurface> {
     // The points the solve fits: the whole cloud merged per half cell (its own detail, and
     // the noise averaged over all its points), or the working set.
@@ -1079,33 +1088,50 @@ fn poisson_surface(
     let shadow_free = cfg.poisson_shadow == PoissonShadow::Free
         && sight.as_ref().is_some_and(|f| !f.views().is_empty());
     let seen_empty: Option<&(dyn Fn(Vec3) -> bool + Sync)> = shadow_free.then_some(&seen);
-    let prior = trusted.as_ref().map(|t| {
-        poisson::ball_prior(
-            &grid,
-            t,
-            &points.positions,
-            spacing_all,
-            &params,
-            seen_empty,
-        )
-    });
-    let shadow_nodes = prior.as_ref().map_or(0, |p| {
-        p.weight
-            .iter()
-            .zip(&p.target)
-            .filter(|(w, t)| **w == 0.0 && **t == 0.0)
-            .count()
-    });
-    let mut indicator = poisson::solve(
-        &grid,
-        fit_points,
-        fit_normals,
-        &areas,
-        fit_spacing,
-        prior.as_ref(),
-        &params,
-    )?;
-    drop(prior);
+    let prior_on = |g: &super::isosurface::IsoGrid, q: &PoissonParams| {
+        trusted
+            .as_ref()
+            .map(|t| poisson::ball_prior(g, t, &points.positions, spacing_all, q, seen_empty))
+    };
+    let nodes = grid.nodes().iter().product::<usize>();
+    let tiling = super::plan_tiling(cfg.poisson_tile, nodes, fit_points.len(), grid_bytes);
+    if tiling.is_some() && params.boundary != Boundary::Box {
+        return Err(Error::config(
+            "reconstruct.poisson_tile",
+            format!(
+                "the grid of {nodes} nodes needs {} MiB solved whole, more than the {} MiB the \
+                 memory budget gives it, and tiles need reconstruct.poisson_boundary = \"box\"",
+                super::poisson_min_bytes(nodes, fit_points.len()) >> 20,
+                grid_bytes >> 20
+            ),
+        ));
+    }
+    let (mut indicator, shadow_nodes, tiles) = match tiling {
+        None => {
+            let prior = prior_on(&grid, &params);
+            let shadow_nodes = prior.as_ref().map_or(0, poisson::NodePrior::unpulled);
+            let indicator = poisson::solve(
+                &grid,
+                fit_points,
+                fit_normals,
+                &areas,
+                fit_spacing,
+                prior.as_ref(),
+                &params,
+            )?;
+            (indicator, shadow_nodes, None)
+        }
+        Some(tiling) => {
+            let (indicator, report) = super::tiles::solve_tiled(
+                &grid,
+                (fit_points, fit_normals, &areas, fit_spacing),
+                &prior_on,
+                &params,
+                tiling,
+            )?;
+            (indicator, report.unpulled, Some(report))
+        }
+    };
     // Pieces the scan saw but the fit closed on their own (a thin part seen from one side)
     // are joined to the body along the indicator's ridge (`poisson_join`, docs).
     let join = (cfg.poisson_join > 0).then(|| {
@@ -1141,6 +1167,7 @@ fn poisson_surface(
         unpulled_nodes: shadow_nodes,
         join,
         handles,
+        tiles,
     };
     let mesh = poisson::extract(&indicator)?;
     drop(indicator);
@@ -1658,6 +1685,7 @@ mod tests {
             dub_t: 3,
             viewpoints: vec![],
             cloud: None,
+            grid_bytes: u64::MAX,
         };
         let key = |(m, r): (PartMesh, ReconstructReport)| {
             let mut report = serde_json::to_value(&r).unwrap();

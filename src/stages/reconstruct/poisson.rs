@@ -127,6 +127,17 @@ pub struct NodePrior {
     pub target: Vec<f64>,
 }
 
+impl NodePrior {
+    /// Nodes left to the fit outside the trusted balls (weight 0, target 0).
+    pub fn unpulled(&self) -> usize {
+        self.weight
+            .iter()
+            .zip(&self.target)
+            .filter(|(w, t)| **w == 0.0 && **t == 0.0)
+            .count()
+    }
+}
+
 /// The grid of spacing `h` around `[lo, hi]`, grown on every side by `margin` (a length) and
 /// at least two cells, so that the Dirichlet layer stays clear of the data.
 ///
@@ -589,7 +600,35 @@ pub fn solve(
     prior: Option<&NodePrior>,
     params: &PoissonParams,
 ) -> Result<Indicator> {
+    solve_with(grid, (points, normals, areas, splat), prior, params, None)
+}
+
+/// Values a solve starts from and holds its outer layer at: a tile's grid, whose outer layer
+/// is not the box but the coarse solution's values there ([`super::tiles`]).
+pub(super) struct Pinned<'a> {
+    /// Per node of the grid: the value the outer layer is held at (read there only) and the
+    /// conjugate gradients' starting point (read everywhere else).
+    pub values: &'a [f64],
+}
+
+/// [`solve`], optionally with the outer layer held at given values instead of 0
+/// ([`Boundary::Box`] only) and started from them.
+pub(super) fn solve_with(
+    grid: &IsoGrid,
+    (points, normals, areas, splat): (&[Vec3], &[Vec3], &[f64], &[f64]),
+    prior: Option<&NodePrior>,
+    params: &PoissonParams,
+    pinned: Option<Pinned<'_>>,
+) -> Result<Indicator> {
     let count = node_count(grid);
+    if pinned.as_ref().is_some_and(|p| p.values.len() != count)
+        || (pinned.is_some() && params.boundary != Boundary::Box)
+    {
+        return Err(Error::config(
+            "reconstruct.poisson",
+            "pinned values need the box boundary and one value per node".to_string(),
+        ));
+    }
     if normals.len() != points.len() || areas.len() != points.len() || splat.len() != points.len() {
         return Err(Error::config(
             "reconstruct.poisson",
@@ -632,7 +671,7 @@ pub fn solve(
         .map(|&p| free_only(grid, params.boundary, trilinear(grid, [0.0; 3], p)))
         .collect();
     let alpha: Vec<f64> = areas.iter().map(|a| params.screening * a / h2).collect();
-    let b = right_side(
+    let mut b = right_side(
         grid,
         points,
         normals,
@@ -644,6 +683,9 @@ pub fn solve(
         params.boundary,
     );
     let n = grid.nodes();
+    if let Some(pin) = &pinned {
+        pin_boundary(grid, points, &alpha, pin.values, &mut b);
+    }
     let mut diag = vec![0.0; count];
     diag.par_chunks_mut(n[0])
         .enumerate()
@@ -683,7 +725,9 @@ pub fn solve(
     };
     // Start from the prior's target where it has one (free nodes), else from 0.
     let mut x = vec![0.0; count];
-    if let Some(prior) = prior {
+    if let Some(pin) = &pinned {
+        x.copy_from_slice(pin.values);
+    } else if let Some(prior) = prior {
         x.par_chunks_mut(n[0]).enumerate().for_each(|(row, out)| {
             let (j, k) = (row % n[1], row / n[1]);
             for (i, x) in out.iter_mut().enumerate() {
@@ -712,6 +756,71 @@ pub fn solve(
         iterations,
         residual,
     })
+}
+
+/// The right-hand side's share of an outer layer held at `u` instead of 0: the layer's rows
+/// read `x = u`, each free neighbour of a layer node gains `u` (its edge term `−x_nb` moved
+/// across), and each point's screening term loses what its stencil's layer corners carry.
+fn pin_boundary(grid: &IsoGrid, points: &[Vec3], alpha: &[f64], u: &[f64], b: &mut [f64]) {
+    let n = grid.nodes();
+    let layer = n[0] * n[1];
+    b.par_chunks_mut(layer).enumerate().for_each(|(k, out)| {
+        for j in 0..n[1] {
+            for i in 0..n[0] {
+                let at = i + n[0] * j;
+                let g = at + layer * k;
+                if is_boundary(grid, i, j, k) {
+                    out[at] = u[g];
+                    continue;
+                }
+                for (d, stride) in [(0, 1), (1, n[0]), (2, layer)] {
+                    let idx = [i, j, k][d];
+                    if idx == 1 {
+                        out[at] += u[g - stride];
+                    }
+                    if idx + 1 == grid.cells[d] {
+                        out[at] += u[g + stride];
+                    }
+                }
+            }
+        }
+    });
+    for (p, a) in points.iter().zip(alpha) {
+        let st = trilinear(grid, [0.0; 3], *p);
+        let mut held = 0.0;
+        for &(g, w) in &st {
+            let (i, j, k) = (g % n[0], (g / n[0]) % n[1], g / layer);
+            if is_boundary(grid, i, j, k) {
+                held += w * u[g];
+            }
+        }
+        if held != 0.0 {
+            for &(g, w) in &st {
+                let (i, j, k) = (g % n[0], (g / n[0]) % n[1], g / layer);
+                if !is_boundary(grid, i, j, k) {
+                    b[g] -= a * w * held;
+                }
+            }
+        }
+    }
+}
+
+/// The indicator's level from its values alone, as [`solve`] computes it with the box
+/// boundary: the mean over the points, weighted by area (½ without points).
+pub(super) fn level_of(grid: &IsoGrid, values: &[f64], points: &[Vec3], areas: &[f64]) -> f64 {
+    let total: f64 = areas.iter().sum();
+    if points.is_empty() || total <= 0.0 {
+        return 0.5;
+    }
+    let sum: f64 = points
+        .iter()
+        .zip(areas)
+        .map(|(p, a)| {
+            let st = free_only(grid, Boundary::Box, trilinear(grid, [0.0; 3], *p));
+            a * st.iter().map(|&(g, w)| w * values[g]).sum::<f64>()
+        })
+        .sum();
+    sum / total
 }
 
 /// The indicator's mean over the points, weighted by area (½ without points).

@@ -63,20 +63,25 @@ pub fn min_bytes(x: &Inputs<'_>) -> u64 {
         }
         PoissonPoints::Working => (w.len(), 0),
     };
-    // The Poisson surface replaces the refinement's peak with the grid's.
+    // The Poisson surface replaces the refinement's peak with the grid's, whole or by tiles.
+    let nodes =
+        super::estimate_poisson_nodes(cfg.voxel, w.bbox().map_or([0.0; 3], |b| sub(b.max, b.min)));
+    let grid = match super::plan_tiling(
+        cfg.poisson_tile,
+        nodes,
+        fitted,
+        super::grid_share(x.cfg.job.memory_budget.0),
+    ) {
+        None => super::poisson_min_bytes(nodes, fitted),
+        // The whole grid's values outlive the solve by tiles into the extraction, whose mesh
+        // (`112·V`, [`super::min_bytes`]) the whole solve's vectors would have covered.
+        Some(tiling) => {
+            super::tiled_min_bytes(nodes, fitted, tiling)
+                + 112 * super::estimate_vertices(cfg.voxel) as u64
+        }
+    };
     match cfg.surface {
-        Surface::Poisson => need.max(
-            4 * w.len() as u64
-                + super::poisson_min_bytes(
-                    super::estimate_poisson_nodes(
-                        cfg.voxel,
-                        w.bbox().map_or([0.0; 3], |b| sub(b.max, b.min)),
-                    ),
-                    fitted,
-                )
-                + merged
-                + lines_of_sight,
-        ),
+        Surface::Poisson => need.max(4 * w.len() as u64 + grid + merged + lines_of_sight),
         Surface::Balls => need,
     }
 }
@@ -96,6 +101,7 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
         dub_t: cfg.dub.t,
         viewpoints: x.ing.scanner_positions(&cfg.normals.viewpoints),
         cloud: Some(x.cloud),
+        grid_bytes: super::grid_share(cfg.job.memory_budget.0),
     };
     let (mesh, report) = super::reconstruct_by_parts_on(
         ctx.comm().as_ref(),
