@@ -206,7 +206,7 @@ fn node_count(grid: &IsoGrid) -> usize {
     n[0] * n[1] * n[2]
 }
 
-fn is_boundary(grid: &IsoGrid, i: usize, j: usize, k: usize) -> bool {
+pub(super) fn is_boundary(grid: &IsoGrid, i: usize, j: usize, k: usize) -> bool {
     i == 0 || j == 0 || k == 0 || i == grid.cells[0] || j == grid.cells[1] || k == grid.cells[2]
 }
 
@@ -251,7 +251,7 @@ impl Boundary {
 /// Trilinear stencil of `x` on the lattice `origin + h·(i + shift)`, `i ∈ [0, nodes)` per
 /// axis: eight (node, weight) pairs, weights summing to 1 (the point is clamped into the
 /// lattice's box).
-fn trilinear(grid: &IsoGrid, shift: Vec3, x: Vec3) -> [(usize, f64); 8] {
+pub(super) fn trilinear(grid: &IsoGrid, shift: Vec3, x: Vec3) -> [(usize, f64); 8] {
     let n = grid.nodes();
     let mut base = [0usize; 3];
     let mut t = [0.0; 3];

@@ -88,27 +88,12 @@ fn coarse_grid(grid: &IsoGrid, factor: usize) -> IsoGrid {
     }
 }
 
-/// The trilinear interpolant of `values` on `grid` at `x` (clamped to the grid).
+/// The trilinear interpolant of `values` on `grid` at `x`, by the solve's own stencil.
 fn interpolate(grid: &IsoGrid, values: &[f64], x: Vec3) -> f64 {
-    let n = grid.nodes();
-    let mut base = [0usize; 3];
-    let mut t = [0.0; 3];
-    for a in 0..3 {
-        let u = ((x[a] - grid.origin[a]) / grid.h).clamp(0.0, grid.cells[a] as f64);
-        let i0 = u.floor().min((grid.cells[a] - 1) as f64);
-        base[a] = i0 as usize;
-        t[a] = u - i0;
-    }
-    let mut v = 0.0;
-    for c in 0..8 {
-        let d = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
-        let w: f64 = (0..3)
-            .map(|a| if d[a] == 1 { t[a] } else { 1.0 - t[a] })
-            .product();
-        let (i, j, k) = (base[0] + d[0], base[1] + d[1], base[2] + d[2]);
-        v += w * values[i + n[0] * (j + n[1] * k)];
-    }
-    v
+    poisson::trilinear(grid, [0.0; 3], x)
+        .iter()
+        .map(|&(g, w)| w * values[g])
+        .sum()
 }
 
 /// Solve the problem of [`poisson::solve`] on `grid` by tiles. `prior_on` builds the prior on
@@ -203,17 +188,16 @@ pub fn solve_tiled(
                     for j in 0..sn[1] {
                         for i in 0..sn[0] {
                             let (gi, gj, gk) = (g0[0] + i, g0[1] + j, g0[2] + k);
-                            let on_box = gi == 0
-                                || gj == 0
-                                || gk == 0
-                                || gi == grid.cells[0]
-                                || gj == grid.cells[1]
-                                || gk == grid.cells[2];
-                            pin[i + sn[0] * (j + sn[1] * k)] = if on_box {
-                                0.0
-                            } else {
-                                interpolate(&coarse, &rough.values, grid.node_position(gi, gj, gk))
-                            };
+                            pin[i + sn[0] * (j + sn[1] * k)] =
+                                if poisson::is_boundary(grid, gi, gj, gk) {
+                                    0.0
+                                } else {
+                                    interpolate(
+                                        &coarse,
+                                        &rough.values,
+                                        grid.node_position(gi, gj, gk),
+                                    )
+                                };
                         }
                     }
                 }
