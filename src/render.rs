@@ -430,8 +430,17 @@ pub fn render_mesh(
     width: u32,
     height: u32,
 ) -> RgbImage {
-    let proj = Projector::new(view, width, height);
-    let mut canvas = Canvas::new(width, height);
+    let mut painter = MeshPainter::new(view, width, height);
+    paint_faces(&mut painter, vertices, faces, colors);
+    painter.canvas.img
+}
+
+fn paint_faces(
+    painter: &mut MeshPainter,
+    vertices: &[Vec3],
+    faces: &[[u32; 3]],
+    colors: Option<&[[u8; 3]]>,
+) {
     let vertex_color = |i: usize| {
         colors
             .and_then(|c| c.get(i).copied())
@@ -442,21 +451,86 @@ pub fn render_mesh(
         if idx.iter().any(|&i| i >= vertices.len()) {
             continue;
         }
-        let p = idx.map(|i| vertices[i]);
-        if !p.iter().all(is_finite3) {
-            continue;
+        painter.triangle(idx.map(|i| vertices[i]), idx.map(vertex_color));
+    }
+}
+
+/// One view's canvas that triangles are painted into one at a time, as [`render_mesh`]
+/// paints a mesh's faces.
+struct MeshPainter {
+    proj: Projector,
+    canvas: Canvas,
+    width: u32,
+    height: u32,
+}
+
+impl MeshPainter {
+    fn new(view: &View, width: u32, height: u32) -> MeshPainter {
+        MeshPainter {
+            proj: Projector::new(view, width, height),
+            canvas: Canvas::new(width, height),
+            width,
+            height,
         }
-        let light = proj.shade(Some(cross(sub(p[1], p[0]), sub(p[2], p[0]))));
+    }
+
+    fn triangle(&mut self, p: [Vec3; 3], colors: [[u8; 3]; 3]) {
+        if !p.iter().all(is_finite3) {
+            return;
+        }
+        let light = self
+            .proj
+            .shade(Some(cross(sub(p[1], p[0]), sub(p[2], p[0]))));
         let tri = [0, 1, 2].map(|k| {
-            let [x, y, z] = proj.project(p[k]);
-            let c = shaded(vertex_color(idx[k]), light).map(f64::from);
+            let [x, y, z] = self.proj.project(p[k]);
+            let c = shaded(colors[k], light).map(f64::from);
             ScreenVertex { x, y, z, c }
         });
-        rasterise_triangle(tri, width, height, |x, y, z, c| {
+        let canvas = &mut self.canvas;
+        rasterise_triangle(tri, self.width, self.height, |x, y, z, c| {
             canvas.plot(x, y, z, c.map(|v| v.round().clamp(0.0, 255.0) as u8));
         });
     }
-    canvas.img
+}
+
+/// The picture [`mesh_sheet`] makes, painted from triangles as they come, so that a mesh
+/// written as it is made ([`crate::stages::reconstruct::stream`]) never has to be held
+/// whole: the same views of the same bounds and the same faces in the same order give the
+/// same pixels.
+pub struct MeshSheet {
+    painters: Vec<MeshPainter>,
+}
+
+impl MeshSheet {
+    /// The three views of `bounds` (the mesh's vertices' bounding box; a unit box at the
+    /// origin when there is none), each `size` pixels square.
+    pub fn new(bounds: Option<&Aabb>, size: u32) -> MeshSheet {
+        let unit = Aabb {
+            min: [-0.5; 3],
+            max: [0.5; 3],
+        };
+        let views = View::three_views(bounds.unwrap_or(&unit));
+        MeshSheet {
+            painters: views
+                .iter()
+                .map(|v| MeshPainter::new(v, size, size))
+                .collect(),
+        }
+    }
+
+    /// Paint one triangle (corners and their colours) into every view; at equal depth the
+    /// earlier triangle wins.
+    pub fn triangle(&mut self, p: [Vec3; 3], colors: [[u8; 3]; 3]) {
+        for painter in &mut self.painters {
+            painter.triangle(p, colors);
+        }
+    }
+
+    /// The views side by side.
+    pub fn finish(self) -> RgbImage {
+        let images: Vec<RgbImage> = self.painters.into_iter().map(|p| p.canvas.img).collect();
+        contact_sheet(&images, 3)
+    }
 }
 
 /// Viridis as a degree-6 polynomial per channel (Matt Zucker's least-squares fit to
@@ -643,12 +717,11 @@ pub fn mesh_sheet(
     colors: Option<&[[u8; 3]]>,
     size: u32,
 ) -> RgbImage {
-    let views = View::three_views_of(vertices);
-    let images: Vec<RgbImage> = views
-        .iter()
-        .map(|v| render_mesh(vertices, faces, colors, v, size, size))
-        .collect();
-    contact_sheet(&images, 3)
+    let mut sheet = MeshSheet::new(Some(&finite_bounds(vertices)), size);
+    for painter in &mut sheet.painters {
+        paint_faces(painter, vertices, faces, colors);
+    }
+    sheet.finish()
 }
 
 /// Write `img` as a PNG at `path`, atomically (see [`crate::io::atomic::write_atomic`]).

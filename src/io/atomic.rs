@@ -77,26 +77,38 @@ where
     F: FnOnce(File) -> Result<File>,
 {
     let tmp = temp_path(path);
-    let synced = durability == Durability::Synced;
     let result = (|| {
         let file = File::create(&tmp).at(&tmp)?;
         let file = fill(file)?;
-        if synced {
-            file.sync_all().at(&tmp)?;
-        }
-        drop(file);
-        crate::faults::checkpoint_file("write_atomic: before rename", path);
-        fs::rename(&tmp, path).at(path)?;
-        if synced {
-            sync_dir(path)?;
-        }
-        crate::faults::checkpoint_file("write_atomic: after rename", path);
-        Ok(())
+        commit(path, file, durability)
     })();
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
     result
+}
+
+/// Make the complete temporary file of `path` ([`temp_path`], open as `file`) the file at
+/// `path`: fsync it (with [`Durability::Synced`]), rename it over `path`, fsync the
+/// directory. For a writer that fills the temporary file over many calls
+/// ([`crate::io::ply::PlyMeshWriter`]); on an error the caller removes the temporary file.
+///
+/// # Errors
+/// [`Error::Io`] naming the file.
+pub fn commit(path: &Path, file: File, durability: Durability) -> Result<()> {
+    let tmp = temp_path(path);
+    let synced = durability == Durability::Synced;
+    if synced {
+        file.sync_all().at(&tmp)?;
+    }
+    drop(file);
+    crate::faults::checkpoint_file("write_atomic: before rename", path);
+    fs::rename(&tmp, path).at(path)?;
+    if synced {
+        sync_dir(path)?;
+    }
+    crate::faults::checkpoint_file("write_atomic: after rename", path);
+    Ok(())
 }
 
 /// Write `bytes` to `path` atomically.

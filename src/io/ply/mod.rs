@@ -61,7 +61,7 @@ use mesh::*;
 pub(crate) use mesh::parse_mesh;
 pub use mesh::read_mesh;
 pub(crate) use stream::VertexStream;
-pub use write::{write_ply, PlyData, Written};
+pub use write::{write_ply, PlyData, PlyMeshWriter, Written};
 
 /// Where the fields the reader needs sit among the vertex properties.
 #[derive(Debug)]

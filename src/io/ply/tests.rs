@@ -1432,3 +1432,64 @@ fn writer_colours_from_the_first_int_equal_a_colour_array() {
     .unwrap();
     assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
 }
+
+#[test]
+fn a_mesh_written_in_pieces_is_the_bytes_write_ply_writes() {
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    let n = 3 * BLOCK + 17;
+    let pos: Vec<Vec3> = (0..n)
+        .map(|_| [rng.random(), rng.random(), rng.random()])
+        .collect();
+    let nor: Vec<Vec3> = (0..n).map(|_| [0.0, 0.0, 1.0]).collect();
+    let part: Vec<i32> = (0..n as i32).map(|i| i % 5).collect();
+    let col: Vec<[u8; 3]> = (0..n).map(|i| [i as u8, 7, 9]).collect();
+    let faces: Vec<[u32; 3]> = (0..2 * n as u32)
+        .map(|i| [i % n as u32, (i + 1) % n as u32, (i * 7) % n as u32])
+        .collect();
+    let origin = [1e6, -2.0, 3.5];
+    let data = |r: std::ops::Range<usize>, with_faces: bool| {
+        let mut d = PlyData::new(&pos[r.clone()]);
+        d.origin = Some(origin);
+        d.double = true;
+        d.normals = Some(&nor[r.clone()]);
+        d.ints
+            .push(("part", crate::data::PerPoint::Each(&part[r.clone()])));
+        d.colors = Some(&col[r]);
+        d.faces = Some(if with_faces { &faces[..] } else { &[] });
+        d.comments.push("pieces".into());
+        d
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole.ply");
+    write_ply(&whole, &data(0..n, true)).unwrap();
+    let streamed = dir.path().join("streamed.ply");
+    let mut w = PlyMeshWriter::create(&streamed, &data(0..0, false), n, faces.len()).unwrap();
+    // Vertices and faces interleaved, in uneven pieces.
+    let cuts = [0, 5, BLOCK + 3, 2 * BLOCK, n];
+    for (c, win) in cuts.windows(2).enumerate() {
+        w.vertices(&data(win[0]..win[1], false)).unwrap();
+        let f = (faces.len() * c / 4)..(faces.len() * (c + 1) / 4);
+        w.faces(&faces[f]).unwrap();
+    }
+    assert!(!streamed.exists(), "nothing at the target before finish");
+    w.finish().unwrap();
+    assert_eq!(
+        std::fs::read(&streamed).unwrap(),
+        std::fs::read(&whole).unwrap()
+    );
+    // Only the two files: no temporary left behind.
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+
+    // A writer that falls short, or is dropped, leaves no file and no temporary.
+    let short = dir.path().join("short.ply");
+    let mut w = PlyMeshWriter::create(&short, &data(0..0, false), n, 1).unwrap();
+    w.vertices(&data(0..5, false)).unwrap();
+    let err = w.finish().unwrap_err().to_string();
+    assert!(
+        err.contains("short.ply") && err.contains("never written"),
+        "{err}"
+    );
+    drop(PlyMeshWriter::create(&short, &data(0..0, false), 1, 1).unwrap());
+    assert!(!short.exists());
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+}

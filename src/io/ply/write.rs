@@ -96,11 +96,17 @@ impl<'a> PlyData<'a> {
     }
 
     pub(super) fn header(&self) -> String {
+        self.header_with(self.positions.len(), self.faces.map(<[_]>::len))
+    }
+
+    /// The header of a file of these properties with `vertices` vertices and `faces` faces
+    /// (no face element when `None`).
+    fn header_with(&self, vertices: usize, faces: Option<usize>) -> String {
         let mut h = String::from("ply\nformat binary_little_endian 1.0\n");
         for c in &self.comments {
             h += &format!("comment {}\n", c.replace(['\n', '\r'], " "));
         }
-        h += &format!("element vertex {}\n", self.positions.len());
+        h += &format!("element vertex {vertices}\n");
         let xyz = if self.double { "double" } else { "float" };
         for c in ["x", "y", "z"] {
             h += &format!("property {xyz} {c}\n");
@@ -117,11 +123,8 @@ impl<'a> PlyData<'a> {
         if self.colors.is_some() || self.colors_of_first_int.is_some() {
             h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
         }
-        if let Some(f) = self.faces {
-            h += &format!(
-                "element face {}\nproperty list uchar int vertex_indices\n",
-                f.len()
-            );
+        if let Some(f) = faces {
+            h += &format!("element face {f}\nproperty list uchar int vertex_indices\n");
         }
         h += "end_header\n";
         h
@@ -199,15 +202,183 @@ pub fn write_ply(path: &Path, data: &PlyData<'_>) -> Result<()> {
             }
         }
         if let Some(faces) = data.faces {
-            let mut rec = [0u8; 13];
-            rec[0] = 3;
             for f in faces {
-                for (k, &v) in f.iter().enumerate() {
-                    rec[1 + 4 * k..5 + 4 * k].copy_from_slice(&(v as i32).to_le_bytes());
-                }
-                w.write_all(&rec).at(path)?;
+                w.write_all(&face_record(f)).at(path)?;
             }
         }
         Ok(())
     })
+}
+
+/// A triangle's record: the count 3, then its indices as `int`.
+fn face_record(f: &[u32; 3]) -> [u8; 13] {
+    let mut rec = [0u8; 13];
+    rec[0] = 3;
+    for (k, &v) in f.iter().enumerate() {
+        rec[1 + 4 * k..5 + 4 * k].copy_from_slice(&(v as i32).to_le_bytes());
+    }
+    rec
+}
+
+/// A binary PLY mesh written as its vertices and faces arrive, for a mesh that is never held
+/// whole ([`crate::stages::reconstruct::stream`]): the counts are known up front, the vertex
+/// records go straight into the file's temporary ([`crate::io::atomic::temp_path`]) after the
+/// header, the faces into a second temporary beside it that [`PlyMeshWriter::finish`] appends,
+/// then renames the whole over the target. The bytes are those [`write_ply`] writes for the
+/// same arrays; until `finish` the target is untouched, and a writer dropped unfinished
+/// removes its temporaries.
+pub struct PlyMeshWriter {
+    path: std::path::PathBuf,
+    out: Option<std::io::BufWriter<std::fs::File>>,
+    faces_path: std::path::PathBuf,
+    faces: Option<std::io::BufWriter<std::fs::File>>,
+    header: String,
+    vertices_left: usize,
+    faces_left: usize,
+}
+
+impl PlyMeshWriter {
+    /// Start `path` for `vertices` vertices and `faces` faces with the properties of `layout`
+    /// (its arrays' contents are not used, only which are present, their names and the
+    /// comments).
+    ///
+    /// # Errors
+    /// [`Error::Io`] naming a temporary file that cannot be created.
+    pub fn create(
+        path: &Path,
+        layout: &PlyData<'_>,
+        vertices: usize,
+        faces: usize,
+    ) -> Result<PlyMeshWriter> {
+        assert!(
+            vertices <= i32::MAX as usize && faces <= u32::MAX as usize,
+            "PLY face indices are `int`: at most 2^31-1 vertices"
+        );
+        let tmp = crate::io::atomic::temp_path(path);
+        let faces_path = crate::io::atomic::temp_path(&path.with_extension("faces"));
+        let open = |p: &Path| {
+            std::fs::File::create(p)
+                .map(|f| std::io::BufWriter::with_capacity(1 << 20, f))
+                .at(p)
+        };
+        let mut writer = PlyMeshWriter {
+            path: path.to_path_buf(),
+            out: Some(open(&tmp)?),
+            faces_path: faces_path.clone(),
+            faces: None,
+            header: layout.header_with(0, Some(0)),
+            vertices_left: vertices,
+            faces_left: faces,
+        };
+        writer.faces = Some(open(&faces_path)?);
+        let header = layout.header_with(vertices, Some(faces));
+        writer.out_mut().write_all(header.as_bytes()).at(&tmp)?;
+        Ok(writer)
+    }
+
+    fn out_mut(&mut self) -> &mut std::io::BufWriter<std::fs::File> {
+        self.out
+            .as_mut()
+            .expect("an unfinished writer has its file")
+    }
+
+    /// Append the vertices of `data` (the same properties as the layout's, every array of
+    /// one length).
+    ///
+    /// # Panics
+    /// When the properties differ from the layout's or more vertices come than announced:
+    /// caller bugs.
+    ///
+    /// # Errors
+    /// [`Error::Io`] naming the file.
+    pub fn vertices(&mut self, data: &PlyData<'_>) -> Result<()> {
+        let n = data.positions.len();
+        assert_eq!(
+            data.header_with(0, Some(0)),
+            self.header,
+            "the vertices' properties are the layout's"
+        );
+        assert!(n <= self.vertices_left, "more vertices than announced");
+        data.check();
+        self.vertices_left -= n;
+        let tmp = crate::io::atomic::temp_path(&self.path);
+        let mut buf = Vec::with_capacity(64 * BLOCK.min(n));
+        for s in (0..n).step_by(BLOCK) {
+            buf.clear();
+            data.encode_vertices(s..(s + BLOCK).min(n), &mut buf);
+            self.out_mut().write_all(&buf).at(&tmp)?;
+        }
+        Ok(())
+    }
+
+    /// Append triangles (indices into all the vertices, announced or written).
+    ///
+    /// # Panics
+    /// When more faces come than announced, or one indexes past the announced vertices.
+    ///
+    /// # Errors
+    /// [`Error::Io`] naming the faces' temporary file.
+    pub fn faces(&mut self, faces: &[[u32; 3]]) -> Result<()> {
+        assert!(faces.len() <= self.faces_left, "more faces than announced");
+        self.faces_left -= faces.len();
+        let path = self.faces_path.clone();
+        let w = self
+            .faces
+            .as_mut()
+            .expect("an unfinished writer has its faces");
+        for f in faces {
+            w.write_all(&face_record(f)).at(&path)?;
+        }
+        Ok(())
+    }
+
+    /// Append the faces to the vertices and make the file `path`, atomically.
+    ///
+    /// # Errors
+    /// When fewer vertices or faces came than announced ([`Error::Numerical`], a caller bug
+    /// the file must not hide), or [`Error::Io`] naming the file.
+    pub fn finish(mut self) -> Result<()> {
+        if self.vertices_left != 0 || self.faces_left != 0 {
+            return Err(Error::Numerical {
+                stage: "write".into(),
+                reason: format!(
+                    "{}: {} vertices and {} faces announced were never written",
+                    self.path.display(),
+                    self.vertices_left,
+                    self.faces_left
+                ),
+            });
+        }
+        let tmp = crate::io::atomic::temp_path(&self.path);
+        let faces = self
+            .faces
+            .take()
+            .expect("an unfinished writer has its faces");
+        let mut out = self.out.take().expect("an unfinished writer has its file");
+        let result = (|| {
+            faces
+                .into_inner()
+                .map_err(|e| Error::io(&self.faces_path, e.into_error()))?;
+            let mut from = std::fs::File::open(&self.faces_path).at(&self.faces_path)?;
+            std::io::copy(&mut from, &mut out).at(&tmp)?;
+            let file = out
+                .into_inner()
+                .map_err(|e| Error::io(&tmp, e.into_error()))?;
+            let _ = std::fs::remove_file(&self.faces_path);
+            crate::io::atomic::commit(&self.path, file, crate::io::atomic::Durability::Synced)
+        })();
+        if result.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        result
+    }
+}
+
+impl Drop for PlyMeshWriter {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.faces_path);
+        if self.out.take().is_some() {
+            let _ = std::fs::remove_file(crate::io::atomic::temp_path(&self.path));
+        }
+    }
 }

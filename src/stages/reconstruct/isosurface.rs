@@ -128,7 +128,7 @@ impl IsoGrid {
         ]
     }
 
-    fn node_id(&self, i: usize, j: usize, k: usize) -> u64 {
+    pub(super) fn node_id(&self, i: usize, j: usize, k: usize) -> u64 {
         let n = self.nodes();
         i as u64 + n[0] as u64 * (j as u64 + n[1] as u64 * k as u64)
     }
@@ -137,7 +137,7 @@ impl IsoGrid {
         i as u64 + self.cells[0] as u64 * (j as u64 + self.cells[1] as u64 * k as u64)
     }
 
-    fn is_boundary_node(&self, i: usize, j: usize, k: usize) -> bool {
+    pub(super) fn is_boundary_node(&self, i: usize, j: usize, k: usize) -> bool {
         i == 0 || j == 0 || k == 0 || i == self.cells[0] || j == self.cells[1] || k == self.cells[2]
     }
 }
@@ -293,14 +293,13 @@ impl Tile {
 
     /// Triangulate every cell of the tile; cells are independent, layers run in parallel.
     fn march(&self, grid: &IsoGrid, vertices: &mut KeyedVertices, faces: &mut KeyedFaces) {
-        let table = case_table();
         let layers: Vec<(KeyedVertices, KeyedFaces)> = (0..self.dims[2] - 1)
             .into_par_iter()
             .map(|k| {
                 let mut out = (Vec::new(), Vec::new());
                 for j in 0..self.dims[1] - 1 {
                     for i in 0..self.dims[0] - 1 {
-                        self.march_cell(grid, table, [i, j, k], &mut out.0, &mut out.1);
+                        self.march_cell(grid, [i, j, k], &mut out.0, &mut out.1);
                     }
                 }
                 out.0.sort_unstable_by_key(|v| v.0);
@@ -317,65 +316,90 @@ impl Tile {
     fn march_cell(
         &self,
         grid: &IsoGrid,
-        table: &CaseTable,
         local: [usize; 3],
         vertices: &mut KeyedVertices,
         faces: &mut KeyedFaces,
     ) {
-        let corner_value = |c: u8| {
-            let (i, j, k) = corner_offset(c);
+        let values: [f64; 8] = std::array::from_fn(|c| {
+            let (i, j, k) = corner_offset(c as u8);
             self.value(local[0] + i, local[1] + j, local[2] + k)
-        };
-        let values: [f64; 8] = std::array::from_fn(|c| corner_value(c as u8));
-        let inside = values.iter().filter(|v| **v < 0.0).count();
-        if inside == 0 || inside == 8 {
-            return;
-        }
+        });
         let g = [
             self.lo[0] + local[0],
             self.lo[1] + local[1],
             self.lo[2] + local[2],
         ];
-        let cell = grid.cell_id(g[0], g[1], g[2]);
-        let edge = |p: u8, q: u8| -> (u64, Vec3) {
-            let (i, j, k) = corner_offset(p);
-            let key = grid.node_id(g[0] + i, g[1] + j, g[2] + k) * 8 + u64::from(p ^ q);
-            let (a, b) = (values[p as usize], values[q as usize]);
-            let pa = grid.node_position(g[0] + i, g[1] + j, g[2] + k);
-            let (i2, j2, k2) = corner_offset(q);
-            let pb = grid.node_position(g[0] + i2, g[1] + j2, g[2] + k2);
-            let t = a / (a - b);
-            let pos = std::array::from_fn(|d| pa[d] + t * (pb[d] - pa[d]));
-            (key, pos)
+        march_cell(grid, g, &values, &mut |face: CellFace| {
+            faces.push((face.key, face.corners.map(|c| c.0)));
+            vertices.extend(face.corners);
+        });
+    }
+}
+
+/// One triangle of a cell: its key (cell, tetrahedron, sub-triangle; the mesh's face order)
+/// and its corners as (global edge id, position).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct CellFace {
+    pub key: u64,
+    pub corners: [(u64, Vec3); 3],
+}
+
+/// The triangles of the cell whose lowest node is `g`, from its eight corner values (bit 0 =
+/// +x, bit 1 = +y, bit 2 = +z; already nudged off zero), in face-key order. The one place the
+/// extraction's arithmetic lives, so that every caller places every vertex the same.
+pub(super) fn march_cell(
+    grid: &IsoGrid,
+    g: [usize; 3],
+    values: &[f64; 8],
+    emit: &mut impl FnMut(CellFace),
+) {
+    let inside = values.iter().filter(|v| **v < 0.0).count();
+    if inside == 0 || inside == 8 {
+        return;
+    }
+    let table = case_table();
+    let cell = grid.cell_id(g[0], g[1], g[2]);
+    let edge = |p: u8, q: u8| -> (u64, Vec3) {
+        let (i, j, k) = corner_offset(p);
+        let key = grid.node_id(g[0] + i, g[1] + j, g[2] + k) * 8 + u64::from(p ^ q);
+        let (a, b) = (values[p as usize], values[q as usize]);
+        let pa = grid.node_position(g[0] + i, g[1] + j, g[2] + k);
+        let (i2, j2, k2) = corner_offset(q);
+        let pb = grid.node_position(g[0] + i2, g[1] + j2, g[2] + k2);
+        let t = a / (a - b);
+        let pos = std::array::from_fn(|d| pa[d] + t * (pb[d] - pa[d]));
+        (key, pos)
+    };
+    for (tet, corners) in KUHN_TETS.iter().enumerate() {
+        let mask = corners.iter().enumerate().fold(0usize, |m, (s, &c)| {
+            m | (usize::from(values[c as usize] < 0.0) << s)
+        });
+        let case = &table[tet][mask];
+        if case.is_empty() {
+            continue;
+        }
+        let v: Vec<(u64, Vec3)> = case.iter().map(|&(p, q)| edge(p, q)).collect();
+        let base = (cell * 6 + tet as u64) * 2;
+        let face = |key: u64, s: [usize; 3]| CellFace {
+            key,
+            corners: s.map(|s| v[s]),
         };
-        for (tet, corners) in KUHN_TETS.iter().enumerate() {
-            let mask = corners.iter().enumerate().fold(0usize, |m, (s, &c)| {
-                m | (usize::from(values[c as usize] < 0.0) << s)
-            });
-            let case = &table[tet][mask];
-            if case.is_empty() {
-                continue;
-            }
-            let v: Vec<(u64, Vec3)> = case.iter().map(|&(p, q)| edge(p, q)).collect();
-            let base = (cell * 6 + tet as u64) * 2;
-            if v.len() == 3 {
-                faces.push((base, [v[0].0, v[1].0, v[2].0]));
+        if v.len() == 3 {
+            emit(face(base, [0, 1, 2]));
+        } else {
+            // A quad (cyclic, oriented): split along its shorter diagonal.
+            let (a, b) = if dist2(v[1].1, v[3].1) < dist2(v[0].1, v[2].1) {
+                ([1, 2, 3], [1, 3, 0])
             } else {
-                // A quad (cyclic, oriented): split along its shorter diagonal.
-                let (a, b) = if dist2(v[1].1, v[3].1) < dist2(v[0].1, v[2].1) {
-                    ([1, 2, 3], [1, 3, 0])
-                } else {
-                    ([0, 1, 2], [0, 2, 3])
-                };
-                faces.push((base, a.map(|s| v[s].0)));
-                faces.push((base + 1, b.map(|s| v[s].0)));
-            }
-            vertices.extend(v);
+                ([0, 1, 2], [0, 2, 3])
+            };
+            emit(face(base, a));
+            emit(face(base + 1, b));
         }
     }
 }
 
-fn corner_offset(c: u8) -> (usize, usize, usize) {
+pub(super) fn corner_offset(c: u8) -> (usize, usize, usize) {
     (
         usize::from(c & 1),
         usize::from((c >> 1) & 1),

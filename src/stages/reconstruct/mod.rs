@@ -7,6 +7,8 @@
 //! the union isosurfaced into a closed mesh ([`isosurface`]), then refined by interleaving
 //! an APSS projection onto the input points of each vertex's own part ([`apss`]) with a
 //! least-squares mesh step ([`lsmesh`]), in the manner of Sharf et al. 2006 ([`refine`]).
+//! The Poisson surface is cleaned up and written as it is extracted, a layer at a time
+//! ([`stream`]), into a [`stream::MeshSink`]: the stage's writes `mesh.ply` and its picture.
 //! docs/reconstruction.md says why the default is not the paper's.
 
 pub mod apss;
@@ -19,6 +21,7 @@ pub mod lsmesh;
 pub mod parts;
 pub mod poisson;
 pub mod stage;
+pub mod stream;
 pub mod tiles;
 pub mod union;
 
@@ -32,7 +35,8 @@ pub mod union;
 pub const METHOD_VERSION: u32 = 7;
 
 pub use parts::{
-    reconstruct_by_parts, reconstruct_by_parts_on, PartMesh, PartSettings, ReconstructReport,
+    reconstruct_by_parts, reconstruct_by_parts_into, reconstruct_by_parts_on, PartMesh,
+    PartSettings, ReconstructReport,
 };
 
 use rayon::prelude::*;
@@ -64,19 +68,22 @@ pub fn estimate_vertices(voxel: f64) -> usize {
 /// as [`parts`] lays it out. Trusted balls may grow the box further, so this is a lower bound,
 /// and exact without the prior.
 pub fn estimate_poisson_nodes(voxel: f64, extent: Vec3) -> usize {
+    estimate_poisson_axes(voxel, extent).iter().product()
+}
+
+/// The nodes per axis of the grid [`estimate_poisson_nodes`] counts (zeros for a degenerate
+/// spacing).
+pub fn estimate_poisson_axes(voxel: f64, extent: Vec3) -> [usize; 3] {
     let diag = extent.iter().map(|e| e * e).sum::<f64>().sqrt();
     let h = voxel * diag;
     if !(h.is_finite() && h > 0.0) {
-        return 0;
+        return [0; 3];
     }
     let largest = extent.iter().copied().fold(0.0, f64::max);
     let margin = 0.05 * largest + 2.0 * h;
-    extent
-        .iter()
-        .map(|&e| {
-            ((e + 2.0 * margin) / h).ceil().max(1.0) as usize + 2 * isosurface::MARGIN_CELLS + 1
-        })
-        .product()
+    extent.map(|e| {
+        ((e + 2.0 * margin) / h).ceil().max(1.0) as usize + 2 * isosurface::MARGIN_CELLS + 1
+    })
 }
 
 /// The bytes the Poisson surface step holds at its peak besides the working points, for a grid

@@ -39,6 +39,7 @@ use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::join::{join_pieces, JoinParams, JoinReport};
 use super::lsmesh::LsMeshParams;
 use super::poisson::{self, Boundary, PoissonParams};
+use super::stream::{stream_surface, write_mesh, MeshCollector, MeshSink};
 use super::union::BallUnion;
 use super::{refine_on, RefineParams};
 use crate::cluster::{gather_owned, split_rows};
@@ -730,6 +731,36 @@ pub fn reconstruct_by_parts_on(
     matrix: &ChunkedMatrix,
     initial: &[Option<(Vec3, f64)>],
 ) -> Result<(PartMesh, ReconstructReport)> {
+    let mut sink = MeshCollector::default();
+    let report =
+        reconstruct_by_parts_into(comm, cfg, settings, points, map, matrix, initial, &mut sink)?;
+    Ok((
+        PartMesh {
+            mesh: sink.mesh,
+            vertex_part: sink.parts,
+            vertex_owner: sink.owners,
+        },
+        report,
+    ))
+}
+
+/// As [`reconstruct_by_parts_on`], the mesh sent to `sink` as it is made instead of
+/// returned: the Poisson surface a layer of cells at a time ([`super::stream`]), so that it is
+/// never held whole; the union of balls' whole, after its refinement.
+///
+/// # Errors
+/// As [`reconstruct_by_parts_on`], and the sink's.
+#[allow(clippy::too_many_arguments)]
+pub fn reconstruct_by_parts_into(
+    comm: &dyn Comm,
+    cfg: &ReconstructConfig,
+    settings: &PartSettings,
+    points: &PointSet,
+    map: &DiffusionMap,
+    matrix: &ChunkedMatrix,
+    initial: &[Option<(Vec3, f64)>],
+    sink: &mut dyn MeshSink,
+) -> Result<ReconstructReport> {
     let n = points.len();
     if map.rows != n || initial.len() != n || matrix.n() as usize != n {
         return Err(Error::Numerical {
@@ -815,52 +846,62 @@ pub fn reconstruct_by_parts_on(
     let diag = points.bbox().map(|b| b.diagonal()).unwrap_or(1.0);
     let h = cfg.voxel * diag;
     let union = BallUnion::new(&centres, &radii, 2.0 * h)?;
-    let surface = match cfg.surface {
-        Surface::Poisson => poisson_surface(
-            cfg,
-            &settings.viewpoints,
-            settings.cloud,
-            points,
-            normals,
-            &spacing_all,
-            &all_index,
-            &union,
-            (&centres, &radii, &owners),
-            &labels,
-            (diag, h),
-            settings.grid_bytes,
-        )
-        .inspect(|_| prog.inc(1))?,
-        Surface::Balls => balls_surface(
-            comm,
-            cfg,
-            points,
-            normals,
-            &spacing_all,
-            all_index,
-            &union,
-            &owners,
-            &members,
-            diag,
-            h,
-            &prog,
-        )?,
+    let (cleanup, supported, refine_seconds, poisson, stats) = match cfg.surface {
+        Surface::Poisson => {
+            let (indicator, report) = poisson_surface(
+                cfg,
+                &settings.viewpoints,
+                settings.cloud,
+                points,
+                normals,
+                &spacing_all,
+                &all_index,
+                &union,
+                (&centres, &radii, &owners),
+                (diag, h),
+                settings.grid_bytes,
+            )?;
+            // Each vertex belongs to its nearest working point (its owner) and that point's
+            // part.
+            let owner_of = |v: Vec3| {
+                let o = all_index.nearest(v).0;
+                (o, labels[o as usize])
+            };
+            let (cleanup, stats) = stream_surface(&indicator, cfg.min_component, &owner_of, sink)?;
+            prog.inc(1);
+            (cleanup, vec![], 0.0, Some(report), stats)
+        }
+        Surface::Balls => {
+            let BuiltSurface {
+                mesh,
+                vertex_part,
+                vertex_owner,
+                cleanup,
+                supported,
+                refine_seconds,
+            } = balls_surface(
+                comm,
+                cfg,
+                points,
+                normals,
+                &spacing_all,
+                all_index,
+                &union,
+                &owners,
+                &members,
+                diag,
+                h,
+                &prog,
+            )?;
+            let stats = write_mesh(&mesh, &vertex_part, &vertex_owner, sink)?;
+            (cleanup, supported, refine_seconds, None, stats)
+        }
     };
-    let BuiltSurface {
-        mesh,
-        vertex_part,
-        vertex_owner,
-        cleanup,
-        supported,
-        refine_seconds,
-        poisson,
-    } = surface;
     seconds.isosurface = clock.lap() - refine_seconds;
     seconds.refine = refine_seconds;
-    let vertices = mesh.vertices.len().max(1) as f64;
+    let vertices = stats.vertices.max(1) as f64;
 
-    let edges = mesh.edge_manifold_report();
-    let report = ReconstructReport {
+    Ok(ReconstructReport {
         parts: count,
         part_sizes: (0..count)
             .map(|p| labels.iter().filter(|&&l| l as usize == p).count())
@@ -872,23 +913,15 @@ pub fn reconstruct_by_parts_on(
         cleanup,
         refine_supported: supported.iter().map(|&c| c as f64 / vertices).collect(),
         poisson,
-        vertices: mesh.vertices.len(),
-        faces: mesh.faces.len(),
-        components: mesh.components().count,
-        genus: mesh.genus(),
-        closed_manifold: edges.is_closed_oriented_manifold(),
-        volume: mesh.volume(),
-        area: mesh.area(),
+        vertices: stats.vertices,
+        faces: stats.faces,
+        components: stats.components,
+        genus: stats.genus,
+        closed_manifold: stats.closed_manifold,
+        volume: stats.volume,
+        area: stats.area,
         step_seconds: seconds,
-    };
-    Ok((
-        PartMesh {
-            mesh,
-            vertex_part,
-            vertex_owner,
-        },
-        report,
-    ))
+    })
 }
 
 /// A surface with each vertex's part and owner, and what making it reported.
@@ -897,10 +930,9 @@ struct BuiltSurface {
     vertex_part: Vec<u32>,
     vertex_owner: Vec<u32>,
     cleanup: CleanupReport,
-    /// Supported vertices every refinement round (none for Poisson).
+    /// Supported vertices every refinement round.
     supported: Vec<usize>,
     refine_seconds: f64,
-    poisson: Option<PoissonReport>,
 }
 
 /// What the Poisson solve did (`surface = "poisson"`).
@@ -947,8 +979,8 @@ pub struct PoissonReport {
 }
 
 /// `surface = "poisson"`: screened Poisson on the oriented working points with the union of
-/// balls as the inside's prior ([`super::poisson`]). Each vertex belongs to its nearest working
-/// point (its owner) and that point's part.
+/// balls as the inside's prior ([`super::poisson`]), its pieces joined and its thin handles
+/// opened: the indicator the surface is streamed from ([`super::stream`]).
 #[allow(clippy::too_many_arguments)]
 fn poisson_surface(
     cfg: &ReconstructConfig,
@@ -960,10 +992,9 @@ fn poisson_surface(
     all_index: &KnnIndex,
     union: &BallUnion,
     (centres, radii, owners): (&[Vec3], &[f64], &[(u32, u32)]),
-    labels: &[u32],
     (diag, h): (f64, f64),
     grid_bytes: u64,
-) -> Result<BuiltSurface> {
+) -> Result<(poisson::Indicator, PoissonReport)> {
     // The points the solve fits: the whole cloud merged per half cell (its own detail, and
     // the noise averaged over all its points), or the working set.
     let full = match (cfg.poisson_points, cloud) {
@@ -1169,24 +1200,7 @@ fn poisson_surface(
         handles,
         tiles,
     };
-    let mesh = poisson::extract(&indicator)?;
-    drop(indicator);
-    let (mesh, cleanup) = drop_small_components(&mesh, cfg.min_component);
-    let vertex_owner: Vec<u32> = mesh
-        .vertices
-        .par_iter()
-        .map(|&v| all_index.nearest(v).0)
-        .collect();
-    let vertex_part = vertex_owner.iter().map(|&i| labels[i as usize]).collect();
-    Ok(BuiltSurface {
-        mesh,
-        vertex_part,
-        vertex_owner,
-        cleanup,
-        supported: vec![],
-        refine_seconds: 0.0,
-        poisson: Some(report),
-    })
+    Ok((indicator, report))
 }
 
 /// `surface = "balls"`: the union of balls isosurfaced, cleaned, then refined onto each
@@ -1278,7 +1292,6 @@ fn balls_surface(
         cleanup,
         supported: refined.supported,
         refine_seconds: clock.elapsed().as_secs_f64(),
-        poisson: None,
     })
 }
 

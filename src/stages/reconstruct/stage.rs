@@ -2,11 +2,15 @@
 //! meshes the parts (a collective: the parts' k-means restarts, padding, DUB and projections
 //! are split over the ranks) and writes `mesh.ply` and its picture on the root rank.
 
+use std::collections::VecDeque;
+use std::path::PathBuf;
+
+use super::stream::{MeshSink, VertexChunk};
 use crate::config::{FreeSpaceMode, JobConfig, PoissonPoints, Surface};
-use crate::data::point_set::{add, sub};
+use crate::data::point_set::{sub, Aabb, Vec3};
 use crate::data::PointSet;
 use crate::error::Result;
-use crate::io::ply::{write_ply, PlyData};
+use crate::io::ply::{PlyData, PlyMeshWriter};
 use crate::pipeline::{StageCtx, StageOutput};
 use crate::render;
 use crate::stages::{diffusion, files, ingest, kernel, segment};
@@ -32,15 +36,21 @@ pub struct Inputs<'a> {
 }
 
 /// Peak bytes of the stage: the parts' refinement or, for the Poisson surface, its grid and
-/// the lines of sight's depth maps (one per scanner position, or the one estimated).
+/// the lines of sight's depth maps (one per scanner position, or the one estimated). The
+/// Poisson surface is written as it is extracted ([`super::stream`]), so its mesh is not
+/// counted, only the grid's labels and a window of layers.
 pub fn min_bytes(x: &Inputs<'_>) -> u64 {
     let (cfg, w) = (&x.cfg.reconstruct, x.working_points);
+    let vertices = super::estimate_vertices(cfg.voxel);
     let need = super::min_bytes(
         w.len(),
         x.map.cols,
         cfg.parts,
         cfg.padding,
-        super::estimate_vertices(cfg.voxel),
+        match cfg.surface {
+            Surface::Balls => vertices,
+            Surface::Poisson => 0,
+        },
         x.ranks,
     );
     let lines_of_sight = if cfg.poisson_prior > 0.0 && cfg.free_space == FreeSpaceMode::Auto {
@@ -54,31 +64,25 @@ pub fn min_bytes(x: &Inputs<'_>) -> u64 {
     // cells per cell, half of them on the surface); each bin's position, normal and spacing.
     let (fitted, merged) = match cfg.poisson_points {
         PoissonPoints::Full => {
-            let bins = x
-                .cloud
-                .len()
-                .min(4 * super::estimate_vertices(cfg.voxel))
-                .max(1);
+            let bins = x.cloud.len().min(4 * vertices).max(1);
             (bins, 56 * bins as u64)
         }
         PoissonPoints::Working => (w.len(), 0),
     };
-    // The Poisson surface replaces the refinement's peak with the grid's, whole or by tiles.
-    let nodes =
-        super::estimate_poisson_nodes(cfg.voxel, w.bbox().map_or([0.0; 3], |b| sub(b.max, b.min)));
+    // The Poisson surface replaces the refinement's peak with the grid's, whole or by tiles,
+    // then the values (8 bytes a node, within either) and what streaming the surface holds.
+    let axes =
+        super::estimate_poisson_axes(cfg.voxel, w.bbox().map_or([0.0; 3], |b| sub(b.max, b.min)));
+    let nodes = axes.iter().product();
+    let stream = super::stream::min_bytes(vertices, axes[2]);
     let grid = match super::plan_tiling(
         cfg.poisson_tile,
         nodes,
         fitted,
         super::grid_share(x.cfg.job.memory_budget.0),
     ) {
-        None => super::poisson_min_bytes(nodes, fitted),
-        // The whole grid's values outlive the solve by tiles into the extraction, whose mesh
-        // (`112·V`, [`super::min_bytes`]) the whole solve's vectors would have covered.
-        Some(tiling) => {
-            super::tiled_min_bytes(nodes, fitted, tiling)
-                + 112 * super::estimate_vertices(cfg.voxel) as u64
-        }
+        None => super::poisson_min_bytes(nodes, fitted).max(8 * nodes as u64 + stream),
+        Some(tiling) => super::tiled_min_bytes(nodes, fitted, tiling) + stream,
     };
     match cfg.surface {
         Surface::Poisson => need.max(4 * w.len() as u64 + grid + merged + lines_of_sight),
@@ -103,7 +107,13 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
         cloud: Some(x.cloud),
         grid_bytes: super::grid_share(cfg.job.memory_budget.0),
     };
-    let (mesh, report) = super::reconstruct_by_parts_on(
+    let mut files = MeshFiles::new(ctx, x);
+    let mut null = super::stream::NullSink;
+    let sink: &mut dyn MeshSink = match files.as_mut() {
+        Some(f) => f,
+        None => &mut null,
+    };
+    let report = super::reconstruct_by_parts_into(
         ctx.comm().as_ref(),
         &cfg.reconstruct,
         &settings,
@@ -111,10 +121,11 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
         x.map,
         &matrix,
         &x.kernel.balls,
+        sink,
     )?;
-    if !ctx.is_root() {
+    let Some(files) = files else {
         return Ok(((), StageOutput::default()));
-    }
+    };
     if report.components > 1 {
         tracing::warn!(
             "reconstruct: the mesh has {} components{}",
@@ -127,42 +138,122 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
             }
         );
     }
-    let origin = x.working_points.origin;
-    let abs: Vec<_> = mesh.mesh.vertices.iter().map(|v| add(*v, origin)).collect();
-    let normals = mesh.mesh.vertex_normals();
-    let parts: Vec<i32> = mesh.vertex_part.iter().map(|&p| p as i32).collect();
-    // Colour by the segmentation (what the user looks at); `part` is the reconstruction part
-    // (reconstruct.parts clusters).
-    let segments: Vec<i32> = mesh
-        .vertex_owner
-        .iter()
-        .map(|&i| x.segments.labels[i as usize] as i32)
-        .collect();
-    let colours: Vec<[u8; 3]> = segments
-        .iter()
-        .map(|&s| render::part_colour(s as u32))
-        .collect();
-    let ply = ctx.dir.join("mesh.ply");
-    let mut data = PlyData::new(&abs);
-    data.double = files::needs_double(x.working_points);
-    data.normals = Some(&normals);
-    data.ints
-        .push(("part", crate::data::PerPoint::Each(&parts)));
-    data.ints
-        .push(("segment", crate::data::PerPoint::Each(&segments)));
-    data.colors = Some(&colours);
-    data.faces = Some(&mesh.mesh.faces);
-    data.comments
-        .push("medial-stream reconstruction by parts (union of per-part DUB balls)".into());
-    write_ply(&ply, &data)?;
-    let img = render::mesh_sheet(
-        &mesh.mesh.vertices,
-        &mesh.mesh.faces,
-        Some(&colours),
-        files::PREVIEW_PIXELS,
-    );
-    let png = ctx.dir.join("preview.png");
-    render::write_png(&png, &img)?;
+    let (ply, png) = files.finish()?;
     let report = serde_json::to_value(&report).expect("reports serialise");
     Ok(((), files::outputs(vec![ply, png], report)))
+}
+
+/// `mesh.ply` and its picture, written as the reconstruction sends the mesh (on the root
+/// rank): the vertices in absolute coordinates with their normal, reconstruction part,
+/// segment and the segment's colour, the faces after them, and the picture painted face by
+/// face. Only the vertices a later face may still use are kept, for the picture.
+struct MeshFiles<'a> {
+    dir: PathBuf,
+    x: &'a Inputs<'a>,
+    writer: Option<PlyMeshWriter>,
+    sheet: Option<render::MeshSheet>,
+    /// Positions and colours of the vertices from `window_start` on.
+    window: VecDeque<(Vec3, [u8; 3])>,
+    window_start: u32,
+}
+
+impl<'a> MeshFiles<'a> {
+    /// The root rank's files; `None` on the other ranks.
+    fn new(ctx: &StageCtx, x: &'a Inputs<'a>) -> Option<MeshFiles<'a>> {
+        ctx.is_root().then(|| MeshFiles {
+            dir: ctx.dir.clone(),
+            x,
+            writer: None,
+            sheet: None,
+            window: VecDeque::new(),
+            window_start: 0,
+        })
+    }
+
+    /// The layout of `mesh.ply`, with these arrays.
+    fn layout<'b>(
+        &self,
+        positions: &'b [Vec3],
+        normals: &'b [Vec3],
+        parts: &'b [i32],
+        segments: &'b [i32],
+        colours: &'b [[u8; 3]],
+    ) -> PlyData<'b> {
+        let mut data = PlyData::new(positions);
+        data.origin = Some(self.x.working_points.origin);
+        data.double = files::needs_double(self.x.working_points);
+        data.normals = Some(normals);
+        data.ints.push(("part", crate::data::PerPoint::Each(parts)));
+        data.ints
+            .push(("segment", crate::data::PerPoint::Each(segments)));
+        data.colors = Some(colours);
+        data.faces = Some(&[]);
+        data.comments
+            .push("medial-stream reconstruction by parts (union of per-part DUB balls)".into());
+        data
+    }
+
+    fn finish(self) -> Result<(PathBuf, PathBuf)> {
+        let (ply, png) = (self.dir.join("mesh.ply"), self.dir.join("preview.png"));
+        self.writer
+            .expect("the reconstruction began the mesh")
+            .finish()?;
+        let img = self
+            .sheet
+            .expect("the reconstruction began the mesh")
+            .finish();
+        render::write_png(&png, &img)?;
+        Ok((ply, png))
+    }
+}
+
+impl MeshSink for MeshFiles<'_> {
+    fn begin(&mut self, vertices: usize, faces: usize, bounds: Option<Aabb>) -> Result<()> {
+        let layout = self.layout(&[], &[], &[], &[], &[]);
+        self.writer = Some(PlyMeshWriter::create(
+            &self.dir.join("mesh.ply"),
+            &layout,
+            vertices,
+            faces,
+        )?);
+        self.sheet = Some(render::MeshSheet::new(
+            bounds.as_ref(),
+            files::PREVIEW_PIXELS,
+        ));
+        Ok(())
+    }
+
+    fn vertices(&mut self, c: &VertexChunk<'_>) -> Result<()> {
+        let parts: Vec<i32> = c.parts.iter().map(|&p| p as i32).collect();
+        // Coloured by the segmentation (what the user looks at); `part` is the
+        // reconstruction part (reconstruct.parts clusters).
+        let segments: Vec<i32> = c
+            .owners
+            .iter()
+            .map(|&i| self.x.segments.labels[i as usize] as i32)
+            .collect();
+        let colours: Vec<[u8; 3]> = segments
+            .iter()
+            .map(|&s| render::part_colour(s as u32))
+            .collect();
+        let data = self.layout(c.positions, c.normals, &parts, &segments, &colours);
+        self.writer.as_mut().expect("begun").vertices(&data)?;
+        self.window
+            .extend(c.positions.iter().copied().zip(colours.iter().copied()));
+        Ok(())
+    }
+
+    fn faces(&mut self, faces: &[[u32; 3]], retired: u32) -> Result<()> {
+        self.writer.as_mut().expect("begun").faces(faces)?;
+        let sheet = self.sheet.as_mut().expect("begun");
+        for f in faces {
+            let v = f.map(|i| self.window[(i - self.window_start) as usize]);
+            sheet.triangle(v.map(|v| v.0), v.map(|v| v.1));
+        }
+        while self.window_start < retired && !self.window.is_empty() {
+            self.window.pop_front();
+            self.window_start += 1;
+        }
+        Ok(())
+    }
 }
