@@ -141,8 +141,12 @@ pub struct StepSeconds {
     pub padding: f64,
     /// DUB in all parts (streamed passes over the kernel).
     pub dub: f64,
-    /// Ball-union isosurface.
+    /// The surface: the union of balls isosurfaced, or the Poisson solve, its joins and
+    /// handles, and the mesh extracted and written.
     pub isosurface: f64,
+    /// Of `isosurface`, the mesh extracted, cleaned up and written (the Poisson surface's
+    /// two passes over the grid, [`super::stream`]; the union's mesh sent whole).
+    pub write: f64,
     /// APSS projection + least-squares rounds.
     pub refine: f64,
 }
@@ -867,7 +871,9 @@ pub fn reconstruct_by_parts_into(
                 let o = all_index.nearest(v).0;
                 (o, labels[o as usize])
             };
+            let start = std::time::Instant::now();
             let (cleanup, stats) = stream_surface(&indicator, cfg.min_component, &owner_of, sink)?;
+            seconds.write = start.elapsed().as_secs_f64();
             prog.inc(1);
             (cleanup, vec![], 0.0, Some(report), stats)
         }
@@ -893,7 +899,9 @@ pub fn reconstruct_by_parts_into(
                 h,
                 &prog,
             )?;
+            let start = std::time::Instant::now();
             let stats = write_mesh(&mesh, &vertex_part, &vertex_owner, sink)?;
+            seconds.write = start.elapsed().as_secs_f64();
             (cleanup, supported, refine_seconds, None, stats)
         }
     };

@@ -96,6 +96,55 @@ fn interpolate(grid: &IsoGrid, values: &[f64], x: Vec3) -> f64 {
         .sum()
 }
 
+/// The points by the cube they fall in, so that a tile looks only at its own and its
+/// neighbours' points instead of every point (with the whole cloud fitted and hundreds of
+/// tiles, scanning every point per tile would cost points × tiles).
+struct Buckets {
+    per: [usize; 3],
+    /// Cubes the halo reaches past a tile's own, one more for rounding at a cube's face.
+    reach: usize,
+    points: Vec<Vec<u32>>,
+}
+
+impl Buckets {
+    fn new(grid: &IsoGrid, tiling: Tiling, points: &[Vec3]) -> Buckets {
+        let n = grid.nodes();
+        let per = n.map(|m| m.div_ceil(tiling.core));
+        let mut b = Buckets {
+            per,
+            reach: tiling.halo.div_ceil(tiling.core) + 1,
+            points: vec![Vec::new(); per[0] * per[1] * per[2]],
+        };
+        for (i, p) in points.iter().enumerate() {
+            let t: [usize; 3] = std::array::from_fn(|a| {
+                let node = ((p[a] - grid.origin[a]) / grid.h).floor().max(0.0) as usize;
+                (node / tiling.core).min(per[a] - 1)
+            });
+            b.points[t[0] + per[0] * (t[1] + per[1] * t[2])].push(i as u32);
+        }
+        b
+    }
+
+    /// The points within `[lo, hi]` (tile `t`'s grid), in their order.
+    fn in_box(&self, points: &[Vec3], t: [usize; 3], lo: Vec3, hi: Vec3) -> Vec<usize> {
+        let range =
+            |a: usize| t[a].saturating_sub(self.reach)..(t[a] + self.reach + 1).min(self.per[a]);
+        let mut out = Vec::new();
+        for z in range(2) {
+            for y in range(1) {
+                for x in range(0) {
+                    let bucket = &self.points[x + self.per[0] * (y + self.per[1] * z)];
+                    out.extend(bucket.iter().map(|&p| p as usize).filter(|&p| {
+                        (0..3).all(|a| points[p][a] >= lo[a] && points[p][a] <= hi[a])
+                    }));
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}
+
 /// Solve the problem of [`poisson::solve`] on `grid` by tiles. `prior_on` builds the prior on
 /// any grid over the same space (the coarse grid, each tile's), or `None` without one.
 ///
@@ -157,6 +206,7 @@ pub fn solve_tiled(
         ..TileReport::default()
     };
     let mut worst_residual: f64 = 0.0;
+    let buckets = Buckets::new(grid, tiling, points);
     for tz in 0..tiles_per[2] {
         for ty in 0..tiles_per[1] {
             for tx in 0..tiles_per[0] {
@@ -203,9 +253,7 @@ pub fn solve_tiled(
                 }
                 let lo = sub.origin;
                 let hi = sub.node_position(sub.cells[0], sub.cells[1], sub.cells[2]);
-                let inside: Vec<usize> = (0..points.len())
-                    .filter(|&p| (0..3).all(|a| points[p][a] >= lo[a] && points[p][a] <= hi[a]))
-                    .collect();
+                let inside = buckets.in_box(points, t, lo, hi);
                 let pick = |v: &[Vec3]| inside.iter().map(|&p| v[p]).collect::<Vec<_>>();
                 let pickf = |v: &[f64]| inside.iter().map(|&p| v[p]).collect::<Vec<_>>();
                 let (tp, tn, ta, ts) = (pick(points), pick(normals), pickf(areas), pickf(splat));
@@ -268,6 +316,44 @@ mod tests {
 
     fn unit(v: Vec3) -> Vec3 {
         scale(v, 1.0 / norm(v))
+    }
+
+    #[test]
+    fn a_tiles_points_from_the_buckets_are_those_in_its_box() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..20 {
+            let grid = IsoGrid {
+                origin: [rng.random_range(-1.0..1.0), 0.5, -2.0],
+                h: rng.random_range(0.01..0.1),
+                cells: [rng.random_range(20..90), rng.random_range(20..90), 33],
+            };
+            let n = grid.nodes();
+            let tiling = Tiling {
+                core: rng.random_range(16..40),
+                halo: rng.random_range(1..30),
+                coarse: 4,
+            };
+            let top = grid.node_position(grid.cells[0], grid.cells[1], grid.cells[2]);
+            let points: Vec<Vec3> = (0..3000)
+                .map(|_| std::array::from_fn(|a| rng.random_range(grid.origin[a]..top[a])))
+                .collect();
+            let buckets = Buckets::new(&grid, tiling, &points);
+            let per = n.map(|m| m.div_ceil(tiling.core));
+            for _ in 0..10 {
+                let t: [usize; 3] = std::array::from_fn(|a| rng.random_range(0..per[a]));
+                let g0: [usize; 3] =
+                    std::array::from_fn(|a| (t[a] * tiling.core).saturating_sub(tiling.halo));
+                let g1: [usize; 3] = std::array::from_fn(|a| {
+                    (((t[a] + 1) * tiling.core).min(n[a]) - 1 + tiling.halo).min(n[a] - 1)
+                });
+                let lo = grid.node_position(g0[0], g0[1], g0[2]);
+                let hi = grid.node_position(g1[0], g1[1], g1[2]);
+                let brute: Vec<usize> = (0..points.len())
+                    .filter(|&p| (0..3).all(|a| points[p][a] >= lo[a] && points[p][a] <= hi[a]))
+                    .collect();
+                assert_eq!(buckets.in_box(&points, t, lo, hi), brute);
+            }
+        }
     }
 
     #[test]
