@@ -505,11 +505,7 @@ impl MeshSheet {
     /// The three views of `bounds` (the mesh's vertices' bounding box; a unit box at the
     /// origin when there is none), each `size` pixels square.
     pub fn new(bounds: Option<&Aabb>, size: u32) -> MeshSheet {
-        let unit = Aabb {
-            min: [-0.5; 3],
-            max: [0.5; 3],
-        };
-        let views = View::three_views(bounds.unwrap_or(&unit));
+        let views = View::three_views(&bounds.copied().unwrap_or_else(|| finite_bounds(&[])));
         MeshSheet {
             painters: views
                 .iter()

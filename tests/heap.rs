@@ -201,59 +201,74 @@ fn the_poisson_step_allocates_within_its_estimate_whole_and_by_tiles() {
 }
 
 /// The Poisson surface written as it is extracted (`reconstruct::stream`) holds a window of
-/// layers and a component per vertex, within `stream::min_bytes`, and far less than
-/// extracting it whole, cleaning it up and taking its normals.
+/// layers and a component per vertex, within `stream::min_bytes`, and less than extracting
+/// it whole, cleaning it up and taking its normals: far less on a ball, less on a cube whose
+/// top face lies in one layer (the window then holds a sixth of the mesh).
 #[test]
 fn the_streamed_surface_allocates_within_its_estimate_and_far_below_the_whole_mesh() {
     use medial_stream::stages::reconstruct::isosurface::IsoGrid;
     use medial_stream::stages::reconstruct::poisson::{self, Indicator};
     use medial_stream::stages::reconstruct::{cleanup, stream};
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    // A bumpy ball of radius about 40 cells on a 100³-cell grid.
+    // On a 100³-cell grid: a bumpy ball of radius about 40 cells, whose layers hold about
+    // the same share of it, and an axis-aligned cube, whose top face lies in one layer.
     let grid = IsoGrid {
         origin: [0.0; 3],
         h: 1.0,
         cells: [100, 100, 100],
     };
     let n = grid.nodes();
-    let mut values = Vec::with_capacity(n[0] * n[1] * n[2]);
-    for k in 0..n[2] {
-        for j in 0..n[1] {
-            for i in 0..n[0] {
-                let x = grid.node_position(i, j, k).map(|c| c - 50.0);
-                let r = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
-                let bumps = 3.0 * (x[0] * 0.3).sin() * (x[1] * 0.3).sin() * (x[2] * 0.3).cos();
-                values.push(0.5 + (40.0 + bumps - r) / 4.0);
+    let indicator = |f: &dyn Fn([f64; 3]) -> f64| {
+        let mut values = Vec::with_capacity(n[0] * n[1] * n[2]);
+        for k in 0..n[2] {
+            for j in 0..n[1] {
+                for i in 0..n[0] {
+                    values.push(f(grid.node_position(i, j, k).map(|c| c - 50.0)));
+                }
             }
         }
-    }
-    let ind = Indicator {
-        grid,
-        values,
-        iso: 0.5,
-        iterations: 0,
-        residual: 0.0,
+        Indicator {
+            grid,
+            values,
+            iso: 0.5,
+            iterations: 0,
+            residual: 0.0,
+        }
     };
-    let owner = |p: [f64; 3]| ((p[0] as u32) % 7, 0);
-    let (stream_peak, (_, stats)) =
-        peak_of(|| stream::stream_surface(&ind, 0.01, &owner, &mut stream::NullSink).unwrap());
-    let (whole_peak, vertices) = peak_of(|| {
-        let mesh = poisson::extract(&ind).unwrap();
-        let (mesh, _) = cleanup::drop_small_components(&mesh, 0.01);
-        let normals = mesh.vertex_normals();
-        let owners: Vec<(u32, u32)> = mesh.vertices.iter().map(|&p| owner(p)).collect();
-        assert_eq!(owners.len(), normals.len());
-        mesh.vertices.len()
+    let ball = indicator(&|x| {
+        let r = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+        let bumps = 3.0 * (x[0] * 0.3).sin() * (x[1] * 0.3).sin() * (x[2] * 0.3).cos();
+        0.5 + (40.0 + bumps - r) / 4.0
     });
-    assert_eq!(stats.vertices, vertices);
-    assert!(vertices > 50_000, "{vertices} vertices");
-    let estimate = stream::min_bytes(vertices, n[2]) as usize;
-    assert!(
-        stream_peak <= estimate && stream_peak as f64 >= 0.2 * estimate as f64,
-        "streamed: peak {stream_peak} bytes, estimate {estimate}"
-    );
-    assert!(
-        (stream_peak as f64) < 0.25 * whole_peak as f64,
-        "streamed {stream_peak} bytes, whole {whole_peak}"
-    );
+    let cube = indicator(&|x| {
+        let d = x.iter().map(|c| c.abs()).fold(0.0, f64::max);
+        0.5 + (35.3 - d) / 4.0
+    });
+    let owner = |p: [f64; 3]| ((p[0] as u32) % 7, 0);
+    // (name, indicator, how much of the estimate it must use at least, the most of the whole
+    // path's heap it may take): a flat face in one layer fills the window.
+    for (name, ind, spare, most) in [("ball", &ball, 0.05, 0.25), ("cube", &cube, 0.0, 0.8)] {
+        let (stream_peak, (_, stats)) =
+            peak_of(|| stream::stream_surface(ind, 0.01, &owner, &mut stream::NullSink).unwrap());
+        let (whole_peak, vertices) = peak_of(|| {
+            let mesh = poisson::extract(ind).unwrap();
+            let (mesh, _) = cleanup::drop_small_components(&mesh, 0.01);
+            let normals = mesh.vertex_normals();
+            let owners: Vec<(u32, u32)> = mesh.vertices.iter().map(|&p| owner(p)).collect();
+            assert_eq!(owners.len(), normals.len());
+            mesh.vertices.len()
+        });
+        assert_eq!(stats.vertices, vertices);
+        assert!(vertices > 50_000, "{name}: {vertices} vertices");
+        // The estimate allows for a flat face in one layer, which the ball does not have.
+        let estimate = stream::min_bytes(vertices, n[2]) as usize;
+        assert!(
+            stream_peak <= estimate && stream_peak as f64 >= spare * estimate as f64,
+            "{name}: streamed peak {stream_peak} bytes, estimate {estimate}"
+        );
+        assert!(
+            (stream_peak as f64) < most * whole_peak as f64,
+            "{name}: streamed {stream_peak} bytes, whole {whole_peak}"
+        );
+    }
 }

@@ -243,17 +243,24 @@ impl PlyMeshWriter {
     /// comments).
     ///
     /// # Errors
-    /// [`Error::Io`] naming a temporary file that cannot be created.
+    /// [`Error::Io`] naming a temporary file that cannot be created; [`Error::Numerical`]
+    /// for more vertices than a PLY file's `int` indices reach.
     pub fn create(
         path: &Path,
         layout: &PlyData<'_>,
         vertices: usize,
         faces: usize,
     ) -> Result<PlyMeshWriter> {
-        assert!(
-            vertices <= i32::MAX as usize && faces <= u32::MAX as usize,
-            "PLY face indices are `int`: at most 2^31-1 vertices"
-        );
+        if vertices > i32::MAX as usize || faces > u32::MAX as usize {
+            return Err(Error::Numerical {
+                stage: "write".into(),
+                reason: format!(
+                    "{}: {vertices} vertices and {faces} faces; a PLY file's `int` indices \
+                     reach 2^31 - 1 vertices",
+                    path.display()
+                ),
+            });
+        }
         let tmp = crate::io::atomic::temp_path(path);
         let faces_path = crate::io::atomic::temp_path(&path.with_extension("faces"));
         let open = |p: &Path| {

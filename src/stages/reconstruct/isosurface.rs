@@ -263,13 +263,8 @@ impl Tile {
                     .map(|i| grid.node_position(lo[0] + i, j, k))
                     .collect();
                 f(&points, out);
-                let nudge = ZERO_NUDGE * grid.h;
                 for (i, v) in out.iter_mut().enumerate() {
-                    if grid.is_boundary_node(lo[0] + i, j, k) {
-                        *v = v.max(nudge);
-                    } else if v.abs() < nudge {
-                        *v = if *v < 0.0 { -nudge } else { nudge };
-                    }
+                    *v = nudged(grid, [lo[0] + i, j, k], *v);
                 }
             });
         if let Some(at) = values.iter().position(|v| v.is_nan()) {
@@ -333,6 +328,24 @@ impl Tile {
             faces.push((face.key, face.corners.map(|c| c.0)));
             vertices.extend(face.corners);
         });
+    }
+}
+
+/// The value the extraction uses at node `g` for the function's value `v`: pushed off zero
+/// to [`ZERO_NUDGE`]`·h` (keeping its sign, zero counting as outside), and at least that on
+/// the grid's outer layer, which is forced outside.
+pub(super) fn nudged(grid: &IsoGrid, g: [usize; 3], v: f64) -> f64 {
+    let nudge = ZERO_NUDGE * grid.h;
+    if grid.is_boundary_node(g[0], g[1], g[2]) {
+        v.max(nudge)
+    } else if v.abs() < nudge {
+        if v < 0.0 {
+            -nudge
+        } else {
+            nudge
+        }
+    } else {
+        v
     }
 }
 

@@ -102,11 +102,15 @@ pub fn poisson_min_bytes(nodes: usize, n: usize) -> u64 {
 pub const TILED_BYTES_PER_NODE: u64 = 24;
 
 /// The bytes of the Poisson step solved by `tiling` ([`tiles`]) for a grid of `nodes` nodes
-/// and `n` points: the whole grid's [`TILED_BYTES_PER_NODE`], and the largest of the coarse
-/// solve and one tile's, each as [`poisson_min_bytes`] has it.
+/// and `n` points: the whole grid's [`TILED_BYTES_PER_NODE`], the points' buckets (8 a
+/// point), and the largest of the coarse solve and one tile's, each as
+/// [`poisson_min_bytes`] has it.
 pub fn tiled_min_bytes(nodes: usize, n: usize, tiling: tiles::Tiling) -> u64 {
     let coarse = nodes.div_ceil(tiling.coarse.pow(3));
+    // The points bucketed by tile: an index each, and the buckets' growth.
+    let buckets = 8 * n as u64;
     TILED_BYTES_PER_NODE * nodes as u64
+        + buckets
         + poisson_min_bytes(coarse.max(tiling.tile_nodes().min(nodes)), n)
 }
 

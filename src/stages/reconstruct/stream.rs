@@ -1,6 +1,6 @@
-//! The Poisson surface cleaned on the grid and written as it is extracted, a layer of cells at
-//! a time, so that the mesh is never held whole: what the grid's values cost is all the
-//! memory a surface needs, however many triangles it has (issue 14).
+//! The Poisson surface cleaned up and written as it is extracted, a layer of cells at a
+//! time, so that the mesh is never held whole: besides the grid's values, a surface holds a
+//! window of two layers and a component number per vertex (issue 14).
 //!
 //! # The same mesh as extracting it whole
 //! [`stream_surface`] gives, vertex for vertex and bit for bit, the mesh that
@@ -17,19 +17,18 @@
 //! - Cell layer `k − 1`'s faces use only node layers `k − 1` and `k`, so they are written
 //!   then, one layer behind the vertices. Nothing older than a layer is kept.
 //!
-//! # The clean-up on the grid
+//! # The clean-up before the first vertex
 //! The clean-up drops the mesh's components that are inner cavities or small pieces by their
-//! signed volume, which needs every component's faces before the first vertex is written. The
-//! grid says which component a face is in without the mesh. Inside and outside nodes fall into
-//! connected *sides* under the edges of the Kuhn tetrahedra (as [`super::join`] counts its
-//! pieces); a triangle separates the inside side of its tetrahedron's inside corners from the
-//! outside side of its outside ones. Faces that share a vertex share that pair of sides, and
-//! the faces of one pair form one connected surface: a connected region and a connected part
-//! of its complement in a box meet along a connected surface (if they met along two, each
-//! would separate the box and one region would lie on both sides of it). So the mesh's
-//! components are exactly the pairs of sides with faces, and a first pass over the cells sums
-//! each pair's faces, vertices, volume and bounds without keeping a triangle. The keep rule is
-//! then the mesh clean-up's, and the second pass writes only the kept pairs' faces.
+//! signed volume, which needs every component's faces before the first vertex is written. So
+//! a first pass walks the layers the same way without keeping a face: it numbers the
+//! vertices, joins each face's corners in a union-find over the vertices (faces sharing a
+//! vertex are one component, as [`Mesh::components`] has it; 4 bytes a vertex, the one array
+//! that grows with the mesh), and sums each component's faces, vertices, volume and bounds
+//! at its root. The keep rule is then the mesh clean-up's, and the second pass writes only
+//! the kept components' vertices and faces, renumbered in order. The volumes are summed in
+//! another order than [`super::cleanup::component_volumes`] does, so a component within
+//! rounding of the threshold (`min_fraction` of the largest, or zero) could be decided the
+//! other way; a closed component's volume does not depend on the point it is summed about.
 //!
 //! # What is checked as it streams
 //! Every edge's two faces are counted as they are written, and an edge is checked (two
@@ -42,7 +41,7 @@ use std::collections::{BTreeMap, HashMap};
 use rayon::prelude::*;
 
 use super::cleanup::CleanupReport;
-use super::isosurface::{corner_offset, march_cell, CellFace, ZERO_NUDGE};
+use super::isosurface::{corner_offset, march_cell, nudged, CellFace};
 use super::poisson::Indicator;
 use crate::data::mesh::Mesh;
 use crate::data::point_set::{cross, dot, norm, scale, sub, Aabb, Vec3};
@@ -129,11 +128,14 @@ pub fn write_mesh(
     owners: &[u32],
     sink: &mut dyn MeshSink,
 ) -> Result<MeshStats> {
-    sink.begin(
-        mesh.vertices.len(),
-        mesh.faces.len(),
-        Aabb::of(&mesh.vertices),
-    )?;
+    // The finite vertices' box, as the picture of a whole mesh frames it.
+    let finite: Vec<Vec3> = mesh
+        .vertices
+        .iter()
+        .copied()
+        .filter(|p| p.iter().all(|c| c.is_finite()))
+        .collect();
+    sink.begin(mesh.vertices.len(), mesh.faces.len(), Aabb::of(&finite))?;
     let normals = mesh.vertex_normals();
     sink.vertices(&VertexChunk {
         positions: &mesh.vertices,
@@ -198,32 +200,48 @@ impl MeshSink for NullSink {
 /// Bytes [`stream_surface`] holds besides the grid's values, for a surface of about
 /// `vertices` vertices over `layers` node layers: each vertex's component (4 bytes, the one
 /// array that grows with the mesh, counted at 12 for the moment its growing buffer is
-/// copied), and two layers of faces (104 bytes each, two a vertex) and of vertices (60 bytes
-/// with their normal, part and owner, and the file's and picture's copies), taken as four
-/// times a mean layer's share for a surface that crosses some layers more than others.
+/// copied), and 1250 bytes per vertex of the densest layer (measured: the two layers' faces
+/// with their corners' keys and positions, the layer's corners before deduplication, the
+/// edges being checked, the first pass's per-vertex sums, the renumbering, and the sink's
+/// window). The densest layer is taken as four times a mean one, or a quarter of the surface
+/// for a flat face lying in one layer (a table top, a floor; a cube's top face holds about a
+/// fifth of its vertices), whichever is more.
 pub fn min_bytes(vertices: usize, layers: usize) -> u64 {
-    let per_layer = 4 * vertices.div_ceil(layers.max(1)) as u64;
-    12 * vertices as u64 + 2 * per_layer * (2 * 104 + 60)
+    let densest = (4 * vertices.div_ceil(layers.max(1)))
+        .max(vertices.div_ceil(4))
+        .min(vertices);
+    12 * vertices as u64 + 1250 * densest as u64
 }
 
 /// The extractor's function at node `(i, j, k)` of `ind`, as [`super::poisson::extract`]
-/// hands it to the isosurface (`(level − value)·h`) and the isosurface nudges it off zero
-/// and forces its outer layer outside.
+/// hands it to the isosurface (`(level − value)·h`) and the isosurface nudges it
+/// ([`super::isosurface::nudged`]).
 fn node_value(ind: &Indicator, i: usize, j: usize, k: usize) -> f64 {
-    let grid = &ind.grid;
-    let n = grid.nodes();
-    let v = (ind.iso - ind.values[i + n[0] * (j + n[1] * k)]) * grid.h;
-    let nudge = ZERO_NUDGE * grid.h;
-    if grid.is_boundary_node(i, j, k) {
-        v.max(nudge)
-    } else if v.abs() < nudge {
-        if v < 0.0 {
-            -nudge
-        } else {
-            nudge
+    let n = ind.grid.nodes();
+    let v = (ind.iso - ind.values[i + n[0] * (j + n[1] * k)]) * ind.grid.h;
+    nudged(&ind.grid, [i, j, k], v)
+}
+
+/// An error naming the first node inside the grid's outer layer whose value is NaN, as the
+/// whole extraction refuses one (the outer layer is forced outside whatever its value).
+fn check_finite(ind: &Indicator) -> Result<()> {
+    let n = ind.grid.nodes();
+    let at = (0..ind.values.len()).into_par_iter().find_first(|&idx| {
+        let (i, j, k) = (idx % n[0], (idx / n[0]) % n[1], idx / (n[0] * n[1]));
+        node_value(ind, i, j, k).is_nan()
+    });
+    match at {
+        None => Ok(()),
+        Some(idx) => {
+            let (i, j, k) = (idx % n[0], (idx / n[0]) % n[1], idx / (n[0] * n[1]));
+            Err(Error::Numerical {
+                stage: "reconstruct".into(),
+                reason: format!(
+                    "implicit function is NaN at {:?}",
+                    ind.grid.node_position(i, j, k)
+                ),
+            })
         }
-    } else {
-        v
     }
 }
 
@@ -413,6 +431,7 @@ pub fn stream_surface(
     owner_of: &(dyn Fn(Vec3) -> (u32, u32) + Sync),
     sink: &mut dyn MeshSink,
 ) -> Result<(CleanupReport, MeshStats)> {
+    check_finite(ind)?;
     // First pass: the components (faces sharing a vertex, as `Mesh::components` has them)
     // and each one's size, volume and bounds, without keeping a face.
     let mut comps = Components {
@@ -479,6 +498,15 @@ pub fn stream_surface(
     drop(sums);
     let total_vertices: usize = kept.values().map(|s| s.vertices).sum();
     let total_faces: usize = kept.values().map(|s| s.faces).sum();
+    if total_vertices > i32::MAX as usize {
+        return Err(Error::Numerical {
+            stage: "reconstruct".into(),
+            reason: format!(
+                "the surface has {total_vertices} vertices, more than a PLY file's `int` \
+                 indices reach (2^31 - 1): set a coarser reconstruct.voxel"
+            ),
+        });
+    }
     let bounds = kept.values().map(|s| s.bounds).reduce(Aabb::union);
     sink.begin(total_vertices, total_faces, bounds)?;
 
@@ -795,6 +823,20 @@ mod tests {
         assert!(report.pieces_removed >= 1, "{report:?}");
         assert!(stats.components >= 2, "{stats:?}");
         assert!(stats.closed_manifold);
+    }
+
+    #[test]
+    fn a_nan_inside_the_grid_is_an_error_as_whole_and_one_on_its_outer_layer_is_not() {
+        let ball = |x: Vec3| 1.0 - crate::data::point_set::dist2(x, [4.0; 3]).sqrt() / 3.0;
+        let mut ind = indicator([8, 8, 8], ball);
+        ind.values[0] = f64::NAN;
+        let _ = assert_same(&ind, 0.01);
+        ind.values[4 + 9 * (4 + 9 * 4)] = f64::NAN;
+        assert!(poisson::extract(&ind).is_err());
+        let err = stream_surface(&ind, 0.01, &owner, &mut MeshCollector::default())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("NaN at [4.0, 4.0, 4.0]"), "{err}");
     }
 
     #[test]
