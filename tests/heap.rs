@@ -218,23 +218,8 @@ fn the_streamed_surface_allocates_within_its_estimate_and_far_below_the_whole_me
         cells: [100, 100, 100],
     };
     let n = grid.nodes();
-    let indicator = |f: &dyn Fn([f64; 3]) -> f64| {
-        let mut values = Vec::with_capacity(n[0] * n[1] * n[2]);
-        for k in 0..n[2] {
-            for j in 0..n[1] {
-                for i in 0..n[0] {
-                    values.push(f(grid.node_position(i, j, k).map(|c| c - 50.0)));
-                }
-            }
-        }
-        Indicator {
-            grid,
-            values,
-            iso: 0.5,
-            iterations: 0,
-            residual: 0.0,
-        }
-    };
+    let indicator =
+        |f: &dyn Fn([f64; 3]) -> f64| Indicator::from_fn(grid, 0.5, |p| f(p.map(|c| c - 50.0)));
     let ball = indicator(&|x| {
         let r = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
         let bumps = 3.0 * (x[0] * 0.3).sin() * (x[1] * 0.3).sin() * (x[2] * 0.3).cos();

@@ -200,25 +200,6 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    fn indicator_of(grid: IsoGrid, f: impl Fn(Vec3) -> f64) -> Indicator {
-        let n = grid.nodes();
-        let mut values = Vec::with_capacity(n.iter().product());
-        for k in 0..n[2] {
-            for j in 0..n[1] {
-                for i in 0..n[0] {
-                    values.push(f(grid.node_position(i, j, k)));
-                }
-            }
-        }
-        Indicator {
-            grid,
-            values,
-            iso: 0.5,
-            iterations: 0,
-            residual: 0.0,
-        }
-    }
-
     /// The Euler characteristic of the inside (the full subcomplex of the Kuhn triangulation
     /// on the nodes above the level, the boundary layer left out), from its simplices: every
     /// chain `p < p+u < p+(u|v) < p+(u|v|w)` of the cube at `p`.
@@ -310,7 +291,7 @@ mod tests {
         let h = 0.05;
         let grid = IsoGrid::new([-1.5, -1.5, -0.6], [1.5, 1.5, 0.6], h).unwrap();
         let ring = torus(1.0, 0.3, h);
-        let mut whole = indicator_of(grid, &ring);
+        let mut whole = Indicator::from_fn(grid, 0.5, &ring);
         assert_eq!(betti(&whole), (1, 1, 0));
         assert_eq!(open_thin_handles(&mut whole, 0.25).nodes_opened, 0);
         assert_eq!(betti(&whole), (1, 1, 0), "a deep handle is kept");
@@ -324,7 +305,7 @@ mod tests {
                 v
             }
         };
-        let mut split = indicator_of(grid, cut);
+        let mut split = Indicator::from_fn(grid, 0.5, cut);
         assert_eq!(betti(&split), (1, 1, 0));
         let before = split.values.clone();
         let report = open_thin_handles(&mut split, 0.25);
@@ -340,7 +321,7 @@ mod tests {
             }
         }
         // With a bound below the bridge's height it stays.
-        let mut kept = indicator_of(grid, cut);
+        let mut kept = Indicator::from_fn(grid, 0.5, cut);
         assert_eq!(open_thin_handles(&mut kept, 0.04).nodes_opened, 0);
         assert_eq!(betti(&kept), (1, 1, 0));
     }
@@ -361,7 +342,7 @@ mod tests {
                 cells,
             };
             let inside = 0.35 + 0.005 * case as f64;
-            let mut ind = indicator_of(grid, |_| 0.0);
+            let mut ind = Indicator::from_fn(grid, 0.5, |_| 0.0);
             for v in ind.values.iter_mut() {
                 *v = if rng.random::<f64>() < inside {
                     rng.random_range(0.5001..1.0)

@@ -118,6 +118,29 @@ pub struct Indicator {
     pub residual: f64,
 }
 
+impl Indicator {
+    /// The indicator whose value at every node of `grid` is `f` there, with level `iso`
+    /// (no solve: for tests and for steps checked on a known field).
+    pub fn from_fn(grid: IsoGrid, iso: f64, f: impl Fn(Vec3) -> f64) -> Indicator {
+        let n = grid.nodes();
+        let mut values = Vec::with_capacity(n.iter().product());
+        for k in 0..n[2] {
+            for j in 0..n[1] {
+                for i in 0..n[0] {
+                    values.push(f(grid.node_position(i, j, k)));
+                }
+            }
+        }
+        Indicator {
+            grid,
+            values,
+            iso,
+            iterations: 0,
+            residual: 0.0,
+        }
+    }
+}
+
 /// The prior: per node a weight `β_i` and a target `u_i`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NodePrior {

@@ -692,22 +692,7 @@ mod tests {
             h: 1.0,
             cells,
         };
-        let n = grid.nodes();
-        let mut values = Vec::with_capacity(n[0] * n[1] * n[2]);
-        for k in 0..n[2] {
-            for j in 0..n[1] {
-                for i in 0..n[0] {
-                    values.push(f(grid.node_position(i, j, k)));
-                }
-            }
-        }
-        Indicator {
-            grid,
-            values,
-            iso: 0.5,
-            iterations: 0,
-            residual: 0.0,
-        }
+        Indicator::from_fn(grid, 0.5, f)
     }
 
     /// The whole path: extract, clean up, normals, owners.
