@@ -39,7 +39,7 @@ use super::isosurface::{extract_batched, DEFAULT_TILE_CELLS};
 use super::join::{join_pieces, JoinParams, JoinReport};
 use super::lsmesh::LsMeshParams;
 use super::poisson::{self, Boundary, PoissonParams};
-use super::stream::{stream_surface, write_mesh, MeshCollector, MeshSink};
+use super::stream::{stream_surface, write_mesh, MeshCollector, MeshSink, MeshStats};
 use super::union::BallUnion;
 use super::{refine_on, RefineParams};
 use crate::cluster::{gather_owned, split_rows};
@@ -114,20 +114,10 @@ pub struct ReconstructReport {
     pub refine_supported: Vec<f64>,
     /// The Poisson solve (`null` for `surface = "balls"`).
     pub poisson: Option<PoissonReport>,
-    /// Vertices of the final mesh.
-    pub vertices: usize,
-    /// Faces.
-    pub faces: usize,
-    /// Connected components.
-    pub components: usize,
-    /// Genus per component (`null` where not a closed oriented manifold).
-    pub genus: Vec<Option<u32>>,
-    /// Whether every edge has exactly two consistently oriented faces.
-    pub closed_manifold: bool,
-    /// Enclosed volume.
-    pub volume: f64,
-    /// Surface area.
-    pub area: f64,
+    /// The final mesh: vertices, faces, components, genus, closed, volume and area (at the
+    /// report's top level in JSON).
+    #[serde(flatten)]
+    pub mesh: MeshStats,
     /// Wall seconds per step (`*_seconds` keys are history, not results: tests that compare reports skip them).
     pub step_seconds: StepSeconds,
 }
@@ -921,13 +911,7 @@ pub fn reconstruct_by_parts_into(
         cleanup,
         refine_supported: supported.iter().map(|&c| c as f64 / vertices).collect(),
         poisson,
-        vertices: stats.vertices,
-        faces: stats.faces,
-        components: stats.components,
-        genus: stats.genus,
-        closed_manifold: stats.closed_manifold,
-        volume: stats.volume,
-        area: stats.area,
+        mesh: stats,
         step_seconds: seconds,
     })
 }

@@ -126,10 +126,10 @@ pub fn run(ctx: &StageCtx, x: &Inputs<'_>) -> Result<((), StageOutput)> {
     let Some(files) = files else {
         return Ok(((), StageOutput::default()));
     };
-    if report.components > 1 {
+    if report.mesh.components > 1 {
         tracing::warn!(
             "reconstruct: the mesh has {} components{}",
-            report.components,
+            report.mesh.components,
             if cfg.kernel.max_radius.is_none() {
                 "; on scans with missing data, huge nearly-empty balls can pull parts apart: \
                  try kernel.max_radius = 0.5"

@@ -85,7 +85,7 @@ pub struct VertexChunk<'a> {
 }
 
 /// What a mesh measures as a whole, as [`super::ReconstructReport`] reports it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MeshStats {
     /// Vertices.
     pub vertices: usize,
@@ -93,7 +93,8 @@ pub struct MeshStats {
     pub faces: usize,
     /// Connected components (faces sharing a vertex).
     pub components: usize,
-    /// Genus per component, numbered by first face ([`Mesh::genus`]).
+    /// Genus per component, numbered by first face ([`Mesh::genus`]; `null` where not a
+    /// closed oriented manifold).
     pub genus: Vec<Option<u32>>,
     /// Every edge has two faces that use it in opposite directions.
     pub closed_manifold: bool,
