@@ -430,6 +430,10 @@ pub enum FreeSpaceMode {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum PoissonBoundary {
+    /// `"far"` where no view of the scanner is known (the plain solve: nothing but the
+    /// boundary shapes a hole, and flat cuts bound it), `"box"` where the lines of sight and
+    /// the balls shape the unseen side, and for a tiled solve.
+    Auto,
     /// The indicator falls to 0 at infinity: holes close as in an unbounded domain.
     Far,
     /// The grid's outer layer is held at 0 (PoissonRecon's Dirichlet boundary), a twentieth
@@ -594,8 +598,14 @@ pub struct ReconstructConfig {
     /// (`"auto"`) or not (`"off"`).
     pub free_space: FreeSpaceMode,
     /// `surface = "poisson"`: the indicator falls to 0 at infinity (`"far"`) or at the grid's
-    /// box, a twentieth of the extent beyond the data (`"box"`, PoissonRecon's Dirichlet).
+    /// box, a twentieth of the extent beyond the data (`"box"`, PoissonRecon's Dirichlet);
+    /// `"auto"`: far where no scanner view is known, else the box.
     pub poisson_boundary: PoissonBoundary,
+    /// `surface = "poisson"` with the far boundary: a flat open side of the data (a
+    /// base the object stood on, which no view saw) bounds the closure, the indicator pulled
+    /// to 0 beyond its plane ([`crate::stages::reconstruct::cuts`]); `false` lets every hole
+    /// close as the far domain would.
+    pub poisson_cuts: bool,
     /// `surface = "poisson"`: fit every input point, merged per half grid cell (`"full"`), or
     /// the working set only (`"working"`).
     pub poisson_points: PoissonPoints,
@@ -657,7 +667,8 @@ impl Default for ReconstructConfig {
             poisson_trust: 0.95,
             poisson_reach: None,
             free_space: FreeSpaceMode::Auto,
-            poisson_boundary: PoissonBoundary::Box,
+            poisson_boundary: PoissonBoundary::Auto,
+            poisson_cuts: true,
             poisson_points: PoissonPoints::Working,
             poisson_shadow: PoissonShadow::Free,
             poisson_join: 8,
@@ -1473,14 +1484,18 @@ mod tests {
             &[
                 "reconstruct.poisson_boundary=\"far\"",
                 "reconstruct.poisson_points=\"full\"",
+                "reconstruct.poisson_cuts=false",
             ],
         )
         .unwrap();
         assert_eq!(c.reconstruct.poisson_boundary, PoissonBoundary::Far);
         assert_eq!(c.reconstruct.poisson_points, PoissonPoints::Full);
+        assert!(!c.reconstruct.poisson_cuts);
+        assert!(load_str(base, &[]).unwrap().reconstruct.poisson_cuts);
         for set in [
             "reconstruct.poisson_boundary=\"round\"",
             "reconstruct.poisson_points=\"all\"",
+            "reconstruct.poisson_cuts=\"auto\"",
         ] {
             let e = load_str(base, &[set]).unwrap_err().to_string();
             let key = set.split('=').next().unwrap().rsplit('.').next().unwrap();

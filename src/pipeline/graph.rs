@@ -902,7 +902,7 @@ mod tests {
             ("diffusion", "7e6bbc79ea956553974195682e99b879"),
             ("segment", "9d40319d0e863f99256b88adf959a5d2"),
             ("dub", "5376297ec5525fe2fcb39e4087beb399"),
-            ("reconstruct", "d7c6be28dff39c9a1f9364ab92b629e3"),
+            ("reconstruct", "6cc7e2fbb0261eb1f6ba8f4c0c8a0428"),
             ("medialize", "b90f82462176fbd7798b5294a0c0f655"),
             ("export", "7b8c3a67ef8563e7981d1351eaa784f9"),
         ];

@@ -120,7 +120,7 @@ pub(super) fn covariance(p: Vec3, others: impl Iterator<Item = Vec3> + Clone) ->
 
 /// The unit eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix, by cyclic
 /// Jacobi rotations (converges quadratically; a handful of sweeps reach rounding level).
-pub(super) fn smallest_eigenvector(mut a: [[f64; 3]; 3]) -> Vec3 {
+pub(crate) fn smallest_eigenvector(mut a: [[f64; 3]; 3]) -> Vec3 {
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     for _sweep in 0..64 {
         let off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];

@@ -1,7 +1,8 @@
 //! Reconstruction by parts (paper §5.3, docs/method.md §9): the geometric core. The parts' DUB
 //! balls form one union ([`union::BallUnion`]). The default surface (`reconstruct.surface =
 //! "poisson"`) is a screened Poisson fit to the oriented working points with the union's
-//! trusted balls as a prior on the inside ([`poisson`]), whose separate pieces that hold scan
+//! trusted balls as a prior on the inside ([`poisson`]), in an unbounded domain bounded by the
+//! scan's flat open sides where no view is known ([`cuts`]), whose separate pieces that hold scan
 //! points are joined to the body along the indicator's ridge ([`join`]) and whose bridges
 //! between parts closer than a cell are opened ([`handles`]); the paper's surface (`"balls"`) is
 //! the union isosurfaced into a closed mesh ([`isosurface`]), then refined by interleaving
@@ -13,6 +14,7 @@
 
 pub mod apss;
 pub mod cleanup;
+pub mod cuts;
 pub mod freespace;
 pub mod handles;
 pub mod isosurface;

@@ -927,6 +927,9 @@ struct BuiltSurface {
     refine_seconds: f64,
 }
 
+/// Cells between a flat cut's plane and the nodes pulled to 0 beyond it.
+const CUT_MARGIN_CELLS: f64 = 4.0;
+
 /// What the Poisson solve did (`surface = "poisson"`).
 #[derive(Debug, Clone, Serialize)]
 pub struct PoissonReport {
@@ -958,6 +961,8 @@ pub struct PoissonReport {
     /// Grid nodes outside the trusted balls left to the fit: near the data, and with
     /// `poisson_shadow = "free"` in the scan's shadow.
     pub unpulled_nodes: usize,
+    /// Flat open sides that bounded the far domain's closure (`reconstruct.poisson_cuts`).
+    pub flat_cuts: usize,
     /// What joining the pieces did (`reconstruct.poisson_join`; absent when off).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub join: Option<JoinReport>,
@@ -1022,17 +1027,15 @@ fn poisson_surface(
             })
         }
     };
-    let params = PoissonParams {
+    let mut params = PoissonParams {
         screening: cfg.poisson_screening,
         prior_cells: cfg.poisson_prior,
         max_balance: cfg.poisson_trust,
-        boundary: match cfg.poisson_boundary {
-            PoissonBoundary::Far => Boundary::Far {
-                centre: std::array::from_fn(|a| 0.5 * (plo[a] + phi[a])),
-            },
-            PoissonBoundary::Box => Boundary::Box,
-        },
+        boundary: Boundary::Box,
         ..Default::default()
+    };
+    let far = Boundary::Far {
+        centre: std::array::from_fn(|a| 0.5 * (plo[a] + phi[a])),
     };
     // Lines of sight: a ball the scanner saw empty is not inside, whatever its contacts say;
     // without any view nothing can rule a ball out, and the prior is not used
@@ -1111,13 +1114,44 @@ fn poisson_surface(
     let shadow_free = cfg.poisson_shadow == PoissonShadow::Free
         && sight.as_ref().is_some_and(|f| !f.views().is_empty());
     let seen_empty: Option<&(dyn Fn(Vec3) -> bool + Sync)> = shadow_free.then_some(&seen);
-    let prior_on = |g: &super::isosurface::IsoGrid, q: &PoissonParams| {
-        trusted
-            .as_ref()
-            .map(|t| poisson::ball_prior(g, t, &points.positions, spacing_all, q, seen_empty))
-    };
     let nodes = grid.nodes().iter().product::<usize>();
     let tiling = super::plan_tiling(cfg.poisson_tile, nodes, fit_points.len(), grid_bytes);
+    // Where no view is known, nothing but the boundary shapes a hole: the far domain closes
+    // it as the data around it curve, flat cuts bounding it; with views the prior shapes the
+    // unseen side, and the box keeps the shadow it leaves free from bulging (docs).
+    params.boundary = match cfg.poisson_boundary {
+        PoissonBoundary::Far => far,
+        PoissonBoundary::Box => Boundary::Box,
+        PoissonBoundary::Auto if params.prior_cells > 0.0 && !prior_on && tiling.is_none() => far,
+        PoissonBoundary::Auto => Boundary::Box,
+    };
+    // A flat open side (a base the object stood on) bounds the far domain's closure
+    // (`poisson_cuts`, docs/reconstruction.md); the box already holds such a side flat.
+    let cuts = if cfg.poisson_cuts
+        && params.prior_cells > 0.0
+        && matches!(params.boundary, Boundary::Far { .. })
+    {
+        let mut sorted = fit_spacing.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let typical = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+        super::cuts::flat_cuts(fit_points, fit_normals, typical, &Default::default())
+    } else {
+        Vec::new()
+    };
+    let prior_on = |g: &super::isosurface::IsoGrid, q: &PoissonParams| {
+        let prior = trusted
+            .as_ref()
+            .map(|t| poisson::ball_prior(g, t, &points.positions, spacing_all, q, seen_empty));
+        if cuts.is_empty() {
+            return prior;
+        }
+        // Four cells clear of the plane: at two the pull flattened the real 4-view bunny's
+        // base rim (0.21 % against 0.20), at eight the base domed again (0.33).
+        let margin = CUT_MARGIN_CELLS * g.h;
+        let beta = 1.0 / (q.prior_cells * q.prior_cells);
+        let beyond = |x: Vec3| super::cuts::beyond(&cuts, x, margin);
+        Some(poisson::pull_outside(g, prior, beta, &beyond))
+    };
     if tiling.is_some() && params.boundary != Boundary::Box {
         return Err(Error::config(
             "reconstruct.poisson_tile",
@@ -1188,6 +1222,7 @@ fn poisson_surface(
             Boundary::Box => "box",
         },
         unpulled_nodes: shadow_nodes,
+        flat_cuts: cuts.len(),
         join,
         handles,
         tiles,

@@ -407,6 +407,36 @@ pub fn ball_prior(
     NodePrior { weight, target }
 }
 
+/// `prior` (or no prior) with the indicator also pulled to 0, at weight `beta`, at every node
+/// where `outside` holds, unless the prior holds that node inside (target 1).
+pub fn pull_outside(
+    grid: &IsoGrid,
+    prior: Option<NodePrior>,
+    beta: f64,
+    outside: &(dyn Fn(Vec3) -> bool + Sync),
+) -> NodePrior {
+    let n = grid.nodes();
+    let count = node_count(grid);
+    let mut prior = prior.unwrap_or_else(|| NodePrior {
+        weight: vec![0.0; count],
+        target: vec![0.0; count],
+    });
+    prior
+        .weight
+        .par_chunks_mut(n[0])
+        .zip(prior.target.par_chunks(n[0]))
+        .enumerate()
+        .for_each(|(row, (weight, target))| {
+            let (j, k) = (row % n[1], row / n[1]);
+            for (i, (w, t)) in weight.iter_mut().zip(target).enumerate() {
+                if *t == 0.0 && outside(grid.node_position(i, j, k)) {
+                    *w = beta;
+                }
+            }
+        });
+    prior
+}
+
 /// The assembled (matrix-free) system.
 struct System<'a> {
     grid: &'a IsoGrid,
@@ -1336,6 +1366,85 @@ mod tests {
             (far - distant).abs() < 0.1 * (boxed - distant),
             "cap off by {far} (far), {distant} (distant box), {boxed} (box)"
         );
+    }
+
+    #[test]
+    fn a_flat_cut_keeps_the_far_closure_of_an_open_base_flat() {
+        use super::super::cuts::{beyond, flat_cuts, CutParams};
+        // A unit sphere standing on the plane y = -0.3, its base unseen (a turntable scan).
+        // The far domain closes the base as the sphere curves, well below the plane; the base's
+        // rim is found as a flat cut, and pulled to 0 beyond it the closure stays at the plane.
+        let base = -0.3;
+        let (p, n, a) = sphere_samples(4000, 1.0, |x| x[1] > base);
+        // The Fibonacci points' spacing: a circle of 4000 on the unit sphere.
+        let spacing = (4.0 * std::f64::consts::PI / 4000.0).sqrt();
+        let cuts = flat_cuts(&p, &n, spacing, &CutParams::default());
+        assert_eq!(cuts.len(), 1, "{cuts:?}");
+        assert!(cuts[0].normal[1] < -0.999, "{cuts:?}");
+        let h = 0.05;
+        let grid = grid_around([-1.0; 3], [1.0; 3], h, 0.1 + 2.0 * h).unwrap();
+        let params = PoissonParams {
+            boundary: Boundary::Far { centre: [0.0; 3] },
+            ..Default::default()
+        };
+        let lowest = |prior: Option<&NodePrior>| {
+            let splat = vec![0.0; p.len()];
+            let ind = solve(&grid, &p, &n, &a, &splat, prior, &params).unwrap();
+            let mesh = extract(&ind).unwrap();
+            assert_eq!(mesh.components().count, 1);
+            assert!(mesh.edge_manifold_report().is_closed_oriented_manifold());
+            // The seen part stays where it is either way.
+            let seen = sphere_error(&mesh, |x| x[1] > 0.0);
+            assert!(seen < 0.5 * h, "seen part off by {seen}");
+            mesh.vertices
+                .iter()
+                .map(|v| v[1])
+                .fold(f64::INFINITY, f64::min)
+        };
+        let free = lowest(None);
+        let margin = 2.0 * h;
+        let prior = pull_outside(&grid, None, 1.0 / 64.0, &|x| beyond(&cuts, x, margin));
+        let held = lowest(Some(&prior));
+        assert!(free < base - 0.15, "the far closure reaches {free}");
+        assert!(held > base - margin, "the cut holds it at {held}");
+    }
+
+    #[test]
+    fn pulling_outside_keeps_the_inside_and_adds_to_the_prior() {
+        let grid = grid_around([0.0; 3], [1.0; 3], 0.25, 0.0).unwrap();
+        let count = node_count(&grid);
+        let n = grid.nodes();
+        let position =
+            |g: usize| grid.node_position(g % n[0], (g / n[0]) % n[1], g / (n[0] * n[1]));
+        // A prior with a node held inside on each side of x = 0.5, and one pulled at 0.3.
+        let mut prior = NodePrior {
+            weight: vec![0.0; count],
+            target: vec![0.0; count],
+        };
+        let inside: Vec<usize> = (0..count).filter(|g| g % 7 == 0).collect();
+        for &g in &inside {
+            prior.weight[g] = 0.5;
+            prior.target[g] = 1.0;
+        }
+        prior.weight[3] = 0.3;
+        let out = pull_outside(&grid, Some(prior.clone()), 0.2, &|x| x[0] > 0.5);
+        for g in 0..count {
+            let want = if prior.target[g] == 1.0 {
+                prior.weight[g]
+            } else if position(g)[0] > 0.5 {
+                0.2
+            } else {
+                prior.weight[g]
+            };
+            assert_eq!(out.weight[g], want, "node {g}");
+            assert_eq!(out.target[g], prior.target[g], "node {g}");
+        }
+        // Without a prior: only the nodes outside, at 0.
+        let bare = pull_outside(&grid, None, 0.2, &|x| x[0] > 0.5);
+        for g in 0..count {
+            let want = if position(g)[0] > 0.5 { 0.2 } else { 0.0 };
+            assert_eq!((bare.weight[g], bare.target[g]), (want, 0.0), "node {g}");
+        }
     }
 
     #[test]
