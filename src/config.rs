@@ -430,9 +430,10 @@ pub enum FreeSpaceMode {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
 pub enum PoissonBoundary {
-    /// `"far"` where no view of the scanner is known (the plain solve: nothing but the
-    /// boundary shapes a hole, and flat cuts bound it), `"box"` where the lines of sight and
-    /// the balls shape the unseen side, and for a tiled solve.
+    /// `"far"` where the prior is wanted but no view of the scanner is known to rule its
+    /// balls out (the prior is then not used: nothing but the boundary shapes a hole, and
+    /// flat cuts bound it); `"box"` where the lines of sight and the balls shape the unseen
+    /// side, with `free_space = "off"`, for the plain solve and for a tiled solve.
     Auto,
     /// The indicator falls to 0 at infinity: holes close as in an unbounded domain.
     Far,
@@ -599,12 +600,12 @@ pub struct ReconstructConfig {
     pub free_space: FreeSpaceMode,
     /// `surface = "poisson"`: the indicator falls to 0 at infinity (`"far"`) or at the grid's
     /// box, a twentieth of the extent beyond the data (`"box"`, PoissonRecon's Dirichlet);
-    /// `"auto"`: far where no scanner view is known, else the box.
+    /// `"auto"`: far where the prior is wanted but no scanner view is known, else the box.
     pub poisson_boundary: PoissonBoundary,
     /// `surface = "poisson"` with the far boundary: a flat open side of the data (a
     /// base the object stood on, which no view saw) bounds the closure, the indicator pulled
-    /// to 0 beyond its plane ([`crate::stages::reconstruct::cuts`]); `false` lets every hole
-    /// close as the far domain would.
+    /// to 0 beyond its plane at the prior's weight ([`crate::stages::reconstruct::cuts`];
+    /// none with `poisson_prior = 0`); `false` lets every hole close as the far domain would.
     pub poisson_cuts: bool,
     /// `surface = "poisson"`: fit every input point, merged per half grid cell (`"full"`), or
     /// the working set only (`"working"`).

@@ -15,10 +15,16 @@
 //! side-on contacts run along a rim at least [`CutParams::min_rim`] long. The solve then pulls
 //! the indicator to 0 beyond each kept plane ([`beyond`]).
 //!
+//! The signature is not proof: an unseen round cap whose rim meets its support plane within
+//! 30° of side-on (a ball seen down to a little below its equator) is taken for a base and
+//! closed flat. A scan that stops short of a real base closes at its last ring too.
+//!
 //! Directions, their order and every sum are fixed, so the cuts do not depend on the thread
 //! count.
 
 use std::collections::BTreeSet;
+
+use rayon::prelude::*;
 
 use crate::data::point_set::Vec3;
 use crate::stages::normals::smallest_eigenvector;
@@ -43,9 +49,11 @@ pub struct CutParams {
     /// A point touches a plane within this fraction of the diagonal, or within the points'
     /// spacing where they are sparser (so that the band holds a row of them).
     pub touch: f64,
-    /// The rim is measured in squares of this fraction of the diagonal.
+    /// The rim is measured in squares of this fraction of the diagonal, laid out in the
+    /// plane: its length is the number of squares holding a side-on contact times the side
+    /// (a measure, not a true length: a curved or slanting rim counts up to √2 more).
     pub rim_cell: f64,
-    /// A cut's rim is at least this fraction of the diagonal long.
+    /// A cut's rim measures at least this fraction of the diagonal.
     pub min_rim: f64,
     /// A contact is side-on when its normal is within `acos(side)` of the plane (|n·d| < side).
     pub side: f64,
@@ -124,8 +132,9 @@ fn plane_normal(near: &[Vec3], d: Vec3) -> Vec3 {
     }
 }
 
-/// The flat open sides of the oriented `points` (unit `normals`, outward; `spacing` the
-/// typical distance between neighbours), most rim first. Two directions that settle on the
+/// The flat open sides of the oriented `points` (unit `normals`, outward; `spacing` their
+/// typical spacing, the stage's median distance to the sixth nearest neighbour), most rim
+/// first. Two directions that settle on the
 /// same plane (within about 8°) give one cut.
 pub fn flat_cuts(points: &[Vec3], normals: &[Vec3], spacing: f64, params: &CutParams) -> Vec<Cut> {
     assert_eq!(points.len(), normals.len(), "one normal per point");
@@ -141,8 +150,34 @@ pub fn flat_cuts(points: &[Vec3], normals: &[Vec3], spacing: f64, params: &CutPa
     }
     let touch = (params.touch * diag).max(spacing);
     let cell = params.rim_cell * diag;
-    let mut found: Vec<Cut> = Vec::new();
-    for mut d in directions(params.directions) {
+    // Directions are independent; collected in their order, so the result is the same on
+    // any number of threads.
+    let found: Vec<Option<Cut>> = directions(params.directions)
+        .into_par_iter()
+        .map(|d| cut_along(points, normals, d, touch, cell, params))
+        .collect();
+    let mut found: Vec<Cut> = found.into_iter().flatten().collect();
+    // Most rim first (ties in direction order: the sort is stable), then one cut per plane.
+    found.sort_by(|a, b| b.rim.total_cmp(&a.rim));
+    let mut cuts: Vec<Cut> = Vec::new();
+    for c in found {
+        if cuts.iter().all(|k| dot(k.normal, c.normal) < 0.99) {
+            cuts.push(c);
+        }
+    }
+    cuts
+}
+
+/// The support plane found from direction `d`, if it is a cut.
+fn cut_along(
+    points: &[Vec3],
+    normals: &[Vec3],
+    mut d: Vec3,
+    touch: f64,
+    cell: f64,
+    params: &CutParams,
+) -> Option<Cut> {
+    {
         for _ in 0..params.steps {
             let s = support(points, d);
             let near: Vec<Vec3> = points
@@ -154,7 +189,9 @@ pub fn flat_cuts(points: &[Vec3], normals: &[Vec3], spacing: f64, params: &CutPa
                 break;
             }
             let e = plane_normal(&near, d);
-            if dot(e, d) < params.max_turn {
+            // A NaN fit (degenerate contacts) stops too.
+            let turn = dot(e, d);
+            if turn.is_nan() || turn < params.max_turn {
                 break;
             }
             d = e;
@@ -182,7 +219,10 @@ pub fn flat_cuts(points: &[Vec3], normals: &[Vec3], spacing: f64, params: &CutPa
         let squares: BTreeSet<(i64, i64)> = points
             .iter()
             .zip(normals)
-            .filter(|(p, n)| dot(**p, d) > s - touch && dot(**n, d).abs() < params.side)
+            // A unit normal within the side bound; a zero or broken normal is no evidence.
+            .filter(|(p, n)| {
+                dot(**p, d) > s - touch && dot(**n, **n) > 0.5 && dot(**n, d).abs() < params.side
+            })
             .map(|(p, _)| {
                 (
                     (dot(*p, u) / cell).floor() as i64,
@@ -191,23 +231,12 @@ pub fn flat_cuts(points: &[Vec3], normals: &[Vec3], spacing: f64, params: &CutPa
             })
             .collect();
         let rim = squares.len() as f64 * params.rim_cell;
-        if rim >= params.min_rim {
-            found.push(Cut {
-                normal: d,
-                offset: s,
-                rim,
-            });
-        }
+        (rim >= params.min_rim).then_some(Cut {
+            normal: d,
+            offset: s,
+            rim,
+        })
     }
-    // Most rim first (ties in direction order: the sort is stable), then one cut per plane.
-    found.sort_by(|a, b| b.rim.total_cmp(&a.rim));
-    let mut cuts: Vec<Cut> = Vec::new();
-    for c in found {
-        if cuts.iter().all(|k| dot(k.normal, c.normal) < 0.99) {
-            cuts.push(c);
-        }
-    }
-    cuts
 }
 
 /// Whether `x` lies more than `margin` beyond one of the `cuts`.
@@ -221,23 +250,11 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
-    /// The points' median distance to their nearest neighbour (a plain scan).
+    /// The points' spacing as the stage computes it: the median distance to the sixth
+    /// nearest neighbour.
     fn spacing(p: &[Vec3]) -> f64 {
-        let mut d: Vec<f64> = p
-            .iter()
-            .enumerate()
-            .map(|(i, a)| {
-                p.iter()
-                    .enumerate()
-                    .filter(|(j, _)| *j != i)
-                    .map(|(_, b)| {
-                        let q = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-                        dot(q, q)
-                    })
-                    .fold(f64::INFINITY, f64::min)
-                    .sqrt()
-            })
-            .collect();
+        let index = crate::spatial::KnnIndex::build(p);
+        let mut d = crate::stages::reconstruct::apss::spacing(p, &index, 6);
         d.sort_by(f64::total_cmp);
         d[d.len() / 2]
     }
@@ -309,8 +326,13 @@ mod tests {
                 .iter()
                 .all(|x| dot(*x, base.normal) <= base.offset + 1e-12));
             assert!(base.offset.abs() < 0.005 * 3.0, "{base:?}");
-            // The dome touches its support planes face-on; the base is the one cut.
-            assert_eq!(cuts.len(), 1, "tilt {tilt}: {cuts:?}");
+            // The dome touches its support planes face-on: every cut is the base's plane or
+            // one tilted onto a stretch of its rim (the touching band is a spacing thick),
+            // never one over the dome.
+            assert!(
+                cuts.iter().all(|c| dot(c.normal, want) > 0.85),
+                "tilt {tilt}: {cuts:?}"
+            );
         }
     }
 

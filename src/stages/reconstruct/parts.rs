@@ -927,6 +927,18 @@ struct BuiltSurface {
     refine_seconds: f64,
 }
 
+/// The boundary the solve uses: `"auto"` is the far domain (`far`) when the prior is wanted
+/// but no view is known to rule its balls out (`no_view`), unless the grid is solved by tiles
+/// (whose edges are held); the box otherwise.
+fn resolve_boundary(asked: PoissonBoundary, no_view: bool, tiled: bool, far: Boundary) -> Boundary {
+    match asked {
+        PoissonBoundary::Far => far,
+        PoissonBoundary::Box => Boundary::Box,
+        PoissonBoundary::Auto if no_view && !tiled => far,
+        PoissonBoundary::Auto => Boundary::Box,
+    }
+}
+
 /// Cells between a flat cut's plane and the nodes pulled to 0 beyond it.
 const CUT_MARGIN_CELLS: f64 = 4.0;
 
@@ -1119,12 +1131,8 @@ fn poisson_surface(
     // Where no view is known, nothing but the boundary shapes a hole: the far domain closes
     // it as the data around it curve, flat cuts bounding it; with views the prior shapes the
     // unseen side, and the box keeps the shadow it leaves free from bulging (docs).
-    params.boundary = match cfg.poisson_boundary {
-        PoissonBoundary::Far => far,
-        PoissonBoundary::Box => Boundary::Box,
-        PoissonBoundary::Auto if params.prior_cells > 0.0 && !prior_on && tiling.is_none() => far,
-        PoissonBoundary::Auto => Boundary::Box,
-    };
+    let no_view = params.prior_cells > 0.0 && !prior_on;
+    params.boundary = resolve_boundary(cfg.poisson_boundary, no_view, tiling.is_some(), far);
     // A flat open side (a base the object stood on) bounds the far domain's closure
     // (`poisson_cuts`, docs/reconstruction.md); the box already holds such a side flat.
     let cuts = if cfg.poisson_cuts
@@ -1166,7 +1174,12 @@ fn poisson_surface(
     let (mut indicator, shadow_nodes, tiles) = match tiling {
         None => {
             let prior = prior_on(&grid, &params);
-            let shadow_nodes = prior.as_ref().map_or(0, poisson::NodePrior::unpulled);
+            // Without trusted balls a prior holds only the cuts' pull: nothing is "outside
+            // the balls" to count.
+            let shadow_nodes = match (&trusted, &prior) {
+                (Some(_), Some(p)) => p.unpulled(),
+                _ => 0,
+            };
             let indicator = poisson::solve(
                 &grid,
                 fit_points,
@@ -1330,6 +1343,30 @@ mod tests {
     use proptest::prelude::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn auto_is_far_only_without_a_view_and_untiled() {
+        let far = Boundary::Far {
+            centre: [1.0, 2.0, 3.0],
+        };
+        for no_view in [false, true] {
+            for tiled in [false, true] {
+                let got = |asked| resolve_boundary(asked, no_view, tiled, far);
+                assert_eq!(got(PoissonBoundary::Far), far);
+                assert_eq!(got(PoissonBoundary::Box), Boundary::Box);
+                let want = if no_view && !tiled {
+                    far
+                } else {
+                    Boundary::Box
+                };
+                assert_eq!(
+                    got(PoissonBoundary::Auto),
+                    want,
+                    "no view {no_view}, tiled {tiled}"
+                );
+            }
+        }
+    }
 
     fn random_map(rng: &mut ChaCha8Rng, rows: usize, cols: usize, distinct: usize) -> DiffusionMap {
         // `distinct` prototype rows repeated: plenty of exact ties.

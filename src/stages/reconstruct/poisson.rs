@@ -407,8 +407,9 @@ pub fn ball_prior(
     NodePrior { weight, target }
 }
 
-/// `prior` (or no prior) with the indicator also pulled to 0, at weight `beta`, at every node
-/// where `outside` holds, unless the prior holds that node inside (target 1).
+/// `prior` (or no prior) with the indicator also pulled to 0, at weight `beta` or the prior's
+/// own if that is larger, at every node where `outside` holds, unless the prior holds that
+/// node inside (target 1).
 pub fn pull_outside(
     grid: &IsoGrid,
     prior: Option<NodePrior>,
@@ -430,7 +431,7 @@ pub fn pull_outside(
             let (j, k) = (row % n[1], row / n[1]);
             for (i, (w, t)) in weight.iter_mut().zip(target).enumerate() {
                 if *t == 0.0 && outside(grid.node_position(i, j, k)) {
-                    *w = beta;
+                    *w = w.max(beta);
                 }
             }
         });
@@ -1376,9 +1377,10 @@ mod tests {
         // rim is found as a flat cut, and pulled to 0 beyond it the closure stays at the plane.
         let base = -0.3;
         let (p, n, a) = sphere_samples(4000, 1.0, |x| x[1] > base);
-        // The Fibonacci points' spacing: a circle of 4000 on the unit sphere.
-        let spacing = (4.0 * std::f64::consts::PI / 4000.0).sqrt();
-        let cuts = flat_cuts(&p, &n, spacing, &CutParams::default());
+        // The spacing as the stage takes it: the median distance to the sixth neighbour.
+        let mut six = super::super::apss::spacing(&p, &crate::spatial::KnnIndex::build(&p), 6);
+        six.sort_by(f64::total_cmp);
+        let cuts = flat_cuts(&p, &n, six[six.len() / 2], &CutParams::default());
         assert_eq!(cuts.len(), 1, "{cuts:?}");
         assert!(cuts[0].normal[1] < -0.999, "{cuts:?}");
         let h = 0.05;
@@ -1426,13 +1428,20 @@ mod tests {
             prior.weight[g] = 0.5;
             prior.target[g] = 1.0;
         }
+        // Outside: one pulled harder than β (kept), one more weakly (raised to β).
+        let outer: Vec<usize> = (0..count)
+            .filter(|&g| position(g)[0] > 0.5 && prior.target[g] == 0.0)
+            .take(2)
+            .collect();
+        prior.weight[outer[0]] = 0.3;
+        prior.weight[outer[1]] = 0.1;
         prior.weight[3] = 0.3;
         let out = pull_outside(&grid, Some(prior.clone()), 0.2, &|x| x[0] > 0.5);
         for g in 0..count {
             let want = if prior.target[g] == 1.0 {
                 prior.weight[g]
             } else if position(g)[0] > 0.5 {
-                0.2
+                prior.weight[g].max(0.2)
             } else {
                 prior.weight[g]
             };
